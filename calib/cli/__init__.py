@@ -1,0 +1,72 @@
+"""The ``calib`` command line.
+
+Each subcommand lives in its own module of this package and exposes
+``register(subparsers)``, which adds its parser and sets ``func`` (a callable
+taking the parsed arguments and returning an exit code). Heavy imports happen
+inside ``func`` so that ``calib --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+__all__ = ["main", "build_parser"]
+
+#: Subcommand modules, in the order ``calib --help`` lists them.
+COMMANDS: tuple[str, ...] = (
+    "session",
+    "recalibrate",
+    "fit",
+    "detect",
+    "target",
+    "check",
+    "report",
+    "export",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the top-level parser with every available subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="calib",
+        description="Camera-to-stage calibration for pick-and-place cells.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMANDS:
+        try:
+            module = importlib.import_module(f"calib.cli.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"calib.cli.{name}":
+                continue  # subcommand not built yet
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``calib`` console script; returns the exit code."""
+    from calib.errors import CalibError
+
+    try:
+        from drivers.errors import StageError
+    except ModuleNotFoundError:  # pragma: no cover - drivers always ships with calib
+        StageError = CalibError  # type: ignore[misc,assignment]  # noqa: N806
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (CalibError, StageError) as exc:
+        print(f"calib {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"calib {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

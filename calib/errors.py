@@ -1,0 +1,101 @@
+"""Typed exceptions of the ``calib`` package.
+
+Every error a user can act on derives from :class:`CalibError`, so a script can
+catch the whole family at once, and each subclass says which kind of mistake it
+is. Messages always name the offending frame, file, line, key or value.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "CalibError",
+    "FrameError",
+    "FrameMismatchError",
+    "UnknownFrameError",
+    "DisconnectedFramesError",
+    "InvalidInputError",
+    "InsufficientDataError",
+    "DegenerateGeometryError",
+    "DetectionError",
+    "NoMarkError",
+    "WrongIdError",
+    "AmbiguousMarkError",
+    "ImageReadError",
+    "ConfigError",
+    "RecordingError",
+    "CalibrationFileError",
+]
+
+
+class CalibError(Exception):
+    """Base class of every error raised by ``calib``."""
+
+
+# --- frames -----------------------------------------------------------------
+class FrameError(CalibError):
+    """Base class for errors about coordinate frames."""
+
+
+class FrameMismatchError(FrameError, ValueError):
+    """A transform was applied to (or composed with) something in the wrong frame.
+
+    Raised by ``a_T_b @ c_T_d`` when ``b != c`` and by ``a_T_b @ points_in_c``.
+    """
+
+
+class UnknownFrameError(FrameError, KeyError):
+    """A frame name that the frame graph has never seen."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
+class DisconnectedFramesError(FrameError):
+    """Both frames are known, but no chain of transforms joins them."""
+
+
+# --- input and geometry -----------------------------------------------------
+class InvalidInputError(CalibError, ValueError):
+    """Arrays of the wrong shape, different lengths, NaN/inf, bad option values."""
+
+
+class InsufficientDataError(InvalidInputError):
+    """Fewer points (or pairs, or frames) than the model needs."""
+
+
+class DegenerateGeometryError(CalibError, ValueError):
+    """Points are coincident or collinear where the model needs spread."""
+
+
+# --- detection --------------------------------------------------------------
+class DetectionError(CalibError):
+    """Base class for marker-detection failures."""
+
+
+class NoMarkError(DetectionError):
+    """No marker of the requested family was found in the image."""
+
+
+class WrongIdError(DetectionError):
+    """Markers were found, but none with the expected id."""
+
+
+class AmbiguousMarkError(DetectionError):
+    """More than one candidate for the expected marker."""
+
+
+class ImageReadError(DetectionError, OSError):
+    """An image file is missing, unreadable or empty."""
+
+
+# --- files ------------------------------------------------------------------
+class ConfigError(CalibError, ValueError):
+    """A configuration file is invalid; the message names file, key and expectation."""
+
+
+class RecordingError(CalibError):
+    """A session folder is missing data or is inconsistent."""
+
+
+class CalibrationFileError(CalibError, ValueError):
+    """A ``calibration.json`` file is invalid or of an unsupported schema version."""

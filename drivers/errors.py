@@ -1,0 +1,50 @@
+"""Typed exceptions of the ``drivers`` package.
+
+Every error names the axis, command or port it concerns, so an operator can act
+on it. :class:`StageError` is the base; catch it to handle any stage problem.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "StageError",
+    "StageTimeoutError",
+    "StageAlarmError",
+    "LimitError",
+    "StageDisconnectedError",
+    "ProtocolError",
+    "CommandError",
+    "StageResetError",
+]
+
+
+class StageError(Exception):
+    """Base class of every stage/driver error."""
+
+
+class StageTimeoutError(StageError, TimeoutError):
+    """No (complete) answer in time; the message names the command waited for."""
+
+
+class StageAlarmError(StageError):
+    """The controller raised an alarm (``ALARM:N``); it must be cleared or re-homed."""
+
+
+class LimitError(StageError, ValueError):
+    """A requested move or feed lies outside the configured limits; nothing was sent."""
+
+
+class StageDisconnectedError(StageError, ConnectionError):
+    """The port closed or vanished."""
+
+
+class ProtocolError(StageError):
+    """A reply that the protocol does not allow at this point (garbled, unexpected)."""
+
+
+class CommandError(StageError):
+    """The controller rejected a command (``error:N``)."""
+
+
+class StageResetError(StageError):
+    """The controller reset unexpectedly (a new banner arrived); position is lost."""
