@@ -85,6 +85,16 @@ def as_xy(points: ArrayLike, what: str = "points") -> tuple[FloatArray, bool]:
     return arr, single
 
 
+def _is_singular(m: FloatArray) -> bool:
+    """True when ``m`` cannot be inverted reliably (judged on its scale-free part)."""
+    if m[2, 0] == 0.0 and m[2, 1] == 0.0 and m[2, 2] != 0.0:
+        a = m[:2, :2]  # affine: only the linear part matters, whatever the translation
+        return bool(a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0] == 0.0 or np.linalg.cond(a) > 1e12)
+    # projective: conditioning depends on units, so only refuse an exact singularity
+    with np.errstate(all="ignore"):
+        return bool(np.linalg.det(m) == 0.0 or not np.all(np.isfinite(np.linalg.inv(m))))
+
+
 class Points:
     """Points that know the frame they are expressed in.
 
@@ -159,7 +169,7 @@ class Transform2D:
             raise InvalidInputError("transform matrix contains NaN or inf")
         if m[2, 2] != 0.0 and m[2, 2] != 1.0:
             m /= m[2, 2]
-        if abs(np.linalg.det(m)) < 1e-300 or np.linalg.cond(m) > 1e14:
+        if _is_singular(m):
             raise InvalidInputError("transform matrix is singular (cannot be inverted)")
         m.setflags(write=False)
         self._m = m
