@@ -1,0 +1,508 @@
+"""Estimators of calib.fit against ground truth they cannot see."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from calib.errors import DegenerateGeometryError, InsufficientDataError, InvalidInputError
+from calib.fit import MIN_PAIRS, MODELS, compare_models, fit
+from calib.transform import Transform2D
+
+FOV = (1280.0, 1024.0)
+
+
+def truth(model: str, *, mirrored: bool, theta: float = 1.3, lam: float = 0.02) -> Transform2D:
+    """A realistic stage_T_pixel of each model."""
+    if model == "rigid":
+        return Transform2D.from_xytheta(
+            12.0, -4.0, theta, target="stage", source="pixel", mirrored=mirrored
+        )
+    if model == "anisotropic":
+        lam = (lam, lam * 1.004)
+    t = Transform2D.from_xytheta(
+        150.0, 80.0, theta, target="stage", source="pixel", scale=lam, mirrored=mirrored
+    )
+    m = t.matrix.copy()
+    if model == "affine":
+        m[:2, :2] = m[:2, :2] @ np.array([[1.0, 0.004], [0.0, 1.0]])  # shear
+    if model == "projective":
+        m[2, :2] = [3e-6, -2e-6]  # tilt
+    return Transform2D(m, "stage", "pixel")
+
+
+def grid(n: int = 6) -> np.ndarray:
+    u, v = np.meshgrid(np.linspace(40, FOV[0] - 40, n), np.linspace(40, FOV[1] - 40, n))
+    return np.column_stack([u.ravel(), v.ravel()])
+
+
+def noisy_pairs(t: Transform2D, sigma: float, rng: np.random.Generator, pts=None):
+    src = grid() if pts is None else pts
+    dst = t.apply(src) + rng.normal(0.0, sigma, src.shape)
+    return src, dst
+
+
+def fov_error(a: Transform2D, b: Transform2D) -> float:
+    g = grid(9)
+    return float(np.max(np.linalg.norm(a.apply(g) - b.apply(g), axis=1)))
+
+
+# ------------------------------------------------------------------ ground truth
+@pytest.mark.parametrize("mirrored", [False, True], ids=["right-handed", "mirrored"])
+@pytest.mark.parametrize("model", MODELS)
+def test_recovers_noisy_truth_for_every_model_and_handedness(model, mirrored):
+    rng = np.random.default_rng(0)
+    t = truth("similarity" if model == "rigid_scale" else model, mirrored=mirrored)
+    sigma = 0.002
+    src, dst = noisy_pairs(t, sigma, rng)
+    kw = {"scale": 0.02} if model == "rigid_scale" else {}
+    r = fit(src, dst, model, **kw)
+    assert r.mirrored == mirrored
+    assert r.transform.target == "stage" and r.transform.source == "pixel"
+    # the mapped field agrees with the truth to a few noise-sigmas of the fit
+    assert fov_error(r.transform, t) < 6 * float(np.max(r.predict_sigma(grid(9))))
+    assert abs(r.params["theta_deg"] - t.theta_deg) < 6 * r.sigma["theta_deg"] + 1e-9
+    # residuals look like the noise that went in
+    assert 0.7 * sigma < r.sigma0 < 1.3 * sigma
+
+
+@pytest.mark.parametrize("model", ["rigid_scale", "similarity", "anisotropic"])
+@pytest.mark.parametrize("theta", [-170.0, -90.0, 0.0, 37.0, 179.0])
+def test_mirrored_camera_never_comes_back_as_a_wrong_rotation(model, theta):
+    rng = np.random.default_rng(1)
+    t = truth("similarity" if model == "rigid_scale" else model, mirrored=True, theta=theta)
+    src, dst = noisy_pairs(t, 0.003, rng)
+    kw = {"scale": 0.02} if model == "rigid_scale" else {}
+    r = fit(src, dst, model, **kw)
+    assert r.mirrored is True
+    dth = (r.params["theta_deg"] - theta + 180.0) % 360.0 - 180.0
+    assert abs(dth) < 0.01
+    assert r.rms < 0.01
+
+
+def test_rigid_recovers_stage_to_stage_truth_with_either_handedness():
+    rng = np.random.default_rng(2)
+    for mirrored in (False, True):
+        t = truth("rigid", mirrored=mirrored, theta=-33.0)
+        src = rng.uniform(-50, 50, (20, 2))
+        r = fit(src, t.apply(src) + rng.normal(0, 1e-3, src.shape), "rigid")
+        assert r.mirrored == mirrored
+        assert r.params["theta_deg"] == pytest.approx(-33.0, abs=0.01)
+        assert r.params["scale"] == 1.0 and r.sigma["scale"] == 0.0
+
+
+def test_forcing_the_wrong_handedness_shows_in_the_residuals():
+    rng = np.random.default_rng(3)
+    t = truth("similarity", mirrored=True)
+    src, dst = noisy_pairs(t, 0.002, rng)
+    wrong = fit(src, dst, mirror=False)
+    right = fit(src, dst, mirror=True)
+    assert wrong.mirrored is False and right.mirrored is True
+    assert wrong.rms > 100 * right.rms
+
+
+def test_weak_handedness_decision_is_warned_about():
+    rng = np.random.default_rng(4)
+    t = truth("similarity", mirrored=True)
+    src = np.column_stack([np.linspace(0, 1000, 10), 500 + rng.normal(0, 0.05, 10)])
+    r = fit(src, t.apply(src) + rng.normal(0, 0.01, src.shape))
+    assert any("weakly determined" in w for w in r.warnings)
+
+
+# ------------------------------------------------------------------ properties (hypothesis)
+transforms = st.builds(
+    lambda x, y, th, lam, aspect, mir: (x, y, th, lam, aspect, mir),
+    st.floats(-500, 500),
+    st.floats(-500, 500),
+    st.floats(-179.9, 179.9),
+    st.floats(1e-3, 10.0),
+    st.floats(0.5, 2.0),
+    st.booleans(),
+)
+
+
+def _make(params, model):
+    x, y, th, lam, aspect, mir = params
+    if model == "rigid":
+        lam = 1.0
+    scale = (lam, lam * aspect) if model in ("anisotropic", "affine", "projective") else lam
+    t = Transform2D.from_xytheta(x, y, th, target="b", source="a", scale=scale, mirrored=mir)
+    m = t.matrix.copy()
+    if model in ("affine", "projective"):
+        m[:2, :2] = m[:2, :2] @ np.array([[1.0, 0.1], [0.0, 1.0]])
+    if model == "projective":
+        m[2, :2] = [1e-4, -2e-4]
+    return Transform2D(m, "b", "a")
+
+
+@settings(max_examples=25, deadline=None)
+@given(params=transforms, model=st.sampled_from(MODELS))
+def test_noise_free_pairs_are_recovered_exactly(params, model):
+    t = _make(params, "similarity" if model == "rigid_scale" else model)
+    src = grid(4)
+    kw = {"scale": params[3]} if model == "rigid_scale" else {}
+    r = fit(src, t.apply(src), model, source="a", target="b", **kw)
+    extent = float(np.ptp(t.apply(src), axis=0).max())
+    assert fov_error(r.transform, t) <= 1e-7 * extent + 1e-9
+    assert r.mirrored == t.mirrored
+
+
+@settings(max_examples=25, deadline=None)
+@given(params=transforms, model=st.sampled_from(["similarity", "affine", "projective"]))
+def test_fit_is_invariant_to_a_similarity_of_the_source(params, model):
+    """fit(S(p), q) = fit(p, q) ∘ S⁻¹ for any similarity S of the source points."""
+    rng = np.random.default_rng(5)
+    t = truth(model, mirrored=True)
+    src, dst = noisy_pairs(t, 0.002, rng)
+    x, y, th, lam, _, mir = params
+    s = Transform2D.from_xytheta(x, y, th, target="pixel", source="pixel", scale=lam, mirrored=mir)
+    direct = fit(src, dst, model).transform
+    moved = fit(s.apply(src), dst, model).transform
+    np.testing.assert_allclose(
+        moved.apply(s.apply(grid(5))), direct.apply(grid(5)), atol=1e-7, rtol=0
+    )
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_fit_does_not_depend_on_the_order_of_the_pairs(seed):
+    rng = np.random.default_rng(seed)
+    src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.002, rng)
+    perm = rng.permutation(len(src))
+    a, b = fit(src, dst), fit(src[perm], dst[perm])
+    np.testing.assert_allclose(a.transform.matrix, b.transform.matrix, rtol=1e-9, atol=1e-12)
+
+
+def test_similarity_of_swapped_pairs_is_the_inverse_on_exact_data():
+    t = truth("similarity", mirrored=True)
+    src = grid()
+    fwd = fit(src, t.apply(src))
+    back = fit(t.apply(src), src, source="stage", target="pixel")
+    comp = back.transform @ fwd.transform
+    np.testing.assert_allclose(comp.matrix, np.eye(3), atol=1e-9)
+
+
+# ------------------------------------------------------------------ weights, robust loss, RANSAC
+def test_integer_weights_equal_repeated_pairs():
+    rng = np.random.default_rng(6)
+    src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.01, rng)
+    w = rng.integers(1, 4, len(src)).astype(float)
+    rep = np.repeat(np.arange(len(src)), w.astype(int))
+    for model in ("similarity", "affine", "projective", "anisotropic"):
+        a = fit(src, dst, model, weights=w)
+        b = fit(src[rep], dst[rep], model)
+        np.testing.assert_allclose(a.transform.matrix, b.transform.matrix, rtol=1e-7, atol=1e-9)
+
+
+def test_zero_weight_removes_a_pair():
+    rng = np.random.default_rng(7)
+    src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.002, rng)
+    dst[3] += 5.0
+    w = np.ones(len(src))
+    w[3] = 0.0
+    a = fit(src, dst, weights=w)
+    b = fit(np.delete(src, 3, 0), np.delete(dst, 3, 0))
+    np.testing.assert_allclose(a.transform.matrix, b.transform.matrix, rtol=1e-9, atol=1e-12)
+
+
+def test_robust_loss_resists_a_gross_outlier():
+    rng = np.random.default_rng(8)
+    t = truth("similarity", mirrored=True)
+    src, dst = noisy_pairs(t, 0.002, rng)
+    dst[5] += [0.8, -0.5]
+    plain = fit(src, dst)
+    robust = fit(src, dst, loss="soft_l1")
+    assert fov_error(robust.transform, t) < 0.2 * fov_error(plain.transform, t)
+    assert robust.loss == "soft_l1" and np.isfinite(robust.sigma["theta_deg"])
+
+
+@pytest.mark.parametrize("model", ["similarity", "rigid_scale", "affine", "projective"])
+def test_ransac_rejects_gross_outliers_and_refits_on_inliers(model):
+    rng = np.random.default_rng(9)
+    t = truth("similarity" if model == "rigid_scale" else model, mirrored=True)
+    src, dst = noisy_pairs(t, 0.002, rng)
+    bad = [2, 17, 30]
+    dst[bad] += rng.uniform(0.5, 2.0, (3, 2))
+    kw = {"scale": 0.02} if model == "rigid_scale" else {}
+    r = fit(src, dst, model, ransac=0.05, **kw)
+    assert r.rejected.tolist() == bad
+    assert r.n_rejected == 3 and not r.inliers[bad].any()
+    clean = fit(np.delete(src, bad, 0), np.delete(dst, bad, 0), model, **kw)
+    np.testing.assert_allclose(r.transform.matrix, clean.transform.matrix, rtol=1e-9, atol=1e-12)
+    assert r.max < 0.05 and r.residual_norms[bad].min() > 0.05
+    assert np.isnan(r.loo_errors[bad]).all() and np.isfinite(r.loo_errors[r.inliers]).all()
+
+
+def test_ransac_is_deterministic_with_a_seed():
+    rng = np.random.default_rng(10)
+    src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.002, rng)
+    dst[rng.choice(len(src), 10, replace=False)] += rng.uniform(-3, 3, (10, 2))
+    a = fit(src, dst, ransac=0.02, seed=3)
+    b = fit(src, dst, ransac=0.02, seed=3)
+    assert a.rejected.tolist() == b.rejected.tolist()
+    assert np.array_equal(a.transform.matrix, b.transform.matrix)
+    assert a.n_rejected == 10
+
+
+def test_ransac_with_too_few_inliers_raises():
+    rng = np.random.default_rng(11)
+    src = grid(3)
+    dst = rng.uniform(0, 100, src.shape)
+    with pytest.raises(InsufficientDataError, match="RANSAC kept"):
+        fit(src, dst, "projective", ransac=1e-6)
+
+
+# ------------------------------------------------------------------ uncertainty
+def _monte_carlo(model, n_trials, sigma, mirrored=True):
+    rng = np.random.default_rng(12)
+    t = truth(model, mirrored=mirrored)
+    src = grid(5)
+    corner = np.array([[0.0, 0.0]])
+    est, pred, corner_err, corner_pred = [], [], [], []
+    for _ in range(n_trials):
+        r = fit(src, t.apply(src) + rng.normal(0, sigma, src.shape), model)
+        est.append([r.params["x"], r.params["theta_deg"], r.params["scale"]])
+        pred.append([r.sigma["x"], r.sigma["theta_deg"], r.sigma["scale"]])
+        corner_err.append(r.transform.apply(corner)[0] - t.apply(corner)[0])
+        corner_pred.append(r.predict_sigma(corner)[0])
+    scatter = np.std(np.array(est), axis=0, ddof=1)
+    radial = math.sqrt(np.mean(np.sum(np.array(corner_err) ** 2, axis=1)))
+    return scatter / np.mean(pred, axis=0), radial / np.mean(corner_pred)
+
+
+@pytest.mark.parametrize("model", ["similarity", "affine", "projective"])
+def test_one_sigma_from_covariance_matches_monte_carlo_scatter(model):
+    ratios, corner_ratio = _monte_carlo(model, 300, 0.003)
+    assert np.all((ratios > 0.8) & (ratios < 1.25)), ratios
+    assert 0.8 < corner_ratio < 1.25
+
+
+def test_predicted_sigma_is_smallest_at_the_centroid_and_grows_outwards():
+    rng = np.random.default_rng(13)
+    src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.002, rng)
+    r = fit(src, dst)
+    c = src.mean(axis=0)
+    s = r.predict_sigma([c, c + [300, 0], c + [600, 0], c + [1200, 0]])
+    assert np.all(np.diff(s) > 0)
+    # at the centroid: translation only, sqrt(2) σ0 / sqrt(N) for the radial value
+    assert s[0] == pytest.approx(math.sqrt(2) * r.sigma0 / math.sqrt(len(src)), rel=1e-6)
+    assert r.predict_sigma(c).shape == (1,)
+
+
+def test_minimum_pairs_leave_no_dof_and_say_so():
+    t = truth("similarity", mirrored=True)
+    src = grid()[[0, 5, 30]]
+    r = fit(src, t.apply(src), "affine")
+    assert r.dof == 0 and math.isnan(r.sigma["x"])
+    assert any("no degrees of freedom" in w for w in r.warnings)
+    json.dumps(r.to_dict(), allow_nan=False)
+
+
+# ------------------------------------------------------------------ leave-one-out
+def _brute_loo(src, dst, model, **kw):
+    out = []
+    for i in range(len(src)):
+        keep = np.arange(len(src)) != i
+        r = fit(src[keep], dst[keep], model, **kw)
+        out.append(np.linalg.norm(dst[i] - r.transform.apply(src[i])))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("model", ["rigid_scale", "similarity", "affine"])
+def test_leave_one_out_is_exact_for_closed_forms(model):
+    rng = np.random.default_rng(14)
+    t = truth("similarity", mirrored=True)
+    src, dst = noisy_pairs(t, 0.005, rng, grid(4))
+    kw = {"scale": 0.02} if model == "rigid_scale" else {}
+    r = fit(src, dst, model, mirror=True, **kw)
+    np.testing.assert_allclose(
+        r.loo_errors, _brute_loo(src, dst, model, mirror=True, **kw), rtol=1e-8, atol=1e-12
+    )
+
+
+@pytest.mark.parametrize("model", ["anisotropic", "projective"])
+def test_leave_one_out_is_close_to_refits_for_iterative_models(model):
+    rng = np.random.default_rng(15)
+    t = truth(model, mirrored=True)
+    src, dst = noisy_pairs(t, 0.005, rng, grid(4))
+    r = fit(src, dst, model, mirror=True)
+    np.testing.assert_allclose(r.loo_errors, _brute_loo(src, dst, model, mirror=True), rtol=0.05)
+
+
+def test_leave_one_out_flags_the_pair_that_was_wrong():
+    rng = np.random.default_rng(16)
+    src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.002, rng)
+    dst[7] += 0.05
+    r = fit(src, dst)
+    assert int(np.argmax(r.loo_errors)) == 7
+    assert r.loo_errors[7] > r.residual_norms[7]
+
+
+# ------------------------------------------------------------------ model comparison
+@pytest.mark.parametrize(
+    ("model", "expected"),
+    [
+        ("similarity", "similarity"),
+        ("anisotropic", "anisotropic"),
+        ("affine", "affine"),
+        ("projective", "projective"),
+    ],
+)
+def test_compare_models_recommends_the_model_that_made_the_data(model, expected):
+    rng = np.random.default_rng(17)
+    src, dst = noisy_pairs(truth(model, mirrored=True), 0.002, rng)
+    cmp = compare_models(src, dst)
+    assert cmp.recommended == expected, cmp.table()
+    assert cmp.reason.startswith(expected)
+    assert {r["model"] for r in cmp.rows} == set(cmp.results)
+    assert all({"model", "k", "rms", "max", "aic", "bic"} <= set(r) for r in cmp.rows)
+
+
+def test_compare_models_says_tilt_is_significant_for_a_tilted_camera():
+    rng = np.random.default_rng(18)
+    src, dst = noisy_pairs(truth("projective", mirrored=True), 0.002, rng)
+    assert "tilt is significant" in compare_models(src, dst).reason
+
+
+def test_compare_models_with_ransac_uses_one_inlier_set():
+    rng = np.random.default_rng(19)
+    src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.002, rng)
+    dst[4] += 1.0
+    cmp = compare_models(src, dst, ransac=0.05)
+    assert cmp.recommended == "similarity"
+    assert all(r.rejected.tolist() == [4] for r in cmp.results.values())
+
+
+# ------------------------------------------------------------------ result object
+def test_to_dict_has_the_cli_keys_and_is_json():
+    rng = np.random.default_rng(20)
+    src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.002, rng)
+    d = fit(src, dst).to_dict()
+    keys = {"model", "matrix", "scale", "theta_deg", "x", "y", "mirrored", "rms", "max"}
+    assert keys | {"n_points", "n_rejected", "sigma"} <= set(d)
+    assert np.asarray(d["matrix"]).shape == (3, 3)
+    assert {"x", "y", "theta_deg", "scale"} <= set(d["sigma"])
+    json.dumps(d, allow_nan=False)
+
+
+def test_summary_shows_parameters_with_sigma():
+    rng = np.random.default_rng(21)
+    src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.002, rng)
+    dst[0] += 1.0
+    text = fit(src, dst, ransac=0.05).summary()
+    assert "±" in text and "mirrored" in text and "rejected = pairs [0]" in text
+
+
+def test_frame_names_come_from_the_keywords():
+    src = grid(3)
+    r = fit(src, src * 2.0, source="camera", target="tool")
+    assert (r.transform.target, r.transform.source) == ("tool", "camera")
+
+
+def test_residuals_are_target_minus_mapped_source():
+    rng = np.random.default_rng(22)
+    src, dst = noisy_pairs(truth("affine", mirrored=False), 0.01, rng)
+    r = fit(src, dst, "affine")
+    np.testing.assert_allclose(r.residuals, dst - r.transform.apply(src))
+    assert r.rms == pytest.approx(math.sqrt(np.mean(np.sum(r.residuals**2, axis=1))))
+    assert r.max == pytest.approx(np.max(r.residual_norms))
+
+
+def test_large_n_refinement_agrees_with_scipy(monkeypatch):
+    import calib.fit as fitmod
+
+    rng = np.random.default_rng(23)
+    t = truth("projective", mirrored=True)
+    src = rng.uniform([0, 0], FOV, (3000, 2))
+    dst = t.apply(src) + rng.normal(0, 0.005, src.shape)
+    for model in ("projective", "anisotropic"):
+        small = fit(src, dst, model)
+        monkeypatch.setattr(fitmod, "_LARGE_N", 100)
+        big = fit(src, dst, model)
+        monkeypatch.setattr(fitmod, "_LARGE_N", 20_000)
+        assert fov_error(small.transform, big.transform) < 1e-6
+
+
+# ------------------------------------------------------------------ bad input
+@pytest.mark.parametrize("model", MODELS)
+def test_too_few_pairs_names_the_model_and_the_minimum(model):
+    n = MIN_PAIRS[model] - 1
+    kw = {"scale": 1.0} if model == "rigid_scale" else {}
+    with pytest.raises(InsufficientDataError, match=rf"{model}.*at least {MIN_PAIRS[model]}"):
+        fit(grid()[:n], grid()[:n], model, **kw)
+
+
+def test_coincident_points_are_degenerate():
+    src = np.tile([[100.0, 200.0]], (5, 1))
+    with pytest.raises(DegenerateGeometryError, match="coincident"):
+        fit(src, src + 1.0)
+
+
+def test_coincident_targets_are_degenerate():
+    with pytest.raises(DegenerateGeometryError, match="target points are coincident"):
+        fit(grid(3), np.zeros((9, 2)), "affine")
+
+
+@pytest.mark.parametrize("model", ["anisotropic", "affine", "projective"])
+def test_collinear_points_are_degenerate_for_models_needing_area(model):
+    src = np.column_stack([np.arange(6.0), 2.0 * np.arange(6.0) + 1.0])
+    with pytest.raises(DegenerateGeometryError, match="collinear"):
+        fit(src, src, model)
+
+
+def test_collinear_points_cannot_tell_the_handedness():
+    src = np.column_stack([np.arange(6.0), np.zeros(6)])
+    with pytest.raises(DegenerateGeometryError, match="handedness"):
+        fit(src, src)
+    assert fit(src, src, mirror=False).rms < 1e-12
+
+
+def test_three_collinear_of_four_is_degenerate_for_a_homography():
+    src = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [0.0, 1.0]])
+    with pytest.raises(DegenerateGeometryError, match="homography"):
+        fit(src, src, "projective")
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_non_finite_points_are_rejected_naming_the_row(bad):
+    src = grid(3)
+    dst = src.copy()
+    dst[4, 1] = bad
+    msg = r"target points contain NaN or inf at row\(s\) \[4\]"
+    with pytest.raises(InvalidInputError, match=msg):
+        fit(src, dst)
+
+
+def test_different_lengths_are_rejected():
+    with pytest.raises(InvalidInputError, match="9 source vs 8 target"):
+        fit(grid(3), grid(3)[:8])
+
+
+def test_wrong_shape_is_rejected():
+    with pytest.raises(InvalidInputError, match=r"source points must have shape"):
+        fit(np.zeros((5, 3)), np.zeros((5, 2)))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"model": "perspective"}, "unknown model 'perspective'"),
+        ({"mirror": "yes"}, "mirror must be"),
+        ({"model": "rigid_scale"}, "needs the known scale"),
+        ({"model": "similarity", "scale": 0.02}, "only used by model 'rigid_scale'"),
+        ({"model": "rigid_scale", "scale": -1.0}, "positive"),
+        ({"loss": "l1"}, "unknown loss"),
+        ({"ransac": -1.0}, "ransac threshold must be positive"),
+        ({"weights": np.ones(3)}, r"weights must have shape \(9,\)"),
+        ({"weights": -np.ones(9)}, "finite and >= 0"),
+        ({"weights": np.zeros(9)}, "all zero"),
+    ],
+)
+def test_bad_options_raise_invalid_input(kwargs, match):
+    with pytest.raises(InvalidInputError, match=match):
+        fit(grid(3), grid(3) * 0.02, **kwargs)
