@@ -1476,7 +1476,7 @@ def compare_models(
     res = results[rec]
     reason = _REASONS[rec].format(aspect=res.params["scale_y"] / res.params["scale_x"])
     simpler = [r for r in rows if order[r["model"]] < order[rec] and r["model"] != "rigid_scale"]
-    if simpler:
+    if simpler and rec in ("anisotropic", "affine", "projective"):
         nxt = simpler[-1]
         reason += f" (BIC {nxt['bic'] - best['bic']:.1f} lower than {nxt['model']})"
     richer = [r for r in rows if order[r["model"]] > order[rec]]
@@ -1526,7 +1526,7 @@ def _scatter(w: FloatArray, keep: NDArray[np.bool_]) -> FloatArray:
 
 
 # =============================================================================== CSV input
-def read_pairs_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
+def read_pairs_csv(path: str | Path, *, return_lines: bool = False) -> Any:
     """Read point pairs from a CSV file with a header naming columns u, v, x, y.
 
     Other columns (e.g. an id) are ignored; blank lines and lines starting with
@@ -1535,6 +1535,8 @@ def read_pairs_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
     Parameters
     ----------
     path : str or Path
+    return_lines : bool
+        Also return the 1-based file line number of each pair.
 
     Returns
     -------
@@ -1542,6 +1544,8 @@ def read_pairs_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
         Source (pixel) coordinates.
     xy : ndarray, shape (N, 2)
         Target (stage, mm) coordinates.
+    lines : ndarray of int, shape (N,)
+        Only with ``return_lines``.
 
     Raises
     ------
@@ -1593,4 +1597,7 @@ def read_pairs_csv(path: str | Path) -> tuple[FloatArray, FloatArray]:
             data[i, j] = val
     if data.shape[0] == 0:
         raise InvalidInputError(f"{path}: no data rows after the header")
-    return data[:, :2].copy(), data[:, 2:].copy()
+    uv, xy = data[:, :2].copy(), data[:, 2:].copy()
+    if return_lines:
+        return uv, xy, np.array([ln for ln, _ in rows[1:]], dtype=int)
+    return uv, xy

@@ -1,0 +1,145 @@
+"""``calib fit PAIRS.csv``: fit stage_T_pixel from point pairs and report it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from typing import Any
+
+_MODELS = ("rigid", "rigid_scale", "similarity", "anisotropic", "affine", "projective", "auto")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add the ``fit`` subcommand."""
+    p = subparsers.add_parser(
+        "fit",
+        help="fit stage_T_pixel from a CSV of point pairs (u,v,x,y)",
+        description=(
+            "Fit the transform stage_T_pixel from PAIRS.csv (header and columns u,v,x,y: "
+            "pixel coordinates and the matching stage coordinates in mm). Prints the "
+            "parameters with 1-sigma, the residuals, rejected pairs and a model "
+            "recommendation; --json prints one JSON object instead."
+        ),
+    )
+    p.add_argument("pairs", metavar="PAIRS.csv", help="CSV file with columns u,v,x,y")
+    p.add_argument(
+        "--model",
+        choices=_MODELS,
+        default="auto",
+        help="transform model; 'auto' (default) fits several and keeps the recommended one",
+    )
+    p.add_argument(
+        "--scale",
+        type=float,
+        metavar="LAMBDA",
+        help="known scale in mm/px: fits rigid_scale (rigid with this scale)",
+    )
+    p.add_argument(
+        "--mirror",
+        choices=("auto", "yes", "no"),
+        default="auto",
+        help="handedness: auto (default) fits both and keeps the better one",
+    )
+    p.add_argument(
+        "--ransac",
+        type=float,
+        metavar="THRESHOLD",
+        help="reject pairs farther than THRESHOLD mm from the best RANSAC (MSAC) fit",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.set_defaults(func=run)
+
+
+def _clean(v: Any) -> Any:
+    """Make a value strict-JSON safe (non-finite floats become null)."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    return v
+
+
+_SUSPECT_K = 5.0
+
+
+def _suspects(result: Any) -> tuple[Any, float]:
+    """Inlier pairs whose leave-one-out error is far beyond the robust residual scale.
+
+    Returns their indices and a RANSAC threshold to suggest. For 2-D Gaussian
+    residuals the median residual length is σ·sqrt(2 ln 2) (Rayleigh).
+    """
+    import numpy as np
+
+    norms = result.residual_norms[result.inliers]
+    if norms.size < 6:
+        return np.zeros(0, dtype=int), math.nan
+    sigma = float(np.median(norms)) / math.sqrt(2.0 * math.log(2.0))
+    limit = _SUSPECT_K * sigma
+    with np.errstate(invalid="ignore"):
+        bad = np.flatnonzero(result.inliers & (result.loo_errors > limit))
+    return bad, 3.0 * sigma * math.sqrt(2.0)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``calib fit``; returns the exit code."""
+    from calib.errors import CalibError, InvalidInputError
+    from calib.fit import compare_models, fit, read_pairs_csv
+
+    uv, xy, lines = read_pairs_csv(args.pairs, return_lines=True)
+    mirror = {"auto": "auto", "yes": True, "no": False}[args.mirror]
+    model = args.model
+    if args.scale is not None:
+        if model in ("auto", "rigid"):
+            model = "rigid_scale"
+        elif model != "rigid_scale":
+            raise InvalidInputError(
+                f"--scale fixes the scale, which model {model!r} fits; use --model "
+                "rigid_scale (or leave --model out)"
+            )
+    common: dict[str, Any] = {"mirror": mirror, "ransac": args.ransac}
+
+    comparison = None
+    comparison_error = None
+    try:
+        comparison = compare_models(uv, xy, scale=args.scale, **common)
+    except CalibError as exc:
+        comparison_error = str(exc)
+    if model == "auto":
+        if comparison is None:
+            raise InvalidInputError(f"{args.pairs}: cannot choose a model: {comparison_error}")
+        model = comparison.recommended
+        result = comparison.results[model]
+    else:
+        result = fit(uv, xy, model, scale=args.scale, **common)
+
+    suspects, hint = _suspects(result)
+    if args.json:
+        out = result.to_dict()
+        out["file"] = str(args.pairs)
+        out["rejected_lines"] = lines[result.rejected].tolist()
+        out["suspects"] = suspects.tolist()
+        if comparison is not None:
+            out["recommendation"] = {"model": comparison.recommended, "reason": comparison.reason}
+            out["comparison"] = comparison.rows
+        print(json.dumps(_clean(out), allow_nan=False))
+        return 0
+
+    print(f"{args.pairs}: {result.n_points} pairs")
+    print(result.summary())
+    if result.n_rejected:
+        print(f"  rejected pairs are on CSV line(s) {lines[result.rejected].tolist()}")
+    if suspects.size:
+        print(
+            f"  suspect pairs (leave-one-out error > {_SUSPECT_K:g}x the robust residual "
+            f"scale): CSV line(s) {lines[suspects].tolist()}; try --ransac {hint:.2g}"
+        )
+    if comparison is not None:
+        print()
+        print(comparison.table())
+        print(f"recommended: {comparison.reason}")
+    else:
+        print(f"model comparison unavailable: {comparison_error}")
+    return 0
