@@ -1,0 +1,386 @@
+"""Fiducial-mark detection with sub-pixel, perspective-unbiased centres.
+
+One interface, two backends:
+
+``"opencv"``
+    ``cv2.aruco.ArucoDetector``: every ArUco dictionary and OpenCV's AprilTag
+    families (:mod:`calib.detect.opencv_backend`).
+``"apriltag"``
+    The AprilTag 3 C library through ``apriltag-python``
+    (:mod:`calib.detect.apriltag_backend`).
+
+Conventions (the same for both backends, checked against rendered truth):
+
+* Pixel coordinates are OpenCV's: the centre of the top-left pixel is (0, 0).
+* ``Detection.corners`` are the outer corners of the black border in the fixed
+  order **top-left, top-right, bottom-right, bottom-left of the mark as
+  printed** (the official AprilTag image for AprilTag families, OpenCV's image
+  for ArUco dictionaries). On an upright, unmirrored image this is clockwise on
+  screen.
+* ``Detection.center`` is the intersection of the diagonals, the exact image of
+  the mark centre under any perspective (the mean of the corners is not).
+* ``refine="edges"`` (default) refines the corners from the four border edges
+  (:mod:`calib.detect.refine`); ``refine="library"`` keeps the library's corners.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.detect.families import FAMILIES, Family, known_families, resolve_family
+from calib.detect.image import image_name, load_image, to_gray8
+from calib.detect.refine import center_from_corners, read_bits, refine_edges
+from calib.detect.undistort import Undistorter
+from calib.errors import (
+    AmbiguousMarkError,
+    InsufficientDataError,
+    InvalidInputError,
+    NoMarkError,
+    WrongIdError,
+)
+
+__all__ = [
+    "Detection",
+    "AveragedDetection",
+    "detect",
+    "detect_one",
+    "average_detections",
+    "load_image",
+    "to_gray8",
+    "Undistorter",
+    "resolve_family",
+    "known_families",
+    "FAMILIES",
+    "BACKENDS",
+    "REFINEMENTS",
+]
+
+BACKENDS = ("opencv", "apriltag")
+REFINEMENTS = ("edges", "library")
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """One detected mark.
+
+    Attributes
+    ----------
+    family : str
+        Canonical family name (``"tag36h11"``, ``"DICT_4X4_50"``).
+    id : int
+    corners : ndarray, shape (4, 2)
+        Outer corners of the black border, px (OpenCV convention): top-left,
+        top-right, bottom-right, bottom-left of the printed mark.
+    center : ndarray, shape (2,)
+        Intersection of the diagonals, px.
+    decision_margin : float
+        AprilTag: the library's decision margin. OpenCV: the smallest distance of
+        a data cell's grey level from the black/white threshold, DN. Higher is safer.
+    hamming : int
+        Bits corrected to decode the id.
+    sharpness : float
+        Peak slope of the normalised edge profile, 1/px (≈ 1/(σ√(2π)) for a
+        Gaussian blur σ); NaN when the edges could not be measured.
+    backend : str
+    contrast : float
+        White minus black level at the border edges, DN of the 8-bit image.
+    edge_rms : float
+        RMS scatter of edge points about the fitted border lines, px.
+    refined : bool
+        True when the edge refinement succeeded.
+    undistorted : bool
+        True when corners and centre are ideal (undistorted) pixels.
+    """
+
+    family: str
+    id: int
+    corners: FloatArray
+    center: FloatArray
+    decision_margin: float
+    hamming: int
+    sharpness: float
+    backend: str
+    contrast: float = float("nan")
+    edge_rms: float = float("nan")
+    refined: bool = False
+    undistorted: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly dict (lists for arrays, None for NaN)."""
+
+        def num(v: float) -> float | None:
+            return None if not math.isfinite(v) else float(v)
+
+        return {
+            "family": self.family,
+            "id": int(self.id),
+            "center": [float(v) for v in self.center],
+            "corners": [[float(a), float(b)] for a, b in self.corners],
+            "decision_margin": num(self.decision_margin),
+            "hamming": int(self.hamming),
+            "sharpness": num(self.sharpness),
+            "contrast": num(self.contrast),
+            "edge_rms": num(self.edge_rms),
+            "refined": bool(self.refined),
+            "undistorted": bool(self.undistorted),
+            "backend": self.backend,
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class AveragedDetection:
+    """The average of k detections of the same mark at the same pose.
+
+    Attributes
+    ----------
+    center : ndarray, shape (2,)
+        Mean centre, px.
+    scatter_px : float
+        Per-frame scatter of the centre: sqrt(std_x² + std_y²) (ddof=1), px; NaN for n = 1.
+    scatter_xy_px : ndarray, shape (2,)
+        Per-axis standard deviation of the per-frame centres (ddof=1), px.
+    sigma_center_px : ndarray, shape (2,)
+        Standard error of the mean centre, ``scatter_xy_px / sqrt(n)``.
+    n : int
+    detection : Detection
+        A detection with mean corners and centre (other fields from the first frame,
+        ``decision_margin`` and ``sharpness`` the minimum over frames).
+    centers : ndarray, shape (n, 2)
+        The per-frame centres.
+    """
+
+    center: FloatArray
+    scatter_px: float
+    scatter_xy_px: FloatArray
+    sigma_center_px: FloatArray
+    n: int
+    detection: Detection
+    centers: FloatArray = field(repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly dict."""
+        fin = math.isfinite(self.scatter_px)
+        return {
+            "center": [float(v) for v in self.center],
+            "scatter_px": float(self.scatter_px) if fin else None,
+            "scatter_xy_px": [float(v) for v in self.scatter_xy_px] if fin else None,
+            "n": self.n,
+            "detection": self.detection.to_dict(),
+        }
+
+
+def _check_choice(value: str, allowed: Sequence[str], what: str) -> str:
+    if value not in allowed:
+        raise InvalidInputError(f"unknown {what} {value!r}; expected one of {', '.join(allowed)}")
+    return value
+
+
+def _raw(gray8: NDArray[np.uint8], fam: Family, backend: str) -> list[tuple]:
+    if backend == "opencv":
+        from calib.detect import opencv_backend
+
+        return [(i, c, math.nan, -1) for i, c in opencv_backend.detect_raw(gray8, fam)]
+    from calib.detect import apriltag_backend
+
+    return apriltag_backend.detect_raw(gray8, fam)
+
+
+def _n_cells(fam: Family) -> int:
+    from calib.detect.families import cv_dictionary
+
+    if fam.cv_name is not None:
+        return int(cv_dictionary(fam.name).markerSize) + 2
+    # AprilTag-only families: the black border spans width_at_border cells
+    return {"tagCircle21h7": 5, "tagCircle49h12": 5, "tagStandard41h12": 5,
+            "tagStandard52h13": 6, "tagCustom48h12": 6}.get(fam.name, 8)
+
+
+def _hamming_cv(fam: Family, tag_id: int, bits: NDArray[np.uint8]) -> int:
+    from calib.detect.families import cv_dictionary
+
+    d = cv_dictionary(fam.name)
+    b = bits[::-1, ::-1] if fam.cv_rotated_180 else bits
+    return int(d.getDistanceToId(np.ascontiguousarray(b), int(tag_id), False))
+
+
+def detect(
+    image: NDArray | str | os.PathLike[str],
+    *,
+    family: str = "tag36h11",
+    backend: str = "opencv",
+    tag_id: int | None = None,
+    undistorter: Undistorter | None = None,
+    refine: str = "edges",
+) -> list[Detection]:
+    """Detect every mark of a family in an image.
+
+    Parameters
+    ----------
+    image : ndarray or path
+        8/16-bit grayscale, BGR(A) colour, or a file path (see :func:`load_image`).
+    family : str
+        Any spelling accepted by :func:`resolve_family`.
+    backend : {"opencv", "apriltag"}
+    tag_id : int or None
+        Keep only this id (None: all).
+    undistorter : Undistorter or None
+        Return ideal (undistorted) pixel coordinates; the border lines are fitted
+        to undistorted edge points, so the centre stays perspective-exact.
+    refine : {"edges", "library"}
+
+    Returns
+    -------
+    list of Detection
+        Sorted by id, then by centre (y, x).
+
+    Raises
+    ------
+    ImageReadError
+        Unreadable file.
+    InvalidInputError
+        Unknown family, backend or refinement, or a bad image array.
+    """
+    fam = resolve_family(family)
+    _check_choice(backend, BACKENDS, "backend")
+    _check_choice(refine, REFINEMENTS, "refinement")
+    if isinstance(image, str | os.PathLike):
+        image = load_image(image)
+    gray8 = to_gray8(image)
+    n_cells = _n_cells(fam)
+    out: list[Detection] = []
+    for tid, corners, margin, hamming in _raw(gray8, fam, backend):
+        if tag_id is not None and tid != tag_id:
+            continue
+        und = undistorter.undistort_points if undistorter is not None else None
+        sharp = contrast = edge_rms = math.nan
+        refined = False
+        image_corners = corners  # in the (distorted) image, for reading the bits
+        final = None
+        if refine == "edges":
+            fit = refine_edges(gray8, corners, n_cells, undistort=und)
+            if fit.ok:
+                refined = True
+                sharp, contrast, edge_rms = fit.sharpness, fit.contrast, fit.edge_rms
+                final = fit.corners  # ideal pixels when undistorting
+                if und is None:
+                    image_corners = fit.corners
+        if final is None:
+            final = corners if und is None else und(corners)
+        if backend == "opencv" and fam.cv_name is not None:
+            try:
+                bits, margin, _ = read_bits(gray8, image_corners, n_cells)
+                hamming = _hamming_cv(fam, tid, bits)
+            except Exception:  # noqa: BLE001 - diagnostics only, never fail a detection
+                hamming = -1
+        corners = np.asarray(final, dtype=np.float64)
+        out.append(
+            Detection(
+                family=fam.name, id=tid, corners=corners, center=center_from_corners(corners),
+                decision_margin=float(margin), hamming=int(hamming), sharpness=float(sharp),
+                backend=backend, contrast=float(contrast), edge_rms=float(edge_rms),
+                refined=refined, undistorted=undistorter is not None,
+            )
+        )
+    out.sort(key=lambda d: (d.id, float(d.center[1]), float(d.center[0])))
+    return out
+
+
+def detect_one(
+    image: NDArray | str | os.PathLike[str],
+    *,
+    family: str = "tag36h11",
+    backend: str = "opencv",
+    tag_id: int | None = None,
+    undistorter: Undistorter | None = None,
+    refine: str = "edges",
+) -> Detection:
+    """Detect exactly one mark (of ``tag_id`` if given).
+
+    Parameters are those of :func:`detect`.
+
+    Raises
+    ------
+    NoMarkError
+        No mark of the family at all.
+    WrongIdError
+        Marks found, none with ``tag_id``; the message lists the ids seen.
+    AmbiguousMarkError
+        More than one candidate; the message lists their centres.
+    """
+    name = image_name(image)
+    fam = resolve_family(family)
+    dets = detect(image, family=fam.name, backend=backend, undistorter=undistorter,
+                  refine=refine)
+    if not dets:
+        raise NoMarkError(f"no {fam.name} mark found in {name} (backend {backend})")
+    if tag_id is not None:
+        wanted = [d for d in dets if d.id == tag_id]
+        if not wanted:
+            seen = sorted({d.id for d in dets})
+            raise WrongIdError(
+                f"{fam.name} mark id {tag_id} not found in {name}; ids seen: {seen}"
+            )
+        dets = wanted
+    if len(dets) > 1:
+        where = ", ".join(f"id {d.id} at ({d.center[0]:.1f}, {d.center[1]:.1f})" for d in dets)
+        raise AmbiguousMarkError(
+            f"{len(dets)} candidate {fam.name} marks in {name}: {where}; "
+            "pass tag_id or mask the image"
+        )
+    return dets[0]
+
+
+def average_detections(dets: Sequence[Detection]) -> AveragedDetection:
+    """Average k detections of the same mark at the same pose.
+
+    Parameters
+    ----------
+    dets : sequence of Detection
+        Same family and id.
+
+    Returns
+    -------
+    AveragedDetection
+
+    Raises
+    ------
+    InsufficientDataError
+        Empty sequence.
+    InvalidInputError
+        Detections of different marks.
+    """
+    dets = list(dets)
+    if not dets:
+        raise InsufficientDataError("average_detections needs at least one detection, got 0")
+    keys = {(d.family, d.id) for d in dets}
+    if len(keys) > 1:
+        raise InvalidInputError(
+            f"average_detections needs detections of one mark, got {sorted(keys)}"
+        )
+    centers = np.array([d.center for d in dets], dtype=np.float64)
+    corners = np.mean([d.corners for d in dets], axis=0)
+    n = len(dets)
+    if n > 1:
+        sxy = centers.std(axis=0, ddof=1)
+        scatter = float(np.hypot(*sxy))
+    else:
+        sxy = np.full(2, np.nan)
+        scatter = math.nan
+    first = dets[0]
+    avg = replace(
+        first, corners=corners, center=center_from_corners(corners),
+        decision_margin=float(min(d.decision_margin for d in dets)),
+        sharpness=float(min(d.sharpness for d in dets)),
+    )
+    return AveragedDetection(
+        center=avg.center, scatter_px=scatter, scatter_xy_px=sxy,
+        sigma_center_px=sxy / math.sqrt(n), n=n, detection=avg, centers=centers,
+    )

@@ -1,0 +1,456 @@
+"""Synthetic camera images of fiducial marks with exact ground truth.
+
+A mark lies on a plane; ``MarkSpec.pixel_H_mark`` maps mark-plane points (mm,
+origin at the mark centre, x to the right and y down as printed) to ideal
+(undistorted) pixels. The renderer
+
+1. area-samples the mark exactly: every pixel of the mark's bounding box is
+   supersampled ``supersample``² times on a symmetric grid, each sample is
+   mapped back to the mark plane through the exact inverse homography (and the
+   exact inverse of the radial distortion), and the samples are box-filtered;
+   only the bounding box is rendered at supersampling, the rest of the frame is
+   flat paper;
+2. blurs with a Gaussian PSF (``blur_sigma`` px);
+3. applies vignetting, gain and offset, Gaussian read noise and shot noise, and
+   quantises to ``bit_depth`` bits.
+
+Pixel convention: OpenCV's, the centre of the top-left pixel is (0, 0) and
+pixel (i, j) covers [j - 0.5, j + 0.5] × [i - 0.5, i + 0.5].
+
+The truth returned (:class:`MarkTruth`) is exact: the four outer corners of the
+black border in the fixed order of :mod:`calib.detect` (top-left, top-right,
+bottom-right, bottom-left of the printed mark) and the image of the mark centre.
+
+Grey levels (``background``, ``foreground``, ``offset``, ``noise_sigma``) are in
+8-bit DN; a 16-bit image is the same image scaled by 257.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from calib.detect.families import marker_bitmap, resolve_family
+from calib.errors import InvalidInputError
+
+__all__ = [
+    "MarkSpec",
+    "MarkTruth",
+    "Rendered",
+    "render_marks",
+    "homography_from_pose",
+    "camera_model",
+    "distort_points",
+    "undistort_points_exact",
+]
+
+FloatArray = NDArray[np.float64]
+
+#: Corners of the unit square in the fixed order (TL, TR, BR, BL as printed).
+_UNIT_CORNERS = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]])
+
+
+@dataclass(frozen=True)
+class MarkSpec:
+    """One mark to render.
+
+    Attributes
+    ----------
+    family : str
+        Marker family, any spelling accepted by :func:`calib.detect.families.resolve_family`
+        (must be known to OpenCV, which supplies the bitmaps).
+    tag_id : int
+        Id within the family.
+    size_mm : float
+        Side of the black square (outer edge of the black border), mm.
+    pixel_H_mark : array_like, shape (3, 3)
+        Mark plane (mm, origin at the mark centre, x right, y down as printed)
+        to ideal pixels.
+    """
+
+    family: str
+    tag_id: int
+    size_mm: float
+    pixel_H_mark: ArrayLike
+
+
+@dataclass(frozen=True)
+class MarkTruth:
+    """Exact image positions of a rendered mark (OpenCV pixel convention).
+
+    Attributes
+    ----------
+    tag_id : int
+    family : str
+        Canonical family name.
+    corners : ndarray, shape (4, 2)
+        Outer corners of the black border as they appear in the (distorted)
+        image: top-left, top-right, bottom-right, bottom-left of the printed mark.
+    center : ndarray, shape (2,)
+        Image of the mark centre (distorted image).
+    corners_ideal, center_ideal : ndarray
+        The same before radial distortion (what undistortion should recover).
+    """
+
+    tag_id: int
+    family: str
+    corners: FloatArray
+    center: FloatArray
+    corners_ideal: FloatArray
+    center_ideal: FloatArray
+
+
+@dataclass(frozen=True)
+class Rendered:
+    """A rendered frame and its truth.
+
+    Attributes
+    ----------
+    image : ndarray, shape (H, W), uint8 or uint16
+    marks : list of MarkTruth
+        One per :class:`MarkSpec`, same order.
+    camera_matrix : ndarray, shape (3, 3)
+        OpenCV intrinsics whose distortion model equals the rendered one.
+    dist_coeffs : ndarray, shape (5,)
+        OpenCV distortion coefficients ``(k1, 0, 0, 0, 0)``.
+    """
+
+    image: NDArray
+    marks: list[MarkTruth] = field(default_factory=list)
+    camera_matrix: FloatArray = field(default_factory=lambda: np.eye(3))
+    dist_coeffs: FloatArray = field(default_factory=lambda: np.zeros(5))
+
+
+def camera_model(size_wh: tuple[int, int], radial_k1: float = 0.0) -> tuple[FloatArray, FloatArray]:
+    """Intrinsics used for the renderer's radial distortion.
+
+    Principal point at the image centre ``((W-1)/2, (H-1)/2)``, focal length the
+    half diagonal ``hypot(W, H)/2`` (so ``k1`` is the relative distortion at the corners).
+
+    Returns
+    -------
+    camera_matrix : ndarray, shape (3, 3)
+    dist_coeffs : ndarray, shape (5,)
+    """
+    w, h = size_wh
+    f = math.hypot(w, h) / 2.0
+    k = np.array([[f, 0.0, (w - 1) / 2.0], [0.0, f, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
+    return k, np.array([float(radial_k1), 0.0, 0.0, 0.0, 0.0])
+
+
+def distort_points(xy: ArrayLike, camera_matrix: FloatArray, k1: float) -> FloatArray:
+    """Apply radial distortion ``x_d = x_u (1 + k1 r²)`` (normalised coordinates).
+
+    Parameters
+    ----------
+    xy : array_like, shape (..., 2)
+        Ideal pixel coordinates.
+
+    Returns
+    -------
+    ndarray, shape (..., 2)
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    if k1 == 0.0:
+        return xy.copy()
+    f, c = camera_matrix[0, 0], camera_matrix[:2, 2]
+    n = (xy - c) / f
+    r2 = np.sum(n * n, axis=-1, keepdims=True)
+    return c + f * n * (1.0 + k1 * r2)
+
+
+def undistort_points_exact(
+    xy: ArrayLike, camera_matrix: FloatArray, k1: float, iterations: int = 12
+) -> FloatArray:
+    """Invert :func:`distort_points` by fixed-point iteration (vectorised).
+
+    Parameters
+    ----------
+    xy : array_like, shape (..., 2)
+        Distorted pixel coordinates.
+
+    Returns
+    -------
+    ndarray, shape (..., 2)
+        Ideal pixel coordinates.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    if k1 == 0.0:
+        return xy.copy()
+    f, cx, cy = camera_matrix[0, 0], camera_matrix[0, 2], camera_matrix[1, 2]
+    dx, dy = (xy[..., 0] - cx) / f, (xy[..., 1] - cy) / f
+    ux, uy = dx, dy
+    for _ in range(iterations):
+        s = 1.0 / (1.0 + k1 * (ux * ux + uy * uy))
+        ux, uy = dx * s, dy * s
+    return np.stack([cx + f * ux, cy + f * uy], axis=-1)
+
+
+def homography_from_pose(
+    center_px: ArrayLike,
+    px_per_mm: float,
+    angle_deg: float = 0.0,
+    *,
+    tilt_x_deg: float = 0.0,
+    tilt_y_deg: float = 0.0,
+    mirrored: bool = False,
+    focal_px: float = 2000.0,
+) -> FloatArray:
+    """``pixel_H_mark`` of a plane seen by a pinhole camera.
+
+    The mark centre images at ``center_px`` with ``px_per_mm`` pixels per mm
+    (at the centre), rotated in the image by ``angle_deg`` (counter-clockwise as
+    seen on screen is negative: positive angles turn x towards +y, i.e.
+    clockwise on screen), and tilted about the mark's x and y axes for perspective.
+
+    Parameters
+    ----------
+    center_px : array_like, shape (2,)
+    px_per_mm : float
+    angle_deg : float
+    tilt_x_deg, tilt_y_deg : float
+        Out-of-plane rotations (perspective); 0 gives a similarity.
+    mirrored : bool
+        Flip the mark's y axis (a plane seen from behind / mirrored optics).
+    focal_px : float
+        Focal length setting the strength of perspective.
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+    """
+    c = np.asarray(center_px, dtype=np.float64).reshape(2)
+    if not (px_per_mm > 0 and focal_px > 0):
+        raise InvalidInputError(f"px_per_mm and focal_px must be > 0, got {px_per_mm}, {focal_px}")
+    a, tx, ty = np.radians([angle_deg, tilt_x_deg, tilt_y_deg])
+    rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1.0]])
+    rx = np.array([[1, 0, 0], [0, np.cos(tx), -np.sin(tx)], [0, np.sin(tx), np.cos(tx)]])
+    ry = np.array([[np.cos(ty), 0, np.sin(ty)], [0, 1, 0], [-np.sin(ty), 0, np.cos(ty)]])
+    m = np.diag([1.0, -1.0 if mirrored else 1.0, 1.0])
+    r = rz @ rx @ ry @ m
+    z0 = focal_px / px_per_mm  # mm: camera distance giving px_per_mm at the centre
+    k = np.array([[focal_px, 0, c[0]], [0, focal_px, c[1]], [0, 0, 1.0]])
+    h = k @ np.column_stack([r[:, 0], r[:, 1], [0.0, 0.0, z0]])
+    return h / h[2, 2]
+
+
+def _apply_h(h: FloatArray, xy: FloatArray) -> FloatArray:
+    p = xy @ h[:2, :2].T + h[:2, 2]
+    w = xy @ h[2, :2] + h[2, 2]
+    return p / w[..., None]
+
+
+def _fibonacci_lattice(n: int = 233, step: int = 144) -> FloatArray:
+    """Rank-1 lattice of ``n`` points in the unit pixel, offsets from its centre.
+
+    Fibonacci ``(n, step)`` makes it an n-rooks pattern (every x and every y
+    offset distinct, spaced 1/n) with low discrepancy in every direction.
+    """
+    k = np.arange(n)
+    return np.column_stack([(k + 0.5) / n, ((k * step) % n + 0.5) / n]) - 0.5
+
+
+_EDGE_SAMPLES = _fibonacci_lattice()
+
+
+def _reflectance(
+    hinv: FloatArray, padded: NDArray[np.float32], scale: float, half: float,
+    px: NDArray, py: NDArray, cam: FloatArray, k1: float,
+) -> NDArray[np.float32]:
+    """Reflectance at (distorted) pixel points (px, py), broadcast together."""
+    if k1 != 0.0:
+        pts = undistort_points_exact(np.stack(np.broadcast_arrays(px, py), axis=-1), cam, k1)
+        px, py = pts[..., 0], pts[..., 1]
+    wgt = hinv[2, 0] * px + hinv[2, 1] * py + hinv[2, 2]
+    # cell indices, shifted by one into a bitmap padded with a white ring
+    u = (hinv[0, 0] * px + hinv[0, 1] * py + hinv[0, 2]) / wgt * scale + (half + 1.0)
+    v = (hinv[1, 0] * px + hinv[1, 1] * py + hinv[1, 2]) / wgt * scale + (half + 1.0)
+    n2 = padded.shape[0] - 1
+    j = np.clip(np.floor(u), 0, n2).astype(np.intp)
+    i = np.clip(np.floor(v), 0, n2).astype(np.intp)
+    return padded[i, j]
+
+
+def _render_coverage(
+    spec_h: FloatArray,
+    bits: NDArray[np.uint8],
+    size_mm: float,
+    box: tuple[int, int, int, int],
+    ss: int,
+    cam: FloatArray,
+    k1: float,
+) -> NDArray[np.float32]:
+    """Reflectance (0 black .. 1 white) of the pixels in ``box`` = (x0, y0, x1, y1).
+
+    A lattice of ``ss + 1`` points per pixel side, pixel borders included, finds
+    the pixels that an edge crosses; those are integrated with a 233-point
+    Fibonacci lattice (n-rooks: an axis-aligned edge is placed to 1/466 px), the
+    others are uniform and exact.
+    """
+    import cv2
+
+    x0, y0, x1, y1 = box
+    w, h = x1 - x0, y1 - y0
+    hinv = np.linalg.inv(spec_h)
+    n = bits.shape[0]
+    padded = np.pad(bits.astype(np.float32), 1, constant_values=1.0)
+    args = (hinv, padded, n / size_mm, n / 2.0)
+    xs = x0 - 0.5 + np.arange(w * ss + 1) / ss
+    ys = y0 - 0.5 + np.arange(h * ss + 1) / ss
+    lat = _reflectance(*args, xs[None, :], ys[:, None], cam, k1)  # (h*ss+1, w*ss+1)
+    lat8 = (lat > 0.5).astype(np.uint8)
+    kernel = np.ones((ss + 1, ss + 1), np.uint8)
+    hi = cv2.dilate(lat8, kernel, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+    lo = cv2.erode(lat8, kernel, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
+    hi, lo = hi[: h * ss : ss, : w * ss : ss], lo[: h * ss : ss, : w * ss : ss]
+    out = lo.astype(np.float32)
+    mixed = np.nonzero(hi != lo)
+    if mixed[0].size:
+        cy = (mixed[0] + y0)[:, None] + _EDGE_SAMPLES[None, :, 1]
+        cx = (mixed[1] + x0)[:, None] + _EDGE_SAMPLES[None, :, 0]
+        out[mixed] = _reflectance(*args, cx, cy, cam, k1).mean(axis=1)
+    return out
+
+
+def render_marks(
+    size_wh: tuple[int, int],
+    marks: Sequence[MarkSpec],
+    *,
+    blur_sigma: float = 1.0,
+    noise_sigma: float = 2.0,
+    shot_noise: bool = True,
+    gain: float = 1.0,
+    offset: float = 0.0,
+    background: float = 200,
+    foreground: float = 30,
+    vignetting: float = 0.0,
+    radial_k1: float = 0.0,
+    bit_depth: int = 8,
+    supersample: int = 4,
+    seed: int | np.random.Generator | None = None,
+    electrons_per_dn: float = 40.0,
+) -> Rendered:
+    """Render marks on white paper with exact truth.
+
+    Parameters
+    ----------
+    size_wh : (int, int)
+        Image width and height, pixels.
+    marks : sequence of MarkSpec
+    blur_sigma : float
+        Gaussian PSF standard deviation, px (0 disables).
+    noise_sigma : float
+        Gaussian read noise, DN (8-bit scale).
+    shot_noise : bool
+        Add photon shot noise of variance ``signal / electrons_per_dn`` DN².
+    gain, offset : float
+        ``DN = offset + gain · vignette · radiance``.
+    background, foreground : float
+        Radiance (DN) of white paper and black ink.
+    vignetting : float
+        Relative fall-off at the image corners: ``1 - vignetting · (r / r_corner)²``.
+    radial_k1 : float
+        Radial distortion about the image centre, see :func:`camera_model`.
+    bit_depth : {8, 16}
+    supersample : int
+        Samples per pixel along each axis for the area sampling (>= 1).
+    seed : int, Generator or None
+        Noise seed.
+    electrons_per_dn : float
+        Conversion gain for the shot noise.
+
+    Returns
+    -------
+    Rendered
+
+    Raises
+    ------
+    InvalidInputError
+        Bad sizes, bit depth, supersampling, unknown family or id.
+    """
+    w, h = (int(v) for v in size_wh)
+    if w < 1 or h < 1:
+        raise InvalidInputError(f"image size must be positive, got {size_wh!r}")
+    if bit_depth not in (8, 16):
+        raise InvalidInputError(f"bit_depth must be 8 or 16, got {bit_depth!r}")
+    if int(supersample) < 1:
+        raise InvalidInputError(f"supersample must be >= 1, got {supersample!r}")
+    if blur_sigma < 0 or noise_sigma < 0:
+        raise InvalidInputError(
+            f"blur_sigma and noise_sigma must be >= 0, got {blur_sigma}, {noise_sigma}"
+        )
+    ss = int(supersample)
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    cam, dist = camera_model((w, h), radial_k1)
+
+    refl = np.ones((h, w), dtype=np.float32)
+    truths: list[MarkTruth] = []
+    dirty: list[tuple[int, int, int, int]] = []
+    t = np.linspace(-0.5, 0.5, 65)
+    border = np.concatenate(
+        [np.column_stack([t, np.full_like(t, -0.5)]), np.column_stack([np.full_like(t, 0.5), t]),
+         np.column_stack([t, np.full_like(t, 0.5)]), np.column_stack([np.full_like(t, -0.5), t])]
+    )
+    for spec in marks:
+        fam = resolve_family(spec.family)
+        bits = marker_bitmap(fam, spec.tag_id)
+        hmat = np.asarray(spec.pixel_H_mark, dtype=np.float64)
+        if hmat.shape != (3, 3) or not np.all(np.isfinite(hmat)):
+            raise InvalidInputError(f"pixel_H_mark must be a finite 3x3 matrix, got {hmat!r}")
+        if not spec.size_mm > 0:
+            raise InvalidInputError(f"size_mm must be > 0, got {spec.size_mm!r}")
+        s = float(spec.size_mm)
+        ci = _apply_h(hmat, _UNIT_CORNERS * s)
+        cc = _apply_h(hmat, np.zeros((1, 2)))[0]
+        truths.append(
+            MarkTruth(
+                tag_id=int(spec.tag_id), family=fam.name,
+                corners=distort_points(ci, cam, radial_k1),
+                center=distort_points(cc, cam, radial_k1),
+                corners_ideal=ci, center_ideal=cc,
+            )
+        )
+        outline = distort_points(_apply_h(hmat, border * s), cam, radial_k1)
+        x0 = max(int(math.floor(outline[:, 0].min())) - 1, 0)
+        y0 = max(int(math.floor(outline[:, 1].min())) - 1, 0)
+        x1 = min(int(math.ceil(outline[:, 0].max())) + 2, w)
+        y1 = min(int(math.ceil(outline[:, 1].max())) + 2, h)
+        if x1 <= x0 or y1 <= y0:
+            continue  # entirely outside the frame
+        cov = _render_coverage(hmat, bits, s, (x0, y0, x1, y1), ss, cam, radial_k1)
+        np.minimum(refl[y0:y1, x0:x1], cov, out=refl[y0:y1, x0:x1])
+        dirty.append((x0, y0, x1, y1))
+
+    img = np.float32(foreground) + np.float32(background - foreground) * refl
+    if blur_sigma > 0:
+        import cv2
+
+        pad = int(math.ceil(4 * blur_sigma)) + 1
+        for x0, y0, x1, y1 in dirty:
+            a0, b0 = max(x0 - pad, 0), max(y0 - pad, 0)
+            a1, b1 = min(x1 + pad, w), min(y1 + pad, h)
+            sub = np.ascontiguousarray(img[b0:b1, a0:a1])
+            img[b0:b1, a0:a1] = cv2.GaussianBlur(
+                sub, (0, 0), blur_sigma, borderType=cv2.BORDER_REPLICATE
+            )
+    signal = img * np.float32(gain)
+    if vignetting:
+        yy, xx = np.ogrid[0:h, 0:w]
+        r2 = ((xx - cam[0, 2]) ** 2 + (yy - cam[1, 2]) ** 2).astype(np.float32)
+        signal *= 1.0 - np.float32(vignetting) * r2 / np.float32(cam[0, 2] ** 2 + cam[1, 2] ** 2)
+    out = signal + np.float32(offset)
+    if noise_sigma > 0 or shot_noise:
+        var = np.float32(noise_sigma**2)
+        if shot_noise:
+            var = var + np.maximum(signal, 0) / np.float32(electrons_per_dn)
+        out += rng.standard_normal((h, w), dtype=np.float32) * np.sqrt(var)
+    if bit_depth == 16:
+        out *= np.float32(257.0)
+        return Rendered(
+            np.clip(np.rint(out), 0, 65535).astype(np.uint16), truths, cam, dist
+        )
+    return Rendered(np.clip(np.rint(out), 0, 255).astype(np.uint8), truths, cam, dist)
