@@ -1,0 +1,497 @@
+"""``calibration.json``: the result of a session, and the script API that uses it.
+
+>>> import calib
+>>> cal = calib.load("runs/sim-20261213-220000/calibration.json")   # doctest: +SKIP
+>>> cal.pixel_to_stage([[640.0, 512.0], [0.0, 0.0]])                 # doctest: +SKIP
+
+File format (schema ``calib.calibration``, ``schema_version`` 1; the JSON Schema
+ships as ``calib/schemas/calibration.schema.json``). Top-level keys:
+
+``schema``, ``schema_version``, ``created`` (ISO 8601 UTC), ``calib_version``
+    Identification.
+``cell``
+    ``name``, ``config_sha256`` (of the configuration's text), ``config_file``.
+``camera``
+    ``id``, ``image_size`` [w, h], ``intrinsics`` (file used to undistort, or null:
+    pixels are then raw image pixels, OpenCV convention).
+``mark``
+    ``family``, ``id``, ``size_mm``.
+``mount``
+    ``mode`` (``fixed_camera`` | ``camera_on_stage``), ``fixed_mark_xy`` [mm].
+``model``, ``mirrored``
+    The transform model and whether the map flips handedness.
+``transforms``
+    ``{"stage_T_pixel": {"target": "stage", "source": "pixel", "matrix": 3×3}}``
+    (``head_T_pixel`` for camera_on_stage; see :mod:`calib.mount`). The matrix
+    maps (u, v, 1) to (x, y, 1).
+``params``, ``sigma``, ``param_names``, ``cov``
+    Parameters of the model (x, y in mm, theta_deg, scale in mm/px, ...), their
+    1σ, and the covariance in ``param_names`` order.
+``fit``
+    The ``calib fit --json`` object (model, matrix, scale, theta_deg, x, y, mirrored,
+    rms, max, n_points, n_rejected, sigma).
+``residuals``
+    ``rms_mm``, ``max_mm`` (inliers), ``loo_rms_mm``, ``loo_max_mm`` (leave-one-out
+    prediction errors), ``n_points``, ``n_inliers``, ``n_rejected``.
+``points``
+    One entry per point: ``index``, ``kind`` (grid | theta), ``images``, ``pixel``
+    [u, v], ``scatter_px``, ``stage`` [x, y] (read back), ``commanded``, ``theta``,
+    ``residual_mm`` [dx, dy], ``residual_norm_mm``, ``loo_error_mm``, ``inlier``,
+    ``used`` (false for θ points, which do not enter the xy fit).
+``model_comparison``
+    ``rows`` (model, k, rms, max, aic, bic), ``recommended``, ``reason``, ``requested``.
+``rotation_centre``
+    null, or ``pixel`` [u, v] and ``pixel_sigma``, ``stage`` [x, y] mm and
+    ``stage_sigma``, ``radius_px``, ``arc_deg``, ``rms_px``, ``measured_at`` (stage x, y
+    of the θ points), ``n_points``.
+``scale_check``
+    λ from the mark's physical size against the fitted λ: ``mark_side_px``,
+    ``scale_from_mark``, ``scale_fit``, ``relative_difference``, ``ok``.
+``sigma_map``
+    ``u`` (list), ``v`` (list), ``sigma_mm`` (len(v) × len(u)): the fit's predicted
+    1σ position error over the field of view.
+``skipped``
+    ``[{"image", "reason"}]``: frames where no usable mark was found.
+``truth``
+    Simulated cells: the configured ground truth and the errors against it.
+``warnings``
+    Human-readable warnings.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from calib import mount as _mount
+from calib.errors import CalibrationFileError, FrameMismatchError, InvalidInputError
+from calib.frames import FrameGraph
+from calib.transform import Points, Transform2D, as_xy
+
+__all__ = [
+    "SCHEMA_NAME",
+    "SCHEMA_VERSION",
+    "Calibration",
+    "Param",
+    "RotationCentre",
+    "load",
+    "write_calibration",
+    "schema_path",
+]
+
+SCHEMA_NAME = "calib.calibration"
+SCHEMA_VERSION = 1
+
+_REQUIRED = ("schema", "schema_version", "created", "mount", "model", "mirrored",
+             "transforms", "params", "sigma")
+
+
+def schema_path() -> Path:
+    """Path of the JSON Schema of ``calibration.json`` shipped in the package."""
+    return Path(__file__).resolve().parent / "schemas" / "calibration.schema.json"
+
+
+@dataclass(frozen=True)
+class Param:
+    """A parameter value with its 1σ uncertainty."""
+
+    value: float
+    sigma: float
+    unit: str = ""
+
+    def __float__(self) -> float:
+        return float(self.value)
+
+    def __str__(self) -> str:
+        u = f" {self.unit}" if self.unit else ""
+        return f"{self.value:.6g} ± {self.sigma:.2g}{u}"
+
+
+_UNITS = {"x": "mm", "y": "mm", "theta_deg": "deg", "scale": "mm/px", "scale_x": "mm/px",
+          "scale_y": "mm/px", "shear": "", "skew": ""}
+
+
+@dataclass(frozen=True)
+class RotationCentre:
+    """Where the θ axis is, from the θ points (fixed_camera only).
+
+    Attributes
+    ----------
+    pixel, pixel_sigma : ndarray, shape (2,)
+        Centre in the image and its 1σ, px.
+    stage, stage_sigma : ndarray, shape (2,)
+        The same point in the stage frame and its 1σ, mm.
+    measured_at : ndarray, shape (2,)
+        Stage x, y (mm) at which the θ points were taken.
+    radius_px, arc_deg, rms_px : float
+        Circle radius, angular span of the θ points, circle-fit RMS.
+    """
+
+    pixel: NDArray[np.float64]
+    pixel_sigma: NDArray[np.float64]
+    stage: NDArray[np.float64]
+    stage_sigma: NDArray[np.float64]
+    measured_at: NDArray[np.float64]
+    radius_px: float
+    arc_deg: float
+    rms_px: float
+
+
+class Calibration:
+    """A loaded calibration: pixel ↔ stage maps, parameters with 1σ, the frame graph.
+
+    Build with :func:`load` (or ``Calibration(dict)``). Frames: ``pixel`` and
+    ``stage`` (fixed camera) or ``head`` (camera on stage, see :mod:`calib.mount`);
+    add your own to :attr:`frames` (nozzle, board, feeder) and ask for any
+    transform between them with :meth:`transform_between`.
+
+    Examples
+    --------
+    >>> cal = load("calibration.json")                                   # doctest: +SKIP
+    >>> cal.frames.add(Transform2D.from_xytheta(1.5, -2.0, 0, target="stage",
+    ...                source="nozzle"), provenance="nozzle offset")   # doctest: +SKIP
+    >>> cal.transform_between("nozzle", "pixel")                          # doctest: +SKIP
+    """
+
+    def __init__(self, data: dict[str, Any], *, path: str | Path | None = None) -> None:
+        where = str(path) if path is not None else "calibration"
+        _validate(data, where)
+        self.data = data
+        self.path = Path(path) if path is not None else None
+        self.mount_mode: str = data["mount"]["mode"]
+        self.fixed_mark_xy = np.asarray(data["mount"].get("fixed_mark_xy", [0.0, 0.0]), float)
+        name = f"{_mount.target_frame(self.mount_mode)}_T_pixel"
+        try:
+            self.transform: Transform2D = Transform2D.from_dict(data["transforms"][name])
+        except KeyError:
+            raise CalibrationFileError(f"{where}: transforms lacks {name!r} (mount mode "
+                                       f"{self.mount_mode})") from None
+        except InvalidInputError as exc:
+            raise CalibrationFileError(f"{where}: transforms.{name}: {exc}") from None
+        if (self.transform.target, self.transform.source) != (
+            _mount.target_frame(self.mount_mode), "pixel"
+        ):
+            raise CalibrationFileError(
+                f"{where}: transforms.{name} has frames {self.transform.target}_T_"
+                f"{self.transform.source}, expected {name}"
+            )
+        self.frames = FrameGraph()
+        self.frames.add(self.transform, provenance=f"calibration {data.get('created', '')}")
+        self._sigma_interp = _sigma_interpolator(data.get("sigma_map"))
+
+    # ------------------------------------------------------------- properties
+    @property
+    def model(self) -> str:
+        """The transform model (``similarity``, ``affine``, ...)."""
+        return str(self.data["model"])
+
+    @property
+    def mirrored(self) -> bool:
+        """True when the image is mirrored against the stage."""
+        return bool(self.data["mirrored"])
+
+    @property
+    def created(self) -> str:
+        """ISO 8601 time the calibration was computed."""
+        return str(self.data["created"])
+
+    @property
+    def stage_T_pixel(self) -> Transform2D:
+        """The fitted map of a fixed camera (raises for camera_on_stage)."""
+        if self.mount_mode != "fixed_camera":
+            raise InvalidInputError("camera_on_stage calibrations hold head_T_pixel; use "
+                                    "pixel_to_stage(uv, stage_xy=...) or head_T_pixel")
+        return self.transform
+
+    @property
+    def head_T_pixel(self) -> Transform2D:
+        """The fitted map of a camera on the stage (raises for fixed_camera)."""
+        if self.mount_mode != "camera_on_stage":
+            raise InvalidInputError("fixed_camera calibrations hold stage_T_pixel")
+        return self.transform
+
+    @property
+    def params(self) -> dict[str, Param]:
+        """Model parameters with their 1σ (x, y mm; theta_deg; scale mm/px; ...)."""
+        sig = self.data.get("sigma", {})
+        return {
+            k: Param(float(v), float(sig.get(k, math.nan) if sig.get(k) is not None
+                                     else math.nan), _UNITS.get(k, ""))
+            for k, v in self.data["params"].items()
+            if isinstance(v, int | float) and not isinstance(v, bool)
+        }
+
+    @property
+    def cov(self) -> NDArray[np.float64] | None:
+        """Covariance of the parameters in :attr:`param_names` order."""
+        c = self.data.get("cov")
+        return None if c is None else np.asarray(c, dtype=float)
+
+    @property
+    def param_names(self) -> list[str]:
+        return list(self.data.get("param_names", []))
+
+    @property
+    def rms(self) -> float:
+        """RMS residual of the inliers, mm."""
+        return float(self.data.get("residuals", {}).get("rms_mm", math.nan))
+
+    @property
+    def points(self) -> list[dict[str, Any]]:
+        """The point table (see the module docstring)."""
+        return list(self.data.get("points", []))
+
+    @property
+    def image_size(self) -> tuple[int, int] | None:
+        s = self.data.get("camera", {}).get("image_size")
+        return None if s is None else (int(s[0]), int(s[1]))
+
+    @property
+    def rotation_centre(self) -> RotationCentre | None:
+        """The rotation centre, when θ points were measured."""
+        rc = self.data.get("rotation_centre")
+        if not rc:
+            return None
+        a = lambda k: np.asarray(rc[k], dtype=float)  # noqa: E731
+        return RotationCentre(a("pixel"), a("pixel_sigma"), a("stage"), a("stage_sigma"),
+                              a("measured_at"), float(rc["radius_px"]), float(rc["arc_deg"]),
+                              float(rc.get("rms_px", math.nan)))
+
+    # ------------------------------------------------------------- mapping
+    def pixel_to_stage(
+        self,
+        uv: ArrayLike | Points,
+        *,
+        theta_deg: float | None = None,
+        stage_xy: ArrayLike | None = None,
+    ) -> NDArray[np.float64] | Points:
+        """Map pixel positions to stage positions (mm), vectorised.
+
+        Parameters
+        ----------
+        uv : array_like, shape (2,) or (N, 2), or Points in frame ``pixel``
+            Pixel positions (OpenCV convention; undistorted if the calibration
+            used intrinsics).
+        theta_deg : float, optional
+            fixed_camera with a measured rotation centre: the θ at which the
+            points were seen, for points carried by the θ axis. The result is
+            where they are at θ = 0 (rotated back about the rotation centre).
+        stage_xy : array_like, shape (2,) or (N, 2), optional
+            camera_on_stage (required): where the stage was when the image was
+            taken. fixed_camera with ``theta_deg``: the stage x, y at that time
+            (default: where the θ points were measured).
+
+        Returns
+        -------
+        ndarray, same shape as ``uv``, or Points in frame ``stage``
+
+        Raises
+        ------
+        FrameMismatchError
+            ``uv`` is Points in another frame than ``pixel``.
+        InvalidInputError
+            Bad shapes, or ``theta_deg``/``stage_xy`` not applicable here.
+        """
+        xy, single, is_points = _take(uv, "pixel")
+        if theta_deg is not None:
+            out = self._derotate(xy, float(theta_deg), stage_xy)
+        else:
+            out = _mount.pixel_to_stage(self.mount_mode, self.transform, xy, stage_xy)
+        if is_points:
+            return Points(out, "stage")
+        return out[0] if single else out
+
+    def stage_to_pixel(
+        self, xy: ArrayLike | Points, *, stage_xy: ArrayLike | None = None
+    ) -> NDArray[np.float64] | Points:
+        """Map stage positions (mm) to pixel positions, vectorised.
+
+        Parameters
+        ----------
+        xy : array_like, shape (2,) or (N, 2), or Points in frame ``stage``
+        stage_xy : array_like, optional
+            camera_on_stage (required): where the stage (and camera) is.
+
+        Returns
+        -------
+        ndarray, same shape as ``xy``, or Points in frame ``pixel``
+        """
+        pts, single, is_points = _take(xy, "stage")
+        out = _mount.stage_to_pixel(self.mount_mode, self.transform, pts, stage_xy)
+        if is_points:
+            return Points(out, "pixel")
+        return out[0] if single else out
+
+    def _derotate(self, uv: NDArray[np.float64], theta_deg: float,
+                  stage_xy: ArrayLike | None) -> NDArray[np.float64]:
+        rc = self.rotation_centre
+        if self.mount_mode != "fixed_camera":
+            raise InvalidInputError("theta_deg applies to fixed_camera calibrations only")
+        if rc is None:
+            raise InvalidInputError("theta_deg needs a rotation centre: this calibration "
+                                    "has no θ points (pattern.theta_deg)")
+        c = rc.stage if stage_xy is None else (
+            rc.stage + np.asarray(stage_xy, dtype=float) - rc.measured_at
+        )
+        p = self.transform.apply(uv)
+        th = math.radians(-theta_deg)
+        r = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+        return c + (p - c) @ r.T
+
+    def transform_between(self, target: str, source: str) -> Transform2D:
+        """``target_T_source`` through the frame graph (pixel, stage/head, your frames)."""
+        return self.frames.get(target, source)
+
+    def predict_sigma(self, uv: ArrayLike) -> NDArray[np.float64]:
+        """Predicted 1σ position error (mm) of the map at pixel positions.
+
+        Interpolated from the fit's covariance map stored in ``sigma_map``.
+
+        Parameters
+        ----------
+        uv : array_like, shape (2,) or (N, 2)
+
+        Returns
+        -------
+        ndarray, shape (N,)
+        """
+        pts, _ = as_xy(uv, "pixel positions")
+        if self._sigma_interp is None:
+            raise CalibrationFileError("this calibration has no sigma_map")
+        return self._sigma_interp(pts[:, ::-1])
+
+    # ------------------------------------------------------------- output
+    def to_dict(self) -> dict[str, Any]:
+        """The calibration.json content."""
+        return self.data
+
+    def summary(self) -> str:
+        """A few lines for a person."""
+        p = self.params
+        lines = [f"{self.transform.target}_T_pixel  model {self.model}"
+                 f"{', mirrored' if self.mirrored else ''}  ({self.mount_mode})"]
+        lines += [f"  {k:10s} {v}" for k, v in p.items()]
+        lines.append(f"  rms {self.rms * 1000:.2f} µm over "
+                     f"{self.data.get('residuals', {}).get('n_inliers', '?')} points")
+        return "\n".join(lines)
+
+    def __repr__(self) -> str:
+        return (f"Calibration({self.transform.target}_T_pixel, model={self.model!r}, "
+                f"mount={self.mount_mode!r}, rms={self.rms * 1000:.3g} µm)")
+
+
+def _take(pts: ArrayLike | Points, frame: str) -> tuple[NDArray[np.float64], bool, bool]:
+    if isinstance(pts, Points):
+        if pts.frame != frame:
+            raise FrameMismatchError(
+                f"expected points in frame {frame!r}, got points in frame {pts.frame!r}"
+            )
+        return np.array(pts.xy), False, True
+    xy, single = as_xy(pts, f"{frame} positions")
+    return xy, single, False
+
+
+def _sigma_interpolator(sm: dict[str, Any] | None) -> Any:
+    if not sm:
+        return None
+    from scipy.interpolate import RegularGridInterpolator
+
+    u = np.asarray(sm["u"], dtype=float)
+    v = np.asarray(sm["v"], dtype=float)
+    s = np.asarray(sm["sigma_mm"], dtype=float)
+    return RegularGridInterpolator((v, u), s, bounds_error=False, fill_value=None)
+
+
+def _validate(d: Any, where: str) -> None:
+    if not isinstance(d, dict):
+        raise CalibrationFileError(f"{where}: expected a JSON object at the top level")
+    if d.get("schema") != SCHEMA_NAME:
+        raise CalibrationFileError(f"{where}: not a calibration file (schema "
+                                   f"{d.get('schema')!r}, expected {SCHEMA_NAME!r})")
+    if d.get("schema_version") != SCHEMA_VERSION:
+        raise CalibrationFileError(
+            f"{where}: unsupported schema_version {d.get('schema_version')!r} (this calib "
+            f"reads version {SCHEMA_VERSION})"
+        )
+    missing = [k for k in _REQUIRED if k not in d]
+    if missing:
+        raise CalibrationFileError(f"{where}: missing key(s) {', '.join(missing)}")
+    mode = d["mount"].get("mode") if isinstance(d["mount"], dict) else None
+    if mode not in _mount.MODES:
+        raise CalibrationFileError(f"{where}: mount.mode must be one of {_mount.MODES}, got "
+                                   f"{mode!r}")
+
+
+def load(path: str | Path) -> Calibration:
+    """Load a ``calibration.json``.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file (or a session folder containing ``calibration.json``).
+
+    Raises
+    ------
+    CalibrationFileError
+        Missing file, invalid JSON (with line and column), wrong schema or version.
+    """
+    p = Path(path)
+    if p.is_dir():
+        p = p / "calibration.json"
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CalibrationFileError(f"{p}: no such calibration file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise CalibrationFileError(f"{p}: cannot read: {exc}") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CalibrationFileError(f"{p}:{exc.lineno}:{exc.colno}: invalid JSON: "
+                                   f"{exc.msg}") from None
+    return Calibration(data, path=p)
+
+
+def write_calibration(path: str | Path, data: dict[str, Any]) -> Path | None:
+    """Write ``calibration.json`` atomically, never overwriting one silently.
+
+    An existing file is first renamed ``calibration.<its created time>.json`` (or
+    its modification time), and that name is returned so the caller can say so.
+
+    Returns
+    -------
+    Path or None
+        Where the previous calibration was kept, or None when there was none.
+    """
+    from calib.recording import atomic_write_json
+
+    Calibration(data, path=path)  # validate before writing anything
+    p = Path(path)
+    backup = None
+    if p.exists():
+        try:
+            stamp = str(json.loads(p.read_text(encoding="utf-8")).get("created", ""))
+            t = datetime.fromisoformat(stamp)
+        except (ValueError, OSError, AttributeError, json.JSONDecodeError):
+            t = datetime.fromtimestamp(p.stat().st_mtime, UTC)
+        base = f"{p.stem}.{t.strftime('%Y%m%dT%H%M%S')}"
+        backup = p.with_name(f"{base}{p.suffix}")
+        n = 1
+        while backup.exists():
+            backup = p.with_name(f"{base}-{n}{p.suffix}")
+            n += 1
+        try:  # keep the old file under its new name first, then replace: never no file
+            os.link(p, backup)
+        except OSError:
+            shutil.copy2(p, backup)
+    atomic_write_json(p, data)
+    return backup

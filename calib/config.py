@@ -1,0 +1,652 @@
+"""Cell configuration: one TOML file describes a cell, validated before anything moves.
+
+The schema is the set of frozen dataclasses below: each field's type annotation
+is the expected TOML type, its metadata carries the unit, the allowed range and
+a one-line description. :func:`load_config` reads the file with :mod:`tomllib`
+and checks every key against it; any unknown key, wrong type, out-of-range
+value or inconsistency between sections raises :class:`~calib.errors.ConfigError`
+naming the file, the key as a dotted path (``stage.limits.x``) and what was
+expected. :func:`reference_table` renders the same schema as the Markdown table
+in the README (``python -m calib.config`` prints it).
+
+Examples
+--------
+>>> cfg = load_config(default_config_path())
+>>> cfg.pattern.nx, cfg.mark.family
+(5, 'tag36h11')
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from calib.errors import ConfigError
+
+__all__ = [
+    "Config",
+    "CellConfig",
+    "StageConfig",
+    "LimitsConfig",
+    "CameraConfig",
+    "MarkConfig",
+    "MountConfig",
+    "PatternConfig",
+    "FitConfig",
+    "TolerancesConfig",
+    "OutputConfig",
+    "SimConfig",
+    "SimTruthConfig",
+    "load_config",
+    "parse_config",
+    "default_config_path",
+    "reference_table",
+    "FIT_MODELS",
+]
+
+#: Models the estimator offers (calib.fit.MODELS), plus "auto" in the configuration.
+FIT_MODELS = ("rigid", "rigid_scale", "similarity", "anisotropic", "affine", "projective")
+
+_REQUIRED = dataclasses.MISSING
+
+
+def _f(
+    doc: str,
+    default: Any = _REQUIRED,
+    *,
+    unit: str = "",
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    choices: tuple[Any, ...] | None = None,
+) -> Any:
+    """A dataclass field carrying its documentation and range."""
+    meta = {"doc": doc, "unit": unit, "lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices}
+    if isinstance(default, list | dict):
+        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
+    if default is _REQUIRED:
+        return field(metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+# Range = a [lo, hi] pair of numbers with lo < hi; Pair = any two numbers.
+Range = tuple[float, float]
+
+
+class Pair(tuple):  # marker type for annotations: two numbers, no ordering
+    """Two numbers ``[a, b]``."""
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """``[cell]``: identifies the cell in calibration.json."""
+
+    name: str = _f("cell identifier, recorded in calibration.json and the session folder name",
+                   "cell")
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """``[stage.limits]``: soft limits; no move outside them is ever sent."""
+
+    x: Range = _f("travel range of x", unit="mm")
+    y: Range = _f("travel range of y", unit="mm")
+    theta: Range | None = _f("travel range of θ; absent = no θ axis", None, unit="deg")
+    max_feed_mm_min: float = _f("highest feed the driver may command", 6000.0, unit="mm/min",
+                                lo=0.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    """``[stage]``: the motion controller."""
+
+    port: str = _f("serial URL for pyserial's serial_for_url: /dev/ttyUSB0, COM3, "
+                   "socket://host:port, spy://..., or sim://NAME for the simulated cell")
+    limits: LimitsConfig = _f("soft limits")
+    driver: str = _f("protocol of the controller", "grbl", choices=("grbl", "gcode"))
+    baud: int = _f("serial baud rate", 115200, unit="baud", lo=300, hi=4_000_000)
+    feed_mm_min: float = _f("feed of the moves between points", 3000.0, unit="mm/min",
+                            lo=0.0, lo_open=True)
+    settle_s: float = _f("wait after each move completes, before exposing", 0.05, unit="s",
+                         lo=0.0, hi=60.0)
+    timeout_s: float = _f("longest wait for the controller's reply to a command (moves time "
+                          "out from their predicted duration)", 5.0, unit="s", lo=0.0,
+                          lo_open=True, hi=3600.0)
+    home: bool = _f("home the stage before the session", False)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """``[camera]``: where images come from."""
+
+    source: str = _f("image source", "sim", choices=("sim", "opencv", "folder"))
+    id: str = _f("camera identifier recorded in calibration.json; empty = derived from the "
+                 "source", "")
+    device: int | str = _f("opencv: camera index or stream URL", 0)
+    folder: str = _f("folder: directory of images replayed in name order (relative to the "
+                     "config file)", "")
+    width: int = _f("opencv: requested frame width; 0 = camera default", 0, unit="px",
+                    lo=0, hi=100_000)
+    height: int = _f("opencv: requested frame height; 0 = camera default", 0, unit="px",
+                     lo=0, hi=100_000)
+    exposure: float | None = _f("opencv: CAP_PROP_EXPOSURE value (backend units); absent = "
+                                "automatic", None)
+    flush_frames: int = _f("opencv: frames discarded after each move (stale buffer)", 2,
+                           lo=0, hi=100)
+    intrinsics: str = _f("optional intrinsics file (camera matrix + distortion); detections "
+                         "are undistorted before fitting (relative to the config file)", "")
+
+
+@dataclass(frozen=True)
+class MarkConfig:
+    """``[mark]``: the fiducial mark."""
+
+    size_mm: float = _f("printed side length of the mark's black square (gives the "
+                        "independent λ check)", unit="mm", lo=0.0, lo_open=True, hi=1000.0)
+    family: str = _f("marker family: tag36h11, tag25h9, tag16h5, DICT_4X4_50, ...",
+                     "tag36h11")
+    id: int | None = _f("expected marker id; absent = the only mark in view", None, lo=0,
+                        hi=100_000)
+    backend: str = _f("detector backend (see calib.detect)", "opencv")
+
+
+@dataclass(frozen=True)
+class MountConfig:
+    """``[mount]``: which of camera and mark the stage carries."""
+
+    mode: str = _f("fixed_camera: the stage carries the mark; camera_on_stage: the stage "
+                   "carries the camera, the mark is fixed", "fixed_camera",
+                   choices=("fixed_camera", "camera_on_stage"))
+    fixed_mark_xy: Pair = _f("camera_on_stage: stage position of the fixed mark (0, 0 = "
+                             "positions relative to the mark)", (0.0, 0.0), unit="mm")
+
+
+@dataclass(frozen=True)
+class PatternConfig:
+    """``[pattern]``: the points the stage visits."""
+
+    x: Range = _f("x range of the grid (inside stage.limits.x)", unit="mm")
+    y: Range = _f("y range of the grid (inside stage.limits.y)", unit="mm")
+    nx: int = _f("grid columns", 5, lo=2, hi=1000)
+    ny: int = _f("grid rows", 5, lo=2, hi=1000)
+    shuffle: bool = _f("visit the grid in random order (decorrelates drift from position)",
+                       False)
+    seed: int = _f("seed of the shuffle", 0, lo=0)
+    frames_per_point: int = _f("frames captured and averaged per point (k)", 3, lo=1, hi=1000)
+    theta_deg: list[float] = _f("θ angles visited at theta_xy for the rotation centre; "
+                                "empty = none (needs stage.limits.theta)", [], unit="deg")
+    theta_xy: Pair | None = _f("where the θ points are taken; absent = the grid centre", None,
+                               unit="mm")
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """``[fit]``: the estimator."""
+
+    model: str = _f("transform model, or auto = the recommendation of the model comparison",
+                    "auto", choices=("auto", *FIT_MODELS))
+    mirror: bool | str = _f("mirror of the image against the stage: true, false or \"auto\"",
+                            "auto", choices=("auto", True, False))
+    ransac_mm: float | None = _f("RANSAC (MSAC) inlier threshold; absent = no outlier "
+                                 "rejection", 0.05, unit="mm", lo=0.0, lo_open=True)
+    scale: float | None = _f("known λ for the rigid_scale model", None, unit="mm/px",
+                             lo=0.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class TolerancesConfig:
+    """``[tolerances]``: what counts as good."""
+
+    max_rms_mm: float = _f("largest acceptable fit RMS residual (session fails above)", 0.02,
+                           unit="mm", lo=0.0, lo_open=True)
+    drift_mm: float = _f("largest acceptable drift in `calib check`", 0.02, unit="mm",
+                         lo=0.0, lo_open=True)
+    scale_check_rel: float = _f("warn when λ from the mark's size differs from the fitted λ "
+                                "by more than this fraction", 0.05, lo=0.0, lo_open=True)
+    max_rejected_fraction: float = _f("session fails when more points than this fraction are "
+                                      "rejected as outliers", 0.2, lo=0.0, hi=1.0)
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """``[output]``: where sessions are written."""
+
+    folder: str = _f("parent folder of the session folders (relative to the working "
+                     "directory)", "runs")
+
+
+@dataclass(frozen=True)
+class SimTruthConfig:
+    """``[sim.truth]``: the ground-truth map the simulated camera obeys."""
+
+    scale: float = _f("λ of the true map", 0.01, unit="mm/px", lo=0.0, lo_open=True)
+    x: float = _f("x of the true map's translation (stage position of pixel (0, 0))", 0.0,
+                  unit="mm")
+    y: float = _f("y of the true map's translation", 0.0, unit="mm")
+    theta_deg: float = _f("rotation of the true map", 0.0, unit="deg", lo=-180.0, hi=180.0)
+    scale_y: float | None = _f("λy when the pixels are not square; absent = scale", None,
+                               unit="mm/px", lo=0.0, lo_open=True)
+    mirrored: bool = _f("the image is mirrored against the stage (camera looking down at a "
+                        "stage with y away from the operator)", True)
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """``[sim]``: the simulated cell (stage controller + rendered camera)."""
+
+    truth: SimTruthConfig = _f("ground truth")
+    transport: str = _f("inprocess: sim:// URL in this process; pty: the controller served "
+                        "on a pseudo-terminal and opened as a serial port", "inprocess",
+                        choices=("inprocess", "pty"))
+    time_scale: float = _f("simulated time runs this many times slower than real time (0.01 "
+                           "= 100x faster); scales motion, settle and exposure", 1.0,
+                           lo=0.0, lo_open=True, hi=100.0)
+    seed: int = _f("seed of the image noise (per point and frame)", 0, lo=0)
+    width: int = _f("image width", 1280, unit="px", lo=16, hi=20_000)
+    height: int = _f("image height", 1024, unit="px", lo=16, hi=20_000)
+    exposure_ms: float = _f("exposure time per frame", 10.0, unit="ms", lo=0.0, hi=10_000.0)
+    blur_sigma: float = _f("optical blur (Gaussian σ)", 1.2, unit="px", lo=0.0, hi=50.0)
+    noise_sigma: float = _f("read noise σ", 2.0, unit="DN", lo=0.0, hi=1000.0)
+    supersample: int = _f("render supersampling factor", 2, lo=1, hi=16)
+    vignetting: float = _f("vignetting strength (0 = none)", 0.0, lo=0.0, hi=1.0)
+    mark_offset_mm: Pair = _f("fixed_camera: offset of the mark from the θ axis", (0.0, 0.0),
+                              unit="mm")
+    mark_theta_deg: float = _f("rotation of the mark on the stage (or table)", 0.0,
+                               unit="deg", lo=-180.0, hi=180.0)
+    controller: dict[str, Any] = _f("keyword options of drivers.sim.SimController "
+                                    "(acceleration, start position, ...)", {})
+    faults: dict[str, Any] = _f("fault-injection settings of the simulated controller "
+                                "(drivers.sim faults)", {})
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole, validated cell configuration.
+
+    Attributes
+    ----------
+    path : Path or None
+        The file it was read from (relative paths inside resolve against its folder).
+    text : str
+        The file's text (copied into the session folder).
+    sha256 : str
+        Hash of the text, recorded in calibration.json.
+    """
+
+    stage: StageConfig = _f("the motion controller")
+    mark: MarkConfig = _f("the fiducial mark")
+    pattern: PatternConfig = _f("the points visited")
+    cell: CellConfig = _f("cell identity", None)
+    camera: CameraConfig = _f("the image source", None)
+    mount: MountConfig = _f("mount mode", None)
+    fit: FitConfig = _f("estimator", None)
+    tolerances: TolerancesConfig = _f("acceptance", None)
+    output: OutputConfig = _f("output", None)
+    sim: SimConfig | None = _f("the simulated cell; required when camera.source = sim or "
+                               "stage.port is sim://", None)
+    path: Path | None = field(default=None, compare=False, repr=False)
+    text: str = field(default="", compare=False, repr=False)
+    sha256: str = field(default="", compare=False, repr=False)
+
+    @property
+    def is_simulated(self) -> bool:
+        """True when the stage is the simulated controller."""
+        return self.stage.port.startswith("sim://")
+
+    def resolve(self, relative: str) -> Path:
+        """A path from the configuration, relative to the config file's folder."""
+        p = Path(relative).expanduser()
+        if p.is_absolute() or self.path is None:
+            return p
+        return self.path.parent / p
+
+    def camera_id(self) -> str:
+        """The camera identifier (configured, or derived from the source)."""
+        c = self.camera
+        if c.id:
+            return c.id
+        if c.source == "opencv":
+            return f"opencv:{c.device}"
+        if c.source == "folder":
+            return f"folder:{c.folder}"
+        return "sim"
+
+
+# Sections that default to all-defaults when absent.
+_OPTIONAL_SECTIONS = ("cell", "camera", "mount", "fit", "tolerances", "output")
+_INTERNAL = ("path", "text", "sha256")
+
+
+# ------------------------------------------------------------------ validation
+def _type_name(v: Any) -> str:
+    return {
+        bool: "boolean", int: "integer", float: "float", str: "string", list: "array",
+        dict: "table",
+    }.get(type(v), type(v).__name__)
+
+
+def _describe(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if tp == Range:
+        return "[lo, hi] with lo < hi"
+    if tp is Pair:
+        return "[a, b] (two numbers)"
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in typing.get_args(tp) if a is not type(None))
+    if origin is list:
+        return "array of numbers"
+    if origin is dict:
+        return "table"
+    if dataclasses.is_dataclass(tp):
+        return "table"
+    return {bool: "boolean", int: "integer", float: "number", str: "string"}.get(
+        tp, str(tp)
+    )
+
+
+class _Ctx:
+    def __init__(self, file: str) -> None:
+        self.file = file
+
+    def fail(self, key: str, msg: str) -> ConfigError:
+        return ConfigError(f"{self.file}: `{key}`: {msg}")
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _check_value(ctx: _Ctx, key: str, tp: Any, v: Any, meta: dict[str, Any]) -> Any:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        errors = []
+        for a in args:
+            try:
+                return _check_value(ctx, key, a, v, meta)
+            except ConfigError as exc:
+                errors.append(exc)
+        if len(args) == 1:
+            raise errors[0]
+        raise ctx.fail(key, f"expected {_describe(tp)}, got {v!r} ({_type_name(v)})")
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(v, dict):
+            raise ctx.fail(key, f"expected a table [{key}], got {v!r} ({_type_name(v)})")
+        return _build(ctx, tp, v, key)
+    if tp == Range or tp is Pair:
+        if not (isinstance(v, list) and len(v) == 2 and all(_is_number(e) for e in v)):
+            raise ctx.fail(key, f"expected {_describe(tp)}, got {v!r}")
+        a, b = (float(e) for e in v)
+        if not (math.isfinite(a) and math.isfinite(b)):
+            raise ctx.fail(key, f"expected finite numbers, got {v!r}")
+        if tp == Range and not a < b:
+            raise ctx.fail(key, f"expected [lo, hi] with lo < hi, got {v!r}")
+        return (a, b)
+    if origin is list:
+        if not isinstance(v, list) or not all(_is_number(e) for e in v):
+            raise ctx.fail(key, f"expected an array of numbers, got {v!r}")
+        return [float(e) for e in v]
+    if origin is dict:
+        if not isinstance(v, dict):
+            raise ctx.fail(key, f"expected a table, got {v!r} ({_type_name(v)})")
+        return dict(v)
+    choices = meta.get("choices")
+    if tp is bool:
+        if not isinstance(v, bool):
+            raise ctx.fail(key, f"expected a boolean (true/false), got {v!r} ({_type_name(v)})")
+    elif tp is int:
+        if not isinstance(v, int) or isinstance(v, bool):
+            raise ctx.fail(key, f"expected an integer, got {v!r} ({_type_name(v)})")
+    elif tp is float:
+        if not _is_number(v):
+            raise ctx.fail(key, f"expected a number, got {v!r} ({_type_name(v)})")
+        v = float(v)
+        if not math.isfinite(v):
+            raise ctx.fail(key, f"expected a finite number, got {v!r}")
+    elif tp is str:
+        if not isinstance(v, str):
+            raise ctx.fail(key, f"expected a string, got {v!r} ({_type_name(v)})")
+    if choices is not None:
+        matching = [c for c in choices if type(c) is type(v) and c == v]
+        if not matching:
+            if any(type(c) is type(v) for c in choices) or tp in (str, bool):
+                shown = ", ".join(
+                    f'"{c}"' if isinstance(c, str) else str(c).lower() for c in choices
+                )
+                raise ctx.fail(key, f"expected one of {shown}, got {v!r}")
+            raise ctx.fail(key, f"expected {_describe(tp)}, got {v!r} ({_type_name(v)})")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if _is_number(v):
+        unit = f" {meta['unit']}" if meta.get("unit") else ""
+        if lo is not None and (v < lo or (meta.get("lo_open") and v == lo)):
+            rel = ">" if meta.get("lo_open") else "≥"
+            raise ctx.fail(key, f"expected a value {rel} {lo:g}{unit}, got {v!r}")
+        if hi is not None and v > hi:
+            raise ctx.fail(key, f"expected a value ≤ {hi:g}{unit}, got {v!r}")
+    return v
+
+
+def _build(ctx: _Ctx, cls: type, table: dict[str, Any], prefix: str) -> Any:
+    hints = typing.get_type_hints(cls, globalns=globals())
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in _INTERNAL}
+    for k in table:
+        if k not in fields:
+            where = f"[{prefix}]" if prefix else "the top level"
+            known = ", ".join(sorted(fields))
+            raise ctx.fail(_join(prefix, k), f"unknown key in {where} (known keys: {known})")
+    kwargs: dict[str, Any] = {}
+    for name, f in fields.items():
+        key = _join(prefix, name)
+        tp = hints[name]
+        if name in table:
+            kwargs[name] = _check_value(ctx, key, tp, table[name], dict(f.metadata))
+            continue
+        required = f.default is _REQUIRED and f.default_factory is _REQUIRED  # type: ignore[misc]
+        if not prefix and name in _OPTIONAL_SECTIONS:
+            kwargs[name] = _build(ctx, _unwrap(tp), {}, key)
+        elif required:
+            if dataclasses.is_dataclass(_unwrap(tp)):
+                raise ctx.fail(key, f"missing required table [{key}]")
+            raise ctx.fail(key, f"missing required key (expected {_describe(tp)}: "
+                                f"{f.metadata.get('doc', '')})")
+    return cls(**kwargs)
+
+
+def _unwrap(tp: Any) -> Any:
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        return next(a for a in typing.get_args(tp) if a is not type(None))
+    return tp
+
+
+def _join(prefix: str, name: str) -> str:
+    return f"{prefix}.{name}" if prefix else name
+
+
+def _inside(ctx: _Ctx, key: str, rng: tuple[float, float], lim: tuple[float, float],
+            limkey: str) -> None:
+    if rng[0] < lim[0] or rng[1] > lim[1]:
+        raise ctx.fail(key, f"{list(rng)} must lie inside `{limkey}` = {list(lim)}")
+
+
+def _cross_check(ctx: _Ctx, cfg: Config) -> None:
+    lim = cfg.stage.limits
+    p = cfg.pattern
+    _inside(ctx, "pattern.x", p.x, lim.x, "stage.limits.x")
+    _inside(ctx, "pattern.y", p.y, lim.y, "stage.limits.y")
+    if cfg.stage.feed_mm_min > lim.max_feed_mm_min:
+        raise ctx.fail("stage.feed_mm_min", f"{cfg.stage.feed_mm_min:g} mm/min exceeds "
+                       f"`stage.limits.max_feed_mm_min` = {lim.max_feed_mm_min:g}")
+    if p.theta_deg:
+        if lim.theta is None:
+            raise ctx.fail("pattern.theta_deg", "θ points need a θ axis: set "
+                           "`stage.limits.theta`")
+        if cfg.mount.mode != "fixed_camera":
+            raise ctx.fail("pattern.theta_deg", "θ points measure the rotation centre of a "
+                           "mark carried by the stage; they need mount.mode = \"fixed_camera\"")
+        bad = [t for t in p.theta_deg if not lim.theta[0] <= t <= lim.theta[1]]
+        if bad:
+            raise ctx.fail("pattern.theta_deg", f"angles {bad} lie outside "
+                           f"`stage.limits.theta` = {list(lim.theta)}")
+        if len(set(p.theta_deg)) < 3:
+            raise ctx.fail("pattern.theta_deg", "expected at least 3 different angles for "
+                           f"the rotation centre, got {p.theta_deg}")
+        if p.theta_xy is not None:
+            tx, ty = p.theta_xy
+            if not (lim.x[0] <= tx <= lim.x[1] and lim.y[0] <= ty <= lim.y[1]):
+                raise ctx.fail("pattern.theta_xy", f"{list(p.theta_xy)} lies outside the "
+                               "stage limits")
+    if cfg.fit.model == "rigid_scale" and cfg.fit.scale is None:
+        raise ctx.fail("fit.scale", "model \"rigid_scale\" needs the known λ in `fit.scale`")
+    if cfg.camera.source == "folder":
+        if not cfg.camera.folder:
+            raise ctx.fail("camera.folder", "camera.source = \"folder\" needs a folder")
+        if not cfg.resolve(cfg.camera.folder).is_dir():
+            raise ctx.fail("camera.folder", f"folder {cfg.resolve(cfg.camera.folder)} does "
+                           "not exist")
+    if cfg.camera.intrinsics and not cfg.resolve(cfg.camera.intrinsics).is_file():
+        raise ctx.fail("camera.intrinsics", f"file {cfg.resolve(cfg.camera.intrinsics)} does "
+                       "not exist")
+    if cfg.stage.port.startswith("sim://") != (cfg.camera.source == "sim"):
+        raise ctx.fail("camera.source", "the simulated camera and the simulated stage go "
+                       "together: use camera.source = \"sim\" exactly when stage.port is "
+                       f"sim://NAME (got source {cfg.camera.source!r}, port "
+                       f"{cfg.stage.port!r})")
+    if cfg.is_simulated:
+        if cfg.sim is None:
+            raise ctx.fail("sim", "a simulated cell (stage.port sim://...) needs a [sim] "
+                           "table with [sim.truth]")
+        if cfg.stage.driver != "grbl":
+            raise ctx.fail("stage.driver", "the simulated controller speaks GRBL: expected "
+                           "\"grbl\"")
+
+
+def parse_config(text: str, *, path: str | Path | None = None) -> Config:
+    """Parse and validate configuration text.
+
+    Parameters
+    ----------
+    text : str
+        TOML text.
+    path : str or Path, optional
+        The file the text came from (named in errors; relative paths resolve against it).
+
+    Raises
+    ------
+    ConfigError
+        Syntax error, unknown key, wrong type, out-of-range or inconsistent value.
+    """
+    file = str(path) if path is not None else "<config>"
+    ctx = _Ctx(file)
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{file}: TOML syntax error: {exc}") from None
+    cfg = _build(ctx, Config, table, "")
+    cfg = dataclasses.replace(
+        cfg,
+        path=Path(path).resolve() if path is not None else None,
+        text=text,
+        sha256=hashlib.sha256(text.encode()).hexdigest(),
+    )
+    _cross_check(ctx, cfg)
+    return cfg
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a cell configuration file.
+
+    Raises
+    ------
+    ConfigError
+        The file cannot be read, or is invalid (the message names file and key).
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: configuration file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read configuration: {exc}") from None
+    return parse_config(text, path=p)
+
+
+def default_config_path() -> Path:
+    """The default configuration: the simulated cell shipped in the package.
+
+    ``calib/configs/sim.toml`` is packaged; the repository's ``configs/sim.toml`` is an
+    identical copy for people browsing the source.
+    """
+    packaged = Path(__file__).resolve().parent / "configs" / "sim.toml"
+    if packaged.is_file():
+        return packaged
+    repo = Path(__file__).resolve().parent.parent / "configs" / "sim.toml"
+    if repo.is_file():
+        return repo
+    raise ConfigError(f"default configuration not found (looked for {packaged} and {repo})")
+
+
+# ------------------------------------------------------------------ documentation
+def _rows(cls: type, prefix: str) -> list[tuple[str, str, str, str, str]]:
+    hints = typing.get_type_hints(cls, globalns=globals())
+    plain: list[tuple[str, str, str, str, str]] = []
+    nested: list[tuple[str, str, str, str, str]] = []
+    for f in dataclasses.fields(cls):
+        if f.name in _INTERNAL:
+            continue
+        tp = hints[f.name]
+        key = _join(prefix, f.name)
+        if dataclasses.is_dataclass(_unwrap(tp)):
+            nested += _rows(_unwrap(tp), key)
+            continue
+        m = f.metadata
+        if f.default is not _REQUIRED:
+            d = f.default
+            default = "—" if d is None else (
+                str(d).lower() if isinstance(d, bool) else
+                (f'"{d}"' if isinstance(d, str) else
+                 (str(list(d)) if isinstance(d, tuple) else str(d)))
+            )
+        elif f.default_factory is not _REQUIRED:  # type: ignore[misc]
+            default = str(f.default_factory())  # type: ignore[misc]
+        else:
+            default = "**required**"
+        typ = _describe(tp)
+        if m.get("choices"):
+            typ = " \\| ".join(
+                f'"{c}"' if isinstance(c, str) else str(c).lower() for c in m["choices"]
+            )
+        rng = ""
+        if m.get("lo") is not None or m.get("hi") is not None:
+            lo = "" if m.get("lo") is None else f"{'>' if m.get('lo_open') else '≥'} {m['lo']:g}"
+            hi = "" if m.get("hi") is None else f"≤ {m['hi']:g}"
+            rng = ", ".join(s for s in (lo, hi) if s)
+        unit = m.get("unit", "")
+        typ = f"{typ} ({rng})" if rng else typ
+        plain.append((f"`{key}`", typ, unit, default, m.get("doc", "")))
+    return plain + nested
+
+
+_SECTION_ORDER = ("cell", "stage", "camera", "mark", "mount", "pattern", "fit", "tolerances",
+                  "output", "sim")
+
+
+def reference_table() -> str:
+    """The configuration reference as a Markdown table (one row per key)."""
+    lines = ["| key | type | unit | default | meaning |", "|---|---|---|---|---|"]
+    rows = sorted(_rows(Config, ""),
+                  key=lambda r: _SECTION_ORDER.index(r[0].strip("`").split(".")[0]))
+    for row in rows:
+        lines.append("| " + " | ".join(c.replace("|", "\\|") if i != 1 else c
+                                       for i, c in enumerate(row)) + " |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    print(reference_table())

@@ -1,0 +1,490 @@
+"""The session folder: crash-safe recording of every point, and reading it back.
+
+Layout (schema ``calib.session`` version 1)::
+
+    <session>/
+      session.json          metadata: schema, created, cell, camera, mount, config sha256,
+                            status ("running" | "interrupted" | "complete"), the plan
+      config.toml           the configuration used, byte for byte
+      poses.csv             one row per image (see below), rewritten after every point
+      images/p0007_f0.png   frame f of point 7 (8- or 16-bit grayscale PNG)
+      points/p0007.json     the record of point 7 (see PointRecord), written last:
+                            a point exists once its record exists
+      calibration.json      the result (calib.calibration), when the session finished
+
+``poses.csv`` has a header and the columns ``image,x,y,theta,point,frame,cmd_x,
+cmd_y,cmd_theta``: image path relative to the folder, stage position read back after
+the move (mm, degrees; ``theta`` empty without a θ axis), the point index and frame
+number, and the commanded position. Only ``image,x,y`` (and optionally ``theta``) are
+required to recalibrate a folder, so recordings from other tools import with a
+three-column CSV; a ``point`` column groups frames of one point for averaging.
+
+Every file is written atomically (a temporary file in the same folder, then
+:func:`os.replace`), images first, then the point record, then ``poses.csv``:
+killing the process at any instant leaves complete files only and loses at most
+the point in progress. :meth:`Recording.open` reads the records back to resume.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calib.errors import RecordingError
+from calib.plan import PlannedPoint, plan_from_list, plan_to_list
+
+__all__ = [
+    "SESSION_SCHEMA",
+    "SESSION_VERSION",
+    "POSES_COLUMNS",
+    "FrameObs",
+    "PointRecord",
+    "PoseRow",
+    "Recording",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "atomic_write_json",
+    "read_poses",
+    "write_image",
+    "now_iso",
+]
+
+SESSION_SCHEMA = "calib.session"
+SESSION_VERSION = 1
+POINT_SCHEMA = "calib.point"
+POSES_COLUMNS = ("image", "x", "y", "theta", "point", "frame", "cmd_x", "cmd_y", "cmd_theta")
+
+
+def now_iso() -> str:
+    """The current UTC time, ISO 8601 with seconds."""
+    return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+# ------------------------------------------------------------------ atomic writes
+def atomic_write_bytes(path: str | Path, data: bytes, *, fsync: bool = False) -> None:
+    """Write ``data`` to ``path`` atomically (temporary file + :func:`os.replace`).
+
+    Readers see the old file or the new one, never a partial one, even when the
+    writer is killed. ``fsync`` also survives a power cut (slower).
+    """
+    p = Path(path)
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            if fsync:
+                fh.flush()
+                os.fsync(fh.fileno())
+        os.replace(tmp, p)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def atomic_write_text(path: str | Path, text: str, **kw: Any) -> None:
+    """:func:`atomic_write_bytes` for UTF-8 text."""
+    atomic_write_bytes(path, text.encode("utf-8"), **kw)
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _finite(o: Any) -> Any:
+    """Replace NaN/inf by None recursively (JSON has no NaN)."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_finite(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _finite(o.tolist())
+    if isinstance(o, np.generic):
+        return _finite(o.item())
+    return o
+
+
+def atomic_write_json(path: str | Path, obj: Any, **kw: Any) -> None:
+    """Write JSON atomically (NaN written as null, numpy converted)."""
+    text = json.dumps(_finite(obj), indent=1, default=_json_default, allow_nan=False)
+    atomic_write_text(path, text + "\n", **kw)
+
+
+def write_image(path: str | Path, image: np.ndarray) -> None:
+    """Encode an image as PNG and write it atomically."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:  # pragma: no cover - encoding a valid array does not fail
+        raise RecordingError(f"{path}: cannot encode image of shape {image.shape}")
+    atomic_write_bytes(path, buf.tobytes())
+
+
+# ------------------------------------------------------------------ records
+@dataclass
+class FrameObs:
+    """The detection in one frame.
+
+    Attributes
+    ----------
+    image : str
+        Path relative to the session folder.
+    ok : bool
+        The mark was found (exactly once, with the expected id).
+    error : str or None
+        Why not (``NoMarkError: ...``).
+    center : list of float or None
+        Detected centre (u, v), px (undistorted when intrinsics are configured).
+    corners : list of list of float or None
+        The four corners, shape (4, 2), px, in the detector's documented order.
+    side_px : float or None
+        Mean side length of the detected square, px.
+    decision_margin, sharpness : float or None
+        Detector quality figures.
+    """
+
+    image: str
+    ok: bool
+    error: str | None = None
+    center: list[float] | None = None
+    corners: list[list[float]] | None = None
+    side_px: float | None = None
+    decision_margin: float | None = None
+    sharpness: float | None = None
+
+
+@dataclass
+class PointRecord:
+    """Everything recorded for one point (``points/pNNNN.json``).
+
+    Attributes
+    ----------
+    index, kind : int, str
+        Point index in the plan; ``grid`` or ``theta``.
+    commanded : dict
+        ``{"x", "y", "theta"}`` sent to the stage (mm, deg; theta may be None).
+    readback : dict
+        The position the controller reported after the move and settle.
+    true : dict or None
+        Simulated cells only: where the stage really was (differs with lost steps).
+    frames : list of FrameObs
+        One per image.
+    center : list of float or None
+        Mean detected centre over the frames where the mark was found, px.
+    scatter_px : list of float or None
+        Per-axis standard deviation of the centre over those frames, px.
+    n_ok : int
+        Frames where the mark was found.
+    time : str
+        ISO 8601 UTC time of the capture.
+    """
+
+    index: int
+    kind: str
+    commanded: dict[str, float | None]
+    readback: dict[str, float | None]
+    frames: list[FrameObs] = field(default_factory=list)
+    true: dict[str, float | None] | None = None
+    center: list[float] | None = None
+    scatter_px: list[float] | None = None
+    n_ok: int = 0
+    time: str = ""
+
+    @property
+    def images(self) -> list[str]:
+        """Image paths of the frames, relative to the session folder."""
+        return [f.image for f in self.frames]
+
+    @property
+    def ok(self) -> bool:
+        """The mark was found in at least one frame."""
+        return self.n_ok > 0 and self.center is not None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form, with the schema tag."""
+        d = asdict(self)
+        return {"schema": POINT_SCHEMA, "schema_version": 1, **d}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], *, where: str = "record") -> PointRecord:
+        """Inverse of :meth:`to_dict`.
+
+        Raises
+        ------
+        RecordingError
+            Wrong schema or missing fields (the message names ``where``).
+        """
+        if d.get("schema") != POINT_SCHEMA:
+            raise RecordingError(f"{where}: not a point record (schema {d.get('schema')!r})")
+        try:
+            frames = [FrameObs(**f) for f in d.get("frames", [])]
+            return cls(
+                index=int(d["index"]), kind=str(d["kind"]), commanded=dict(d["commanded"]),
+                readback=dict(d["readback"]), frames=frames, true=d.get("true"),
+                center=d.get("center"), scatter_px=d.get("scatter_px"),
+                n_ok=int(d.get("n_ok", 0)), time=str(d.get("time", "")),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise RecordingError(f"{where}: malformed point record ({exc!r})") from None
+
+
+def _fmt(v: float | None) -> str:
+    return "" if v is None else repr(float(v))
+
+
+def poses_csv_text(records: Sequence[PointRecord]) -> str:
+    """``poses.csv`` content for the given records (one row per frame)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(POSES_COLUMNS)
+    for r in sorted(records, key=lambda r: r.index):
+        for j, fr in enumerate(r.frames):
+            w.writerow([
+                fr.image, _fmt(r.readback["x"]), _fmt(r.readback["y"]),
+                _fmt(r.readback.get("theta")), r.index, j, _fmt(r.commanded["x"]),
+                _fmt(r.commanded["y"]), _fmt(r.commanded.get("theta")),
+            ])
+    return buf.getvalue()
+
+
+# ------------------------------------------------------------------ the folder
+class Recording:
+    """A session folder being written (or resumed).
+
+    Use :meth:`create` for a new session and :meth:`open` to resume one; then
+    :meth:`write_point` for each point as it is taken.
+    """
+
+    def __init__(self, folder: Path, meta: dict[str, Any], plan: list[PlannedPoint],
+                 records: dict[int, PointRecord], *, fsync: bool = False) -> None:
+        self.folder = folder
+        self.meta = meta
+        self.plan = plan
+        self.records = records
+        self.fsync = fsync
+
+    # -------------------------------------------------------------- paths
+    @property
+    def images_dir(self) -> Path:
+        return self.folder / "images"
+
+    @property
+    def points_dir(self) -> Path:
+        return self.folder / "points"
+
+    @staticmethod
+    def image_name(index: int, frame: int) -> str:
+        """Relative path of frame ``frame`` of point ``index``."""
+        return f"images/p{index:04d}_f{frame}.png"
+
+    # -------------------------------------------------------------- create / open
+    @classmethod
+    def create(cls, folder: str | Path, *, config_text: str, plan: list[PlannedPoint],
+               meta: dict[str, Any], fsync: bool = False) -> Recording:
+        """Start a new session folder.
+
+        Raises
+        ------
+        RecordingError
+            The folder exists and is not empty (a session is never overwritten).
+        """
+        f = Path(folder)
+        if f.exists() and (not f.is_dir() or any(f.iterdir())):
+            raise RecordingError(
+                f"{f}: folder exists and is not empty; a session is never overwritten "
+                "(choose another --out, or --resume it)"
+            )
+        (f / "images").mkdir(parents=True, exist_ok=True)
+        (f / "points").mkdir(exist_ok=True)
+        atomic_write_text(f / "config.toml", config_text)
+        full = {
+            "schema": SESSION_SCHEMA, "schema_version": SESSION_VERSION, "created": now_iso(),
+            "status": "running", **meta, "plan": plan_to_list(plan),
+        }
+        atomic_write_json(f / "session.json", full)
+        rec = cls(f, full, plan, {}, fsync=fsync)
+        atomic_write_text(f / "poses.csv", poses_csv_text([]))
+        return rec
+
+    @classmethod
+    def open(cls, folder: str | Path, *, fsync: bool = False) -> Recording:
+        """Open an existing session folder (to resume it or read it).
+
+        Raises
+        ------
+        RecordingError
+            Not a session folder, unsupported version, or a malformed record.
+        """
+        f = Path(folder)
+        sj = f / "session.json"
+        if not sj.is_file():
+            raise RecordingError(f"{f}: not a session folder (no session.json)")
+        try:
+            meta = json.loads(sj.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as exc:
+            raise RecordingError(f"{sj}: invalid JSON at line {exc.lineno}: {exc.msg}") from None
+        if meta.get("schema") != SESSION_SCHEMA:
+            raise RecordingError(f"{sj}: not a calib session (schema {meta.get('schema')!r})")
+        if meta.get("schema_version") != SESSION_VERSION:
+            raise RecordingError(f"{sj}: unsupported session version "
+                                 f"{meta.get('schema_version')!r} (expected {SESSION_VERSION})")
+        plan = plan_from_list(meta.get("plan", []), where=str(sj))
+        records: dict[int, PointRecord] = {}
+        for p in sorted((f / "points").glob("p*.json")):
+            try:
+                d = json.loads(p.read_text(encoding="utf-8"))
+            except json.JSONDecodeError as exc:
+                raise RecordingError(f"{p}: invalid JSON at line {exc.lineno}: "
+                                     f"{exc.msg}") from None
+            r = PointRecord.from_dict(d, where=str(p))
+            records[r.index] = r
+        rec = cls(f, meta, plan, records, fsync=fsync)
+        # a kill between a record and poses.csv leaves poses.csv one point behind
+        atomic_write_text(f / "poses.csv", poses_csv_text(list(records.values())))
+        return rec
+
+    # -------------------------------------------------------------- writing
+    def pending(self) -> list[PlannedPoint]:
+        """Planned points without a record, in plan order."""
+        return [p for p in self.plan if p.index not in self.records]
+
+    def write_images(self, index: int, images: Sequence[np.ndarray]) -> list[str]:
+        """Write a point's frames (atomically, one by one); returns their relative paths."""
+        names = []
+        for j, img in enumerate(images):
+            name = self.image_name(index, j)
+            write_image(self.folder / name, img)
+            names.append(name)
+        return names
+
+    def commit_point(self, record: PointRecord) -> None:
+        """Write the point's record, then poses.csv. The point counts from here on."""
+        atomic_write_json(self.points_dir / f"p{record.index:04d}.json", record.to_dict(),
+                          fsync=self.fsync)
+        self.records[record.index] = record
+        atomic_write_text(self.folder / "poses.csv", poses_csv_text(list(self.records.values())),
+                          fsync=self.fsync)
+
+    def set_status(self, status: str, **extra: Any) -> None:
+        """Update ``session.json``'s status (``running``, ``interrupted``, ``complete``)."""
+        self.meta = {**self.meta, "status": status, "updated": now_iso(), **extra}
+        atomic_write_json(self.folder / "session.json", self.meta)
+
+
+# ------------------------------------------------------------------ reading poses.csv
+@dataclass(frozen=True)
+class PoseRow:
+    """One row of ``poses.csv``.
+
+    Attributes
+    ----------
+    image : str
+        Path relative to the CSV's folder.
+    x, y : float
+        Stage position at capture, mm.
+    theta : float or None
+        Stage θ at capture, degrees.
+    point : int or None
+        Point index (frames of one point share it).
+    line : int
+        Line number in the file (for messages).
+    """
+
+    image: str
+    x: float
+    y: float
+    theta: float | None
+    point: int | None
+    line: int
+
+
+def read_poses(path: str | Path) -> list[PoseRow]:
+    """Read a ``poses.csv``.
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV file; needs a header with at least ``image``, ``x`` and ``y``.
+
+    Returns
+    -------
+    list of PoseRow
+
+    Raises
+    ------
+    RecordingError
+        Missing file or columns, or a value that is not a number; the message
+        names the file, line and column.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise RecordingError(f"{p}: not found (a recording needs poses.csv with columns "
+                             "image,x,y[,theta])") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RecordingError(f"{p}: cannot read: {exc}") from None
+    reader = csv.reader(io.StringIO(text))
+    try:
+        header = next(reader)
+    except StopIteration:
+        raise RecordingError(f"{p}: empty file (expected a header image,x,y[,theta])") from None
+    cols = [h.strip().lower() for h in header]
+    missing = [c for c in ("image", "x", "y") if c not in cols]
+    if missing:
+        raise RecordingError(f"{p}:1: header lacks column(s) {', '.join(missing)} "
+                             f"(got {', '.join(header)}; expected image,x,y[,theta])")
+    idx = {c: cols.index(c) for c in ("image", "x", "y", "theta", "point") if c in cols}
+    rows: list[PoseRow] = []
+    for lineno, row in enumerate(reader, start=2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != len(cols):
+            raise RecordingError(f"{p}:{lineno}: expected {len(cols)} columns "
+                                 f"({','.join(cols)}), got {len(row)}")
+
+        def num(col: str, *, optional: bool = False, integer: bool = False,
+                row: list[str] = row, lineno: int = lineno) -> Any:
+            if col not in idx:
+                return None
+            s = row[idx[col]].strip()
+            if s == "" and optional:
+                return None
+            try:
+                v = int(s) if integer else float(s)
+            except ValueError:
+                kind = "an integer" if integer else "a number"
+                raise RecordingError(f"{p}:{lineno}: column '{col}': expected {kind}, "
+                                     f"got {s!r}") from None
+            if not integer and not math.isfinite(v):
+                raise RecordingError(f"{p}:{lineno}: column '{col}': expected a finite "
+                                     f"number, got {s!r}")
+            return v
+
+        image = row[idx["image"]].strip()
+        if not image:
+            raise RecordingError(f"{p}:{lineno}: column 'image': empty file name")
+        rows.append(PoseRow(image, num("x"), num("y"), num("theta", optional=True),
+                            num("point", optional=True, integer=True), lineno))
+    if not rows:
+        raise RecordingError(f"{p}: no data rows")
+    return rows
