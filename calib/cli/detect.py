@@ -1,0 +1,65 @@
+"""``calib detect``: detect marks in image files; a table or JSON lines."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "detect",
+        help="detect AprilTag/ArUco marks in images (sub-pixel centres)",
+        description="Detect marks and print their centres (OpenCV pixel convention: the "
+        "centre of the top-left pixel is (0, 0)). Exit status 0 when every image has a "
+        "detection, 1 when some have none, 2 when some cannot be read.",
+    )
+    p.add_argument("images", nargs="+", metavar="IMAGE", help="image files")
+    p.add_argument("--family", default="tag36h11",
+                   help="marker family, either library's spelling (default tag36h11)")
+    p.add_argument("--tag-id", type=int, default=None, help="keep only this id")
+    p.add_argument("--backend", choices=("opencv", "apriltag"), default="opencv")
+    p.add_argument("--refine", choices=("edges", "library"), default="edges",
+                   help="corner refinement: border-edge fit (default) or the library's own")
+    p.add_argument("--intrinsics", default=None, metavar="FILE",
+                   help="OpenCV camera_matrix + distortion_coefficients (YAML/JSON): report "
+                   "undistorted pixel coordinates")
+    p.add_argument("--json", action="store_true", help="one JSON object per image per line")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from calib.detect import Undistorter, detect, resolve_family
+    from calib.errors import ImageReadError
+
+    resolve_family(args.family)  # fail early on a bad family
+    und = Undistorter.from_file(args.intrinsics) if args.intrinsics else None
+    status = 0
+    if not args.json:
+        print(f"{'image':<32} {'id':>4} {'x':>10} {'y':>10} {'margin':>7} {'ham':>3} "
+              f"{'sharp':>6} {'contrast':>8}")
+    for path in args.images:
+        try:
+            dets = detect(path, family=args.family, backend=args.backend, tag_id=args.tag_id,
+                          undistorter=und, refine=args.refine)
+        except ImageReadError as exc:
+            status = 2
+            if args.json:
+                print(json.dumps({"image": path, "error": str(exc), "detections": []}))
+            else:
+                print(f"{path:<32} error: {exc}", file=sys.stderr)
+            continue
+        if not dets:
+            status = max(status, 1)
+        if args.json:
+            print(json.dumps({"image": path, "family": args.family, "backend": args.backend,
+                              "detections": [d.to_dict() for d in dets]}))
+            continue
+        if not dets:
+            print(f"{path:<32} {'-':>4} (no {args.family} mark)")
+        for d in dets:
+            print(f"{path:<32} {d.id:>4} {d.center[0]:>10.3f} {d.center[1]:>10.3f} "
+                  f"{d.decision_margin:>7.1f} {d.hamming:>3} {d.sharpness:>6.3f} "
+                  f"{d.contrast:>8.1f}")
+    return status

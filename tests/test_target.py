@@ -1,0 +1,80 @@
+"""Printable target generator and the ``calib target`` / ``calib detect`` commands."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from calib.cli import main
+from calib.detect import detect_one, load_image
+from calib.errors import InvalidInputError
+from calib.target import write_target
+
+
+def test_png_target_has_the_stated_size_and_dpi(tmp_path):
+    from PIL import Image
+
+    path = write_target(tmp_path / "t.png", family="tag36h11", tag_id=3, size_mm=10.0, dpi=600)
+    assert Image.open(path).info["dpi"] == pytest.approx((600, 600), abs=0.01)
+    det = detect_one(load_image(path), tag_id=3)
+    side = np.linalg.norm(np.diff(det.corners, axis=0, append=det.corners[:1]), axis=1)
+    np.testing.assert_allclose(side, 10.0 / 25.4 * 600, atol=0.5)
+
+
+def test_target_accepts_opencv_spelling_and_aruco(tmp_path):
+    det = detect_one(load_image(write_target(tmp_path / "a.png", family="DICT_4X4_50",
+                                             tag_id=7, size_mm=8, dpi=300)),
+                     family="DICT_4X4_50")
+    assert det.id == 7
+    det = detect_one(load_image(write_target(tmp_path / "b.png", family="DICT_APRILTAG_36h11",
+                                             tag_id=1, size_mm=8, dpi=300)),
+                     backend="apriltag")
+    assert det.id == 1
+
+
+def test_vector_formats_carry_the_label(tmp_path):
+    svg = write_target(tmp_path / "t.svg", tag_id=0, size_mm=12.5)
+    text = svg.read_text()
+    assert "<svg" in text and "12.5 mm" in text and "tag36h11" in text
+    pdf = write_target(tmp_path / "t.pdf", tag_id=0)
+    assert pdf.read_bytes().startswith(b"%PDF")
+
+
+def test_target_errors(tmp_path):
+    with pytest.raises(InvalidInputError, match=r"unsupported format '\.jpg'"):
+        write_target(tmp_path / "t.jpg")
+    with pytest.raises(InvalidInputError, match="unknown marker family"):
+        write_target(tmp_path / "t.png", family="qr")
+    with pytest.raises(InvalidInputError, match="size_mm must be > 0"):
+        write_target(tmp_path / "t.png", size_mm=0)
+
+
+def test_cli_target_then_detect_json(tmp_path, capsys):
+    out = tmp_path / "target.png"
+    assert main(["target", "--family", "tag36h11", "--id", "4", "--size-mm", "10",
+                 "--dpi", "300", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["detect", str(out), str(out), "--json", "--tag-id", "4"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 2
+    rec = json.loads(lines[0])
+    assert rec["image"] == str(out) and rec["detections"][0]["id"] == 4
+
+
+def test_cli_detect_table_and_exit_codes(tmp_path, capsys):
+    out = write_target(tmp_path / "t.png", tag_id=2, dpi=300)
+    assert main(["detect", str(out), "--backend", "apriltag"]) == 0
+    table = capsys.readouterr().out
+    assert "t.png" in table and " 2 " in table
+    blank = tmp_path / "blank.png"
+    import cv2
+
+    cv2.imwrite(str(blank), np.full((50, 50), 255, np.uint8))
+    assert main(["detect", str(blank)]) == 1
+    assert "no tag36h11 mark" in capsys.readouterr().out
+    assert main(["detect", str(tmp_path / "missing.png"), "--json"]) == 2
+    assert "does not exist" in json.loads(capsys.readouterr().out)["error"]
+    assert main(["detect", str(out), "--family", "tag99"]) == 2
+    assert "unknown marker family" in capsys.readouterr().err
