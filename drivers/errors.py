@@ -15,6 +15,7 @@ __all__ = [
     "ProtocolError",
     "CommandError",
     "StageResetError",
+    "StageConfigError",
 ]
 
 
@@ -48,3 +49,7 @@ class CommandError(StageError):
 
 class StageResetError(StageError):
     """The controller reset unexpectedly (a new banner arrived); position is lost."""
+
+
+class StageConfigError(StageError, ValueError):
+    """A driver or simulator option has an invalid value; the message names the option."""

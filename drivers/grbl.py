@@ -1,0 +1,636 @@
+"""GRBL 1.1 stage driver (also grblHAL with a 4th axis for θ).
+
+The protocol (what the replies look like, error and alarm texts) is data in
+:mod:`drivers.grbl_protocol`; the line transport is :class:`drivers.transport.LineTransport`.
+This module holds the little logic in between:
+
+* startup: wait for the banner (or, if the port did not reset the board, check that it
+  answers ``?``; else soft-reset it), read ``$$``, clear the alarm lock (``$X``) or home
+  (``$H``) when configured to, send ``G21 G90``;
+* one command at a time, each answered by ``ok`` or ``error:N`` (a :class:`CommandError`
+  with GRBL's message); ``ALARM:N`` and a new banner are recognised whenever a line is
+  read and raise :class:`StageAlarmError` / :class:`StageResetError`;
+* ``ok`` only means queued. A move is complete when a status report says ``Idle`` and the
+  reported position equals the commanded one within ``tolerance_mm``; then ``settle_s``
+  passes and the position is read back. The driver sleeps (listening) until the predicted
+  end of the move (trapezoidal profile from the controller's ``$11x``/``$12x``), then polls
+  ``?`` every ``poll_interval_s``;
+* any error or Ctrl-C during a move: feed hold (``!``), wait for the hold to complete,
+  soft reset (0x18). A hold completed before the reset keeps the position; otherwise GRBL
+  alarms and :meth:`GrblStage.home` makes the stage usable again.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+import time
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from drivers.base import Limits, Position, Stage, format_coordinate
+from drivers.errors import (
+    CommandError,
+    LimitError,
+    ProtocolError,
+    StageAlarmError,
+    StageConfigError,
+    StageDisconnectedError,
+    StageError,
+    StageResetError,
+    StageTimeoutError,
+)
+from drivers.grbl_protocol import (
+    AXIS_ORDER,
+    REALTIME_HOLD,
+    REALTIME_RESET,
+    REALTIME_STATUS,
+    Reply,
+    StatusReport,
+    alarm_text,
+    classify,
+)
+from drivers.motion import move_profile
+from drivers.transport import LineTransport
+
+__all__ = ["GrblStage"]
+
+
+def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = math.nan
+    if not (math.isfinite(v) and (v >= 0 if allow_zero else v > 0)):
+        rel = ">= 0" if allow_zero else "> 0"
+        raise StageConfigError(f"GrblStage option {name} must be a number {rel}, got {value!r}")
+    return v
+
+
+class GrblStage(Stage):
+    """A stage driven by a GRBL 1.1 controller over a serial port (or any pyserial URL).
+
+    Parameters
+    ----------
+    url : str
+        Device path or pyserial URL (``/dev/ttyUSB0``, ``socket://host:23``, ``spy://...``,
+        ``sim://NAME`` for the in-process simulator).
+    limits : Limits or mapping
+        Soft limits and max feed (mm, degrees, mm/min); ``limits.theta`` set means the
+        stage has a θ axis on ``theta_axis``.
+    baudrate : int
+        Serial baud rate.
+    settle_s : float
+        Wall seconds to wait after the motion is complete, before reading the position.
+    feed : float, optional
+        Default feed (mm/min) of :meth:`move_to`; defaults to ``limits.max_feed``.
+    tolerance_mm : float
+        Largest difference (mm or degrees) between the reported and commanded position for
+        a move to count as arrived. GRBL reports 3 decimals.
+    theta_axis : str
+        Axis letter of θ (default ``"A"``, grblHAL's 4th axis); used when ``limits.theta``.
+    coordinates : {"work", "machine"}
+        Coordinates of moves, limits and reported positions: work (G54, ``WPos``) or
+        machine (moves sent with ``G53``, ``MPos``). Converted with the controller's WCO.
+    home_on_open, unlock_on_open : bool
+        At :meth:`open`, run ``$H``, or clear an alarm lock with ``$X`` (home wins).
+    banner_timeout_s : float
+        How long :meth:`open` waits for the startup banner (an Arduino resets on open and
+        needs about 2 s); without one it sends ``?`` and, if unanswered, a soft reset.
+    command_timeout_s, status_timeout_s, home_timeout_s, reset_timeout_s : float
+        Wall-clock limits for an ``ok``, a status report, the homing cycle, and the banner
+        after a soft reset. Every timeout raises :class:`StageTimeoutError` naming the command.
+    move_timeout_factor, move_timeout_margin_s : float
+        A move times out after ``factor * predicted + margin`` seconds.
+    poll_interval_s : float
+        Pause between status polls once the predicted end of a move has passed.
+    stable_polls : int
+        Consecutive ``Idle``-at-target reports needed for a move to count as complete
+        (1 for steppers; 2 or more for servo controllers whose reported position rings).
+    heartbeat_s : float
+        During long moves, poll the status this often before the predicted end.
+    max_rate_mm_min, accel_mm_s2 : float or mapping axis letter -> float, optional
+        Override the ``$11x`` / ``$12x`` values used to predict move durations (read from
+        ``$$`` by default; 1000 mm/s² and no rate limit if unavailable).
+    read_settings : bool
+        Read ``$$`` at open.
+    time_scale : float
+        For a simulator running faster than real time (its ``time_scale``): predicted
+        durations are multiplied by it. 1.0 for real machines.
+    startup_commands : sequence of str
+        Sent after open (when not in alarm) and after homing.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        limits: Limits | Mapping[str, Any],
+        baudrate: int = 115200,
+        settle_s: float = 0.0,
+        feed: float | None = None,
+        tolerance_mm: float = 0.005,
+        theta_axis: str = "A",
+        coordinates: str = "work",
+        home_on_open: bool = False,
+        unlock_on_open: bool = False,
+        banner_timeout_s: float = 2.5,
+        command_timeout_s: float = 2.0,
+        status_timeout_s: float = 0.5,
+        home_timeout_s: float = 60.0,
+        reset_timeout_s: float = 2.0,
+        move_timeout_factor: float = 2.0,
+        move_timeout_margin_s: float = 1.0,
+        poll_interval_s: float = 0.002,
+        stable_polls: int = 1,
+        heartbeat_s: float = 0.25,
+        max_rate_mm_min: float | Mapping[str, float] | None = None,
+        accel_mm_s2: float | Mapping[str, float] | None = None,
+        read_settings: bool = True,
+        time_scale: float = 1.0,
+        startup_commands: Sequence[str] = ("G21", "G90"),
+    ) -> None:
+        self.limits = Limits.from_mapping(limits)
+        self.url = url
+        self.settle_s = _positive("settle_s", settle_s, allow_zero=True)
+        self.feed = self.limits.max_feed if feed is None else float(feed)
+        try:
+            self.limits.check_move(self.limits.x[0], self.limits.y[0], feed=self.feed)
+        except LimitError as exc:
+            raise StageConfigError(f"GrblStage option feed: {exc}") from None
+        self.tolerance_mm = _positive("tolerance_mm", tolerance_mm)
+        if not (isinstance(theta_axis, str) and len(theta_axis) == 1
+                and theta_axis.upper() in AXIS_ORDER[2:]):
+            raise StageConfigError(
+                f"GrblStage option theta_axis must be one of Z, A, B, C, got {theta_axis!r}"
+            )
+        self.theta_axis = theta_axis.upper()
+        if coordinates not in ("work", "machine"):
+            raise StageConfigError(
+                f"GrblStage option coordinates must be 'work' or 'machine', got {coordinates!r}"
+            )
+        self.coordinates = coordinates
+        self.home_on_open = bool(home_on_open)
+        self.unlock_on_open = bool(unlock_on_open)
+        self.banner_timeout_s = _positive("banner_timeout_s", banner_timeout_s, allow_zero=True)
+        self.command_timeout_s = _positive("command_timeout_s", command_timeout_s)
+        self.status_timeout_s = _positive("status_timeout_s", status_timeout_s)
+        self.home_timeout_s = _positive("home_timeout_s", home_timeout_s)
+        self.reset_timeout_s = _positive("reset_timeout_s", reset_timeout_s)
+        self.move_timeout_factor = _positive("move_timeout_factor", move_timeout_factor)
+        self.move_timeout_margin_s = _positive("move_timeout_margin_s", move_timeout_margin_s,
+                                               allow_zero=True)
+        self.poll_interval_s = _positive("poll_interval_s", poll_interval_s, allow_zero=True)
+        self.heartbeat_s = _positive("heartbeat_s", heartbeat_s)
+        if not (isinstance(stable_polls, int) and stable_polls >= 1):
+            raise StageConfigError(
+                f"GrblStage option stable_polls must be an integer >= 1, got {stable_polls!r}"
+            )
+        self.stable_polls = stable_polls
+        self.time_scale = _positive("time_scale", time_scale)
+        self.read_settings = bool(read_settings)
+        self.startup_commands = tuple(startup_commands)
+        self._rate_override = max_rate_mm_min
+        self._accel_override = accel_mm_s2
+        self.transport = LineTransport(url, baudrate=baudrate)
+
+        self._axes = ["X", "Y"] + ([self.theta_axis] if self.limits.theta is not None else [])
+        self._idx = [AXIS_ORDER.index(a) for a in self._axes]
+        self.settings: dict[int, float] = {}
+        self.messages: collections.deque[str] = collections.deque(maxlen=50)
+        self.stats: dict[str, int] = collections.Counter()
+        self.last_status: StatusReport | None = None
+        self.version: str | None = None
+        self._wco: tuple[float, ...] | None = None
+        self._alarm: int | None = None  # active alarm (0 = alarm state, code unknown)
+        self._last_alarm_code: int | None = None
+        self._needs_home: str | bool = False  # the reason, when set
+        self._commanded: Position | None = None
+        self._motion: tuple[str, float, float, Position] | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def is_open(self) -> bool:
+        """True while the port is open."""
+        return self.transport.is_open
+
+    def open(self) -> None:
+        """Open the port, wait for the controller, read settings, unlock or home."""
+        if self.is_open:
+            return
+        self.transport.open()
+        try:
+            self._startup()
+        except BaseException:
+            self.transport.close()
+            raise
+
+    def close(self) -> None:
+        """Close the port (motion already queued in the controller continues)."""
+        self._motion = None
+        self.transport.close()
+
+    def _startup(self) -> None:
+        self._wco = None
+        self._alarm = None
+        self._commanded = None
+        if not self._await_banner(self.banner_timeout_s):
+            try:
+                self._status()
+            except StageTimeoutError:
+                self.transport.write_realtime(REALTIME_RESET)
+                if not self._await_banner(self.reset_timeout_s):
+                    raise StageTimeoutError(
+                        f"{self.url}: no GRBL banner, status report or reply to a soft reset "
+                        f"within {self.banner_timeout_s + self.reset_timeout_s:.1f} s; is it a "
+                        "GRBL controller at the configured baud rate?"
+                    ) from None
+        if self.read_settings:
+            for r in self._command("$$"):
+                if r.kind == "setting" and r.code is not None and r.value is not None:
+                    self.settings[r.code] = r.value
+        self._read_offsets()
+        st = self._status()
+        pos = st.mpos or st.wpos or ()
+        if max(self._idx) >= len(pos):
+            raise StageConfigError(
+                f"{self.url}: the controller reports {len(pos)} axes but the stage needs "
+                f"{', '.join(self._axes)} (theta_axis={self.theta_axis!r}); check limits.theta"
+            )
+        if self.home_on_open:
+            self.home()
+            return
+        if self._alarm is not None and self.unlock_on_open:
+            self.unlock()
+            return
+        if self._alarm is None:
+            for c in self.startup_commands:
+                self._command(c)
+            self._commanded = self.position()
+
+    # -------------------------------------------------------------- line handling
+    def _handle(self, line: str, expect: Iterable[str] = ()) -> Reply:
+        r = classify(line)
+        if r.kind == "status" and r.status is not None:
+            st = r.status
+            self.last_status = st
+            if st.wco is not None:
+                self._wco = st.wco
+            if st.state == "Alarm":
+                if self._alarm is None:
+                    self._alarm = self._last_alarm_code or 0
+            else:
+                self._alarm = None
+                self._last_alarm_code = None
+        elif r.kind == "alarm":
+            self._alarm = self._last_alarm_code = r.code
+            self.messages.append(line)
+            if "alarm" not in expect:
+                raise StageAlarmError(f"{self.url}: {line}: {r.text}{self._during()}")
+        elif r.kind == "banner":
+            self.version = r.text
+            self._wco = None
+            self.messages.append(line)
+            if "banner" not in expect:
+                self._needs_home = "the controller reset unexpectedly since it was homed"
+                self._commanded = None
+                raise StageResetError(
+                    f"{self.url}: the controller reset unexpectedly{self._during()} "
+                    f"({line!r}); position is lost: home() before moving"
+                )
+        elif r.kind == "msg":
+            self.messages.append(line)
+        elif r.kind == "unknown":
+            self.stats["unrecognised_lines"] += 1
+        return r
+
+    def _during(self) -> str:
+        return f" during {self._motion[0]!r}" if self._motion else ""
+
+    def _read(self, timeout: float, expect: Iterable[str] = ()) -> Reply | None:
+        line = self.transport.read_line(max(0.0, timeout))
+        return None if line is None else self._handle(line, expect)
+
+    def _drain(self) -> None:
+        for line in self.transport.pending_lines():
+            self._handle(line)
+
+    def _await_banner(self, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while (remaining := deadline - time.monotonic()) > 0:
+            r = self._read(remaining, expect=("banner", "alarm"))
+            if r is not None and r.kind == "banner":
+                self._alarm = None  # the status report tells whether it is still in alarm
+                return True
+        return False
+
+    def _command(self, line: str, timeout: float | None = None) -> list[Reply]:
+        """Send one line and wait for its ``ok``; return the lines that came before it."""
+        self._drain()
+        self.transport.discard_partial()  # junk (a line without its end) is not our reply
+        limit = self.command_timeout_s if timeout is None else timeout
+        self.transport.write_line(line)
+        self.stats["commands"] += 1
+        deadline = time.monotonic() + limit
+        got: list[Reply] = []
+        while True:
+            r = self._read(deadline - time.monotonic())
+            if r is None:
+                raise StageTimeoutError(f"{self.url}: no reply to {line!r} within {limit:.2f} s")
+            if r.kind == "ok":
+                return got
+            if r.kind == "error":
+                raise CommandError(f"{self.url}: {line!r} rejected: error:{r.code}: {r.text}")
+            if r.kind == "unknown":
+                if any(c in r.line for c in "<>|"):
+                    continue  # a garbled status report, not our reply
+                raise ProtocolError(
+                    f"{self.url}: unrecognised reply {r.line!r} to {line!r}; the command may "
+                    "or may not have been executed"
+                )
+            if r.kind != "status":
+                got.append(r)
+
+    def _status(self, expect: Iterable[str] = ()) -> StatusReport:
+        """Ask ``?`` and return the next well-formed status report.
+
+        A garbled report is answered by asking again at once; a lost one after
+        ``status_timeout_s``. Gives up after three times ``status_timeout_s`` in all.
+        """
+        give_up = time.monotonic() + 3 * self.status_timeout_s
+        while time.monotonic() < give_up:
+            self.transport.write_realtime(REALTIME_STATUS)
+            self.stats["status_polls"] += 1
+            deadline = min(give_up, time.monotonic() + self.status_timeout_s)
+            while (remaining := deadline - time.monotonic()) > 0:
+                r = self._read(remaining, expect)
+                if r is None:
+                    break
+                if r.kind == "status" and r.status is not None:
+                    return r.status
+                if r.kind == "unknown":
+                    break  # garbled report: ask again
+                if r.kind == "ok":
+                    self.stats["stray_oks"] += 1
+        raise StageTimeoutError(
+            f"{self.url}: no valid status report in reply to '?' within "
+            f"{3 * self.status_timeout_s:.2f} s"
+        )
+
+    def _read_offsets(self) -> None:
+        """Work offset from ``$#`` (G54 + G92), until a status report brings a WCO."""
+        try:
+            replies = self._command("$#")
+        except CommandError:
+            return  # not idle: the status reports' WCO will do
+        found: dict[str, tuple[float, ...]] = {}
+        for r in replies:
+            name, sep, values = r.text.partition(":")
+            if r.kind == "feedback" and sep and name in ("G54", "G92"):
+                try:
+                    found[name] = tuple(float(v) for v in values.split(","))
+                except ValueError:
+                    continue
+        if "G54" in found:
+            g92 = found.get("G92", (0.0,) * len(found["G54"]))
+            self._wco = tuple(a + b for a, b in zip(found["G54"], g92, strict=False))
+
+    def status(self) -> StatusReport:
+        """The current status report (state, positions, feed)."""
+        self._require_open()
+        return self._status()
+
+    def _coords(self, st: StatusReport) -> tuple[float, ...]:
+        for _ in range(31):  # GRBL sends WCO at least every 30 reports
+            c = st.work(self._wco) if self.coordinates == "work" else st.machine(self._wco)
+            if c is not None:
+                return c
+            st = self._status()
+        raise ProtocolError(f"{self.url}: no WCO in 31 status reports; cannot convert positions")
+
+    def _to_position(self, st: StatusReport) -> Position:
+        c = self._coords(st)
+        theta = c[self._idx[2]] if len(self._idx) > 2 else None
+        return Position(c[self._idx[0]], c[self._idx[1]], theta)
+
+    def position(self) -> Position:
+        """Read the position (in ``coordinates``) from a status report."""
+        self._require_open()
+        return self._to_position(self._status())
+
+    # ------------------------------------------------------------------ commands
+    def _require_open(self) -> None:
+        if not self.is_open:
+            raise StageDisconnectedError(f"{self.url}: stage is not open (call open())")
+
+    def _require_ready(self) -> None:
+        self._require_open()
+        self._drain()
+        if self._alarm is not None:
+            what = f"ALARM:{self._alarm}: {alarm_text(self._alarm)}" if self._alarm else "alarm"
+            raise StageAlarmError(
+                f"{self.url}: controller is in {what}; call home() (or unlock()) first"
+            )
+        if self._needs_home:
+            raise StageResetError(f"{self.url}: {self._needs_home}; call home() first")
+
+    def home(self) -> Position:
+        """Run the homing cycle (``$H``), send the startup commands, return the position."""
+        self._require_open()
+        self._motion = ("$H", time.monotonic(), 0.0, Position(0.0, 0.0))
+        try:
+            self._drain()
+            self._command("$H", timeout=self.home_timeout_s)
+            self._motion = None
+            self._alarm = None
+            self._needs_home = False
+            for c in self.startup_commands:
+                self._command(c)
+            self._read_offsets()
+            self._commanded = self.position()
+            return self._commanded
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+        finally:
+            self._motion = None
+
+    def unlock(self) -> Position:
+        """Clear the alarm lock (``$X``) without homing; the position may be wrong."""
+        self._require_open()
+        self._drain()
+        self._command("$X")
+        self._alarm = None
+        self._needs_home = False
+        for c in self.startup_commands:
+            self._command(c)
+        self._read_offsets()
+        self._commanded = self.position()
+        return self._commanded
+
+    def move_line(self, x: float, y: float, theta: float | None, feed: float) -> str:
+        """The G-code line of a move (after the limit check); never outside the limits."""
+        parts = ["G53 G1" if self.coordinates == "machine" else "G1"]
+        parts.append("X" + format_coordinate(x, *self.limits.x))
+        parts.append("Y" + format_coordinate(y, *self.limits.y))
+        if theta is not None and self.limits.theta is not None:
+            parts.append(self.theta_axis + format_coordinate(theta, *self.limits.theta))
+        parts.append("F" + format_coordinate(feed, 1e-3, self.limits.max_feed, decimals=3))
+        return " ".join(parts)
+
+    def _rates(self) -> tuple[np.ndarray, np.ndarray]:
+        def pick(override: Any, base: int, default: float) -> np.ndarray:
+            out = []
+            for a, i in zip(self._axes, self._idx, strict=True):
+                if isinstance(override, Mapping) and a in override:
+                    out.append(float(override[a]))
+                elif override is not None and not isinstance(override, Mapping):
+                    out.append(float(override))
+                else:
+                    out.append(float(self.settings.get(base + i, default)))
+            return np.array(out)
+
+        return pick(self._rate_override, 110, math.inf), pick(self._accel_override, 120, 1000.0)
+
+    def predict_move_s(self, start: Position, target: Position, feed: float) -> float:
+        """Predicted pure motion time (controller seconds) from ``start`` to ``target``."""
+        d = [target.x - start.x, target.y - start.y]
+        if len(self._axes) > 2:
+            t0 = start.theta if start.theta is not None else 0.0
+            d.append((target.theta if target.theta is not None else t0) - t0)
+        rate, acc = self._rates()
+        return move_profile(np.array(d), feed, rate, acc).duration
+
+    def move_to(
+        self,
+        x: float,
+        y: float,
+        theta: float | None = None,
+        *,
+        feed: float | None = None,
+        wait: bool = True,
+    ) -> Position:
+        """Move to (x, y[, θ]); see :meth:`Stage.move_to`. Refused before sending if outside."""
+        self.limits.check_move(x, y, theta, feed)
+        f = self.feed if feed is None else float(feed)
+        self._require_ready()
+        x, y = float(x), float(y)
+        th = None if theta is None else float(theta)
+        line = self.move_line(x, y, th, f)
+        try:
+            start = self._commanded or self.position()
+            target = Position(x, y, th if th is not None else start.theta)
+            predicted = self.predict_move_s(start, target, f)
+            t_sent = time.monotonic()
+            self._motion = (line, t_sent, predicted, target)
+            self._command(line)
+            self._commanded = target
+            if not wait:
+                return target
+            return self._wait_complete(None)
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+
+    def wait_until_complete(self, timeout: float | None = None) -> Position:
+        """Block until the last move is complete and settled; return the read-back position."""
+        self._require_open()
+        try:
+            return self._wait_complete(timeout)
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+
+    def _wait_complete(self, timeout: float | None) -> Position:
+        if self._motion is None:
+            return self.position()
+        line, t0, predicted, target = self._motion
+        predicted_wall = predicted * self.time_scale
+        limit = (
+            timeout
+            if timeout is not None
+            else predicted_wall * self.move_timeout_factor + self.move_timeout_margin_s
+        )
+        deadline = t0 + limit
+        t_end = t0 + predicted_wall
+        # until the predicted end: listen (ALARM, reset), with a heartbeat poll on long moves
+        last_poll = time.monotonic()
+        while (now := time.monotonic()) < t_end:
+            if now - last_poll >= self.heartbeat_s and t_end - now > self.heartbeat_s / 2:
+                st = self._status()
+                last_poll = time.monotonic()
+                if st.state == "Alarm":
+                    raise StageAlarmError(f"{self.url}: controller in alarm during {line!r}")
+                continue
+            self._read(min(t_end - now, self.heartbeat_s - (now - last_poll)))
+        stable = 0
+        while True:
+            st = self._status()
+            pos = self._to_position(st)
+            if st.state == "Alarm":
+                raise StageAlarmError(f"{self.url}: controller in alarm during {line!r}")
+            if st.state == "Idle" and pos.distance_to(target) <= self.tolerance_mm:
+                stable += 1
+                if stable >= self.stable_polls:
+                    break
+            else:
+                stable = 0
+            if time.monotonic() > deadline:
+                raise StageTimeoutError(
+                    f"{self.url}: move {line!r} not complete after {limit:.2f} s "
+                    f"(predicted {predicted_wall:.3f} s); last status {st.state} at {pos}, "
+                    f"target {target}"
+                )
+            if self.poll_interval_s > 0:
+                self._read(self.poll_interval_s)
+        if self.settle_s > 0:
+            settle_end = time.monotonic() + self.settle_s
+            while (remaining := settle_end - time.monotonic()) > 0:
+                self._read(remaining)
+            pos = self._to_position(self._status())
+        self._motion = None
+        return pos
+
+    def stop(self) -> None:
+        """Feed hold, wait for the hold to complete, then soft reset.
+
+        A hold that completed before the reset keeps the machine position; a reset in
+        motion makes GRBL alarm (ALARM:3), and :meth:`home` is needed before moving again.
+        """
+        self._require_open()
+        self._motion = None
+        self._commanded = None
+        self.transport.write_realtime(REALTIME_HOLD)
+        deadline = time.monotonic() + self.reset_timeout_s
+        try:
+            while time.monotonic() < deadline:
+                st = self._status(expect=("alarm", "banner"))
+                if st.state in ("Idle", "Alarm") or (st.state == "Hold" and st.substate == 0):
+                    break
+                self._read(self.poll_interval_s, expect=("alarm", "banner"))
+        except (StageTimeoutError, ProtocolError):
+            pass  # reset anyway
+        self.transport.write_realtime(REALTIME_RESET)
+        if not self._await_banner(self.reset_timeout_s):
+            raise StageTimeoutError(
+                f"{self.url}: no banner within {self.reset_timeout_s:.2f} s after soft reset"
+            )
+        st = self._status(expect=("alarm",))  # (work offsets survive a soft reset)
+        if st.state != "Alarm":
+            self._alarm = None
+            self._commanded = self._to_position(st)
+
+    def _abort(self, exc: BaseException) -> None:
+        """After an error or Ctrl-C in a move: stop the machine if the link still works."""
+        self._motion = None
+        self._commanded = None
+        self.stats["aborts"] += 1
+        if isinstance(exc, LimitError | StageDisconnectedError) or not self.is_open:
+            return
+        try:
+            self.stop()
+        except StageError as err:
+            self.messages.append(f"stop after {type(exc).__name__} failed: {err}")
+            self._needs_home = f"stopping after {type(exc).__name__} failed ({err})"

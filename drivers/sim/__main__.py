@@ -1,0 +1,73 @@
+"""``python -m drivers.sim --pty``: serve a simulated GRBL controller on a pseudo-terminal.
+
+Prints the device path on the first line of stdout, then serves until interrupted
+(Ctrl-C or SIGTERM). Faults can be switched on with ``--fault name=value``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+
+from drivers.sim.controller import SimController
+from drivers.sim.faults import Faults
+
+
+def _fault(text: str) -> tuple[str, object]:
+    name, sep, value = text.partition("=")
+    fields = {f.name: f for f in dataclasses.fields(Faults)}
+    if not sep or name not in fields:
+        raise argparse.ArgumentTypeError(
+            f"expected NAME=VALUE with NAME one of {', '.join(fields)}; got {text!r}"
+        )
+    default = fields[name].default
+    try:
+        if isinstance(default, bool):
+            v: object = value.lower() in ("1", "true", "yes", "on")
+        elif name == "alarm_mid_move":
+            v = None if value.lower() in ("", "none") else int(value)
+        elif isinstance(default, int):
+            v = int(value)
+        elif isinstance(default, float):
+            v = float(value)
+        else:
+            v = value
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"bad value for fault {name!r}: {value!r}") from None
+    return name, v
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m drivers.sim", description=__doc__)
+    p.add_argument("--pty", action="store_true", required=True,
+                   help="serve on a pseudo-terminal and print its device path")
+    p.add_argument("--time-scale", type=float, default=1.0,
+                   help="wall seconds per simulated second (default 1: real time)")
+    p.add_argument("--axes", default="XYZA", help="axis letters (default XYZA)")
+    p.add_argument("--no-homing", action="store_true", help="$22=0: power up unlocked")
+    p.add_argument("--fault", action="append", type=_fault, default=[],
+                   metavar="NAME=VALUE", help="switch a fault on (repeatable)")
+    args = p.parse_args(argv)
+    from drivers.sim.pty import PtyServer
+
+    faults = Faults(**dict(args.fault))
+    ctrl = SimController(axes=args.axes, homing=not args.no_homing,
+                         time_scale=args.time_scale, faults=faults)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    with PtyServer(ctrl) as server:
+        print(server.path, flush=True)
+        try:
+            while not stop.wait(0.5):
+                pass
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

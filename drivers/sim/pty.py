@@ -1,0 +1,116 @@
+"""Serve a :class:`SimController` on a pseudo-terminal (POSIX).
+
+Any serial client (pyserial, a terminal program, another language) can open the slave
+device path like a real port. The server thread copies bytes both ways and wakes up at
+the controller's next timed event, so replies are not delayed by a poll interval.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import threading
+import tty
+
+from drivers.sim.controller import SimController, SimDisconnected
+
+__all__ = ["PtyServer"]
+
+
+class PtyServer:
+    """A pseudo-terminal whose other end is ``controller``.
+
+    Use as a context manager, or :meth:`start` (returns the device path) and :meth:`stop`.
+    When the controller's link goes down (the disconnect fault) the pty is closed, so the
+    client's port raises, as with a pulled USB cable.
+    """
+
+    def __init__(self, controller: SimController) -> None:
+        self.controller = controller
+        self.path: str | None = None
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._wake_r, self._wake_w = os.pipe()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> str:
+        """Open the pty, start serving, return the device path (e.g. ``/dev/pts/3``)."""
+        master, slave = os.openpty()
+        tty.setraw(slave)  # no echo, no line discipline: bytes pass unchanged
+        self._master, self._slave = master, slave
+        self.path = os.ttyname(slave)
+        self.controller.output_listeners.append(self._wake)
+        self.controller.connect()
+        self._thread = threading.Thread(target=self._serve, name="sim-pty", daemon=True)
+        self._thread.start()
+        return self.path
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass
+
+    def stop(self) -> None:
+        """Stop serving and close the pty (idempotent)."""
+        self._stop.set()
+        self._wake()
+        try:
+            self.controller.output_listeners.remove(self._wake)
+        except ValueError:
+            pass
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self._close_pty()
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._wake_r = self._wake_w = -1
+
+    def _close_pty(self) -> None:
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._master = self._slave = None
+
+    def __enter__(self) -> PtyServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _serve(self) -> None:
+        ctrl = self.controller
+        master = self._master
+        assert master is not None
+        while not self._stop.is_set():
+            wait = ctrl.wall_until_next_event()
+            wait = 0.05 if wait is None else min(max(wait, 0.0), 0.05)
+            try:
+                readable, _, _ = select.select([master, self._wake_r], [], [], wait)
+            except (OSError, ValueError):
+                return
+            try:
+                if self._wake_r in readable:
+                    os.read(self._wake_r, 4096)
+                if master in readable:
+                    data = os.read(master, 4096)
+                    if data:
+                        ctrl.host_write(data)
+                out = ctrl.host_read(65536, 0.0) if ctrl.host_in_waiting() else b""
+                while out:
+                    n = os.write(master, out)
+                    out = out[n:]
+            except SimDisconnected:
+                self._close_pty()  # the client sees the port vanish
+                return
+            except OSError:
+                return

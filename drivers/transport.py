@@ -1,0 +1,196 @@
+"""Line transport over :func:`serial.serial_for_url`.
+
+Writes text lines and realtime bytes, reads lines with a deadline. Every read returns
+within its timeout (plus at most ``chunk_s``): a reader that never blocks forever.
+``sim://NAME`` URLs reach the in-process simulator (see :mod:`drivers.sim`); device
+paths, ``loop://``, ``socket://host:port``, ``rfc2217://`` and ``spy://`` work as in pyserial.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from collections.abc import Callable
+
+import serial
+
+from drivers.errors import StageConfigError, StageDisconnectedError
+
+__all__ = ["LineTransport"]
+
+
+class LineTransport:
+    """Lines in, lines out, over a pyserial port opened from a URL.
+
+    Parameters
+    ----------
+    url : str
+        Device path or pyserial URL.
+    baudrate : int
+        Baud rate (ignored by network and simulated ports).
+    eol : bytes
+        Line terminator appended to written lines.
+    chunk_s : float
+        Granularity of blocking reads (s); a read never overshoots its deadline by more.
+    history : int
+        Number of recent lines (both directions) kept in :attr:`history` for diagnostics.
+
+    Attributes
+    ----------
+    listeners : list of callable(bytes)
+        Called with every chunk of bytes written (lines with their terminator and
+        realtime bytes), before it goes out: a capture point for tests and logging.
+    history : collections.deque of (float, str, str)
+        ``(monotonic time, ">" or "<", text)`` of recent traffic.
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        baudrate: int = 115200,
+        eol: bytes = b"\n",
+        chunk_s: float = 0.02,
+        history: int = 200,
+    ) -> None:
+        if not isinstance(url, str) or not url:
+            raise StageConfigError(f"port url must be a non-empty string, got {url!r}")
+        if not (isinstance(baudrate, int) and baudrate > 0):
+            raise StageConfigError(f"baudrate must be a positive integer, got {baudrate!r}")
+        if not chunk_s > 0:
+            raise StageConfigError(f"chunk_s must be > 0, got {chunk_s!r}")
+        self.url = url
+        self.baudrate = baudrate
+        self.eol = eol
+        self.chunk_s = float(chunk_s)
+        self.listeners: list[Callable[[bytes], None]] = []
+        self.history: collections.deque[tuple[float, str, str]] = collections.deque(
+            maxlen=history
+        )
+        self._port: serial.SerialBase | None = None
+        self._buf = bytearray()
+
+    # -- lifecycle ----------------------------------------------------------------
+    @property
+    def is_open(self) -> bool:
+        """True while the port is open."""
+        return self._port is not None and self._port.is_open
+
+    def open(self) -> None:
+        """Open the port (idempotent)."""
+        if self.is_open:
+            return
+        if self.url.lower().startswith("sim://"):
+            import drivers.sim  # noqa: F401  (registers the sim:// handler)
+        try:
+            self._port = serial.serial_for_url(
+                self.url, baudrate=self.baudrate, timeout=self.chunk_s, write_timeout=2.0
+            )
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise StageDisconnectedError(f"cannot open port {self.url!r}: {exc}") from exc
+        self._buf.clear()
+
+    def close(self) -> None:
+        """Close the port (idempotent, never raises)."""
+        port, self._port = self._port, None
+        if port is not None:
+            try:
+                port.close()
+            except (serial.SerialException, OSError):
+                pass
+
+    # -- writing ------------------------------------------------------------------
+    def write_line(self, text: str) -> None:
+        """Send one line (the terminator is appended)."""
+        if "\n" in text or "\r" in text:
+            raise ValueError(f"a line must not contain a line break: {text!r}")
+        self._write(text.encode("ascii") + self.eol)
+        self.history.append((time.monotonic(), ">", text))
+
+    def write_realtime(self, byte: bytes) -> None:
+        """Send a realtime byte (e.g. ``b"?"``, ``b"!"``, ``b"~"``, ``b"\\x18"``)."""
+        self._write(bytes(byte))
+
+    def _write(self, data: bytes) -> None:
+        port = self._require_port()
+        for fn in self.listeners:
+            fn(data)
+        try:
+            port.write(data)
+        except (serial.SerialException, OSError) as exc:
+            self.close()
+            raise StageDisconnectedError(f"port {self.url!r}: write failed: {exc}") from exc
+
+    # -- reading ------------------------------------------------------------------
+    def read_line(self, timeout: float) -> str | None:
+        """Return the next non-empty line (without terminator), or ``None`` after ``timeout`` s.
+
+        Bytes that are not ASCII are replaced by U+FFFD, so a garbled line is still a line.
+        """
+        deadline = time.monotonic() + max(0.0, timeout)
+        while True:
+            line = self._pop_line()
+            if line is not None:
+                return line
+            if time.monotonic() >= deadline:
+                return None
+            self._fill(deadline)
+
+    def pending_lines(self) -> list[str]:
+        """All complete lines that are available now, without waiting."""
+        port = self._require_port()
+        try:
+            n = port.in_waiting
+            if n:
+                self._buf += port.read(n)
+        except (serial.SerialException, OSError) as exc:
+            self.close()
+            raise StageDisconnectedError(f"port {self.url!r}: read failed: {exc}") from exc
+        out = []
+        while (line := self._pop_line()) is not None:
+            out.append(line)
+        return out
+
+    def discard_partial(self) -> int:
+        """Drop a received partial line (bytes after the last line end); return its length."""
+        n = len(self._buf) - (self._buf.rfind(b"\n") + 1)
+        if n:
+            self.history.append((time.monotonic(), "<", f"(discarded {bytes(self._buf[-n:])!r})"))
+            del self._buf[-n:]
+        return n
+
+    def _pop_line(self) -> str | None:
+        while True:
+            i = self._buf.find(b"\n")
+            if i < 0:
+                return None
+            raw = bytes(self._buf[:i]).strip(b"\r")
+            del self._buf[: i + 1]
+            if raw:
+                text = raw.decode("ascii", errors="replace")
+                self.history.append((time.monotonic(), "<", text))
+                return text
+
+    def _fill(self, deadline: float) -> None:
+        port = self._require_port()
+        try:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return
+            wait = min(self.chunk_s, max(remaining, 0.0005))
+            if port.timeout is None or abs(port.timeout - wait) > 2e-4:
+                port.timeout = wait
+            data = port.read(1)  # returns at the first byte, or after `wait`
+            if data:
+                n = port.in_waiting
+                if n:
+                    data += port.read(n)
+                self._buf += data
+        except (serial.SerialException, OSError) as exc:
+            self.close()
+            raise StageDisconnectedError(f"port {self.url!r}: read failed: {exc}") from exc
+
+    def _require_port(self) -> serial.SerialBase:
+        if self._port is None or not self._port.is_open:
+            raise StageDisconnectedError(f"port {self.url!r} is not open")
+        return self._port

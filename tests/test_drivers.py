@@ -1,0 +1,505 @@
+"""GrblStage against the simulated controller (in-process and over a pty) or a real port.
+
+``pytest --stage-port /dev/ttyUSB0`` runs the behaviour tests against a real GRBL
+controller (it homes and moves within x, y in [0, 20] mm); the fault-injection tests
+always use the simulator.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import math
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import pytest
+
+import drivers.sim as dsim
+from drivers import open_stage
+from drivers.base import Limits, Position
+from drivers.errors import (
+    CommandError,
+    LimitError,
+    ProtocolError,
+    StageAlarmError,
+    StageConfigError,
+    StageDisconnectedError,
+    StageResetError,
+    StageTimeoutError,
+)
+from drivers.grbl import GrblStage
+from drivers.sim import Faults, SimController
+
+#: Wall seconds per simulated second in these tests: moves run 50x faster than real time.
+TIME_SCALE = 0.02
+LIMITS = {"x": (0.0, 20.0), "y": (0.0, 20.0), "theta": (-90.0, 90.0), "max_feed": 4000.0}
+FAST = dict(
+    banner_timeout_s=0.05,
+    command_timeout_s=0.5,
+    status_timeout_s=0.2,
+    reset_timeout_s=0.5,
+    move_timeout_margin_s=0.5,
+    home_timeout_s=2.0,
+)
+_names = itertools.count()
+
+
+@dataclass
+class Rig:
+    """Where the driver under test is connected."""
+
+    kind: str  # "inproc" | "pty" | "real"
+    url: str
+    controller: SimController | None
+    options: dict[str, Any] = field(default_factory=dict)
+
+    def stage(self, **kw: Any) -> GrblStage:
+        opts = {**self.options, **kw}
+        limits = opts.pop("limits", LIMITS)
+        return GrblStage(self.url, limits=limits, **opts)
+
+    @property
+    def sim(self) -> SimController:
+        assert self.controller is not None
+        return self.controller
+
+
+def attach(kind: str, controller: SimController, stack: contextlib.ExitStack) -> Rig:
+    """Serve ``controller`` in-process (sim://) or on a pty; return the rig."""
+    opts = dict(FAST, time_scale=controller.time_scale)
+    if kind == "inproc":
+        name = f"test{next(_names)}"
+        dsim.register(name, controller)
+        stack.callback(dsim.unregister, name)
+        return Rig(kind, f"sim://{name}", controller, opts)
+    server = dsim.PtyServer(controller)
+    path = server.start()
+    stack.callback(server.stop)
+    return Rig(kind, path, controller, opts)
+
+
+@pytest.fixture(params=["inproc", "pty"])
+def rig(request: pytest.FixtureRequest, stage_port: str | None) -> Iterator[Rig]:
+    """The simulator (both transports), or the real port given with --stage-port."""
+    if stage_port:
+        if request.param == "pty":
+            pytest.skip("--stage-port given: the behaviour tests run once, on the real port")
+        yield Rig("real", stage_port, None, {"home_on_open": True})
+        return
+    with contextlib.ExitStack() as stack:
+        yield attach(request.param, SimController(time_scale=TIME_SCALE), stack)
+
+
+@pytest.fixture(params=["inproc", "pty"])
+def sim_rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
+    """Always the simulator (fault injection, true position), on both transports."""
+    with contextlib.ExitStack() as stack:
+        yield attach(request.param, SimController(time_scale=TIME_SCALE), stack)
+
+
+@pytest.fixture
+def inproc() -> Iterator[Rig]:
+    with contextlib.ExitStack() as stack:
+        yield attach("inproc", SimController(time_scale=TIME_SCALE), stack)
+
+
+class ManualClock:
+    """A clock that only moves when told: the simulated stage stands still otherwise."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def sent_bytes(stage: GrblStage) -> bytearray:
+    buf = bytearray()
+    stage.transport.listeners.append(buf.extend)
+    return buf
+
+
+def wait_for_input(stage: GrblStage, timeout: float = 2.0) -> None:
+    """Test synchronisation: wait until bytes from the controller reached the port."""
+    end = time.monotonic() + timeout
+    port = stage.transport._port
+    while port is not None and not port.in_waiting and time.monotonic() < end:
+        time.sleep(0.001)
+
+
+def homed(rig: Rig, **kw: Any) -> GrblStage:
+    stage = rig.stage(**kw)
+    stage.open()
+    if rig.kind != "real" or not kw.get("home_on_open", rig.options.get("home_on_open")):
+        stage.home()
+    return stage
+
+
+# --------------------------------------------------------------------------- behaviour
+def test_move_reads_back_the_commanded_position(rig: Rig) -> None:
+    with homed(rig) as stage:
+        pos = stage.move_to(12.5, 7.25, feed=3000)
+        assert pos.x == pytest.approx(12.5, abs=stage.tolerance_mm)
+        assert pos.y == pytest.approx(7.25, abs=stage.tolerance_mm)
+        again = stage.position()
+        assert again.distance_to(pos) <= stage.tolerance_mm
+
+
+def test_theta_axis_moves_and_reads_back_in_degrees(rig: Rig) -> None:
+    with homed(rig) as stage:
+        pos = stage.move_to(5.0, 5.0, 30.0)
+        assert pos.theta == pytest.approx(30.0, abs=stage.tolerance_mm)
+        pos = stage.move_to(6.0, 5.0)  # θ omitted: stays where it is
+        assert pos.theta == pytest.approx(30.0, abs=stage.tolerance_mm)
+
+
+def test_move_outside_limits_is_refused_before_any_byte_is_sent(rig: Rig) -> None:
+    with homed(rig) as stage:
+        sent = sent_bytes(stage)
+        with pytest.raises(LimitError, match=r"x=20\.5 mm is outside the limit x in \[0, 20\]"):
+            stage.move_to(20.5, 1.0)
+        with pytest.raises(LimitError, match=r"y=-0\.1 mm is outside the limit y in \[0, 20\]"):
+            stage.move_to(1.0, -0.1)
+        with pytest.raises(LimitError, match=r"theta=91.0 ° is outside the limit theta"):
+            stage.move_to(1.0, 1.0, 91.0)
+        with pytest.raises(LimitError, match=r"feed=5000 mm/min is outside .*max_feed=4000"):
+            stage.move_to(1.0, 1.0, feed=5000)
+        with pytest.raises(LimitError, match=r"x=nan"):
+            stage.move_to(math.nan, 1.0)
+        assert sent == b""
+
+
+def test_theta_move_is_refused_when_no_theta_axis_is_configured(rig: Rig) -> None:
+    limits = {k: v for k, v in LIMITS.items() if k != "theta"}
+    with homed(rig, limits=limits) as stage:
+        sent = sent_bytes(stage)
+        with pytest.raises(LimitError, match="no θ axis configured"):
+            stage.move_to(1.0, 1.0, 10.0)
+        assert sent == b""
+        assert stage.move_to(1.0, 2.0).theta is None
+
+
+def test_moves_are_refused_while_the_controller_is_in_alarm(rig: Rig) -> None:
+    if rig.kind == "real":
+        pytest.skip("needs a controller that powers up locked (the simulator does)")
+    with rig.stage() as stage:
+        sent = sent_bytes(stage)
+        with pytest.raises(StageAlarmError, match=r"in alarm.*call home\(\)"):
+            stage.move_to(1.0, 1.0)
+        assert b"G1" not in sent
+        stage.home()
+        assert stage.move_to(1.0, 1.0).x == pytest.approx(1.0, abs=0.005)
+
+
+def test_unlock_on_open_clears_the_alarm_lock_without_homing(sim_rig: Rig) -> None:
+    with sim_rig.stage(unlock_on_open=True) as stage:
+        assert "$X" in sim_rig.sim.received_lines and "$H" not in sim_rig.sim.received_lines
+        assert stage.move_to(3.0, 4.0).y == pytest.approx(4.0, abs=0.005)
+
+
+def test_rejected_command_raises_command_error_with_grbl_message(sim_rig: Rig) -> None:
+    sim = SimController(time_scale=TIME_SCALE, homing=False)
+    with contextlib.ExitStack() as stack:
+        rig = attach(sim_rig.kind, sim, stack)
+        with rig.stage() as stage:
+            with pytest.raises(CommandError, match=r"'\$H' rejected: error:5: Homing cycle"):
+                stage.home()
+
+
+def test_ok_means_queued_not_arrived(inproc: Rig) -> None:
+    clock = ManualClock()
+    sim = SimController(time_scale=1.0, clock=clock, homing=False)
+    with contextlib.ExitStack() as stack:
+        rig = attach("inproc", sim, stack)
+        with rig.stage(time_scale=1.0) as stage:
+            target = stage.move_to(10.0, 0.0, wait=False)
+            assert target == Position(10.0, 0.0, 0.0)
+            assert sim.state == "Run" and sim.true_position[0] == 0.0
+            clock.t += 10.0
+            assert stage.wait_until_complete().x == pytest.approx(10.0, abs=0.005)
+
+
+def test_move_that_never_completes_times_out_naming_the_command(inproc: Rig) -> None:
+    clock = ManualClock()  # frozen: the stage never gets there
+    sim = SimController(time_scale=1.0, clock=clock, homing=False)
+    with contextlib.ExitStack() as stack:
+        rig = attach("inproc", sim, stack)
+        with rig.stage(time_scale=1.0, move_timeout_margin_s=0.05, move_timeout_factor=0.01,
+                       reset_timeout_s=0.2) as stage:
+            with pytest.raises(StageTimeoutError, match=r"move 'G1 X10\.0000 Y5\.0000"):
+                stage.move_to(10.0, 5.0)
+
+
+def test_wait_false_then_wait_until_complete(rig: Rig) -> None:
+    with homed(rig) as stage:
+        assert stage.move_to(15.0, 2.0, wait=False) == Position(15.0, 2.0, 0.0)
+        pos = stage.wait_until_complete()
+        assert pos.distance_to(Position(15.0, 2.0, 0.0)) <= stage.tolerance_mm
+
+
+def test_predicted_duration_equals_the_simulated_motion_time(sim_rig: Rig) -> None:
+    with homed(sim_rig) as stage:
+        start = stage.position()
+        before = sim_rig.sim.motion_time_s
+        stage.move_to(18.0, 11.0, 45.0, feed=2500)
+        spent = sim_rig.sim.motion_time_s - before
+        predicted = stage.predict_move_s(start, Position(18.0, 11.0, 45.0), 2500)
+        assert spent == pytest.approx(predicted, rel=1e-9)
+
+
+def test_work_coordinates_apply_the_controllers_offset(sim_rig: Rig) -> None:
+    sim = SimController(time_scale=TIME_SCALE, wco={"X": 100.0, "Y": 50.0})
+    with contextlib.ExitStack() as stack:
+        rig = attach(sim_rig.kind, sim, stack)
+        with homed(rig, limits={"x": (-100, 100), "y": (-50, 50)}) as stage:
+            pos = stage.move_to(5.0, 6.0)
+            assert (pos.x, pos.y) == pytest.approx((5.0, 6.0), abs=0.005)
+            assert sim.reported_position[:2] == pytest.approx((105.0, 56.0), abs=1e-9)
+
+
+def test_machine_coordinates_from_wpos_reports(sim_rig: Rig) -> None:
+    sim = SimController(time_scale=TIME_SCALE, wco={"X": 100.0, "Y": 50.0}, status_mask=0)
+    with contextlib.ExitStack() as stack:
+        rig = attach(sim_rig.kind, sim, stack)
+        with homed(rig, coordinates="machine", limits={"x": (0, 200), "y": (0, 200)}) as stage:
+            pos = stage.move_to(120.0, 70.0)
+            assert (pos.x, pos.y) == pytest.approx((120.0, 70.0), abs=0.005)
+            assert sim.true_position[:2] == pytest.approx((120.0, 70.0), abs=1e-9)
+            assert any(line.startswith("G53 G1") for line in sim.received_lines)
+
+
+def test_stop_mid_move_holds_then_resets_and_keeps_position(sim_rig: Rig) -> None:
+    sim = SimController(time_scale=1.0, max_rate_mm_min={"X": 600.0})
+    with contextlib.ExitStack() as stack:
+        rig = attach(sim_rig.kind, sim, stack)
+        with homed(rig, time_scale=1.0) as stage:
+            sent = sent_bytes(stage)
+            stage.move_to(20.0, 0.0, wait=False)  # 2 s at 600 mm/min
+            time.sleep(0.3)  # let it get going (not a timing assertion)
+            stage.stop()
+            assert sent.index(b"!") < sent.index(b"\x18")
+            x = stage.position().x
+            assert 0.0 < x < 20.0
+            assert sim.state == "Idle"  # a completed hold keeps the position: no alarm
+            assert stage.move_to(1.0, 1.0).x == pytest.approx(1.0, abs=0.005)
+
+
+def test_ctrl_c_during_a_move_holds_resets_and_stage_is_usable_after_homing(
+    sim_rig: Rig,
+) -> None:
+    with homed(sim_rig) as stage:
+        sent = sent_bytes(stage)
+        real_read = stage.transport.read_line
+        calls = itertools.count()
+
+        def interrupted(timeout: float) -> str | None:
+            if b"G1" in sent and next(calls) == 2:
+                raise KeyboardInterrupt
+            return real_read(timeout)
+
+        stage.transport.read_line = interrupted  # type: ignore[method-assign]
+        with pytest.raises(KeyboardInterrupt):
+            stage.move_to(20.0, 20.0, feed=500)
+        stage.transport.read_line = real_read  # type: ignore[method-assign]
+        tail = bytes(sent[sent.index(b"G1"):])
+        assert b"!" in tail and tail.index(b"!") < tail.index(b"\x18")
+        stage.home()
+        assert stage.move_to(2.0, 3.0).distance_to(Position(2.0, 3.0, 0.0)) <= 0.005
+
+
+def test_open_stage_factory_opens_a_grbl_stage(inproc: Rig) -> None:
+    with open_stage("grbl", inproc.url, limits=LIMITS, **inproc.options) as stage:
+        assert isinstance(stage, GrblStage) and stage.is_open
+        assert stage.version == "1.1h"
+    assert not stage.is_open
+    with pytest.raises(StageConfigError, match="unknown stage driver 'marlin2'"):
+        open_stage("marlin2", inproc.url, limits=LIMITS)
+
+
+def test_bad_options_raise_config_errors_naming_the_option() -> None:
+    with pytest.raises(StageConfigError, match="limits.x must be finite with lo < hi"):
+        GrblStage("sim://x", limits={"x": (5, 1), "y": (0, 1)})
+    with pytest.raises(StageConfigError, match="unknown key"):
+        GrblStage("sim://x", limits={"x": (0, 1), "y": (0, 1), "z": (0, 1)})
+    with pytest.raises(StageConfigError, match="option settle_s must be a number >= 0"):
+        GrblStage("sim://x", limits=LIMITS, settle_s=-1)
+    with pytest.raises(StageConfigError, match="option coordinates"):
+        GrblStage("sim://x", limits=LIMITS, coordinates="tool")
+    with pytest.raises(StageConfigError, match="option feed"):
+        GrblStage("sim://x", limits=LIMITS, feed=9000)
+
+
+def test_missing_port_raises_disconnected_naming_it() -> None:
+    with pytest.raises(StageDisconnectedError, match="cannot open port '/dev/nonexistent-tty'"):
+        GrblStage("/dev/nonexistent-tty", limits=LIMITS).open()
+
+
+def test_no_controller_behind_the_port_times_out_at_open() -> None:
+    stage = GrblStage("loop://", limits=LIMITS, **FAST)  # loop:// echoes, never answers
+    with pytest.raises(StageTimeoutError, match="no GRBL banner, status report"):
+        stage.open()
+    assert not stage.is_open
+
+
+def test_limits_accept_a_toml_style_mapping() -> None:
+    lim = Limits.from_mapping({"x": [0, 300], "y": [-5, 5], "max_feed": 1200})
+    assert lim.x == (0.0, 300.0) and lim.theta is None and lim.max_feed == 1200.0
+    assert lim.contains(10, 0) and not lim.contains(10, 6)
+
+
+# ---------------------------------------------------------------------------- faults
+def test_garbled_status_reports_are_ignored_and_polled_again(sim_rig: Rig) -> None:
+    sim_rig.sim.faults.set(garble_byte_rate=0.05, corrupt="status", seed=3)
+    with homed(sim_rig) as stage:
+        for x in (3.0, 9.0, 15.0):
+            assert stage.move_to(x, 4.0).x == pytest.approx(x, abs=0.005)
+        assert stage.stats["unrecognised_lines"] > 0
+
+
+def test_dropped_bytes_in_status_reports_are_survived(sim_rig: Rig) -> None:
+    sim_rig.sim.faults.set(drop_byte_rate=0.03, corrupt="status", seed=5)
+    with homed(sim_rig) as stage:
+        for y in (2.0, 12.0):
+            assert stage.move_to(4.0, y).y == pytest.approx(y, abs=0.005)
+
+
+def test_corrupted_reply_to_a_move_raises_naming_the_command(sim_rig: Rig) -> None:
+    with homed(sim_rig) as stage:
+        sim_rig.sim.faults.set(garble_byte_rate=1.0, corrupt="replies")
+        with pytest.raises((ProtocolError, StageTimeoutError), match=r"G1 X6\.0000 Y6\.0000"):
+            stage.move_to(6.0, 6.0)
+        sim_rig.sim.faults.clear()
+        stage.home()
+        assert stage.move_to(6.0, 6.0).x == pytest.approx(6.0, abs=0.005)
+
+
+def test_delayed_ok_within_the_timeout_is_fine(sim_rig: Rig) -> None:
+    sim_rig.sim.faults.set(ok_delay_s=5.0)  # 5 simulated s = 0.1 s wall < 0.5 s timeout
+    with homed(sim_rig) as stage:
+        assert stage.move_to(7.0, 1.0).x == pytest.approx(7.0, abs=0.005)
+
+
+def test_missing_ok_times_out_naming_the_command_and_stops(sim_rig: Rig) -> None:
+    with homed(sim_rig) as stage:
+        sent = sent_bytes(stage)
+        sim_rig.sim.faults.set(missing_ok_rate=1.0)
+        with pytest.raises(StageTimeoutError, match=r"no reply to 'G1 X8\.0000 Y2\.0000"):
+            stage.move_to(8.0, 2.0)
+        assert sent.index(b"!") < sent.index(b"\x18")
+        sim_rig.sim.faults.clear()
+        if sim_rig.sim.state == "Alarm":
+            stage.home()
+        assert stage.move_to(1.0, 2.0).x == pytest.approx(1.0, abs=0.005)
+
+
+def test_disconnect_mid_move_raises_disconnected(sim_rig: Rig) -> None:
+    with homed(sim_rig) as stage:
+        sim_rig.sim.faults.set(disconnect_mid_move=True)
+        with pytest.raises(StageDisconnectedError, match=sim_rig.url):
+            stage.move_to(20.0, 20.0, feed=1000)
+        assert not stage.is_open
+        if sim_rig.kind == "inproc":  # the in-process link can come back: reopen and re-home
+            sim_rig.sim.faults.clear()
+            stage.open()
+            stage.home()
+            assert stage.move_to(1.0, 1.0).y == pytest.approx(1.0, abs=0.005)
+
+
+def test_alarm_mid_move_raises_readably_and_stage_recovers_after_homing(sim_rig: Rig) -> None:
+    with homed(sim_rig) as stage:
+        sim_rig.sim.faults.set(alarm_mid_move=1)
+        with pytest.raises(StageAlarmError, match=r"ALARM:1: Hard limit triggered"):
+            stage.move_to(20.0, 10.0)
+        sim_rig.sim.faults.clear()
+        with pytest.raises(StageAlarmError, match=r"call home\(\)"):
+            stage.move_to(1.0, 1.0)
+        stage.home()
+        assert stage.move_to(1.0, 1.0).x == pytest.approx(1.0, abs=0.005)
+
+
+def test_spontaneous_reset_mid_move_raises_reset_error(sim_rig: Rig) -> None:
+    with homed(sim_rig) as stage:
+        sim_rig.sim.faults.set(reset_mid_move=True)
+        with pytest.raises(StageResetError, match="reset unexpectedly during 'G1 X20"):
+            stage.move_to(20.0, 5.0)
+        sim_rig.sim.faults.clear()
+        with pytest.raises((StageResetError, StageAlarmError), match=r"home\(\)"):
+            stage.move_to(1.0, 1.0)
+        stage.home()
+        assert stage.move_to(1.0, 1.0).x == pytest.approx(1.0, abs=0.005)
+
+
+def test_spontaneous_reset_while_idle_is_caught_before_the_next_move(sim_rig: Rig) -> None:
+    sim = SimController(time_scale=TIME_SCALE, homing=False)
+    with contextlib.ExitStack() as stack:
+        rig = attach(sim_rig.kind, sim, stack)
+        with rig.stage() as stage:
+            stage.move_to(5.0, 5.0)
+            sim.trigger_reset()
+            n_lines = len(sim.received_lines)
+            wait_for_input(stage)
+            with pytest.raises(StageResetError, match="reset unexpectedly"):
+                stage.move_to(6.0, 6.0)
+            assert not any(line.startswith("G1") for line in sim.received_lines[n_lines:])
+
+
+def test_lost_steps_are_invisible_to_the_reports(sim_rig: Rig) -> None:
+    with homed(sim_rig) as stage:
+        sim_rig.sim.faults.set(lost_steps_mm=0.05)
+        pos = stage.move_to(10.0, 0.0)
+        assert pos.x == pytest.approx(10.0, abs=0.005)  # the controller believes it arrived
+        true_x, true_y, _ = sim_rig.sim.true_position
+        assert true_x == pytest.approx(9.95, abs=1e-9) and true_y == pytest.approx(0.0)
+
+
+def test_settle_time_lets_unreported_ringing_decay(sim_rig: Rig) -> None:
+    tau = 0.5  # simulated s: 10 ms wall
+    sim_rig.sim.faults.set(settle_tau_s=tau, settle_amplitude_mm=0.5, settle_reported=False)
+    settle_wall = 6 * tau * TIME_SCALE
+    with homed(sim_rig, settle_s=settle_wall) as stage:
+        stage.move_to(10.0, 10.0)
+        x, y, _ = sim_rig.sim.true_position
+        bound = 0.5 * math.exp(-6)  # the ringing envelope after the settle time
+        assert math.hypot(x - 10.0, y - 10.0) <= bound
+
+
+def test_reported_ringing_delays_completion_until_within_tolerance(sim_rig: Rig) -> None:
+    sim_rig.sim.faults.set(settle_tau_s=1.0, settle_amplitude_mm=0.5, settle_reported=True)
+    with homed(sim_rig, stable_polls=2) as stage:
+        pos = stage.move_to(10.0, 10.0)
+        assert pos.distance_to(Position(10.0, 10.0, 0.0)) <= stage.tolerance_mm
+
+
+def test_controller_soft_limit_alarm_is_reported(sim_rig: Rig) -> None:
+    sim = SimController(time_scale=TIME_SCALE, travel={"X": (0.0, 10.0)})
+    with contextlib.ExitStack() as stack:
+        rig = attach(sim_rig.kind, sim, stack)
+        with homed(rig) as stage:  # our limits (0..20) are wider than the machine (0..10)
+            with pytest.raises(StageAlarmError, match="ALARM:2: G-code motion target exceeds"):
+                stage.move_to(15.0, 1.0)
+            stage.home()
+            assert stage.move_to(5.0, 1.0).x == pytest.approx(5.0, abs=0.005)
+
+
+def test_hard_limit_switch_halts_a_move_beyond_travel(sim_rig: Rig) -> None:
+    sim = SimController(time_scale=TIME_SCALE, travel={"X": (0.0, 10.0)}, soft_limits=False)
+    with contextlib.ExitStack() as stack:
+        rig = attach(sim_rig.kind, sim, stack)
+        with homed(rig) as stage:
+            with pytest.raises(StageAlarmError, match="ALARM:1: Hard limit"):
+                stage.move_to(15.0, 0.0)
+            assert sim.true_position[0] == pytest.approx(12.0, abs=1e-6)  # switch at 10 + 2
+
+
+def test_faults_reject_invalid_values_naming_the_field() -> None:
+    with pytest.raises(StageConfigError, match=r"faults.drop_byte_rate must be in \[0, 1\]"):
+        Faults(drop_byte_rate=2.0)
+    f = Faults()
+    with pytest.raises(StageConfigError, match="unknown field 'drop'"):
+        f.set(drop=0.1)
+    with pytest.raises(StageConfigError, match="faults.corrupt"):
+        f.set(corrupt="some")
+    assert f.corrupt == "all"
