@@ -109,6 +109,9 @@ _MIRROR_MARGIN = 25.0
 # Above this many pairs, linear-loss refinement uses normal-equation LM (see
 # _levenberg_marquardt) instead of MINPACK.
 _LARGE_N = 20_000
+# The homography's normal equations come from one 9×9 Gram matrix (_proj_normal),
+# cheaper than MINPACK at any N; scipy is used for it only with a robust loss.
+_PROJ_LM_N = 0
 
 
 # =============================================================================== model algebra
@@ -616,6 +619,10 @@ def _levenberg_marquardt(normal: Any, p0: FloatArray, max_iter: int = 50) -> Flo
             except np.linalg.LinAlgError:
                 mu *= 10.0
                 continue
+            # decrease of rᵀr the linearised model predicts (cost is rᵀr, g is Jᵀr)
+            predicted = -2.0 * float(g @ step) - float(step @ jtj @ step)
+            if predicted <= 1e-10 * max(cost, 1e-300):
+                return p  # converged: no step can improve the cost measurably
             jtj_new, g_new, cost_new = normal(p + step)
             if cost_new <= cost:
                 improved = True
@@ -624,7 +631,8 @@ def _levenberg_marquardt(normal: Any, p0: FloatArray, max_iter: int = 50) -> Flo
         if not improved:
             break
         p = p + step
-        small = cost - cost_new <= 1e-14 * max(cost, 1e-300)
+        # a relative cost decrease of 1e-10 moves the parameters by ~1e-5 σ: done
+        small = cost - cost_new <= 1e-10 * max(cost, 1e-300)
         jtj, g, cost = jtj_new, g_new, cost_new
         mu = max(mu / 10.0, 1e-12)
         if small:
@@ -713,7 +721,7 @@ def _estimate(
     if abs(hn[2, 2]) < 1e-12 * np.abs(hn).max():
         raise DegenerateGeometryError("homography maps the source centroid to infinity")
     hn = hn / hn[2, 2]
-    if loss == "linear" and n > _LARGE_N:
+    if loss == "linear" and n > _PROJ_LM_N:
         pn = _levenberg_marquardt(lambda p: _proj_normal(p, uv, xy, w, buf), hn.ravel()[:8])
     else:
         sn = np.column_stack(uv)

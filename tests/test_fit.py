@@ -413,7 +413,7 @@ def test_residuals_are_target_minus_mapped_source():
     assert r.max == pytest.approx(np.max(r.residual_norms))
 
 
-def test_large_n_refinement_agrees_with_scipy(monkeypatch):
+def test_normal_equation_refinement_agrees_with_scipy(monkeypatch):
     import calib.fit as fitmod
 
     rng = np.random.default_rng(23)
@@ -421,11 +421,13 @@ def test_large_n_refinement_agrees_with_scipy(monkeypatch):
     src = rng.uniform([0, 0], FOV, (3000, 2))
     dst = t.apply(src) + rng.normal(0, 0.005, src.shape)
     for model in ("projective", "anisotropic"):
-        small = fit(src, dst, model)
-        monkeypatch.setattr(fitmod, "_LARGE_N", 100)
-        big = fit(src, dst, model)
         monkeypatch.setattr(fitmod, "_LARGE_N", 20_000)
-        assert fov_error(small.transform, big.transform) < 1e-6
+        monkeypatch.setattr(fitmod, "_PROJ_LM_N", 20_000)
+        scipy_fit = fit(src, dst, model)
+        monkeypatch.setattr(fitmod, "_LARGE_N", 100)
+        monkeypatch.setattr(fitmod, "_PROJ_LM_N", 0)
+        normal_fit = fit(src, dst, model)
+        assert fov_error(scipy_fit.transform, normal_fit.transform) < 1e-6
 
 
 # ------------------------------------------------------------------ bad input
