@@ -1377,12 +1377,15 @@ class ModelComparison:
         The model with the lowest BIC.
     reason : str
         Why, in words (e.g. "projective: tilt is significant ...").
+    skipped : dict
+        Model name -> why it could not be fitted (too few pairs, degenerate).
     """
 
     results: dict[str, FitResult]
     rows: list[dict[str, Any]]
     recommended: str
     reason: str
+    skipped: dict[str, str] = field(default_factory=dict)
 
     def table(self) -> str:
         """The rows as a fixed-width text table."""
@@ -1438,21 +1441,31 @@ def compare_models(
     order = {m: i for i, m in enumerate(MODELS)}
     models = sorted(dict.fromkeys(models), key=order.__getitem__)
     weights = fit_kwargs.pop("weights", None)
+    keep = np.ones(src.shape[0], dtype=bool)
     if ransac is not None:
-        general = fit(
-            src,
-            dst,
-            models[-1],
-            ransac=ransac,
-            weights=weights,
-            **({"scale": scale} if models[-1] == "rigid_scale" else {}),
-            **fit_kwargs,
-        )
-        keep = general.inliers
-    else:
-        keep = np.ones(src.shape[0], dtype=bool)
+        # one inlier set for all: from the most general model that RANSAC can fit
+        errors = []
+        for gm in reversed(models):
+            try:
+                general = fit(
+                    src,
+                    dst,
+                    gm,
+                    ransac=ransac,
+                    weights=weights,
+                    **({"scale": scale} if gm == "rigid_scale" else {}),
+                    **fit_kwargs,
+                )
+            except (InsufficientDataError, DegenerateGeometryError) as exc:
+                errors.append(exc)
+                continue
+            keep = general.inliers
+            break
+        else:
+            raise errors[0]
     results: dict[str, FitResult] = {}
     rows: list[dict[str, Any]] = []
+    skipped: dict[str, str] = {}
     kept = np.flatnonzero(keep)
     w_keep = None if weights is None else np.asarray(weights, dtype=float)[kept]
     extent = float(np.ptp(dst[kept], axis=0).max()) if kept.size else 1.0
@@ -1460,7 +1473,11 @@ def compare_models(
         kw = dict(fit_kwargs)
         if m == "rigid_scale":
             kw["scale"] = scale
-        r_kept = fit(src[kept], dst[kept], m, weights=w_keep, **kw)
+        try:
+            r_kept = fit(src[kept], dst[kept], m, weights=w_keep, **kw)
+        except (InsufficientDataError, DegenerateGeometryError) as exc:
+            skipped[m] = str(exc)
+            continue
         res = _expand(r_kept, src, dst, keep) if ransac is not None else r_kept
         results[m] = res
         nobs = 2 * kept.size
@@ -1479,6 +1496,10 @@ def compare_models(
                 "bic": ll + k * math.log(nobs),
             }
         )
+    if not rows:
+        raise DegenerateGeometryError(
+            "no model could be fitted: " + "; ".join(f"{m}: {e}" for m, e in skipped.items())
+        )
     best = min(rows, key=lambda r: r["bic"])
     rec = best["model"]
     res = results[rec]
@@ -1490,7 +1511,7 @@ def compare_models(
     richer = [r for r in rows if order[r["model"]] > order[rec]]
     if richer:
         reason += f"; {richer[0]['model']} does not improve the fit enough for its extra parameters"
-    return ModelComparison(results, rows, rec, reason)
+    return ModelComparison(results, rows, rec, reason, skipped)
 
 
 def _expand(r: FitResult, src: FloatArray, dst: FloatArray, keep: NDArray[np.bool_]) -> FitResult:

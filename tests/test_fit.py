@@ -378,6 +378,17 @@ def test_compare_models_with_ransac_uses_one_inlier_set():
     assert all(r.rejected.tolist() == [4] for r in cmp.results.values())
 
 
+def test_compare_models_skips_models_the_points_cannot_determine():
+    t = truth("similarity", mirrored=True)
+    u = np.linspace(0, 1000, 8)
+    src = np.column_stack([u, 0.5 * u + 5.0])  # collinear: only a forced-handedness similarity
+    cmp = compare_models(src, t.apply(src), models=["similarity", "affine"], mirror=True)
+    assert cmp.recommended == "similarity"
+    assert "collinear" in cmp.skipped["affine"]
+    with pytest.raises(DegenerateGeometryError, match="no model could be fitted"):
+        compare_models(src, t.apply(src), models=["affine", "projective"])
+
+
 # ------------------------------------------------------------------ result object
 def test_to_dict_has_the_cli_keys_and_is_json():
     rng = np.random.default_rng(20)

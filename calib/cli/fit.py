@@ -140,6 +140,8 @@ def run(args: argparse.Namespace) -> int:
         print()
         print(comparison.table())
         print(f"recommended: {comparison.reason}")
+        for name, why in comparison.skipped.items():
+            print(f"not compared: {name}: {why}")
     else:
         print(f"model comparison unavailable: {comparison_error}")
     return 0
