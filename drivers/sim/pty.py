@@ -7,8 +7,11 @@ the controller's next timed event, so replies are not delayed by a poll interval
 
 from __future__ import annotations
 
+import fcntl
 import os
 import select
+import struct
+import termios
 import threading
 import tty
 
@@ -23,10 +26,15 @@ class PtyServer:
     Use as a context manager, or :meth:`start` (returns the device path) and :meth:`stop`.
     When the controller's link goes down (the disconnect fault) the pty is closed, so the
     client's port raises, as with a pulled USB cable.
+
+    With ``reset_on_open`` (default) the controller soft-resets and sends its banner when
+    a client opens the port, as an Arduino-based GRBL does: the pty runs in packet mode
+    and a client flushing its input buffer (pyserial does on open) counts as opening it.
     """
 
-    def __init__(self, controller: SimController) -> None:
+    def __init__(self, controller: SimController, *, reset_on_open: bool = True) -> None:
         self.controller = controller
+        self.reset_on_open = reset_on_open
         self.path: str | None = None
         self._master: int | None = None
         self._slave: int | None = None
@@ -38,6 +46,8 @@ class PtyServer:
         """Open the pty, start serving, return the device path (e.g. ``/dev/pts/3``)."""
         master, slave = os.openpty()
         tty.setraw(slave)  # no echo, no line discipline: bytes pass unchanged
+        if self.reset_on_open:
+            fcntl.ioctl(master, termios.TIOCPKT, struct.pack("i", 1))
         self._master, self._slave = master, slave
         self.path = os.ttyname(slave)
         self.controller.output_listeners.append(self._wake)
@@ -103,6 +113,10 @@ class PtyServer:
                     os.read(self._wake_r, 4096)
                 if master in readable:
                     data = os.read(master, 4096)
+                    if self.reset_on_open and data:  # packet mode: a control byte first
+                        if data[0] & termios.TIOCPKT_FLUSHREAD:
+                            ctrl.connect()  # the client opened the port: reset, banner
+                        data = data[1:] if data[0] == termios.TIOCPKT_DATA else b""
                     if data:
                         ctrl.host_write(data)
                 out = ctrl.host_read(65536, 0.0) if ctrl.host_in_waiting() else b""
