@@ -24,20 +24,29 @@ How each is solved (all vectorised over points):
   2×2 cross-covariance, so ``mirror="auto"`` costs nothing.
 * affine: weighted linear least squares (2×2 normal equations), exact.
 * anisotropic: affine closed form decomposed into (θ, λx, λy), then
-  :func:`scipy.optimize.least_squares`.
+  :func:`scipy.optimize.least_squares` (Levenberg–Marquardt on the k×k normal
+  equations above 20 000 pairs, where MINPACK's 2N×k factorisation gets slow).
 * projective: Hartley-normalised DLT (from 3×3 moment matrices, so 10⁶ pairs need
-  no 2N×9 matrix), then :func:`scipy.optimize.least_squares` on the target-space
-  (geometric) residuals in normalised coordinates.
+  no 2N×9 matrix), then geometric (target-space) refinement in normalised
+  coordinates: Levenberg–Marquardt on normal equations assembled from one 9×9
+  Gram matrix (one Gauss–Newton step usually converges from the DLT), or
+  :func:`scipy.optimize.least_squares` when a robust ``loss`` is asked for.
+* robust losses (any model): :func:`scipy.optimize.least_squares` with that loss,
+  from the closed form.
+* RANSAC (``ransac=``): MSAC over minimal samples (unweighted), then the model is
+  refitted (with the weights) on the inliers until the inlier set is stable.
 
 The least-squares criterion is the squared residual in *target* units:
 ``Σ wᵢ |qᵢ - T(pᵢ)|²``. This is the maximum-likelihood fit when the noise is
-isotropic on the target side, or (to first order) on the source side mapped
-through ``T``.
+isotropic Gaussian on the target side; with the noise on the source side it is so
+to first order for rigid and similarity maps (which keep it isotropic).
 
 Uncertainty: ``cov = s² (Jᵀ W J)⁻¹`` with ``s² = Σ wᵢ|rᵢ|² / (2n - k)``, J the
-Jacobian of the mapped points with respect to the model parameters (computed
-analytically at the solution, one 2×k block per point). Derived parameters (x,
-y, θ, λ of an affine or projective fit) get their 1σ by the delta method.
+analytic Jacobian of the mapped points with respect to the model parameters at
+the solution (``JᵀWJ`` from moment sums for the closed forms and the homography,
+so no 2N×k matrix is formed). With a robust loss, W includes the IRLS weights
+ρ'(r²) (an approximation). Derived parameters (x, y, θ, λ of an affine or
+projective fit) get their 1σ by the delta method.
 
 Leave-one-out prediction errors are computed on first access (lazily), so a
 10⁶-pair fit does not pay for them: exactly by down-dating the closed-form sums
@@ -320,6 +329,11 @@ def _validate(
     need = MIN_PAIRS[model]
     if n < need:
         raise InsufficientDataError(f"model {model!r} needs at least {need} point pairs, got {n}")
+    if mirror == "auto" and model in _HANDED and n < 3:
+        raise InsufficientDataError(
+            f"mirror='auto' needs at least 3 pairs, not all on one line, to tell the "
+            f"handedness (got {n}); pass mirror=True or False for a {model} fit from {n}"
+        )
     return src, dst, w
 
 
@@ -726,7 +740,8 @@ def _estimate(
     else:
         sn = np.column_stack(uv)
         dn = np.column_stack(xy)
-        pn = _refine("projective", hn.ravel()[:8], False, None, sn, dn, w, loss, f_scale)
+        # residuals are in normalised target units there: scale the loss's f_scale too
+        pn = _refine("projective", hn.ravel()[:8], False, None, sn, dn, w, loss, f_scale * td[0, 0])
     h = np.linalg.solve(td, _matrix("projective", pn, False, None) @ ts)
     h = h / h[2, 2]
     return _Estimate(h.ravel()[:8], False, 0.0, mo=mo, buf=buf)
@@ -1236,6 +1251,15 @@ def _build_result(
     )
 
 
+def _mad_scale(
+    model: str, est: _Estimate, src: FloatArray, dst: FloatArray, fixed_scale: float | None
+) -> float:
+    """3 × the MAD-based σ of the residual components (a robust loss's f_scale)."""
+    r = dst - _apply(_matrix(model, est.p, est.mirrored, fixed_scale), src)
+    mad = float(np.median(np.abs(r - np.median(r, axis=0))))
+    return max(3.0 * 1.4826 * mad, 1e-12 * (1.0 + float(np.abs(dst).max())))
+
+
 # =============================================================================== public API
 def fit(
     source_pts: ArrayLike,
@@ -1318,10 +1342,12 @@ def fit(
         if ransac is not None:
             f_scale = float(ransac)
         else:
+            # robust scale of the residuals: from the plain fit, then once more from a
+            # robust fit (the plain fit is pulled by the outliers, inflating the scale)
             pre = _estimate(model, src, dst, w, mirror, fixed_scale, "linear", 1.0, mo)
-            r = dst - _apply(_matrix(model, pre.p, pre.mirrored, fixed_scale), src)
-            mad = float(np.median(np.abs(r - np.median(r, axis=0))))
-            f_scale = max(3.0 * 1.4826 * mad, 1e-12 * (1.0 + float(np.abs(dst).max())))
+            f_scale = _mad_scale(model, pre, src, dst, fixed_scale)
+            pre = _estimate(model, src, dst, w, mirror, fixed_scale, loss, f_scale, mo)
+            f_scale = _mad_scale(model, pre, src, dst, fixed_scale)
     fs = float(f_scale) if f_scale is not None else 1.0
 
     # with RANSAC, a minimal sample fits itself exactly: ask for one pair of support more

@@ -210,13 +210,14 @@ def test_zero_weight_removes_a_pair():
     np.testing.assert_allclose(a.transform.matrix, b.transform.matrix, rtol=1e-9, atol=1e-12)
 
 
-def test_robust_loss_resists_a_gross_outlier():
+@pytest.mark.parametrize("model", ["similarity", "anisotropic", "affine", "projective"])
+def test_robust_loss_resists_a_gross_outlier(model):
     rng = np.random.default_rng(8)
-    t = truth("similarity", mirrored=True)
+    t = truth(model, mirrored=True)
     src, dst = noisy_pairs(t, 0.002, rng)
     dst[5] += [0.8, -0.5]
-    plain = fit(src, dst)
-    robust = fit(src, dst, loss="soft_l1")
+    plain = fit(src, dst, model)
+    robust = fit(src, dst, model, loss="soft_l1")
     assert fov_error(robust.transform, t) < 0.2 * fov_error(plain.transform, t)
     assert robust.loss == "soft_l1" and np.isfinite(robust.sigma["theta_deg"])
 
@@ -448,6 +449,14 @@ def test_too_few_pairs_names_the_model_and_the_minimum(model):
     kw = {"scale": 1.0} if model == "rigid_scale" else {}
     with pytest.raises(InsufficientDataError, match=rf"{model}.*at least {MIN_PAIRS[model]}"):
         fit(grid()[:n], grid()[:n], model, **kw)
+
+
+def test_two_pairs_cannot_tell_the_handedness():
+    src = grid()[[0, 35]]
+    with pytest.raises(InsufficientDataError, match="mirror='auto' needs at least 3 pairs"):
+        fit(src, src * 0.02)
+    r = fit(src, src * 0.02, mirror=False)
+    assert r.params["scale"] == pytest.approx(0.02) and r.dof == 0
 
 
 def test_coincident_points_are_degenerate():
