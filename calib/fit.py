@@ -482,6 +482,7 @@ class _Estimate:
     closed: bool = False  # closed-form least-squares solution
     mo: _Moments | None = None  # moments of the pairs it was fitted to
     buf: FloatArray | None = None  # work buffer (projective), reused for the covariance
+    cov_unscaled: FloatArray | None = None  # (JᵀWJ)⁻¹ when the solver already has it
 
 
 def _loss_weights(loss: str, r: FloatArray, f_scale: float) -> FloatArray:
@@ -610,7 +611,9 @@ def _proj_normal(
     return jtj, jtr, float(g[7, 7] + g[8, 8])
 
 
-def _levenberg_marquardt(normal: Any, p0: FloatArray, max_iter: int = 50) -> FloatArray:
+def _levenberg_marquardt(
+    normal: Any, p0: FloatArray, max_iter: int = 50, info: dict[str, Any] | None = None
+) -> FloatArray:
     """Levenberg–Marquardt on the k×k normal equations, for very many residuals.
 
     MINPACK (``least_squares(method="lm")``) factorises the whole 2N×k Jacobian at
@@ -618,7 +621,8 @@ def _levenberg_marquardt(normal: Any, p0: FloatArray, max_iter: int = 50) -> Flo
     the points (``JᵀJ`` and ``Jᵀr`` from moments or by BLAS) and a k×k solve.
     Started from the closed form it converges in a few steps.
 
-    ``normal(p) -> (JᵀWJ, JᵀWr, rᵀWr)``.
+    ``normal(p) -> (JᵀWJ, JᵀWr, rᵀWr)``; ``info`` (optional dict) receives the
+    final ``jtj``.
     """
     p = p0.astype(np.float64).copy()
     jtj, g, cost = normal(p)
@@ -636,6 +640,8 @@ def _levenberg_marquardt(normal: Any, p0: FloatArray, max_iter: int = 50) -> Flo
             # decrease of rᵀr the linearised model predicts (cost is rᵀr, g is Jᵀr)
             predicted = -2.0 * float(g @ step) - float(step @ jtj @ step)
             if predicted <= 1e-10 * max(cost, 1e-300):
+                if info is not None:
+                    info["jtj"] = jtj
                 return p  # converged: no step can improve the cost measurably
             jtj_new, g_new, cost_new = normal(p + step)
             if cost_new <= cost:
@@ -651,6 +657,8 @@ def _levenberg_marquardt(normal: Any, p0: FloatArray, max_iter: int = 50) -> Flo
         mu = max(mu / 10.0, 1e-12)
         if small:
             break
+    if info is not None:
+        info["jtj"] = jtj
     return p
 
 
@@ -735,16 +743,28 @@ def _estimate(
     if abs(hn[2, 2]) < 1e-12 * np.abs(hn).max():
         raise DegenerateGeometryError("homography maps the source centroid to infinity")
     hn = hn / hn[2, 2]
+    cov_unscaled = None
     if loss == "linear" and n > _PROJ_LM_N:
-        pn = _levenberg_marquardt(lambda p: _proj_normal(p, uv, xy, w, buf), hn.ravel()[:8])
+        info: dict[str, Any] = {}
+        pn = _levenberg_marquardt(
+            lambda p: _proj_normal(p, uv, xy, w, buf), hn.ravel()[:8], info=info
+        )
     else:
         sn = np.column_stack(uv)
         dn = np.column_stack(xy)
         # residuals are in normalised target units there: scale the loss's f_scale too
         pn = _refine("projective", hn.ravel()[:8], False, None, sn, dn, w, loss, f_scale * td[0, 0])
-    h = np.linalg.solve(td, _matrix("projective", pn, False, None) @ ts)
-    h = h / h[2, 2]
-    return _Estimate(h.ravel()[:8], False, 0.0, mo=mo, buf=buf)
+    tdi = np.linalg.inv(td)
+    hp = tdi @ _matrix("projective", pn, False, None) @ ts
+    h = hp / hp[2, 2]
+    if loss == "linear" and n > _PROJ_LM_N:
+        # (JᵀWJ)⁻¹ in raw parameters from the normalised one, by the chain rule:
+        # vec(H') = (Td⁻¹ ⊗ Tsᵀ) vec(Hn), h = H'/H'₃₃; normalised residuals are
+        # s_t × raw ones, so (JₙᵀJₙ)⁻¹ scales by s_t² to raw units.
+        g_full = (np.eye(9) - np.outer(h.ravel(), np.eye(9)[8])) / hp[2, 2] @ np.kron(tdi, ts.T)
+        g = g_full[:8, :8]
+        cov_unscaled = g @ _safe_inv_psd(info["jtj"]) @ g.T * td[0, 0] ** 2
+    return _Estimate(h.ravel()[:8], False, 0.0, mo=mo, buf=buf, cov_unscaled=cov_unscaled)
 
 
 # =============================================================================== RANSAC / MSAC
@@ -1161,7 +1181,9 @@ def _build_result(
         sse = float(np.sum(comp_w * r_in * r_in))
     s2 = sse / dof if dof > 0 else math.nan
 
-    if loss == "linear" and est.mo is not None and model != "anisotropic":
+    if est.cov_unscaled is not None and loss == "linear":
+        jtj = None
+    elif loss == "linear" and est.mo is not None and model != "anisotropic":
         jtj = _normal_matrix(model, est, fixed_scale, s_in, w_in)
     else:
         g = _jac_cols(model, est.p, est.mirrored, fixed_scale, s_in).reshape(k, -1)  # (k, 2n)
@@ -1169,7 +1191,7 @@ def _build_result(
             jtj = g @ g.T
         else:
             jtj = (g * comp_w.T.reshape(1, -1)) @ g.T
-    cov = _safe_inv_psd(jtj) * s2
+    cov = (est.cov_unscaled if jtj is None else _safe_inv_psd(jtj)) * s2
 
     # parameters and 1σ
     native = dict(zip(_NATIVE[model], est.p.tolist(), strict=True))
