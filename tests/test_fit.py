@@ -314,16 +314,22 @@ def _brute_loo(src, dst, model, **kw):
     return np.array(out)
 
 
+@pytest.mark.parametrize("weighted", [False, True], ids=["unweighted", "weighted"])
 @pytest.mark.parametrize("model", ["rigid_scale", "similarity", "affine"])
-def test_leave_one_out_is_exact_for_closed_forms(model):
+def test_leave_one_out_is_exact_for_closed_forms(model, weighted):
     rng = np.random.default_rng(14)
     t = truth("similarity", mirrored=True)
     src, dst = noisy_pairs(t, 0.005, rng, grid(4))
     kw = {"scale": 0.02} if model == "rigid_scale" else {}
-    r = fit(src, dst, model, mirror=True, **kw)
-    np.testing.assert_allclose(
-        r.loo_errors, _brute_loo(src, dst, model, mirror=True, **kw), rtol=1e-8, atol=1e-12
-    )
+    w = rng.uniform(0.5, 2.0, len(src)) if weighted else None
+    r = fit(src, dst, model, mirror=True, weights=w, **kw)
+    brute = []
+    for i in range(len(src)):
+        keep = np.arange(len(src)) != i
+        wk = None if w is None else w[keep]
+        ri = fit(src[keep], dst[keep], model, mirror=True, weights=wk, **kw)
+        brute.append(np.linalg.norm(dst[i] - ri.transform.apply(src[i])))
+    np.testing.assert_allclose(r.loo_errors, brute, rtol=1e-8, atol=1e-12)
 
 
 @pytest.mark.parametrize("model", ["anisotropic", "projective"])
