@@ -359,6 +359,11 @@ class _Ctx:
         return ConfigError(f"{self.file}: `{key}`: {msg}")
 
 
+def _choices_text(choices: tuple[Any, ...]) -> str:
+    shown = ", ".join(f'"{c}"' if isinstance(c, str) else str(c).lower() for c in choices)
+    return f"one of {shown}"
+
+
 def _is_number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
@@ -375,7 +380,13 @@ def _check_value(ctx: _Ctx, key: str, tp: Any, v: Any, meta: dict[str, Any]) -> 
                 errors.append(exc)
         if len(args) == 1:
             raise errors[0]
-        raise ctx.fail(key, f"expected {_describe(tp)}, got {v!r} ({_type_name(v)})")
+        specific = [e for e in errors
+                    if "expected one of" in str(e) or "expected a value" in str(e)]
+        if specific:  # the value had the right type for one alternative, but a bad value
+            raise specific[0]
+        choices = meta.get("choices")
+        what = _choices_text(choices) if choices else _describe(tp)
+        raise ctx.fail(key, f"expected {what}, got {v!r} ({_type_name(v)})")
     if dataclasses.is_dataclass(tp):
         if not isinstance(v, dict):
             raise ctx.fail(key, f"expected a table [{key}], got {v!r} ({_type_name(v)})")
@@ -417,10 +428,7 @@ def _check_value(ctx: _Ctx, key: str, tp: Any, v: Any, meta: dict[str, Any]) -> 
         matching = [c for c in choices if type(c) is type(v) and c == v]
         if not matching:
             if any(type(c) is type(v) for c in choices) or tp in (str, bool):
-                shown = ", ".join(
-                    f'"{c}"' if isinstance(c, str) else str(c).lower() for c in choices
-                )
-                raise ctx.fail(key, f"expected one of {shown}, got {v!r}")
+                raise ctx.fail(key, f"expected {_choices_text(choices)}, got {v!r}")
             raise ctx.fail(key, f"expected {_describe(tp)}, got {v!r} ({_type_name(v)})")
     lo, hi = meta.get("lo"), meta.get("hi")
     if _is_number(v):

@@ -348,6 +348,10 @@ class Recording:
             raise RecordingError(f"{sj}: unsupported session version "
                                  f"{meta.get('schema_version')!r} (expected {SESSION_VERSION})")
         plan = plan_from_list(meta.get("plan", []), where=str(sj))
+        for d in (f, f / "images", f / "points"):  # leftovers of writes cut short by a kill
+            for tmp in d.glob(".*.tmp"):
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
         records: dict[int, PointRecord] = {}
         for p in sorted((f / "points").glob("p*.json")):
             try:

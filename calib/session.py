@@ -1151,7 +1151,7 @@ class _View:
             self.progress = None
 
 
-def print_summary(console: Any, sol: Solution, path: Path, backup: Path | None,
+def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: Path | None,
                   timing: dict[str, float] | None = None) -> None:
     """Print the result of a session or recalibration for a person."""
     from rich.table import Table
@@ -1226,8 +1226,9 @@ def print_summary(console: Any, sol: Solution, path: Path, backup: Path | None,
         )
     if backup is not None:
         console.print(f"previous calibration kept as [cyan]{backup}[/]")
-    ok = not sol.failed
-    console.print(f"{'[bold green]OK[/]' if ok else '[bold red]FAILED[/]'}: wrote [cyan]{path}[/]")
+    verdict = "[bold red]FAILED[/]" if sol.failed else "[bold green]OK[/]"
+    where = f"wrote [cyan]{path}[/]" if path is not None else "not written (use --out FILE)"
+    console.print(f"{verdict}: {where}")
 
 
 # =============================================================================== recalibrate

@@ -1,0 +1,63 @@
+"""``calib recalibrate DIR``: re-detect and re-fit a recorded folder offline."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add the ``recalibrate`` subcommand."""
+    p = subparsers.add_parser(
+        "recalibrate",
+        help="re-detect and re-fit a recorded folder (images + poses.csv)",
+        description=(
+            "Re-detect the mark in every image of DIR and re-fit. DIR needs poses.csv with a "
+            "header and columns image,x,y (stage mm at capture; optional theta in degrees, "
+            "optional point to group frames); a session folder works as is. Frames without "
+            "a usable mark are skipped and listed. Settings: the options below, else "
+            "--config, else DIR/config.toml of a session folder, else the defaults."
+        ),
+    )
+    p.add_argument("folder", metavar="DIR", help="recorded folder")
+    p.add_argument("--config", metavar="CFG", help="cell configuration (TOML) for the settings")
+    p.add_argument("--family", metavar="F", help="marker family (e.g. tag36h11, DICT_4X4_50)")
+    p.add_argument("--tag-id", type=int, metavar="N", help="expected marker id")
+    p.add_argument("--model", metavar="M",
+                   help="auto, rigid, rigid_scale, similarity, anisotropic, affine or "
+                        "projective")
+    p.add_argument("--out", metavar="FILE",
+                   help="also write the calibration there (an existing file is kept as "
+                        "FILE-stem.<time>.json)")
+    p.add_argument("--workers", type=int, metavar="N", help="detection threads")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON object on stdout (the keys of calib fit --json plus "
+                        "skipped)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the subcommand; returns the exit status."""
+    import json
+    import sys
+
+    from calib.calibration import write_calibration
+    from calib.config import load_config
+    from calib.recording import _finite
+    from calib.session import print_summary, recalibrate
+
+    cfg = load_config(args.config) if args.config else None
+    res = recalibrate(args.folder, cfg, family=args.family, tag_id=args.tag_id,
+                      model=args.model, workers=args.workers)
+    backup = None
+    if args.out:
+        backup = write_calibration(args.out, res.solution.data)
+    if args.json:
+        print(json.dumps(_finite(res.to_json()), allow_nan=False))
+        if backup is not None:
+            print(f"calib recalibrate: previous {args.out} kept as {backup}", file=sys.stderr)
+        return 0
+    from rich.console import Console
+
+    console = Console()
+    print_summary(console, res.solution, args.out, backup)
+    return 0

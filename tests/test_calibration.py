@@ -1,0 +1,295 @@
+"""calibration.json: schema, load(), the script API, mount modes, θ mapping, never overwritten."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import calib
+from calib.calibration import Calibration, load, schema_path, write_calibration
+from calib.errors import CalibrationFileError, FrameMismatchError, InvalidInputError
+from calib.mount import fit_targets, mark_in_target
+from calib.session import Observation, SolveSettings, solve
+from calib.transform import Points, Transform2D
+
+TRUTH = Transform2D.from_xytheta(100.0, 110.0, 0.7, target="stage", source="pixel",
+                                 scale=0.01, mirrored=True)
+SIZE = (1280, 1024)
+
+
+def grid_obs(truth: Transform2D = TRUTH, *, mode: str = "fixed_camera", noise_px: float = 0.02,
+             mark_xy: tuple[float, float] = (0.0, 0.0), seed: int = 0,
+             side_px: float = 200.0) -> list[Observation]:
+    """Observations of a 5×5 grid of pixel positions with Gaussian pixel noise."""
+    rng = np.random.default_rng(seed)
+    u, v = np.meshgrid(np.linspace(150, 1130, 5), np.linspace(150, 870, 5))
+    pix = np.column_stack([u.ravel(), v.ravel()])
+    tgt = truth.apply(pix)
+    stage = tgt if mode == "fixed_camera" else np.asarray(mark_xy) - tgt
+    seen = pix + rng.normal(0, noise_px, pix.shape)
+    return [Observation(i, [f"images/p{i:04d}_f0.png"], seen[i], np.array([0.01, 0.01]),
+                        stage[i], stage[i].copy(), None, side_px)
+            for i in range(len(pix))]
+
+
+@pytest.fixture(scope="module")
+def solution():
+    return solve(grid_obs(), SolveSettings(mark_size_mm=2.0), image_size=SIZE,
+                 meta={"truth_transform": TRUTH})
+
+
+@pytest.fixture(scope="module")
+def schema() -> dict:
+    return json.loads(schema_path().read_text())
+
+
+def test_calibration_json_validates_against_its_schema(solution, schema) -> None:
+    import jsonschema
+
+    jsonschema.Draft202012Validator(schema).validate(solution.data)
+
+
+def test_schema_rejects_a_calibration_without_transforms(solution, schema) -> None:
+    import jsonschema
+
+    bad = {k: v for k, v in solution.data.items() if k != "transforms"}
+    with pytest.raises(jsonschema.ValidationError, match="transforms"):
+        jsonschema.validate(bad, schema)
+
+
+def test_schema_ships_in_the_package() -> None:
+    assert schema_path().parent.name == "schemas" and schema_path().parent.parent.name == "calib"
+
+
+def test_load_round_trips_and_maps_pixels_like_the_fit(tmp_path: Path, solution) -> None:
+    p = tmp_path / "calibration.json"
+    assert write_calibration(p, solution.data) is None
+    cal = calib.load(p)
+    assert isinstance(cal, calib.Calibration)
+    uv = np.array([[0.0, 0.0], [640.0, 512.0], [1279.0, 1023.0]])
+    np.testing.assert_allclose(cal.pixel_to_stage(uv), solution.result.transform.apply(uv),
+                               rtol=0, atol=1e-12)
+    assert cal.model == solution.result.model and cal.mirrored
+    assert cal.rms == pytest.approx(solution.result.rms)
+    assert calib.load(tmp_path).path == p  # a session folder works too
+
+
+def test_pixel_to_stage_keeps_the_input_shape(solution) -> None:
+    cal = solution.calibration
+    assert cal.pixel_to_stage([640.0, 512.0]).shape == (2,)
+    assert cal.pixel_to_stage(np.zeros((7, 2))).shape == (7, 2)
+    with pytest.raises(InvalidInputError, match=r"shape \(2,\) or \(N, 2\)"):
+        cal.pixel_to_stage(np.zeros((3, 3)))
+
+
+def test_frame_checked_points_are_accepted_and_checked(solution) -> None:
+    cal = solution.calibration
+    out = cal.pixel_to_stage(Points([[640.0, 512.0]], "pixel"))
+    assert isinstance(out, Points) and out.frame == "stage"
+    back = cal.stage_to_pixel(out)
+    assert isinstance(back, Points) and back.frame == "pixel"
+    np.testing.assert_allclose(back.xy, [[640.0, 512.0]], atol=1e-9)
+    with pytest.raises(FrameMismatchError, match="expected points in frame 'pixel'.*'stage'"):
+        cal.pixel_to_stage(out)
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.tuples(st.floats(-2000, 3000), st.floats(-2000, 3000)), min_size=1,
+                max_size=20))
+def test_stage_to_pixel_inverts_pixel_to_stage(uv: list[tuple[float, float]]) -> None:
+    cal = _SOLUTION.calibration
+    pts = np.array(uv)
+    np.testing.assert_allclose(cal.stage_to_pixel(cal.pixel_to_stage(pts)), pts, atol=1e-7)
+
+
+_SOLUTION = solve(grid_obs(seed=3), SolveSettings(), image_size=SIZE)
+
+
+def test_parameters_come_with_their_uncertainty(solution) -> None:
+    p = solution.calibration.params
+    assert set(p) >= {"x", "y", "theta_deg", "scale"}
+    assert p["x"].value == pytest.approx(solution.result.params["x"])
+    assert p["scale"].sigma == pytest.approx(solution.result.sigma["scale"])
+    assert p["scale"].sigma > 0
+    assert p["x"].unit == "mm" and "±" in str(p["theta_deg"])
+
+
+def test_fit_recovers_the_truth_within_its_own_uncertainty(solution) -> None:
+    z = solution.data["truth"]["param_error_sigma"]
+    assert all(abs(z[k]) < 4 for k in ("x", "y", "theta_deg", "scale")), z
+    tr = solution.data["truth"]
+    assert all(e < 4 * s for e, s in zip(tr["corner_error_um"], tr["corner_sigma_um"],
+                                          strict=True))
+
+
+def test_user_frames_join_the_frame_graph(solution) -> None:
+    cal = solution.calibration
+    stage_T_nozzle = Transform2D.from_xytheta(1.5, -2.0, 0.0, target="stage", source="nozzle")
+    cal.frames.add(stage_T_nozzle, provenance="nozzle offset")
+    nozzle_T_pixel = cal.transform_between("nozzle", "pixel")
+    uv = np.array([[10.0, 20.0], [600.0, 700.0]])
+    np.testing.assert_allclose(nozzle_T_pixel.apply(uv),
+                               stage_T_nozzle.inverse().apply(cal.pixel_to_stage(uv)), atol=1e-9)
+    assert set(cal.frames.frames) == {"nozzle", "pixel", "stage"}
+
+
+def test_predicted_sigma_interpolates_the_fit_covariance(solution) -> None:
+    cal = solution.calibration
+    u = np.array(solution.data["sigma_map"]["u"])
+    v = np.array(solution.data["sigma_map"]["v"])
+    nodes = np.array([[u[0], v[0]], [u[3], v[5]], [u[-1], v[-1]]])
+    np.testing.assert_allclose(cal.predict_sigma(nodes), solution.result.predict_sigma(nodes),
+                               rtol=1e-9)
+    mid = np.array([[333.0, 444.0]])
+    assert cal.predict_sigma(mid)[0] == pytest.approx(solution.result.predict_sigma(mid)[0],
+                                                      rel=0.05)
+
+
+def test_points_table_has_residuals_inlier_flags_and_loo(solution) -> None:
+    pts = solution.data["points"]
+    assert len(pts) == 25 and all(p["used"] and p["inlier"] for p in pts)
+    res = np.array([p["residual_mm"] for p in pts])
+    np.testing.assert_allclose(res, solution.result.residuals)
+    assert all(p["loo_error_mm"] >= p["residual_norm_mm"] for p in pts)
+
+
+def test_outlier_is_rejected_and_flagged() -> None:
+    obs = grid_obs(seed=1)
+    obs[7].stage = obs[7].stage + 0.2  # 200 µm off: a lost step
+    sol = solve(obs, SolveSettings(ransac_mm=0.02), image_size=SIZE)
+    assert sol.result.rejected.tolist() == [7]
+    assert [p["inlier"] for p in sol.data["points"]].count(False) == 1
+    assert not sol.data["points"][7]["inlier"]
+
+
+def test_rejected_fraction_above_tolerance_fails() -> None:
+    obs = grid_obs(seed=1)
+    for i in (1, 5, 9, 13, 17, 21):
+        obs[i].stage = obs[i].stage + np.array([0.3, -0.1]) * (1 + i / 10)
+    sol = solve(obs, SolveSettings(ransac_mm=0.02, max_rejected_fraction=0.2))
+    assert sol.failed and "rejected as outliers" in sol.failed[0]
+
+
+def test_scale_check_compares_mark_size_with_fitted_scale() -> None:
+    good = solve(grid_obs(side_px=200.0), SolveSettings(mark_size_mm=2.0))
+    assert good.data["scale_check"]["ok"]
+    assert abs(good.data["scale_check"]["relative_difference"]) < 1e-3
+    bad = solve(grid_obs(side_px=180.0), SolveSettings(mark_size_mm=2.0, scale_check_rel=0.05))
+    sc = bad.data["scale_check"]
+    assert not sc["ok"] and sc["relative_difference"] == pytest.approx(200 / 180 - 1, rel=1e-3)
+    assert any("λ check" in w for w in bad.warnings)
+
+
+def test_camera_on_stage_fits_head_T_pixel_with_the_sign_flipped() -> None:
+    head_T_pixel = Transform2D.from_xytheta(-6.4, 5.12, 0.3, target="head", source="pixel",
+                                            scale=0.01, mirrored=True)
+    mark = (150.0, 100.0)
+    obs = grid_obs(head_T_pixel, mode="camera_on_stage", mark_xy=mark, noise_px=0.0)
+    sol = solve(obs, SolveSettings(mode="camera_on_stage", fixed_mark_xy=mark, model="similarity"))
+    cal = sol.calibration
+    assert cal.transform.target == "head" and "head_T_pixel" in sol.data["transforms"]
+    assert cal.head_T_pixel.allclose(head_T_pixel, atol=1e-9)
+    # the mark seen at pixel uv from stage position s is at the fixed mark position
+    for o in obs[:3]:
+        np.testing.assert_allclose(cal.pixel_to_stage(o.pixel, stage_xy=o.stage), mark, atol=1e-9)
+        np.testing.assert_allclose(cal.stage_to_pixel(mark, stage_xy=o.stage), o.pixel, atol=1e-7)
+    with pytest.raises(InvalidInputError, match="pass stage_xy"):
+        cal.pixel_to_stage([1.0, 2.0])
+    with pytest.raises(InvalidInputError, match="head_T_pixel"):
+        _ = cal.stage_T_pixel
+
+
+def test_fixed_camera_refuses_a_stage_position() -> None:
+    with pytest.raises(InvalidInputError, match="only applies to mount mode camera_on_stage"):
+        _SOLUTION.calibration.pixel_to_stage([1.0, 2.0], stage_xy=[0.0, 0.0])
+
+
+def test_mount_targets_flip_sign_for_a_camera_on_the_stage() -> None:
+    s = np.array([[10.0, 20.0], [11.0, 20.0]])
+    np.testing.assert_array_equal(fit_targets("fixed_camera", s), s)
+    np.testing.assert_array_equal(fit_targets("camera_on_stage", s, (5.0, 5.0)),
+                                  [[-5.0, -15.0], [-6.0, -15.0]])
+    with pytest.raises(InvalidInputError, match="mount mode must be one of"):
+        fit_targets("upside_down", s)
+
+
+def theta_obs(truth: Transform2D, offset: np.ndarray, at: np.ndarray,
+              angles: list[float]) -> list[Observation]:
+    """θ points: the mark, offset from the θ axis, seen at several stage angles."""
+    out = []
+    for k, th in enumerate(angles):
+        t_mark = mark_in_target("fixed_camera", at, th, mark_offset=offset)
+        uv = truth.inverse().apply(t_mark.apply([0.0, 0.0]))
+        out.append(Observation(100 + k, [f"t{k}.png"], uv, None, at.copy(), at.copy(), th,
+                               200.0))
+    return out
+
+
+def test_rotation_centre_and_theta_mapping_from_theta_points() -> None:
+    offset, at = np.array([0.8, 0.5]), np.array([106.4, 104.9])
+    obs = grid_obs(noise_px=0.0) + theta_obs(TRUTH, offset, at, [-60, -30, 0, 30, 60])
+    sol = solve(obs, SolveSettings(), image_size=SIZE)
+    rc = sol.calibration.rotation_centre
+    assert rc is not None and sol.data["rotation_centre"]["n_points"] == 5
+    # the θ axis, in the fitted stage frame, is where the mark would be at θ = 0 minus its offset
+    np.testing.assert_allclose(rc.stage, at - offset, atol=1e-6)
+    np.testing.assert_allclose(rc.pixel, TRUTH.inverse().apply(at - offset), atol=1e-4)
+    assert rc.arc_deg == pytest.approx(120.0, abs=1.0)
+    # θ points do not enter the xy fit except the one at θ = 0
+    used = [p["used"] for p in sol.data["points"] if p["kind"] == "theta"]
+    assert used == [False, False, True, False, False]
+    # a mark seen at angle θ maps back to where it is at θ = 0: the commanded position
+    cal = sol.calibration
+    for o in obs[25:]:
+        np.testing.assert_allclose(cal.pixel_to_stage(o.pixel, theta_deg=o.theta), at, atol=1e-6)
+        moved = cal.pixel_to_stage(o.pixel + 0.0, theta_deg=o.theta, stage_xy=at + [1.0, 0.0])
+        assert np.all(np.isfinite(moved))
+
+
+def test_theta_mapping_needs_a_rotation_centre() -> None:
+    with pytest.raises(InvalidInputError, match="needs a rotation centre"):
+        _SOLUTION.calibration.pixel_to_stage([1.0, 2.0], theta_deg=10.0)
+
+
+def test_existing_calibration_is_kept_under_its_time(tmp_path: Path, solution) -> None:
+    p = tmp_path / "calibration.json"
+    write_calibration(p, solution.data)
+    first = p.read_text()
+    newer = {**solution.data, "created": "2030-01-01T00:00:00+00:00"}
+    backup = write_calibration(p, newer)
+    stamp = solution.data["created"].replace("-", "").replace(":", "")[:15]
+    assert backup is not None and backup.name == f"calibration.{stamp}.json"
+    assert backup.read_text() == first
+    assert json.loads(p.read_text())["created"] == "2030-01-01T00:00:00+00:00"
+    again = write_calibration(p, newer)
+    assert again is not None and again != backup and again.exists()
+
+
+def test_invalid_calibration_files_are_named(tmp_path: Path, solution) -> None:
+    p = tmp_path / "c.json"
+    p.write_text('{"schema": "calib.calibration",\n "x": }')
+    with pytest.raises(CalibrationFileError, match=r"c.json:2:\d+: invalid JSON"):
+        load(p)
+    p.write_text(json.dumps({**solution.data, "schema_version": 2}))
+    with pytest.raises(CalibrationFileError, match="unsupported schema_version 2"):
+        load(p)
+    p.write_text(json.dumps({"schema": "other"}))
+    with pytest.raises(CalibrationFileError, match="not a calibration file"):
+        load(p)
+    with pytest.raises(CalibrationFileError, match="no such calibration file"):
+        load(tmp_path / "missing.json")
+    d = {k: v for k, v in solution.data.items() if k != "sigma"}
+    with pytest.raises(CalibrationFileError, match="missing key"):
+        Calibration(d)
+
+
+def test_summary_mentions_model_and_rms(solution) -> None:
+    s = solution.calibration.summary()
+    assert "stage_T_pixel" in s and "similarity" in s and "µm" in s
+    assert math.isfinite(solution.calibration.rms)

@@ -1,0 +1,186 @@
+"""Cell configuration: loading, validation errors that name file and key, the shipped configs."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from calib.config import (
+    Config,
+    default_config_path,
+    load_config,
+    parse_config,
+    reference_table,
+)
+from calib.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parent.parent
+SIM = ROOT / "configs" / "sim.toml"
+
+MINIMAL = """
+[stage]
+port = "/dev/ttyUSB0"
+[stage.limits]
+x = [0, 300]
+y = [0, 200]
+[camera]
+source = "opencv"
+[mark]
+size_mm = 5.0
+[pattern]
+x = [10, 20]
+y = [10, 20]
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "cell.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def test_default_config_is_the_simulated_cell() -> None:
+    cfg = load_config(default_config_path())
+    assert isinstance(cfg, Config)
+    assert cfg.is_simulated and cfg.camera.source == "sim" and cfg.sim is not None
+
+
+def test_packaged_default_config_is_identical_to_configs_sim_toml() -> None:
+    packaged = ROOT / "calib" / "configs" / "sim.toml"
+    assert packaged.read_bytes() == SIM.read_bytes()
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.toml")), ids=lambda p: p.name)
+def test_every_shipped_config_is_valid(path: Path) -> None:
+    cfg = load_config(path)
+    assert cfg.sha256 and cfg.path == path.resolve()
+
+
+def test_minimal_config_fills_defaults() -> None:
+    cfg = parse_config(MINIMAL, path="cell.toml")
+    assert cfg.stage.driver == "grbl" and cfg.stage.baud == 115200
+    assert cfg.pattern.nx == 5 and cfg.pattern.frames_per_point == 3
+    assert cfg.fit.model == "auto" and cfg.fit.mirror == "auto"
+    assert cfg.mount.mode == "fixed_camera"
+    assert cfg.stage.limits.x == (0.0, 300.0) and cfg.stage.limits.theta is None
+    assert cfg.sim is None
+
+
+def test_config_hash_changes_with_the_text() -> None:
+    a = parse_config(MINIMAL)
+    b = parse_config(MINIMAL + "\n[cell]\nname = 'other'\n")
+    assert a.sha256 != b.sha256 and len(a.sha256) == 64
+
+
+@pytest.mark.parametrize(
+    ("edit", "key", "expected"),
+    [
+        (("x = [0, 300]", "x = [0, 300]\nz = [0, 10]"), "stage.limits.z", "unknown key"),
+        (('port = "/dev/ttyUSB0"', 'port = "/dev/ttyUSB0"\nbaud = "fast"'), "stage.baud",
+         "expected an integer"),
+        (("size_mm = 5.0", "size_mm = -1.0"), "mark.size_mm", "> 0"),
+        (("[pattern]", "[pattern]\nnx = 1"), "pattern.nx", "≥ 2"),
+        (("x = [10, 20]", "x = [20, 10]"), "pattern.x", "lo < hi"),
+        (("x = [10, 20]", "x = [10, 400]"), "pattern.x", "inside `stage.limits.x`"),
+        (('source = "opencv"', 'source = "webcam"'), "camera.source",
+         'one of "sim", "opencv", "folder"'),
+        (("[pattern]", "[pattern]\nshuffle = 1"), "pattern.shuffle", "boolean"),
+        (("[pattern]", "[pattern]\ntheta_deg = [-30, 0, 30]"), "pattern.theta_deg",
+         "stage.limits.theta"),
+        (("[mark]", "[fit]\nmodel = 'quadratic'\n[mark]"), "fit.model", "one of"),
+        (("[mark]", "[fit]\nmirror = 'yes'\n[mark]"), "fit.mirror", 'one of "auto", true, false'),
+        (("[mark]", "[fit]\nmodel = 'rigid_scale'\n[mark]"), "fit.scale", "known λ"),
+        (("[mark]", "[stage.x]\n[mark]"), "stage.x", "unknown key"),
+        (("size_mm = 5.0\n", ""), "mark.size_mm", "missing required key"),
+        (('port = "/dev/ttyUSB0"', 'port = "/dev/ttyUSB0"\nfeed_mm_min = 9000.0'),
+         "stage.feed_mm_min", "max_feed_mm_min"),
+        (('source = "opencv"', 'source = "sim"'), "camera.source", "go together"),
+        (('port = "/dev/ttyUSB0"', 'port = "sim://x"'), "camera.source", "go together"),
+    ],
+)
+def test_invalid_value_names_file_key_and_expectation(
+    tmp_path: Path, edit: tuple[str, str], key: str, expected: str
+) -> None:
+    old, new = edit
+    assert old in MINIMAL
+    path = write(tmp_path, MINIMAL.replace(old, new, 1))
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    msg = str(info.value)
+    assert str(path) in msg
+    assert f"`{key}`" in msg
+    assert expected in msg
+
+
+def test_simulated_port_without_sim_table_is_an_error() -> None:
+    text = MINIMAL.replace('port = "/dev/ttyUSB0"', 'port = "sim://a"').replace(
+        'source = "opencv"', 'source = "sim"'
+    )
+    with pytest.raises(ConfigError, match=r"`sim`: .*\[sim\] table"):
+        parse_config(text, path="c.toml")
+
+
+def test_toml_syntax_error_names_file_and_line(tmp_path: Path) -> None:
+    path = write(tmp_path, MINIMAL + "\n[pattern\n")
+    with pytest.raises(ConfigError, match=rf"{re.escape(str(path))}: TOML syntax error: .*line"):
+        load_config(path)
+
+
+def test_missing_file_is_a_config_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="configuration file not found"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_missing_required_table_is_named() -> None:
+    text = MINIMAL.replace("[mark]\nsize_mm = 5.0\n", "")
+    with pytest.raises(ConfigError, match=r"`mark`: missing required table \[mark\]"):
+        parse_config(text, path="c.toml")
+
+
+def test_theta_points_need_three_angles_inside_the_limits() -> None:
+    base = MINIMAL.replace("y = [0, 200]", "y = [0, 200]\ntheta = [-90, 90]")
+    parse_config(base + "", path="c.toml")
+    with pytest.raises(ConfigError, match=r"`pattern.theta_deg`: angles \[120.0\] lie outside"):
+        parse_config(base.replace("[pattern]", "[pattern]\ntheta_deg = [0, 30, 120]"))
+    with pytest.raises(ConfigError, match="at least 3 different angles"):
+        parse_config(base.replace("[pattern]", "[pattern]\ntheta_deg = [0, 30, 30]"))
+
+
+def test_relative_paths_resolve_against_the_config_file(tmp_path: Path) -> None:
+    (tmp_path / "imgs").mkdir()
+    text = MINIMAL.replace('source = "opencv"', 'source = "folder"\nfolder = "imgs"')
+    cfg = load_config(write(tmp_path, text))
+    assert cfg.resolve(cfg.camera.folder) == (tmp_path / "imgs").resolve()
+    text = MINIMAL.replace('source = "opencv"', 'source = "folder"\nfolder = "missing"')
+    with pytest.raises(ConfigError, match=r"`camera.folder`: folder .*missing does not exist"):
+        load_config(write(tmp_path, text, "b.toml"))
+
+
+def test_reference_table_has_one_row_per_key_and_is_in_the_readme() -> None:
+    table = reference_table()
+    keys = re.findall(r"^\| `([a-z_.]+)` \|", table, flags=re.M)
+    assert "stage.limits.x" in keys and "sim.truth.scale" in keys and "pattern.theta_deg" in keys
+    assert len(keys) == len(set(keys))
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    missing = [k for k in keys if f"`{k}`" not in readme]
+    assert not missing, f"README configuration reference lacks {missing}"
+
+
+def test_every_key_of_the_sim_config_is_documented() -> None:
+    import tomllib
+
+    def walk(d: dict, prefix: str = "") -> list[str]:
+        out = []
+        for k, v in d.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict) and key not in ("sim.controller", "sim.faults"):
+                out += walk(v, key + ".")
+            else:
+                out.append(key)
+        return out
+
+    keys = set(re.findall(r"^\| `([a-z_.]+)` \|", reference_table(), flags=re.M))
+    used = walk(tomllib.loads(SIM.read_text()))
+    assert set(used) <= keys
