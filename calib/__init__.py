@@ -33,20 +33,19 @@ from calib.errors import (
     UnknownFrameError,
     WrongIdError,
 )
+from calib.fit import FitResult, ModelComparison, compare_models, fit
 from calib.frames import FrameGraph, LoopClosure
 from calib.transform import Points, Transform2D, compose
 
 __version__ = "0.1.0"
 
-# Names served lazily from their modules, so `import calib` stays light (no OpenCV).
+# ``fit`` is imported eagerly above: it is both a submodule and the function, and the
+# function must win (``calib.fit(...)``). The rest is served lazily from its module, so
+# `import calib` stays light (no OpenCV, no scipy). ``calib.detect`` is the detection
+# subpackage (its function is ``calib.detect.detect``).
 _LAZY: dict[str, str] = {
-    "fit": "calib.fit",
-    "FitResult": "calib.fit",
-    "compare_models": "calib.fit",
-    "ModelComparison": "calib.fit",
     "fit_circle": "calib.circle",
     "CircleFit": "calib.circle",
-    "detect": "calib.detect",
     "detect_one": "calib.detect",
     "Detection": "calib.detect",
     "load": "calib.calibration",
@@ -75,11 +74,18 @@ __all__ = [
     "ConfigError",
     "RecordingError",
     "CalibrationFileError",
+    "fit",
+    "FitResult",
+    "compare_models",
+    "ModelComparison",
+    "detect",
     *_LAZY,
 ]
 
 
 def __getattr__(name: str) -> Any:
+    if name == "detect":
+        return importlib.import_module("calib.detect")
     module = _LAZY.get(name)
     if module is None:
         raise AttributeError(f"module 'calib' has no attribute {name!r}")
