@@ -331,17 +331,9 @@ class SimController:
                 raise SimDisconnected("simulated controller: link is down")
             now = self._now()
             for b in bytes(data):
-                if b == 0x3F:  # ?
-                    self._status_report(now)
-                elif b == 0x21:  # !
-                    self._feed_hold(now)
-                elif b == 0x7E:  # ~
-                    self._cycle_start(now)
-                elif b == 0x18:
-                    self._soft_reset(now)
-                elif b >= 0x80:
-                    continue  # extended realtime commands: ignored
-                elif b in (0x0A, 0x0D):
+                if self._realtime(b, now):
+                    continue
+                if b in (0x0A, 0x0D):
                     if self._rx:
                         self._pending.append(self._rx.decode("ascii", errors="replace"))
                         self._rx.clear()
@@ -393,6 +385,31 @@ class SimController:
             return self._wall_until_next_event()
 
     # ------------------------------------------------------------------- internals
+    def _realtime(self, b: int, now: float) -> bool:
+        """Handle a realtime byte; False if ``b`` is an ordinary character."""
+        if b == 0x3F:  # ?
+            self._status_report(now)
+        elif b == 0x21:  # !
+            self._feed_hold(now)
+        elif b == 0x7E:  # ~
+            self._cycle_start(now)
+        elif b == 0x18:
+            self._soft_reset(now)
+        elif b < 0x80:
+            return False
+        return True  # (extended realtime commands >= 0x80 are ignored)
+
+    def _emit_banner(self) -> None:
+        self._emit("")
+        self._emit(f"Grbl {self.version} ['$' for help]")
+        if self._state == "Alarm":
+            self._emit("[MSG:'$H'|'$X' to unlock]")
+
+    def _soft_limit(self, t: float, target: np.ndarray) -> np.ndarray | None:
+        """A target outside the travel: GRBL alarms (ALARM:2) and drops the move."""
+        self._alarm(t, 2)
+        return None
+
     def _now(self) -> float:
         return (self._clock() - self._t0) / self.time_scale
 
@@ -546,10 +563,7 @@ class SimController:
         self._settle = None
         if self._state != "Alarm":
             self._state = "Idle"
-        self._emit("")
-        self._emit(f"Grbl {self.version} ['$' for help]")
-        if self._state == "Alarm":
-            self._emit("[MSG:'$H'|'$X' to unlock]")
+        self._emit_banner()
 
     def _power_glitch(self, t: float) -> None:
         true = self._true(t)
@@ -565,10 +579,7 @@ class SimController:
         self._modal_reset()
         self._state = "Alarm" if self.homing_enabled else "Idle"
         self._alarm_code = None
-        self._emit("")
-        self._emit(f"Grbl {self.version} ['$' for help]")
-        if self._state == "Alarm":
-            self._emit("[MSG:'$H'|'$X' to unlock]")
+        self._emit_banner()
 
     def _link_down(self, t: float) -> None:
         self._freeze(t)
@@ -913,8 +924,10 @@ class SimController:
         if self.soft_limits and (
             np.any(target < self._lo - 1e-9) or np.any(target > self._hi + 1e-9)
         ):
-            self._alarm(t, 2)
-            return
+            clipped = self._soft_limit(t, target)
+            if clipped is None:
+                return
+            target = clipped
         feed = math.inf if mode == 0 else float(self._feed or 0.0)
         self._planner.append(_Block("move", target, feed, line))
         self._plan_pos = target

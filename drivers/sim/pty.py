@@ -51,7 +51,10 @@ class PtyServer:
         self._master, self._slave = master, slave
         self.path = os.ttyname(slave)
         self.controller.output_listeners.append(self._wake)
-        self.controller.connect()
+        if self.reset_on_open:
+            self.controller.host_flush_input()  # the banner comes when a client opens it
+        else:
+            self.controller.connect()
         self._thread = threading.Thread(target=self._serve, name="sim-pty", daemon=True)
         self._thread.start()
         return self.path

@@ -1,0 +1,483 @@
+"""Generic G-code stage driver (Marlin, Smoothieware, and whatever else a dialect describes).
+
+The firmware is a :class:`GcodeDialect`: the commands to send and the patterns that
+recognise replies. A new firmware is a new dialect (a mapping in the configuration, based
+on a preset), not new code::
+
+    GcodeStage(url, limits=..., dialect={"base": "marlin", "position_pattern": r"..."})
+
+Motion completion: ``G1 ...`` (``ok`` = queued), then the wait command (``M400``: its
+``ok`` comes when the planner is empty and motion has stopped; its timeout scales with
+the predicted move time), then the position query (``M114``) whose reply must equal the
+target within ``tolerance_mm`` (a controller that clamps a move to its own endstops is
+caught here), then ``settle_s`` and a final read-back. There are no realtime bytes: the
+stop commands (``M410`` quickstop for Marlin) lose the position, so :meth:`home` is needed
+after a stop.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import re
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from drivers.base import Limits, Position, Stage, format_coordinate
+from drivers.errors import (
+    CommandError,
+    LimitError,
+    StageAlarmError,
+    StageConfigError,
+    StageDisconnectedError,
+    StageError,
+    StageResetError,
+    StageTimeoutError,
+)
+from drivers.motion import move_profile
+from drivers.transport import LineTransport
+
+__all__ = ["GcodeDialect", "DIALECTS", "GcodeStage"]
+
+_NUM = r"[-+]?\d+(?:\.\d+)?"
+
+
+@dataclass(frozen=True)
+class GcodeDialect:
+    """Commands and reply patterns of a G-code firmware (regular expressions, ``re.search``).
+
+    Attributes
+    ----------
+    name : str
+    banner_pattern : str or None
+        A line the controller prints after a reset (``None``: it prints nothing we rely on).
+    ok_pattern : str
+        Confirms a command (may also carry data, as Smoothieware's ``ok C: X:...``).
+    error_pattern : str
+        A rejected command; group ``message`` if present is quoted in the error.
+    ok_after_error : bool
+        Whether an ``ok`` still follows an error line (Marlin: yes).
+    halt_pattern : str or None
+        The controller halted (kill, emergency stop): raises :class:`StageAlarmError`.
+    busy_pattern : str or None
+        Keep-alive lines during long commands (ignored).
+    position_query, wait_command, home_command : str
+        ``M114``, ``M400``, ``G28`` for Marlin.
+    position_pattern : str
+        Finds the position in the query's reply; named groups ``x``, ``y`` and optionally
+        ``theta``. ``{theta_axis}`` is replaced by the θ axis letter. The first match wins
+        (Marlin's ``Count X:...`` step counts come later on the line).
+    move_command : str
+        ``G1`` (``G0`` would ignore the feed).
+    stop_commands : tuple of str
+        Sent by :meth:`GcodeStage.stop`; replies are not required.
+    startup_commands : tuple of str
+        Sent after open and after homing.
+    """
+
+    name: str
+    banner_pattern: str | None = r"^start$"
+    ok_pattern: str = r"^ok\b"
+    error_pattern: str = r"^(?:Error|error|!!):?\s*(?P<message>.*)$"
+    ok_after_error: bool = True
+    unknown_command_pattern: str | None = r'^echo:Unknown command:\s*"?(?P<message>[^"]*)"?'
+    halt_pattern: str | None = r"kill\(\) called|Printer halted"
+    busy_pattern: str | None = r"^echo:busy"
+    position_query: str = "M114"
+    position_pattern: str = (
+        rf"X:\s*(?P<x>{_NUM})\s+Y:\s*(?P<y>{_NUM})"
+        rf"(?:.*?\b{{theta_axis}}:\s*(?P<theta>{_NUM}))?"
+    )
+    wait_command: str = "M400"
+    home_command: str = "G28"
+    move_command: str = "G1"
+    stop_commands: tuple[str, ...] = ("M410",)
+    startup_commands: tuple[str, ...] = ("G21", "G90")
+
+    def compiled(self, theta_axis: str) -> dict[str, re.Pattern[str] | None]:
+        """The patterns compiled; raises :class:`StageConfigError` naming a bad one."""
+        out: dict[str, re.Pattern[str] | None] = {}
+        for f in ("banner_pattern", "ok_pattern", "error_pattern", "unknown_command_pattern",
+                  "halt_pattern", "busy_pattern", "position_pattern"):
+            text = getattr(self, f)
+            if text is None:
+                out[f] = None
+                continue
+            if f == "position_pattern":
+                text = text.replace("{theta_axis}", re.escape(theta_axis))
+            try:
+                out[f] = re.compile(text)
+            except re.error as exc:
+                raise StageConfigError(
+                    f"dialect {self.name!r}: {f} is not a valid regular expression: {exc}"
+                ) from None
+        pp = out["position_pattern"]
+        assert pp is not None
+        if not {"x", "y"} <= set(pp.groupindex):
+            raise StageConfigError(
+                f"dialect {self.name!r}: position_pattern needs named groups x and y"
+            )
+        return out
+
+    @classmethod
+    def from_config(cls, value: str | Mapping[str, Any] | GcodeDialect) -> GcodeDialect:
+        """A preset name, a dialect, or a mapping ``{"base": preset, field: value, ...}``."""
+        if isinstance(value, GcodeDialect):
+            return value
+        if isinstance(value, str):
+            if value not in DIALECTS:
+                raise StageConfigError(
+                    f"unknown G-code dialect {value!r}; presets: {sorted(DIALECTS)}"
+                )
+            return DIALECTS[value]
+        m = dict(value)
+        base = DIALECTS.get(m.pop("base", "marlin"))
+        if base is None:
+            raise StageConfigError(f"dialect base must be one of {sorted(DIALECTS)}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(m) - names
+        if unknown:
+            raise StageConfigError(
+                f"dialect: unknown key(s) {sorted(unknown)}; known: {sorted(names)}"
+            )
+        for k in ("stop_commands", "startup_commands"):
+            if k in m:
+                m[k] = tuple(m[k])
+        m.setdefault("name", f"{base.name}+custom")
+        return dataclasses.replace(base, **m)
+
+
+DIALECTS: dict[str, GcodeDialect] = {
+    "marlin": GcodeDialect(name="marlin"),
+    "smoothieware": GcodeDialect(
+        name="smoothieware",
+        banner_pattern=r"^Smoothie",
+        error_pattern=r"^(?:error|Error):?\s*(?P<message>.*)$",
+        ok_after_error=False,
+        unknown_command_pattern=None,
+        halt_pattern=r"^!!|^ALARM",
+        busy_pattern=None,
+        stop_commands=("M112", "M999"),
+    ),
+}
+
+
+class GcodeStage(Stage):
+    """A stage on a Marlin/Smoothieware-style controller.
+
+    Parameters
+    ----------
+    url : str
+        Device path or pyserial URL.
+    limits : Limits or mapping
+        Soft limits and max feed; ``limits.theta`` set enables θ on ``theta_axis``.
+    dialect : str, GcodeDialect or mapping
+        ``"marlin"`` (default), ``"smoothieware"``, or a mapping with ``base`` and overrides.
+    baudrate, settle_s, feed, tolerance_mm, theta_axis :
+        As for :class:`drivers.grbl.GrblStage`.
+    max_rate_mm_min, accel_mm_s2 : float
+        Used to predict move times for the wait timeout (the firmware's M203 / M201).
+    banner_timeout_s, command_timeout_s, home_timeout_s : float
+        Wall-clock limits; every timeout raises :class:`StageTimeoutError` naming the command.
+    move_timeout_factor, move_timeout_margin_s : float
+        The wait command times out after ``factor * predicted + margin`` seconds.
+    time_scale : float
+        Multiplies predicted move times (for a simulator running faster than real time).
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        limits: Limits | Mapping[str, Any],
+        dialect: str | Mapping[str, Any] | GcodeDialect = "marlin",
+        baudrate: int = 115200,
+        settle_s: float = 0.0,
+        feed: float | None = None,
+        tolerance_mm: float = 0.01,
+        theta_axis: str = "A",
+        max_rate_mm_min: float = 6000.0,
+        accel_mm_s2: float = 1000.0,
+        banner_timeout_s: float = 2.5,
+        command_timeout_s: float = 2.0,
+        home_timeout_s: float = 60.0,
+        move_timeout_factor: float = 2.0,
+        move_timeout_margin_s: float = 1.0,
+        time_scale: float = 1.0,
+    ) -> None:
+        self.limits = Limits.from_mapping(limits)
+        self.url = url
+        self.dialect = GcodeDialect.from_config(dialect)
+        if not (isinstance(theta_axis, str) and len(theta_axis) == 1 and theta_axis.isalpha()):
+            raise StageConfigError(f"GcodeStage option theta_axis must be a letter, "
+                                   f"got {theta_axis!r}")
+        self.theta_axis = theta_axis.upper()
+        self._re = self.dialect.compiled(self.theta_axis)
+        for name, v in (("settle_s", settle_s), ("banner_timeout_s", banner_timeout_s),
+                        ("move_timeout_margin_s", move_timeout_margin_s)):
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise StageConfigError(f"GcodeStage option {name} must be >= 0, got {v!r}")
+        for name, v in (("tolerance_mm", tolerance_mm), ("max_rate_mm_min", max_rate_mm_min),
+                        ("accel_mm_s2", accel_mm_s2), ("command_timeout_s", command_timeout_s),
+                        ("home_timeout_s", home_timeout_s),
+                        ("move_timeout_factor", move_timeout_factor),
+                        ("time_scale", time_scale)):
+            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
+                raise StageConfigError(f"GcodeStage option {name} must be > 0, got {v!r}")
+        self.settle_s = float(settle_s)
+        self.feed = self.limits.max_feed if feed is None else float(feed)
+        try:
+            self.limits.check_move(self.limits.x[0], self.limits.y[0], feed=self.feed)
+        except LimitError as exc:
+            raise StageConfigError(f"GcodeStage option feed: {exc}") from None
+        self.tolerance_mm = float(tolerance_mm)
+        self.max_rate_mm_min = float(max_rate_mm_min)
+        self.accel_mm_s2 = float(accel_mm_s2)
+        self.banner_timeout_s = float(banner_timeout_s)
+        self.command_timeout_s = float(command_timeout_s)
+        self.home_timeout_s = float(home_timeout_s)
+        self.move_timeout_factor = float(move_timeout_factor)
+        self.move_timeout_margin_s = float(move_timeout_margin_s)
+        self.time_scale = float(time_scale)
+        self.transport = LineTransport(url, baudrate=baudrate)
+        self.messages: collections.deque[str] = collections.deque(maxlen=50)
+        self.stats: dict[str, int] = collections.Counter()
+        self._commanded: Position | None = None
+        self._needs_home: str | None = None
+        self._pending: tuple[str, float, Position] | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    @property
+    def is_open(self) -> bool:
+        """True while the port is open."""
+        return self.transport.is_open
+
+    def open(self) -> None:
+        """Open the port, wait for the banner (if the dialect has one), send startup commands."""
+        if self.is_open:
+            return
+        self.transport.open()
+        try:
+            banner = self._re["banner_pattern"]
+            if banner is not None:
+                deadline = time.monotonic() + self.banner_timeout_s
+                while (remaining := deadline - time.monotonic()) > 0:
+                    line = self.transport.read_line(remaining)
+                    if line is not None and banner.search(line):
+                        break
+            self.transport.pending_lines()  # configuration echo after the banner
+            for c in self.dialect.startup_commands:
+                self._command(c)
+            self._needs_home = None
+            self._commanded = self.position()
+        except BaseException:
+            self.transport.close()
+            raise
+
+    def close(self) -> None:
+        """Close the port."""
+        self._pending = None
+        self.transport.close()
+
+    # ---------------------------------------------------------------- commands
+    def _command(self, line: str, timeout: float | None = None) -> list[str]:
+        """Send ``line``; return every line up to and including the confirming one."""
+        for stale in self.transport.pending_lines():
+            self._unsolicited(stale)
+        self.transport.discard_partial()
+        limit = self.command_timeout_s if timeout is None else timeout
+        self.transport.write_line(line)
+        self.stats["commands"] += 1
+        deadline = time.monotonic() + limit
+        got: list[str] = []
+        error: str | None = None
+        while True:
+            text = self.transport.read_line(deadline - time.monotonic())
+            if text is None:
+                if error is not None:
+                    break
+                raise StageTimeoutError(f"{self.url}: no reply to {line!r} within {limit:.2f} s")
+            got.append(text)
+            if self._re["halt_pattern"] is not None and self._re["halt_pattern"].search(text):
+                raise StageAlarmError(f"{self.url}: controller halted on {line!r}: {text}")
+            if self._re["busy_pattern"] is not None and self._re["busy_pattern"].search(text):
+                continue
+            uc = self._re["unknown_command_pattern"]
+            m = self._re["error_pattern"].search(text) or (uc.search(text) if uc else None)
+            if m is not None and error is None:
+                msg = m.groupdict().get("message") or text
+                error = f"{self.url}: {line!r} rejected: {msg.strip()}"
+                if not self.dialect.ok_after_error:
+                    break
+                continue
+            if self._re["ok_pattern"].search(text):
+                break
+        if error is not None:
+            raise CommandError(error)
+        return got
+
+    def _unsolicited(self, line: str) -> None:
+        self.messages.append(line)
+        if self._re["halt_pattern"] is not None and self._re["halt_pattern"].search(line):
+            raise StageAlarmError(f"{self.url}: controller halted: {line}")
+        banner = self._re["banner_pattern"]
+        if banner is not None and banner.search(line):
+            self._needs_home = "the controller reset unexpectedly"
+            self._commanded = None
+            raise StageResetError(f"{self.url}: the controller reset unexpectedly ({line!r}); "
+                                  "home() before moving")
+
+    def _parse_position(self, lines: Sequence[str], query: str) -> Position:
+        pat = self._re["position_pattern"]
+        assert pat is not None
+        for text in lines:
+            m = pat.search(text)
+            if m is not None:
+                th = m.groupdict().get("theta")
+                theta = float(th) if th is not None and self.limits.theta is not None else None
+                if self.limits.theta is not None and theta is None:
+                    raise StageConfigError(
+                        f"{self.url}: no {self.theta_axis} axis in the reply to {query!r} "
+                        f"({text!r}) but limits.theta is set"
+                    )
+                return Position(float(m.group("x")), float(m.group("y")), theta)
+        from drivers.errors import ProtocolError
+
+        raise ProtocolError(
+            f"{self.url}: no position matching the dialect's position_pattern in the reply to "
+            f"{query!r}: {list(lines)!r}"
+        )
+
+    def position(self) -> Position:
+        """Query the position (``M114``)."""
+        self._require_open()
+        q = self.dialect.position_query
+        return self._parse_position(self._command(q), q)
+
+    def _require_open(self) -> None:
+        if not self.is_open:
+            raise StageDisconnectedError(f"{self.url}: stage is not open (call open())")
+
+    def home(self) -> Position:
+        """Home (``G28``), send the startup commands, return the position."""
+        self._require_open()
+        try:
+            self._command(self.dialect.home_command, timeout=self.home_timeout_s)
+            for c in self.dialect.startup_commands:
+                self._command(c)
+            self._needs_home = None
+            self._commanded = self.position()
+            return self._commanded
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+
+    def move_line(self, x: float, y: float, theta: float | None, feed: float) -> str:
+        """The G-code line of a move (after the limit check); never outside the limits."""
+        parts = [self.dialect.move_command, "X" + format_coordinate(x, *self.limits.x),
+                 "Y" + format_coordinate(y, *self.limits.y)]
+        if theta is not None and self.limits.theta is not None:
+            parts.append(self.theta_axis + format_coordinate(theta, *self.limits.theta))
+        parts.append("F" + format_coordinate(feed, 1e-3, self.limits.max_feed, decimals=3))
+        return " ".join(parts)
+
+    def predict_move_s(self, start: Position, target: Position, feed: float) -> float:
+        """Predicted motion time (s) with the configured rate and acceleration."""
+        d = [target.x - start.x, target.y - start.y]
+        if self.limits.theta is not None:
+            t0 = start.theta or 0.0
+            d.append((target.theta if target.theta is not None else t0) - t0)
+        n = len(d)
+        return move_profile(np.array(d), feed, [self.max_rate_mm_min] * n,
+                            [self.accel_mm_s2] * n).duration
+
+    def move_to(
+        self,
+        x: float,
+        y: float,
+        theta: float | None = None,
+        *,
+        feed: float | None = None,
+        wait: bool = True,
+    ) -> Position:
+        """Move to (x, y[, θ]); see :meth:`Stage.move_to`. Refused before sending if outside."""
+        self.limits.check_move(x, y, theta, feed)
+        f = self.feed if feed is None else float(feed)
+        self._require_open()
+        if self._needs_home:
+            raise StageResetError(f"{self.url}: {self._needs_home}; call home() first")
+        th = None if theta is None else float(theta)
+        line = self.move_line(float(x), float(y), th, f)
+        try:
+            start = self._commanded or self.position()
+            target = Position(float(x), float(y), th if th is not None else start.theta)
+            predicted = self.predict_move_s(start, target, f) * self.time_scale
+            self._pending = (line, predicted, target)
+            self._command(line)
+            self._commanded = target
+            if not wait:
+                return target
+            return self._wait_complete()
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+
+    def wait_until_complete(self, timeout: float | None = None) -> Position:
+        """Block until the last move is complete and settled; return the read-back position."""
+        self._require_open()
+        try:
+            return self._wait_complete(timeout)
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+
+    def _wait_complete(self, timeout: float | None = None) -> Position:
+        if self._pending is None:
+            return self.position()
+        line, predicted, target = self._pending
+        limit = (timeout if timeout is not None
+                 else predicted * self.move_timeout_factor + self.move_timeout_margin_s)
+        try:
+            self._command(self.dialect.wait_command, timeout=limit)
+        except StageTimeoutError as exc:
+            raise StageTimeoutError(f"{exc} (waiting for {line!r}, predicted "
+                                    f"{predicted:.3f} s)") from None
+        pos = self.position()
+        if pos.distance_to(target) > self.tolerance_mm:
+            raise CommandError(
+                f"{self.url}: after {line!r} the controller reports {pos}, not the target "
+                f"{target} (clamped by its own endstops?)"
+            )
+        if self.settle_s > 0:
+            time.sleep(self.settle_s)
+            pos = self.position()
+        self._pending = None
+        return pos
+
+    def stop(self) -> None:
+        """Send the dialect's stop commands (Marlin ``M410``); re-home afterwards."""
+        self._require_open()
+        self._pending = None
+        self._commanded = None
+        for c in self.dialect.stop_commands:
+            try:
+                self._command(c, timeout=min(self.command_timeout_s, 1.0))
+            except (StageTimeoutError, CommandError, StageAlarmError):
+                pass
+        self._needs_home = "the stage was stopped without deceleration (position lost)"
+
+    def _abort(self, exc: BaseException) -> None:
+        self._pending = None
+        self._commanded = None
+        if isinstance(exc, LimitError | StageDisconnectedError) or not self.is_open:
+            return
+        try:
+            self.stop()
+        except StageError as err:
+            self.messages.append(f"stop after {type(exc).__name__} failed: {err}")
+            self._needs_home = f"stopping after {type(exc).__name__} failed"
