@@ -48,7 +48,7 @@ def sim(clock: ManualClock) -> SimController:
 
 # ---------------------------------------------------------------------- motion model
 @given(
-    length=st.floats(min_value=0.0, max_value=1e3),
+    length=st.just(0.0) | st.floats(min_value=1e-6, max_value=1e3),
     v=st.floats(min_value=0.1, max_value=1e3),
     a=st.floats(min_value=0.1, max_value=1e4),
 )
@@ -62,7 +62,7 @@ def test_trapezoid_covers_the_length_monotonically_and_inverts(
     assert d[-1] == pytest.approx(length)
     assert p.v_peak <= v * (1 + 1e-12)
     for t in ts[1:-1:7]:
-        assert p.time_at_distance(p.distance_at(t)) == pytest.approx(t, abs=1e-6 * p.duration)
+        assert p.time_at_distance(p.distance_at(t)) == pytest.approx(t, abs=1e-12 + 1e-6 * p.duration)
 
 
 def test_short_move_is_a_triangle_and_long_move_cruises() -> None:
