@@ -1,0 +1,109 @@
+"""``calib check --calibration FILE``: is a stored calibration still good?"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add the ``check`` subcommand."""
+    p = subparsers.add_parser(
+        "check",
+        help="drift check: revisit a few points and compare with a stored calibration",
+        description=(
+            "Visit 1..N stage positions spread over the field of view, measure the mark "
+            "(move, settle, capture, detect, as in a session), compare with where the stored "
+            "calibration predicts it, and print the drift in µm per point and overall. Exit "
+            "status 0 when every point is within tolerances.drift_mm, 1 when one exceeds it "
+            "(or the mark is not found), 2 on errors. The result is appended to "
+            "drift_history.jsonl beside the calibration (plotted by calib report)."
+        ),
+    )
+    p.add_argument("--config", metavar="CFG",
+                   help="cell configuration (default: the one the calibration was made with, "
+                        "else config.toml beside it, else the simulated cell)")
+    p.add_argument("--calibration", required=True, metavar="FILE",
+                   help="calibration.json (or its session folder)")
+    p.add_argument("--points", type=int, default=3, metavar="N",
+                   help="number of positions to visit (default 3)")
+    p.add_argument("--frames", type=int, default=None, metavar="K",
+                   help="frames averaged per position (default pattern.frames_per_point)")
+    p.add_argument("--tolerance-um", type=float, default=None, metavar="UM",
+                   help="override tolerances.drift_mm (µm)")
+    p.add_argument("--no-history", action="store_true",
+                   help="do not append the result to the history file")
+    p.add_argument("--json", action="store_true", help="print the history entry as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the subcommand; returns the exit status."""
+    import json
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from calib.calibration import load
+    from calib.drift import resolve_check_config, run_check
+    from calib.errors import InvalidInputError
+
+    if args.points < 1:
+        raise InvalidInputError(f"--points: expected at least 1, got {args.points}")
+    if args.frames is not None and args.frames < 1:
+        raise InvalidInputError(f"--frames: expected at least 1, got {args.frames}")
+    if args.tolerance_um is not None and not args.tolerance_um > 0:
+        raise InvalidInputError(f"--tolerance-um: expected a value > 0, got {args.tolerance_um}")
+    cal = load(args.calibration)
+    cfg = resolve_check_config(cal, args.config)
+    tol = None if args.tolerance_um is None else args.tolerance_um / 1000.0
+    console = Console(stderr=args.json)
+    console.print(f"[bold]calib check[/] {cal.path} (created {cal.created}) on cell "
+                  f"[cyan]{cfg.cell.name}[/] ({cfg.path})")
+    if cfg.sha256 != (cal.data.get("cell") or {}).get("config_sha256"):
+        console.print("[yellow]note:[/] the configuration differs from the one the "
+                      "calibration was made with")
+
+    def progress(p: dict) -> None:
+        s = p["stage"]
+        if p.get("pixel") is None:
+            console.print(f"  point {p['index'] + 1}: stage ({s[0]:.3f}, {s[1]:.3f}) mm: "
+                          f"[red]no mark[/] ({p['reason'][:120]})")
+        else:
+            d = p["drift_mm"] * 1000
+            console.print(f"  point {p['index'] + 1}: stage ({s[0]:.3f}, {s[1]:.3f}) mm: "
+                          f"drift {float((d ** 2).sum()) ** 0.5:.2f} µm")
+
+    out = run_check(cal, cfg, n_points=args.points, frames=args.frames,
+                    history=not args.no_history, tolerance_mm=tol, on_point=progress)
+    e = out.entry
+    tab = Table(box=None, header_style="bold")
+    for col in ("point", "stage x [mm]", "stage y [mm]", "u [px]", "v [px]", "dx [µm]",
+                "dy [µm]", "|d| [µm]", "1σ cal [µm]"):
+        tab.add_column(col, justify="right")
+    for j, p in enumerate(e["points"], start=1):
+        sig = p["sigma_mm"]
+        tab.add_row(str(j), f"{p['stage'][0]:.3f}", f"{p['stage'][1]:.3f}",
+                    f"{p['pixel'][0]:.2f}", f"{p['pixel'][1]:.2f}",
+                    f"{p['drift_mm'][0] * 1000:+.2f}", f"{p['drift_mm'][1] * 1000:+.2f}",
+                    f"{p['drift_norm_mm'] * 1000:.2f}",
+                    "—" if sig is None else f"{sig * 1000:.2f}")
+    console.print(tab)
+    tol_um = e["tolerance_mm"] * 1000
+    if out.result is not None:
+        r = out.result
+        console.print(f"drift: max {r.max_mm * 1000:.2f} µm, rms {r.rms_mm * 1000:.2f} µm, "
+                      f"common offset ({r.mean_mm[0] * 1000:+.2f}, {r.mean_mm[1] * 1000:+.2f}) "
+                      f"µm; tolerance {tol_um:g} µm")
+    if out.missing:
+        console.print(f"[red]{len(out.missing)} position(s) without a usable mark[/]")
+    if out.history_file is not None:
+        console.print(f"appended to [cyan]{out.history_file}[/]")
+    if out.passed:
+        console.print("[bold green]OK[/]: the calibration holds")
+    else:
+        console.print(f"[bold red]DRIFT[/]: exceeds the tolerance of {tol_um:g} µm"
+                      if out.result is not None and not out.result.passed
+                      else "[bold red]FAILED[/]: not every position could be measured")
+    if args.json:
+        print(json.dumps(e, allow_nan=False))
+    return 0 if out.passed else 1
