@@ -797,7 +797,12 @@ def _make_camera(cfg: Config, controller: Any, time_scale: float) -> Camera:
 # =============================================================================== session
 @dataclass
 class PointEvent:
-    """What the progress display (and test hooks) see after each committed point."""
+    """What the progress display (and test hooks) see after each committed point.
+
+    Because of the pipelining, the event for point i arrives when the stage has
+    already moved to point i+1 (and before that point is captured): a change made
+    by a hook (e.g. a simulated fault) takes effect from the move to point i+2.
+    """
 
     record: PointRecord
     done: int

@@ -1,0 +1,290 @@
+"""End-to-end sessions on the simulated cell: truth recovered, crash-safe, resumable, faults.
+
+Tolerance: a fit is accepted when every parameter error against the configured
+ground truth is below 4 of the estimator's own 1σ (a false alarm has a chance of
+about 6e-5 per parameter for a well-calibrated σ), and the error at each field
+corner is below 4 times the predicted 1σ there.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rich.console import Console
+
+from calib.calibration import load, schema_path
+from calib.cli import main
+from calib.config import load_config
+from calib.recording import Recording, read_poses
+from calib.session import PointEvent, run_session
+
+ROOT = Path(__file__).resolve().parent.parent
+SIM = (ROOT / "configs" / "sim.toml").read_text()
+FAST = {
+    "sim.time_scale": "0.01", "pattern.nx": "4", "pattern.ny": "4",
+    "pattern.frames_per_point": "2",
+}
+
+
+def config_text(base: str = SIM, **edits: str) -> str:
+    """``base`` with ``section.key = value`` lines replaced (or added to their section)."""
+    lines = base.splitlines()
+    for dotted, value in edits.items():
+        section, key = dotted.rsplit(".", 1)
+        current, done, insert_at = "", False, None
+        for i, line in enumerate(lines):
+            m = re.match(r"^\[([^\]]+)\]", line)
+            if m:
+                if current == section and insert_at is None:
+                    insert_at = i
+                current = m.group(1)
+                continue
+            if current == section and re.match(rf"^{re.escape(key)}\s*=", line):
+                lines[i] = f"{key} = {value}"
+                done = True
+                break
+        if not done:
+            if current == section and insert_at is None:
+                insert_at = len(lines)
+            if insert_at is None:
+                lines += [f"[{section}]", f"{key} = {value}"]
+            else:
+                lines.insert(insert_at, f"{key} = {value}")
+    return "\n".join(lines) + "\n"
+
+
+def write_config(tmp_path: Path, name: str = "cell.toml", base: str = SIM, **edits: str) -> Path:
+    p = tmp_path / name
+    p.write_text(config_text(base, **{**FAST, **edits}))
+    return p
+
+
+def assert_truth_recovered(data: dict) -> None:
+    tr = data["truth"]
+    z = tr["param_error_sigma"]
+    assert all(abs(z[k]) < 4.0 for k in ("x", "y", "theta_deg", "scale")), z
+    for e, s in zip(tr["corner_error_um"], tr["corner_sigma_um"], strict=True):
+        assert e < 4.0 * s, (tr["corner_error_um"], tr["corner_sigma_um"])
+
+
+def params(path: Path) -> np.ndarray:
+    d = json.loads(path.read_text())
+    return np.array([d["params"][k] for k in ("x", "y", "theta_deg", "scale")])
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory):
+    """An uninterrupted in-process session on the fast configuration."""
+    tmp = tmp_path_factory.mktemp("ref")
+    return run_session(write_config(tmp), out=tmp / "session", quiet=True)
+
+
+def test_full_session_over_a_pseudo_terminal_recovers_the_truth(tmp_path: Path) -> None:
+    import jsonschema
+
+    cfg = write_config(tmp_path, **{"sim.transport": '"pty"'})
+    res = run_session(cfg, out=tmp_path / "s", quiet=True)
+    data = json.loads(res.calibration_path.read_text())
+    jsonschema.validate(data, json.loads(schema_path().read_text()))
+    assert_truth_recovered(data)
+    assert data["mirrored"] and data["residuals"]["n_rejected"] == 0
+    assert data["cell"]["config_sha256"] == load_config(cfg).sha256
+    assert data["scale_check"]["ok"]
+    # θ points: the rotation centre is the θ position minus the mark's offset from the axis
+    rc = data["rotation_centre"]
+    expected = np.array([106.4, 104.9]) - np.array([0.8, 0.5])
+    err = np.abs(np.array(rc["stage"]) - expected)
+    assert np.all(err < 4 * np.array(rc["stage_sigma"]) + 1e-6), (rc, expected)
+    cal = load(res.calibration_path)
+    assert cal.rotation_centre is not None and cal.model == data["model"]
+
+
+def test_session_folder_holds_every_point_for_a_report(reference) -> None:
+    folder = reference.folder
+    rec = Recording.open(folder)
+    n = len(rec.plan)
+    assert sorted(rec.records) == list(range(n)) and rec.meta["status"] == "complete"
+    rows = read_poses(folder / "poses.csv")
+    assert len(rows) == 2 * n and all((folder / r.image).is_file() for r in rows)
+    r = rec.records[3]
+    assert r.true is not None and r.readback["x"] == pytest.approx(r.commanded["x"], abs=1e-3)
+    assert all(f.ok and len(f.corners) == 4 and f.side_px > 100 for f in r.frames)
+    assert r.scatter_px is not None and r.time
+    cal = json.loads(reference.calibration_path.read_text())
+    pts = {p["index"]: p for p in cal["points"]}
+    assert set(pts) == set(range(n))
+    assert all(p["residual_mm"] is not None for p in pts.values() if p["used"])
+    assert (folder / "config.toml").read_text() == config_text(SIM, **FAST)
+
+
+def test_interrupted_session_resumes_from_the_next_point_with_the_same_result(
+    tmp_path: Path, reference
+) -> None:
+    class Killed(Exception):
+        pass
+
+    def kill_after_5(ev: PointEvent) -> None:
+        if ev.record.index == 5:
+            raise Killed
+
+    cfg = write_config(tmp_path)
+    with pytest.raises(Killed):
+        run_session(cfg, out=tmp_path / "s", quiet=True, on_point=kill_after_5)
+    rec = Recording.open(tmp_path / "s")
+    assert sorted(rec.records) == list(range(6)) and rec.meta["status"] == "interrupted"
+    assert not (tmp_path / "s" / "calibration.json").exists()
+    seen: list[int] = []
+    res = run_session(resume=tmp_path / "s", quiet=True,
+                      on_point=lambda ev: seen.append(ev.record.index))
+    assert seen == list(range(6, len(rec.plan)))
+    np.testing.assert_allclose(params(res.calibration_path), params(reference.calibration_path),
+                               rtol=1e-12, atol=1e-12)
+    assert len(read_poses(tmp_path / "s" / "poses.csv")) == 2 * len(rec.plan)
+
+
+def test_sigkill_mid_session_loses_at_most_the_point_in_progress(
+    tmp_path: Path, reference
+) -> None:
+    cfg = write_config(tmp_path, **{"sim.time_scale": "0.5"})
+    out = tmp_path / "s"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "calib", "session", "--config", str(cfg),
+                             "--out", str(out), "-q"], env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 60
+        while len(list((out / "points").glob("p*.json"))) < 4:
+            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+            assert time.monotonic() < deadline, "session did not record 4 points in 60 s"
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    rec = Recording.open(out)  # every record left behind parses
+    done = sorted(rec.records)
+    assert done == list(range(len(done))) and 4 <= len(done) < len(rec.plan)
+    images = sorted(p.name for p in (out / "images").glob("*.png"))
+    recorded = {Path(f.image).name for r in rec.records.values() for f in r.frames}
+    assert recorded <= set(images)
+    assert len(set(images) - recorded) <= 2  # at most the frames of the point in progress
+    res = run_session(resume=out, quiet=True)
+    np.testing.assert_allclose(params(res.calibration_path), params(reference.calibration_path),
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_lost_steps_become_rejected_outliers(tmp_path: Path) -> None:
+    cfg = write_config(tmp_path, **{"pattern.theta_deg": "[]", "pattern.nx": "5",
+                                    "pattern.ny": "4"})
+    events: list[PointEvent] = []
+
+    def lose_steps_before_the_last_point(ev: PointEvent) -> None:
+        # called once point i is committed, with the stage already at point i+1
+        events.append(ev)
+        if ev.done == ev.total - 2:
+            ev.cell.controller.faults.set(lost_steps_mm=0.3)
+
+    buf = io.StringIO()
+    res = run_session(cfg, out=tmp_path / "s", console=Console(file=buf, width=200),
+                      on_point=lose_steps_before_the_last_point)
+    last = events[-1].record
+    assert last.true is not None
+    assert np.hypot(last.true["x"] - last.commanded["x"],
+                    last.true["y"] - last.commanded["y"]) == pytest.approx(0.3, abs=1e-6)
+    assert res.solution.result.rejected.tolist() == [last.index]
+    assert events[-1].outlier_mm == pytest.approx(0.3, abs=0.01)
+    warning = rf"point {last.index} .* is an outlier: (29\d|30\d)\.\d µm off"
+    assert re.search(warning, buf.getvalue())
+    assert_truth_recovered(res.solution.data)
+
+
+def test_disconnect_stops_cleanly_and_the_recording_survives(tmp_path: Path) -> None:
+    from drivers.errors import StageError
+
+    cfg = write_config(tmp_path, **{"pattern.theta_deg": "[]"})
+
+    def pull_the_cable_after_3(ev: PointEvent) -> None:
+        # point 3 is committed, the stage is at point 4: the move to point 5 breaks
+        if ev.record.index == 3:
+            ev.cell.controller.faults.set(disconnect_mid_move=True)
+
+    with pytest.raises(StageError):
+        run_session(cfg, out=tmp_path / "s", quiet=True, on_point=pull_the_cable_after_3)
+    rec = Recording.open(tmp_path / "s")
+    # point 4 was captured before the cable went: it is committed too
+    assert sorted(rec.records) == [0, 1, 2, 3, 4] and rec.meta["status"] == "interrupted"
+    assert len(read_poses(tmp_path / "s" / "poses.csv")) == 5 * 2
+    res = run_session(resume=tmp_path / "s", quiet=True)  # a new controller: link is back
+    assert len(Recording.open(tmp_path / "s").records) == len(rec.plan)
+    assert_truth_recovered(res.solution.data)
+
+
+def test_camera_on_stage_session_recovers_head_T_pixel(tmp_path: Path) -> None:
+    base = (ROOT / "configs" / "camera_on_stage.toml").read_text()
+    cfg = write_config(tmp_path, base=base)
+    res = run_session(cfg, out=tmp_path / "s", quiet=True)
+    data = res.solution.data
+    assert data["mount"]["mode"] == "camera_on_stage" and "head_T_pixel" in data["transforms"]
+    assert_truth_recovered(data)
+    cal = load(res.calibration_path)
+    p = data["points"][0]
+    np.testing.assert_allclose(cal.pixel_to_stage(p["pixel"], stage_xy=p["stage"]),
+                               [150.0, 100.0], atol=1e-3)
+
+
+def test_resuming_a_finished_session_keeps_the_previous_calibration(
+    tmp_path: Path, reference
+) -> None:
+    import shutil
+
+    folder = tmp_path / "done"
+    shutil.copytree(reference.folder, folder)
+    res = run_session(resume=folder, quiet=True)
+    assert res.backup is not None and res.backup.name.startswith("calibration.")
+    assert res.backup.read_text() == reference.calibration_path.read_text()
+    np.testing.assert_allclose(params(res.calibration_path), params(reference.calibration_path),
+                               rtol=1e-12)
+
+
+def test_cli_session_runs_and_prints_the_calibration_path(tmp_path: Path, capsys) -> None:
+    cfg = write_config(tmp_path, **{"pattern.theta_deg": "[]", "pattern.nx": "3",
+                                    "pattern.ny": "3"})
+    assert main(["session", "--config", str(cfg), "--out", str(tmp_path / "s"), "-q"]) == 0
+    assert capsys.readouterr().out.strip() == str(tmp_path / "s" / "calibration.json")
+    # the same folder again: refused, nothing overwritten
+    assert main(["session", "--config", str(cfg), "--out", str(tmp_path / "s"), "-q"]) == 2
+    assert "never overwritten" in capsys.readouterr().err
+
+
+def test_cli_session_outside_tolerance_exits_one(tmp_path: Path, capsys) -> None:
+    cfg = write_config(tmp_path, **{"pattern.theta_deg": "[]", "pattern.nx": "3",
+                                    "pattern.ny": "3", "tolerances.max_rms_mm": "1e-9"})
+    assert main(["session", "--config", str(cfg), "--out", str(tmp_path / "s"), "-q"]) == 1
+    data = json.loads((tmp_path / "s" / "calibration.json").read_text())
+    assert any("exceeds tolerances.max_rms_mm" in w for w in data["warnings"])
+
+
+def test_bad_configuration_moves_nothing(tmp_path: Path, capsys) -> None:
+    cfg = write_config(tmp_path, **{"pattern.x": "[102.0, 400.0]"})
+    assert main(["session", "--config", str(cfg), "--out", str(tmp_path / "s"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "`pattern.x`" in err and str(cfg) in err
+    assert not (tmp_path / "s").exists()
+
+
+def test_resume_with_another_configuration_is_refused(tmp_path: Path, reference, capsys) -> None:
+    other = write_config(tmp_path, **{"pattern.seed": "9"})
+    code = main(["session", "--resume", str(reference.folder), "--config", str(other), "-q"])
+    assert code == 2 and "--resume always uses the recorded configuration" in (
+        capsys.readouterr().err)
