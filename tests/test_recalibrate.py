@@ -1,0 +1,182 @@
+"""Offline re-calibration: session folders, other tools' folders, sample_data."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from calib.camera import SimCamera
+from calib.cli import main
+from calib.errors import InsufficientDataError
+from calib.render import MarkSpec, render_marks
+from calib.session import recalibrate, run_session
+from calib.transform import Transform2D
+
+ROOT = Path(__file__).resolve().parent.parent
+TRUTH = Transform2D.from_xytheta(100.0, 110.0, 0.7, target="stage", source="pixel",
+                                 scale=0.01, mirrored=True)
+FIT_KEYS = {"model", "matrix", "scale", "theta_deg", "x", "y", "mirrored", "rms", "max",
+            "n_points", "n_rejected", "sigma"}
+
+
+def within_4_sigma(result, truth: Transform2D) -> None:
+    tp = truth.params()
+    for k in ("x", "y", "theta_deg", "scale"):
+        err = result.params[k] - tp[k]
+        assert abs(err) < 4 * result.sigma[k], (k, err, result.sigma[k])
+
+
+def record_folder(folder: Path, *, theta: list[float] | None = None, extras: bool = True) -> None:
+    """A folder as another tool would write it: images and image,x,y[,theta]."""
+    folder.mkdir(parents=True)
+    pose = [(0.0, 0.0, None)]
+    offset = (0.8, 0.5)
+    cam = SimCamera(lambda: pose[0], truth=TRUTH, mode="fixed_camera", family="tag36h11",
+                    tag_id=3, size_mm=2.0, mark_offset=offset, mark_theta_deg=7.0,
+                    render_options={"blur_sigma": 1.2, "noise_sigma": 2.0, "supersample": 2})
+    cam.open()
+    rows = []
+    xs, ys = np.linspace(102.0, 110.8, 4), np.linspace(101.6, 108.2, 3)
+    k = 0
+    for x in xs:
+        for y in ys:
+            pose[0] = (x, y, 0.0)
+            cv2.imwrite(str(folder / f"img{k:03d}.png"), cam.capture(1, tag=k)[0])
+            rows.append(f"img{k:03d}.png,{x:.3f},{y:.3f}" + (",0" if theta else ""))
+            k += 1
+    for th in theta or []:
+        pose[0] = (106.4, 104.9, th)
+        cv2.imwrite(str(folder / f"img{k:03d}.png"), cam.capture(1, tag=k)[0])
+        rows.append(f"img{k:03d}.png,106.400,104.900,{th:g}")
+        k += 1
+    if extras:
+        blank = np.full((1024, 1280), 200, np.uint8)
+        cv2.imwrite(str(folder / "blank.png"), blank)
+        h = (TRUTH.inverse() @ Transform2D.from_xytheta(
+            104.0, 104.0, 0.0, target="stage", source="mark", mirrored=True)).matrix
+        h2 = (TRUTH.inverse() @ Transform2D.from_xytheta(
+            109.0, 106.0, 0.0, target="stage", source="mark", mirrored=True)).matrix
+        two = render_marks((1280, 1024), [MarkSpec("tag36h11", 3, 2.0, h),
+                                          MarkSpec("tag36h11", 3, 2.0, h2)], seed=1).image
+        cv2.imwrite(str(folder / "two.png"), two)
+        other = render_marks((1280, 1024), [MarkSpec("tag36h11", 9, 2.0, h)], seed=2).image
+        cv2.imwrite(str(folder / "other_id.png"), other)
+        rows += [f"{n},104.000,104.000" + (",0" if theta else "")
+                 for n in ("blank.png", "two.png", "other_id.png", "missing.png")]
+    header = "image,x,y,theta" if theta else "image,x,y"
+    (folder / "poses.csv").write_text("\n".join([header, *rows]) + "\n")
+
+
+@pytest.fixture(scope="module")
+def foreign(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    f = tmp_path_factory.mktemp("foreign") / "rec"
+    record_folder(f)
+    return f
+
+
+def test_minimal_folder_recalibrates_to_the_truth(foreign: Path) -> None:
+    res = recalibrate(foreign, tag_id=3)
+    within_4_sigma(res.solution.result, TRUTH)
+    assert res.solution.result.n_points == 12 and res.solution.result.n_rejected == 0
+
+
+def test_frames_without_a_usable_mark_are_skipped_and_listed(foreign: Path) -> None:
+    res = recalibrate(foreign, tag_id=3)
+    reasons = {s["image"]: s["reason"] for s in res.skipped}
+    assert set(reasons) == {"blank.png", "two.png", "other_id.png", "missing.png"}
+    assert reasons["blank.png"].startswith("NoMarkError")
+    assert reasons["two.png"].startswith("AmbiguousMarkError")
+    assert reasons["other_id.png"].startswith("WrongIdError")
+    assert reasons["missing.png"].startswith("ImageReadError")
+
+
+def test_json_output_has_the_fit_keys_and_the_skipped_images(foreign: Path, capsys) -> None:
+    assert main(["recalibrate", str(foreign), "--tag-id", "3", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert FIT_KEYS | {"skipped"} <= set(out)
+    assert sorted(out["skipped"]) == ["blank.png", "missing.png", "other_id.png", "two.png"]
+    m = np.array(out["matrix"])
+    np.testing.assert_allclose(m @ [640.0, 512.0, 1.0], [*TRUTH.apply([640.0, 512.0]), 1.0],
+                               atol=1e-3)
+
+
+def test_model_override_is_used(foreign: Path) -> None:
+    assert recalibrate(foreign, tag_id=3, model="affine").solution.result.model == "affine"
+
+
+def test_wrong_family_leaves_too_few_points(foreign: Path, capsys) -> None:
+    with pytest.raises(InsufficientDataError, match="usable point"):
+        recalibrate(foreign, family="DICT_4X4_50")
+    assert main(["recalibrate", str(foreign), "--family", "DICT_4X4_50"]) == 2
+    assert "usable point" in capsys.readouterr().err
+
+
+def test_parallel_detection_gives_the_same_result(foreign: Path) -> None:
+    a = recalibrate(foreign, tag_id=3, workers=1).solution.result
+    b = recalibrate(foreign, tag_id=3, workers=2).solution.result
+    np.testing.assert_array_equal(a.transform.matrix, b.transform.matrix)
+
+
+def test_bad_poses_csv_names_file_line_and_column(tmp_path: Path, capsys) -> None:
+    (tmp_path / "poses.csv").write_text("image,x,y\na.png,1,2\nb.png,one,2\n")
+    assert main(["recalibrate", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'poses.csv'}:3: column 'x': expected a number, got 'one'" in err
+
+
+def test_theta_column_gives_the_rotation_centre(tmp_path: Path) -> None:
+    f = tmp_path / "rec"
+    record_folder(f, theta=[-60.0, -30.0, 30.0, 60.0], extras=False)
+    res = recalibrate(f, tag_id=3)
+    rc = res.solution.data["rotation_centre"]
+    assert rc is not None and rc["n_points"] == 4
+    expected = np.array([106.4, 104.9]) - np.array([0.8, 0.5])
+    assert np.all(np.abs(np.array(rc["stage"]) - expected)
+                  < 4 * np.array(rc["stage_sigma"]) + 1e-6), rc
+    assert res.solution.result.n_points == 12  # rotated frames stay out of the xy fit
+
+
+def test_out_file_is_written_and_never_overwritten_silently(foreign: Path, tmp_path: Path,
+                                                            capsys) -> None:
+    out = tmp_path / "calibration.json"
+    assert main(["recalibrate", str(foreign), "--tag-id", "3", "--json", "--out", str(out)]) == 0
+    assert out.is_file()
+    capsys.readouterr()
+    assert main(["recalibrate", str(foreign), "--tag-id", "3", "--json", "--out", str(out)]) == 0
+    assert "kept as" in capsys.readouterr().err
+    assert len(list(tmp_path.glob("calibration.*.json"))) == 1
+
+
+def test_session_folder_recalibrates_to_the_session_result(tmp_path: Path) -> None:
+    text = (ROOT / "configs" / "sim.toml").read_text()
+    for old, new in (("time_scale = 1.0", "time_scale = 0.01"), ("nx = 5", "nx = 3"),
+                     ("ny = 5", "ny = 3"), ("frames_per_point = 3", "frames_per_point = 2")):
+        text = text.replace(old, new, 1)
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text(text)
+    session = run_session(cfg, out=tmp_path / "s", quiet=True)
+    res = recalibrate(tmp_path / "s")  # settings from the folder's config.toml
+    np.testing.assert_allclose(res.solution.result.transform.matrix,
+                               session.solution.result.transform.matrix, rtol=0, atol=1e-12)
+    a, b = res.solution.data["rotation_centre"], session.solution.data["rotation_centre"]
+    np.testing.assert_allclose(a["pixel"], b["pixel"], atol=1e-9)
+    np.testing.assert_allclose(a["stage"], b["stage"], atol=1e-9)
+    assert res.solution.data["truth"] is not None  # the folder's config is a simulated cell
+
+
+def test_sample_data_recalibrates_to_its_truth() -> None:
+    folder = ROOT / "sample_data"
+    truth_file = folder / "truth.json"
+    if not (folder / "poses.csv").is_file() or not truth_file.is_file():
+        pytest.skip("sample_data/ with poses.csv and truth.json is not in this checkout")
+    truth = json.loads(truth_file.read_text())
+    t = Transform2D.from_matrix(truth["stage_T_pixel"], target="stage", source="pixel")
+    mark = truth.get("mark", {})
+    res = recalibrate(folder, family=mark.get("family"), tag_id=mark.get("id"))
+    within_4_sigma(res.solution.result, t)
+    assert res.solution.result.mirrored == truth["params"]["mirrored"]
+    assert res.skipped == []
