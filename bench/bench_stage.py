@@ -1,0 +1,126 @@
+"""Stage driver benchmark: time per point (move + wait-for-complete + read back).
+
+Runs a 5x5 calibration grid (2 mm pitch, feed 3000 mm/min, settle 0) on the simulated
+GRBL controller in real time (time_scale=1), in-process (sim://) and over a pty, and
+compares the wall time per point with the pure motion time the simulator computed.
+Side by side: our GrblStage (sleeps, listening, until the predicted end of the move, then
+polls ``?`` every 2 ms) against the obvious alternative, a loop that polls ``?`` at a fixed
+interval until the controller says Idle at the target.
+
+    python bench/bench_stage.py
+"""
+
+from __future__ import annotations
+
+import contextlib
+import statistics
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+
+import drivers.sim as dsim
+from drivers.grbl import GrblStage
+from drivers.grbl_protocol import classify
+from drivers.sim import SimController
+
+FEED = 3000.0
+LIMITS = {"x": (0.0, 300.0), "y": (0.0, 200.0), "max_feed": 6000.0}
+
+
+def grid() -> np.ndarray:
+    xs, ys = np.meshgrid(100.0 + 2.0 * np.arange(5), 100.0 + 2.0 * np.arange(5))
+    pts = np.column_stack([xs.ravel(), ys.ravel()])
+    return pts[np.random.default_rng(0).permutation(len(pts))]
+
+
+@contextlib.contextmanager
+def serve(kind: str, sim: SimController) -> Iterator[str]:
+    if kind == "sim://":
+        dsim.register("bench", sim)
+        try:
+            yield "sim://bench"
+        finally:
+            dsim.unregister("bench")
+    else:
+        with dsim.PtyServer(sim) as server:
+            assert server.path is not None
+            yield server.path
+
+
+def ours(stage: GrblStage, x: float, y: float) -> None:
+    stage.move_to(x, y, feed=FEED)
+
+
+def fixed_poll(interval: float) -> Callable[[GrblStage, float, float], None]:
+    """The obvious alternative: send, wait for ok, poll '?' every `interval` until Idle."""
+
+    def run(stage: GrblStage, x: float, y: float) -> None:
+        t = stage.transport
+        t.write_line(f"G1 X{x:.4f} Y{y:.4f} F{FEED:.0f}")
+        while (line := t.read_line(1.0)) != "ok":
+            assert line is not None, "no ok"
+        while True:
+            time.sleep(interval)
+            t.write_realtime(b"?")
+            stage.stats["status_polls"] += 1
+            while True:
+                line = t.read_line(1.0)
+                assert line is not None, "no status"
+                r = classify(line)
+                if r.kind == "status":
+                    break
+            st = r.status
+            assert st is not None and st.mpos is not None
+            if st.state == "Idle" and abs(st.mpos[0] - x) < 0.005 and abs(st.mpos[1] - y) < 0.005:
+                return
+
+    return run
+
+
+def measure(kind: str, name: str, fn: Callable[[GrblStage, float, float], None]) -> dict:
+    sim = SimController(time_scale=1.0, homing=False, axes="XYZ", home={"X": 98.0, "Y": 98.0})
+    with serve(kind, sim) as url:
+        stage = GrblStage(url, limits=LIMITS, banner_timeout_s=0.5)
+        with stage:
+            stage.move_to(98.0, 98.0, feed=FEED)
+            polls0 = stage.stats["status_polls"]
+            walls, motions = [], []
+            for x, y in grid():
+                m0, t0 = sim.motion_time_s, time.perf_counter()
+                fn(stage, float(x), float(y))  # both end with a read-back status report
+                walls.append(time.perf_counter() - t0)
+                motions.append(sim.motion_time_s - m0)
+                rx, ry, _ = sim.reported_position
+                assert abs(rx - x) < 0.005 and abs(ry - y) < 0.005
+            polls = (stage.stats["status_polls"] - polls0) / len(walls)
+    over = np.array(walls) - np.array(motions)
+    return {
+        "transport": kind,
+        "driver": name,
+        "wall_ms": 1e3 * statistics.mean(walls),
+        "motion_ms": 1e3 * statistics.mean(motions),
+        "over_ms": 1e3 * float(np.mean(over)),
+        "over_p95_ms": 1e3 * float(np.percentile(over, 95)),
+        "polls": polls,
+    }
+
+
+def main() -> None:
+    rows = []
+    for kind in ("sim://", "pty"):
+        rows.append(measure(kind, "GrblStage (predict, then 2 ms polls)", ours))
+        rows.append(measure(kind, "fixed 10 ms poll", fixed_poll(0.010)))
+        rows.append(measure(kind, "fixed 50 ms poll", fixed_poll(0.050)))
+    hdr = (f"{'transport':<9} {'driver':<37} {'wall/pt ms':>10} {'motion ms':>9} "
+           f"{'overhead ms':>11} {'p95 ms':>7} {'polls/pt':>8}")
+    print(f"5x5 grid, 2 mm pitch, F{FEED:.0f}, accel 1000 mm/s², settle 0, time_scale 1")
+    print(hdr)
+    print("-" * len(hdr))
+    for r in rows:
+        print(f"{r['transport']:<9} {r['driver']:<37} {r['wall_ms']:>10.1f} {r['motion_ms']:>9.1f} "
+              f"{r['over_ms']:>11.2f} {r['over_p95_ms']:>7.2f} {r['polls']:>8.1f}")
+
+
+if __name__ == "__main__":
+    main()
