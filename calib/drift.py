@@ -379,7 +379,9 @@ def history_arrays(entries: Sequence[dict[str, Any]]) -> dict[str, Any]:
             t = datetime.fromisoformat(str(e["time"]))
         except (KeyError, ValueError):
             continue
-        m = e.get("mean_mm") or [math.nan, math.nan]
+        m = e.get("mean_mm")
+        if m is None or len(m) != 2:
+            m = [math.nan, math.nan]
         rows.append((t, _f(e.get("max_mm")), _f(e.get("rms_mm")), _f(m[0]), _f(m[1]),
                      _f(e.get("tolerance_mm")), bool(e.get("passed"))))
     return {
