@@ -889,6 +889,7 @@ def run_session(
     console: Any = None,
     quiet: bool = False,
     on_point: Callable[[PointEvent], None] | None = None,
+    pipeline: bool = True,
 ) -> SessionResult:
     """Run (or resume) a calibration session.
 
@@ -908,6 +909,9 @@ def run_session(
     on_point : callable, optional
         Called with a :class:`PointEvent` after each point is committed (tests use
         it to inject faults or interrupt the session).
+    pipeline : bool
+        Detect and record point i while the stage moves to i+1 (default). False
+        does everything in turn (the benchmark's baseline).
 
     Returns
     -------
@@ -952,7 +956,7 @@ def run_session(
                 cell.stage.home()
             view.start(len(recording.records), resumed=resume is not None, folder=folder)
             t0 = time.perf_counter()
-            _acquire(cfg, cell, recording, pending, dset, und, view, on_point)
+            _acquire(cfg, cell, recording, pending, dset, und, view, on_point, pipeline)
             wall = time.perf_counter() - t0
             acc = cell.accounted_s()
             total = acc["motion_s"] + acc["settle_s"] + acc["exposure_s"]
@@ -993,7 +997,7 @@ def _image_size(recording: Recording) -> tuple[int, int] | None:
 
 def _acquire(cfg: Config, cell: Cell, recording: Recording, pending: list[PlannedPoint],
              dset: DetectSettings, und: Any, view: _View,
-             on_point: Callable[[PointEvent], None] | None) -> None:
+             on_point: Callable[[PointEvent], None] | None, pipeline: bool = True) -> None:
     """The pipelined loop: move i+1 while point i is written and detected."""
     k = cfg.pattern.frames_per_point
     feed = cfg.stage.feed_mm_min
@@ -1024,6 +1028,9 @@ def _acquire(cfg: Config, cell: Cell, recording: Recording, pending: list[Planne
                 stamp = now_iso()
                 fut = pool.submit(_process_point, recording, p, images, readback, true, stamp,
                                   dset, und, running)
+                if not pipeline:
+                    f, fut = fut, None
+                    finish(f)
             if fut is not None:
                 f, fut = fut, None
                 finish(f)

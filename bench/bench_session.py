@@ -1,0 +1,108 @@
+"""Benchmark: session wall time against the time the cell itself needs, and offline recalibration.
+
+1. A full simulated session (configs/sim.toml, real time: 5×5 grid + 5 θ points,
+   3 frames each) — pipelined (detection and recording of point i while the stage
+   moves to i+1, the default) against the obvious alternative, everything in turn.
+   "accounted" is the motion time the simulated controller computed + the settle
+   time + the exposure time; the target is wall ≤ 1.05 × accounted.
+2. Offline recalibration of a generated 100-image 1280×1024 recording (images +
+   image,x,y poses.csv): detection over 2 threads against 1 thread. Target ≤ 3 s.
+
+Usage: python bench/bench_session.py [--time-scale S] [--images N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from calib.camera import SimCamera
+from calib.config import parse_config
+from calib.session import recalibrate, run_session, truth_transform
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def session_rows(time_scale: float) -> list[tuple[str, dict[str, float], dict[str, float]]]:
+    text = (ROOT / "configs" / "sim.toml").read_text()
+    if time_scale != 1.0:
+        text = text.replace("time_scale = 1.0", f"time_scale = {time_scale}", 1)
+    rows = []
+    for name, pipeline in (("pipelined (calib)", True), ("sequential", False)):
+        with tempfile.TemporaryDirectory() as tmp:
+            cfg_path = Path(tmp) / "sim.toml"
+            cfg_path.write_text(text)
+            cfg = parse_config(text, path=cfg_path)
+            res = run_session(cfg, out=Path(tmp) / "s", quiet=True, pipeline=pipeline)
+            rows.append((name, res.timing, res.solution.data["truth"]))
+    return rows
+
+
+def make_recording(folder: Path, n: int) -> None:
+    cfg = parse_config((ROOT / "configs" / "sim.toml").read_text(), path="sim.toml")
+    pose = [(0.0, 0.0, None)]
+    s = cfg.sim
+    cam = SimCamera(lambda: pose[0], truth=truth_transform(cfg), mode="fixed_camera",
+                    family=cfg.mark.family, tag_id=cfg.mark.id, size_mm=cfg.mark.size_mm,
+                    size_wh=(1280, 1024), mark_offset=s.mark_offset_mm,
+                    mark_theta_deg=s.mark_theta_deg,
+                    render_options={"blur_sigma": s.blur_sigma, "noise_sigma": s.noise_sigma,
+                                    "supersample": s.supersample})
+    cam.open()
+    rng = np.random.default_rng(0)
+    xy = np.column_stack([rng.uniform(*cfg.pattern.x, n), rng.uniform(*cfg.pattern.y, n)])
+    lines = ["image,x,y"]
+    for i, (x, y) in enumerate(xy):
+        pose[0] = (float(x), float(y), None)
+        cv2.imwrite(str(folder / f"img{i:03d}.png"), cam.capture(1, tag=i)[0])
+        lines.append(f"img{i:03d}.png,{x:.3f},{y:.3f}")
+    (folder / "poses.csv").write_text("\n".join(lines) + "\n")
+
+
+def recal_rows(n: int) -> list[tuple[str, float, int]]:
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        make_recording(folder, n)
+        recalibrate(folder, tag_id=3, workers=1)  # warm up imports and caches
+        for name, workers in (("2 threads (calib)", 2), ("1 thread", 1)):
+            best = float("inf")
+            for _ in range(3):
+                t0 = time.perf_counter()
+                res = recalibrate(folder, tag_id=3, workers=workers)
+                best = min(best, time.perf_counter() - t0)
+            rows.append((name, best, res.solution.result.n_points))
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--time-scale", type=float, default=1.0,
+                    help="simulated time scale (1.0 = real time, as in the target)")
+    ap.add_argument("--images", type=int, default=100)
+    args = ap.parse_args()
+    print(f"# {os.cpu_count()} CPUs; session on configs/sim.toml at time_scale "
+          f"{args.time_scale}")
+    print("\n## Session wall time vs what the cell needs (target: ratio ≤ 1.05)\n")
+    print("| mode | wall s | motion s | settle s | exposure s | accounted s | ratio | "
+          "sim render s | corner error µm (max) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, t, truth in session_rows(args.time_scale):
+        print(f"| {name} | {t['wall_s']:.2f} | {t['motion_s']:.2f} | {t['settle_s']:.2f} | "
+              f"{t['exposure_s']:.2f} | {t['accounted_s']:.2f} | {t['ratio']:.3f} | "
+              f"{t['render_s']:.2f} | {max(truth['corner_error_um']):.3f} |")
+    print(f"\n## Offline recalibration, {args.images} images 1280×1024 (target ≤ 3 s)\n")
+    print("| detection | best of 3, s | points |")
+    print("|---|---|---|")
+    for name, secs, npts in recal_rows(args.images):
+        print(f"| {name} | {secs:.2f} | {npts} |")
+
+
+if __name__ == "__main__":
+    main()
