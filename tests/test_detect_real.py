@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -61,10 +62,16 @@ def test_reference_photos_present():
 
 
 def test_apriltag_library_corners_reproduce_the_reference_after_half_pixel_shift():
+    # the reference was made with quad_decimate 1 and refine_edges off: same settings here
+    from calib.detect import apriltag_backend, load_image, resolve_family, to_gray8
+
     diffs, n_ref, n_match = [], 0, 0
     for jpg in _photos():
         refs = _references(jpg)
-        pairs = _match(detect(jpg, backend="apriltag", refine="library"), refs)
+        raw = apriltag_backend.detect_raw(to_gray8(load_image(jpg)), resolve_family("tag36h11"),
+                                          decimate=1.0, refine_edges=False)
+        dets = [SimpleNamespace(corners=c, center=center_from_corners(c)) for _, c, _, _ in raw]
+        pairs = _match(dets, refs)
         n_ref += len(refs)
         n_match += len(pairs)
         diffs += [_set_distance(d.corners, ref) for d, ref in pairs]

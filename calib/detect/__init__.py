@@ -183,14 +183,27 @@ def _check_choice(value: str, allowed: Sequence[str], what: str) -> str:
     return value
 
 
-def _raw(gray8: NDArray[np.uint8], fam: Family, backend: str) -> list[tuple]:
+def _raw(gray8: NDArray[np.uint8], fam: Family, backend: str, refine: str,
+         tag_id: int | None) -> list[tuple]:
     if backend == "opencv":
         from calib.detect import opencv_backend
 
+        if refine == "edges" and tag_id is not None and min(gray8.shape) >= 400:
+            # looking for one id: find quads at half resolution (corners within a pixel
+            # are all the edge fit needs); full resolution when the id is not among them
+            found = opencv_backend.detect_raw(gray8, fam, decimate=2)
+            if any(i == tag_id for i, _ in found):
+                return [(i, c, math.nan, -1) for i, c in found]
         return [(i, c, math.nan, -1) for i, c in opencv_backend.detect_raw(gray8, fam)]
     from calib.detect import apriltag_backend
 
-    return apriltag_backend.detect_raw(gray8, fam)
+    if refine == "edges" and tag_id is not None:
+        # looking for one id: quads found at half resolution are good enough to start
+        # the edge fit from (4x faster); full resolution when the id is not among them
+        found = apriltag_backend.detect_raw(gray8, fam, decimate=2.0)
+        if any(d[0] == tag_id for d in found):
+            return found
+    return apriltag_backend.detect_raw(gray8, fam, decimate=1.0)
 
 
 def _n_cells(fam: Family) -> int:
@@ -256,7 +269,7 @@ def detect(
     gray8 = to_gray8(image)
     n_cells = _n_cells(fam)
     out: list[Detection] = []
-    for tid, corners, margin, hamming in _raw(gray8, fam, backend):
+    for tid, corners, margin, hamming in _raw(gray8, fam, backend, refine, tag_id):
         if tag_id is not None and tid != tag_id:
             continue
         und = undistorter.undistort_points if undistorter is not None else None

@@ -14,6 +14,14 @@ Conventions absorbed here:
   official tag image (``lb-rb-rt-lt``); they are reordered to the fixed order
   (top-left, top-right, bottom-right, bottom-left as printed).
 
+Settings: the library's own edge refinement is on (on rendered truth it cuts
+the library's centre error from 0.054 to 0.014 px rms at 200 px). Quads are found at
+full resolution (``decimate=1``: at half resolution marks under ~30 px are
+lost), except when :func:`calib.detect.detect` looks for one ``tag_id`` with
+our edge refinement on top: then ``decimate=2`` first (4x faster, final error
+unchanged since the initial corners only need to be within a pixel), and full
+resolution if that id is not among the quads found.
+
 One detector per (family, settings) is created per process and kept for its
 lifetime (creating and destroying detectors repeatedly is what was seen
 crashing a binding at interpreter exit).
@@ -38,20 +46,21 @@ _ORDER = [3, 2, 1, 0]  # lb, rb, rt, lt  ->  lt, rt, rb, lb
 
 
 @cache
-def make_detector(family: str, refine_edges: bool = False):  # noqa: ANN201 - binding type
-    """A cached ``apriltag.apriltag`` detector at full resolution (decimate 1)."""
+def make_detector(family: str, decimate: float = 1.0, refine_edges: bool = True):  # noqa: ANN201
+    """A cached ``apriltag.apriltag`` detector (one thread, max 1 corrected bit)."""
     try:
         import apriltag
     except ImportError as exc:  # pragma: no cover - installed with calib
         raise InvalidInputError(
             "backend 'apriltag' needs the apriltag-python package (pip install apriltag-python)"
         ) from exc
-    return apriltag.apriltag(family, threads=1, maxhamming=1, decimate=1.0, blur=0.0,
-                             refine_edges=refine_edges)
+    return apriltag.apriltag(family, threads=1, maxhamming=1, decimate=float(decimate),
+                             blur=0.0, refine_edges=bool(refine_edges))
 
 
 def detect_raw(
-    gray8: NDArray[np.uint8], family: Family, refine_edges: bool = False
+    gray8: NDArray[np.uint8], family: Family, *, decimate: float = 1.0,
+    refine_edges: bool = True,
 ) -> list[tuple[int, NDArray[np.float64], float, int]]:
     """Run the C library; return ``(id, corners, decision_margin, hamming)`` per tag.
 
@@ -62,7 +71,7 @@ def detect_raw(
             f"marker family {family.name!r} is an ArUco dictionary; the apriltag backend "
             "reads AprilTag families only (use backend='opencv')"
         )
-    det = make_detector(family.apriltag_name, refine_edges)
+    det = make_detector(family.apriltag_name, float(decimate), bool(refine_edges))
     out = []
     for d in det.detect(gray8):
         c = np.asarray(d["lb-rb-rt-lt"], dtype=np.float64).reshape(4, 2)[_ORDER]

@@ -53,7 +53,8 @@ def make_detector(family: str, corner_refinement: str = "subpix"):  # noqa: ANN2
 
 
 def detect_raw(
-    gray8: NDArray[np.uint8], family: Family, corner_refinement: str = "subpix"
+    gray8: NDArray[np.uint8], family: Family, corner_refinement: str = "subpix",
+    decimate: int = 1,
 ) -> list[tuple[int, NDArray[np.float64]]]:
     """Run OpenCV and return ``(id, corners)`` with corners (4, 2) in the fixed order.
 
@@ -63,13 +64,26 @@ def detect_raw(
     family : Family
     corner_refinement : str
         One of :data:`CORNER_REFINEMENTS`.
+    decimate : int
+        Detect on the image area-averaged by this factor (corners are mapped back
+        to full-resolution pixels: ``x = f·x' + (f - 1)/2``); 1 = full resolution.
 
     Returns
     -------
     list of (int, ndarray (4, 2))
     """
+    import cv2
+
     det = make_detector(family.name, corner_refinement)
-    corners, ids, _rejected = det.detectMarkers(gray8)
+    f = int(decimate)
+    if f > 1:
+        h, w = gray8.shape[:2]
+        small = cv2.resize(gray8[: h - h % f, : w - w % f], (w // f, h // f),
+                           interpolation=cv2.INTER_AREA)
+        corners, ids, _rejected = det.detectMarkers(small)
+        corners = [np.asarray(c, np.float64) * f + (f - 1) / 2.0 for c in corners]
+    else:
+        corners, ids, _rejected = det.detectMarkers(gray8)
     if ids is None or len(corners) == 0:
         return []
     ids = np.asarray(ids).reshape(-1)

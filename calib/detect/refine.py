@@ -4,15 +4,17 @@ Edge refinement (``refine="edges"``, the default): the libraries' corners come
 from a few pixels around each corner; the outer edges of the black border carry
 far more information. For each edge, intensity profiles are sampled along the
 outward normal at about one profile per pixel over the middle 76 % of the edge
-(bilinear interpolation, OpenCV pixel convention). The edge offset of each
+(bilinear interpolation every 0.5 px, OpenCV pixel convention; the window is
+±0.45 cell, at most ±5 px). The edge offset of each
 profile is found by the area (first-moment) method: for a step from the black
 level ``B`` to the white level ``W`` blurred by any symmetric PSF,
 ``∫_{-R}^{R} (I(s) - B) / (W - B) ds = R - e`` where ``e`` is the edge position.
-Levels come from the profile ends of that edge (medians). A total-least-squares
-line is fitted to the edge points (outliers beyond 3.5 MAD rejected) and
-adjacent lines are intersected. Two passes, the second re-centred on the first
-lines. A level error moves all four edges alike, so it scales the square but
-leaves the centre where it is.
+Levels come from the profile ends of all four edges (medians). A total-least-
+squares line is fitted to each edge's points (outliers beyond 3.5 MAD rejected)
+and adjacent lines are intersected. A further pass, re-centred on the new lines,
+runs only when the blurred transition came near the end of the window (at most
+three passes). A level error moves all four edges alike, so it scales the
+square but leaves the centre where it is.
 """
 
 from __future__ import annotations
@@ -71,11 +73,24 @@ def _sample(img: NDArray[np.float32], pts: FloatArray) -> NDArray[np.float32]:
     import cv2
 
     shape = pts.shape[:-1]
-    flat = pts.reshape(1, -1, 2).astype(np.float32)
+    cols = shape[-1] if len(shape) >= 2 else max(len(pts), 1)
+    flat = pts.reshape(-1, cols, 2).astype(np.float32)  # 2-D maps: remap needs sides < 32767
     out = cv2.remap(
-        img, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR,
+        img, np.ascontiguousarray(flat[..., 0]), np.ascontiguousarray(flat[..., 1]),
+        cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"),
     )
+    return out.reshape(shape)
+
+
+def _remap(img: NDArray[np.float32], mapx: NDArray[np.float32],
+           mapy: NDArray[np.float32]) -> NDArray[np.float32]:
+    """Bilinear samples at (mapx, mapy) of any shape (..., S); NaN outside ``img``."""
+    import cv2
+
+    shape = mapx.shape
+    out = cv2.remap(img, mapx.reshape(-1, shape[-1]), mapy.reshape(-1, shape[-1]),
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
     return out.reshape(shape)
 
 
@@ -105,28 +120,65 @@ class EdgeFit:
     edge_rms: float
 
 
-def _fit_line(pts: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """TLS line through ``pts`` (M, 2) with MAD outlier rejection: (point, direction, residuals)."""
-    keep = np.ones(len(pts), dtype=bool)
-    for _ in range(2):
-        c = pts[keep].mean(axis=0)
-        _, _, vt = np.linalg.svd(pts[keep] - c, full_matrices=False)
-        d = vt[0]
-        nrm = np.array([-d[1], d[0]])
-        res = (pts - c) @ nrm
-        mad = 1.4826 * np.median(np.abs(res[keep] - np.median(res[keep])))
-        new_keep = np.abs(res) <= max(3.5 * mad, 0.02)
-        if new_keep.sum() < max(3, len(pts) // 3) or np.array_equal(new_keep, keep):
+def _fit_lines(pts: FloatArray, valid: NDArray[np.bool_]) -> tuple[FloatArray, FloatArray,
+                                                                    FloatArray, NDArray]:
+    """TLS lines through the points of each edge, with one MAD outlier-rejection pass.
+
+    Parameters
+    ----------
+    pts : ndarray, shape (E, M, 2)
+    valid : ndarray of bool, shape (E, M)
+
+    Returns
+    -------
+    centre : (E, 2), direction : (E, 2) unit, residuals : (E, M), keep : (E, M) bool
+    """
+    keep = valid.copy()
+    for it in range(2):
+        w = keep.astype(np.float64)
+        n = w.sum(axis=1, keepdims=True)
+        c = (pts * w[..., None]).sum(axis=1) / n
+        d = (pts - c[:, None, :]) * w[..., None]
+        sxx = (d[..., 0] ** 2).sum(axis=1)
+        syy = (d[..., 1] ** 2).sum(axis=1)
+        sxy = (d[..., 0] * d[..., 1]).sum(axis=1)
+        ang = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # direction of largest spread
+        u = np.column_stack([np.cos(ang), np.sin(ang)])
+        res = (pts[..., 1] - c[:, 1:2]) * u[:, 0:1] - (pts[..., 0] - c[:, 0:1]) * u[:, 1:2]
+        if it == 1:
+            break
+        a = np.abs(res) * w
+        rms = np.sqrt((a * a).sum(axis=1) / n[:, 0])
+        if np.all(a.max(axis=1) <= 3.5 * rms):
+            break  # no outlier: one fit is enough
+        r = np.sort(np.where(keep, np.abs(res), np.inf), axis=1)
+        n_keep = keep.sum(axis=1)
+        mad = 1.4826 * r[np.arange(len(r)), n_keep // 2][:, None]  # residuals are centred
+        new_keep = valid & (np.abs(res) <= np.maximum(3.5 * mad, 0.02))
+        if np.any(new_keep.sum(axis=1) < np.maximum(3, valid.sum(axis=1) // 3)):
             break
         keep = new_keep
-    return c, d, res[keep]
+    return c, u, res, keep
 
 
 def _intersect(c1: FloatArray, d1: FloatArray, c2: FloatArray, d2: FloatArray) -> FloatArray:
-    den = d1[0] * d2[1] - d1[1] * d2[0]
+    """Intersections of lines (c1 + t d1) and (c2 + s d2), row-wise: (E, 2)."""
+    den = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
     r = c2 - c1
-    t = (r[0] * d2[1] - r[1] * d2[0]) / den
-    return c1 + t * d1
+    t = (r[:, 0] * d2[:, 1] - r[:, 1] * d2[:, 0]) / den
+    return c1 + t[:, None] * d1
+
+
+def _corners_from_lines(c: FloatArray, u: FloatArray) -> FloatArray:
+    """Corner k is where edge k-1 meets edge k."""
+    return _intersect(np.roll(c, 1, axis=0), np.roll(u, 1, axis=0), c, u)
+
+
+_FAIL = float("nan")
+#: Spacing of the samples along a profile, px.
+SAMPLE_STEP = 0.5
+#: Spacing of the profiles along an edge, px.
+PROFILE_SPACING = 1.0
 
 
 def refine_edges(
@@ -135,7 +187,7 @@ def refine_edges(
     n_cells: int,
     *,
     undistort=None,  # noqa: ANN001 - callable (N,2)->(N,2) or None
-    passes: int = 2,
+    passes: int = 3,
 ) -> EdgeFit:
     """Refine the outer corners of a square mark from its four edges.
 
@@ -147,25 +199,30 @@ def refine_edges(
         Initial corners in cyclic order, within about 1.5 px.
     n_cells : int
         Cells across the black square (marker bits + 2 border cells); sets the
-        profile half-length (at most 0.45 of a cell).
+        profile half-length (at most 0.45 of a cell, at most 5 px).
     undistort : callable or None
         Maps distorted pixel points (N, 2) to ideal ones; the final lines are then
         fitted to the undistorted edge points and the corners are ideal pixels.
     passes : int
+        Most passes; another pass, centred on the new lines, runs only while an
+        edge's blur (3σ, from the measured profile slope) plus its offset from the
+        window centre comes within 10 % of the window's end.
 
     Returns
     -------
     EdgeFit
     """
     c0 = np.asarray(corners, dtype=np.float64)
+    fail = EdgeFit(c0, False, _FAIL, _FAIL, _FAIL)
     lens = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)
     if not np.all(np.isfinite(c0)) or lens.min() < 8:
-        return EdgeFit(c0, False, float("nan"), float("nan"), float("nan"))
+        return fail
     cell = lens.min() / n_cells
     half = float(np.clip(0.45 * cell, 1.0, 5.0))
-    n_s = 2 * int(np.ceil(half / 0.25)) + 1
+    n_s = 2 * int(np.ceil(half / SAMPLE_STEP)) + 1
     s = np.linspace(-half, half, n_s)  # (S,) symmetric, ends exactly at +-half
     step = float(s[1] - s[0])
+    nend = max(2, int(round(0.6 / step)))
     h, w = gray.shape[:2]
     pad = int(np.ceil(half)) + 4
     x0 = max(int(np.floor(c0[:, 0].min())) - pad, 0)
@@ -175,74 +232,59 @@ def refine_edges(
     roi = np.ascontiguousarray(gray[y0:y1, x0:x1], dtype=np.float32)
     off = np.array([x0, y0], dtype=np.float64)
 
-    lines: list[tuple[FloatArray, FloatArray]] = [
-        (c0[k], (c0[(k + 1) % 4] - c0[k]) / lens[k]) for k in range(4)
-    ]
-    seg = [(c0[k], c0[(k + 1) % 4]) for k in range(4)]
+    m = int(np.clip(round(0.76 * lens.min() / PROFILE_SPACING), 6, 400))
+    t = np.linspace(0.12, 0.88, m)[None, :]  # (1, m)
+    nxt = [1, 2, 3, 0]
+    cur = c0
     centroid = c0.mean(axis=0)
-    edge_pts: list[FloatArray] = []
-    profiles: list[NDArray[np.float32]] = []
-    contrast = float("nan")
-    for _ in range(passes):
-        edge_pts, profiles, normals = [], [], []
-        for k in range(4):
-            a, b = seg[k]
-            length = float(np.linalg.norm(b - a))
-            m = int(np.clip(round(0.76 * length), 6, 400))
-            t = np.linspace(0.12, 0.88, m)
-            c, d = lines[k]
-            base = a + t[:, None] * (b - a)
-            base = c + ((base - c) @ d)[:, None] * d  # project onto the current line
-            nrm = np.array([-d[1], d[0]])
-            if (base.mean(axis=0) - centroid) @ nrm < 0:
-                nrm = -nrm  # outward
-            pts = base[:, None, :] + s[None, :, None] * nrm  # (m, S, 2)
-            prof = _sample(roi, pts - off)  # (m, S)
-            good = np.all(np.isfinite(prof), axis=1)
-            if good.sum() < 4:
-                return EdgeFit(c0, False, float("nan"), float("nan"), float("nan"))
-            prof, base = prof[good], base[good]
-            edge_pts.append(base)
-            profiles.append(prof)
-            normals.append(nrm)
+    s32 = s.astype(np.float32)
+    for _ in range(max(1, passes)):
+        d = cur[nxt] - cur  # edge vectors (4, 2)
+        u = d / np.sqrt((d * d).sum(axis=1))[:, None]
+        nrm = np.column_stack([-u[:, 1], u[:, 0]])
+        mid = 0.5 * (cur + cur[nxt]) - centroid
+        nrm *= np.where((mid * nrm).sum(axis=1) < 0, -1.0, 1.0)[:, None]  # outward
+        # profile bases on the current lines (4, m), relative to the ROI
+        bx = (cur[:, 0:1] - off[0]) + t * d[:, 0:1]
+        by = (cur[:, 1:2] - off[1]) + t * d[:, 1:2]
+        mapx = (bx.astype(np.float32)[..., None] + s32 * nrm[:, 0, None, None].astype(np.float32))
+        mapy = (by.astype(np.float32)[..., None] + s32 * nrm[:, 1, None, None].astype(np.float32))
+        prof = _remap(roi, mapx, mapy)  # (4, m, S)
+        valid = np.isfinite(prof).all(axis=2)
+        all_valid = bool(valid.all())
+        if not all_valid and np.any(valid.sum(axis=1) < 4):
+            return fail
+        pv = prof if all_valid else prof[valid][None]
         # one black and one white level for all four edges: a level error then
         # moves every edge alike (the square scales, the centre stays)
-        nend = max(2, int(round(0.6 / step)))
-        blk = float(np.median(np.concatenate([p[:, :nend].ravel() for p in profiles])))
-        wht = float(np.median(np.concatenate([p[:, -nend:].ravel() for p in profiles])))
+        blk = float(np.median(pv[..., :nend]))
+        wht = float(np.median(pv[..., -nend:]))
         if wht - blk < 5.0:
-            return EdgeFit(c0, False, wht - blk, float("nan"), float("nan"))
-        for k in range(4):
-            q = (profiles[k] - blk) / (wht - blk)
-            # area method with the trapezoid rule over [-half, half]
-            area = step * (q.sum(axis=1) - 0.5 * (q[:, 0] + q[:, -1]))
-            e = half - area
-            edge_pts[k] = edge_pts[k] + e[:, None] * normals[k]
-            profiles[k] = q
-        contrast = wht - blk
-        lines = []
-        for pts in edge_pts:
-            c, d, _ = _fit_line(pts)
-            lines.append((c, d))
-        new = np.array([_intersect(*lines[k - 1], *lines[k]) for k in range(4)])
+            return EdgeFit(c0, False, wht - blk, _FAIL, _FAIL)
+        # area method, trapezoid rule over [-half, half]: edge offset along the normal
+        area = prof.sum(axis=2) - 0.5 * (prof[..., 0] + prof[..., -1])
+        e = half - step * (area - blk * (n_s - 1)) / (wht - blk)
+        if not all_valid:
+            e = np.where(valid, e, 0.0)
+        edge_pts = np.stack([bx + off[0] + e * nrm[:, 0:1], by + off[1] + e * nrm[:, 1:2]],
+                            axis=-1)
+        c, u, res, keep = _fit_lines(edge_pts, valid)
+        new = _corners_from_lines(c, u)
         if not np.all(np.isfinite(new)) or np.abs(new - c0).max() > 3.0:
-            return EdgeFit(c0, False, float("nan"), float("nan"), float("nan"))
-        seg = [(new[k], new[(k + 1) % 4]) for k in range(4)]
-    resid: list[FloatArray] = []
+            return fail
+        cur = new
+        mean_prof = (pv.reshape(-1, n_s).mean(axis=0) - blk) / (wht - blk)
+        sharp = float(np.max(np.diff(mean_prof)) / step)
+        spread = 3.0 / (max(sharp, 1e-3) * np.sqrt(2 * np.pi))  # 3 sigma of the edge blur
+        shift = float(np.abs(np.median(e, axis=1)).max())
+        if shift + spread < 0.9 * half:
+            break  # the transition lay inside the window: re-centring changes nothing
     if undistort is not None:
-        lines = []
-        for pts in edge_pts:
-            c, d, r = _fit_line(np.asarray(undistort(pts), dtype=np.float64))
-            lines.append((c, d))
-            resid.append(r)
-        new = np.array([_intersect(*lines[k - 1], *lines[k]) for k in range(4)])
-    else:
-        for pts, (c, d) in zip(edge_pts, lines, strict=True):
-            resid.append((pts - c) @ np.array([-d[1], d[0]]))
-    mean_prof = np.concatenate(profiles).mean(axis=0)
-    sharp = float(np.max(np.diff(mean_prof)) / step)
-    edge_rms = float(np.sqrt(np.mean(np.concatenate(resid) ** 2)))
-    return EdgeFit(new, True, contrast, sharp, edge_rms)
+        ideal = np.asarray(undistort(edge_pts.reshape(-1, 2)), dtype=np.float64)
+        c, u, res, keep = _fit_lines(ideal.reshape(edge_pts.shape), valid)
+        cur = _corners_from_lines(c, u)
+    edge_rms = float(np.sqrt(np.mean(res[keep] ** 2)))
+    return EdgeFit(cur, True, float(wht - blk), sharp, edge_rms)
 
 
 def read_bits(
@@ -271,7 +313,7 @@ def read_bits(
     g = (np.arange(n_cells) + 0.5) / n_cells - 0.5
     gx, gy = np.meshgrid(g, g)
     pts = _apply_h(hmat, np.stack([gx, gy], axis=-1))
-    vals = _sample(np.ascontiguousarray(gray, dtype=np.float32), pts)
+    vals = _sample(gray, pts).astype(np.float32)
     border = np.ones((n_cells, n_cells), dtype=bool)
     border[1:-1, 1:-1] = False
     inner = vals[1:-1, 1:-1]

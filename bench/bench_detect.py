@@ -1,0 +1,151 @@
+"""Mark-centre accuracy and speed: our detector vs the raw library calls.
+
+Rendered 1280 x 1024 frames (calib.render: exact area sampling, Gaussian PSF,
+read + shot noise) of a tag36h11 mark at a random sub-pixel position, random
+in-plane angle and up to 10 deg of tilt; errors against the exact centre.
+
+Methods (all find the quad with the same library call as the "raw" line below them)
+  ours/opencv    calib.detect.detect(img, backend="opencv", tag_id=0): edge-refined corners,
+                 centre = intersection of the diagonals
+  raw cv2 mean   cv2.aruco.ArucoDetector(CORNER_REFINE_SUBPIX).detectMarkers, centre = mean
+                 of the 4 corners (what most code does)
+  raw cv2 diag   the same corners, centre = intersection of the diagonals
+  ours/apriltag  calib.detect.detect(img, backend="apriltag", tag_id=0)
+  raw apriltag   apriltag-python (AprilTag 3) detect() centre at our first-stage settings
+                 (decimate 2, refine_edges on), shifted -0.5 px to OpenCV's convention
+
+Times are medians per frame; each frame is run by every method in turn, so load
+from other processes hits all methods alike.
+
+Run: python bench/bench_detect.py [--frames N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import cv2
+import numpy as np
+
+from calib.detect import apriltag_backend, detect
+from calib.detect.refine import center_from_corners
+from calib.render import MarkSpec, homography_from_pose, render_marks
+
+SIZE = (1280, 1024)
+#: (noise sigma DN, blur sigma px, mark size px); the first row is the target condition
+CONDITIONS = [
+    (2.0, 1.0, 200),
+    (2.0, 1.0, 100),
+    (2.0, 1.0, 50),
+    (5.0, 1.0, 200),
+    (2.0, 2.5, 200),
+    (0.5, 0.5, 200),
+]
+
+
+def _frames(noise, blur, size_px, n, seed):
+    rng = np.random.default_rng(seed)
+    for k in range(n):
+        c = rng.uniform([540, 412], [740, 612])
+        h = homography_from_pose(c, size_px / 10.0, rng.uniform(0, 360),
+                                 tilt_x_deg=rng.uniform(-10, 10), tilt_y_deg=rng.uniform(-10, 10))
+        r = render_marks(SIZE, [MarkSpec("tag36h11", 0, 10.0, h)], blur_sigma=blur,
+                         noise_sigma=noise, seed=seed * 1000 + k)
+        yield r.image, r.marks[0].center
+
+
+def _methods():
+    """name -> (callable(img) -> centre or None, timing reference name or None)."""
+    p = cv2.aruco.DetectorParameters()
+    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    raw_cv = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(
+        cv2.aruco.DICT_APRILTAG_36h11), p)
+    raw_at = apriltag_backend.make_detector("tag36h11", 2.0, True)
+
+    def cv_raw(centre):
+        def run(img):
+            corners, ids, _ = raw_cv.detectMarkers(img)
+            if ids is None or len(corners) != 1:
+                return None
+            c = np.asarray(corners[0], float).reshape(4, 2)
+            return c.mean(axis=0) if centre == "mean" else center_from_corners(c)
+        return run
+
+    def at_raw(img):
+        d = raw_at.detect(img)
+        return None if len(d) != 1 else np.asarray(d[0]["center"], float) - 0.5
+
+    def ours(backend):
+        def run(img):
+            d = detect(img, backend=backend, tag_id=0)
+            return None if len(d) != 1 else d[0].center
+        return run
+
+    return {
+        "ours/opencv": ours("opencv"),
+        "raw cv2 mean": cv_raw("mean"),
+        "raw cv2 diag": cv_raw("diag"),
+        "ours/apriltag": ours("apriltag"),
+        "raw apriltag": at_raw,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--frames", type=int, default=30, help="frames per condition (default 30)")
+    args = ap.parse_args()
+    methods = _methods()
+    print(f"{SIZE[0]}x{SIZE[1]} frames, tag36h11, {args.frames} frames per condition; "
+          "errors in px against the rendered truth")
+    head = (f"{'noise':>5} {'blur':>4} {'size':>4}  {'method':<15} {'bias x':>7} {'bias y':>7} "
+            f"{'|bias|':>6} {'std':>6} {'rms':>6} {'max':>6} {'ms/frame':>8} {'miss':>4}")
+    print(head)
+    print("-" * len(head))
+    overhead = {}
+    for ci, (noise, blur, size_px) in enumerate(CONDITIONS):
+        frames = list(_frames(noise, blur, size_px, args.frames, seed=ci + 1))
+        for fn in methods.values():
+            fn(frames[0][0])  # warm up (detector creation, caches)
+        errs = {name: [] for name in methods}
+        times = {name: [] for name in methods}
+        miss = dict.fromkeys(methods, 0)
+        for img, truth in frames:
+            for name, fn in methods.items():
+                t0 = time.perf_counter()
+                c = fn(img)
+                times[name].append(time.perf_counter() - t0)
+                if c is None:
+                    miss[name] += 1
+                else:
+                    errs[name].append(c - truth)
+        for name in methods:
+            e = np.array(errs[name]) if errs[name] else np.full((1, 2), np.nan)
+            bias = e.mean(axis=0)
+            std = np.sqrt(np.sum(e.var(axis=0, ddof=1))) if len(e) > 1 else np.nan
+            rms = np.sqrt(np.mean(np.sum(e**2, axis=1)))
+            mx = np.max(np.linalg.norm(e, axis=1))
+            ms = 1000 * float(np.median(times[name]))
+            if ci == 0:
+                overhead[name] = ms
+            print(f"{noise:>5.1f} {blur:>4.1f} {size_px:>4d}  {name:<15} {bias[0]:>7.4f} "
+                  f"{bias[1]:>7.4f} {np.hypot(*bias):>6.4f} {std:>6.4f} {rms:>6.4f} "
+                  f"{mx:>6.3f} {ms:>8.2f} {miss[name]:>4d}")
+        print()
+    print("overhead at the target condition (median time per frame):")
+    for ours, raw in (("ours/opencv", "raw cv2 mean"), ("ours/apriltag", "raw apriltag")):
+        print(f"  {ours:<14} {overhead[ours]:7.2f} ms vs {raw:<15} {overhead[raw]:7.2f} ms: "
+              f"{100 * (overhead[ours] / overhead[raw] - 1):+.1f} %")
+    t0 = time.perf_counter()
+    n = 20
+    for k in range(n):
+        render_marks(SIZE, [MarkSpec("tag36h11", 0, 10.0, homography_from_pose(
+            (640.3, 512.6), 20.0, 17.0 + k))], seed=k)
+    print(f"render time: {1000 * (time.perf_counter() - t0) / n:.1f} ms per 1280x1024 frame "
+          "with one 200 px mark (blur, read + shot noise)")
+    print("targets at noise 2 DN, blur 1 px, 200 px: rms <= 0.05 px, |bias| <= 0.01 px, "
+          "overhead <= 10 %")
+
+
+if __name__ == "__main__":
+    main()
