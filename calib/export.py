@@ -4,9 +4,10 @@
     The whole calibration, normalised: keys sorted, two-space indent, NaN as
     null, UTF-8. Loads back with :func:`calib.load`.
 ``yaml-opencv``
-    An OpenCV FileStorage file (``%YAML:1.0``) written by :class:`cv2.FileStorage`
-    itself, so ``cv2.FileStorage(path, cv2.FILE_STORAGE_READ)`` reads it in C++ and
-    Python: ``<frame>_T_pixel`` and its inverse as 3×3 ``CV_64F`` matrices,
+    An OpenCV FileStorage file written by :class:`cv2.FileStorage` itself (with
+    the header the installed OpenCV writes), so
+    ``cv2.FileStorage(path, cv2.FILE_STORAGE_READ)`` reads it in C++ and Python:
+    ``<frame>_T_pixel`` and its inverse as 3×3 ``CV_64F`` matrices,
     ``<frame>_T_pixel_2x3`` (the affine part, for ``cv2.transform``; absent for a
     projective model), the parameters and their 1σ as scalars, residuals, the
     rotation centre when measured, and identification strings.

@@ -1,0 +1,319 @@
+"""``calib report``: a self-contained HTML report of a simulated session, checked as
+HTML, as figures, and in a real headless browser (Chromium) when one is installed."""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+import calib
+from calib.cli import main
+from calib.drift import HISTORY_NAME, append_history
+from calib.errors import CalibrationFileError
+from calib.report import (
+    N_THUMBS,
+    draw_detection,
+    gather,
+    refit,
+    residuals_in_image_axes,
+    sigma_grid,
+    worst_points,
+    write_report,
+)
+from calib.transform import Transform2D
+
+REPO = Path(__file__).resolve().parent.parent
+IMG_RE = re.compile(r'<img [^>]*id="([^"]+)"[^>]*src="data:image/png;base64,([^"]*)"')
+
+
+def fast_config_text() -> str:
+    """configs/sim.toml, 100× faster: a 3×3 grid, 2 frames per point, three θ points."""
+    text = (REPO / "configs" / "sim.toml").read_text(encoding="utf-8")
+    text = re.sub(r"(?m)^time_scale = .*$", "time_scale = 0.01", text)
+    text = re.sub(r"(?m)^nx = \d+", "nx = 3", text)
+    text = re.sub(r"(?m)^ny = \d+", "ny = 3", text)
+    text = re.sub(r"(?m)^frames_per_point = \d+", "frames_per_point = 2", text)
+    return re.sub(r"(?m)^theta_deg = \[.*\]", "theta_deg = [-40.0, 0.0, 40.0]", text)
+
+
+OUTLIER_INDEX = 4
+OUTLIER_MM = 0.1
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory) -> Path:
+    """A simulated session, re-solved with one point's stage read-back 0.1 mm off (an
+    outlier the fit must reject), and two drift checks in its history."""
+    from calib.calibration import write_calibration
+    from calib.config import parse_config
+    from calib.recording import Recording
+    from calib.session import (
+        observations_from_records,
+        run_session,
+        solve,
+        solve_settings,
+        truth_transform,
+    )
+
+    d = tmp_path_factory.mktemp("report")
+    cfg_path = d / "cell.toml"
+    cfg_path.write_text(fast_config_text(), encoding="utf-8")
+    cfg = parse_config(cfg_path.read_text(), path=cfg_path)
+    res = run_session(cfg, out=d / "session", quiet=True)
+    rec = Recording.open(res.folder)
+    rec.records[OUTLIER_INDEX].readback["x"] += OUTLIER_MM
+    obs, skipped = observations_from_records(list(rec.records.values()))
+    old = res.solution.data
+    meta = {**{k: old[k] for k in ("cell", "camera", "mark", "source")},
+            "truth_transform": truth_transform(cfg)}
+    sol = solve(obs, solve_settings(cfg), skipped=skipped, image_size=(1280, 1024), meta=meta)
+    write_calibration(res.folder / "calibration.json", sol.data)
+    for i, (mx, ok) in enumerate([(0.0004, True), (0.013, False)]):
+        append_history(res.folder / HISTORY_NAME, {
+            "time": f"2026-12-1{i + 1}T09:00:00+00:00", "max_mm": mx, "rms_mm": mx / 2,
+            "mean_mm": [mx / 2, 0.0], "tolerance_mm": 0.01, "passed": ok, "points": []})
+    return res.folder
+
+
+@pytest.fixture(scope="module")
+def report(session) -> tuple[Path, str]:
+    p = write_report(session)
+    return p, p.read_text(encoding="utf-8")
+
+
+def _images(text: str) -> dict[str, np.ndarray]:
+    out = {}
+    for ident, b64 in IMG_RE.findall(text):
+        img = cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_COLOR)
+        assert img is not None, f"{ident}: not a PNG"
+        out[ident] = img
+    return out
+
+
+# ------------------------------------------------------------------ the HTML
+def test_report_is_written_beside_the_calibration(session, report):
+    assert report[0] == session / "report.html"
+
+
+def test_report_is_self_contained(report):
+    text = report[1]
+    assert not re.search(r'(src|href)\s*=\s*["\']?(https?:|//)', text)
+    assert "<link" not in text and "@import" not in text
+    srcs = re.findall(r'<img [^>]*src="([^"]{0,30})', text)
+    assert srcs and all(s.startswith("data:image/png;base64,") for s in srcs)
+
+
+def test_report_has_every_plot_as_a_decodable_png(report):
+    imgs = _images(report[1])
+    for ident in ("fig-quiver", "fig-histogram", "fig-sigma", "fig-history"):
+        assert ident in imgs, ident
+        h, w = imgs[ident].shape[:2]
+        assert w >= 400 and h >= 250
+        assert imgs[ident].std() > 5  # not a blank canvas
+    thumbs = [k for k in imgs if k.startswith("thumb-")]
+    assert len(thumbs) == N_THUMBS
+
+
+def test_the_outlier_is_rejected_marked_and_shown_first(session, report):
+    text = report[1]
+    cal = calib.load(session)
+    rejected = [p["index"] for p in cal.points if p["used"] and not p["inlier"]]
+    assert rejected == [OUTLIER_INDEX]
+    rows = re.findall(r"<tr class='outlier'><td>(\d+)</td>", text)
+    assert rows == [str(OUTLIER_INDEX)]
+    assert worst_points(cal.points)[0]["index"] == OUTLIER_INDEX
+    first_thumb = re.search(r'id="thumb-(\d+)"', text)
+    assert first_thumb and int(first_thumb.group(1)) == OUTLIER_INDEX
+    assert "outlier (rejected)" in text or "OUTLIER" in text
+
+
+def test_report_states_parameters_model_mount_and_rotation_centre(session, report):
+    text = report[1]
+    cal = calib.load(session)
+    p = cal.params
+    assert f"{p['x'].value:.10g}" in text
+    assert f"{p['scale'].value * 1000:.10g}" in text  # scale in µm/px
+    assert "fixed_camera" in text and "mirrored" in text
+    assert re.search(r"<table id=models>.*similarity.*affine.*projective", text, re.S)
+    rc = cal.rotation_centre
+    assert rc is not None
+    assert f"{rc.stage[0]:.5f}" in text and f"{rc.pixel[0]:.3f}" in text
+    assert "vs simulated truth" in text
+
+
+def test_sigma_map_refit_reproduces_the_stored_covariance(session):
+    cal = calib.load(session)
+    res = refit(cal)
+    assert res is not None
+    sm = cal.data["sigma_map"]
+    uu, vv = np.meshgrid(sm["u"], sm["v"])
+    got = res.predict_sigma(np.column_stack([uu.ravel(), vv.ravel()])).reshape(uu.shape)
+    np.testing.assert_allclose(got, np.array(sm["sigma_mm"]), rtol=1e-6)
+    u, v, s, how = sigma_grid(cal)
+    assert how == "refit" and s.shape == (len(v), len(u))
+    # smallest near the measured points' centroid, largest in a corner
+    pts = np.array([q["pixel"] for q in cal.points if q["used"] and q["inlier"]])
+    iv, iu = np.unravel_index(np.argmin(s), s.shape)
+    assert np.hypot(u[iu] - pts[:, 0].mean(), v[iv] - pts[:, 1].mean()) < 150
+    assert np.argmax(s) in (0, s.shape[1] - 1, s.size - s.shape[1], s.size - 1)
+
+
+def test_sigma_map_falls_back_to_the_stored_map_without_points(session, tmp_path):
+    d = json.loads((session / "calibration.json").read_text())
+    d["points"] = []
+    p = tmp_path / "calibration.json"
+    p.write_text(json.dumps(d))
+    u, v, s, how = sigma_grid(calib.load(p))
+    assert how == "stored"
+    assert np.nanmin(s) == pytest.approx(np.min(d["sigma_map"]["sigma_mm"]), rel=0.05)
+
+
+def test_a_lone_calibration_json_still_gives_a_report(session, tmp_path):
+    p = tmp_path / "calibration.json"
+    shutil.copy(session / "calibration.json", p)
+    out = write_report(p, tmp_path / "r.html")
+    text = out.read_text(encoding="utf-8")
+    assert "image not available" in text  # no images beside it: captions say so
+    assert "fig-quiver" in text and "No drift checks yet" in text
+
+
+def test_thumbnails_redetect_without_point_records(session, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(session, dst, ignore=shutil.ignore_patterns("points"))
+    inp = gather(dst)
+    assert inp.records == {}
+    text = write_report(dst).read_text(encoding="utf-8")
+    assert len(re.findall(r'id="thumb-', text)) == N_THUMBS
+
+
+def test_unreadable_history_lines_are_noted_not_fatal(session, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(session, dst)
+    with open(dst / HISTORY_NAME, "ab") as fh:
+        fh.write(b'{"schema":"calib.drift","ti')
+    text = write_report(dst).read_text(encoding="utf-8")
+    assert "line(s) 3 unreadable" in text and 'id="fig-history"' in text
+
+
+def test_no_calibration_is_an_error_naming_the_folder(tmp_path, capsys):
+    with pytest.raises(CalibrationFileError, match=str(tmp_path)):
+        write_report(tmp_path)
+    assert main(["report", str(tmp_path)]) == 2
+    assert str(tmp_path) in capsys.readouterr().err
+
+
+def test_cli_report_out(session, tmp_path, capsys):
+    out = tmp_path / "sub.html"
+    assert main(["report", str(session / "calibration.json"), "--out", str(out)]) == 0
+    assert capsys.readouterr().out.strip() == str(out)
+    assert out.stat().st_size > 10_000
+
+
+# ------------------------------------------------------------------ pure helpers
+@pytest.mark.parametrize("mirrored", [False, True])
+def test_residual_arrows_point_where_the_displacement_goes_in_the_image(mirrored):
+    t = Transform2D.from_xytheta(100, 110, 33.0, target="stage", source="pixel", scale=0.01,
+                                 mirrored=mirrored)
+    rng = np.random.default_rng(0)
+    uv = rng.uniform(0, 1000, size=(6, 2))
+    r = rng.normal(0, 0.002, size=(6, 2))
+    d = residuals_in_image_axes(t, uv, r)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), np.linalg.norm(r, axis=1) * 1000)
+    # moving along d in the image moves the mapped point along r on the stage
+    moved = t.apply(uv + 1e-3 * d) - t.apply(uv)
+    cos = np.sum(moved * r, axis=1) / (np.linalg.norm(moved, axis=1) * np.linalg.norm(r, axis=1))
+    np.testing.assert_allclose(cos, 1.0, atol=1e-9)
+
+
+def test_draw_detection_outlines_the_mark_where_it_is():
+    from calib.render import MarkSpec, render_marks
+
+    h = np.array([[40.0, -5.0, 300.0], [5.0, 40.0, 200.0], [0, 0, 1]])  # 2 mm mark, 20 px/mm
+    r = render_marks((640, 480), [MarkSpec("tag36h11", 3, 2.0, h)], seed=0)
+    m = r.marks[0]
+    thumb = draw_detection(r.image, m.corners, m.center, m.center, size=200)
+    assert thumb.shape == (200, 200, 3) and thumb.dtype == np.uint8
+    green = (thumb[..., 1] > 150) & (thumb[..., 0] < 90) & (thumb[..., 2] < 90)
+    ys, xs = np.nonzero(green)
+    lo, hi = m.corners.min(axis=0), m.corners.max(axis=0)
+    half = 0.5 * np.max(hi - lo) * 1.7
+    x0, y0 = np.floor((lo + hi) / 2 - half)
+    f = 200 / max(int(np.ceil(2 * half)), 8)
+    exp_lo = (lo - [x0, y0] + 0.5) * f - 0.5
+    exp_hi = (hi - [x0, y0] + 0.5) * f - 0.5
+    # the outline's extent (the corner-0 circle adds a few px at one corner)
+    assert abs(xs.max() - exp_hi[0]) < 3 and abs(ys.max() - exp_hi[1]) < 3
+    assert xs.min() - exp_lo[0] > -7 and ys.min() - exp_lo[1] > -7
+
+
+def test_draw_detection_pads_marks_at_the_image_border():
+    img = np.full((100, 100), 200, np.uint8)
+    c = np.array([[-10.0, -10.0], [30.0, -10.0], [30.0, 30.0], [-10.0, 30.0]])
+    thumb = draw_detection(img, c, c.mean(axis=0), size=120)
+    assert thumb.shape == (120, 120, 3)
+
+
+# ------------------------------------------------------------------ a real browser
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+CHROMIUM = _chromium()
+needs_chromium = pytest.mark.skipif(
+    CHROMIUM is None, reason="no Chromium on PATH (Debian: apt-get install chromium)")
+
+
+def _run_chromium(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    assert CHROMIUM is not None
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+           "--no-first-run", "--disable-background-networking", "--disable-component-update",
+           "--disable-sync", f"--user-data-dir={tmp_path / 'chromium-profile'}", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=False)
+
+
+@needs_chromium
+def test_chromium_decodes_every_plot(report, tmp_path):
+    path, text = report
+    n_img = len(IMG_RE.findall(text))
+    probe = tmp_path / "probe.html"  # a copy that writes each image's decoded size into the DOM
+    js = ("<script>window.addEventListener('load',function(){document.body.setAttribute("
+          "'data-imgs',Array.from(document.images).map(function(i){return i.id+':'+"
+          "i.naturalWidth+'x'+i.naturalHeight}).join(' '))})</script>")
+    probe.write_text(text.replace("</body>", js + "</body>"), encoding="utf-8")
+    res = _run_chromium(tmp_path, "--virtual-time-budget=10000", "--dump-dom",
+                        probe.as_uri())
+    m = re.search(r'data-imgs="([^"]*)"', res.stdout)
+    assert m, res.stderr[-2000:]
+    sizes = dict(item.split(":") for item in m.group(1).split())
+    assert len(sizes) == n_img
+    for ident, wh in sizes.items():
+        w, h = (int(v) for v in wh.split("x"))
+        assert w > 0 and h > 0, ident
+    assert "fig-quiver" in sizes and "fig-sigma" in sizes
+
+
+@needs_chromium
+def test_chromium_renders_the_page(report, tmp_path):
+    path, _ = report
+    shot = tmp_path / "shot.png"
+    res = _run_chromium(tmp_path, f"--screenshot={shot}", "--window-size=1280,2000",
+                        path.as_uri())
+    assert shot.is_file(), res.stderr[-2000:]
+    img = cv2.imread(str(shot))
+    assert img.shape[:2] == (2000, 1280)
+    # the page is not blank: the title's dark text near the top, the plots' colours below
+    assert (img[:120] < 80).any()
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+    assert (hsv[..., 1] > 100).mean() > 0.01
