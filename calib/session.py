@@ -1203,9 +1203,9 @@ def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: 
     if rc:
         console.print(
             f"rotation centre: pixel ({rc['pixel'][0]:.2f}, {rc['pixel'][1]:.2f}) ± "
-            f"({rc['pixel_sigma'][0]:.2f}, {rc['pixel_sigma'][1]:.2f}) px = stage "
-            f"({rc['stage'][0]:.4f}, {rc['stage'][1]:.4f}) ± ({rc['stage_sigma'][0] * 1000:.1f}, "
-            f"{rc['stage_sigma'][1] * 1000:.1f}) µm"
+            f"({rc['pixel_sigma'][0]:.2g}, {rc['pixel_sigma'][1]:.2g}) px = stage "
+            f"({rc['stage'][0]:.4f}, {rc['stage'][1]:.4f}) mm ± "
+            f"({rc['stage_sigma'][0] * 1000:.2g}, {rc['stage_sigma'][1] * 1000:.2g}) µm"
         )
     sc = d["scale_check"]
     if sc:
