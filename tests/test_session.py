@@ -288,3 +288,16 @@ def test_resume_with_another_configuration_is_refused(tmp_path: Path, reference,
     code = main(["session", "--resume", str(reference.folder), "--config", str(other), "-q"])
     assert code == 2 and "--resume always uses the recorded configuration" in (
         capsys.readouterr().err)
+
+
+def test_readme_script_api_example_runs(reference) -> None:
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = readme.split("<!-- section: session -->")[1].split("<!-- /section: session -->")[0]
+    code = section.split("### Script API")[1].split("```python")[1].split("```")[0]
+    assert len(code.strip().splitlines()) == 3
+    code = re.sub(r'calib\.load\("[^"]+"\)', f'calib.load({str(reference.calibration_path)!r})',
+                  code)
+    scope: dict = {}
+    exec(code, scope)  # noqa: S102 - the README's own example
+    assert scope["xy"].shape == (2, 2)
+    np.testing.assert_allclose(scope["xy"][1], [100.0, 110.0], atol=1e-3)
