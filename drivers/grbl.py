@@ -46,6 +46,7 @@ from drivers.grbl_protocol import (
     AXIS_ORDER,
     REALTIME_HOLD,
     REALTIME_RESET,
+    REALTIME_RESUME,
     REALTIME_STATUS,
     Reply,
     StatusReport,
@@ -523,8 +524,11 @@ class GrblStage(Stage):
             start = self._commanded or self.position()
             target = Position(x, y, th if th is not None else start.theta)
             predicted = self.predict_move_s(start, target, f)
-            t_sent = time.monotonic()
-            self._motion = (line, t_sent, predicted, target)
+            t_start = time.monotonic()
+            if self._motion is not None:  # queued behind a move not waited for
+                _, t_prev, p_prev, _ = self._motion
+                t_start = max(t_start, t_prev + p_prev * self.time_scale)
+            self._motion = (line, t_start, predicted, target)
             self._command(line)
             self._commanded = target
             if not wait:
@@ -592,6 +596,19 @@ class GrblStage(Stage):
             pos = self._to_position(self._status())
         self._motion = None
         return pos
+
+    def feed_hold(self) -> None:
+        """Pause motion (realtime ``!``): the stage decelerates and holds; see :meth:`resume`."""
+        self._require_open()
+        self.transport.write_realtime(REALTIME_HOLD)
+
+    def resume(self) -> None:
+        """Resume after :meth:`feed_hold` (realtime ``~``)."""
+        self._require_open()
+        self.transport.write_realtime(REALTIME_RESUME)
+        if self._motion is not None:  # the remaining motion starts now
+            line, _, predicted, target = self._motion
+            self._motion = (line, time.monotonic(), predicted, target)
 
     def stop(self) -> None:
         """Feed hold, wait for the hold to complete, then soft reset.

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import math
+import re
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -36,6 +37,7 @@ from drivers.sim import Faults, SimController
 #: Wall seconds per simulated second in these tests: moves run 50x faster than real time.
 TIME_SCALE = 0.02
 LIMITS = {"x": (0.0, 20.0), "y": (0.0, 20.0), "theta": (-90.0, 90.0), "max_feed": 4000.0}
+LIMITS_XY = {k: v for k, v in LIMITS.items() if k != "theta"}  # a real port: no θ assumed
 FAST = dict(
     banner_timeout_s=0.05,
     command_timeout_s=0.5,
@@ -87,7 +89,7 @@ def rig(request: pytest.FixtureRequest, stage_port: str | None) -> Iterator[Rig]
     if stage_port:
         if request.param == "pty":
             pytest.skip("--stage-port given: the behaviour tests run once, on the real port")
-        yield Rig("real", stage_port, None, {"home_on_open": True})
+        yield Rig("real", stage_port, None, {"home_on_open": True, "limits": LIMITS_XY})
         return
     with contextlib.ExitStack() as stack:
         yield attach(request.param, SimController(time_scale=TIME_SCALE), stack)
@@ -149,6 +151,8 @@ def test_move_reads_back_the_commanded_position(rig: Rig) -> None:
 
 
 def test_theta_axis_moves_and_reads_back_in_degrees(rig: Rig) -> None:
+    if rig.kind == "real":
+        pytest.skip("a real port is tested without assuming a θ axis")
     with homed(rig) as stage:
         pos = stage.move_to(5.0, 5.0, 30.0)
         assert pos.theta == pytest.approx(30.0, abs=stage.tolerance_mm)
@@ -163,8 +167,9 @@ def test_move_outside_limits_is_refused_before_any_byte_is_sent(rig: Rig) -> Non
             stage.move_to(20.5, 1.0)
         with pytest.raises(LimitError, match=r"y=-0\.1 mm is outside the limit y in \[0, 20\]"):
             stage.move_to(1.0, -0.1)
-        with pytest.raises(LimitError, match=r"theta=91.0 ° is outside the limit theta"):
-            stage.move_to(1.0, 1.0, 91.0)
+        if stage.limits.theta is not None:
+            with pytest.raises(LimitError, match=r"theta=91.0 ° is outside the limit theta"):
+                stage.move_to(1.0, 1.0, 91.0)
         with pytest.raises(LimitError, match=r"feed=5000 mm/min is outside .*max_feed=4000"):
             stage.move_to(1.0, 1.0, feed=5000)
         with pytest.raises(LimitError, match=r"x=nan"):
@@ -235,9 +240,33 @@ def test_move_that_never_completes_times_out_naming_the_command(inproc: Rig) -> 
 
 def test_wait_false_then_wait_until_complete(rig: Rig) -> None:
     with homed(rig) as stage:
-        assert stage.move_to(15.0, 2.0, wait=False) == Position(15.0, 2.0, 0.0)
+        assert stage.move_to(15.0, 2.0, wait=False).distance_to(Position(15.0, 2.0)) == 0.0
         pos = stage.wait_until_complete()
-        assert pos.distance_to(Position(15.0, 2.0, 0.0)) <= stage.tolerance_mm
+        assert pos.distance_to(Position(15.0, 2.0)) <= stage.tolerance_mm
+
+
+def test_moves_queued_without_waiting_complete_in_order(rig: Rig) -> None:
+    with homed(rig) as stage:
+        stage.move_to(18.0, 0.0, wait=False)
+        stage.move_to(18.0, 18.0, wait=False)
+        pos = stage.wait_until_complete()
+        assert pos.distance_to(Position(18.0, 18.0)) <= stage.tolerance_mm
+
+
+def test_feed_hold_pauses_and_resume_finishes_the_move(sim_rig: Rig) -> None:
+    sim = SimController(time_scale=1.0, max_rate_mm_min={"X": 600.0}, homing=False)
+    with contextlib.ExitStack() as stack:
+        rig = attach(sim_rig.kind, sim, stack)
+        with rig.stage(time_scale=1.0) as stage:
+            stage.move_to(10.0, 0.0, wait=False)  # 1 s
+            time.sleep(0.1)  # under way (not a timing assertion)
+            stage.feed_hold()
+            while sim.state != "Hold:0":
+                time.sleep(0.005)
+            held = sim.true_position[0]
+            assert 0.0 < held < 10.0
+            stage.resume()
+            assert stage.wait_until_complete().x == pytest.approx(10.0, abs=0.005)
 
 
 def test_predicted_duration_equals_the_simulated_motion_time(sim_rig: Rig) -> None:
@@ -308,6 +337,22 @@ def test_ctrl_c_during_a_move_holds_resets_and_stage_is_usable_after_homing(
         assert b"!" in tail and tail.index(b"!") < tail.index(b"\x18")
         stage.home()
         assert stage.move_to(2.0, 3.0).distance_to(Position(2.0, 3.0, 0.0)) <= 0.005
+
+
+def test_spy_url_logs_the_traffic_of_a_device(tmp_path: Any) -> None:
+    sim = SimController(time_scale=TIME_SCALE, homing=False)
+    log = tmp_path / "spy.txt"
+    with contextlib.ExitStack() as stack:
+        rig = attach("pty", sim, stack)
+        url = f"spy://{rig.url}?file={log}"
+        with GrblStage(url, limits=LIMITS, **rig.options) as stage:
+            stage.move_to(2.0, 3.0)
+    traffic: dict[str, bytearray] = {"TX": bytearray(), "RX": bytearray()}
+    for line in log.read_text().splitlines():  # spy's hex dump: "time TX offset hex ascii"
+        m = re.match(r"^\S+ (TX|RX)\s+[0-9A-F]{4}  (.{1,49})", line)  # 16 hex bytes
+        if m:
+            traffic[m.group(1)] += bytes.fromhex("".join(re.findall("[0-9A-F]{2}", m[2])))
+    assert b"G1 X2.0000 Y3.0000" in traffic["TX"] and b"Grbl 1.1h" in traffic["RX"]
 
 
 def test_open_stage_factory_opens_a_grbl_stage(inproc: Rig) -> None:
