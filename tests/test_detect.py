@@ -365,3 +365,26 @@ def test_apriltag_backend_process_exits_cleanly():
                           timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "ok"
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_half_resolution_search_for_one_id_gives_the_same_centre(backend):
+    r = _render(px=15.0)
+    by_id = detect_one(r.image, backend=backend, tag_id=0)  # half-resolution quads
+    every = detect(r.image, backend=backend)  # full-resolution quads
+    assert len(every) == 1
+    np.testing.assert_allclose(by_id.center, every[0].center, atol=0.01)
+    np.testing.assert_allclose(by_id.center, r.marks[0].center, atol=0.05)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_small_mark_missed_at_half_resolution_is_found_at_full(backend):
+    from calib.detect import apriltag_backend, opencv_backend
+
+    r = _render(px=1.4, blur_sigma=0.6, noise_sigma=1.0)  # 14 px: lost at half resolution
+    fam = resolve_family("tag36h11")
+    half = (opencv_backend.detect_raw(r.image, fam, decimate=2) if backend == "opencv"
+            else apriltag_backend.detect_raw(r.image, fam, decimate=2.0))
+    assert half == []
+    det = detect_one(r.image, backend=backend, tag_id=0)
+    assert np.linalg.norm(det.center - r.marks[0].center) < 0.1
