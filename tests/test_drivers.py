@@ -355,6 +355,17 @@ def test_spy_url_logs_the_traffic_of_a_device(tmp_path: Any) -> None:
     assert b"G1 X2.0000 Y3.0000" in traffic["TX"] and b"Grbl 1.1h" in traffic["RX"]
 
 
+def test_socket_url_reaches_the_simulator_over_tcp() -> None:
+    sim = SimController(time_scale=TIME_SCALE)
+    with dsim.TcpServer(sim) as server:
+        with GrblStage(server.url, limits=LIMITS, **dict(FAST, time_scale=TIME_SCALE)) as stage:
+            stage.home()
+            assert stage.move_to(4.0, 5.0, 6.0).distance_to(Position(4.0, 5.0, 6.0)) <= 0.005
+            sim.faults.set(alarm_mid_move=1)
+            with pytest.raises(StageAlarmError, match="ALARM:1"):
+                stage.move_to(10.0, 10.0)
+
+
 def test_open_stage_factory_opens_a_grbl_stage(inproc: Rig) -> None:
     with open_stage("grbl", inproc.url, limits=LIMITS, **inproc.options) as stage:
         assert isinstance(stage, GrblStage) and stage.is_open

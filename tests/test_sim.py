@@ -62,7 +62,8 @@ def test_trapezoid_covers_the_length_monotonically_and_inverts(
     assert d[-1] == pytest.approx(length)
     assert p.v_peak <= v * (1 + 1e-12)
     for t in ts[1:-1:7]:
-        assert p.time_at_distance(p.distance_at(t)) == pytest.approx(t, abs=1e-12 + 1e-6 * p.duration)
+        back = p.time_at_distance(p.distance_at(t))
+        assert back == pytest.approx(t, abs=1e-12 + 1e-6 * p.duration)
 
 
 def test_short_move_is_a_triangle_and_long_move_cruises() -> None:
@@ -373,6 +374,22 @@ def test_module_main_prints_the_pty_path_and_serves() -> None:
         port.read_until(b"help]\r\n")
         port.write(b"?")
         assert port.readline().startswith(b"<Idle|MPos:")
+        port.close()
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=5) == 0
+
+
+def test_module_main_serves_tcp_for_socket_urls() -> None:
+    proc = subprocess.Popen([sys.executable, "-m", "drivers.sim", "--tcp", "0", "--no-homing"],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        url = proc.stdout.readline().strip()  # type: ignore[union-attr]
+        assert url.startswith("socket://127.0.0.1:")
+        port = serial.serial_for_url(url, timeout=2.0)
+        assert b"Grbl 1.1h" in port.read_until(b"help]\r\n")
+        port.write(b"G0 X1\n")
+        assert port.readline() == b"ok\r\n"
         port.close()
     finally:
         proc.terminate()

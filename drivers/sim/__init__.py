@@ -7,7 +7,7 @@
 ``sim://NAME`` with a name that is not registered creates a default controller under
 that name (query options: ``sim://cell?time_scale=0.1&seed=3&homing=0&axes=XYZ``); get it
 back with :func:`get`. ``python -m drivers.sim --pty`` serves one on a pseudo-terminal and
-prints the device path.
+prints the device path; ``--tcp PORT`` serves it for ``socket://localhost:PORT``.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from drivers.sim.controller import SimController, SimDisconnected
 from drivers.sim.faults import Faults
 
 __all__ = ["SimController", "SimDisconnected", "Faults", "register", "unregister", "get",
-           "PtyServer"]
+           "PtyServer", "TcpServer"]
 
 _registry: dict[str, SimController] = {}
 _lock = threading.Lock()
@@ -62,4 +62,8 @@ def __getattr__(name: str) -> object:  # lazy: the pty server is POSIX-only
         from drivers.sim.pty import PtyServer
 
         return PtyServer
+    if name == "TcpServer":
+        from drivers.sim.tcp import TcpServer
+
+        return TcpServer
     raise AttributeError(name)

@@ -1,6 +1,7 @@
 """``python -m drivers.sim --pty``: serve a simulated GRBL controller on a pseudo-terminal.
 
-Prints the device path on the first line of stdout, then serves until interrupted
+``--tcp PORT`` serves it on TCP instead (``socket://localhost:PORT``). Prints the device
+path (or URL) on the first line of stdout, then serves until interrupted
 (Ctrl-C or SIGTERM). Faults can be switched on with ``--fault name=value``.
 """
 
@@ -43,8 +44,11 @@ def _fault(text: str) -> tuple[str, object]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m drivers.sim", description=__doc__)
-    p.add_argument("--pty", action="store_true", required=True,
-                   help="serve on a pseudo-terminal and print its device path")
+    where = p.add_mutually_exclusive_group(required=True)
+    where.add_argument("--pty", action="store_true",
+                       help="serve on a pseudo-terminal and print its device path")
+    where.add_argument("--tcp", type=int, metavar="PORT",
+                       help="serve on TCP (0: any free port) and print its socket:// URL")
     p.add_argument("--time-scale", type=float, default=1.0,
                    help="wall seconds per simulated second (default 1: real time)")
     p.add_argument("--axes", default="XYZA", help="axis letters (default XYZA)")
@@ -52,15 +56,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--fault", action="append", type=_fault, default=[],
                    metavar="NAME=VALUE", help="switch a fault on (repeatable)")
     args = p.parse_args(argv)
-    from drivers.sim.pty import PtyServer
-
     faults = Faults(**dict(args.fault))
     ctrl = SimController(axes=args.axes, homing=not args.no_homing,
                          time_scale=args.time_scale, faults=faults)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with PtyServer(ctrl) as server:
-        print(server.path, flush=True)
+    from drivers.sim.pty import PtyServer
+    from drivers.sim.tcp import TcpServer
+
+    server = PtyServer(ctrl) if args.pty else TcpServer(ctrl, port=args.tcp)
+    with server:
+        print(server.path if isinstance(server, PtyServer) else server.url, flush=True)
         try:
             while not stop.wait(0.5):
                 pass

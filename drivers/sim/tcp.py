@@ -1,0 +1,112 @@
+"""Serve a :class:`SimController` on TCP, for ``socket://host:port`` clients.
+
+One client at a time (like a serial-to-network bridge); the controller soft-resets and
+sends its banner when a client connects. The disconnect fault closes the client socket.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import socket
+import threading
+
+from drivers.sim.controller import SimController, SimDisconnected
+
+__all__ = ["TcpServer"]
+
+
+class TcpServer:
+    """A TCP port whose other end is ``controller``; ``url`` is ``socket://host:port``."""
+
+    def __init__(self, controller: SimController, host: str = "127.0.0.1", port: int = 0) -> None:
+        self.controller = controller
+        self._sock = socket.create_server((host, port))
+        self.host, self.port = self._sock.getsockname()[:2]
+        self._wake_r, self._wake_w = os.pipe()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    @property
+    def url(self) -> str:
+        """``socket://host:port`` for :func:`serial.serial_for_url`."""
+        return f"socket://{self.host}:{self.port}"
+
+    def start(self) -> str:
+        """Start serving; return :attr:`url`."""
+        self.controller.output_listeners.append(self._wake)
+        self._thread = threading.Thread(target=self._serve, name="sim-tcp", daemon=True)
+        self._thread.start()
+        return self.url
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass
+
+    def stop(self) -> None:
+        """Stop serving and close the sockets (idempotent)."""
+        self._stop.set()
+        self._wake()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        try:
+            self.controller.output_listeners.remove(self._wake)
+        except ValueError:
+            pass
+        self._sock.close()
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def __enter__(self) -> TcpServer:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _serve(self) -> None:
+        ctrl = self.controller
+        client: socket.socket | None = None
+        while not self._stop.is_set():
+            wait = ctrl.wall_until_next_event()
+            wait = 0.05 if wait is None else min(max(wait, 0.0), 0.05)
+            fds: list = [self._sock, self._wake_r] + ([client] if client else [])
+            try:
+                readable, _, _ = select.select(fds, [], [], wait)
+            except (OSError, ValueError):
+                return
+            if self._wake_r in readable:
+                os.read(self._wake_r, 4096)
+            if self._sock in readable:
+                new, _ = self._sock.accept()
+                if client is not None:
+                    client.close()
+                client = new
+                client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                ctrl.connect()
+            if client is None:
+                continue
+            try:
+                if client in readable:
+                    data = client.recv(4096)
+                    if not data:  # the client hung up
+                        client.close()
+                        client = None
+                        continue
+                    ctrl.host_write(data)
+                if ctrl.host_in_waiting():
+                    client.sendall(ctrl.host_read(65536, 0.0))
+            except SimDisconnected:
+                client.close()
+                client = None
+            except OSError:
+                client.close()
+                client = None
+        if client is not None:
+            client.close()
