@@ -495,7 +495,11 @@ def _thumbnail(inp: ReportInput, p: dict[str, Any]) -> tuple[str | None, str]:
         predicted = None
     thumb = draw_detection(img, corners, center, predicted)
     ok, buf = cv2.imencode(".png", thumb)
-    return base64.b64encode(buf.tobytes()).decode("ascii"), str(path.name)
+    cap = str(path.name)
+    if predicted is not None:
+        off = float(np.linalg.norm(np.asarray(center, float) - np.asarray(predicted, float)))
+        cap += f", {off:.2f} px from the prediction"
+    return base64.b64encode(buf.tobytes()).decode("ascii"), cap
 
 
 # ============================================================================ HTML
