@@ -265,13 +265,24 @@ def _reflectance(
     if k1 != 0.0:
         pts = undistort_points_exact(np.stack(np.broadcast_arrays(px, py), axis=-1), cam, k1)
         px, py = pts[..., 0], pts[..., 1]
-    wgt = hinv[2, 0] * px + hinv[2, 1] * py + hinv[2, 2]
-    # cell indices, shifted by one into a bitmap padded with a white ring
-    u = (hinv[0, 0] * px + hinv[0, 1] * py + hinv[0, 2]) / wgt * scale + (half + 1.0)
-    v = (hinv[1, 0] * px + hinv[1, 1] * py + hinv[1, 2]) / wgt * scale + (half + 1.0)
-    n2 = padded.shape[0] - 1
-    j = np.clip(np.floor(u), 0, n2).astype(np.intp)
-    i = np.clip(np.floor(v), 0, n2).astype(np.intp)
+    # float32 is ample: 6e-5 px resolution at 1000 px, far below the 1/466 px lattice step
+    px = np.asarray(px, dtype=np.float32)
+    py = np.asarray(py, dtype=np.float32)
+    hs = (hinv * scale).astype(np.float32)  # rows 0, 1 scaled to cells per mm
+    hw = hinv[2].astype(np.float32)
+    wgt = hw[0] * px + hw[1] * py + hw[2]
+    np.reciprocal(wgt, out=wgt)
+    shift = np.float32(half + 1.0)  # cell indices shifted by one into the white-ringed bitmap
+    n2 = np.float32(padded.shape[0] - 1)
+    u = hs[0, 0] * px + hs[0, 1] * py + hs[0, 2]
+    u *= wgt
+    u += shift
+    v = hs[1, 0] * px + hs[1, 1] * py + hs[1, 2]
+    v *= wgt
+    v += shift
+    # clip first: for values >= 0 truncation is the floor
+    j = np.clip(u, 0, n2, out=u).astype(np.intp)
+    i = np.clip(v, 0, n2, out=v).astype(np.intp)
     return padded[i, j]
 
 
@@ -425,7 +436,9 @@ def render_marks(
         np.minimum(refl[y0:y1, x0:x1], cov, out=refl[y0:y1, x0:x1])
         dirty.append((x0, y0, x1, y1))
 
-    img = np.float32(foreground) + np.float32(background - foreground) * refl
+    img = refl  # radiance, computed in place (float32 throughout)
+    img *= np.float32(background - foreground)
+    img += np.float32(foreground)
     if blur_sigma > 0:
         import cv2
 
@@ -437,20 +450,33 @@ def render_marks(
             img[b0:b1, a0:a1] = cv2.GaussianBlur(
                 sub, (0, 0), blur_sigma, borderType=cv2.BORDER_REPLICATE
             )
-    signal = img * np.float32(gain)
+    signal = img
+    if gain != 1.0:
+        signal *= np.float32(gain)
     if vignetting:
         yy, xx = np.ogrid[0:h, 0:w]
         r2 = ((xx - cam[0, 2]) ** 2 + (yy - cam[1, 2]) ** 2).astype(np.float32)
         signal *= 1.0 - np.float32(vignetting) * r2 / np.float32(cam[0, 2] ** 2 + cam[1, 2] ** 2)
-    out = signal + np.float32(offset)
-    if noise_sigma > 0 or shot_noise:
-        var = np.float32(noise_sigma**2)
-        if shot_noise:
-            var = var + np.maximum(signal, 0) / np.float32(electrons_per_dn)
-        out += rng.standard_normal((h, w), dtype=np.float32) * np.sqrt(var)
+    noise = None
+    if shot_noise:
+        sd = np.maximum(signal, 0)
+        sd *= np.float32(1.0 / electrons_per_dn)
+        sd += np.float32(noise_sigma**2)
+        np.sqrt(sd, out=sd)
+        noise = rng.standard_normal((h, w), dtype=np.float32)
+        noise *= sd
+    elif noise_sigma > 0:
+        noise = rng.standard_normal((h, w), dtype=np.float32)
+        noise *= np.float32(noise_sigma)
+    out = signal
+    if offset:
+        out += np.float32(offset)
+    if noise is not None:
+        out += noise
+    top = 255.0
     if bit_depth == 16:
         out *= np.float32(257.0)
-        return Rendered(
-            np.clip(np.rint(out), 0, 65535).astype(np.uint16), truths, cam, dist
-        )
-    return Rendered(np.clip(np.rint(out), 0, 255).astype(np.uint8), truths, cam, dist)
+        top = 65535.0
+    np.rint(out, out=out)
+    np.clip(out, 0, top, out=out)
+    return Rendered(out.astype(np.uint16 if bit_depth == 16 else np.uint8), truths, cam, dist)
