@@ -466,7 +466,9 @@ def _thumbnail(inp: ReportInput, p: dict[str, Any]) -> tuple[str | None, str]:
     imgs = p.get("images") or []
     if not imgs:
         return None, "no image recorded"
-    path = inp.folder / imgs[0]
+    src = (inp.cal.data.get("source") or {}).get("folder")
+    dirs = [inp.folder] + ([Path(src)] if src else [])  # recalibrate --out FILE elsewhere
+    path = next((d / imgs[0] for d in dirs if (d / imgs[0]).is_file()), inp.folder / imgs[0])
     try:
         img = load_image(path)
     except CalibError as exc:

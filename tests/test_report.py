@@ -177,12 +177,22 @@ def test_sigma_map_falls_back_to_the_stored_map_without_points(session, tmp_path
 
 
 def test_a_lone_calibration_json_still_gives_a_report(session, tmp_path):
+    d = json.loads((session / "calibration.json").read_text())
+    d["source"] = {"kind": "session", "folder": str(tmp_path / "gone")}
     p = tmp_path / "calibration.json"
-    shutil.copy(session / "calibration.json", p)
+    p.write_text(json.dumps(d))
     out = write_report(p, tmp_path / "r.html")
     text = out.read_text(encoding="utf-8")
-    assert "image not available" in text  # no images beside it: captions say so
+    assert "image not available" in text  # no images anywhere: captions say so
+    assert 'id="thumb-' not in text
     assert "fig-quiver" in text and "No drift checks yet" in text
+
+
+def test_a_calibration_written_elsewhere_finds_the_images_of_its_source(session, tmp_path):
+    p = tmp_path / "calibration.json"  # like calib recalibrate DIR --out FILE
+    shutil.copy(session / "calibration.json", p)
+    text = write_report(p).read_text(encoding="utf-8")
+    assert len(re.findall(r'id="thumb-', text)) == N_THUMBS
 
 
 def test_thumbnails_redetect_without_point_records(session, tmp_path):
