@@ -388,3 +388,14 @@ def test_small_mark_missed_at_half_resolution_is_found_at_full(backend):
     assert half == []
     det = detect_one(r.image, backend=backend, tag_id=0)
     assert np.linalg.norm(det.center - r.marks[0].center) < 0.1
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_detection_from_several_threads_matches_sequential(backend):
+    from concurrent.futures import ThreadPoolExecutor
+
+    frames = [_render(angle=20.0 * k, seed=k).image for k in range(8)]
+    sequential = [detect_one(f, backend=backend).center for f in frames]
+    with ThreadPoolExecutor(4) as pool:
+        threaded = list(pool.map(lambda f: detect_one(f, backend=backend).center, frames))
+    np.testing.assert_array_equal(np.array(threaded), np.array(sequential))

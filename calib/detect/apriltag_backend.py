@@ -24,11 +24,13 @@ resolution if that id is not among the quads found.
 
 One detector per (family, settings) is created per process and kept for its
 lifetime (creating and destroying detectors repeatedly is what was seen
-crashing a binding at interpreter exit).
+crashing a binding at interpreter exit). The C detector keeps per-call state,
+so calls on one detector are serialised with a lock (threads stay safe).
 """
 
 from __future__ import annotations
 
+import threading
 from functools import cache
 
 import numpy as np
@@ -43,9 +45,10 @@ __all__ = ["detect_raw", "make_detector", "APRILTAG_TO_OPENCV"]
 APRILTAG_TO_OPENCV = -0.5
 
 _ORDER = [3, 2, 1, 0]  # lb, rb, rt, lt  ->  lt, rt, rb, lb
+_LOCK = threading.Lock()
 
 
-@cache
+@cache  # lru_cache is thread-safe: one detector per settings, created once
 def make_detector(family: str, decimate: float = 1.0, refine_edges: bool = True):  # noqa: ANN201
     """A cached ``apriltag.apriltag`` detector (one thread, max 1 corrected bit)."""
     try:
@@ -73,7 +76,9 @@ def detect_raw(
         )
     det = make_detector(family.apriltag_name, float(decimate), bool(refine_edges))
     out = []
-    for d in det.detect(gray8):
+    with _LOCK:
+        found = det.detect(gray8)
+    for d in found:
         c = np.asarray(d["lb-rb-rt-lt"], dtype=np.float64).reshape(4, 2)[_ORDER]
         out.append((int(d["id"]), c + APRILTAG_TO_OPENCV, float(d["margin"]), int(d["hamming"])))
     return out
