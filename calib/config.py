@@ -256,6 +256,9 @@ class SimConfig:
     noise_sigma: float = _f("read noise σ", 2.0, unit="DN", lo=0.0, hi=1000.0)
     supersample: int = _f("render supersampling factor", 2, lo=1, hi=16)
     vignetting: float = _f("vignetting strength (0 = none)", 0.0, lo=0.0, hi=1.0)
+    radial_k1: float = _f("radial lens distortion k1 about the image centre (relative "
+                          "distortion at the corners; see calib.render.camera_model)", 0.0,
+                          lo=-0.5, hi=0.5)
     mark_offset_mm: Pair = _f("fixed_camera: offset of the mark from the θ axis", (0.0, 0.0),
                               unit="mm")
     mark_theta_deg: float = _f("rotation of the mark on the stage (or table)", 0.0,

@@ -790,7 +790,8 @@ def _make_camera(cfg: Config, controller: Any, time_scale: float) -> Camera:
         exposure_s=s.exposure_ms / 1000.0 * time_scale, seed=s.seed,
         camera_id=cfg.camera_id(),
         render_options={"blur_sigma": s.blur_sigma, "noise_sigma": s.noise_sigma,
-                        "supersample": s.supersample, "vignetting": s.vignetting},
+                        "supersample": s.supersample, "vignetting": s.vignetting,
+                        "radial_k1": s.radial_k1},
     )
 
 

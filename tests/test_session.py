@@ -8,6 +8,7 @@ corner is below 4 times the predicted 1σ there.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -301,3 +302,24 @@ def test_readme_script_api_example_runs(reference) -> None:
     exec(code, scope)  # noqa: S102 - the README's own example
     assert scope["xy"].shape == (2, 2)
     np.testing.assert_allclose(scope["xy"][1], [100.0, 110.0], atol=1e-3)
+
+
+def test_lens_distortion_is_removed_with_the_configured_intrinsics(tmp_path: Path) -> None:
+    from calib.render import camera_model
+    from calib.session import recalibrate
+
+    k, d = camera_model((1280, 1024), 0.02)
+    (tmp_path / "intrinsics.json").write_text(json.dumps(
+        {"camera_matrix": k.tolist(), "distortion_coefficients": d.tolist()}))
+    cfg = write_config(tmp_path, **{"pattern.theta_deg": "[]", "sim.radial_k1": "0.02",
+                                    "camera.intrinsics": '"intrinsics.json"',
+                                    "pattern.frames_per_point": "1", "fit.model": '"similarity"'})
+    res = run_session(cfg, out=tmp_path / "s", quiet=True)
+    data = res.solution.data
+    assert data["camera"]["intrinsics"].endswith("intrinsics.json")
+    assert_truth_recovered(data)
+    # the same images without undistortion: the distortion shows up in the residuals
+    c = load_config(cfg)
+    raw = recalibrate(tmp_path / "s", dataclasses.replace(
+        c, camera=dataclasses.replace(c.camera, intrinsics="")))
+    assert raw.solution.result.rms > 20 * res.solution.result.rms
