@@ -387,8 +387,8 @@ def test_module_main_serves_tcp_for_socket_urls() -> None:
         url = proc.stdout.readline().strip()  # type: ignore[union-attr]
         assert url.startswith("socket://127.0.0.1:")
         port = serial.serial_for_url(url, timeout=2.0)
-        assert b"Grbl 1.1h" in port.read_until(b"help]\r\n")
-        port.write(b"G0 X1\n")
+        port.write(b"?G0 X1\n")
+        assert port.readline().startswith(b"<Idle|MPos:")
         assert port.readline() == b"ok\r\n"
         port.close()
     finally:

@@ -1,7 +1,9 @@
 """Serve a :class:`SimController` on TCP, for ``socket://host:port`` clients.
 
-One client at a time (like a serial-to-network bridge); the controller soft-resets and
-sends its banner when a client connects. The disconnect fault closes the client socket.
+One client at a time, like a serial-to-network bridge: connecting does not reset the
+controller, so there is no banner (pyserial's ``socket://`` handler would discard one sent
+at once anyway); GrblStage then checks the controller with ``?``. The disconnect fault
+closes the client socket.
 """
 
 from __future__ import annotations
@@ -89,7 +91,9 @@ class TcpServer:
                     client.close()
                 client = new
                 client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                ctrl.connect()
+                ctrl.host_flush_input()  # nothing from before this client
+                if not ctrl.link_up:
+                    ctrl.connect()  # the link was down (disconnect fault): it comes back
             if client is None:
                 continue
             try:
