@@ -28,7 +28,7 @@ import time
 import cv2
 import numpy as np
 
-from calib.detect import apriltag_backend, detect
+from calib.detect import apriltag_backend, detect, opencv_backend
 from calib.detect.refine import center_from_corners
 from calib.render import MarkSpec, homography_from_pose, render_marks
 
@@ -132,6 +132,21 @@ def main() -> None:
                   f"{bias[1]:>7.4f} {np.hypot(*bias):>6.4f} {std:>6.4f} {rms:>6.4f} "
                   f"{mx:>6.3f} {ms:>8.2f} {miss[name]:>4d}")
         print()
+    print("OpenCV's own corner refinements at the target condition (raw corners, diagonal "
+          "centre; 9 px window where it applies):")
+    frames = list(_frames(*CONDITIONS[0], args.frames, seed=1))
+    for method in ("none", "subpix", "contour", "apriltag"):
+        det = opencv_backend.make_detector("tag36h11", method)
+        e = []
+        for img, truth in frames:
+            corners, ids, _ = det.detectMarkers(img)
+            if ids is not None and len(corners) == 1:
+                e.append(center_from_corners(np.asarray(corners[0], float).reshape(4, 2)) - truth)
+        e = np.array(e)
+        rms = np.sqrt(np.mean(np.sum(e**2, axis=1)))
+        print(f"  CORNER_REFINE_{method.upper():<9} rms {rms:.4f}"
+              f"  |bias| {np.hypot(*e.mean(axis=0)):.4f}  found {len(e)}/{len(frames)}")
+    print()
     print("overhead at the target condition (median time per frame):")
     for ours, raw in (("ours/opencv", "raw cv2 mean"), ("ours/apriltag", "raw apriltag")):
         print(f"  {ours:<14} {overhead[ours]:7.2f} ms vs {raw:<15} {overhead[raw]:7.2f} ms: "
