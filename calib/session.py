@@ -950,27 +950,9 @@ def run_session(
     und = dset.undistorter()
     pending = recording.pending()
     timing: dict[str, float] = {}
-    status = "interrupted"
-    try:
-        with open_cell(cfg) as cell:
-            if cfg.stage.home:
-                cell.stage.home()
-            view.start(len(recording.records), resumed=resume is not None, folder=folder)
-            t0 = time.perf_counter()
-            _acquire(cfg, cell, recording, pending, dset, und, view, on_point, pipeline)
-            wall = time.perf_counter() - t0
-            acc = cell.accounted_s()
-            total = acc["motion_s"] + acc["settle_s"] + acc["exposure_s"]
-            timing = {"wall_s": wall, **acc, "accounted_s": total,
-                      "ratio": wall / total if total > 0 else math.nan,
-                      "render_s": float(getattr(cell.camera, "render_s", 0.0)),
-                      "points": float(len(pending))}
-        status = "acquired"
-    finally:
-        view.stop()
-        if status != "acquired":
-            with contextlib.suppress(Exception):
-                recording.set_status("interrupted")
+    if pending:  # (a finished folder is only re-fitted: nothing moves)
+        timing = _run_acquisition(cfg, recording, pending, dset, und, view, on_point, pipeline,
+                                  resumed=resume is not None)
     obs, skipped = observations_from_records(list(recording.records.values()))
     size = _image_size(recording)
     meta = {**_session_meta(cfg), "source": {"kind": "session", "folder": str(folder)}}
@@ -983,6 +965,34 @@ def run_session(
     if console is not None and not quiet:
         print_summary(console, solution, path, backup, timing)
     return SessionResult(folder, solution, path, backup, timing)
+
+
+def _run_acquisition(cfg: Config, recording: Recording, pending: list[PlannedPoint],
+                     dset: DetectSettings, und: Any, view: _View,
+                     on_point: Callable[[PointEvent], None] | None, pipeline: bool, *,
+                     resumed: bool) -> dict[str, float]:
+    """Open the cell, acquire the pending points; returns the timing account."""
+    done = False
+    try:
+        with open_cell(cfg) as cell:
+            if cfg.stage.home:
+                cell.stage.home()
+            view.start(len(recording.records), resumed=resumed, folder=recording.folder)
+            t0 = time.perf_counter()
+            _acquire(cfg, cell, recording, pending, dset, und, view, on_point, pipeline)
+            wall = time.perf_counter() - t0
+            acc = cell.accounted_s()
+        done = True
+    finally:
+        view.stop()
+        if not done:
+            with contextlib.suppress(Exception):
+                recording.set_status("interrupted")
+    total = acc["motion_s"] + acc["settle_s"] + acc["exposure_s"]
+    return {"wall_s": wall, **acc, "accounted_s": total,
+            "ratio": wall / total if total > 0 else math.nan,
+            "render_s": float(getattr(cell.camera, "render_s", 0.0)),
+            "points": float(len(pending))}
 
 
 def _image_size(recording: Recording) -> tuple[int, int] | None:

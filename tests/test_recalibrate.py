@@ -79,8 +79,13 @@ def foreign(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_minimal_folder_recalibrates_to_the_truth(foreign: Path) -> None:
+    import jsonschema
+
+    from calib.calibration import schema_path
+
     res = recalibrate(foreign, tag_id=3)
     within_4_sigma(res.solution.result, TRUTH)
+    jsonschema.validate(res.solution.data, json.loads(schema_path().read_text()))
     assert res.solution.result.n_points == 12 and res.solution.result.n_rejected == 0
 
 

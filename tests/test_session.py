@@ -244,11 +244,17 @@ def test_camera_on_stage_session_recovers_head_T_pixel(tmp_path: Path) -> None:
                                [150.0, 100.0], atol=1e-3)
 
 
-def test_resuming_a_finished_session_keeps_the_previous_calibration(
-    tmp_path: Path, reference
+def test_resuming_a_finished_session_refits_without_the_cell_and_keeps_the_old_file(
+    tmp_path: Path, reference, monkeypatch
 ) -> None:
     import shutil
 
+    import calib.session
+
+    def no_cell(cfg: object) -> None:
+        raise AssertionError("a finished session must not open the cell")
+
+    monkeypatch.setattr(calib.session, "open_cell", no_cell)
     folder = tmp_path / "done"
     shutil.copytree(reference.folder, folder)
     res = run_session(resume=folder, quiet=True)
