@@ -413,6 +413,8 @@ class GrblStage(Stage):
 
     def _to_position(self, st: StatusReport) -> Position:
         c = self._coords(st)
+        if self.settings.get(13) == 1:  # $13=1: the controller reports inches
+            c = tuple(v * 25.4 for v in c)
         theta = c[self._idx[2]] if len(self._idx) > 2 else None
         return Position(c[self._idx[0]], c[self._idx[1]], theta)
 

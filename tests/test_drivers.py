@@ -559,3 +559,12 @@ def test_faults_reject_invalid_values_naming_the_field() -> None:
     with pytest.raises(StageConfigError, match="faults.corrupt"):
         f.set(corrupt="some")
     assert f.corrupt == "all"
+
+
+def test_inch_reports_are_converted_to_mm(sim_rig: Rig) -> None:
+    sim_rig.sim.report_inches = True  # $13=1
+    with homed(sim_rig) as stage:
+        pos = stage.move_to(12.7, 2.54)
+        assert (pos.x, pos.y) == pytest.approx((12.7, 2.54), abs=0.005)
+        assert stage.last_status is not None and stage.last_status.mpos is not None
+        assert stage.last_status.mpos[:2] == pytest.approx((0.5, 0.1))  # inches

@@ -180,6 +180,7 @@ class SimController:
         self.homing_rate_mm_min = float(homing_rate_mm_min)
         self.homing_overhead_s = float(homing_overhead_s)
         self.status_mask = int(status_mask)
+        self.report_inches = False  # $13
         self.time_scale = float(time_scale)
         self.version = version
         self.planner_blocks = int(planner_blocks)
@@ -310,8 +311,8 @@ class SimController:
         """The ``$$`` settings as a dict."""
         s: dict[int, float] = {
             0: 10, 1: 25, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0, 10: self.status_mask, 11: 0.010,
-            12: 0.002, 13: 0, 20: int(self.soft_limits), 21: int(self.hard_limits),
-            22: int(self.homing_enabled), 23: 0, 24: 25.0,
+            12: 0.002, 13: int(self.report_inches), 20: int(self.soft_limits),
+            21: int(self.hard_limits), 22: int(self.homing_enabled), 23: 0, 24: 25.0,
             25: self.homing_rate_mm_min, 26: 250, 27: 1.0, 30: 1000, 31: 0, 32: 0,
         }
         for i, a in enumerate(self.axes):
@@ -500,14 +501,15 @@ class SimController:
 
     def _status_report(self, t: float) -> None:
         p = self._reported(t)
-        fmt = ",".join(f"{v:.3f}" for v in (p if self.status_mask & 1 else p - self._wco))
+        k, nd = (1 / 25.4, 4) if self.report_inches else (1.0, 3)  # $13
+        fmt = ",".join(f"{v * k:.{nd}f}" for v in (p if self.status_mask & 1 else p - self._wco))
         key = "MPos" if self.status_mask & 1 else "WPos"
         speed = 0.0
         if self._seg is not None and self._seg.kind != "dwell":
             speed = self._seg.profile.speed_at(t - self._seg.t_start) * 60.0
         parts = [self._state_text(), f"{key}:{fmt}", f"FS:{speed:.0f},0"]
         if self._wco_dirty or self._reports % 10 == 0:
-            parts.append("WCO:" + ",".join(f"{v:.3f}" for v in self._wco))
+            parts.append("WCO:" + ",".join(f"{v * k:.{nd}f}" for v in self._wco))
             self._wco_dirty = False
         self._reports += 1
         self._emit("<" + "|".join(parts) + ">", "status")
@@ -745,7 +747,8 @@ class SimController:
         if line == "$#":
             for name in ("G54", "G55", "G56", "G57", "G58", "G59", "G28", "G30", "G92"):
                 w = self._wco if name == "G54" else np.zeros(self._n)
-                self._emit(f"[{name}:" + ",".join(f"{v:.3f}" for v in w) + "]")
+                k, nd = (1 / 25.4, 4) if self.report_inches else (1.0, 3)
+                self._emit(f"[{name}:" + ",".join(f"{v * k:.{nd}f}" for v in w) + "]")
             self._emit("[TLO:0.000]")
             self._emit("[PRB:" + ",".join("0.000" for _ in range(self._n)) + ":0]")
             return self._ok(t)
@@ -782,6 +785,8 @@ class SimController:
     def _set_setting(self, t: float, key: int, value: float) -> None:
         if key == 10:
             self.status_mask = int(value)
+        elif key == 13:
+            self.report_inches = bool(value)
         elif key == 20:
             self.soft_limits = bool(value)
         elif key == 21:
