@@ -9,6 +9,8 @@ import sys
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from calib.detect import (
     Detection,
@@ -399,3 +401,17 @@ def test_detection_from_several_threads_matches_sequential(backend):
     with ThreadPoolExecutor(4) as pool:
         threaded = list(pool.map(lambda f: detect_one(f, backend=backend).center, frames))
     np.testing.assert_array_equal(np.array(threaded), np.array(sequential))
+
+
+@given(
+    angle=st.floats(0, 360), px=st.floats(2, 40), tx=st.floats(-60, 60), ty=st.floats(-60, 60),
+    cx=st.floats(-500, 500), cy=st.floats(-500, 500),
+)
+@settings(max_examples=200, deadline=None)
+def test_diagonal_intersection_is_the_homography_image_of_the_centre(angle, px, tx, ty, cx, cy):
+    from calib.detect.refine import center_from_corners
+
+    h = homography_from_pose((cx, cy), px, angle, tilt_x_deg=tx, tilt_y_deg=ty, focal_px=800)
+    sq = np.array([[-5, -5, 1], [5, -5, 1], [5, 5, 1], [-5, 5, 1.0]]) @ h.T
+    corners = sq[:, :2] / sq[:, 2:]
+    np.testing.assert_allclose(center_from_corners(corners), [cx, cy], atol=1e-6 * (1 + px))

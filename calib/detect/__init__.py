@@ -330,18 +330,16 @@ def detect_one(
     """
     name = image_name(image)
     fam = resolve_family(family)
-    dets = detect(image, family=fam.name, backend=backend, undistorter=undistorter,
-                  refine=refine)
+    if isinstance(image, str | os.PathLike):
+        image = load_image(image)
+    kw = dict(family=fam.name, backend=backend, undistorter=undistorter, refine=refine)
+    dets = detect(image, tag_id=tag_id, **kw)  # with an id: the fast search
     if not dets:
-        raise NoMarkError(f"no {fam.name} mark found in {name} (backend {backend})")
-    if tag_id is not None:
-        wanted = [d for d in dets if d.id == tag_id]
-        if not wanted:
-            seen = sorted({d.id for d in dets})
-            raise WrongIdError(
-                f"{fam.name} mark id {tag_id} not found in {name}; ids seen: {seen}"
-            )
-        dets = wanted
+        others = detect(image, **kw) if tag_id is not None else []
+        if not others:
+            raise NoMarkError(f"no {fam.name} mark found in {name} (backend {backend})")
+        seen = sorted({d.id for d in others})
+        raise WrongIdError(f"{fam.name} mark id {tag_id} not found in {name}; ids seen: {seen}")
     if len(dets) > 1:
         where = ", ".join(f"id {d.id} at ({d.center[0]:.1f}, {d.center[1]:.1f})" for d in dets)
         raise AmbiguousMarkError(
