@@ -20,6 +20,7 @@ recorded folder, re-detecting every image (in parallel threads).
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 import threading
@@ -1323,7 +1324,7 @@ def recalibrate(
         if model not in ("auto", *MODELS):
             raise ConfigError(f"--model: expected auto or one of {', '.join(MODELS)}, got "
                               f"{model!r}")
-        sset = SolveSettings(**{**sset.__dict__, "model": model})
+        sset = dataclasses.replace(sset, model=model)
     meta.setdefault("mark", {"family": dset.family, "id": dset.tag_id,
                              "size_mm": sset.mark_size_mm})
     meta.setdefault("camera", {"id": "", "source": "folder", "intrinsics": dset.intrinsics})
