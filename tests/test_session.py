@@ -329,3 +329,33 @@ def test_lens_distortion_is_removed_with_the_configured_intrinsics(tmp_path: Pat
     raw = recalibrate(tmp_path / "s", dataclasses.replace(
         c, camera=dataclasses.replace(c.camera, intrinsics="")))
     assert raw.solution.result.rms > 20 * res.solution.result.rms
+
+
+def test_the_fit_sigma_is_honest_on_the_simulated_camera() -> None:
+    """The 4σ tolerance above relies on σ: over independent seeds the normalised
+    errors must scatter like N(0, 1) (their RMS well below 2)."""
+    from calib.camera import SimCamera
+    from calib.detect import detect_one
+    from calib.fit import fit
+    from calib.transform import Transform2D
+
+    z = []
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        truth = Transform2D.from_xytheta(100.0, 110.0, rng.uniform(-2, 2), target="stage",
+                                         source="pixel", scale=0.01, mirrored=True)
+        pose = [(0.0, 0.0, None)]
+        cam = SimCamera(lambda pose=pose: pose[0], truth=truth, mode="fixed_camera",
+                        family="tag36h11", tag_id=3, size_mm=2.0, seed=seed,
+                        mark_theta_deg=rng.uniform(-10, 10),
+                        render_options={"blur_sigma": 1.2, "noise_sigma": 2.0, "supersample": 2})
+        cam.open()
+        stage = np.column_stack([rng.uniform(102, 110.8, 9), rng.uniform(101.6, 108.2, 9)])
+        pix = []
+        for k, (x, y) in enumerate(stage):
+            pose[0] = (x, y, None)
+            pix.append(detect_one(cam.capture(1, tag=k)[0], family="tag36h11", tag_id=3).center)
+        r = fit(np.array(pix), stage, "similarity")
+        tp = truth.params()
+        z += [(r.params[k] - tp[k]) / r.sigma[k] for k in ("x", "y", "theta_deg", "scale")]
+    assert float(np.sqrt(np.mean(np.square(z)))) < 2.0, np.round(z, 2)
