@@ -963,9 +963,24 @@ def run_session(
     path = folder / "calibration.json"
     backup = write_calibration(path, solution.data)
     recording.set_status("complete", timing=timing)
+    report = _write_report(folder, console if not quiet else None)
     if console is not None and not quiet:
         print_summary(console, solution, path, backup, timing)
+        if report is not None:
+            console.print(f"report: {report}")
     return SessionResult(folder, solution, path, backup, timing)
+
+
+def _write_report(folder: Path, console: Any) -> Path | None:
+    """Write the HTML report; a failure here is a warning, never a lost calibration."""
+    from calib.report import write_report
+
+    try:
+        return write_report(folder)
+    except Exception as exc:  # noqa: BLE001 - the calibration is already safely written
+        if console is not None:
+            console.print(f"[yellow]warning: could not write the report: {exc}[/]")
+        return None
 
 
 def _run_acquisition(cfg: Config, recording: Recording, pending: list[PlannedPoint],

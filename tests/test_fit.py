@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import json
 import math
 
@@ -432,7 +433,7 @@ def test_residuals_are_target_minus_mapped_source():
 
 
 def test_normal_equation_refinement_agrees_with_scipy(monkeypatch):
-    import calib.fit as fitmod
+    fitmod = importlib.import_module("calib.fit")  # the package attribute is the function
 
     rng = np.random.default_rng(23)
     t = truth("projective", mirrored=True)
