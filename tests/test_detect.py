@@ -415,3 +415,12 @@ def test_diagonal_intersection_is_the_homography_image_of_the_centre(angle, px, 
     sq = np.array([[-5, -5, 1], [5, -5, 1], [5, 5, 1], [-5, 5, 1.0]]) @ h.T
     corners = sq[:, :2] / sq[:, 2:]
     np.testing.assert_allclose(center_from_corners(corners), [cx, cy], atol=1e-6 * (1 + px))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_illumination_gradient_does_not_bias_centre_or_corners(backend):
+    # strong vignetting, mark off-centre: about 10 % brighter on one side than the other
+    r = _render((520.0, 380.0), 12.0, 30.0, vignetting=0.6, noise_sigma=0.5)
+    det = detect_one(r.image, backend=backend)
+    assert np.linalg.norm(det.center - r.marks[0].center) < 0.02
+    np.testing.assert_allclose(det.corners, r.marks[0].corners, atol=0.05)

@@ -9,7 +9,9 @@ outward normal at about one profile per pixel over the middle 76 % of the edge
 profile is found by the area (first-moment) method: for a step from the black
 level ``B`` to the white level ``W`` blurred by any symmetric PSF,
 ``∫_{-R}^{R} (I(s) - B) / (W - B) ds = R - e`` where ``e`` is the edge position.
-Levels come from the profile ends of all four edges (medians). A total-least-
+The black and white levels are planes over the mark, fitted to the profile
+ends of all four edges and evaluated at every sample (an illumination gradient
+such as vignetting is followed; common level noise only scales the square). A total-least-
 squares line is fitted to each edge's points (outliers beyond 3.5 MAD rejected)
 and adjacent lines are intersected. A further pass, re-centred on the new lines,
 runs only when the blurred transition came near the end of the window (at most
@@ -161,6 +163,36 @@ def _fit_lines(pts: FloatArray, valid: NDArray[np.bool_]) -> tuple[FloatArray, F
     return c, u, res, keep
 
 
+def _level_plane(mapx: NDArray, mapy: NDArray, prof: NDArray, valid: NDArray,
+                 ends: slice) -> NDArray | None:
+    """Grey level as a plane a + b x + c y fitted to the samples ``prof[..., ends]``.
+
+    Least squares (normal equations), refitted once without samples beyond 3.5 MAD
+    (clutter near the mark). Returns the plane evaluated at every sample, shape of
+    ``prof``, or None when there are too few samples.
+    """
+    x = mapx[..., ends][valid].ravel().astype(np.float64)
+    y = mapy[..., ends][valid].ravel().astype(np.float64)
+    v = prof[..., ends][valid].ravel().astype(np.float64)
+    if v.size < 6:
+        return None
+    xc, yc = x.mean(), y.mean()
+    a = np.column_stack([np.ones_like(x), x - xc, y - yc])
+    ata = a.T @ a
+    try:
+        coef = np.linalg.solve(ata, a.T @ v)
+        r = v - a @ coef
+        mad = 1.4826 * np.median(np.abs(r))
+        bad = np.abs(r) > max(3.5 * mad, 1e-6)
+        if 0 < bad.sum() <= v.size - 6:  # refit without the outliers
+            ab = a[bad]
+            coef = np.linalg.solve(ata - ab.T @ ab, a.T @ v - ab.T @ v[bad])
+    except np.linalg.LinAlgError:  # all samples on a line: a constant level
+        coef = np.array([np.median(v), 0.0, 0.0])
+    return (coef[0] + coef[1] * (mapx - np.float32(xc)) + coef[2] * (mapy - np.float32(yc))
+            ).astype(np.float32)
+
+
 def _intersect(c1: FloatArray, d1: FloatArray, c2: FloatArray, d2: FloatArray) -> FloatArray:
     """Intersections of lines (c1 + t d1) and (c2 + s d2), row-wise: (E, 2)."""
     den = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
@@ -254,16 +286,20 @@ def refine_edges(
         all_valid = bool(valid.all())
         if not all_valid and np.any(valid.sum(axis=1) < 4):
             return fail
-        pv = prof if all_valid else prof[valid][None]
-        # one black and one white level for all four edges: a level error then
-        # moves every edge alike (the square scales, the centre stays)
-        blk = float(np.median(pv[..., :nend]))
-        wht = float(np.median(pv[..., -nend:]))
-        if wht - blk < 5.0:
-            return EdgeFit(c0, False, wht - blk, _FAIL, _FAIL)
+        # black and white levels as planes over the mark, fitted to the profile ends of
+        # all four edges: common noise moves every edge alike (the square scales, the
+        # centre stays) and an illumination gradient (vignetting) is followed
+        blk_s = _level_plane(mapx, mapy, prof, valid, slice(0, nend))
+        wht_s = _level_plane(mapx, mapy, prof, valid, slice(n_s - nend, n_s))
+        if blk_s is None or wht_s is None:
+            return fail
+        span = wht_s - blk_s
+        contrast = float(np.median(span))
+        if not contrast >= 5.0 or not np.all(span > 0.25 * contrast):
+            return EdgeFit(c0, False, contrast, _FAIL, _FAIL)
+        q = (prof - blk_s) / span
         # area method, trapezoid rule over [-half, half]: edge offset along the normal
-        area = prof.sum(axis=2) - 0.5 * (prof[..., 0] + prof[..., -1])
-        e = half - step * (area - blk * (n_s - 1)) / (wht - blk)
+        e = half - step * (q.sum(axis=2) - 0.5 * (q[..., 0] + q[..., -1]))
         if not all_valid:
             e = np.where(valid, e, 0.0)
         edge_pts = np.stack([bx + off[0] + e * nrm[:, 0:1], by + off[1] + e * nrm[:, 1:2]],
@@ -273,7 +309,7 @@ def refine_edges(
         if not np.all(np.isfinite(new)) or np.abs(new - c0).max() > 3.0:
             return fail
         cur = new
-        mean_prof = (pv.reshape(-1, n_s).mean(axis=0) - blk) / (wht - blk)
+        mean_prof = (q if all_valid else q[valid][None]).reshape(-1, n_s).mean(axis=0)
         sharp = float(np.max(np.diff(mean_prof)) / step)
         spread = 3.0 / (max(sharp, 1e-3) * np.sqrt(2 * np.pi))  # 3 sigma of the edge blur
         shift = float(np.abs(np.median(e, axis=1)).max())
@@ -284,7 +320,7 @@ def refine_edges(
         c, u, res, keep = _fit_lines(ideal.reshape(edge_pts.shape), valid)
         cur = _corners_from_lines(c, u)
     edge_rms = float(np.sqrt(np.mean(res[keep] ** 2)))
-    return EdgeFit(cur, True, float(wht - blk), sharp, edge_rms)
+    return EdgeFit(cur, True, contrast, sharp, edge_rms)
 
 
 def read_bits(
