@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.errors import CalibError
+from calib.errors import CameraError
 from calib.transform import Transform2D
 
 __all__ = [
@@ -32,10 +32,6 @@ __all__ = [
 ]
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pgm")
-
-
-class CameraError(CalibError, OSError):
-    """A camera cannot be opened or stops delivering frames (names the device)."""
 
 
 def to_gray(frame: NDArray) -> NDArray:

@@ -21,6 +21,7 @@ __all__ = [
     "WrongIdError",
     "AmbiguousMarkError",
     "ImageReadError",
+    "CameraError",
     "ConfigError",
     "RecordingError",
     "CalibrationFileError",
@@ -86,6 +87,10 @@ class AmbiguousMarkError(DetectionError):
 
 class ImageReadError(DetectionError, OSError):
     """An image file is missing, unreadable or empty."""
+
+
+class CameraError(CalibError, OSError):
+    """A camera cannot be opened or stops delivering frames (names the device)."""
 
 
 # --- files ------------------------------------------------------------------
