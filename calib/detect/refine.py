@@ -5,18 +5,17 @@ from a few pixels around each corner; the outer edges of the black border carry
 far more information. For each edge, intensity profiles are sampled along the
 outward normal at about one profile per pixel over the middle 76 % of the edge
 (bilinear interpolation every 0.5 px, OpenCV pixel convention; the window is
-±0.45 cell, at most ±5 px). The edge offset of each
-profile is found by the area (first-moment) method: for a step from the black
+±0.45 cell, at most ±5 px). The edge offset of each profile is found by the
+area (first-moment) method: for a step from the black
 level ``B`` to the white level ``W`` blurred by any symmetric PSF,
 ``∫_{-R}^{R} (I(s) - B) / (W - B) ds = R - e`` where ``e`` is the edge position.
 The black and white levels are planes over the mark, fitted to the profile
 ends of all four edges and evaluated at every sample (an illumination gradient
-such as vignetting is followed; common level noise only scales the square). A total-least-
-squares line is fitted to each edge's points (outliers beyond 3.5 MAD rejected)
-and adjacent lines are intersected. A further pass, re-centred on the new lines,
-runs only when the blurred transition came near the end of the window (at most
-three passes). A level error moves all four edges alike, so it scales the
-square but leaves the centre where it is.
+such as vignetting is followed; common level noise only scales the square and
+leaves the centre where it is). A total-least-squares line is fitted to each
+edge's points (outliers beyond 3.5 MAD rejected) and adjacent lines are
+intersected. A further pass, re-centred on the new lines, runs only when the
+blurred transition came near the end of the window (at most three passes).
 """
 
 from __future__ import annotations
