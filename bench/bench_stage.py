@@ -5,7 +5,9 @@ GRBL controller in real time (time_scale=1), in-process (sim://) and over a pty,
 compares the wall time per point with the pure motion time the simulator computed.
 Side by side: our GrblStage (sleeps, listening, until the predicted end of the move, then
 polls ``?`` every 2 ms) against the obvious alternative, a loop that polls ``?`` at a fixed
-interval until the controller says Idle at the target.
+interval until the controller says Idle at the target; and GrblStage with a wrong guess of
+the acceleration (the simulator's prediction model is the driver's own, so the first rows
+are its best case).
 
     python bench/bench_stage.py
 """
@@ -78,10 +80,11 @@ def fixed_poll(interval: float) -> Callable[[GrblStage, float, float], None]:
     return run
 
 
-def measure(kind: str, name: str, fn: Callable[[GrblStage, float, float], None]) -> dict:
+def measure(kind: str, name: str, fn: Callable[[GrblStage, float, float], None],
+            **options: float) -> dict:
     sim = SimController(time_scale=1.0, homing=False, axes="XYZ", home={"X": 98.0, "Y": 98.0})
     with serve(kind, sim) as url:
-        stage = GrblStage(url, limits=LIMITS, banner_timeout_s=0.5)
+        stage = GrblStage(url, limits=LIMITS, banner_timeout_s=0.5, **options)
         with stage:
             stage.move_to(98.0, 98.0, feed=FEED)
             polls0 = stage.stats["status_polls"]
@@ -108,8 +111,12 @@ def measure(kind: str, name: str, fn: Callable[[GrblStage, float, float], None])
 
 def main() -> None:
     rows = []
+    # a wrong acceleration estimate (the controller really does 1000 mm/s²): predicting
+    # too early costs 2 ms polls, predicting too late costs the lateness
+    rows.append(measure("sim://", "GrblStage, accel guessed 1300", ours, accel_mm_s2=1300.0))
+    rows.append(measure("sim://", "GrblStage, accel guessed 700", ours, accel_mm_s2=700.0))
     for kind in ("sim://", "pty"):
-        rows.append(measure(kind, "GrblStage (predict, then 2 ms polls)", ours))
+        rows.append(measure(kind, "GrblStage (adaptive, then 2 ms polls)", ours))
         rows.append(measure(kind, "fixed 10 ms poll", fixed_poll(0.010)))
         rows.append(measure(kind, "fixed 50 ms poll", fixed_poll(0.050)))
     hdr = (f"{'transport':<9} {'driver':<37} {'wall/pt ms':>10} {'motion ms':>9} "

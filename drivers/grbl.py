@@ -112,6 +112,11 @@ class GrblStage(Stage):
         (1 for steppers; 2 or more for servo controllers whose reported position rings).
     heartbeat_s : float
         During long moves, poll the status this often before the predicted end.
+    adapt_prediction : bool
+        Learn how the real move times compare with the prediction: a move found complete
+        at the first poll shortens the next sleep by 3 %; a move that needed polling sets
+        the ratio to just below what was measured. Keeps the host overhead at a few ms when
+        ``$12x`` or the motion model is off.
     max_rate_mm_min, accel_mm_s2 : float or mapping axis letter -> float, optional
         Override the ``$11x`` / ``$12x`` values used to predict move durations (read from
         ``$$`` by default; 1000 mm/s² and no rate limit if unavailable).
@@ -147,6 +152,7 @@ class GrblStage(Stage):
         poll_interval_s: float = 0.002,
         stable_polls: int = 1,
         heartbeat_s: float = 0.25,
+        adapt_prediction: bool = True,
         max_rate_mm_min: float | Mapping[str, float] | None = None,
         accel_mm_s2: float | Mapping[str, float] | None = None,
         read_settings: bool = True,
@@ -190,6 +196,8 @@ class GrblStage(Stage):
                 f"GrblStage option stable_polls must be an integer >= 1, got {stable_polls!r}"
             )
         self.stable_polls = stable_polls
+        self.adapt_prediction = bool(adapt_prediction)
+        self._ratio = 1.0  # learned (actual / predicted) motion time
         self.time_scale = _positive("time_scale", time_scale)
         self.read_settings = bool(read_settings)
         self.startup_commands = tuple(startup_commands)
@@ -560,7 +568,8 @@ class GrblStage(Stage):
             else predicted_wall * self.move_timeout_factor + self.move_timeout_margin_s
         )
         deadline = t0 + limit
-        t_end = t0 + predicted_wall
+        # sleep (listening) until the predicted end, corrected by what past moves taught
+        t_end = t0 + predicted_wall * (self._ratio if self.adapt_prediction else 1.0)
         # until the predicted end: listen (ALARM, reset), with a heartbeat poll on long moves
         last_poll = time.monotonic()
         while (now := time.monotonic()) < t_end:
@@ -572,8 +581,10 @@ class GrblStage(Stage):
                 continue
             self._read(min(t_end - now, self.heartbeat_s - (now - last_poll)))
         stable = 0
+        polls = 0
         while True:
             st = self._status()
+            polls += 1
             pos = self._to_position(st)
             if st.state == "Alarm":
                 raise StageAlarmError(f"{self.url}: controller in alarm during {line!r}")
@@ -591,6 +602,12 @@ class GrblStage(Stage):
                 )
             if self.poll_interval_s > 0:
                 self._read(self.poll_interval_s)
+        if self.adapt_prediction and predicted_wall > 0.01:
+            if polls == self.stable_polls:  # done at the first look: perhaps we slept too long
+                self._ratio = max(0.5, self._ratio * 0.9)
+            else:  # we looked too early and saw it finish: aim a little before that next time
+                measured = (time.monotonic() - t0) / predicted_wall
+                self._ratio = min(2.0, max(0.5, 0.9 * measured))
         if self.settle_s > 0:
             settle_end = time.monotonic() + self.settle_s
             while (remaining := settle_end - time.monotonic()) > 0:
