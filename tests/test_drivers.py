@@ -32,6 +32,7 @@ from drivers.errors import (
     StageTimeoutError,
 )
 from drivers.grbl import GrblStage
+from drivers.motion import trapezoid
 from drivers.sim import Faults, SimController
 
 #: Wall seconds per simulated second in these tests: moves run 50x faster than real time.
@@ -568,3 +569,17 @@ def test_inch_reports_are_converted_to_mm(sim_rig: Rig) -> None:
         assert (pos.x, pos.y) == pytest.approx((12.7, 2.54), abs=0.005)
         assert stage.last_status is not None and stage.last_status.mpos is not None
         assert stage.last_status.mpos[:2] == pytest.approx((0.5, 0.1))  # inches
+
+
+def test_prediction_ratio_adapts_when_the_acceleration_guess_is_too_low() -> None:
+    # the driver believes 100 mm/s² (predicts long moves); the controller does 1000
+    sim = SimController(time_scale=0.2, homing=False)  # 0.25 s moves: host lag is small
+    with contextlib.ExitStack() as stack:
+        rig = attach("inproc", sim, stack)
+        stage = stack.enter_context(rig.stage(accel_mm_s2=100.0))
+        for x in (20.0, 0.0, 20.0, 0.0):
+            stage.move_to(x, 0.0, feed=1000)
+        guessed = stage.predict_move_s(Position(0, 0, 0), Position(20, 0, 0), 1000)
+        true = trapezoid(20.0, 1000 / 60, 1000.0).duration
+        # it learned to wake up before the real end of the move (and not far before it)
+        assert 0.8 * true / guessed <= stage._ratio <= true / guessed
