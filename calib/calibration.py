@@ -56,6 +56,10 @@ ships as ``calib/schemas/calibration.schema.json``). Top-level keys:
     Simulated cells: the configured ground truth and the errors against it.
 ``warnings``
     Human-readable warnings.
+``accepted``, ``failed_checks``
+    False, with the reasons, when the result failed an acceptance check of the
+    configuration's ``[tolerances]`` (fit RMS, rejected fraction). :func:`load`
+    refuses such a file unless asked with ``allow_failed=True``.
 """
 
 from __future__ import annotations
@@ -239,6 +243,16 @@ class Calibration:
     @property
     def param_names(self) -> list[str]:
         return list(self.data.get("param_names", []))
+
+    @property
+    def accepted(self) -> bool:
+        """False when the result failed an acceptance check (see ``failed_checks``)."""
+        return self.data.get("accepted") is not False
+
+    @property
+    def failed_checks(self) -> list[str]:
+        """Why the result was not accepted (empty when it was)."""
+        return list(self.data.get("failed_checks") or [])
 
     @property
     def rms(self) -> float:
@@ -431,18 +445,22 @@ def _validate(d: Any, where: str) -> None:
                                    f"{mode!r}")
 
 
-def load(path: str | Path) -> Calibration:
+def load(path: str | Path, *, allow_failed: bool = False) -> Calibration:
     """Load a ``calibration.json``.
 
     Parameters
     ----------
     path : str or Path
         The file (or a session folder containing ``calibration.json``).
+    allow_failed : bool
+        Also load a calibration that failed its acceptance checks (for reports and
+        diagnosis; never for production use).
 
     Raises
     ------
     CalibrationFileError
-        Missing file, invalid JSON (with line and column), wrong schema or version.
+        Missing file, invalid JSON (with line and column), wrong schema or version,
+        or a calibration that failed its acceptance checks (unless ``allow_failed``).
     """
     p = Path(path)
     if p.is_dir():
@@ -458,7 +476,14 @@ def load(path: str | Path) -> Calibration:
     except json.JSONDecodeError as exc:
         raise CalibrationFileError(f"{p}:{exc.lineno}:{exc.colno}: invalid JSON: "
                                    f"{exc.msg}") from None
-    return Calibration(data, path=p)
+    cal = Calibration(data, path=p)
+    if not allow_failed and data.get("accepted") is False:
+        reasons = "; ".join(data.get("failed_checks") or ["no reason recorded"])
+        raise CalibrationFileError(
+            f"{p}: this calibration failed its acceptance checks ({reasons}); "
+            "re-run the session, or pass allow_failed=True to inspect it anyway"
+        )
+    return cal
 
 
 def write_calibration(path: str | Path, data: dict[str, Any]) -> Path | None:

@@ -232,7 +232,7 @@ def export_text(source: str | Path | Calibration, fmt: str) -> str:
     """
     if fmt not in FORMATS:
         raise InvalidInputError(f"--format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
-    cal = source if isinstance(source, Calibration) else load(source)
+    cal = source if isinstance(source, Calibration) else load(source, allow_failed=True)
     if fmt == "json":
         return to_json(cal)
     if fmt == "yaml-opencv":

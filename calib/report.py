@@ -90,7 +90,7 @@ def gather(source: str | Path) -> ReportInput:
     """
     from calib.drift import history_path, read_history
 
-    cal = load(source)
+    cal = load(source, allow_failed=True)
     assert cal.path is not None
     folder = cal.path.parent
     records: dict[int, dict[str, Any]] = {}

@@ -586,6 +586,8 @@ def solve(
         "skipped": list(skipped),
         "truth": None,
         "warnings": warnings,
+        "accepted": not failed,
+        "failed_checks": list(failed),
         "source": meta.get("source", {"kind": "recalibrate", "folder": None}),
     }
     truth = meta.get("truth_transform")

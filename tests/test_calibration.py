@@ -293,3 +293,26 @@ def test_summary_mentions_model_and_rms(solution) -> None:
     s = solution.calibration.summary()
     assert "stage_T_pixel" in s and "similarity" in s and "µm" in s
     assert math.isfinite(solution.calibration.rms)
+
+
+
+def test_load_refuses_a_calibration_that_failed_its_checks_unless_allowed(tmp_path: Path,
+                                                                           schema) -> None:
+    import jsonschema
+
+    strict = SolveSettings(mark_size_mm=2.0, max_rms_mm=1e-6)  # far below the noise
+    sol = solve(grid_obs(), strict, image_size=SIZE)
+    assert sol.data["accepted"] is False
+    assert "max_rms_mm" in sol.data["failed_checks"][0]
+    jsonschema.Draft202012Validator(schema).validate(sol.data)
+    p = tmp_path / "calibration.json"
+    write_calibration(p, sol.data)
+    with pytest.raises(CalibrationFileError, match=r"failed its acceptance checks.*max_rms_mm"):
+        calib.load(p)
+    cal = calib.load(p, allow_failed=True)
+    assert not cal.accepted and cal.failed_checks
+
+
+def test_an_accepted_calibration_says_so(solution) -> None:
+    assert solution.data["accepted"] is True and solution.data["failed_checks"] == []
+    assert Calibration(solution.data).accepted
