@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +30,7 @@ import numpy as np
 
 from calib.calibration import Calibration, load
 from calib.errors import CalibrationFileError, InvalidInputError
+from calib.recording import atomic_write_text, finite_json
 
 __all__ = ["FORMATS", "export_text", "export_file", "summary_dict", "to_toml"]
 
@@ -93,19 +92,12 @@ def summary_dict(cal: Calibration) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------ JSON
-def _finite(o: Any) -> Any:
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_finite(v) for v in o]
-    return o
+
 
 
 def to_json(cal: Calibration) -> str:
     """Normalised JSON of the whole calibration."""
-    return json.dumps(_finite(cal.data), indent=2, sort_keys=True, ensure_ascii=False,
+    return json.dumps(finite_json(cal.data), indent=2, sort_keys=True, ensure_ascii=False,
                       allow_nan=False) + "\n"
 
 
@@ -259,12 +251,5 @@ def export_file(source: str | Path, fmt: str, out: str | Path | None = None) -> 
     p = Path(out)
     if p.resolve() == src.resolve():
         raise CalibrationFileError(f"{p}: refusing to overwrite the source calibration")
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent or ".")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(p, text)
     return p

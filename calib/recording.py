@@ -55,6 +55,7 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
     "atomic_write_json",
+    "finite_json",
     "read_poses",
     "write_image",
     "now_iso",
@@ -108,24 +109,24 @@ def _json_default(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def _finite(o: Any) -> Any:
+def finite_json(o: Any) -> Any:
     """Replace NaN/inf by None recursively (JSON has no NaN)."""
     if isinstance(o, float):
         return o if math.isfinite(o) else None
     if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
+        return {k: finite_json(v) for k, v in o.items()}
     if isinstance(o, list | tuple):
-        return [_finite(v) for v in o]
+        return [finite_json(v) for v in o]
     if isinstance(o, np.ndarray):
-        return _finite(o.tolist())
+        return finite_json(o.tolist())
     if isinstance(o, np.generic):
-        return _finite(o.item())
+        return finite_json(o.item())
     return o
 
 
 def atomic_write_json(path: str | Path, obj: Any, **kw: Any) -> None:
     """Write JSON atomically (NaN written as null, numpy converted)."""
-    text = json.dumps(_finite(obj), indent=1, default=_json_default, allow_nan=False)
+    text = json.dumps(finite_json(obj), indent=1, default=_json_default, allow_nan=False)
     atomic_write_text(path, text + "\n", **kw)
 
 
