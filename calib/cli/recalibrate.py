@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
 
     from calib.calibration import write_calibration
     from calib.config import load_config
-    from calib.recording import _finite
+    from calib.recording import finite_json
     from calib.session import print_summary, recalibrate
 
     cfg = load_config(args.config) if args.config else None
@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         backup = write_calibration(args.out, res.solution.data)
     if args.json:
-        print(json.dumps(_finite(res.to_json()), allow_nan=False))
+        print(json.dumps(finite_json(res.to_json()), allow_nan=False))
         if backup is not None:
             print(f"calib recalibrate: previous {args.out} kept as {backup}", file=sys.stderr)
         return 0
