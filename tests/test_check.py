@@ -71,12 +71,13 @@ def test_fresh_calibration_passes(session, capsys):
     e = hist[-1]
     assert e["passed"] and e["n_points"] == 3 and len(e["points"]) == 3
     # the drift of a fresh calibration is measurement noise: per-point noise (the fit's
-    # residual RMS) plus the calibration's own predicted 1σ, far inside the tolerance
+    # residual RMS, dominated by the simulated stage's 1 µm repeatability) plus the
+    # calibration's own predicted 1σ, well inside the 10 µm tolerance
     cal = calib.load(folder)
     sig = max(p["sigma_mm"] for p in e["points"])
     bound = 6.0 * math.hypot(cal.rms, sig)
     assert e["max_mm"] < bound, (e["max_mm"], bound)
-    assert e["max_mm"] < 0.1 * e["tolerance_mm"]
+    assert e["max_mm"] < 0.5 * e["tolerance_mm"]
 
 
 def test_a_moved_camera_fails_with_its_offset(session, capsys):

@@ -31,10 +31,14 @@ from calib.session import PointEvent, run_session
 
 ROOT = Path(__file__).resolve().parent.parent
 SIM = (ROOT / "configs" / "sim.toml").read_text()
+# Fast, and deterministic: with the stage's repeatability off, the only noise is the
+# camera's (seeded per frame), so a resumed session must give the very same numbers.
+# The truth-recovery test below turns the default 1 µm repeatability back on.
 FAST = {
     "sim.time_scale": "0.01", "pattern.nx": "4", "pattern.ny": "4",
-    "pattern.frames_per_point": "2",
+    "pattern.frames_per_point": "2", "sim.faults.repeatability_mm": "0.0",
 }
+REALISTIC_STAGE = {"sim.faults.repeatability_mm": "0.001"}
 
 
 def config_text(base: str = SIM, **edits: str) -> str:
@@ -93,7 +97,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory):
 def test_full_session_over_a_pseudo_terminal_recovers_the_truth(tmp_path: Path) -> None:
     import jsonschema
 
-    cfg = write_config(tmp_path, **{"sim.transport": '"pty"'})
+    cfg = write_config(tmp_path, **{"sim.transport": '"pty"', **REALISTIC_STAGE})
     res = run_session(cfg, out=tmp_path / "s", quiet=True)
     data = json.loads(res.calibration_path.read_text())
     jsonschema.validate(data, json.loads(schema_path().read_text()))

@@ -234,6 +234,22 @@ def test_lost_steps_move_the_true_position_but_not_the_report(
     assert sim.true_position[:2] == pytest.approx((9.9, 9.9))
 
 
+def test_repeatability_scatters_each_move_without_accumulating(
+    sim: SimController, clock: ManualClock
+) -> None:
+    sim.faults.set(repeatability_mm=0.002, seed=3)
+    ends = []
+    for i in range(200):
+        talk(sim, b"G1 X10 Y5 F3000\n" if i % 2 == 0 else b"G1 X12 Y6\n")
+        clock.t += 10.0
+        if i % 2 == 0:
+            assert sim.reported_position[:2] == (10.0, 5.0)
+            ends.append(sim.true_position[:2])
+    err = np.array(ends) - [10.0, 5.0]
+    assert np.all(np.abs(err.mean(axis=0)) < 0.0006)  # ~4σ/√100: no drift
+    assert np.all((0.0016 < err.std(axis=0)) & (err.std(axis=0) < 0.0024))
+
+
 def test_homing_clears_lost_steps(sim: SimController, clock: ManualClock) -> None:
     sim.homing_enabled = True
     sim.faults.set(lost_steps_mm=0.5)

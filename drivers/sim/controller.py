@@ -200,6 +200,7 @@ class SimController:
         self._pos = self._home.copy()  # reported machine position when not moving
         self._plan_pos = self._pos.copy()  # end of the last queued block
         self._offset = np.zeros(n)  # true - reported
+        self._jitter = np.zeros(n)  # the part of _offset due to repeatability (last move)
         self._wco = np.array([float((wco or {}).get(a, 0.0)) for a in axes])
         self._wco_dirty = True
         self._seg: _Segment | None = None
@@ -573,6 +574,7 @@ class SimController:
         self._clear_events()
         self._pos = np.zeros(self._n)  # GRBL powers up at MPos 0
         self._offset = true - self._pos
+        self._jitter = np.zeros(self._n)
         self._plan_pos = self._pos.copy()
         self._settle = None
         self._need_reset = False
@@ -646,6 +648,12 @@ class SimController:
             lost = self._faults.lost_steps_mm
             if lost > 0 and prof.length > 0:
                 loss = -min(lost, prof.length) * delta / prof.length
+            sigma = self._faults.repeatability_mm
+            if sigma > 0 and prof.length > 0:
+                jitter = np.zeros(self._n)
+                jitter[:2] = self._rng.normal(0.0, sigma, 2)  # linear axes only
+                loss = loss + jitter - self._jitter  # replaces the last move's error
+                self._jitter = jitter
             seg = _Segment(next(self._seg_ids), "move", t, start, delta, prof, loss, block)
         self._seg = seg
         self._state = "Run"
@@ -701,6 +709,7 @@ class SimController:
         if seg.kind == "home":
             self._pos = self._home.copy()
             self._offset = np.zeros(self._n)
+            self._jitter = np.zeros(self._n)
             self._plan_pos = self._pos.copy()
             self._state = "Idle"
             self._alarm_code = None

@@ -42,6 +42,11 @@ class Faults:
     lost_steps_mm : float
         Each G0/G1 move falls this much short of its target along its direction, while
         status reports show the commanded position (only vision can see it).
+    repeatability_mm : float
+        Positioning repeatability of a healthy stage: each G0/G1 move ends a Gaussian
+        error of this 1σ (per linear axis, mm) away from its target, fresh for every
+        move and not accumulating, while reports show the commanded position. Not a
+        fault: the noise floor that makes a simulated calibration realistic.
     settle_tau_s, settle_amplitude_mm, settle_frequency_hz : float
         Slow settling: after each move the stage rings as
         ``A exp(-t/tau) cos(2 pi f t)`` along the move direction.
@@ -61,6 +66,7 @@ class Faults:
     disconnect_mid_move: bool = False
     reset_mid_move: bool = False
     lost_steps_mm: float = 0.0
+    repeatability_mm: float = 0.0
     settle_tau_s: float = 0.0
     settle_amplitude_mm: float = 0.0
     settle_frequency_hz: float = 8.0
@@ -76,8 +82,8 @@ class Faults:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= v <= 1.0):
                 raise StageConfigError(f"faults.{name} must be in [0, 1], got {v!r}")
-        for name in ("ok_delay_s", "lost_steps_mm", "settle_tau_s", "settle_amplitude_mm",
-                     "settle_frequency_hz"):
+        for name in ("ok_delay_s", "lost_steps_mm", "repeatability_mm", "settle_tau_s",
+                     "settle_amplitude_mm", "settle_frequency_hz"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0.0):
                 raise StageConfigError(f"faults.{name} must be a finite number >= 0, got {v!r}")
