@@ -536,6 +536,47 @@ def _cross_check(ctx: _Ctx, cfg: Config) -> None:
         if cfg.stage.driver != "grbl":
             raise ctx.fail("stage.driver", "the simulated controller speaks GRBL: expected "
                            "\"grbl\"")
+    if cfg.sim is not None:
+        _check_sim_options(ctx, cfg.sim)
+
+
+#: SimController options the session sets itself from [stage] (still overridable).
+_SIM_CONTROLLER_INTERNAL = ("faults", "clock")
+
+
+def _check_sim_options(ctx: _Ctx, sim: SimConfig) -> None:
+    """``[sim.faults]`` and ``[sim.controller]`` against the simulator's own fields.
+
+    Unknown keys and wrong types are reported here, at load time, like every other
+    key, instead of when the simulator starts.
+    """
+    import inspect
+
+    from drivers.errors import StageConfigError
+    from drivers.sim import Faults, SimController
+
+    hints = typing.get_type_hints(Faults)
+    known = sorted(f.name for f in dataclasses.fields(Faults))
+    checked: dict[str, Any] = {}
+    for k, v in sim.faults.items():
+        key = f"sim.faults.{k}"
+        if k not in hints:
+            raise ctx.fail(key, f"unknown key in [sim.faults] (known keys: {', '.join(known)})")
+        checked[k] = _check_value(ctx, key, hints[k], v, {})
+    try:
+        Faults(**checked)
+    except StageConfigError as exc:
+        msg = str(exc)
+        name = msg.split(" ", 1)[0].removeprefix("faults.")
+        raise ctx.fail(f"sim.faults.{name}" if name in hints else "sim.faults", msg) from None
+    params = inspect.signature(SimController.__init__).parameters
+    allowed = sorted(n for n, p in params.items()
+                     if p.kind is inspect.Parameter.KEYWORD_ONLY
+                     and n not in _SIM_CONTROLLER_INTERNAL)
+    for k in sim.controller:
+        if k not in allowed:
+            raise ctx.fail(f"sim.controller.{k}", "unknown key in [sim.controller] (known "
+                           f"keys: {', '.join(allowed)})")
 
 
 def parse_config(text: str, *, path: str | Path | None = None) -> Config:

@@ -184,3 +184,39 @@ def test_every_key_of_the_sim_config_is_documented() -> None:
     keys = set(re.findall(r"^\| `([a-z_.]+)` \|", reference_table(), flags=re.M))
     used = walk(tomllib.loads(SIM.read_text()))
     assert set(used) <= keys
+
+
+def _sim_with(old: str, new: str) -> str:
+    text = SIM.read_text(encoding="utf-8")
+    assert old in text
+    return text.replace(old, new, 1)
+
+
+def test_misspelt_sim_fault_is_a_config_error_listing_the_known_fields() -> None:
+    text = _sim_with("repeatability_mm = 0.001", "repeatabilty_mm = 0.001")
+    with pytest.raises(ConfigError) as info:
+        parse_config(text, path="sim.toml")
+    msg = str(info.value)
+    assert "sim.toml: `sim.faults.repeatabilty_mm`: unknown key in [sim.faults]" in msg
+    assert "repeatability_mm" in msg.split("known keys:")[1]
+
+
+@pytest.mark.parametrize(
+    ("value", "key", "expected"),
+    [
+        ("repeatability_mm = 'x'", "sim.faults.repeatability_mm", "expected a number"),
+        ("repeatability_mm = -1.0", "sim.faults.repeatability_mm", ">= 0"),
+        ("disconnect_mid_move = 'yes'", "sim.faults.disconnect_mid_move", "boolean"),
+        ("drop_byte_rate = 2", "sim.faults.drop_byte_rate", "[0, 1]"),
+    ],
+)
+def test_bad_sim_fault_value_names_the_key(value: str, key: str, expected: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_config(_sim_with("repeatability_mm = 0.001", value), path="sim.toml")
+    assert f"`{key}`" in str(info.value) and expected in str(info.value)
+
+
+def test_unknown_sim_controller_option_is_a_config_error() -> None:
+    text = _sim_with("[sim.controller]", "[sim.controller]\naccel = 500.0")
+    with pytest.raises(ConfigError, match=r"`sim.controller.accel`: unknown key .*accel_mm_s2"):
+        parse_config(text, path="sim.toml")
