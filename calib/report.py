@@ -516,6 +516,8 @@ th{background:#f1f4f7}td.l,th.l{text-align:left}
 tr.outlier td{background:#fde8e8;color:#9b1c1c;font-weight:600}
 tr.theta td{color:#6b4e9b}tr.best td{font-weight:700}
 .ok{color:#17803d;font-weight:700}.bad{color:#b91c1c;font-weight:700}
+.failed{background:#fde8e8;border:3px solid #b91c1c;color:#7f1010;padding:10px 14px;
+margin:10px 0;font-size:1.1em}.failed ul{margin:.3em 0}
 .warn{background:#fff7e0;border-left:4px solid #e0a800;padding:6px 10px;margin:6px 0}
 .grid{display:flex;flex-wrap:wrap;gap:18px;align-items:flex-start}
 figure{margin:0;max-width:575px}figcaption{font-size:.85em;color:#4a5560}
@@ -630,6 +632,8 @@ def _summary(cal: Calibration) -> str:
         mode += f" (fixed mark at {_fmt(mount.get('fixed_mark_xy', [0, 0])[0])}, " \
                 f"{_fmt(mount.get('fixed_mark_xy', [0, 0])[1])} mm)"
     kv = [
+        ("status", "accepted" if cal.accepted else
+         "NOT ACCEPTED: " + "; ".join(cal.failed_checks or ["no reason recorded"])),
         ("cell", cell.get("name", "")), ("created", d.get("created", "")),
         ("camera", f"{cam.get('id', '')}  {cal.image_size[0]}×{cal.image_size[1]} px"
          if cal.image_size else cam.get("id", "")),
@@ -675,7 +679,9 @@ def _summary(cal: Calibration) -> str:
                       if v is not None)
         if z:
             kv.append(("parameter errors", z))
-    rows = "".join(f"<tr><td>{_e(k)}</td><td>{_e(v)}</td></tr>" for k, v in kv)
+    rows = "".join(f"<tr><td>{_e(k)}</td><td{' class=bad' if bad else ''}>{_e(v)}</td></tr>"
+                   for k, v, bad in ((k, v, k == "status" and not cal.accepted)
+                                     for k, v in kv))
     return f"<table class=kv id=summary>{rows}</table>"
 
 
@@ -687,13 +693,25 @@ def build_report(inp: ReportInput) -> str:
     rms_um = _fmt(res.get("rms_mm"), 1000, 3)
     title = (f"Calibration report — {(d.get('cell') or {}).get('name', '')} "
              f"{d.get('created', '')}")
+    if not cal.accepted:
+        title = "NOT ACCEPTED — " + title
     parts = [f"<!DOCTYPE html><html lang=en><head><meta charset='utf-8'><title>{_e(title)}"
              f"</title><meta name=viewport content='width=device-width,initial-scale=1'>"
              f"<style>{_CSS}</style></head><body>"]
     parts.append(f"<h1>{_e(title)}</h1><p class=muted>{_e(cal.transform.target)}_T_pixel, "
                  f"model <b>{_e(cal.model)}</b>, {'mirrored, ' if cal.mirrored else ''}"
                  f"{_e(cal.mount_mode)}; RMS residual <b>{rms_um} µm</b></p>")
-    warns = list(d.get("warnings") or []) + inp.notes
+    if not cal.accepted:
+        why = cal.failed_checks or ["no reason recorded"]
+        parts.append("<div class=failed id=not-accepted><b>NOT ACCEPTED: do not use this "
+                     "calibration.</b> It failed its acceptance checks:<ul>"
+                     + "".join(f"<li>{_e(w)}</li>" for w in why)
+                     + "</ul>Scripts (<code>calib.load</code>) refuse it and "
+                     "<code>calib check</code> will not check against it; fix the cause and "
+                     "run the session again."
+                     "</div>")
+    failed = set(cal.failed_checks)
+    warns = [w for w in d.get("warnings") or [] if w not in failed] + inp.notes
     parts += [f"<div class=warn>{_e(w)}</div>" for w in warns]
     parts.append("<h2>Summary</h2>" + _summary(cal))
     parts.append("<div class=grid><div><h2>Parameters (1σ)</h2>" + _params_table(cal)

@@ -4,6 +4,7 @@ HTML, as figures, and in a real headless browser (Chromium) when one is installe
 from __future__ import annotations
 
 import base64
+import html
 import json
 import re
 import shutil
@@ -186,6 +187,29 @@ def test_a_lone_calibration_json_still_gives_a_report(session, tmp_path):
     assert "image not available" in text  # no images anywhere: captions say so
     assert 'id="thumb-' not in text
     assert "fig-quiver" in text and "No drift checks yet" in text
+
+
+def test_a_failed_calibration_is_flagged_at_the_top(session, tmp_path):
+    d = json.loads((session / "calibration.json").read_text())
+    why = ["fit RMS 6.93 µm exceeds tolerances.max_rms_mm = 5 µm",
+           "16 of 26 points rejected as outliers (62% > 20%)"]
+    d.update(accepted=False, failed_checks=why, warnings=[*d.get("warnings", []), *why])
+    p = tmp_path / "calibration.json"
+    p.write_text(json.dumps(d))
+    text = write_report(p).read_text(encoding="utf-8")
+    assert "<title>NOT ACCEPTED" in text and "<h1>NOT ACCEPTED" in text
+    banner = re.search(r"<div class=failed id=not-accepted>(.*?)</div>", text, re.S)
+    assert banner and banner.start() < text.index("<h2>Summary")
+    for w in why:
+        assert html.escape(w) in banner.group(1)
+        assert text.count(f"<div class=warn>{html.escape(w)}</div>") == 0  # not twice
+    assert re.search(r"<td>status</td><td class=bad>NOT ACCEPTED", text)
+
+
+def test_an_accepted_calibration_has_no_failure_banner(report):
+    text = report[1]
+    assert "not-accepted" not in text and "NOT ACCEPTED" not in text
+    assert "<td>status</td><td>accepted</td>" in text
 
 
 def test_a_calibration_written_elsewhere_finds_the_images_of_its_source(session, tmp_path):
