@@ -876,6 +876,13 @@ def _load_resumed_config(folder: Path, meta: dict[str, Any], given: Config | Non
     original = meta.get("cell", {}).get("config_file")
     where = Path(original) if original and Path(original).is_file() else text_path
     cfg = parse_config(text, path=where)
+    recorded = meta.get("cell", {}).get("config_sha256")
+    if recorded and recorded != cfg.sha256:
+        raise RecordingError(
+            f"{text_path}: edited since the session started (sha256 {cfg.sha256[:12]}…, "
+            f"session.json records {recorded[:12]}…); the recorded points were taken with "
+            "the original configuration: restore it, or start a new session"
+        )
     if given is not None and given.sha256 != cfg.sha256:
         raise ConfigError(
             f"{given.path}: differs from the configuration {folder} was recorded with "

@@ -301,6 +301,24 @@ def test_resume_with_another_configuration_is_refused(tmp_path: Path, reference,
         capsys.readouterr().err)
 
 
+def test_resume_of_a_folder_whose_config_toml_was_edited_is_refused(
+    tmp_path: Path, reference, capsys
+) -> None:
+    import shutil
+
+    folder = tmp_path / "s"
+    shutil.copytree(reference.folder, folder)
+    for p in sorted((folder / "points").glob("p*.json"))[-3:]:
+        p.unlink()
+    (folder / "calibration.json").unlink()
+    cfg = folder / "config.toml"
+    cfg.write_text(cfg.read_text().replace("id = 3", "id = 4", 1))
+    assert main(["session", "--resume", str(folder), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert f"{cfg}: edited since the session started" in err
+    assert not (folder / "calibration.json").exists()
+
+
 def test_readme_script_api_example_runs(reference) -> None:
     readme = (ROOT / "README.md").read_text(encoding="utf-8")
     section = readme.split("<!-- section: session -->")[1].split("<!-- /section: session -->")[0]
