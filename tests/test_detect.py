@@ -215,6 +215,23 @@ def test_ambiguous_error_for_two_candidates():
         detect_one(_two_marks(4, 4).image, tag_id=4)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize(
+    ("tag_id", "match"),
+    [(587, r"tag id 587 out of range for family tag36h11 \(0\.\.586\)"),
+     (-1, r"tag id -1 out of range for family tag36h11 \(0\.\.586\)"),
+     ("3", r"tag id must be an integer \(0\.\.586 for family tag36h11\), got '3'"),
+     (True, "tag id must be an integer")],
+)
+def test_tag_id_out_of_the_familys_range_is_an_error_not_no_mark(backend, tag_id, match):
+    img = _render().image
+    with pytest.raises(InvalidInputError, match=match):
+        detect(img, backend=backend, tag_id=tag_id)
+    with pytest.raises(InvalidInputError, match=match):
+        detect_one(img, backend=backend, tag_id=tag_id)
+    assert detect_one(img, backend=backend, tag_id=np.int64(0)).id == 0
+
+
 def test_bad_backend_and_refinement_options():
     img = np.zeros((10, 10), np.uint8)
     with pytest.raises(InvalidInputError, match="unknown backend 'zbar'"):

@@ -78,3 +78,28 @@ def test_cli_detect_table_and_exit_codes(tmp_path, capsys):
     assert "does not exist" in json.loads(capsys.readouterr().out)["error"]
     assert main(["detect", str(out), "--family", "tag99"]) == 2
     assert "unknown marker family" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--tag-id", "9999"], "tag id 9999 out of range for family tag36h11 (0..586)"),
+        (["--tag-id", "-2"], "tag id -2 out of range for family tag36h11"),
+        (["--family", "tagStandard41h12"], "'tagStandard41h12' is not available in OpenCV"),
+        (["--family", "DICT_4X4_50", "--backend", "apriltag"], "is an ArUco dictionary"),
+    ],
+)
+def test_cli_detect_bad_arguments_fail_before_any_output(tmp_path, capsys, extra, message):
+    out = write_target(tmp_path / "t.png", tag_id=2, dpi=300)
+    for mode in ([], ["--json"]):
+        assert main(["detect", str(out), *extra, *mode]) == 2
+        captured = capsys.readouterr()
+        assert captured.out == ""
+        assert message in captured.err
+
+
+def test_cli_detect_json_names_the_canonical_family(tmp_path, capsys):
+    out = write_target(tmp_path / "t.png", tag_id=2, dpi=300)
+    assert main(["detect", str(out), "--family", "DICT_APRILTAG_36h11", "--json"]) == 0
+    rec = json.loads(capsys.readouterr().out)
+    assert rec["family"] == "tag36h11" and rec["detections"][0]["family"] == "tag36h11"

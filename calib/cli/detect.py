@@ -30,10 +30,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from calib.detect import Undistorter, detect, resolve_family
     from calib.errors import ImageReadError
 
-    resolve_family(args.family)  # fail early on a bad family
+    family = resolve_family(args.family).name
+    # fail before any output on a bad family, an id out of its range, or a family the
+    # backend does not read: the same checks detect() makes, on a blank image
+    detect(np.zeros((8, 8), np.uint8), family=family, backend=args.backend, tag_id=args.tag_id,
+           refine=args.refine)
     und = Undistorter.from_file(args.intrinsics) if args.intrinsics else None
     status = 0
     if not args.json:
@@ -41,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
               f"{'sharp':>6} {'contrast':>8}")
     for path in args.images:
         try:
-            dets = detect(path, family=args.family, backend=args.backend, tag_id=args.tag_id,
+            dets = detect(path, family=family, backend=args.backend, tag_id=args.tag_id,
                           undistorter=und, refine=args.refine)
         except ImageReadError as exc:
             status = 2
@@ -53,11 +59,11 @@ def run(args: argparse.Namespace) -> int:
         if not dets:
             status = max(status, 1)
         if args.json:
-            print(json.dumps({"image": path, "family": args.family, "backend": args.backend,
+            print(json.dumps({"image": path, "family": family, "backend": args.backend,
                               "detections": [d.to_dict() for d in dets]}))
             continue
         if not dets:
-            print(f"{path:<32} {'-':>4} (no {args.family} mark)")
+            print(f"{path:<32} {'-':>4} (no {family} mark)")
         for d in dets:
             print(f"{path:<32} {d.id:>4} {d.center[0]:>10.3f} {d.center[1]:>10.3f} "
                   f"{d.decision_margin:>7.1f} {d.hamming:>3} {d.sharpness:>6.3f} "

@@ -34,7 +34,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.detect.families import FAMILIES, Family, known_families, resolve_family
+from calib.detect.families import (
+    FAMILIES,
+    Family,
+    check_tag_id,
+    known_families,
+    resolve_family,
+)
 from calib.detect.image import image_name, load_image, to_gray8
 from calib.detect.refine import center_from_corners, read_bits, refine_edges
 from calib.detect.undistort import Undistorter
@@ -243,7 +249,7 @@ def detect(
         Any spelling accepted by :func:`resolve_family`.
     backend : {"opencv", "apriltag"}
     tag_id : int or None
-        Keep only this id (None: all).
+        Keep only this id (None: all); must be in the family's id range.
     undistorter : Undistorter or None
         Return ideal (undistorted) pixel coordinates; the border lines are fitted
         to undistorted edge points, so the centre stays perspective-exact.
@@ -259,11 +265,14 @@ def detect(
     ImageReadError
         Unreadable file.
     InvalidInputError
-        Unknown family, backend or refinement, or a bad image array.
+        Unknown family, backend or refinement, a tag id out of the family's range,
+        or a bad image array.
     """
     fam = resolve_family(family)
     _check_choice(backend, BACKENDS, "backend")
     _check_choice(refine, REFINEMENTS, "refinement")
+    if tag_id is not None:
+        tag_id = check_tag_id(fam, tag_id)
     if isinstance(image, str | os.PathLike):
         image = load_image(image)
     gray8 = to_gray8(image)

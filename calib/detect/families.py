@@ -29,6 +29,8 @@ __all__ = [
     "resolve_family",
     "known_families",
     "marker_bitmap",
+    "family_size",
+    "check_tag_id",
 ]
 
 
@@ -165,6 +167,45 @@ def cv_dictionary(name: str):  # noqa: ANN201 - cv2 type
     return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, fam.cv_name))
 
 
+def family_size(family: str | Family) -> int | None:
+    """Number of ids in a family (OpenCV's dictionary size), None if OpenCV lacks it."""
+    fam = resolve_family(family)
+    if fam.cv_name is None:
+        return None
+    return int(cv_dictionary(fam.name).bytesList.shape[0])
+
+
+def check_tag_id(family: str | Family, tag_id: object) -> int:
+    """Validate a marker id for a family.
+
+    Parameters
+    ----------
+    family : str or Family
+    tag_id : int
+        Must be an integer in ``0 .. family_size - 1`` (only ``>= 0`` is checked for
+        the AprilTag-only families, whose size OpenCV does not know).
+
+    Returns
+    -------
+    int
+
+    Raises
+    ------
+    InvalidInputError
+        Not an integer, or out of range; the message names the family and the range.
+    """
+    fam = resolve_family(family)
+    n_ids = family_size(fam)
+    rng = f"0..{n_ids - 1}" if n_ids is not None else ">= 0"
+    if isinstance(tag_id, bool) or not isinstance(tag_id, int | np.integer):
+        raise InvalidInputError(
+            f"tag id must be an integer ({rng} for family {fam.name}), got {tag_id!r}"
+        )
+    if tag_id < 0 or (n_ids is not None and tag_id >= n_ids):
+        raise InvalidInputError(f"tag id {int(tag_id)} out of range for family {fam.name} ({rng})")
+    return int(tag_id)
+
+
 def marker_bitmap(family: str | Family, tag_id: int) -> NDArray[np.uint8]:
     """The marker as printed, one array element per cell, black border included.
 
@@ -188,11 +229,7 @@ def marker_bitmap(family: str | Family, tag_id: int) -> NDArray[np.uint8]:
     """
     fam = resolve_family(family)
     d = cv_dictionary(fam.name)
-    n_ids = int(d.bytesList.shape[0])
-    if not isinstance(tag_id, int | np.integer) or not 0 <= int(tag_id) < n_ids:
-        raise InvalidInputError(
-            f"tag id {tag_id!r} out of range for family {fam.name} (0..{n_ids - 1})"
-        )
+    tag_id = check_tag_id(fam, tag_id)
     cells = d.markerSize + 2
     img = d.generateImageMarker(int(tag_id), cells, borderBits=1)
     bits = (np.asarray(img) > 127).astype(np.uint8)
