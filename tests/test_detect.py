@@ -249,6 +249,29 @@ def test_missing_empty_and_corrupt_files_name_the_file(tmp_path):
     (tmp_path / "junk.jpg").write_bytes(b"not a jpeg at all")
     with pytest.raises(ImageReadError, match="junk.jpg.*not a readable image"):
         detect_one(str(tmp_path / "junk.jpg"))
+    (tmp_path / "frames.png").mkdir()
+    with pytest.raises(ImageReadError, match="frames.png.*is a directory"):
+        detect(tmp_path / "frames.png")
+    good = tmp_path / "good.png"
+    cv2.imwrite(str(good), _render().image)
+    with open(good, "rb") as fh:
+        truncated = fh.read()[:300]
+    (tmp_path / "cut.png").write_bytes(truncated)
+    with pytest.raises(ImageReadError, match="cut.png.*not a readable image"):
+        detect_one(tmp_path / "cut.png")
+
+
+def test_unreadable_file_is_an_image_read_error_naming_it(tmp_path, monkeypatch):
+    # (the tests may run as root, for whom chmod 000 does not stop reading)
+    path = tmp_path / "locked.png"
+    cv2.imwrite(str(path), _render().image)
+
+    def denied(*args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(np, "fromfile", denied)
+    with pytest.raises(ImageReadError, match="locked.png.*cannot be read: Permission denied"):
+        load_image(path)
 
 
 # --- inputs --------------------------------------------------------------------------

@@ -34,11 +34,18 @@ def load_image(path: str | os.PathLike[str]) -> NDArray:
     import cv2
 
     p = Path(path)
+    if p.is_dir():
+        raise ImageReadError(f"image file {str(p)!r} is a directory, not an image file")
     if not p.is_file():
         raise ImageReadError(f"image file {str(p)!r} does not exist or is not a file")
-    if p.stat().st_size == 0:
-        raise ImageReadError(f"image file {str(p)!r} is empty (0 bytes)")
-    data = np.fromfile(p, dtype=np.uint8)  # works with non-ASCII paths too
+    try:
+        if p.stat().st_size == 0:
+            raise ImageReadError(f"image file {str(p)!r} is empty (0 bytes)")
+        data = np.fromfile(p, dtype=np.uint8)  # works with non-ASCII paths too
+    except OSError as exc:  # permission denied, I/O error, file vanished
+        raise ImageReadError(
+            f"image file {str(p)!r} cannot be read: {exc.strerror or exc}"
+        ) from exc
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
         raise ImageReadError(
