@@ -333,8 +333,11 @@ def read_history(path: str | Path) -> tuple[list[dict[str, Any]], list[int]]:
     entries : list of dict
         The checks in file order (lines of another schema are skipped).
     bad_lines : list of int
-        Line numbers (1-based) that are not valid JSON objects, e.g. a last line
-        cut short by a crash. They are skipped, never fatal.
+        Line numbers (1-based) that are not valid JSON objects (e.g. a last line
+        cut short by a crash), or checks whose ``time`` is not an ISO 8601 time,
+        whose ``max_mm``, ``rms_mm``, ``tolerance_mm`` are not numbers (or null),
+        ``mean_mm`` not two of them, or ``passed`` not a boolean. They are
+        skipped, never fatal.
 
     Raises
     ------
@@ -363,15 +366,37 @@ def read_history(path: str | Path) -> tuple[list[dict[str, Any]], list[int]]:
             continue
         if d.get("schema") != HISTORY_SCHEMA:
             continue
+        if not _entry_ok(d):
+            bad.append(i)
+            continue
         entries.append(d)
     return entries, bad
+
+
+def _is_num(v: Any) -> bool:
+    return v is None or (isinstance(v, int | float) and not isinstance(v, bool))
+
+
+def _entry_ok(d: dict[str, Any]) -> bool:
+    """A history entry with the fields the report plots of the right types."""
+    from datetime import datetime
+
+    try:
+        datetime.fromisoformat(d["time"])
+    except (KeyError, TypeError, ValueError):
+        return False
+    m = d.get("mean_mm")
+    if m is not None and not (isinstance(m, list) and len(m) == 2 and all(map(_is_num, m))):
+        return False
+    return (all(_is_num(d.get(k)) for k in ("max_mm", "rms_mm", "tolerance_mm"))
+            and isinstance(d.get("passed"), bool))
 
 
 def history_arrays(entries: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Columns of a history for plotting: ``time`` (datetime), ``max_mm``, ``rms_mm``,
     ``mean_mm`` (N, 2), ``tolerance_mm``, ``passed``. Entries without a readable time
     are left out."""
-    from datetime import datetime
+    from datetime import UTC, datetime
 
     rows = []
     for e in entries:
@@ -379,8 +404,10 @@ def history_arrays(entries: Sequence[dict[str, Any]]) -> dict[str, Any]:
             t = datetime.fromisoformat(str(e["time"]))
         except (KeyError, ValueError):
             continue
+        if t.tzinfo is None:  # a hand-written time without an offset: UTC, like ours
+            t = t.replace(tzinfo=UTC)
         m = e.get("mean_mm")
-        if m is None or len(m) != 2:
+        if not isinstance(m, list | tuple) or len(m) != 2:
             m = [math.nan, math.nan]
         rows.append((t, _f(e.get("max_mm")), _f(e.get("rms_mm")), _f(m[0]), _f(m[1]),
                      _f(e.get("tolerance_mm")), bool(e.get("passed"))))

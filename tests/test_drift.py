@@ -196,6 +196,45 @@ def test_history_skips_lines_of_other_schemas(tmp_path):
     assert len(entries) == 1 and bad == [2]
 
 
+def test_garbage_in_the_middle_of_the_history_is_skipped_and_numbered(tmp_path):
+    p = tmp_path / HISTORY_NAME
+    append_history(p, _entry(0))
+    with open(p, "ab") as fh:
+        fh.write(b"garbage {{{ \x00\xff\n")
+    append_history(p, _entry(1))
+    entries, bad = read_history(p)
+    assert [e["max_mm"] for e in entries] == [0.001, 0.002] and bad == [2]
+
+
+@pytest.mark.parametrize("change", [
+    {"time": "not a time"}, {"time": 5}, {"max_mm": "abc"}, {"rms_mm": [1]},
+    {"tolerance_mm": True}, {"mean_mm": 5}, {"mean_mm": [1.0]}, {"mean_mm": ["a", "b"]},
+    {"passed": "no"}, {"passed": None},
+])
+def test_a_check_with_fields_of_the_wrong_type_is_a_bad_line(tmp_path, change):
+    p = tmp_path / HISTORY_NAME
+    append_history(p, _entry(0))
+    e = {"schema": "calib.drift", **_entry(1), "mean_mm": [0.0, 0.0]}
+    p.open("a", encoding="utf-8").write(json.dumps({**e, **change}) + "\n")
+    append_history(p, _entry(2))
+    entries, bad = read_history(p)
+    assert [x["max_mm"] for x in entries] == [0.001, 0.003] and bad == [2]
+
+
+def test_an_empty_history_file_is_empty(tmp_path):
+    p = tmp_path / HISTORY_NAME
+    p.write_bytes(b"")
+    assert read_history(p) == ([], [])
+    p.write_bytes(b"\n\n  \n")
+    assert read_history(p) == ([], [])
+
+
+def test_history_arrays_take_a_time_without_offset_as_utc():
+    a = history_arrays([_entry(0), {**_entry(1), "time": "2026-12-11T09:00:00"}])
+    assert a["time"][1].utcoffset().total_seconds() == 0
+    assert (a["time"][1] - a["time"][0]).total_seconds() == 25 * 3600
+
+
 def test_missing_history_is_empty(tmp_path):
     assert read_history(tmp_path / "nope.jsonl") == ([], [])
 

@@ -237,6 +237,29 @@ def test_unreadable_history_lines_are_noted_not_fatal(session, tmp_path):
     assert "line(s) 3 unreadable" in text and 'id="fig-history"' in text
 
 
+def test_a_history_with_garbage_and_mistyped_lines_still_gives_a_report(session, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(session, dst)
+    lines = (dst / HISTORY_NAME).read_text(encoding="utf-8").splitlines()
+    good = json.loads(lines[1])
+    odd = [b"garbage {{{ \x00", b"[1, 2]",
+           json.dumps({**good, "mean_mm": 5, "passed": "no"}).encode(),
+           json.dumps({**good, "time": "2026-12-12T10:00:00"}).encode()]  # no offset
+    (dst / HISTORY_NAME).write_bytes(b"\n".join([lines[0].encode(), *odd, lines[1].encode()])
+                                     + b"\n")
+    text = write_report(dst).read_text(encoding="utf-8")
+    assert "line(s) 2, 3, 4 unreadable" in text
+    assert 'id="fig-history"' in text and "3 check(s)" in text
+
+
+def test_an_empty_history_file_gives_a_report_without_drift_plot(session, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(session, dst)
+    (dst / HISTORY_NAME).write_bytes(b"")
+    text = write_report(dst).read_text(encoding="utf-8")
+    assert "No drift checks yet" in text and "unreadable" not in text
+
+
 def test_no_calibration_is_an_error_naming_the_folder(tmp_path, capsys):
     with pytest.raises(CalibrationFileError, match=str(tmp_path)):
         write_report(tmp_path)
