@@ -1012,32 +1012,50 @@ class FitResult:
             "warnings": list(self.warnings),
         }
 
-    def summary(self) -> str:
-        """Readable multi-line summary: parameters ± 1σ, residuals, rejected pairs."""
+    def summary(
+        self, *, target_unit: str = "target units", source_unit: str = "source unit"
+    ) -> str:
+        """Readable multi-line summary: parameters ± 1σ, residuals, rejected pairs.
+
+        Parameters
+        ----------
+        target_unit, source_unit : str
+            Unit names printed with the numbers (``calib fit`` passes "mm" and "px"):
+            x, y, residuals in ``target_unit``, scales in ``target_unit/source_unit``.
+        """
         p, s = self.params, self.sigma
         t = self.transform
+        tu, su = target_unit, source_unit
+        per = f"{tu}/{su}"
         lines = [
             f"{t.target}_T_{t.source}: {self.model}"
             f"{' (mirrored)' if self.mirrored else ''}, {self.n_points} pairs, "
             f"{self.n_rejected} rejected",
-            f"  x        = {p['x']:.6f} ± {s['x']:.2g}",
-            f"  y        = {p['y']:.6f} ± {s['y']:.2g}",
+            f"  x        = {p['x']:.6f} ± {s['x']:.2g} {tu}",
+            f"  y        = {p['y']:.6f} ± {s['y']:.2g} {tu}",
             f"  theta    = {p['theta_deg']:.5f} ± {s['theta_deg']:.2g} deg",
         ]
         if self.model == "anisotropic":
             lines += [
-                f"  scale_x  = {p['scale_x']:.8g} ± {s['scale_x']:.2g}",
-                f"  scale_y  = {p['scale_y']:.8g} ± {s['scale_y']:.2g}",
+                f"  scale_x  = {p['scale_x']:.8g} ± {s['scale_x']:.2g} {per}",
+                f"  scale_y  = {p['scale_y']:.8g} ± {s['scale_y']:.2g} {per}",
             ]
         else:
             fixed = " (fixed)" if self.model in ("rigid", "rigid_scale") else ""
-            lines.append(f"  scale    = {p['scale']:.8g} ± {s['scale']:.2g}{fixed}")
+            lines.append(f"  scale    = {p['scale']:.8g} ± {s['scale']:.2g} {per}{fixed}")
         if self.model in ("affine", "projective"):
+            # units of the matrix entries: linear part tu/su, translation tu, tilt 1/su
+            unit = {"a11": per, "a12": per, "a21": per, "a22": per, "h11": per, "h12": per,
+                    "h21": per, "h22": per, "h13": tu, "h23": tu, "h31": f"1/{su}",
+                    "h32": f"1/{su}"}  # fmt: skip
             names = _NATIVE[self.model]
             lines.append(
-                "  " + ", ".join(f"{n}={p[n]:.6g}±{s[n]:.2g}" for n in names if n not in "xy")
+                "  "
+                + ", ".join(
+                    f"{n}={p[n]:.6g}±{s[n]:.2g} {unit[n]}" for n in names if n not in "xy"
+                )
             )
-        lines.append(f"  rms      = {self.rms:.4g}, max = {self.max:.4g} (target units)")
+        lines.append(f"  rms      = {self.rms:.4g} {tu}, max = {self.max:.4g} {tu}")
         if self.n_rejected:
             lines.append(f"  rejected = pairs {self.rejected.tolist()} (0-based)")
         lines += [f"  warning: {w}" for w in self.warnings]
@@ -1435,9 +1453,10 @@ class ModelComparison:
     reason: str
     skipped: dict[str, str] = field(default_factory=dict)
 
-    def table(self) -> str:
-        """The rows as a fixed-width text table."""
-        out = [f"{'model':<12} {'k':>2} {'rms':>10} {'max':>10} {'AIC':>10} {'BIC':>10}"]
+    def table(self, *, unit: str | None = None) -> str:
+        """The rows as a fixed-width text table (``unit``: of rms and max, in the header)."""
+        rms, mx = ("rms", "max") if unit is None else (f"rms {unit}", f"max {unit}")
+        out = [f"{'model':<12} {'k':>2} {rms:>10} {mx:>10} {'AIC':>10} {'BIC':>10}"]
         for r in self.rows:
             mark = "  <- recommended" if r["model"] == self.recommended else ""
             out.append(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -132,3 +133,15 @@ def test_console_script_runs_in_a_subprocess():
     )
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["n_rejected"] == 1
+
+
+def test_text_summary_gives_every_number_its_unit(capsys):
+    assert main(["fit", str(SAMPLE), "--model", "projective", "--ransac", "0.05"]) == 0
+    out = capsys.readouterr().out
+    assert "target units" not in out
+    assert re.search(r"rms += [\d.e+-]+ mm, max = [\d.e+-]+ mm", out)
+    assert re.search(r"\bx += [\d.e+-]+ ± [\d.e+-]+ mm\n", out)
+    assert re.search(r"theta += [\d.e+-]+ ± [\d.e+-]+ deg\n", out)
+    assert re.search(r"scale += [\d.e+-]+ ± [\d.e+-]+ mm/px\n", out)
+    assert re.search(r"h31=[\d.e+-]+±[\d.e+-]+ 1/px", out) and "h13=" in out
+    assert re.search(r"rms mm +max mm", out)

@@ -128,17 +128,17 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
     print(f"{args.pairs}: {result.n_points} pairs")
-    print(result.summary())
+    print(result.summary(target_unit="mm", source_unit="px"))
     if result.n_rejected:
         print(f"  rejected pairs are on CSV line(s) {lines[result.rejected].tolist()}")
     if suspects.size:
         print(
             f"  suspect pairs (leave-one-out error > {_SUSPECT_K:g}x the robust residual "
-            f"scale): CSV line(s) {lines[suspects].tolist()}; try --ransac {hint:.2g}"
+            f"scale): CSV line(s) {lines[suspects].tolist()}; try --ransac {hint:.2g} (mm)"
         )
     if comparison is not None:
         print()
-        print(comparison.table())
+        print(comparison.table(unit="mm"))
         print(f"recommended: {comparison.reason}")
         for name, why in comparison.skipped.items():
             print(f"not compared: {name}: {why}")
