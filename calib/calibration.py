@@ -354,7 +354,7 @@ class Calibration:
             raise InvalidInputError("theta_deg needs a rotation centre: this calibration "
                                     "has no θ points (pattern.theta_deg)")
         c = rc.stage if stage_xy is None else (
-            rc.stage + np.asarray(stage_xy, dtype=float) - rc.measured_at
+            rc.stage + _mount.stage_positions(stage_xy, uv.shape[0]) - rc.measured_at
         )
         p = self.transform.apply(uv)
         th = math.radians(-theta_deg)
@@ -410,7 +410,13 @@ def _take(pts: ArrayLike | Points, frame: str) -> tuple[NDArray[np.float64], boo
                 f"expected points in frame {frame!r}, got points in frame {pts.frame!r}"
             )
         return np.array(pts.xy), False, True
-    xy, single = as_xy(pts, f"{frame} positions")
+    try:
+        xy, single = as_xy(pts, f"{frame} positions")
+    except InvalidInputError:
+        raise
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{frame} positions must be numbers of shape (2,) or (N, 2), "
+                                f"got {pts!r:.80}") from None
     return xy, single, False
 
 

@@ -46,6 +46,7 @@ __all__ = [
     "pixel_to_stage",
     "stage_to_pixel",
     "mark_in_target",
+    "stage_positions",
 ]
 
 MODES = ("fixed_camera", "camera_on_stage")
@@ -54,6 +55,36 @@ MODES = ("fixed_camera", "camera_on_stage")
 def _check_mode(mode: str) -> None:
     if mode not in MODES:
         raise InvalidInputError(f"mount mode must be one of {MODES}, got {mode!r}")
+
+
+def _as_points(values: ArrayLike, what: str) -> tuple[NDArray[np.float64], bool]:
+    """:func:`as_xy`, with non-numeric or ragged input as InvalidInputError too."""
+    try:
+        return as_xy(values, what)
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, InvalidInputError):
+            raise
+        raise InvalidInputError(f"{what} must be numbers of shape (2,) or (N, 2), got "
+                                f"{values!r:.80}") from None
+
+
+def stage_positions(stage_xy: ArrayLike, n: int) -> NDArray[np.float64]:
+    """Validate ``stage_xy`` for ``n`` points: shape (2,), (1, 2) or (n, 2), finite.
+
+    Returns
+    -------
+    ndarray, shape (1, 2) or (n, 2)
+
+    Raises
+    ------
+    InvalidInputError
+        Not numbers, NaN/inf, or a number of rows that is neither 1 nor ``n``.
+    """
+    s, _ = _as_points(stage_xy, "stage_xy")
+    if s.shape[0] not in (1, n):
+        raise InvalidInputError(f"stage_xy has {s.shape[0]} rows for {n} point(s): give one "
+                                "stage position, or one per point")
+    return s
 
 
 def target_frame(mode: str) -> str:
@@ -120,7 +151,7 @@ def pixel_to_stage(
             "mount mode camera_on_stage: pass stage_xy, the stage position at which the "
             "image was taken"
         )
-    return out + np.asarray(stage_xy, dtype=float)
+    return out + stage_positions(stage_xy, out.shape[0])
 
 
 def stage_to_pixel(
@@ -137,7 +168,8 @@ def stage_to_pixel(
         raise InvalidInputError(
             "mount mode camera_on_stage: pass stage_xy, the stage position of the camera"
         )
-    return inv.apply(np.asarray(xy, dtype=float) - np.asarray(stage_xy, dtype=float))
+    pts, _ = _as_points(xy, "stage positions")
+    return inv.apply(pts - stage_positions(stage_xy, pts.shape[0]))
 
 
 def mark_in_target(

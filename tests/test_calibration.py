@@ -316,3 +316,59 @@ def test_load_refuses_a_calibration_that_failed_its_checks_unless_allowed(tmp_pa
 def test_an_accepted_calibration_says_so(solution) -> None:
     assert solution.data["accepted"] is True and solution.data["failed_checks"] == []
     assert Calibration(solution.data).accepted
+
+
+def _head_calibration() -> Calibration:
+    head_T_pixel = Transform2D.from_xytheta(-6.4, 5.12, 0.3, target="head", source="pixel",
+                                            scale=0.01, mirrored=True)
+    obs = grid_obs(head_T_pixel, mode="camera_on_stage", mark_xy=(150.0, 100.0), noise_px=0.0)
+    return solve(obs, SolveSettings(mode="camera_on_stage", fixed_mark_xy=(150.0, 100.0),
+                                    model="similarity")).calibration
+
+
+def test_camera_on_stage_maps_n_points_with_one_stage_position_each_or_one_for_all() -> None:
+    cal = _head_calibration()
+    uv = np.array([[100.0, 200.0], [640.0, 512.0], [1000.0, 900.0]])
+    s = np.array([[150.0, 100.0], [151.0, 99.0], [149.0, 101.0]])
+    each = cal.pixel_to_stage(uv, stage_xy=s)
+    np.testing.assert_allclose(each, cal.head_T_pixel.apply(uv) + s, atol=1e-12)
+    np.testing.assert_allclose(cal.pixel_to_stage(uv, stage_xy=s[0]),
+                               cal.head_T_pixel.apply(uv) + s[0], atol=1e-12)
+    np.testing.assert_allclose(cal.stage_to_pixel(each, stage_xy=s), uv, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("stage_xy", "match"),
+    [
+        ([[150.0, 100.0], [151.0, 100.0]], r"stage_xy has 2 rows for 1 point"),
+        ([150.0, 100.0, 0.0], r"stage_xy must have shape"),
+        ([math.nan, 100.0], r"stage_xy contain NaN"),
+        ("here", r"stage_xy must be numbers"),
+    ],
+)
+def test_camera_on_stage_rejects_a_bad_stage_position(stage_xy, match: str) -> None:
+    cal = _head_calibration()
+    with pytest.raises(InvalidInputError, match=match):
+        cal.pixel_to_stage([640.0, 512.0], stage_xy=stage_xy)
+    with pytest.raises(InvalidInputError, match=match):
+        cal.stage_to_pixel([150.0, 100.0], stage_xy=stage_xy)
+
+
+@pytest.mark.parametrize("bad", ["ab", [[1.0, 2.0], [3.0]], None])
+def test_non_numeric_points_are_an_invalid_input_error(solution, bad) -> None:
+    with pytest.raises(InvalidInputError, match="pixel positions"):
+        solution.calibration.pixel_to_stage(bad)
+    with pytest.raises(InvalidInputError, match="stage positions"):
+        solution.calibration.stage_to_pixel(bad)
+
+
+def test_theta_mapping_follows_the_rotation_centre_when_the_stage_has_moved() -> None:
+    offset, at = np.array([0.8, 0.5]), np.array([106.4, 104.9])
+    obs = grid_obs(noise_px=0.0) + theta_obs(TRUTH, offset, at, [-60, -30, 0, 30, 60])
+    cal = solve(obs, SolveSettings(), image_size=SIZE).calibration
+    moved = at + np.array([1.0, -0.5])
+    for th in (-45.0, 20.0):  # the mark carried to `moved`, then turned by θ about the axis
+        t_mark = mark_in_target("fixed_camera", moved, th, mark_offset=offset)
+        uv = TRUTH.inverse().apply(t_mark.apply([0.0, 0.0]))
+        np.testing.assert_allclose(cal.pixel_to_stage(uv, theta_deg=th, stage_xy=moved), moved,
+                                   atol=1e-6)
