@@ -305,7 +305,8 @@ class GcodeStage(Stage):
             got.append(text)
             if self._re["halt_pattern"] is not None and self._re["halt_pattern"].search(text):
                 raise StageAlarmError(f"{self.url}: controller halted on {line!r}: {text}")
-            if self._re["busy_pattern"] is not None and self._re["busy_pattern"].search(text):
+            busy = self._re["busy_pattern"]
+            if busy is not None and busy.search(text) and time.monotonic() <= deadline:
                 continue
             uc = self._re["unknown_command_pattern"]
             m = self._re["error_pattern"].search(text) or (uc.search(text) if uc else None)
@@ -317,6 +318,11 @@ class GcodeStage(Stage):
                 continue
             if self._re["ok_pattern"].search(text):
                 break
+            if time.monotonic() > deadline:  # lines keep coming, but not the confirmation
+                if error is not None:
+                    break
+                raise StageTimeoutError(f"{self.url}: no reply to {line!r} within {limit:.2f} s "
+                                        f"(only other output, last {text!r})")
         if error is not None:
             raise CommandError(error)
         return got

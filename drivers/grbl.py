@@ -361,6 +361,11 @@ class GrblStage(Stage):
                 )
             if r.kind != "status":
                 got.append(r)
+            if time.monotonic() > deadline:  # lines keep coming, but not our reply
+                raise StageTimeoutError(
+                    f"{self.url}: no reply to {line!r} within {limit:.2f} s "
+                    f"(only other output, last {r.line!r})"
+                )
 
     def _status(self, expect: Iterable[str] = ()) -> StatusReport:
         """Ask ``?`` and return the next well-formed status report.

@@ -583,3 +583,23 @@ def test_prediction_ratio_adapts_when_the_acceleration_guess_is_too_low() -> Non
         true = trapezoid(20.0, 1000 / 60, 1000.0).duration
         # it learned to wake up before the real end of the move (and not far before it)
         assert 0.8 * true / guessed <= stage._ratio <= true / guessed
+
+
+def flood(stage: Any, line: str, max_calls: int = 3000) -> None:
+    """Replace the transport's reads by an endless stream of ``line`` (1 ms apart)."""
+    calls = itertools.count()
+
+    def read_line(timeout: float) -> str | None:
+        if next(calls) >= max_calls:
+            raise AssertionError("the driver kept reading a flood of lines past its timeout")
+        time.sleep(0.001)
+        return line
+
+    stage.transport.read_line = read_line
+
+
+def test_a_flood_of_unrelated_lines_does_not_hide_a_missing_ok(inproc: Rig) -> None:
+    with inproc.stage(home_timeout_s=0.2, reset_timeout_s=0.1, status_timeout_s=0.05) as stage:
+        flood(stage, "[MSG:chatter]")
+        with pytest.raises(StageTimeoutError, match=r"no reply to '\$H' within 0\.20 s"):
+            stage.home()

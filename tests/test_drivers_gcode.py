@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import time
 from collections.abc import Iterator
 
 import pytest
@@ -156,3 +157,22 @@ def test_a_new_firmware_is_a_dialect_mapping() -> None:
     with pytest.raises(StageConfigError, match="unknown G-code dialect 'repetier'"):
         GcodeDialect.from_config("repetier")
     assert set(DIALECTS) == {"marlin", "smoothieware"}
+
+
+def test_a_flood_of_unrelated_lines_does_not_hide_a_missing_ok(
+    marlin: tuple[str, MarlinSim],
+) -> None:
+    url, _ = marlin
+    with stage_for(url, command_timeout_s=0.2) as stage:
+        calls = itertools.count()
+        lines = itertools.cycle(["echo:chatter", "echo:busy: processing"])
+
+        def read_line(timeout: float) -> str | None:
+            if next(calls) >= 3000:
+                raise AssertionError("the driver kept reading a flood of lines past its timeout")
+            time.sleep(0.001)
+            return next(lines)
+
+        stage.transport.read_line = read_line  # type: ignore[method-assign]
+        with pytest.raises(StageTimeoutError, match=r"no reply to 'M114' within 0\.20 s"):
+            stage.position()
