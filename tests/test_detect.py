@@ -345,6 +345,76 @@ def test_undistorter_reads_opencv_filestorage_yaml_and_json(tmp_path):
     np.testing.assert_allclose(u.undistort_points(distorted[0]), pts[0], atol=1e-6)
 
 
+# as written by OpenCV 4's calibration sample (OpenCV 5 writes "%YAML 1.2" instead)
+OPENCV4_YAML = """%YAML:1.0
+---
+calibration_time: "Mon 01 Jan 2024 10:00:00"
+image_width: 640
+image_height: 480
+camera_matrix: !!opencv-matrix
+   rows: 3
+   cols: 3
+   dt: d
+   data: [ 8.0000000000000000e+02, 0., 320., 0., 8.1e+02, 250., 0., 0., 1. ]
+distortion_coefficients: !!opencv-matrix
+   rows: 5
+   cols: 1
+   dt: d
+   data: [ -2.0e-01, 5.0e-02, 1.0e-03, -2.0e-03, 0. ]
+avg_reprojection_error: 3.1e-01
+"""
+
+ROS_YAML = """image_width: 640
+image_height: 480
+camera_name: cam
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [800.0, 0, 320, 0, 810.0, 250, 0, 0, 1]
+distortion_model: plumb_bob
+distortion_coefficients:
+  rows: 1
+  cols: 5
+  data: [-0.2, 0.05, 0.001, -0.002, 0.0]
+"""
+
+
+@pytest.mark.parametrize("text", [OPENCV4_YAML, ROS_YAML], ids=["opencv4-yaml-1.0", "ros"])
+def test_undistorter_reads_hand_kept_yaml_files(tmp_path, text):
+    path = tmp_path / "camera.yaml"
+    path.write_text(text)
+    u = Undistorter.from_file(path)
+    np.testing.assert_allclose(u.camera_matrix, [[800.0, 0, 320], [0, 810.0, 250], [0, 0, 1]])
+    np.testing.assert_allclose(u.dist_coeffs, [-0.2, 0.05, 0.001, -0.002, 0.0])
+
+
+@pytest.mark.parametrize(
+    ("name", "text", "match"),
+    [
+        ("empty.yaml", "", "empty.yaml' is empty"),
+        ("junk.yaml", "::: garbage [[[\n", "junk.yaml' is not readable as OpenCV FileStorage"),
+        ("bad.json", "{not json", "bad.json' is not valid JSON"),
+        ("list.json", "[1, 2, 3]", "list.json': expected a JSON object"),
+        ("ragged.json", '{"camera_matrix": [[1, 2, 3], [4, 5]], "D": [0, 0, 0, 0]}',
+         "ragged.json': key 'camera_matrix'"),
+        ("text.json", '{"camera_matrix": "abc", "D": [0, 0, 0, 0]}',
+         "text.json': key 'camera_matrix'"),
+        ("short.yaml", "%YAML:1.0\n---\ncamera_matrix: !!opencv-matrix\n  rows: 3\n  cols: 3\n"
+         "  dt: d\n  data: [1, 2, 3]\ndistortion_coefficients: [0, 0, 0, 0]\n",
+         "short.yaml': key 'camera_matrix' .camera matrix. is not a valid matrix"),
+        ("nokeys.yaml", "%YAML:1.0\n---\nfoo: 1\n",
+         "nokeys.yaml': no camera matrix .expected key 'camera_matrix'; also accepted: "
+         "cameraMatrix"),
+    ],
+)
+def test_undistorter_malformed_files_are_config_errors_naming_file_and_key(tmp_path, name, text,
+                                                                          match):
+    path = tmp_path / name
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=match):
+        Undistorter.from_file(path)
+
+
 def test_undistorter_file_errors_name_file_and_key(tmp_path):
     with pytest.raises(ConfigError, match="missing.yaml.*does not exist"):
         Undistorter.from_file(tmp_path / "missing.yaml")

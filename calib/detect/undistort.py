@@ -18,12 +18,60 @@ _D_KEYS = ("distortion_coefficients", "dist_coeffs", "distCoeffs", "D", "distort
 
 
 def _node_value(node):  # noqa: ANN001, ANN202 - cv2.FileNode
-    """An ``opencv-matrix`` node as an array, a plain (nested) sequence as a list."""
+    """A FileStorage node as an array or (nested) list of numbers.
+
+    ``!!opencv-matrix`` nodes (``rows``, ``cols``, ``dt``, ``data``), maps with
+    ``rows``/``cols``/``data`` but no ``dt`` (ROS camera_info YAML) and plain
+    (nested) sequences. Raises ``ValueError`` for anything else.
+    """
     if node.isMap():
-        return node.mat()
+        if node.getNode("dt").empty() and not node.getNode("data").empty():
+            data = np.asarray(_node_value(node.getNode("data")), dtype=np.float64)
+            rows, cols = node.getNode("rows"), node.getNode("cols")
+            if not rows.empty() and not cols.empty():
+                data = data.reshape(int(rows.real()), int(cols.real()))
+            return data
+        mat = node.mat()
+        if mat is None:
+            raise ValueError("a map that is not an opencv-matrix")
+        return mat
     if node.isSeq():
         return [_node_value(node.at(i)) for i in range(node.size())]
-    return node.real()
+    if node.isInt() or node.isReal():
+        return node.real()
+    raise ValueError("not a number, a list of numbers or an opencv-matrix")
+
+
+def _find(getter, keys: tuple[str, ...], what: str, path: str):  # noqa: ANN001, ANN202
+    """The first of ``keys`` present, converted by ``getter(key)`` (None if absent)."""
+    for key in keys:
+        try:
+            value = getter(key)
+        except (ValueError, TypeError) as exc:
+            raise ConfigError(
+                f"intrinsics file {path!r}: key {key!r} ({what}) is not readable as a "
+                f"matrix of numbers: {exc}"
+            ) from exc
+        except Exception as exc:  # noqa: BLE001 - cv2.error and friends from a malformed node
+            raise ConfigError(
+                f"intrinsics file {path!r}: key {key!r} ({what}) is not a valid matrix "
+                f"({type(exc).__name__}: {str(exc).strip().splitlines()[-1][:200]})"
+            ) from exc
+        if value is not None:
+            return key, value
+    return None, None
+
+
+def _as_float_array(value, key: str, path: str) -> NDArray[np.float64]:  # noqa: ANN001
+    if isinstance(value, dict):
+        value = value.get("data", value)
+    try:
+        return np.asarray(value, dtype=np.float64)
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(
+            f"intrinsics file {path!r}: key {key!r} must be a matrix of numbers "
+            f"(nested lists, or a dict with 'data'), got {str(value)[:80]}"
+        ) from exc
 
 
 class Undistorter:
@@ -75,50 +123,65 @@ class Undistorter:
         import cv2
 
         p = Path(path)
+        where = str(p)
         if not p.is_file():
-            raise ConfigError(f"intrinsics file {str(p)!r} does not exist")
+            raise ConfigError(f"intrinsics file {where!r} does not exist or is not a file")
+        if p.stat().st_size == 0:
+            raise ConfigError(f"intrinsics file {where!r} is empty")
         k = d = None
+        k_key, d_key = _K_KEYS[0], _D_KEYS[0]
+        fs = None
         try:
-            fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+            fs = cv2.FileStorage(where, cv2.FILE_STORAGE_READ)
             opened = fs.isOpened()
-        except cv2.error:
-            opened = False
-        if opened:
-            for key in _K_KEYS:
-                node = fs.getNode(key)
-                if not node.empty():
-                    k = _node_value(node)
-                    break
-            for key in _D_KEYS:
-                node = fs.getNode(key)
-                if not node.empty():
-                    d = _node_value(node)
-                    break
-            fs.release()
+            top_is_map = opened and fs.root().isMap()
+        except Exception:  # noqa: BLE001 - cv2.error or SystemError on a file it cannot parse
+            opened = top_is_map = False
+        parse_error = opened and not top_is_map
+        if top_is_map:
+            def node(key: str):  # noqa: ANN202
+                n = fs.getNode(key)
+                return None if n.empty() else _node_value(n)
+
+            try:
+                k_key, k = _find(node, _K_KEYS, "camera matrix", where)
+                d_key, d = _find(node, _D_KEYS, "distortion coefficients", where)
+            finally:
+                fs.release()
         if (k is None or d is None) and p.suffix.lower() == ".json":
             try:
                 data = json.loads(p.read_text())
             except (OSError, ValueError) as exc:
-                raise ConfigError(f"intrinsics file {str(p)!r} is not valid JSON: {exc}") from exc
-            if isinstance(data, dict):
-                k = next((data[x] for x in _K_KEYS if x in data), k)
-                d = next((data[x] for x in _D_KEYS if x in data), d)
-                k = k.get("data", k) if isinstance(k, dict) else k
-                d = d.get("data", d) if isinstance(d, dict) else d
+                raise ConfigError(f"intrinsics file {where!r} is not valid JSON: {exc}") from exc
+            if not isinstance(data, dict):
+                raise ConfigError(
+                    f"intrinsics file {where!r}: expected a JSON object with keys "
+                    f"'camera_matrix' and 'distortion_coefficients', got {type(data).__name__}"
+                )
+            k_key, k = _find(data.get, _K_KEYS, "camera matrix", where)
+            d_key, d = _find(data.get, _D_KEYS, "distortion coefficients", where)
+        elif not opened or parse_error:
+            raise ConfigError(
+                f"intrinsics file {where!r} is not readable as OpenCV FileStorage "
+                "YAML/XML/JSON (a map with keys 'camera_matrix' and 'distortion_coefficients')"
+            )
         if k is None:
             raise ConfigError(
-                f"intrinsics file {str(p)!r}: no camera matrix (expected key 'camera_matrix')"
+                f"intrinsics file {where!r}: no camera matrix (expected key 'camera_matrix'; "
+                f"also accepted: {', '.join(_K_KEYS[1:])})"
             )
         if d is None:
             raise ConfigError(
-                f"intrinsics file {str(p)!r}: no distortion coefficients "
-                "(expected key 'distortion_coefficients')"
+                f"intrinsics file {where!r}: no distortion coefficients "
+                f"(expected key 'distortion_coefficients'; also accepted: "
+                f"{', '.join(_D_KEYS[1:])})"
             )
-        k = np.asarray(k, dtype=np.float64)
+        k = _as_float_array(k, k_key, where)
+        d = _as_float_array(d, d_key, where)
         if k.size == 9:
             k = k.reshape(3, 3)
         try:
-            return cls(k, d, source=str(p))
+            return cls(k, d, source=where)
         except InvalidInputError as exc:
             raise ConfigError(str(exc)) from exc
 
