@@ -51,7 +51,9 @@ projective fit) get their 1σ by the delta method.
 Leave-one-out prediction errors are computed on first access (lazily), so a
 10⁶-pair fit does not pay for them: exactly by down-dating the closed-form sums
 (rigid, rigid_scale, similarity with the linear loss), exactly by the hat matrix
-(affine), and to first order by the linearised hat matrix otherwise.
+(affine), by refits for other models up to 60 inliers (where the linearised hat
+matrix is poor: high leverage), and to first order by the linearised hat matrix
+beyond.
 """
 
 from __future__ import annotations
@@ -118,6 +120,9 @@ _MIRROR_MARGIN = 25.0
 # Above this many pairs, linear-loss refinement uses normal-equation LM (see
 # _levenberg_marquardt) instead of MINPACK.
 _LARGE_N = 20_000
+# Up to this many inliers, leave-one-out errors of the iterative models (anisotropic,
+# projective, robust losses) come from refits rather than the linearised hat matrix.
+_LOO_REFIT_N = 60
 # The homography's normal equations come from one 9×9 Gram matrix (_proj_normal),
 # cheaper than MINPACK at any N; scipy is used for it only with a robust loss.
 _PROJ_LM_N = 0
@@ -917,6 +922,7 @@ class FitResult:
     _dst: FloatArray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
     _w: FloatArray | None = field(default=None, repr=False)
     _closed: bool = field(default=False, repr=False)
+    _f_scale: float = field(default=1.0, repr=False)
 
     # ------------------------------------------------------------------ uncertainty maps
     def predict_cov(self, source_pts: ArrayLike) -> FloatArray:
@@ -960,8 +966,9 @@ class FitResult:
         ``|qᵢ - T₋ᵢ(pᵢ)|`` with ``T₋ᵢ`` fitted without pair i; NaN for rejected pairs
         (and for all pairs when dropping one leaves too few). Computed on first
         access: exact for rigid, rigid_scale and similarity (down-dated closed-form
-        sums) and for affine (hat matrix); a first-order (linearised hat matrix)
-        approximation for anisotropic, projective and robust losses.
+        sums) and for affine (hat matrix); for anisotropic, projective and robust
+        losses exact by refits up to 60 inliers, else a first-order (linearised hat
+        matrix) approximation.
         """
         out = np.full(self.n_points, np.nan)
         idx = np.flatnonzero(self.inliers)
@@ -971,6 +978,12 @@ class FitResult:
             return out
         if self._closed and self.model in _CLOSED and self.loss == "linear":
             out[idx] = _loo_procrustes(self.model, src, dst, w, self.mirrored, self._fixed_scale)
+            return out
+        if idx.size <= _LOO_REFIT_N and not (self.model == "affine" and self.loss == "linear"):
+            # few pairs: the linearised hat matrix is poor exactly where it matters
+            # (high leverage, e.g. a homography from 5 pairs, off by ~50 %), and refits are
+            # cheap
+            out[idx] = _loo_refit(self, src, dst, w)
             return out
         g = _point_jac(self.model, self._p, self.mirrored, self._fixed_scale, src)
         ww = np.ones(idx.size) if w is None else w
@@ -1060,6 +1073,30 @@ class FitResult:
             lines.append(f"  rejected = pairs {self.rejected.tolist()} (0-based)")
         lines += [f"  warning: {w}" for w in self.warnings]
         return "\n".join(lines)
+
+
+def _loo_refit(
+    r: FitResult, src: FloatArray, dst: FloatArray, w: FloatArray | None
+) -> FloatArray:
+    """Exact leave-one-out errors by refitting without each pair (few pairs only), (n,)."""
+    n = src.shape[0]
+    out = np.full(n, np.nan)
+    mirror: MirrorOption = r.mirrored if r.model in _HANDED else False
+    for i in range(n):
+        keep = np.arange(n) != i
+        wk = None if w is None else w[keep]
+        try:
+            est = _estimate(
+                r.model, src[keep], dst[keep], wk, mirror, r._fixed_scale, r.loss, r._f_scale
+            )
+        except (DegenerateGeometryError, np.linalg.LinAlgError):
+            continue
+        if not np.isfinite(est.cost):
+            continue
+        m = _matrix(r.model, est.p, est.mirrored, r._fixed_scale)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            out[i] = float(np.hypot(*(dst[i] - _apply(m, src[i : i + 1]))[0]))
+    return out
 
 
 def _loo_procrustes(
@@ -1288,6 +1325,7 @@ def _build_result(
         _dst=dst,
         _w=w,
         _closed=est.closed,
+        _f_scale=f_scale,
     )
 
 
@@ -1612,6 +1650,7 @@ def _expand(r: FitResult, src: FloatArray, dst: FloatArray, keep: NDArray[np.boo
         _dst=dst,
         _w=None if r._w is None else _scatter(r._w, keep),
         _closed=r._closed,
+        _f_scale=r._f_scale,
     )
 
 

@@ -342,6 +342,34 @@ def test_leave_one_out_is_close_to_refits_for_iterative_models(model):
     np.testing.assert_allclose(r.loo_errors, _brute_loo(src, dst, model, mirror=True), rtol=0.05)
 
 
+def test_leave_one_out_is_exact_for_a_homography_from_few_inliers():
+    # lost steps: the last 5 of 10 stage positions are off by 5 mm; RANSAC keeps 5 pairs,
+    # so each leave-one-out refit is a homography through 4 points (high leverage, where
+    # the linearised hat matrix was 30 % off)
+    rng = np.random.default_rng(20)
+    t = truth("similarity", mirrored=True, theta=1.3)
+    src = rng.uniform([40, 40], [1240, 984], (10, 2))
+    dst = t.apply(src) + rng.normal(0, 0.002, src.shape)
+    dst[5:] += [4.0, -3.0]
+    r = fit(src, dst, "projective", ransac=0.05)
+    assert r.rejected.tolist() == [0, 1, 2, 3, 4]
+    keep = r.inliers
+    brute = _brute_loo(src[keep], dst[keep], "projective")
+    np.testing.assert_allclose(r.loo_errors[keep], brute, rtol=1e-6)
+    assert np.isnan(r.loo_errors[~keep]).all()
+
+
+@pytest.mark.parametrize("model", ["similarity", "anisotropic", "projective"])
+def test_leave_one_out_with_a_robust_loss_matches_refits_with_that_loss(model):
+    rng = np.random.default_rng(24)
+    t = truth(model, mirrored=True)
+    src, dst = noisy_pairs(t, 0.003, rng, grid(3))
+    dst[4] += [0.3, -0.2]
+    r = fit(src, dst, model, mirror=True, loss="soft_l1", f_scale=0.01)
+    brute = _brute_loo(src, dst, model, mirror=True, loss="soft_l1", f_scale=0.01)
+    np.testing.assert_allclose(r.loo_errors, brute, rtol=1e-5)
+
+
 def test_leave_one_out_flags_the_pair_that_was_wrong():
     rng = np.random.default_rng(16)
     src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.002, rng)
