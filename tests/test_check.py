@@ -159,3 +159,59 @@ def test_run_check_reports_each_point(session):
     assert [p["index"] for p in seen] == [0, 1]
     assert out.passed and out.history_file is None
     assert out.result is not None and out.result.drift_mm.shape == (2, 2)
+
+
+def _edited(session, tmp_path, **change) -> Path:
+    """A copy of the session's calibration.json with top-level keys changed."""
+    folder, _ = session
+    d = json.loads((folder / "calibration.json").read_text(encoding="utf-8"))
+    for k, v in change.items():
+        if v is None:
+            d.pop(k, None)
+        else:
+            d[k] = v
+    p = tmp_path / "calibration.json"
+    p.write_text(json.dumps(d), encoding="utf-8")
+    return p
+
+
+def test_a_failed_calibration_is_refused_with_its_reasons(session, tmp_path, capsys):
+    _, cfg_path = session
+    p = _edited(session, tmp_path, accepted=False,
+                failed_checks=["fit RMS 6.93 µm exceeds tolerances.max_rms_mm = 5 µm"])
+    rc = main(["check", "--config", str(cfg_path), "--calibration", str(p)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert str(p) in err and "NOT accepted" in err and "fit RMS 6.93 µm" in err
+    assert "allow_failed" not in err  # a script-API hint means nothing on the command line
+    assert "calib session" in err
+    assert not (tmp_path / HISTORY_NAME).exists()
+
+
+def test_more_points_than_recorded_visits_each_once_and_says_so(session, capsys):
+    folder, cfg_path = session
+    n_grid = sum(1 for p in calib.load(folder).points if p["used"] and p["kind"] == "grid")
+    rc = main(["check", "--config", str(cfg_path), "--calibration", str(folder),
+               "--points", str(n_grid + 5), "--no-history", "--json"])
+    captured = capsys.readouterr()
+    assert rc == 0
+    e = json.loads(captured.out.strip().splitlines()[-1])
+    assert e["n_points"] == n_grid and len(e["points"]) == n_grid
+    stages = {tuple(np.round(p["stage"], 3)) for p in e["points"]}
+    assert len(stages) == n_grid
+    assert f"--points {n_grid + 5} asked, but only {n_grid}" in captured.err
+
+
+def test_a_calibration_without_points_plans_a_grid_in_the_field(session, tmp_path, capsys):
+    _, cfg_path = session
+    p = _edited(session, tmp_path, points=[])
+    rc = main(["check", "--config", str(cfg_path), "--calibration", str(p), "--points", "4",
+               "--no-history", "--json"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    e = json.loads(captured.out.strip().splitlines()[-1])
+    assert len(e["points"]) == 4 and e["passed"]
+    uv = np.array([q["pixel"] for q in e["points"]])
+    assert (uv[:, 0] > 0.2 * 1280).all() and (uv[:, 0] < 0.8 * 1280).all()
+    assert (uv[:, 1] > 0.2 * 1024).all() and (uv[:, 1] < 0.8 * 1024).all()
+

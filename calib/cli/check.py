@@ -45,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
 
     from calib.calibration import load
     from calib.drift import resolve_check_config, run_check
-    from calib.errors import InvalidInputError
+    from calib.errors import CalibrationFileError, InvalidInputError
 
     if args.points < 1:
         raise InvalidInputError(f"--points: expected at least 1, got {args.points}")
@@ -53,7 +53,13 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidInputError(f"--frames: expected at least 1, got {args.frames}")
     if args.tolerance_um is not None and not args.tolerance_um > 0:
         raise InvalidInputError(f"--tolerance-um: expected a value > 0, got {args.tolerance_um}")
-    cal = load(args.calibration)
+    cal = load(args.calibration, allow_failed=True)
+    if not cal.accepted:
+        why = "; ".join(cal.failed_checks) or "no reason recorded"
+        raise CalibrationFileError(
+            f"{cal.path}: this calibration was NOT accepted ({why}), so there is nothing "
+            f"to check against; fix the cause and run `calib session` again (`calib report "
+            f"{cal.path.parent}` shows the details)")
     cfg = resolve_check_config(cal, args.config)
     tol = None if args.tolerance_um is None else args.tolerance_um / 1000.0
     console = Console(stderr=args.json)
@@ -76,6 +82,10 @@ def run(args: argparse.Namespace) -> int:
     out = run_check(cal, cfg, n_points=args.points, frames=args.frames,
                     history=not args.no_history, tolerance_mm=tol, on_point=progress)
     e = out.entry
+    if e["n_points"] < args.points:
+        console.print(f"[yellow]note:[/] --points {args.points} asked, but only "
+                      f"{e['n_points']} distinct position(s) are available (the "
+                      "calibration's grid points, or a 3×3 grid without them)")
     tab = Table(box=None, header_style="bold")
     for col in ("point", "stage x [mm]", "stage y [mm]", "u [px]", "v [px]", "dx [µm]",
                 "dy [µm]", "|d| [µm]", "1σ cal [µm]"):
