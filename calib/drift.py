@@ -534,10 +534,14 @@ def run_check(
     recorded = [p["commanded"] or p["stage"] for p in cal.points
                 if p.get("used") and p.get("kind", "grid") == "grid"
                 and (p.get("commanded") or p.get("stage"))]
-    positions = check_positions(
-        cal.transform, mode, n_points, recorded_stage=np.array(recorded) if recorded else None,
-        image_size=cal.image_size, fixed_mark_xy=mark,
-    )
+    try:
+        positions = check_positions(
+            cal.transform, mode, n_points,
+            recorded_stage=np.array(recorded) if recorded else None,
+            image_size=cal.image_size, fixed_mark_xy=mark,
+        )
+    except InvalidInputError as exc:
+        raise InvalidInputError(f"{cal.path or 'calibration'}: {exc}") from None
     tol = float(cfg.tolerances.drift_mm if tolerance_mm is None else tolerance_mm)
     k = int(frames or cfg.pattern.frames_per_point)
     theta = 0.0 if cfg.stage.limits.theta is not None else None
@@ -583,7 +587,7 @@ def run_check(
                    "sigma_mm": result.sigma_mm[j]} for j in range(len(uv))]
     entry: dict[str, Any] = {
         "time": now_iso(),
-        "calibration": str(cal.path) if cal.path else None,
+        "calibration": str(cal.path.resolve()) if cal.path else None,
         "calibration_created": cal.created,
         "config_file": str(cfg.path) if cfg.path else None,
         "config_sha256": cfg.sha256,

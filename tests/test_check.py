@@ -215,3 +215,23 @@ def test_a_calibration_without_points_plans_a_grid_in_the_field(session, tmp_pat
     assert (uv[:, 0] > 0.2 * 1280).all() and (uv[:, 0] < 0.8 * 1280).all()
     assert (uv[:, 1] > 0.2 * 1024).all() and (uv[:, 1] < 0.8 * 1024).all()
 
+
+def test_no_points_and_no_image_size_is_an_error_naming_the_file(session, tmp_path, capsys):
+    _, cfg_path = session
+    folder, _ = session
+    cam = json.loads((folder / "calibration.json").read_text())["camera"]
+    cam.pop("image_size", None)
+    p = _edited(session, tmp_path, points=[], camera=cam)
+    rc = main(["check", "--config", str(cfg_path), "--calibration", str(p), "--no-history"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert str(p) in err and "image_size" in err
+
+
+def test_history_names_the_calibration_by_absolute_path(session, monkeypatch, capsys):
+    folder, cfg_path = session
+    monkeypatch.chdir(folder.parent)
+    rc = main(["check", "--config", str(cfg_path), "--calibration",
+               f"{folder.name}/calibration.json", "--points", "1"])
+    assert rc == 0, capsys.readouterr().out
+    assert _history(folder)[-1]["calibration"] == str((folder / "calibration.json").resolve())
