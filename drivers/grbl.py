@@ -574,7 +574,7 @@ class GrblStage(Stage):
         )
         deadline = t0 + limit
         # sleep (listening) until the predicted end, corrected by what past moves taught
-        t_end = t0 + predicted_wall * (self._ratio if self.adapt_prediction else 1.0)
+        t_end = min(deadline, t0 + predicted_wall * (self._ratio if self.adapt_prediction else 1.0))
         # until the predicted end: listen (ALARM, reset), with a heartbeat poll on long moves
         last_poll = time.monotonic()
         while (now := time.monotonic()) < t_end:

@@ -603,3 +603,19 @@ def test_a_flood_of_unrelated_lines_does_not_hide_a_missing_ok(inproc: Rig) -> N
         flood(stage, "[MSG:chatter]")
         with pytest.raises(StageTimeoutError, match=r"no reply to '\$H' within 0\.20 s"):
             stage.home()
+
+
+def test_wait_until_complete_honours_a_timeout_shorter_than_the_move(inproc: Rig) -> None:
+    clock = ManualClock()  # frozen: the 5 s move never ends
+    sim = SimController(time_scale=1.0, clock=clock, homing=False,
+                        max_rate_mm_min={"X": 120.0})
+    with contextlib.ExitStack() as stack:
+        rig = attach("inproc", sim, stack)
+        with rig.stage(time_scale=1.0, heartbeat_s=0.05, adapt_prediction=False) as stage:
+            stage.move_to(10.0, 0.0, wait=False)
+            polls = stage.stats["status_polls"]
+            with pytest.raises(StageTimeoutError, match=r"move 'G1 X10\.0000.* after 0\.10 s"):
+                stage.wait_until_complete(timeout=0.1)
+            # it gave up at the timeout instead of listening until the predicted end
+            # (a heartbeat poll every 0.05 s for 5 s would be 100 polls)
+            assert stage.stats["status_polls"] - polls < 20
