@@ -145,9 +145,11 @@ def test_default_config_is_the_one_the_calibration_was_made_with(session):
 
 def test_mount_mode_mismatch_is_a_config_error(session):
     folder, _ = session
-    other = _variant(session, "cos.toml", **{r'^mode = "fixed_camera"': 'mode = '
-                                                                       '"camera_on_stage"'})
-    with pytest.raises(ConfigError, match="camera_on_stage"):
+    # the shipped camera-on-stage cell (the fixed-camera pattern with only the mode changed
+    # is now refused by the config's own field-of-view check)
+    other = REPO / "configs" / "camera_on_stage.toml"
+    with pytest.raises(ConfigError, match="`mount.mode` is 'camera_on_stage' but .* is a "
+                                          "'fixed_camera' calibration"):
         resolve_check_config(calib.load(folder), other)
 
 
