@@ -22,6 +22,11 @@ from calib.errors import InvalidInputError
 __all__ = ["write_target", "FORMATS"]
 
 FORMATS = (".png", ".pdf", ".svg")
+#: Largest black square, mm, and highest resolution accepted (a PNG of the largest
+#: page at the highest resolution would not fit in memory: see ``MAX_PNG_PIXELS``).
+MAX_SIZE_MM = 1000.0
+MAX_DPI = 9600
+MAX_PNG_PIXELS = 200_000_000
 _MM_PER_INCH = 25.4
 
 
@@ -55,7 +60,8 @@ def write_target(
     Raises
     ------
     InvalidInputError
-        Unknown family or id, unsupported suffix, non-positive size or DPI.
+        Unknown family or id, unsupported suffix, size outside (0, 1000] mm, DPI
+        outside 72..9600, a PNG of more than 200 Mpx, or a file that cannot be written.
     """
     import matplotlib
 
@@ -69,10 +75,12 @@ def write_target(
             f"target file {str(out)!r}: unsupported format {out.suffix!r}; "
             f"expected one of {', '.join(FORMATS)}"
         )
-    if not size_mm > 0:
-        raise InvalidInputError(f"size_mm must be > 0, got {size_mm!r}")
-    if int(dpi) < 72:
-        raise InvalidInputError(f"dpi must be >= 72, got {dpi!r}")
+    if not (isinstance(size_mm, int | float | np.number) and 0 < size_mm <= MAX_SIZE_MM):
+        raise InvalidInputError(
+            f"size_mm must be > 0 and <= {MAX_SIZE_MM:g} (mm, a finite number), got {size_mm!r}"
+        )
+    if isinstance(dpi, bool) or not isinstance(dpi, int | np.integer) or not 72 <= dpi <= MAX_DPI:
+        raise InvalidInputError(f"dpi must be an integer in 72..{MAX_DPI}, got {dpi!r}")
     fam = resolve_family(family)
     bits = marker_bitmap(fam, tag_id)
     n = bits.shape[0]
@@ -82,6 +90,13 @@ def write_target(
     label_h = 14.0  # mm: four lines of 7 pt text
     page_w = 2 * quiet + size_mm + text_w + 4.0
     page_h = max(2 * quiet + size_mm, label_h + 6.0)
+    n_px = (page_w / _MM_PER_INCH * dpi) * (page_h / _MM_PER_INCH * dpi)
+    if out.suffix.lower() == ".png" and n_px > MAX_PNG_PIXELS:
+        raise InvalidInputError(
+            f"target file {str(out)!r}: a {size_mm:g} mm mark at {int(dpi)} dpi would be a "
+            f"{n_px / 1e6:.0f} Mpx PNG (at most {MAX_PNG_PIXELS / 1e6:.0f}); lower --dpi or "
+            "write a .pdf or .svg, which are exact at any printer resolution"
+        )
     fig = plt.figure(figsize=(page_w / _MM_PER_INCH, page_h / _MM_PER_INCH), dpi=dpi)
     ax = fig.add_axes((0, 0, 1, 1))
     ax.set_xlim(0, page_w)
@@ -103,7 +118,13 @@ def write_target(
     ax.text(tx, ty, label, va="top", ha="left", fontsize=7, family="monospace")
     ax.add_patch(Rectangle((tx, ty + label_h), size_mm, 0.6, facecolor="black",
                            edgecolor="none"))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=int(dpi), facecolor="white")
-    plt.close(fig)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(out, dpi=int(dpi), facecolor="white")
+    except OSError as exc:
+        raise InvalidInputError(
+            f"cannot write target file {str(out)!r}: {exc.strerror or exc}"
+        ) from exc
+    finally:
+        plt.close(fig)
     return out

@@ -51,6 +51,44 @@ def test_target_errors(tmp_path):
         write_target(tmp_path / "t.png", size_mm=0)
 
 
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(size_mm=-5.0), r"size_mm must be > 0 and <= 1000 \(mm, a finite number\), got -5\.0"),
+        (dict(size_mm=float("nan")), "size_mm must be > 0 .* got nan"),
+        (dict(size_mm=float("inf")), "size_mm must be > 0 .* got inf"),
+        (dict(size_mm="10"), "size_mm must be > 0 .* got '10'"),
+        (dict(dpi=0), r"dpi must be an integer in 72\.\.9600, got 0"),
+        (dict(dpi=100_000), r"dpi must be an integer in 72\.\.9600, got 100000"),
+        (dict(tag_id=587), r"tag id 587 out of range for family tag36h11 \(0\.\.586\)"),
+        (dict(tag_id=-1), "tag id -1 out of range"),
+        (dict(family="tagStandard41h12"), "not available in OpenCV"),
+        (dict(size_mm=900.0, dpi=9600), "Mpx PNG .* write a .pdf or .svg"),
+    ],
+)
+def test_target_bad_arguments_are_typed_errors(tmp_path, kwargs, match):
+    with pytest.raises(InvalidInputError, match=match):
+        write_target(tmp_path / "t.png", **kwargs)
+    assert not (tmp_path / "t.png").exists()
+
+
+def test_target_unwritable_output_names_the_file(tmp_path):
+    (tmp_path / "taken.png").mkdir()
+    with pytest.raises(InvalidInputError, match="cannot write target file .*taken.png"):
+        write_target(tmp_path / "taken.png")
+    (tmp_path / "plain_file").write_text("x")
+    with pytest.raises(InvalidInputError, match="cannot write target file .*plain_file"):
+        write_target(tmp_path / "plain_file" / "t.svg")
+
+
+@pytest.mark.parametrize("args", [["--size-mm", "-5"], ["--size-mm", "inf"], ["--id", "587"],
+                                  ["--dpi", "100000"]])
+def test_cli_target_bad_arguments_exit_2_with_a_message(tmp_path, capsys, args):
+    assert main(["target", *args, "--out", str(tmp_path / "t.png")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("calib target: error:") and "Traceback" not in err
+
+
 def test_cli_target_then_detect_json(tmp_path, capsys):
     out = tmp_path / "target.png"
     assert main(["target", "--family", "tag36h11", "--id", "4", "--size-mm", "10",
