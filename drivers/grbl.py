@@ -338,6 +338,9 @@ class GrblStage(Stage):
     def _command(self, line: str, timeout: float | None = None) -> list[Reply]:
         """Send one line and wait for its ``ok``; return the lines that came before it."""
         self._drain()
+        if self.transport.partial:  # a line still arriving (a reset banner?): hear it first
+            if self._read(self.transport.line_time_s) is not None:
+                self._drain()
         self.transport.discard_partial()  # junk (a line without its end) is not our reply
         limit = self.command_timeout_s if timeout is None else timeout
         self.transport.write_line(line)
@@ -645,13 +648,13 @@ class GrblStage(Stage):
         self._commanded = None
         self.transport.write_realtime(REALTIME_HOLD)
         deadline = time.monotonic() + self.reset_timeout_s
-        try:
+        try:  # (a banner before our own reset is a real one: it marks the stage for homing)
             while time.monotonic() < deadline:
-                st = self._status(expect=("alarm", "banner"))
+                st = self._status(expect=("alarm",))
                 if st.state in ("Idle", "Alarm") or (st.state == "Hold" and st.substate == 0):
                     break
-                self._read(self.poll_interval_s, expect=("alarm", "banner"))
-        except (StageTimeoutError, ProtocolError):
+                self._read(self.poll_interval_s, expect=("alarm",))
+        except (StageTimeoutError, ProtocolError, StageResetError):
             pass  # reset anyway
         self.transport.write_realtime(REALTIME_RESET)
         if not self._await_banner(self.reset_timeout_s):

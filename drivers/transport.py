@@ -151,9 +151,20 @@ class LineTransport:
             out.append(line)
         return out
 
+    @property
+    def partial(self) -> int:
+        """Bytes received of a line whose end has not arrived yet."""
+        return len(self._buf) - (self._buf.rfind(b"\n") + 1)
+
+    @property
+    def line_time_s(self) -> float:
+        """How long the rest of a line may take to arrive: 128 characters at the baud
+        rate plus 50 ms of latency (USB, pty, network)."""
+        return 0.05 + 128 * 10 / self.baudrate
+
     def discard_partial(self) -> int:
         """Drop a received partial line (bytes after the last line end); return its length."""
-        n = len(self._buf) - (self._buf.rfind(b"\n") + 1)
+        n = self.partial
         if n:
             self.history.append((time.monotonic(), "<", f"(discarded {bytes(self._buf[-n:])!r})"))
             del self._buf[-n:]

@@ -619,3 +619,104 @@ def test_wait_until_complete_honours_a_timeout_shorter_than_the_move(inproc: Rig
             # it gave up at the timeout instead of listening until the predicted end
             # (a heartbeat poll every 0.05 s for 5 s would be 100 polls)
             assert stage.stats["status_polls"] - polls < 20
+
+
+def test_reset_between_the_last_read_and_the_send_is_caught_in_the_reply(
+    sim_rig: Rig,
+) -> None:
+    # the controller resets just before the move's bytes reach it: the banner comes back
+    # ahead of the move's ok, so the move is stopped and refused until homed
+    sim = SimController(time_scale=TIME_SCALE, homing=False)  # no alarm lock after reset
+    with contextlib.ExitStack() as stack:
+        rig = attach(sim_rig.kind, sim, stack)
+        with rig.stage() as stage:
+            stage.move_to(5.0, 5.0)
+            sent = sent_bytes(stage)
+            armed = [True]
+
+            def reset_before_the_move(data: bytes) -> None:
+                if armed[0] and data.startswith(b"G1"):
+                    armed[0] = False
+                    sim.trigger_reset()
+
+            stage.transport.listeners.append(reset_before_the_move)
+            with pytest.raises(StageResetError, match=r"reset unexpectedly during 'G1 X6"):
+                stage.move_to(6.0, 6.0)
+            tail = bytes(sent[sent.index(b"G1"):])
+            assert b"!" in tail and tail.index(b"!") < tail.index(b"\x18")
+            with pytest.raises(StageResetError, match=r"call home\(\) first"):
+                stage.move_to(7.0, 7.0)
+            stage.unlock()  # (this controller has no homing cycle)
+            assert stage.move_to(7.0, 7.0).x == pytest.approx(7.0, abs=0.005)
+
+
+class HeldBack:
+    """A port whose next bytes are on the wire: ``head`` has arrived, ``tail`` arrives at
+    the next blocking read (as a line does at 115200 baud, a character every 87 µs)."""
+
+    def __init__(self, port: Any, head: bytes, tail: bytes) -> None:
+        self.__dict__.update(_port=port, _head=bytearray(head), _tail=bytearray(tail))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._port, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        setattr(self._port, name, value)
+
+    @property
+    def in_waiting(self) -> int:
+        return len(self._head) if self._head else self._port.in_waiting
+
+    def read(self, size: int = 1) -> bytes:
+        if self._head:
+            out = bytes(self._head[:size])
+            del self._head[:size]
+            return out
+        if self._tail:
+            out = bytes(self._tail)
+            self._tail.clear()
+            return out
+        return self._port.read(size)
+
+
+def test_a_banner_still_arriving_when_a_command_is_sent_is_not_discarded(
+    inproc: Rig,
+) -> None:
+    sim = SimController(time_scale=TIME_SCALE, homing=False)
+    with contextlib.ExitStack() as stack:
+        rig = attach("inproc", sim, stack)
+        with rig.stage() as stage:
+            stage.move_to(5.0, 5.0)
+            sim.trigger_reset()
+            wait_for_input(stage)
+            port = stage.transport._port
+            assert port is not None
+            banner = port.read(port.in_waiting)
+            assert b"Grbl 1.1h" in banner
+            cut = banner.index(b"['$'")
+            stage.transport._port = HeldBack(port, banner[:cut], banner[cut:])
+            n_lines = len(sim.received_lines)
+            with pytest.raises(StageResetError, match="reset unexpectedly"):
+                stage.move_to(6.0, 6.0)
+            assert not any(line.startswith("G1") for line in sim.received_lines[n_lines:])
+
+
+def test_a_reset_while_stopping_still_requires_homing(sim_rig: Rig) -> None:
+    sim = SimController(time_scale=TIME_SCALE, homing=False)
+    with contextlib.ExitStack() as stack:
+        rig = attach(sim_rig.kind, sim, stack)
+        with rig.stage() as stage:
+            stage.move_to(5.0, 5.0)
+            armed = [True]
+
+            def brown_out_at_the_hold(data: bytes) -> None:
+                if armed[0] and data == b"!":
+                    armed[0] = False
+                    sim.trigger_reset()  # position lost before our own soft reset
+
+            stage.transport.listeners.append(brown_out_at_the_hold)
+            stage.stop()
+            with pytest.raises(StageResetError, match=r"call home\(\) first"):
+                stage.move_to(6.0, 6.0)
+            stage.unlock()  # (this controller has no homing cycle)
+            assert stage.move_to(6.0, 6.0).x == pytest.approx(6.0, abs=0.005)
