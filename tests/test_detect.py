@@ -453,6 +453,31 @@ def test_average_of_one_frame_has_undefined_scatter_and_errors():
         average_detections([det, other])
 
 
+def test_average_quality_is_the_worst_measured_frame_whatever_the_order():
+    from dataclasses import replace
+
+    a = detect_one(_render(blur_sigma=1.0).image)
+    b = detect_one(_render(blur_sigma=1.6, seed=1).image)
+    failed = replace(a, sharpness=float("nan"), decision_margin=float("nan"), refined=False)
+    for order in ([a, b, failed], [failed, a, b], [b, failed, a]):
+        avg = average_detections(order).detection
+        assert avg.sharpness == pytest.approx(min(a.sharpness, b.sharpness))
+        assert avg.decision_margin == pytest.approx(min(a.decision_margin, b.decision_margin))
+        assert not avg.refined
+    assert np.isnan(average_detections([failed, failed]).detection.sharpness)
+    assert average_detections([a, b]).detection.refined
+
+
+def test_average_refuses_mixed_raw_and_undistorted_or_non_detections():
+    r = _render(radial_k1=-0.1)
+    raw = detect_one(r.image)
+    ideal = detect_one(r.image, undistorter=Undistorter(r.camera_matrix, r.dist_coeffs))
+    with pytest.raises(InvalidInputError, match="1 of 2 detections are undistorted"):
+        average_detections([raw, ideal])
+    with pytest.raises(InvalidInputError, match="item 1 is NoneType"):
+        average_detections([raw, None])
+
+
 def test_detection_to_dict_is_json():
     d = detect_one(_render().image).to_dict()
     assert set(d) >= {"family", "id", "center", "corners", "decision_margin", "hamming",

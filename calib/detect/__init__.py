@@ -158,7 +158,8 @@ class AveragedDetection:
     n : int
     detection : Detection
         A detection with mean corners and centre (other fields from the first frame,
-        ``decision_margin`` and ``sharpness`` the minimum over frames).
+        ``decision_margin`` and ``sharpness`` the minimum over the frames that measured
+        them, NaN if none did; ``refined`` only if every frame was).
     centers : ndarray, shape (n, 2)
         The per-frame centres.
     """
@@ -375,15 +376,28 @@ def average_detections(dets: Sequence[Detection]) -> AveragedDetection:
     InsufficientDataError
         Empty sequence.
     InvalidInputError
-        Detections of different marks.
+        Not Detection objects, detections of different marks, or a mix of raw and
+        undistorted detections.
     """
     dets = list(dets)
     if not dets:
         raise InsufficientDataError("average_detections needs at least one detection, got 0")
+    bad = [i for i, d in enumerate(dets) if not isinstance(d, Detection)]
+    if bad:
+        raise InvalidInputError(
+            f"average_detections needs Detection objects; item {bad[0]} is "
+            f"{type(dets[bad[0]]).__name__}"
+        )
     keys = {(d.family, d.id) for d in dets}
     if len(keys) > 1:
         raise InvalidInputError(
             f"average_detections needs detections of one mark, got {sorted(keys)}"
+        )
+    if len({d.undistorted for d in dets}) > 1:
+        n_und = sum(d.undistorted for d in dets)
+        raise InvalidInputError(
+            f"average_detections: {n_und} of {len(dets)} detections are undistorted (ideal) "
+            "pixels and the others raw pixels; detect all frames with the same undistorter"
         )
     centers = np.array([d.center for d in dets], dtype=np.float64)
     corners = np.mean([d.corners for d in dets], axis=0)
@@ -395,10 +409,16 @@ def average_detections(dets: Sequence[Detection]) -> AveragedDetection:
         sxy = np.full(2, np.nan)
         scatter = math.nan
     first = dets[0]
+
+    def worst(values: list[float]) -> float:  # the minimum over the frames that measured it
+        v = np.asarray(values, dtype=np.float64)
+        return float(v[np.isfinite(v)].min()) if np.isfinite(v).any() else math.nan
+
     avg = replace(
         first, corners=corners, center=center_from_corners(corners),
-        decision_margin=float(min(d.decision_margin for d in dets)),
-        sharpness=float(min(d.sharpness for d in dets)),
+        decision_margin=worst([d.decision_margin for d in dets]),
+        sharpness=worst([d.sharpness for d in dets]),
+        refined=all(d.refined for d in dets),
     )
     return AveragedDetection(
         center=avg.center, scatter_px=scatter, scatter_xy_px=sxy,
