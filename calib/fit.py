@@ -1478,7 +1478,7 @@ class ModelComparison:
     rows : list of dict
         One per model: model, k (number of parameters), rms, max, aic, bic.
     recommended : str
-        The model with the lowest BIC.
+        The model with the lowest (small-sample corrected) BIC.
     reason : str
         Why, in words (e.g. "projective: tilt is significant ...").
     skipped : dict
@@ -1514,8 +1514,10 @@ def compare_models(
 
     The information criteria are those of a Gaussian likelihood with unknown
     variance over the ``n = 2·inliers`` residual components:
-    ``AIC = n ln(SSE/n) + 2k`` and ``BIC = n ln(SSE/n) + k ln n``; the model with
-    the lowest BIC is recommended. With ``ransac=`` the inliers are found once,
+    ``AIC = n ln(SSE/n) + 2k + c`` and ``BIC = n ln(SSE/n) + k ln n + c``, both with
+    the small-sample correction of AICc, ``c = 2K(K+1)/(n-K-1)``, ``K = k + 1``
+    (infinite when ``n ≤ K + 1``; negligible for many pairs); the model with the
+    lowest BIC is recommended. With ``ransac=`` the inliers are found once,
     with the most general model of the list, and every model is fitted to them.
 
     Parameters
@@ -1591,21 +1593,29 @@ def compare_models(
         sse = float(np.sum(rr * rr)) if w_keep is None else float(np.sum(w_keep[:, None] * rr * rr))
         sse = max(sse, nobs * (1e-12 * extent) ** 2)  # exact data: let the penalty decide
         ll = nobs * math.log(sse / nobs)
+        # small-sample correction (that of AICc, K = k + 1 with the variance): without
+        # it, 5 pairs recommend a homography more often than not (it fits the noise)
+        kk = k + 1
+        corr = 2.0 * kk * (kk + 1) / (nobs - kk - 1) if nobs - kk - 1 > 0 else math.inf
         rows.append(
             {
                 "model": m,
                 "k": k,
                 "rms": res.rms,
                 "max": res.max,
-                "aic": ll + 2 * k,
-                "bic": ll + k * math.log(nobs),
+                "aic": ll + 2 * k + corr,
+                "bic": ll + k * math.log(nobs) + corr,
+                "_bic_raw": ll + k * math.log(nobs),
             }
         )
     if not rows:
         raise DegenerateGeometryError(
             "no model could be fitted: " + "; ".join(f"{m}: {e}" for m, e in skipped.items())
         )
-    best = min(rows, key=lambda r: r["bic"])
+    finite = [r for r in rows if math.isfinite(r["bic"])]
+    best = min(finite, key=lambda r: r["bic"]) if finite else min(rows, key=lambda r: r["_bic_raw"])
+    for r in rows:
+        del r["_bic_raw"]
     rec = best["model"]
     res = results[rec]
     reason = _REASONS[rec].format(aspect=res.params["scale_y"] / res.params["scale_x"])

@@ -399,6 +399,33 @@ def test_compare_models_recommends_the_model_that_made_the_data(model, expected)
     assert all({"model", "k", "rms", "max", "aic", "bic"} <= set(r) for r in cmp.rows)
 
 
+@pytest.mark.parametrize("n", [5, 6, 8])
+def test_compare_models_does_not_overfit_few_pairs(n):
+    # similarity data: BIC alone recommended a homography for most 5-pair sets
+    t = truth("similarity", mirrored=True)
+    picks = []
+    for seed in range(30):
+        rng = np.random.default_rng(seed)
+        src = rng.uniform([40, 40], [1240, 984], (n, 2))
+        picks.append(compare_models(src, t.apply(src) + rng.normal(0, 0.002, src.shape)))
+    assert sum(c.recommended == "similarity" for c in picks) >= 27
+    assert all(np.isfinite(c.rows[0]["bic"]) for c in picks)
+
+
+def test_compare_models_after_lost_steps_recommends_the_true_model():
+    # the last 5 of 10 stage positions are off by 5 mm: RANSAC keeps 5 pairs, from
+    # which a homography (recommended before) extrapolates by millimetres
+    t = truth("similarity", mirrored=True)
+    picks = []
+    for seed in range(20):
+        rng = np.random.default_rng(seed)
+        src = rng.uniform([40, 40], [1240, 984], (10, 2))
+        dst = t.apply(src) + rng.normal(0, 0.002, src.shape)
+        dst[5:] += [4.0, -3.0]
+        picks.append(compare_models(src, dst, ransac=0.05).recommended)
+    assert picks.count("similarity") >= 18, picks
+
+
 def test_compare_models_says_tilt_is_significant_for_a_tilted_camera():
     rng = np.random.default_rng(18)
     src, dst = noisy_pairs(truth("projective", mirrored=True), 0.002, rng)
