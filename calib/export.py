@@ -10,7 +10,9 @@
     ``<frame>_T_pixel`` and its inverse as 3×3 ``CV_64F`` matrices,
     ``<frame>_T_pixel_2x3`` (the affine part, for ``cv2.transform``; absent for a
     projective model), the parameters and their 1σ as scalars, residuals, the
-    rotation centre when measured, and identification strings.
+    rotation centre when measured, identification strings, and ``accepted`` (1 or
+    0) with ``failed_checks`` (a sequence of strings, only when not accepted): an
+    export of a calibration that failed its acceptance checks says so.
 ``toml``
     The same content as the YAML for configuration-minded users, readable by
     :mod:`tomllib`: top-level identification, ``[transform]`` with the matrix as an
@@ -54,7 +56,8 @@ def summary_dict(cal: Calibration) -> dict[str, Any]:
     Returns
     -------
     dict
-        ``schema``, ``schema_version``, ``created``, ``cell``, ``camera_id``,
+        ``schema``, ``schema_version``, ``created``, ``accepted``, ``failed_checks``
+        (why it was not accepted; empty when it was), ``cell``, ``camera_id``,
         ``image_size``, ``mount_mode``, ``fixed_mark_xy``, ``model``, ``mirrored``,
         ``transform`` (``name``, ``target``, ``source``, ``matrix``, ``inverse``),
         ``params``, ``sigma``, ``residuals`` and ``rotation_centre`` (or None).
@@ -78,6 +81,7 @@ def summary_dict(cal: Calibration) -> dict[str, Any]:
     return {
         "schema": d["schema"], "schema_version": int(d["schema_version"]),
         "created": str(d["created"]),
+        "accepted": cal.accepted, "failed_checks": [str(w) for w in cal.failed_checks],
         "cell": str((d.get("cell") or {}).get("name") or ""),
         "camera_id": str(cam.get("id") or ""),
         "image_size": list(cal.image_size) if cal.image_size else None,
@@ -115,6 +119,9 @@ def to_opencv_yaml(cal: Calibration) -> str:
     fs.write("schema", s["schema"])
     fs.write("schema_version", s["schema_version"])
     fs.write("created", s["created"])
+    fs.write("accepted", int(s["accepted"]))  # 0: failed its acceptance checks, see below
+    if s["failed_checks"]:
+        fs.write("failed_checks", s["failed_checks"])
     fs.write("cell", s["cell"])
     fs.write("camera_id", s["camera_id"])
     if s["image_size"]:
@@ -202,6 +209,8 @@ def to_toml_text(cal: Calibration) -> str:
     src = f" from {cal.path}" if cal.path else ""
     head = (f"calib calibration{src}\n{tr['name']} maps pixel (u, v, 1) to {tr['target']} "
             "(x, y, 1), mm; inverse is the reverse map")
+    if not s["accepted"]:
+        head += "\nNOT ACCEPTED: " + "; ".join(s["failed_checks"] or ["no reason recorded"])
     return to_toml(body, header=head)
 
 

@@ -206,3 +206,40 @@ def test_unsupported_schema_version_is_an_error_naming_it(cal_path, capsys):
 def test_unknown_format_is_an_error(cal_path):
     with pytest.raises(InvalidInputError, match="--format"):
         export_text(cal_path, "xml")
+
+
+def _failed(tmp_path):
+    p = _calibration(tmp_path)
+    d = json.loads(p.read_text(encoding="utf-8"))
+    d.update(accepted=False, failed_checks=["fit RMS 6.93 µm exceeds tolerances.max_rms_mm",
+                                            'odd "quotes": and # hashes'])
+    p.write_text(json.dumps(d), encoding="utf-8")
+    return p, d["failed_checks"]
+
+
+def test_the_yaml_of_a_failed_calibration_says_it_was_not_accepted(tmp_path):
+    p, why = _failed(tmp_path)
+    fs = cv2.FileStorage(export_text(p, "yaml-opencv"), cv2.FILE_STORAGE_READ
+                         | cv2.FILE_STORAGE_MEMORY)
+    assert int(fs.getNode("accepted").real()) == 0
+    n = fs.getNode("failed_checks")
+    assert n.isSeq() and [n.at(i).string() for i in range(n.size())] == why
+    fs.release()
+
+
+def test_the_yaml_of_an_accepted_calibration_says_so(cal_path):
+    fs = cv2.FileStorage(export_text(cal_path, "yaml-opencv"), cv2.FILE_STORAGE_READ
+                         | cv2.FILE_STORAGE_MEMORY)
+    assert int(fs.getNode("accepted").real()) == 1 and fs.getNode("failed_checks").empty()
+    fs.release()
+
+
+def test_the_toml_of_a_failed_calibration_says_it_was_not_accepted(tmp_path):
+    p, why = _failed(tmp_path)
+    text = export_text(p, "toml")
+    t = tomllib.loads(text)
+    assert t["accepted"] is False and t["failed_checks"] == why
+    assert "# NOT ACCEPTED: fit RMS" in text
+    (tmp_path / "ok").mkdir()
+    assert tomllib.loads(export_text(_calibration(tmp_path / "ok"), "toml"))["accepted"] is True
+
