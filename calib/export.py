@@ -34,7 +34,8 @@ from calib.calibration import Calibration, load
 from calib.errors import CalibrationFileError, InvalidInputError
 from calib.recording import atomic_write_text, finite_json
 
-__all__ = ["FORMATS", "export_text", "export_file", "summary_dict", "to_toml"]
+__all__ = ["FORMATS", "export_text", "export_file", "write_export", "summary_dict",
+           "to_toml"]
 
 FORMATS = ("json", "yaml-opencv", "toml")
 SUFFIX = {"json": ".json", "yaml-opencv": ".yml", "toml": ".toml"}
@@ -244,6 +245,9 @@ def export_text(source: str | Path | Calibration, fmt: str) -> str:
 def export_file(source: str | Path, fmt: str, out: str | Path | None = None) -> Path:
     """Write an export next to the calibration (or to ``out``), atomically.
 
+    An existing, different file at the output path is kept first (see
+    :func:`write_export`).
+
     Returns
     -------
     Path
@@ -251,6 +255,32 @@ def export_file(source: str | Path, fmt: str, out: str | Path | None = None) -> 
         JSON export defaults to ``calibration.normalised.json`` so it never
         replaces the original).
     """
+    return write_export(source, fmt, out)[0]
+
+
+def write_export(source: str | Path, fmt: str, out: str | Path | None = None
+                 ) -> tuple[Path, Path | None]:
+    """:func:`export_file`, also returning where a replaced file was kept.
+
+    Like :func:`calib.calibration.write_calibration`, an existing file with other
+    content is never lost: it is first kept as ``<name>.<its mtime>.<ext>`` (a
+    hard link, or a copy), then the new export replaces it atomically. A file
+    with the same content is left as it is.
+
+    Returns
+    -------
+    (written, backup)
+        ``backup`` is None when nothing was replaced.
+
+    Raises
+    ------
+    CalibrationFileError
+        The output is the source calibration itself, or is a folder.
+    """
+    import os
+    import shutil
+    from datetime import UTC, datetime
+
     text = export_text(source, fmt)
     src = Path(source)
     if src.is_dir():
@@ -260,5 +290,30 @@ def export_file(source: str | Path, fmt: str, out: str | Path | None = None) -> 
     p = Path(out)
     if p.resolve() == src.resolve():
         raise CalibrationFileError(f"{p}: refusing to overwrite the source calibration")
+    if p.is_dir():
+        raise CalibrationFileError(f"{p}: is a folder; --out needs a file name")
+    backup = None
+    if p.exists():
+        data = text.encode("utf-8")
+        try:
+            same = p.read_bytes() == data
+        except OSError:
+            same = False
+        if same:
+            return p, None
+        t = datetime.fromtimestamp(p.stat().st_mtime, UTC).strftime("%Y%m%dT%H%M%S")
+        backup = p.with_name(f"{p.stem}.{t}{p.suffix}")
+        n = 1
+        while backup.exists():
+            backup = p.with_name(f"{p.stem}.{t}-{n}{p.suffix}")
+            n += 1
+        try:  # keep the old file under its new name first, then replace: never no file
+            os.link(p, backup)
+        except OSError:
+            try:
+                shutil.copy2(p, backup)
+            except OSError as exc:
+                raise CalibrationFileError(f"{p}: exists and cannot be kept as {backup}: "
+                                           f"{exc}") from None
     atomic_write_text(p, text)
-    return p
+    return p, backup

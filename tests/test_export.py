@@ -243,3 +243,31 @@ def test_the_toml_of_a_failed_calibration_says_it_was_not_accepted(tmp_path):
     (tmp_path / "ok").mkdir()
     assert tomllib.loads(export_text(_calibration(tmp_path / "ok"), "toml"))["accepted"] is True
 
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_export_over_an_existing_file_keeps_it(cal_path, tmp_path, capsys, fmt):
+    out = tmp_path / f"mine.{fmt}"
+    out.write_text("the user's own file\n", encoding="utf-8")
+    assert main(["export", str(cal_path), "--format", fmt, "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    kept = [q for q in tmp_path.iterdir() if q.name.startswith("mine.") and q != out]
+    assert len(kept) == 1 and kept[0].read_text(encoding="utf-8") == "the user's own file\n"
+    assert str(kept[0]) in err
+    assert out.read_text(encoding="utf-8") == export_text(cal_path, fmt)
+
+
+def test_export_of_the_same_content_keeps_no_backup(cal_path, tmp_path):
+    from calib.export import write_export
+
+    out = tmp_path / "cal.yml"
+    assert write_export(cal_path, "yaml-opencv", out) == (out, None)
+    assert write_export(cal_path, "yaml-opencv", out) == (out, None)
+    assert sorted(q.name for q in tmp_path.iterdir() if q.name.startswith("cal.")) == [
+        "cal.yml"]
+
+
+def test_export_to_a_folder_is_an_error_naming_it(cal_path, tmp_path, capsys):
+    d = tmp_path / "somewhere"
+    d.mkdir()
+    assert main(["export", str(cal_path), "--format", "toml", "--out", str(d)]) == 2
+    assert str(d) in capsys.readouterr().err
