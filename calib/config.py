@@ -538,6 +538,58 @@ def _cross_check(ctx: _Ctx, cfg: Config) -> None:
                            "\"grbl\"")
     if cfg.sim is not None:
         _check_sim_options(ctx, cfg.sim)
+        if cfg.is_simulated:
+            _check_sim_view(ctx, cfg)
+
+
+def _check_sim_view(ctx: _Ctx, cfg: Config) -> None:
+    """Every planned point of a simulated cell keeps the whole mark in the image.
+
+    The ground truth is known, so a pattern that walks the mark out of the field of
+    view (or a mark larger than it) is a configuration error, found before anything
+    moves rather than as "no mark" frames. The mark's corners must stay a quiet zone
+    of 1/8 of its side (one module of a tag36h11) inside the image.
+    """
+    import numpy as np
+
+    from calib.mount import mark_in_target, target_frame
+    from calib.plan import plan_points
+    from calib.transform import Transform2D
+
+    assert cfg.sim is not None
+    sim, tr = cfg.sim, cfg.sim.truth
+    truth = Transform2D.from_xytheta(
+        tr.x, tr.y, tr.theta_deg, target=target_frame(cfg.mount.mode), source="pixel",
+        scale=(tr.scale, tr.scale_y if tr.scale_y is not None else tr.scale),
+        mirrored=tr.mirrored,
+    )
+    pixel_T = truth.inverse()
+    h = cfg.mark.size_mm / 2
+    square = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+    w, hh = sim.width, sim.height
+    for p in plan_points(cfg.pattern, has_theta=cfg.stage.limits.theta is not None):
+        t_mark = mark_in_target(
+            cfg.mount.mode, (p.x, p.y), 0.0 if p.theta is None else p.theta,
+            mark_offset=sim.mark_offset_mm, fixed_mark_xy=cfg.mount.fixed_mark_xy,
+            mark_theta_deg=sim.mark_theta_deg, mirrored=tr.mirrored,
+        )
+        c = pixel_T.apply(t_mark.apply(square))
+        side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+        q = side / 8
+        if (c[:, 0].min() < q or c[:, 1].min() < q or c[:, 0].max() > w - 1 - q
+                or c[:, 1].max() > hh - 1 - q):
+            fov = truth.apply(np.array([[0.0, 0.0], [w - 1.0, hh - 1.0]]))
+            (x0, x1), (y0, y1) = np.sort(fov[:, 0]), np.sort(fov[:, 1])
+            key = "pattern.theta_deg" if p.kind == "theta" else "pattern"
+            th = "" if p.theta is None else f" θ {p.theta:g}°"
+            raise ctx.fail(
+                key, f"at stage ({p.x:g}, {p.y:g}){th} the {cfg.mark.size_mm:g} mm mark "
+                f"({side:.0f} px) spans pixels u {c[:, 0].min():.0f}..{c[:, 0].max():.0f}, "
+                f"v {c[:, 1].min():.0f}..{c[:, 1].max():.0f}: not inside the simulated "
+                f"{w}×{hh} image with a {q:.0f} px margin; the camera sees "
+                f"{target_frame(cfg.mount.mode)} x {x0:.2f}..{x1:.2f}, y {y0:.2f}..{y1:.2f} "
+                "mm (see [sim.truth])"
+            )
 
 
 #: SimController options the session sets itself from [stage] (still overridable).

@@ -220,3 +220,29 @@ def test_unknown_sim_controller_option_is_a_config_error() -> None:
     text = _sim_with("[sim.controller]", "[sim.controller]\naccel = 500.0")
     with pytest.raises(ConfigError, match=r"`sim.controller.accel`: unknown key .*accel_mm_s2"):
         parse_config(text, path="sim.toml")
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "key"),
+    [
+        ("x = [102.0, 110.8]", "x = [95.0, 110.8]", "pattern"),  # walks off the left edge
+        ("size_mm = 2.0", "size_mm = 20.0", "pattern"),  # larger than the field of view
+        ("theta_deg = [-60.0", "theta_xy = [102.0, 101.6]\ntheta_deg = [-60.0",
+         "pattern.theta_deg"),  # the mark, off the θ axis, swings out at the field corner
+    ],
+)
+def test_simulated_mark_that_leaves_the_field_of_view_is_refused(old: str, new: str,
+                                                                 key: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_config(_sim_with(old, new), path="sim.toml")
+    msg = str(info.value)
+    assert f"sim.toml: `{key}`: at stage" in msg and "not inside the simulated 1280×1024" in msg
+    assert "the camera sees stage x 100.00..112.91" in msg
+
+
+def test_simulated_head_camera_pattern_is_checked_against_the_fixed_mark() -> None:
+    text = (ROOT / "configs" / "camera_on_stage.toml").read_text(encoding="utf-8")
+    parse_config(text, path="c.toml")
+    bad = text.replace("fixed_mark_xy = [150.0, 100.0]", "fixed_mark_xy = [160.0, 100.0]")
+    with pytest.raises(ConfigError, match=r"`pattern`: at stage .*the camera sees head x"):
+        parse_config(bad, path="c.toml")
