@@ -458,6 +458,10 @@ def read_poses(path: str | Path) -> list[PoseRow]:
     if missing:
         raise RecordingError(f"{p}:1: header lacks column(s) {', '.join(missing)} "
                              f"(got {', '.join(header)}; expected image,x,y[,theta])")
+    dup = [c for c in ("image", "x", "y", "theta", "point") if cols.count(c) > 1]
+    if dup:
+        raise RecordingError(f"{p}:1: column(s) {', '.join(dup)} appear more than once in the "
+                             f"header ({', '.join(header)}): which one is meant is ambiguous")
     idx = {c: cols.index(c) for c in ("image", "x", "y", "theta", "point") if c in cols}
     rows: list[PoseRow] = []
     for lineno, row in enumerate(reader, start=2):

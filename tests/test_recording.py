@@ -140,6 +140,7 @@ def test_theta_column_is_optional_per_row(tmp_path: Path) -> None:
         ("image,x,y\n,1,2\n", r"poses.csv:2: column 'image': empty file name"),
         ("image,x,y\n", r"poses.csv: no data rows"),
         ("", r"poses.csv: empty file"),
+        ("image,x,y,x\na.png,1,2,3\n", r"poses.csv:1: column\(s\) x appear more than once"),
     ],
 )
 def test_bad_poses_csv_names_file_line_and_column(tmp_path: Path, text: str, match: str) -> None:
@@ -159,3 +160,12 @@ def test_point_record_round_trips(tmp_path: Path) -> None:
     assert PointRecord.from_dict(r.to_dict()) == r
     with pytest.raises(RecordingError, match="not a point record"):
         PointRecord.from_dict({"schema": "other"}, where="x.json")
+
+
+def test_foreign_poses_csv_with_bom_crlf_and_extra_columns_is_read(tmp_path: Path) -> None:
+    p = tmp_path / "poses.csv"
+    p.write_bytes("\ufeffid,Image,X,Y,note\r\n7,a.png,1.5,2,first\r\n8,b.png,3,4,\r\n"
+                  .encode("utf-8"))
+    rows = read_poses(p)
+    assert [(r.image, r.x, r.y, r.theta, r.line) for r in rows] == [
+        ("a.png", 1.5, 2.0, None, 2), ("b.png", 3.0, 4.0, None, 3)]
