@@ -1329,9 +1329,14 @@ def recalibrate(
 
     f = Path(folder)
     if cfg is None and (f / "config.toml").is_file() and (f / "session.json").is_file():
-        with contextlib.suppress(CalibError):
+        # a session folder's own settings (mount mode, mark, intrinsics, model); when they
+        # do not load, falling back to the defaults would fit silently wrong: say so
+        try:
             cfg = parse_config((f / "config.toml").read_text(encoding="utf-8"),
                                path=f / "config.toml")
+        except (ConfigError, OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{exc} (the settings of session folder {f}; pass --config "
+                              "CFG to recalibrate it with another configuration)") from None
     if cfg is not None:
         dset, sset = detect_settings(cfg), solve_settings(cfg)
         meta = _session_meta(cfg)

@@ -185,3 +185,26 @@ def test_sample_data_recalibrates_to_its_truth() -> None:
     within_4_sigma(res.solution.result, t)
     assert res.solution.result.mirrored == truth["params"]["mirrored"]
     assert res.skipped == []
+
+
+def test_session_folder_whose_config_does_not_load_is_an_error_not_the_defaults(
+    foreign: Path, tmp_path: Path, capsys
+) -> None:
+    import shutil
+
+    from calib.config import load_config
+    from calib.errors import ConfigError
+
+    folder = tmp_path / "moved"
+    shutil.copytree(foreign, folder)
+    (folder / "session.json").write_text('{"schema": "calib.session"}')
+    text = (ROOT / "configs" / "sim.toml").read_text()
+    # moved from another machine: the intrinsics file the session used is not here
+    (folder / "config.toml").write_text(
+        text.replace('id = "sim-1280x1024"', 'id = "sim-1280x1024"\nintrinsics = "k.json"'))
+    with pytest.raises(ConfigError, match=r"config.toml: `camera.intrinsics`: .*pass --config"):
+        recalibrate(folder)
+    assert main(["recalibrate", str(folder)]) == 2
+    assert "`camera.intrinsics`" in capsys.readouterr().err
+    res = recalibrate(folder, load_config(ROOT / "configs" / "sim.toml"))
+    assert res.solution.result.n_points == 12
