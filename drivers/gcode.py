@@ -289,6 +289,10 @@ class GcodeStage(Stage):
         """Send ``line``; return every line up to and including the confirming one."""
         for stale in self.transport.pending_lines():
             self._unsolicited(stale)
+        if self.transport.partial:  # a line still arriving (a reset banner?): hear it first
+            rest = self.transport.read_line(self.transport.line_time_s)
+            for stale in ([rest] if rest is not None else []) + self.transport.pending_lines():
+                self._unsolicited(stale)
         self.transport.discard_partial()
         limit = self.command_timeout_s if timeout is None else timeout
         self.transport.write_line(line)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 
 
@@ -20,3 +22,32 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 def stage_port(request: pytest.FixtureRequest) -> str | None:
     """The ``--stage-port`` URL, or ``None`` to use the simulator."""
     return request.config.getoption("--stage-port")
+
+
+class HeldBack:
+    """A port whose next bytes are on the wire: ``head`` has arrived, ``tail`` arrives at
+    the next blocking read (as a line does at 115200 baud, a character every 87 µs)."""
+
+    def __init__(self, port: Any, head: bytes, tail: bytes) -> None:
+        self.__dict__.update(_port=port, _head=bytearray(head), _tail=bytearray(tail))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._port, name)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        setattr(self._port, name, value)
+
+    @property
+    def in_waiting(self) -> int:
+        return len(self._head) if self._head else self._port.in_waiting
+
+    def read(self, size: int = 1) -> bytes:
+        if self._head:
+            out = bytes(self._head[:size])
+            del self._head[:size]
+            return out
+        if self._tail:
+            out = bytes(self._tail)
+            self._tail.clear()
+            return out
+        return self._port.read(size)

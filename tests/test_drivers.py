@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
+from conftest import HeldBack
 
 import drivers.sim as dsim
 from drivers import open_stage
@@ -648,35 +649,6 @@ def test_reset_between_the_last_read_and_the_send_is_caught_in_the_reply(
                 stage.move_to(7.0, 7.0)
             stage.unlock()  # (this controller has no homing cycle)
             assert stage.move_to(7.0, 7.0).x == pytest.approx(7.0, abs=0.005)
-
-
-class HeldBack:
-    """A port whose next bytes are on the wire: ``head`` has arrived, ``tail`` arrives at
-    the next blocking read (as a line does at 115200 baud, a character every 87 µs)."""
-
-    def __init__(self, port: Any, head: bytes, tail: bytes) -> None:
-        self.__dict__.update(_port=port, _head=bytearray(head), _tail=bytearray(tail))
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._port, name)
-
-    def __setattr__(self, name: str, value: Any) -> None:
-        setattr(self._port, name, value)
-
-    @property
-    def in_waiting(self) -> int:
-        return len(self._head) if self._head else self._port.in_waiting
-
-    def read(self, size: int = 1) -> bytes:
-        if self._head:
-            out = bytes(self._head[:size])
-            del self._head[:size]
-            return out
-        if self._tail:
-            out = bytes(self._tail)
-            self._tail.clear()
-            return out
-        return self._port.read(size)
 
 
 def test_a_banner_still_arriving_when_a_command_is_sent_is_not_discarded(

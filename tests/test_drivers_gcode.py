@@ -7,6 +7,7 @@ import time
 from collections.abc import Iterator
 
 import pytest
+from conftest import HeldBack
 
 import drivers.sim as dsim
 from drivers import open_stage
@@ -176,3 +177,24 @@ def test_a_flood_of_unrelated_lines_does_not_hide_a_missing_ok(
         stage.transport.read_line = read_line  # type: ignore[method-assign]
         with pytest.raises(StageTimeoutError, match=r"no reply to 'M114' within 0\.20 s"):
             stage.position()
+
+
+def test_a_banner_still_arriving_when_a_command_is_sent_is_not_discarded() -> None:
+    sim = MarlinSim(time_scale=TIME_SCALE)
+    dsim.register("marlin-partial", sim)
+    try:
+        with stage_for("sim://marlin-partial") as stage:
+            stage.move_to(5.0, 5.0)
+            sim.trigger_reset()
+            port = stage.transport._port
+            assert port is not None
+            banner = port.read(port.in_waiting)  # (the in-process sim answers at once)
+            assert b"start" in banner
+            cut = banner.index(b"start") + 2
+            stage.transport._port = HeldBack(port, banner[:cut], banner[cut:])
+            n_lines = len(sim.received_lines)
+            with pytest.raises(StageResetError, match="reset unexpectedly"):
+                stage.move_to(6.0, 6.0)
+            assert not any(line.startswith("G1") for line in sim.received_lines[n_lines:])
+    finally:
+        dsim.unregister("marlin-partial")
