@@ -80,6 +80,14 @@ class LineTransport:
         """Open the port (idempotent)."""
         if self.is_open:
             return
+        inner = self.url[6:].partition("?")[0] if self.url.lower().startswith("spy://") else ""
+        if "://" in inner:
+            raise StageConfigError(
+                f"port url {self.url!r}: spy:// wraps a device path only (pyserial opens "
+                f"{inner!r} as a native serial port); to see the traffic of a simulator, "
+                "serve it on a pty (python -m drivers.sim --pty) and use spy://<that path>, "
+                "or read LineTransport.history / add a LineTransport.listeners callback"
+            )
         if self.url.lower().startswith("sim://"):
             import drivers.sim  # noqa: F401  (registers the sim:// handler)
         try:

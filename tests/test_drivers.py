@@ -692,3 +692,34 @@ def test_a_reset_while_stopping_still_requires_homing(sim_rig: Rig) -> None:
                 stage.move_to(6.0, 6.0)
             stage.unlock()  # (this controller has no homing cycle)
             assert stage.move_to(6.0, 6.0).x == pytest.approx(6.0, abs=0.005)
+
+
+@pytest.mark.parametrize(
+    ("move", "match"),
+    [
+        ((math.inf, 1.0, None, None), r"x=inf mm is outside the limit x in \[0, 20\] mm"),
+        ((1.0, -math.inf, None, None), r"y=-inf mm is outside the limit y in \[0, 20\] mm"),
+        ((1.0, 1.0, math.nan, None), r"theta=nan ° is outside the limit theta in \[-90, 90\]"),
+        ((1.0, 1.0, None, math.nan), r"feed=nan mm/min is outside .*max_feed=4000"),
+        ((1.0, 1.0, None, math.inf), r"feed=inf mm/min is outside .*max_feed=4000"),
+        ((1.0, 1.0, None, 4000.001), r"feed=4000\.001 mm/min is outside .*max_feed=4000"),
+        ((1.0, 1.0, None, 0.0), r"feed=0\.0 mm/min is outside the limit 0 < feed"),
+        (("1", None, None, None), r"y=None is not a number"),
+    ],
+)
+def test_non_finite_or_excessive_requests_are_refused_before_sending(
+    inproc: Rig, move: tuple[Any, Any, Any, Any], match: str
+) -> None:
+    with homed(inproc) as stage:
+        sent = sent_bytes(stage)
+        x, y, theta, feed = move
+        with pytest.raises(LimitError, match=match):
+            stage.move_to(x, y, theta, feed=feed)
+        assert sent == b""
+
+
+def test_spy_around_a_non_device_url_is_refused_with_what_to_do_instead() -> None:
+    # pyserial's spy:// opens what it wraps as a native serial device, so it cannot wrap
+    # sim:// (or socket://, loop://); say so instead of "No such file or directory"
+    with pytest.raises(StageConfigError, match=r"spy:// wraps a device path.*'sim://x'.*--pty"):
+        GrblStage("spy://sim://x", limits=LIMITS, **FAST).open()
