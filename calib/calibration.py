@@ -502,11 +502,28 @@ def write_calibration(path: str | Path, data: dict[str, Any]) -> Path | None:
     -------
     Path or None
         Where the previous calibration was kept, or None when there was none.
-    """
-    from calib.recording import atomic_write_json
 
+    Raises
+    ------
+    CalibrationFileError
+        ``path`` is a folder, its folder does not exist, or the file cannot be written.
+    """
     Calibration(data, path=path)  # validate before writing anything
     p = Path(path)
+    if p.is_dir():
+        raise CalibrationFileError(f"{p}: is a folder; expected the calibration file's name "
+                                   f"(e.g. {p / 'calibration.json'})")
+    if not p.parent.is_dir():
+        raise CalibrationFileError(f"{p}: folder {p.parent} does not exist")
+    try:
+        return _write_keeping_previous(p, data)
+    except OSError as exc:
+        raise CalibrationFileError(f"{p}: cannot write: {exc.strerror or exc}") from None
+
+
+def _write_keeping_previous(p: Path, data: dict[str, Any]) -> Path | None:
+    from calib.recording import atomic_write_json
+
     backup = None
     if p.exists():
         try:

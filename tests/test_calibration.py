@@ -372,3 +372,13 @@ def test_theta_mapping_follows_the_rotation_centre_when_the_stage_has_moved() ->
         uv = TRUTH.inverse().apply(t_mark.apply([0.0, 0.0]))
         np.testing.assert_allclose(cal.pixel_to_stage(uv, theta_deg=th, stage_xy=moved), moved,
                                    atol=1e-6)
+
+
+def test_writing_a_calibration_to_a_folder_or_a_missing_folder_is_a_typed_error(
+    tmp_path: Path, solution
+) -> None:
+    with pytest.raises(CalibrationFileError, match="is a folder; expected the calibration file"):
+        write_calibration(tmp_path, solution.data)
+    with pytest.raises(CalibrationFileError, match=r"folder .*nodir does not exist"):
+        write_calibration(tmp_path / "nodir" / "calibration.json", solution.data)
+    assert list(tmp_path.iterdir()) == []
