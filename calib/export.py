@@ -275,7 +275,8 @@ def write_export(source: str | Path, fmt: str, out: str | Path | None = None
     Raises
     ------
     CalibrationFileError
-        The output is the source calibration itself, or is a folder.
+        The output is the source calibration itself, is a folder, or cannot be
+        written (names it).
     """
     import os
     import shutil
@@ -315,5 +316,9 @@ def write_export(source: str | Path, fmt: str, out: str | Path | None = None
             except OSError as exc:
                 raise CalibrationFileError(f"{p}: exists and cannot be kept as {backup}: "
                                            f"{exc}") from None
-    atomic_write_text(p, text)
+    try:
+        atomic_write_text(p, text)
+    except OSError as exc:
+        raise CalibrationFileError(f"{p}: cannot write the export: {exc.strerror or exc}"
+                                   ) from None
     return p, backup

@@ -816,11 +816,19 @@ def write_report(session_dir: str | Path, out: str | Path | None = None) -> Path
     ------
     CalibrationFileError
         No readable calibration at ``session_dir``.
+    RecordingError
+        The output cannot be written (a folder, a missing folder, no permission).
     """
+    from calib.errors import RecordingError
     from calib.recording import atomic_write_text
 
     inp = gather(session_dir)
     text = build_report(inp)
     p = Path(out) if out is not None else inp.folder / "report.html"
-    atomic_write_text(p, text)
+    if p.is_dir():
+        raise RecordingError(f"{p}: is a folder; --out needs a file name (e.g. {p}/report.html)")
+    try:
+        atomic_write_text(p, text)
+    except OSError as exc:
+        raise RecordingError(f"{p}: cannot write the report: {exc.strerror or exc}") from None
     return p

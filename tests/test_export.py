@@ -271,3 +271,9 @@ def test_export_to_a_folder_is_an_error_naming_it(cal_path, tmp_path, capsys):
     d.mkdir()
     assert main(["export", str(cal_path), "--format", "toml", "--out", str(d)]) == 2
     assert str(d) in capsys.readouterr().err
+
+
+def test_export_into_a_missing_folder_is_an_error_naming_it(cal_path, tmp_path, capsys):
+    out = tmp_path / "no_such_dir" / "cal.toml"
+    assert main(["export", str(cal_path), "--format", "toml", "--out", str(out)]) == 2
+    assert str(out) in capsys.readouterr().err

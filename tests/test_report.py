@@ -374,3 +374,10 @@ def test_chromium_renders_the_page(report, tmp_path):
     assert (img[:120] < 80).any()
     hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
     assert (hsv[..., 1] > 100).mean() > 0.01
+
+
+def test_an_unwritable_output_is_an_error_naming_it(session, tmp_path, capsys):
+    for out in (tmp_path / "no_such_dir" / "r.html", tmp_path):
+        assert main(["report", str(session), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert str(out) in err and "Traceback" not in err
