@@ -695,13 +695,45 @@ def _estimate_handed(
         p = np.array([pa[0], pa[1], th, lx, ly])
     p = _refine(model, p, mirrored, fixed_scale, src, dst, w, loss, f_scale)
     if model == "anisotropic" and (p[3] <= 0 or p[4] <= 0):
-        # the optimiser crossed into the other handedness: this one fits worse
-        return p, math.inf, False
+        # the optimiser crossed into the other handedness: the best map of this one
+        # lies on its boundary, where one source axis collapses (λx or λy → 0). Its
+        # cost is that of the collapsed map, not infinity: with near-collinear points
+        # it is barely worse than the other handedness, and mirror="auto" must say so.
+        return p, _collapsed_cost(mo, src, dst, w, loss, f_scale), False
     r = _apply(_matrix(model, p, mirrored, fixed_scale), src) - dst
     if w is not None:
         r = r * np.sqrt(w)[:, None]
     cost = _robust_cost(loss, r, f_scale)
     return p, cost, False
+
+
+def _collapsed_cost(
+    mo: _Moments,
+    src: FloatArray,
+    dst: FloatArray,
+    w: FloatArray | None,
+    loss: str,
+    f_scale: float,
+) -> float:
+    """Cost of the best map that collapses one source axis (rank-1 linear part).
+
+    ``q_c ≈ a p_c[j]`` for j = u or v, in closed form from the moments; the smaller
+    of the two costs (with the loss evaluated at the least-squares map).
+    """
+    costs = []
+    for j in (0, 1):
+        if not mo.cpp[j, j] > 0:
+            continue
+        lin = np.zeros((2, 2))
+        lin[:, j] = mo.cross[j, :] / mo.cpp[j, j]
+        m = np.eye(3)
+        m[:2, :2] = lin
+        m[:2, 2] = mo.qbar - lin @ mo.pbar
+        r = dst - _apply(m, src)
+        if w is not None:
+            r = r * np.sqrt(w)[:, None]
+        costs.append(_robust_cost(loss, r, f_scale))
+    return min(costs) if costs else math.inf
 
 
 def _estimate(
@@ -1287,7 +1319,11 @@ def _build_result(
         )
     if est.other_cost is not None and dof > 0 and np.isfinite(s2) and s2 > 0:
         margin = (est.other_cost - est.cost) / s2
-        if margin < _MIRROR_MARGIN:
+        # with few degrees of freedom s² itself is uncertain (and the wrong handedness
+        # can overfit): ask for the F(1, dof) quantile as well
+        from scipy.stats import f as f_dist
+
+        if margin < max(_MIRROR_MARGIN, float(f_dist.ppf(0.999, 1, dof))):
             warnings.append(
                 f"the handedness (mirrored={est.mirrored}) is only weakly determined: "
                 f"the other handedness fits worse by {margin:.3g} s² only; check the "

@@ -115,6 +115,47 @@ def test_weak_handedness_decision_is_warned_about():
     assert any("weakly determined" in w for w in r.warnings)
 
 
+@pytest.mark.parametrize("model", ["rigid_scale", "similarity", "anisotropic"])
+@pytest.mark.parametrize("layout", ["near-collinear", "clustered"])
+def test_few_pairs_give_the_true_handedness_or_a_warning(model, layout):
+    """3 pairs, nearly collinear or within a few pixels: either mirrored or warned."""
+    silent_wrong = []
+    for seed in range(150):
+        rng = np.random.default_rng(seed)
+        t = truth(
+            "similarity" if model == "rigid_scale" else model,
+            mirrored=True,
+            theta=rng.uniform(-180, 180),
+        )
+        if layout == "near-collinear":
+            u = rng.uniform(0, 1000, 3)
+            src = np.column_stack([u, 500 + rng.normal(0, 2, 3)])
+        else:
+            src = 500 + rng.normal(0, 5, (3, 2))
+        dst = t.apply(src) + rng.normal(0, 0.002, src.shape)
+        kw = {"scale": 0.02} if model == "rigid_scale" else {}
+        try:
+            r = fit(src, dst, model, **kw)
+        except DegenerateGeometryError:
+            continue
+        if not r.mirrored and not any("weakly determined" in w for w in r.warnings):
+            silent_wrong.append(seed)
+    assert silent_wrong == []
+
+
+def test_mirror_auto_warns_when_the_anisotropic_fit_crosses_handedness():
+    # the unmirrored start runs into λy < 0; its cost was taken as infinite, so the
+    # decision looked certain although both handednesses fit these points equally well
+    rng = np.random.default_rng(0)
+    t = truth("anisotropic", mirrored=True, theta=179.75)
+    src = np.array([[100.0, 500.0], [400.0, 500.03], [900.0, 499.98]])
+    dst = t.apply(src) + rng.normal(0, 0.002, src.shape)
+    r = fit(src, dst, "anisotropic")
+    other = fit(src, dst, "anisotropic", mirror=not r.mirrored)
+    assert other.rms < 10 * r.rms  # the points cannot tell
+    assert any("weakly determined" in w for w in r.warnings)
+
+
 # ------------------------------------------------------------------ properties (hypothesis)
 transforms = st.builds(
     lambda x, y, th, lam, aspect, mir: (x, y, th, lam, aspect, mir),
