@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import serial
 
-from drivers.errors import StageConfigError, StageDisconnectedError
+from drivers.errors import StageConfigError, StageDisconnectedError, StageTimeoutError
 
 __all__ = ["LineTransport"]
 
@@ -63,6 +63,7 @@ class LineTransport:
         self.baudrate = baudrate
         self.eol = eol
         self.chunk_s = float(chunk_s)
+        self.write_timeout_s = 2.0
         self.listeners: list[Callable[[bytes], None]] = []
         self.history: collections.deque[tuple[float, str, str]] = collections.deque(
             maxlen=history
@@ -92,7 +93,8 @@ class LineTransport:
             import drivers.sim  # noqa: F401  (registers the sim:// handler)
         try:
             self._port = serial.serial_for_url(
-                self.url, baudrate=self.baudrate, timeout=self.chunk_s, write_timeout=2.0
+                self.url, baudrate=self.baudrate, timeout=self.chunk_s,
+                write_timeout=self.write_timeout_s,
             )
         except (serial.SerialException, OSError, ValueError) as exc:
             raise StageDisconnectedError(f"cannot open port {self.url!r}: {exc}") from exc
@@ -125,6 +127,12 @@ class LineTransport:
             fn(data)
         try:
             port.write(data)
+        except serial.SerialTimeoutException as exc:  # the link is alive but not taking bytes
+            text = data.decode("ascii", errors="replace").rstrip("\r\n")
+            raise StageTimeoutError(
+                f"port {self.url!r}: writing {text!r} timed out after {self.write_timeout_s:g} s"
+                " (flow control holding the line?)"
+            ) from exc
         except (serial.SerialException, OSError) as exc:
             self.close()
             raise StageDisconnectedError(f"port {self.url!r}: write failed: {exc}") from exc

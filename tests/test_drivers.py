@@ -723,3 +723,24 @@ def test_spy_around_a_non_device_url_is_refused_with_what_to_do_instead() -> Non
     # sim:// (or socket://, loop://); say so instead of "No such file or directory"
     with pytest.raises(StageConfigError, match=r"spy:// wraps a device path.*'sim://x'.*--pty"):
         GrblStage("spy://sim://x", limits=LIMITS, **FAST).open()
+
+
+def test_a_write_that_times_out_raises_a_timeout_naming_the_command(inproc: Rig) -> None:
+    import serial
+
+    with homed(inproc) as stage:
+        port = stage.transport._port
+        assert port is not None
+        real_write = port.write
+
+        def stalled(data: bytes) -> int:  # e.g. flow control holding CTS low
+            if data.startswith(b"G1"):
+                raise serial.SerialTimeoutException("Write timeout")
+            return real_write(data)
+
+        port.write = stalled
+        with pytest.raises(StageTimeoutError, match=r"writing 'G1 X3\.0000 Y4\.0000.*timed out"):
+            stage.move_to(3.0, 4.0)
+        port.write = real_write
+        stage.home()
+        assert stage.move_to(3.0, 4.0).y == pytest.approx(4.0, abs=0.005)
