@@ -393,7 +393,7 @@ class GrblStage(Stage):
                     self.stats["stray_oks"] += 1
         raise StageTimeoutError(
             f"{self.url}: no valid status report in reply to '?' within "
-            f"{3 * self.status_timeout_s:.2f} s"
+            f"{3 * self.status_timeout_s:.2f} s{self._during()}"
         )
 
     def _read_offsets(self) -> None:

@@ -744,3 +744,13 @@ def test_a_write_that_times_out_raises_a_timeout_naming_the_command(inproc: Rig)
         port.write = real_write
         stage.home()
         assert stage.move_to(3.0, 4.0).y == pytest.approx(4.0, abs=0.005)
+
+
+def test_lost_status_reports_during_a_move_time_out_naming_the_move(inproc: Rig) -> None:
+    with homed(inproc) as stage:
+        inproc.sim.faults.set(drop_byte_rate=1.0, corrupt="status")
+        with pytest.raises(StageTimeoutError, match=r"reply to '\?' .* during 'G1 X9\.0000"):
+            stage.move_to(9.0, 9.0)
+        inproc.sim.faults.clear()
+        stage.home()
+        assert stage.move_to(9.0, 9.0).x == pytest.approx(9.0, abs=0.005)
