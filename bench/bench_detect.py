@@ -5,12 +5,12 @@ read + shot noise) of a tag36h11 mark at a random sub-pixel position, random
 in-plane angle and up to 10 deg of tilt; errors against the exact centre.
 
 Methods (all find the quad with the same library call as the "raw" line below them)
-  ours/opencv    calib.detect.detect(img, backend="opencv", tag_id=0): edge-refined corners,
+  ours/opencv    calib.detect.detect_one(img, backend="opencv", tag_id=0): edge-refined corners,
                  centre = intersection of the diagonals
   raw cv2 mean   cv2.aruco.ArucoDetector(CORNER_REFINE_SUBPIX).detectMarkers, centre = mean
                  of the 4 corners (what most code does)
   raw cv2 diag   the same corners, centre = intersection of the diagonals
-  ours/apriltag  calib.detect.detect(img, backend="apriltag", tag_id=0)
+  ours/apriltag  calib.detect.detect_one(img, backend="apriltag", tag_id=0)
   raw apriltag   apriltag-python (AprilTag 3) detect() centre at our first-stage settings
                  (decimate 2, refine_edges on), shifted -0.5 px to OpenCV's convention
 
@@ -28,8 +28,9 @@ import time
 import cv2
 import numpy as np
 
-from calib.detect import apriltag_backend, detect, opencv_backend
+from calib.detect import apriltag_backend, detect_one, opencv_backend
 from calib.detect.refine import center_from_corners
+from calib.errors import DetectionError
 from calib.render import MarkSpec, homography_from_pose, render_marks
 
 SIZE = (1280, 1024)
@@ -78,8 +79,10 @@ def _methods():
 
     def ours(backend):
         def run(img):
-            d = detect(img, backend=backend, tag_id=0)
-            return None if len(d) != 1 else d[0].center
+            try:
+                return detect_one(img, backend=backend, tag_id=0).center
+            except DetectionError:
+                return None
         return run
 
     return {

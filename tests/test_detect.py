@@ -197,6 +197,21 @@ def test_filter_by_expected_id(backend):
     assert np.linalg.norm(det.center - r.marks[1].center) < 0.05
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_filtering_by_id_finds_every_copy_a_full_search_finds(backend):
+    # a small second copy of the id (14 px) is lost at half resolution: the filter must
+    # not change what is found
+    big = homography_from_pose((300.0, 256.0), 20.0, 10.0)
+    small = homography_from_pose((560.0, 100.0), 1.4, -20.0)
+    r = render_marks(SIZE, [MarkSpec("tag36h11", 4, 10.0, big),
+                            MarkSpec("tag36h11", 4, 10.0, small)],
+                     seed=0, blur_sigma=0.6, noise_sigma=1.0)
+    every = detect(r.image, backend=backend)
+    assert len(every) == 2
+    by_id = detect(r.image, backend=backend, tag_id=4)
+    np.testing.assert_array_equal([d.center for d in by_id], [d.center for d in every])
+
+
 def test_no_mark_error():
     blank = np.full((100, 120), 200, np.uint8)
     with pytest.raises(NoMarkError, match="no tag36h11 mark found in the image array of shape"):

@@ -191,11 +191,11 @@ def _check_choice(value: str, allowed: Sequence[str], what: str) -> str:
 
 
 def _raw(gray8: NDArray[np.uint8], fam: Family, backend: str, refine: str,
-         tag_id: int | None) -> list[tuple]:
+         tag_id: int | None, fast: bool) -> list[tuple]:
     if backend == "opencv":
         from calib.detect import opencv_backend
 
-        if refine == "edges" and tag_id is not None and min(gray8.shape) >= 400:
+        if fast and refine == "edges" and tag_id is not None and min(gray8.shape) >= 400:
             # looking for one id: find quads at half resolution (corners within a pixel
             # are all the edge fit needs); full resolution when the id is not among them
             found = opencv_backend.detect_raw(gray8, fam, decimate=2)
@@ -204,7 +204,7 @@ def _raw(gray8: NDArray[np.uint8], fam: Family, backend: str, refine: str,
         return [(i, c, math.nan, -1) for i, c in opencv_backend.detect_raw(gray8, fam)]
     from calib.detect import apriltag_backend
 
-    if refine == "edges" and tag_id is not None:
+    if fast and refine == "edges" and tag_id is not None:
         # looking for one id: quads found at half resolution are good enough to start
         # the edge fit from (4x faster); full resolution when the id is not among them
         found = apriltag_backend.detect_raw(gray8, fam, decimate=2.0)
@@ -240,7 +240,7 @@ def detect(
     undistorter: Undistorter | None = None,
     refine: str = "edges",
 ) -> list[Detection]:
-    """Detect every mark of a family in an image.
+    """Detect every mark of a family in an image (full-resolution search).
 
     Parameters
     ----------
@@ -269,6 +269,16 @@ def detect(
         Unknown family, backend or refinement, a tag id out of the family's range,
         or a bad image array.
     """
+    return _detect(image, family=family, backend=backend, tag_id=tag_id,
+                   undistorter=undistorter, refine=refine, fast=False)
+
+
+def _detect(
+    image: NDArray | str | os.PathLike[str], *, family: str, backend: str,
+    tag_id: int | None, undistorter: Undistorter | None, refine: str, fast: bool,
+) -> list[Detection]:
+    """:func:`detect`; ``fast``: with a ``tag_id``, quads from half resolution when the id
+    is among them (a further, smaller copy of the id may then go unseen)."""
     fam = resolve_family(family)
     _check_choice(backend, BACKENDS, "backend")
     _check_choice(refine, REFINEMENTS, "refinement")
@@ -279,7 +289,7 @@ def detect(
     gray8 = to_gray8(image)
     n_cells = _n_cells(fam)
     out: list[Detection] = []
-    for tid, corners, margin, hamming in _raw(gray8, fam, backend, refine, tag_id):
+    for tid, corners, margin, hamming in _raw(gray8, fam, backend, refine, tag_id, fast):
         if tag_id is not None and tid != tag_id:
             continue
         und = undistorter.undistort_points if undistorter is not None else None
@@ -327,7 +337,12 @@ def detect_one(
 ) -> Detection:
     """Detect exactly one mark (of ``tag_id`` if given).
 
-    Parameters are those of :func:`detect`.
+    Parameters are those of :func:`detect`. With a ``tag_id`` (and ``refine="edges"``)
+    quads are first searched at half resolution, which is 2-4x faster; only when the
+    id is not among them is the image searched at full resolution. A second copy of
+    the id that is visible at half resolution raises AmbiguousMarkError; a second copy
+    too small to be seen there (under about 30 px) is not noticed: use :func:`detect`,
+    which always searches at full resolution, to list every copy.
 
     Raises
     ------
@@ -343,7 +358,7 @@ def detect_one(
     if isinstance(image, str | os.PathLike):
         image = load_image(image)
     kw = dict(family=fam.name, backend=backend, undistorter=undistorter, refine=refine)
-    dets = detect(image, tag_id=tag_id, **kw)  # with an id: the fast search
+    dets = _detect(image, tag_id=tag_id, fast=True, **kw)  # with an id: the fast search
     if not dets:
         others = detect(image, **kw) if tag_id is not None else []
         if not others:
