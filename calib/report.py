@@ -711,7 +711,18 @@ def build_report(inp: ReportInput) -> str:
                      "run the session again."
                      "</div>")
     failed = set(cal.failed_checks)
-    warns = [w for w in d.get("warnings") or [] if w not in failed] + inp.notes
+    worst = worst_points(cal.points)
+    thumbs = [_thumbnail(inp, p) for p in worst]
+    gone = [p for p, (_, cap) in zip(worst, thumbs, strict=True)
+            if cap.startswith("image not available")]
+    notes = list(inp.notes)
+    if gone:
+        src = (d.get("source") or {}).get("folder")
+        where = ", ".join(dict.fromkeys([str(inp.folder)] + ([str(src)] if src else [])))
+        notes.append(f"images of {len(gone)} of the {len(worst)} worst points not found "
+                     f"(looked in {where}): moved or deleted? Their thumbnails are left out; "
+                     "everything else comes from calibration.json.")
+    warns = [w for w in d.get("warnings") or [] if w not in failed] + notes
     parts += [f"<div class=warn>{_e(w)}</div>" for w in warns]
     parts.append("<h2>Summary</h2>" + _summary(cal))
     parts.append("<div class=grid><div><h2>Parameters (1σ)</h2>" + _params_table(cal)
@@ -765,9 +776,7 @@ def build_report(inp: ReportInput) -> str:
     parts.append("</div></div>")
 
     parts.append("<h2>Worst points</h2><div class='grid thumbs' id=thumbs>")
-    worst = worst_points(cal.points)
-    for p in worst:
-        b64, cap = _thumbnail(inp, p)
+    for p, (b64, cap) in zip(worst, thumbs, strict=True):
         flag = "" if p.get("inlier") else " <span class=bad>outlier</span>"
         text = (f"point {_e(p['index'])}: |r| {_fmt(p['residual_norm_mm'], 1000, 3)} µm{flag}"
                 f"<br><span class=muted>{_e(cap)}</span>")

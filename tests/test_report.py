@@ -186,6 +186,11 @@ def test_a_lone_calibration_json_still_gives_a_report(session, tmp_path):
     text = out.read_text(encoding="utf-8")
     assert "image not available" in text  # no images anywhere: captions say so
     assert 'id="thumb-' not in text
+    note = re.search(r"<div class=warn>(images of (\d+) of the (\d+) worst points not "
+                     r"found[^<]*)</div>", text)
+    assert note and note.group(2) == note.group(3) == str(N_THUMBS)
+    assert str(tmp_path) in note.group(1) and str(tmp_path / "gone") in note.group(1)
+    assert note.start() < text.index("<h2>Summary")
     assert "fig-quiver" in text and "No drift checks yet" in text
 
 
@@ -217,6 +222,7 @@ def test_a_calibration_written_elsewhere_finds_the_images_of_its_source(session,
     shutil.copy(session / "calibration.json", p)
     text = write_report(p).read_text(encoding="utf-8")
     assert len(re.findall(r'id="thumb-', text)) == N_THUMBS
+    assert "worst points not found" not in text
 
 
 def test_thumbnails_redetect_without_point_records(session, tmp_path):
