@@ -231,6 +231,27 @@ def test_ambiguous_error_for_two_candidates():
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
+def test_ambiguous_error_says_what_to_do_for_both_backends(backend):
+    with pytest.raises(AmbiguousMarkError, match=r"id 0 at \(180\.0, 256\.0\), id 5 at "
+                       r"\(460\.0, 256\.0\); pass tag_id"):
+        detect_one(_two_marks().image, backend=backend)
+    with pytest.raises(AmbiguousMarkError, match="the id 4 appears more than once: mask the image"):
+        detect_one(_two_marks(4, 4).image, backend=backend, tag_id=4)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_no_mark_and_wrong_id_errors_for_both_backends(backend, tmp_path):
+    path = tmp_path / "blank.png"
+    cv2.imwrite(str(path), np.full((100, 120), 200, np.uint8))
+    with pytest.raises(NoMarkError,
+                       match=f"no tag36h11 mark found in '.*blank.png' .backend {backend}"):
+        detect_one(path, backend=backend, tag_id=0)
+    with pytest.raises(WrongIdError, match=r"tag36h11 mark id 3 not found in the image array.*"
+                       r"ids seen: \[0, 5\]"):
+        detect_one(_two_marks().image, backend=backend, tag_id=3)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize(
     ("tag_id", "match"),
     [(587, r"tag id 587 out of range for family tag36h11 \(0\.\.586\)"),

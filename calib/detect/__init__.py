@@ -367,9 +367,10 @@ def detect_one(
         raise WrongIdError(f"{fam.name} mark id {tag_id} not found in {name}; ids seen: {seen}")
     if len(dets) > 1:
         where = ", ".join(f"id {d.id} at ({d.center[0]:.1f}, {d.center[1]:.1f})" for d in dets)
+        hint = (f"the id {tag_id} appears more than once: mask the image or cover the other "
+                "copies" if tag_id is not None else "pass tag_id or mask the image")
         raise AmbiguousMarkError(
-            f"{len(dets)} candidate {fam.name} marks in {name}: {where}; "
-            "pass tag_id or mask the image"
+            f"{len(dets)} candidate {fam.name} marks in {name}: {where}; {hint}"
         )
     return dets[0]
 
