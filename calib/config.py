@@ -536,6 +536,7 @@ def _cross_check(ctx: _Ctx, cfg: Config) -> None:
         if cfg.stage.driver != "grbl":
             raise ctx.fail("stage.driver", "the simulated controller speaks GRBL: expected "
                            "\"grbl\"")
+    _check_mark(ctx, cfg)
     if cfg.sim is not None:
         _check_sim_options(ctx, cfg.sim)
         if cfg.is_simulated:
@@ -590,6 +591,30 @@ def _check_sim_view(ctx: _Ctx, cfg: Config) -> None:
                 f"{target_frame(cfg.mount.mode)} x {x0:.2f}..{x1:.2f}, y {y0:.2f}..{y1:.2f} "
                 "mm (see [sim.truth])"
             )
+
+
+def _check_mark(ctx: _Ctx, cfg: Config) -> None:
+    """Family, id and backend the detector knows (else the session fails after moving)."""
+    from calib.detect import BACKENDS
+    from calib.detect.families import check_tag_id, cv_dictionary, resolve_family
+    from calib.errors import InvalidInputError
+
+    m = cfg.mark
+    if m.backend not in BACKENDS:
+        raise ctx.fail("mark.backend", f"expected {_choices_text(BACKENDS)}, got {m.backend!r}")
+    try:
+        fam = resolve_family(m.family)
+        if m.backend == "opencv":
+            cv_dictionary(fam.name)
+    except InvalidInputError as exc:
+        raise ctx.fail("mark.family", str(exc)) from None
+    if m.id is not None:
+        try:
+            check_tag_id(fam, m.id)
+        except InvalidInputError as exc:
+            raise ctx.fail("mark.id", str(exc)) from None
+    elif cfg.camera.source == "sim":
+        raise ctx.fail("mark.id", "the simulated camera needs the id of the mark it renders")
 
 
 #: SimController options the session sets itself from [stage] (still overridable).

@@ -246,3 +246,21 @@ def test_simulated_head_camera_pattern_is_checked_against_the_fixed_mark() -> No
     bad = text.replace("fixed_mark_xy = [150.0, 100.0]", "fixed_mark_xy = [160.0, 100.0]")
     with pytest.raises(ConfigError, match=r"`pattern`: at stage .*the camera sees head x"):
         parse_config(bad, path="c.toml")
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "key", "expected"),
+    [
+        ('family = "tag36h11"', 'family = "tag99"', "mark.family", "unknown marker family"),
+        ('family = "tag36h11"', 'family = "tag36h11"\nbackend = "halcon"', "mark.backend",
+         'one of "opencv", "apriltag"'),
+        ("id = 3\n", "id = 600\n", "mark.id", "out of range for family tag36h11 (0..586)"),
+        ("id = 3\n", "", "mark.id", "simulated camera needs the id"),
+    ],
+)
+def test_mark_the_detector_cannot_find_is_refused_before_anything_moves(
+    old: str, new: str, key: str, expected: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_config(_sim_with(old, new), path="sim.toml")
+    assert f"sim.toml: `{key}`: " in str(info.value) and expected in str(info.value)
