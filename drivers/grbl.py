@@ -458,6 +458,9 @@ class GrblStage(Stage):
     def home(self) -> Position:
         """Run the homing cycle (``$H``), send the startup commands, return the position."""
         self._require_open()
+        held = ("Run", "Hold", "Jog", "Door")
+        if self._needs_home and self._status(expect=("alarm", "banner")).state in held:
+            self.stop()  # a stop was cut short: clear the held motion first ($H needs Idle)
         self._motion = ("$H", time.monotonic(), 0.0, Position(0.0, 0.0))
         try:
             self._drain()
@@ -673,8 +676,16 @@ class GrblStage(Stage):
         self.stats["aborts"] += 1
         if isinstance(exc, LimitError | StageDisconnectedError) or not self.is_open:
             return
+        # until the stop has completed (a second Ctrl-C may cut it short), refuse moves:
+        # the controller may still hold queued motion
+        marker = f"the stop after {type(exc).__name__} was interrupted (motion may be queued)"
+        if not self._needs_home:
+            self._needs_home = marker
         try:
             self.stop()
         except StageError as err:
             self.messages.append(f"stop after {type(exc).__name__} failed: {err}")
             self._needs_home = f"stopping after {type(exc).__name__} failed ({err})"
+        else:
+            if self._needs_home == marker:
+                self._needs_home = False

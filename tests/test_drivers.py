@@ -754,3 +754,32 @@ def test_lost_status_reports_during_a_move_time_out_naming_the_move(inproc: Rig)
         inproc.sim.faults.clear()
         stage.home()
         assert stage.move_to(9.0, 9.0).x == pytest.approx(9.0, abs=0.005)
+
+
+def test_a_second_ctrl_c_while_stopping_leaves_the_stage_refusing_moves_until_homed(
+    inproc: Rig,
+) -> None:
+    sim = SimController(time_scale=1.0, max_rate_mm_min={"X": 600.0, "Y": 600.0})
+    with contextlib.ExitStack() as stack:
+        rig = attach("inproc", sim, stack)
+        with homed(rig, time_scale=1.0, home_timeout_s=5.0) as stage:
+            sent = sent_bytes(stage)
+            real_read = stage.transport.read_line
+            calls = itertools.count()
+
+            def interrupted(timeout: float) -> str | None:
+                if b"G1" in sent and next(calls) in (2, 3):  # in the move, then in stop()
+                    raise KeyboardInterrupt
+                return real_read(timeout)
+
+            stage.transport.read_line = interrupted  # type: ignore[method-assign]
+            with pytest.raises(KeyboardInterrupt):
+                stage.move_to(20.0, 20.0, feed=500)  # 3.4 s
+            stage.transport.read_line = real_read  # type: ignore[method-assign]
+            assert b"\x18" not in sent  # the stop never got to its reset
+            n_lines = len(sim.received_lines)
+            with pytest.raises(StageResetError, match=r"interrupted.*call home\(\) first"):
+                stage.move_to(2.0, 3.0)
+            assert not any(line.startswith("G1") for line in sim.received_lines[n_lines:])
+            stage.home()  # stops what the controller still holds, then homes
+            assert stage.move_to(2.0, 3.0).distance_to(Position(2.0, 3.0, 0.0)) <= 0.005
