@@ -298,7 +298,9 @@ def fig_quiver(cal: Calibration) -> str | None:
         ax.plot(*rc.pixel, "+", color="tab:purple", ms=14, mew=2, label="rotation centre")
     ax.quiverkey(q, 0.80, 1.025, key, f"{key:g} µm", labelpos="E", coordinates="axes")
     ax.set_title("residuals (measured − fitted)", loc="left", fontsize=10)
-    ax.legend(loc="lower left", fontsize=8, framealpha=0.85)
+    # below the plot, not over the arrows (constrained layout makes room)
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncols=4,
+               fontsize=8, frameon=False)
     return _png(fig)
 
 
@@ -323,6 +325,9 @@ def fig_histogram(cal: Calibration) -> str | None:
         ax.axvline(rms, color="k", ls="--", lw=1, label=f"RMS {rms:.3g} µm")
     ax.set_xlabel("residual length [µm]")
     ax.set_ylabel("points")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))  # counts: no "2.5 points"
     ax.legend(fontsize=8)
     return _png(fig)
 
@@ -354,7 +359,8 @@ def fig_sigma(cal: Calibration) -> tuple[str, str] | None:
         if (~ok).any():
             ax.plot(a[~ok, 0], a[~ok, 1], "x", color="tab:red", ms=8, mew=2,
                     label="rejected")
-        ax.legend(loc="lower left", fontsize=8, framealpha=0.85)
+        fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncols=2,
+                   fontsize=8, frameon=False)
     ax.set_title("predicted 1σ error of the map over the field of view", loc="left",
                  fontsize=10)
     return _png(fig), how
@@ -718,7 +724,7 @@ def build_report(inp: ReportInput) -> str:
     notes = list(inp.notes)
     if gone:
         src = (d.get("source") or {}).get("folder")
-        where = ", ".join(dict.fromkeys([str(inp.folder)] + ([str(src)] if src else [])))
+        where = ", ".join(dict.fromkeys([str(inp.folder.resolve())] + ([str(src)] if src else [])))
         notes.append(f"images of {len(gone)} of the {len(worst)} worst points not found "
                      f"(looked in {where}): moved or deleted? Their thumbnails are left out; "
                      "everything else comes from calibration.json.")
