@@ -327,6 +327,25 @@ def _render_coverage(
     return out
 
 
+def _merge_overlapping(rects: list[tuple[int, int, int, int]]) -> list[tuple[int, int, int, int]]:
+    """Replace overlapping rectangles (x0, y0, x1, y1) by their bounding box until none overlap."""
+    out = list(rects)
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                a, b = out[i], out[j]
+                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                    out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                    del out[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return out
+
+
 def render_marks(
     size_wh: tuple[int, int],
     marks: Sequence[MarkSpec],
@@ -443,9 +462,12 @@ def render_marks(
         import cv2
 
         pad = int(math.ceil(4 * blur_sigma)) + 1
-        for x0, y0, x1, y1 in dirty:
-            a0, b0 = max(x0 - pad, 0), max(y0 - pad, 0)
-            a1, b1 = min(x1 + pad, w), min(y1 + pad, h)
+        rects = [(max(x0 - pad, 0), max(y0 - pad, 0), min(x1 + pad, w), min(y1 + pad, h))
+                 for x0, y0, x1, y1 in dirty]
+        for a0, b0, a1, b1 in _merge_overlapping(rects):
+            # each pixel is blurred once: overlapping windows (marks closer than 2 pads)
+            # are merged, otherwise a mark's edges near another mark would be blurred twice
+            # and cut at the other window's border
             sub = np.ascontiguousarray(img[b0:b1, a0:a1])
             img[b0:b1, a0:a1] = cv2.GaussianBlur(
                 sub, (0, 0), blur_sigma, borderType=cv2.BORDER_REPLICATE

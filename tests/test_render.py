@@ -131,6 +131,18 @@ def test_radial_distortion_agrees_with_opencv_model():
     np.testing.assert_allclose(und.reshape(-1, 2), pts, atol=1e-6)
 
 
+def test_marks_close_together_render_as_the_sum_of_each_alone():
+    # blur is linear: two marks 8 px apart render as each alone, minus the common paper;
+    # overlapping blur windows used to blur the gap twice and cut it at a window border
+    kw = dict(blur_sigma=1.5, bit_depth=16, noise_sigma=0.0, shot_noise=False)
+    a = _spec((200.0, 200.0), 10.0)
+    b = _spec((308.0, 200.0), 10.0)
+    both = render_marks((512, 400), [a, b], **kw).image / 257.0
+    alone = (render_marks((512, 400), [a], **kw).image / 257.0
+             + render_marks((512, 400), [b], **kw).image / 257.0 - 200.0)
+    np.testing.assert_allclose(both, alone, atol=0.01)
+
+
 def test_mark_partly_outside_the_frame_renders():
     r = render_marks((200, 200), [_spec((5.0, 190.0), 5.0)], **CLEAN)
     assert r.image.min() < 100
