@@ -474,12 +474,13 @@ class GcodeStage(Stage):
         self._require_open()
         self._pending = None
         self._commanded = None
+        # first: a second Ctrl-C during the stop commands must not leave the stage usable
+        self._needs_home = "the stage was stopped without deceleration (position lost)"
         for c in self.dialect.stop_commands:
             try:
                 self._command(c, timeout=min(self.command_timeout_s, 1.0))
             except (StageTimeoutError, CommandError, StageAlarmError):
                 pass
-        self._needs_home = "the stage was stopped without deceleration (position lost)"
 
     def _abort(self, exc: BaseException) -> None:
         self._pending = None

@@ -198,3 +198,31 @@ def test_a_banner_still_arriving_when_a_command_is_sent_is_not_discarded() -> No
             assert not any(line.startswith("G1") for line in sim.received_lines[n_lines:])
     finally:
         dsim.unregister("marlin-partial")
+
+
+@pytest.mark.parametrize("interrupts", [(2,), (2, 3)], ids=["ctrl-c", "ctrl-c-twice"])
+def test_ctrl_c_during_a_move_stops_and_the_stage_is_usable_after_homing(
+    marlin: tuple[str, MarlinSim], interrupts: tuple[int, ...]
+) -> None:
+    url, sim = marlin
+    with stage_for(url) as stage:
+        stage.home()
+        sent = bytearray()
+        stage.transport.listeners.append(sent.extend)
+        real_read = stage.transport.read_line
+        calls = itertools.count()
+
+        def interrupted(timeout: float) -> str | None:
+            if b"G1" in sent and next(calls) in interrupts:  # in the move (then in the stop)
+                raise KeyboardInterrupt
+            return real_read(timeout)
+
+        stage.transport.read_line = interrupted  # type: ignore[method-assign]
+        with pytest.raises(KeyboardInterrupt):
+            stage.move_to(20.0, 20.0, feed=500)
+        stage.transport.read_line = real_read  # type: ignore[method-assign]
+        assert b"M410" in sent[sent.index(b"G1"):]
+        with pytest.raises(StageResetError, match=r"call home\(\) first"):
+            stage.move_to(2.0, 3.0)
+        stage.home()
+        assert stage.move_to(2.0, 3.0) == Position(2.0, 3.0, 0.0)
