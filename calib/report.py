@@ -737,11 +737,18 @@ def build_report(inp: ReportInput) -> str:
 
     q = fig_quiver(cal)
     sg = fig_sigma(cal)
+    if cal.mount_mode == "camera_on_stage":
+        measured = ("where the fixed mark is in the head frame (its position minus the stage "
+                    "read-back)")
+        mapped = "head-frame position (the fixed mark relative to the stage)"
+    else:
+        measured = "measured stage position"
+        mapped = "stage position"
     parts.append("<div class=grid><div><h2>Residuals</h2>")
     if q:
         parts.append("<figure>" + _img(q, "residual quiver plot", "fig-quiver")
-                     + "<figcaption>Residual of each point used in the fit (measured stage "
-                     "position minus the fitted map), drawn at the mark's pixel position and "
+                     + f"<figcaption>Residual of each point used in the fit ({measured} "
+                     "minus the fitted map), drawn at the mark's pixel position and "
                      "turned into the image's axes; arrow length in µm, see the key. Red: "
                      "points rejected as outliers (arrows capped at 3× the longest inlier, "
                      "value written beside them).</figcaption></figure>")
@@ -752,7 +759,7 @@ def build_report(inp: ReportInput) -> str:
         how = ("re-fitted from the recorded pairs (exact)" if sg[1] == "refit" else
                "interpolated from calibration.json's sigma_map")
         parts.append("<figure>" + _img(sg[0], "predicted 1 sigma error map", "fig-sigma")
-                     + "<figcaption>1σ uncertainty of the mapped stage position of a pixel, "
+                     + f"<figcaption>1σ uncertainty of the mapped {mapped} of a pixel, "
                      "from the fit's parameter covariance (" + _e(how) + "), with the "
                      "measured points. It grows away from them: keep the work inside."
                      "</figcaption></figure>")

@@ -387,3 +387,30 @@ def test_an_unwritable_output_is_an_error_naming_it(session, tmp_path, capsys):
         assert main(["report", str(session), "--out", str(out)]) == 2
         err = capsys.readouterr().err
         assert str(out) in err and "Traceback" not in err
+
+
+def test_a_camera_on_stage_report_speaks_of_the_head_frame(tmp_path):
+    from calib.calibration import write_calibration
+    from calib.session import Observation, SolveSettings, solve
+
+    rng = np.random.default_rng(0)
+    truth = Transform2D.from_xytheta(-6.4, 5.1, 0.3, target="head", source="pixel",
+                                     scale=0.01, mirrored=True)
+    xs, ys = np.meshgrid(np.linspace(143, 152, 4), np.linspace(94, 101, 4))
+    stage = np.column_stack([xs.ravel(), ys.ravel()])
+    mark = np.array([150.0, 100.0])
+    pix = truth.inverse().apply(mark - stage) + rng.normal(0, 0.02, size=stage.shape)
+    obs = [Observation(i, [], pix[i], None, stage[i], stage[i], None, 200.0)
+           for i in range(len(stage))]
+    sol = solve(obs, SolveSettings(mode="camera_on_stage", fixed_mark_xy=tuple(mark),
+                                   mark_size_mm=2.0), image_size=(1280, 1024),
+                meta={"cell": {"name": "head-cam", "config_sha256": None, "config_file": None},
+                      "camera": {"id": "cam", "intrinsics": None}})
+    p = tmp_path / "calibration.json"
+    write_calibration(p, sol.data)
+    text = write_report(p).read_text(encoding="utf-8")
+    assert "head_T_pixel" in text and "camera_on_stage (fixed mark at 150, 100 mm)" in text
+    assert "fixed mark is in the head frame" in text and "mapped head-frame position" in text
+    assert "measured stage position" not in text
+    assert 'id="fig-quiver"' in text and 'id="fig-sigma"' in text
+    assert "No image recorded" in text or "no image recorded" in text
