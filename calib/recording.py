@@ -314,17 +314,20 @@ class Recording:
                 f"{f}: folder exists and is not empty; a session is never overwritten "
                 "(choose another --out, or --resume it)"
             )
-        (f / "images").mkdir(parents=True, exist_ok=True)
-        (f / "points").mkdir(exist_ok=True)
-        atomic_write_text(f / "config.toml", config_text)
         full = {
             "schema": SESSION_SCHEMA, "schema_version": SESSION_VERSION, "created": now_iso(),
             "status": "running", **meta, "plan": plan_to_list(plan),
         }
-        atomic_write_json(f / "session.json", full)
-        rec = cls(f, full, plan, {}, fsync=fsync)
-        atomic_write_text(f / "poses.csv", poses_csv_text([]))
-        return rec
+        try:
+            (f / "images").mkdir(parents=True, exist_ok=True)
+            (f / "points").mkdir(exist_ok=True)
+            atomic_write_text(f / "config.toml", config_text)
+            atomic_write_json(f / "session.json", full)
+            atomic_write_text(f / "poses.csv", poses_csv_text([]))
+        except OSError as exc:
+            raise RecordingError(f"{f}: cannot create the session folder: "
+                                 f"{exc.strerror or exc} ({exc.filename or f})") from None
+        return cls(f, full, plan, {}, fsync=fsync)
 
     @classmethod
     def open(cls, folder: str | Path, *, fsync: bool = False) -> Recording:

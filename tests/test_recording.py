@@ -169,3 +169,9 @@ def test_foreign_poses_csv_with_bom_crlf_and_extra_columns_is_read(tmp_path: Pat
     rows = read_poses(p)
     assert [(r.image, r.x, r.y, r.theta, r.line) for r in rows] == [
         ("a.png", 1.5, 2.0, None, 2), ("b.png", 3.0, 4.0, None, 3)]
+
+
+def test_a_session_folder_that_cannot_be_created_is_a_recording_error(tmp_path: Path) -> None:
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(RecordingError, match=r"a_file/s: cannot create the session folder"):
+        Recording.create(tmp_path / "a_file" / "s", config_text="", plan=[], meta={})
