@@ -46,6 +46,7 @@ from calib.errors import (
     ConfigError,
     DetectionError,
     InsufficientDataError,
+    InvalidInputError,
     RecordingError,
 )
 from calib.plan import PlannedPoint, plan_points
@@ -1327,6 +1328,9 @@ def recalibrate(
     """
     from calib.fit import MODELS
 
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
+                                or workers < 1):
+        raise InvalidInputError(f"workers: expected a number of threads ≥ 1, got {workers!r}")
     f = Path(folder)
     if cfg is None and (f / "config.toml").is_file() and (f / "session.json").is_file():
         # a session folder's own settings (mount mode, mark, intrinsics, model); when they

@@ -208,3 +208,11 @@ def test_session_folder_whose_config_does_not_load_is_an_error_not_the_defaults(
     assert "`camera.intrinsics`" in capsys.readouterr().err
     res = recalibrate(folder, load_config(ROOT / "configs" / "sim.toml"))
     assert res.solution.result.n_points == 12
+
+
+@pytest.mark.parametrize("workers", [0, -1])
+def test_workers_below_one_is_an_invalid_input_error(foreign: Path, workers: int) -> None:
+    from calib.errors import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match=rf"workers: expected .* ≥ 1, got {workers}"):
+        recalibrate(foreign, tag_id=3, workers=workers)
