@@ -224,6 +224,12 @@ def homography_from_pose(
     ndarray, shape (3, 3)
     """
     c = np.asarray(center_px, dtype=np.float64).reshape(2)
+    if not np.all(np.isfinite([*c, px_per_mm, angle_deg, tilt_x_deg, tilt_y_deg, focal_px])):
+        raise InvalidInputError(
+            f"homography_from_pose needs finite numbers, got center_px={c.tolist()}, "
+            f"px_per_mm={px_per_mm}, angle_deg={angle_deg}, tilt=({tilt_x_deg}, {tilt_y_deg}), "
+            f"focal_px={focal_px}"
+        )
     if not (px_per_mm > 0 and focal_px > 0):
         raise InvalidInputError(f"px_per_mm and focal_px must be > 0, got {px_per_mm}, {focal_px}")
     a, tx, ty = np.radians([angle_deg, tilt_x_deg, tilt_y_deg])
@@ -413,6 +419,14 @@ def render_marks(
         raise InvalidInputError(
             f"blur_sigma and noise_sigma must be >= 0, got {blur_sigma}, {noise_sigma}"
         )
+    numbers = dict(blur_sigma=blur_sigma, noise_sigma=noise_sigma, gain=gain, offset=offset,
+                   background=background, foreground=foreground, vignetting=vignetting,
+                   radial_k1=radial_k1, electrons_per_dn=electrons_per_dn)
+    for name, value in numbers.items():
+        if not math.isfinite(value):
+            raise InvalidInputError(f"{name} must be a finite number, got {value!r}")
+    if not electrons_per_dn > 0:
+        raise InvalidInputError(f"electrons_per_dn must be > 0, got {electrons_per_dn!r}")
     ss = int(supersample)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     cam, dist = camera_model((w, h), radial_k1)
@@ -431,8 +445,8 @@ def render_marks(
         hmat = np.asarray(spec.pixel_H_mark, dtype=np.float64)
         if hmat.shape != (3, 3) or not np.all(np.isfinite(hmat)):
             raise InvalidInputError(f"pixel_H_mark must be a finite 3x3 matrix, got {hmat!r}")
-        if not spec.size_mm > 0:
-            raise InvalidInputError(f"size_mm must be > 0, got {spec.size_mm!r}")
+        if not 0 < spec.size_mm < math.inf:
+            raise InvalidInputError(f"size_mm must be > 0 and finite, got {spec.size_mm!r}")
         s = float(spec.size_mm)
         ci = _apply_h(hmat, _UNIT_CORNERS * s)
         cc = _apply_h(hmat, np.zeros((1, 2)))[0]

@@ -154,11 +154,27 @@ def test_mark_partly_outside_the_frame_renders():
         (dict(bit_depth=12), "bit_depth"),
         (dict(supersample=0), "supersample"),
         (dict(noise_sigma=-1.0), "noise_sigma"),
+        (dict(noise_sigma=float("nan")), "noise_sigma must be a finite number, got nan"),
+        (dict(blur_sigma=float("nan")), "blur_sigma must be a finite number"),
+        (dict(gain=float("nan")), "gain must be a finite number"),
+        (dict(offset=float("inf")), "offset must be a finite number, got inf"),
+        (dict(vignetting=float("nan")), "vignetting must be a finite number"),
+        (dict(radial_k1=float("nan")), "radial_k1 must be a finite number"),
+        (dict(background=float("nan")), "background must be a finite number"),
+        (dict(electrons_per_dn=0.0), "electrons_per_dn must be > 0, got 0.0"),
     ],
 )
 def test_bad_options_raise(kwargs, match):
     with pytest.raises(InvalidInputError, match=match):
         render_marks((100, 100), [], **kwargs)
+
+
+def test_non_finite_mark_size_and_pose_raise():
+    h = homography_from_pose((50, 50), 3.0)
+    with pytest.raises(InvalidInputError, match="size_mm must be > 0 and finite, got inf"):
+        render_marks((100, 100), [MarkSpec("tag36h11", 0, float("inf"), h)])
+    with pytest.raises(InvalidInputError, match=r"finite numbers, got center_px=\[nan, 0\.0\]"):
+        homography_from_pose((float("nan"), 0.0), 3.0)
 
 
 def test_unknown_family_and_id_raise():
