@@ -286,6 +286,23 @@ def test_cli_session_outside_tolerance_exits_one(tmp_path: Path, capsys) -> None
     assert any("exceeds tolerances.max_rms_mm" in w for w in data["warnings"])
 
 
+@pytest.mark.parametrize(
+    ("edit", "key"),
+    [
+        ({"sim.faults.repeatabilty_mm": "0.001"}, "sim.faults.repeatabilty_mm"),
+        ({"pattern.x": "[95.0, 110.8]"}, "pattern"),  # the mark leaves the field of view
+        ({"mark.family": '"tag99"'}, "mark.family"),
+    ],
+)
+def test_configuration_errors_found_at_load_create_no_folder(tmp_path: Path, capsys,
+                                                             edit: dict, key: str) -> None:
+    cfg = write_config(tmp_path, **edit)
+    assert main(["session", "--config", str(cfg), "--out", str(tmp_path / "s"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert f"{cfg}: `{key}`: " in err and "Traceback" not in err
+    assert not (tmp_path / "s").exists()
+
+
 def test_bad_configuration_moves_nothing(tmp_path: Path, capsys) -> None:
     cfg = write_config(tmp_path, **{"pattern.x": "[102.0, 400.0]"})
     assert main(["session", "--config", str(cfg), "--out", str(tmp_path / "s"), "-q"]) == 2
