@@ -1489,7 +1489,23 @@ def fit(
         if np.array_equal(new, inliers) or new.sum() < need_in:
             break
         inliers = new
-    return _build_result(model, est, src, dst, w, inliers, fixed_scale, loss, fs, source, target)
+    result = _build_result(
+        model, est, src, dst, w, inliers, fixed_scale, loss, fs, source, target
+    )
+    if ransac is not None:
+        _warn_beyond_threshold(result, float(ransac))
+    return result
+
+
+def _warn_beyond_threshold(result: FitResult, threshold: float) -> None:
+    """Warn when pairs kept as inliers lie farther than the RANSAC threshold."""
+    far = np.flatnonzero(result.inliers & (result.residual_norms >= threshold))
+    if far.size:
+        result.warnings.append(
+            f"{far.size} pair(s) kept as inliers lie farther than the RANSAC threshold "
+            f"{threshold:g} from the final {result.model} fit (indices {far[:10].tolist()}): "
+            "the inlier set is not consistent with this model"
+        )
 
 
 # =============================================================================== comparison
@@ -1586,11 +1602,14 @@ def compare_models(
     weights = fit_kwargs.pop("weights", None)
     keep = np.ones(src.shape[0], dtype=bool)
     if ransac is not None:
-        # one inlier set for all: from the most general model that RANSAC can fit
+        # one inlier set for all: the largest consensus any model finds, the simplest
+        # model's on a tie (a homography's 4-point samples can gather a set that mixes
+        # good pairs with shifted ones as large as the true one; a simpler model cannot)
         errors = []
-        for gm in reversed(models):
+        best_n = -1
+        for gm in models:
             try:
-                general = fit(
+                cand = fit(
                     src,
                     dst,
                     gm,
@@ -1602,9 +1621,10 @@ def compare_models(
             except (InsufficientDataError, DegenerateGeometryError) as exc:
                 errors.append(exc)
                 continue
-            keep = general.inliers
-            break
-        else:
+            if int(cand.inliers.sum()) > best_n:
+                best_n = int(cand.inliers.sum())
+                keep = cand.inliers
+        if best_n < 0:
             raise errors[0]
     results: dict[str, FitResult] = {}
     rows: list[dict[str, Any]] = []
@@ -1622,6 +1642,8 @@ def compare_models(
             skipped[m] = str(exc)
             continue
         res = _expand(r_kept, src, dst, keep) if ransac is not None else r_kept
+        if ransac is not None:
+            _warn_beyond_threshold(res, float(ransac))
         results[m] = res
         nobs = 2 * kept.size
         k = len(_NATIVE[m])

@@ -281,6 +281,28 @@ def test_ransac_rejects_gross_outliers_and_refits_on_inliers(model):
     assert np.isnan(r.loo_errors[bad]).all() and np.isfinite(r.loo_errors[r.inliers]).all()
 
 
+def test_ransac_inliers_beyond_the_threshold_after_the_refit_are_warned_about():
+    # 4 near-collinear pairs and one outlier: an affine 3-point hypothesis can take the
+    # outlier in, the anisotropic refit cannot, and too few would remain to drop it
+    cases = 0
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        t = truth("anisotropic", mirrored=True, theta=rng.uniform(-180, 180))
+        src = np.column_stack([rng.uniform(0, 1000, 4), 500 + rng.normal(0, 3, 4)])
+        dst = t.apply(src) + rng.normal(0, 0.002, src.shape)
+        dst[1] += rng.uniform(-3, 3, 2)
+        try:
+            r = fit(src, dst, "anisotropic", ransac=0.05)
+        except (InsufficientDataError, DegenerateGeometryError):
+            continue
+        if r.max >= 0.05:
+            cases += 1
+            assert any("farther than the RANSAC threshold" in w for w in r.warnings)
+        else:
+            assert not any("RANSAC threshold" in w for w in r.warnings)
+    assert cases > 0
+
+
 def test_ransac_is_deterministic_with_a_seed():
     rng = np.random.default_rng(10)
     src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.002, rng)
@@ -463,7 +485,13 @@ def test_compare_models_after_lost_steps_recommends_the_true_model():
         src = rng.uniform([40, 40], [1240, 984], (10, 2))
         dst = t.apply(src) + rng.normal(0, 0.002, src.shape)
         dst[5:] += [4.0, -3.0]
-        picks.append(compare_models(src, dst, ransac=0.05).recommended)
+        cmp = compare_models(src, dst, ransac=0.05)
+        picks.append(cmp.recommended)
+        # the common inlier set is one of the two consistent halves (seed 15: a
+        # homography's consensus mixed them, and similarity kept a pair 1.9 mm off)
+        res = cmp.results[cmp.recommended]
+        assert res.rejected.tolist() in ([0, 1, 2, 3, 4], [5, 6, 7, 8, 9]), seed
+        assert res.max < 0.05
     assert picks.count("similarity") >= 18, picks
 
 
