@@ -297,6 +297,16 @@ def test_missing_empty_and_corrupt_files_name_the_file(tmp_path):
         detect_one(tmp_path / "cut.png")
 
 
+def test_file_with_unusable_pixels_is_an_image_read_error_naming_it(tmp_path):
+    bad = _render().image.astype(np.float32)
+    bad[10, 10] = np.nan
+    path = tmp_path / "nan.tif"
+    assert cv2.imwrite(str(path), bad)
+    for call in (detect, detect_one):
+        with pytest.raises(ImageReadError, match="nan.tif' cannot be used: image contains NaN"):
+            call(path)
+
+
 def test_unreadable_file_is_an_image_read_error_naming_it(tmp_path, monkeypatch):
     # (the tests may run as root, for whom chmod 000 does not stop reading)
     path = tmp_path / "locked.png"

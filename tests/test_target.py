@@ -118,6 +118,26 @@ def test_cli_detect_table_and_exit_codes(tmp_path, capsys):
     assert "unknown marker family" in capsys.readouterr().err
 
 
+def test_cli_detect_json_is_one_object_per_image_even_for_bad_files(tmp_path, capsys):
+    import cv2
+
+    good = write_target(tmp_path / "t.png", tag_id=2, dpi=300)
+    nan = np.full((60, 60), 0.5, np.float32)
+    nan[5, 5] = np.nan
+    cv2.imwrite(str(tmp_path / "nan.tif"), nan)
+    (tmp_path / "zero.png").write_bytes(b"")
+    (tmp_path / "dir.png").mkdir()
+    images = [good, tmp_path / "nan.tif", tmp_path / "zero.png", tmp_path / "dir.png", good]
+    assert main(["detect", *map(str, images), "--json"]) == 2
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == len(images)
+    recs = [json.loads(line) for line in lines]
+    assert [r["image"] for r in recs] == [str(p) for p in images]
+    assert [len(r["detections"]) for r in recs] == [1, 0, 0, 0, 1]
+    assert "nan.tif' cannot be used" in recs[1]["error"]
+    assert "empty" in recs[2]["error"] and "directory" in recs[3]["error"]
+
+
 @pytest.mark.parametrize(
     ("extra", "message"),
     [

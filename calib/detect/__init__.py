@@ -46,6 +46,7 @@ from calib.detect.refine import center_from_corners, read_bits, refine_edges
 from calib.detect.undistort import Undistorter
 from calib.errors import (
     AmbiguousMarkError,
+    ImageReadError,
     InsufficientDataError,
     InvalidInputError,
     NoMarkError,
@@ -213,6 +214,18 @@ def _raw(gray8: NDArray[np.uint8], fam: Family, backend: str, refine: str,
     return apriltag_backend.detect_raw(gray8, fam, decimate=1.0)
 
 
+def _gray8(image: NDArray | str | os.PathLike[str]) -> NDArray[np.uint8]:
+    """8-bit grayscale of an array or image file; a file whose pixels cannot be used
+    (NaN, two channels, ...) is an ImageReadError naming the file."""
+    if not isinstance(image, str | os.PathLike):
+        return to_gray8(image)
+    arr = load_image(image)
+    try:
+        return to_gray8(arr)
+    except InvalidInputError as exc:
+        raise ImageReadError(f"image file {str(image)!r} cannot be used: {exc}") from exc
+
+
 def _n_cells(fam: Family) -> int:
     from calib.detect.families import cv_dictionary
 
@@ -264,7 +277,7 @@ def detect(
     Raises
     ------
     ImageReadError
-        Unreadable file.
+        Unreadable file, or a file whose pixels cannot be used (NaN, 2 channels).
     InvalidInputError
         Unknown family, backend or refinement, a tag id out of the family's range,
         or a bad image array.
@@ -284,9 +297,7 @@ def _detect(
     _check_choice(refine, REFINEMENTS, "refinement")
     if tag_id is not None:
         tag_id = check_tag_id(fam, tag_id)
-    if isinstance(image, str | os.PathLike):
-        image = load_image(image)
-    gray8 = to_gray8(image)
+    gray8 = _gray8(image)
     n_cells = _n_cells(fam)
     out: list[Detection] = []
     for tid, corners, margin, hamming in _raw(gray8, fam, backend, refine, tag_id, fast):
@@ -355,8 +366,7 @@ def detect_one(
     """
     name = image_name(image)
     fam = resolve_family(family)
-    if isinstance(image, str | os.PathLike):
-        image = load_image(image)
+    image = _gray8(image)  # once, for both searches below
     kw = dict(family=fam.name, backend=backend, undistorter=undistorter, refine=refine)
     dets = _detect(image, tag_id=tag_id, fast=True, **kw)  # with an id: the fast search
     if not dets:
