@@ -621,10 +621,13 @@ def _levenberg_marquardt(
 ) -> FloatArray:
     """Levenberg–Marquardt on the k×k normal equations, for very many residuals.
 
-    MINPACK (``least_squares(method="lm")``) factorises the whole 2N×k Jacobian at
-    every step, which for 10⁶ pairs costs seconds; here each step is one pass over
-    the points (``JᵀJ`` and ``Jᵀr`` from moments or by BLAS) and a k×k solve.
-    Started from the closed form it converges in a few steps.
+    Why not scipy: MINPACK (``least_squares(method="lm")``) QR-factorises the whole
+    2N×k Jacobian at every step; for 10⁶ pairs that was about 2 s here, against the
+    ≤ 0.2 s the issue asks for. Here each step is one pass over the points (``JᵀJ``
+    and ``Jᵀr`` from moments or by BLAS) and a k×k solve. Started from the closed
+    form it converges in a few steps. ``least_squares`` stays in use for robust
+    losses and for fewer pairs, and tests/test_fit.py checks that both give the same
+    fit and covariance (``test_normal_equation_lm_gives_scipys_*``).
 
     ``normal(p) -> (JᵀWJ, JᵀWr, rᵀWr)``; ``info`` (optional dict) receives the
     final ``jtj``.

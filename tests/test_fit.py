@@ -573,6 +573,27 @@ def test_normal_equation_refinement_agrees_with_scipy(monkeypatch):
         assert fov_error(scipy_fit.transform, normal_fit.transform) < 1e-6
 
 
+@pytest.mark.parametrize("model", ["projective", "anisotropic"])
+def test_normal_equation_lm_gives_scipys_weighted_fit_and_covariance(monkeypatch, model):
+    """The hand-written LM (used above 20 000 pairs) against least_squares, with weights."""
+    fitmod = importlib.import_module("calib.fit")
+    rng = np.random.default_rng(25)
+    t = truth(model, mirrored=True)
+    src = rng.uniform([0, 0], FOV, (3000, 2))
+    dst = t.apply(src) + rng.normal(0, 0.005, src.shape)
+    w = rng.uniform(0.5, 2.0, len(src))
+    monkeypatch.setattr(fitmod, "_LARGE_N", 20_000)
+    monkeypatch.setattr(fitmod, "_PROJ_LM_N", 20_000)
+    ref = fit(src, dst, model, weights=w)
+    monkeypatch.setattr(fitmod, "_LARGE_N", 100)
+    monkeypatch.setattr(fitmod, "_PROJ_LM_N", 0)
+    ours = fit(src, dst, model, weights=w)
+    assert fov_error(ref.transform, ours.transform) < 1e-6
+    assert ours.sigma0 == pytest.approx(ref.sigma0, rel=1e-9)
+    scale = np.sqrt(np.outer(np.diag(ref.cov), np.diag(ref.cov)))
+    np.testing.assert_allclose(ours.cov / scale, ref.cov / scale, atol=1e-6)
+
+
 # ------------------------------------------------------------------ bad input
 @pytest.mark.parametrize("model", MODELS)
 def test_too_few_pairs_names_the_model_and_the_minimum(model):
