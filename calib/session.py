@@ -357,16 +357,28 @@ class Solution:
         return Calibration(self.data)
 
 
+#: Positions closer than this (mm) count as one θ position (read-back jitter of a
+#: foreign recording must not split the θ points of one position).
+THETA_POSITION_TOL_MM = 0.02
+
+
 def _theta_group(obs: Sequence[Observation]) -> list[int]:
     """Indices (into obs) of the θ points: the position with the most distinct θ (≥ 3)."""
-    groups: dict[tuple[int, int], list[int]] = {}
+    anchors: list[FloatArray] = []
+    groups: list[list[int]] = []
     for i, o in enumerate(obs):
         if o.theta is None:
             continue
-        pos = o.commanded if o.commanded is not None else o.stage
-        groups.setdefault((round(pos[0] * 100), round(pos[1] * 100)), []).append(i)
+        pos = np.asarray(o.commanded if o.commanded is not None else o.stage, dtype=float)
+        for k, a in enumerate(anchors):
+            if float(np.max(np.abs(pos - a))) <= THETA_POSITION_TOL_MM:
+                groups[k].append(i)
+                break
+        else:
+            anchors.append(pos)
+            groups.append([i])
     best: list[int] = []
-    for members in groups.values():
+    for members in groups:
         distinct = {round(obs[i].theta, 6) for i in members}  # type: ignore[arg-type]
         if len(distinct) >= 3 and len(distinct) > len({round(obs[i].theta, 6)  # type: ignore[arg-type]
                                                       for i in best}):

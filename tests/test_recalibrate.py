@@ -216,3 +216,15 @@ def test_workers_below_one_is_an_invalid_input_error(foreign: Path, workers: int
 
     with pytest.raises(InvalidInputError, match=rf"workers: expected .* ≥ 1, got {workers}"):
         recalibrate(foreign, tag_id=3, workers=workers)
+
+
+def test_read_back_jitter_does_not_split_the_theta_points(tmp_path: Path) -> None:
+    f = tmp_path / "rec"
+    record_folder(f, theta=[-60.0, -30.0, 30.0, 60.0], extras=False)
+    lines = (f / "poses.csv").read_text().splitlines()
+    jitter = iter(["106.4049,104.9001", "106.4051,104.8999"] * 2)
+    lines = [ln.replace("106.400,104.900", next(jitter)) if "106.400,104.900" in ln else ln
+             for ln in lines]
+    (f / "poses.csv").write_text("\n".join(lines) + "\n")
+    rc = recalibrate(f, tag_id=3).solution.data["rotation_centre"]
+    assert rc is not None and rc["n_points"] == 4
