@@ -679,8 +679,9 @@ def _summary(cal: Calibration) -> str:
         if tr.get("corner_error_um"):
             kv.append(("vs simulated truth",
                        "error at the field corners " + ", ".join(
-                           f"{e:.3g}" for e in tr["corner_error_um"]) + " µm (predicted 1σ "
-                       + ", ".join(f"{s:.3g}" for s in tr.get("corner_sigma_um", [])) + " µm)"))
+                           _fmt(e, 1, 3) for e in tr["corner_error_um"]) + " µm"
+                       + (" (predicted 1σ " + ", ".join(_fmt(s, 1, 3) for s in sig) + " µm)"
+                          if (sig := tr.get("corner_sigma_um")) else "")))
         z = ", ".join(f"{k} {v:+.2f}σ" for k, v in (tr.get("param_error_sigma") or {}).items()
                       if v is not None)
         if z:

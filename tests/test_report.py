@@ -414,3 +414,13 @@ def test_a_camera_on_stage_report_speaks_of_the_head_frame(tmp_path):
     assert "measured stage position" not in text
     assert 'id="fig-quiver"' in text and 'id="fig-sigma"' in text
     assert "No image recorded" in text or "no image recorded" in text
+
+
+def test_a_null_in_the_simulated_truth_is_shown_as_a_dash(session, tmp_path):
+    d = json.loads((session / "calibration.json").read_text())
+    d["truth"]["corner_error_um"][1] = None  # NaN is written as null
+    p = tmp_path / "calibration.json"
+    p.write_text(json.dumps(d))
+    text = write_report(p).read_text(encoding="utf-8")
+    assert re.search(r"error at the field corners [\d.]+, —, [\d.]+, [\d.]+ µm \(predicted",
+                     text)
