@@ -346,6 +346,43 @@ def test_sixteen_bit_and_colour_inputs(tmp_path):
     assert np.linalg.norm(detect_one(_render().image.astype(float)).center - truth) < 0.05
 
 
+_VARIANTS = {
+    "fortran-order": lambda g: np.asfortranarray(g),
+    "strided-view": lambda g: np.repeat(np.repeat(g, 2, axis=0), 2, axis=1)[::2, ::2],
+    "float-0-1": lambda g: g / 255.0,
+    "float32-3d-one-channel": lambda g: g[:, :, None].astype(np.float32),
+    "int64": lambda g: g.astype(np.int64),
+    "big-endian-16-bit": lambda g: (g.astype(np.uint16) * 257).astype(">u2"),
+    "bgr": lambda g: cv2.cvtColor(g, cv2.COLOR_GRAY2BGR),
+    "bgra": lambda g: cv2.cvtColor(g, cv2.COLOR_GRAY2BGRA),
+    "rgb-reversed-view": lambda g: cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)[..., ::-1],
+    "bgr-16-bit": lambda g: cv2.cvtColor(g, cv2.COLOR_GRAY2BGR).astype(np.uint16) * 257,
+}
+
+
+@pytest.mark.parametrize("variant", sorted(_VARIANTS))
+def test_array_layouts_and_dtypes_give_the_same_centre(variant):
+    r = _render()
+    ref = detect_one(r.image).center
+    arr = _VARIANTS[variant](r.image)
+    np.testing.assert_allclose(detect_one(arr).center, ref, atol=0.003)
+
+
+@pytest.mark.parametrize(("ext", "kind"), [(".png", "bgra"), (".tif", "bgr16"),
+                                           (".tif", "float32"), (".bmp", "bgr")])
+def test_colour_and_deep_files(tmp_path, ext, kind):
+    r = _render()
+    g = r.image
+    img = {"bgra": cv2.cvtColor(g, cv2.COLOR_GRAY2BGRA),
+           "bgr16": cv2.cvtColor(g, cv2.COLOR_GRAY2BGR).astype(np.uint16) * 257,
+           "float32": g.astype(np.float32) / 255.0,
+           "bgr": cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)}[kind]
+    path = tmp_path / f"frame_{kind}{ext}"
+    assert cv2.imwrite(str(path), img)
+    assert load_image(path).shape == img.shape
+    assert np.linalg.norm(detect_one(path).center - r.marks[0].center) < 0.05
+
+
 def test_to_gray8_rejects_bad_arrays():
     with pytest.raises(InvalidInputError, match="empty"):
         to_gray8(np.zeros((0, 5)))
