@@ -521,6 +521,34 @@ def write_calibration(path: str | Path, data: dict[str, Any]) -> Path | None:
         raise CalibrationFileError(f"{p}: cannot write: {exc.strerror or exc}") from None
 
 
+def _keep(p: Path, base: str) -> Path:
+    """Keep ``p`` under the first free name ``base[-n].suffix``; never replaces a file.
+
+    A hard link where the file system allows it, else an exclusive-create copy: a
+    backup that appeared meanwhile (another writer) is never overwritten.
+    """
+    n = 0
+    while True:
+        backup = p.with_name(f"{base}{f'-{n}' if n else ''}{p.suffix}")
+        n += 1
+        if backup.exists():
+            continue
+        try:
+            os.link(p, backup)
+            return backup
+        except FileExistsError:
+            continue
+        except OSError:
+            pass
+        try:
+            with open(backup, "xb") as dst, open(p, "rb") as src:
+                shutil.copyfileobj(src, dst)
+        except FileExistsError:
+            continue
+        shutil.copystat(p, backup)
+        return backup
+
+
 def _write_keeping_previous(p: Path, data: dict[str, Any]) -> Path | None:
     from calib.recording import atomic_write_json
 
@@ -532,14 +560,6 @@ def _write_keeping_previous(p: Path, data: dict[str, Any]) -> Path | None:
         except (ValueError, OSError, AttributeError, json.JSONDecodeError):
             t = datetime.fromtimestamp(p.stat().st_mtime, UTC)
         base = f"{p.stem}.{t.strftime('%Y%m%dT%H%M%S')}"
-        backup = p.with_name(f"{base}{p.suffix}")
-        n = 1
-        while backup.exists():
-            backup = p.with_name(f"{base}-{n}{p.suffix}")
-            n += 1
-        try:  # keep the old file under its new name first, then replace: never no file
-            os.link(p, backup)
-        except OSError:
-            shutil.copy2(p, backup)
+        backup = _keep(p, base)
     atomic_write_json(p, data)
     return backup

@@ -382,3 +382,42 @@ def test_writing_a_calibration_to_a_folder_or_a_missing_folder_is_a_typed_error(
     with pytest.raises(CalibrationFileError, match=r"folder .*nodir does not exist"):
         write_calibration(tmp_path / "nodir" / "calibration.json", solution.data)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_backup_that_appears_meanwhile_is_never_overwritten(tmp_path: Path, solution,
+                                                               monkeypatch) -> None:
+    import calib.calibration as cc
+
+    p = tmp_path / "calibration.json"
+    write_calibration(p, solution.data)
+    first = p.read_bytes()
+    real_link = cc.os.link
+    stolen: list[Path] = []
+
+    def racing_link(src, dst):  # another writer takes the name between check and link
+        if not stolen:
+            Path(dst).write_text("the other writer's backup")
+            stolen.append(Path(dst))
+        return real_link(src, dst)
+
+    monkeypatch.setattr(cc.os, "link", racing_link)
+    backup = write_calibration(p, {**solution.data, "created": "2030-01-01T00:00:00+00:00"})
+    assert stolen[0].read_text() == "the other writer's backup"
+    assert backup is not None and backup != stolen[0] and backup.read_bytes() == first
+
+
+def test_without_hard_links_the_previous_calibration_is_copied(tmp_path: Path, solution,
+                                                               monkeypatch) -> None:
+    import calib.calibration as cc
+
+    p = tmp_path / "calibration.json"
+    write_calibration(p, solution.data)
+    first = p.read_bytes()
+
+    def no_link(src, dst):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(cc.os, "link", no_link)
+    backup = write_calibration(p, {**solution.data, "created": "2030-01-01T00:00:00+00:00"})
+    assert backup is not None and backup.read_bytes() == first
+    assert json.loads(p.read_text())["created"].startswith("2030")
