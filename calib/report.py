@@ -820,6 +820,12 @@ def build_report(inp: ReportInput) -> str:
     return "".join(parts)
 
 
+def _schema_name() -> str:
+    from calib.calibration import schema_path
+
+    return f"calib/schemas/{schema_path().name}"
+
+
 def write_report(session_dir: str | Path, out: str | Path | None = None) -> Path:
     """Write the HTML report of a session folder (or of a calibration.json).
 
@@ -842,11 +848,23 @@ def write_report(session_dir: str | Path, out: str | Path | None = None) -> Path
     RecordingError
         The output cannot be written (a folder, a missing folder, no permission).
     """
-    from calib.errors import RecordingError
+    from calib.errors import CalibrationFileError, RecordingError
     from calib.recording import atomic_write_text
 
     inp = gather(session_dir)
-    text = build_report(inp)
+    where = inp.cal.path
+    try:
+        text = build_report(inp)
+    except CalibrationFileError:
+        raise
+    except CalibError as exc:  # e.g. NaN in the recorded points: say which file
+        raise type(exc)(f"{where}: {exc}") from None
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError) as exc:
+        # calib.load checks what a calibration needs to map points, not every field the
+        # report shows: a hand-edited file can still lack one or have the wrong type
+        raise CalibrationFileError(
+            f"{where}: cannot make a report: {type(exc).__name__} {exc} (a field missing or "
+            f"of the wrong type; the layout is in {_schema_name()})") from None
     p = Path(out) if out is not None else inp.folder / "report.html"
     if p.is_dir():
         raise RecordingError(f"{p}: is a folder; --out needs a file name (e.g. {p}/report.html)")

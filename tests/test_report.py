@@ -424,3 +424,18 @@ def test_a_null_in_the_simulated_truth_is_shown_as_a_dash(session, tmp_path):
     text = write_report(p).read_text(encoding="utf-8")
     assert re.search(r"error at the field corners [\d.]+, —, [\d.]+, [\d.]+ µm \(predicted",
                      text)
+
+
+@pytest.mark.parametrize("edit", [
+    lambda d: d["points"][0].pop("pixel"),
+    lambda d: d.update(skipped=["not an object"]),
+    lambda d: d["points"][1].update(stage=[None, 1.0]),
+])
+def test_a_malformed_calibration_is_an_error_naming_the_file(session, tmp_path, capsys, edit):
+    d = json.loads((session / "calibration.json").read_text())
+    edit(d)
+    p = tmp_path / "calibration.json"
+    p.write_text(json.dumps(d))
+    assert main(["report", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"calib report: error: {p}: ") and "Traceback" not in err
