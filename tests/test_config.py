@@ -264,3 +264,12 @@ def test_mark_the_detector_cannot_find_is_refused_before_anything_moves(
     with pytest.raises(ConfigError) as info:
         parse_config(_sim_with(old, new), path="sim.toml")
     assert f"sim.toml: `{key}`: " in str(info.value) and expected in str(info.value)
+
+
+def test_toml_syntax_error_names_line_and_column(tmp_path: Path) -> None:
+    text = MINIMAL.replace("size_mm = 5.0", "size_mm = = 5.0")
+    line = text.splitlines().index("size_mm = = 5.0") + 1
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError, match=rf"{re.escape(str(path))}: TOML syntax error: "
+                                          rf".*\(at line {line}, column 11\)"):
+        load_config(path)
