@@ -531,7 +531,7 @@ def run_check(
     cal = calibration
     mode = cal.mount_mode
     mark = np.asarray(cal.fixed_mark_xy, dtype=float)
-    recorded = [p["commanded"] or p["stage"] for p in cal.points
+    recorded = [p.get("commanded") or p.get("stage") for p in cal.points
                 if p.get("used") and p.get("kind", "grid") == "grid"
                 and (p.get("commanded") or p.get("stage"))]
     try:

@@ -237,3 +237,19 @@ def test_history_names_the_calibration_by_absolute_path(session, monkeypatch, ca
                f"{folder.name}/calibration.json", "--points", "1"])
     assert rc == 0, capsys.readouterr().out
     assert _history(folder)[-1]["calibration"] == str((folder / "calibration.json").resolve())
+
+
+def test_points_without_commanded_positions_revisit_their_read_back(session, tmp_path, capsys):
+    folder, cfg_path = session
+    d = json.loads((folder / "calibration.json").read_text(encoding="utf-8"))
+    for p in d["points"]:
+        p.pop("commanded", None)
+    pts = tmp_path / "calibration.json"
+    pts.write_text(json.dumps(d), encoding="utf-8")
+    rc = main(["check", "--config", str(cfg_path), "--calibration", str(pts), "--points", "1",
+               "--no-history", "--json"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    e = json.loads(captured.out.strip().splitlines()[-1])
+    stages = np.array([p["stage"] for p in d["points"] if p["kind"] == "grid"])
+    assert np.min(np.linalg.norm(stages - e["points"][0]["stage"], axis=1)) < 0.01
