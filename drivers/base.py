@@ -12,9 +12,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from drivers.errors import LimitError, StageConfigError
+import numpy as np
 
-__all__ = ["Limits", "Position", "Stage", "format_coordinate"]
+from drivers.errors import LimitError, StageConfigError, StageDisconnectedError
+from drivers.transport import LineTransport
+
+__all__ = ["Limits", "Position", "Stage", "SerialStage", "format_coordinate"]
 
 
 def _range(name: str, value: Any) -> tuple[float, float]:
@@ -226,3 +229,132 @@ class Stage(abc.ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class SerialStage(Stage):
+    """What :class:`~drivers.grbl.GrblStage` and :class:`~drivers.gcode.GcodeStage` share.
+
+    A stage whose controller speaks G-code lines over a :class:`LineTransport`: the default
+    feed, the limit-checked move line, the per-axis move vector of the time prediction,
+    and the stop-on-error wrapper of :meth:`wait_until_complete`. Subclasses set ``url``,
+    ``limits``, ``theta_axis`` and ``transport`` and implement the protocol.
+    """
+
+    url: str
+    theta_axis: str
+    transport: LineTransport
+    feed: float
+    _commanded: Position | None  # target of the last move sent (None: unknown)
+
+    def _default_feed(self, feed: float | None) -> float:
+        """``feed`` (``None``: ``limits.max_feed``), checked; a bad one is a config error."""
+        value = self.limits.max_feed if feed is None else feed
+        try:
+            self.limits.check_move(self.limits.x[0], self.limits.y[0], feed=value)
+        except LimitError as exc:
+            raise StageConfigError(f"{type(self).__name__} option feed: {exc}") from None
+        return float(value)
+
+    @property
+    def is_open(self) -> bool:
+        """True while the port is open."""
+        return self.transport.is_open
+
+    def open(self) -> None:
+        """Open the port and bring the controller to a known state (idempotent)."""
+        if self.is_open:
+            return
+        self.transport.open()
+        try:
+            self._startup()
+        except BaseException:
+            self.transport.close()
+            raise
+
+    @abc.abstractmethod
+    def _startup(self) -> None:
+        """Bring the controller, just connected, to a known state."""
+
+    def _require_open(self) -> None:
+        if not self.is_open:
+            raise StageDisconnectedError(f"{self.url}: stage is not open (call open())")
+
+    @abc.abstractmethod
+    def _move_command(self) -> str:
+        """The words that start a move line (``G1``, ``G53 G1``)."""
+
+    def move_line(self, x: float, y: float, theta: float | None, feed: float) -> str:
+        """The G-code line of a move (after the limit check); never outside the limits."""
+        parts = [self._move_command()]
+        parts.append("X" + format_coordinate(x, *self.limits.x))
+        parts.append("Y" + format_coordinate(y, *self.limits.y))
+        if theta is not None and self.limits.theta is not None:
+            parts.append(self.theta_axis + format_coordinate(theta, *self.limits.theta))
+        parts.append("F" + format_coordinate(feed, 1e-3, self.limits.max_feed, decimals=3))
+        return " ".join(parts)
+
+    def _deltas(self, start: Position, target: Position) -> np.ndarray:
+        """Per-axis move (x, y[, θ]) from ``start`` to ``target``; θ only with a θ axis."""
+        d = [target.x - start.x, target.y - start.y]
+        if self.limits.theta is not None:
+            t0 = start.theta if start.theta is not None else 0.0
+            d.append((target.theta if target.theta is not None else t0) - t0)
+        return np.array(d)
+
+    @abc.abstractmethod
+    def _require_ready(self) -> None:
+        """Raise unless a move may be sent now (port open, no alarm, homed if needed)."""
+
+    @abc.abstractmethod
+    def _command(self, line: str, timeout: float | None = None) -> list[Any]:
+        """Send one line and wait for its confirmation; return the lines before it."""
+
+    @abc.abstractmethod
+    def _queue_move(self, line: str, start: Position, target: Position, feed: float) -> None:
+        """Record the move about to be sent (for waiting on it and its timeout)."""
+
+    def move_to(
+        self,
+        x: float,
+        y: float,
+        theta: float | None = None,
+        *,
+        feed: float | None = None,
+        wait: bool = True,
+    ) -> Position:
+        """Move to (x, y[, θ]); see :meth:`Stage.move_to`. Refused before sending if outside."""
+        self.limits.check_move(x, y, theta, feed)
+        f = self.feed if feed is None else float(feed)
+        self._require_ready()
+        x, y = float(x), float(y)
+        th = None if theta is None else float(theta)
+        line = self.move_line(x, y, th, f)
+        try:
+            start = self._commanded or self.position()
+            target = Position(x, y, th if th is not None else start.theta)
+            self._queue_move(line, start, target, f)
+            self._command(line)
+            self._commanded = target
+            if not wait:
+                return target
+            return self._wait_complete(None)
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+
+    @abc.abstractmethod
+    def _wait_complete(self, timeout: float | None) -> Position:
+        """Wait for the pending move (no stop on error)."""
+
+    @abc.abstractmethod
+    def _abort(self, exc: BaseException) -> None:
+        """After an error or Ctrl-C in a move: stop the machine if the link still works."""
+
+    def wait_until_complete(self, timeout: float | None = None) -> Position:
+        """Block until the last move is complete and settled; return the read-back position."""
+        self._require_open()
+        try:
+            return self._wait_complete(timeout)
+        except BaseException as exc:
+            self._abort(exc)
+            raise

@@ -26,9 +26,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
-from drivers.base import Limits, Position, Stage, format_coordinate
+from drivers.base import Limits, Position, SerialStage
 from drivers.errors import (
     CommandError,
     LimitError,
@@ -167,7 +165,7 @@ DIALECTS: dict[str, GcodeDialect] = {
 }
 
 
-class GcodeStage(Stage):
+class GcodeStage(SerialStage):
     """A stage on a Marlin/Smoothieware-style controller.
 
     Parameters
@@ -230,11 +228,7 @@ class GcodeStage(Stage):
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise StageConfigError(f"GcodeStage option {name} must be > 0, got {v!r}")
         self.settle_s = float(settle_s)
-        self.feed = self.limits.max_feed if feed is None else float(feed)
-        try:
-            self.limits.check_move(self.limits.x[0], self.limits.y[0], feed=self.feed)
-        except LimitError as exc:
-            raise StageConfigError(f"GcodeStage option feed: {exc}") from None
+        self.feed = self._default_feed(feed)
         self.tolerance_mm = float(tolerance_mm)
         self.max_rate_mm_min = float(max_rate_mm_min)
         self.accel_mm_s2 = float(accel_mm_s2)
@@ -252,32 +246,20 @@ class GcodeStage(Stage):
         self._pending: tuple[str, float, Position] | None = None
 
     # ------------------------------------------------------------------ lifecycle
-    @property
-    def is_open(self) -> bool:
-        """True while the port is open."""
-        return self.transport.is_open
-
-    def open(self) -> None:
-        """Open the port, wait for the banner (if the dialect has one), send startup commands."""
-        if self.is_open:
-            return
-        self.transport.open()
-        try:
-            banner = self._re["banner_pattern"]
-            if banner is not None:
-                deadline = time.monotonic() + self.banner_timeout_s
-                while (remaining := deadline - time.monotonic()) > 0:
-                    line = self.transport.read_line(remaining)
-                    if line is not None and banner.search(line):
-                        break
-            self.transport.pending_lines()  # configuration echo after the banner
-            for c in self.dialect.startup_commands:
-                self._command(c)
-            self._needs_home = None
-            self._commanded = self.position()
-        except BaseException:
-            self.transport.close()
-            raise
+    def _startup(self) -> None:
+        """Wait for the banner (if the dialect has one), send the startup commands."""
+        banner = self._re["banner_pattern"]
+        if banner is not None:
+            deadline = time.monotonic() + self.banner_timeout_s
+            while (remaining := deadline - time.monotonic()) > 0:
+                line = self.transport.read_line(remaining)
+                if line is not None and banner.search(line):
+                    break
+        self.transport.pending_lines()  # configuration echo after the banner
+        for c in self.dialect.startup_commands:
+            self._command(c)
+        self._needs_home = None
+        self._commanded = self.position()
 
     def close(self) -> None:
         """Close the port."""
@@ -369,10 +351,6 @@ class GcodeStage(Stage):
         q = self.dialect.position_query
         return self._parse_position(self._command(q), q)
 
-    def _require_open(self) -> None:
-        if not self.is_open:
-            raise StageDisconnectedError(f"{self.url}: stage is not open (call open())")
-
     def home(self) -> Position:
         """Home (``G28``), send the startup commands, return the position."""
         self._require_open()
@@ -387,64 +365,22 @@ class GcodeStage(Stage):
             self._abort(exc)
             raise
 
-    def move_line(self, x: float, y: float, theta: float | None, feed: float) -> str:
-        """The G-code line of a move (after the limit check); never outside the limits."""
-        parts = [self.dialect.move_command, "X" + format_coordinate(x, *self.limits.x),
-                 "Y" + format_coordinate(y, *self.limits.y)]
-        if theta is not None and self.limits.theta is not None:
-            parts.append(self.theta_axis + format_coordinate(theta, *self.limits.theta))
-        parts.append("F" + format_coordinate(feed, 1e-3, self.limits.max_feed, decimals=3))
-        return " ".join(parts)
+    def _move_command(self) -> str:
+        return self.dialect.move_command
 
     def predict_move_s(self, start: Position, target: Position, feed: float) -> float:
         """Predicted motion time (s) with the configured rate and acceleration."""
-        d = [target.x - start.x, target.y - start.y]
-        if self.limits.theta is not None:
-            t0 = start.theta or 0.0
-            d.append((target.theta if target.theta is not None else t0) - t0)
-        n = len(d)
-        return move_profile(np.array(d), feed, [self.max_rate_mm_min] * n,
-                            [self.accel_mm_s2] * n).duration
+        d = self._deltas(start, target)
+        return move_profile(d, feed, [self.max_rate_mm_min] * len(d),
+                            [self.accel_mm_s2] * len(d)).duration
 
-    def move_to(
-        self,
-        x: float,
-        y: float,
-        theta: float | None = None,
-        *,
-        feed: float | None = None,
-        wait: bool = True,
-    ) -> Position:
-        """Move to (x, y[, θ]); see :meth:`Stage.move_to`. Refused before sending if outside."""
-        self.limits.check_move(x, y, theta, feed)
-        f = self.feed if feed is None else float(feed)
+    def _require_ready(self) -> None:
         self._require_open()
         if self._needs_home:
             raise StageResetError(f"{self.url}: {self._needs_home}; call home() first")
-        th = None if theta is None else float(theta)
-        line = self.move_line(float(x), float(y), th, f)
-        try:
-            start = self._commanded or self.position()
-            target = Position(float(x), float(y), th if th is not None else start.theta)
-            predicted = self.predict_move_s(start, target, f) * self.time_scale
-            self._pending = (line, predicted, target)
-            self._command(line)
-            self._commanded = target
-            if not wait:
-                return target
-            return self._wait_complete()
-        except BaseException as exc:
-            self._abort(exc)
-            raise
 
-    def wait_until_complete(self, timeout: float | None = None) -> Position:
-        """Block until the last move is complete and settled; return the read-back position."""
-        self._require_open()
-        try:
-            return self._wait_complete(timeout)
-        except BaseException as exc:
-            self._abort(exc)
-            raise
+    def _queue_move(self, line: str, start: Position, target: Position, feed: float) -> None:
+        self._pending = (line, self.predict_move_s(start, target, feed) * self.time_scale, target)
 
     def _wait_complete(self, timeout: float | None = None) -> Position:
         if self._pending is None:

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import Limits, Position, Stage, format_coordinate
+from drivers.base import Limits, Position, SerialStage
 from drivers.errors import (
     CommandError,
     LimitError,
@@ -70,7 +70,7 @@ def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
     return v
 
 
-class GrblStage(Stage):
+class GrblStage(SerialStage):
     """A stage driven by a GRBL 1.1 controller over a serial port (or any pyserial URL).
 
     Parameters
@@ -162,11 +162,7 @@ class GrblStage(Stage):
         self.limits = Limits.from_mapping(limits)
         self.url = url
         self.settle_s = _positive("settle_s", settle_s, allow_zero=True)
-        self.feed = self.limits.max_feed if feed is None else float(feed)
-        try:
-            self.limits.check_move(self.limits.x[0], self.limits.y[0], feed=self.feed)
-        except LimitError as exc:
-            raise StageConfigError(f"GrblStage option feed: {exc}") from None
+        self.feed = self._default_feed(feed)
         self.tolerance_mm = _positive("tolerance_mm", tolerance_mm)
         if not (isinstance(theta_axis, str) and len(theta_axis) == 1
                 and theta_axis.upper() in AXIS_ORDER[2:]):
@@ -220,28 +216,13 @@ class GrblStage(Stage):
         self._motion: tuple[str, float, float, Position] | None = None
 
     # ------------------------------------------------------------------ lifecycle
-    @property
-    def is_open(self) -> bool:
-        """True while the port is open."""
-        return self.transport.is_open
-
-    def open(self) -> None:
-        """Open the port, wait for the controller, read settings, unlock or home."""
-        if self.is_open:
-            return
-        self.transport.open()
-        try:
-            self._startup()
-        except BaseException:
-            self.transport.close()
-            raise
-
     def close(self) -> None:
         """Close the port (motion already queued in the controller continues)."""
         self._motion = None
         self.transport.close()
 
     def _startup(self) -> None:
+        """Wait for the controller, read settings, unlock or home (see :meth:`open`)."""
         self._wco = None
         self._alarm = None
         self._commanded = None
@@ -440,10 +421,6 @@ class GrblStage(Stage):
         return self._to_position(self._status())
 
     # ------------------------------------------------------------------ commands
-    def _require_open(self) -> None:
-        if not self.is_open:
-            raise StageDisconnectedError(f"{self.url}: stage is not open (call open())")
-
     def _require_ready(self) -> None:
         self._require_open()
         self._drain()
@@ -466,13 +443,7 @@ class GrblStage(Stage):
             self._drain()
             self._command("$H", timeout=self.home_timeout_s)
             self._motion = None
-            self._alarm = None
-            self._needs_home = False
-            for c in self.startup_commands:
-                self._command(c)
-            self._read_offsets()
-            self._commanded = self.position()
-            return self._commanded
+            return self._ready_after_unlock()
         except BaseException as exc:
             self._abort(exc)
             raise
@@ -484,6 +455,10 @@ class GrblStage(Stage):
         self._require_open()
         self._drain()
         self._command("$X")
+        return self._ready_after_unlock()
+
+    def _ready_after_unlock(self) -> Position:
+        """After ``$H`` or ``$X``: no alarm, startup commands, offsets, position."""
         self._alarm = None
         self._needs_home = False
         for c in self.startup_commands:
@@ -492,15 +467,8 @@ class GrblStage(Stage):
         self._commanded = self.position()
         return self._commanded
 
-    def move_line(self, x: float, y: float, theta: float | None, feed: float) -> str:
-        """The G-code line of a move (after the limit check); never outside the limits."""
-        parts = ["G53 G1" if self.coordinates == "machine" else "G1"]
-        parts.append("X" + format_coordinate(x, *self.limits.x))
-        parts.append("Y" + format_coordinate(y, *self.limits.y))
-        if theta is not None and self.limits.theta is not None:
-            parts.append(self.theta_axis + format_coordinate(theta, *self.limits.theta))
-        parts.append("F" + format_coordinate(feed, 1e-3, self.limits.max_feed, decimals=3))
-        return " ".join(parts)
+    def _move_command(self) -> str:
+        return "G53 G1" if self.coordinates == "machine" else "G1"
 
     def _rates(self) -> tuple[np.ndarray, np.ndarray]:
         def pick(override: Any, base: int, default: float) -> np.ndarray:
@@ -518,55 +486,16 @@ class GrblStage(Stage):
 
     def predict_move_s(self, start: Position, target: Position, feed: float) -> float:
         """Predicted pure motion time (controller seconds) from ``start`` to ``target``."""
-        d = [target.x - start.x, target.y - start.y]
-        if len(self._axes) > 2:
-            t0 = start.theta if start.theta is not None else 0.0
-            d.append((target.theta if target.theta is not None else t0) - t0)
         rate, acc = self._rates()
-        return move_profile(np.array(d), feed, rate, acc).duration
+        return move_profile(self._deltas(start, target), feed, rate, acc).duration
 
-    def move_to(
-        self,
-        x: float,
-        y: float,
-        theta: float | None = None,
-        *,
-        feed: float | None = None,
-        wait: bool = True,
-    ) -> Position:
-        """Move to (x, y[, θ]); see :meth:`Stage.move_to`. Refused before sending if outside."""
-        self.limits.check_move(x, y, theta, feed)
-        f = self.feed if feed is None else float(feed)
-        self._require_ready()
-        x, y = float(x), float(y)
-        th = None if theta is None else float(theta)
-        line = self.move_line(x, y, th, f)
-        try:
-            start = self._commanded or self.position()
-            target = Position(x, y, th if th is not None else start.theta)
-            predicted = self.predict_move_s(start, target, f)
-            t_start = time.monotonic()
-            if self._motion is not None:  # queued behind a move not waited for
-                _, t_prev, p_prev, _ = self._motion
-                t_start = max(t_start, t_prev + p_prev * self.time_scale)
-            self._motion = (line, t_start, predicted, target)
-            self._command(line)
-            self._commanded = target
-            if not wait:
-                return target
-            return self._wait_complete(None)
-        except BaseException as exc:
-            self._abort(exc)
-            raise
-
-    def wait_until_complete(self, timeout: float | None = None) -> Position:
-        """Block until the last move is complete and settled; return the read-back position."""
-        self._require_open()
-        try:
-            return self._wait_complete(timeout)
-        except BaseException as exc:
-            self._abort(exc)
-            raise
+    def _queue_move(self, line: str, start: Position, target: Position, feed: float) -> None:
+        predicted = self.predict_move_s(start, target, feed)
+        t_start = time.monotonic()
+        if self._motion is not None:  # queued behind a move not waited for
+            _, t_prev, p_prev, _ = self._motion
+            t_start = max(t_start, t_prev + p_prev * self.time_scale)
+        self._motion = (line, t_start, predicted, target)
 
     def _wait_complete(self, timeout: float | None) -> Position:
         if self._motion is None:

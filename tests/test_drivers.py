@@ -783,3 +783,8 @@ def test_a_second_ctrl_c_while_stopping_leaves_the_stage_refusing_moves_until_ho
             assert not any(line.startswith("G1") for line in sim.received_lines[n_lines:])
             stage.home()  # stops what the controller still holds, then homes
             assert stage.move_to(2.0, 3.0).distance_to(Position(2.0, 3.0, 0.0)) <= 0.005
+
+
+def test_a_feed_option_that_is_not_a_number_is_a_config_error() -> None:
+    with pytest.raises(StageConfigError, match=r"GrblStage option feed: feed='fast'"):
+        GrblStage("sim://x", limits=LIMITS, feed="fast")  # type: ignore[arg-type]
