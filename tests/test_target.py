@@ -42,6 +42,21 @@ def test_vector_formats_carry_the_label(tmp_path):
     assert pdf.read_bytes().startswith(b"%PDF")
 
 
+def test_vector_targets_have_the_exact_physical_size(tmp_path):
+    import re
+
+    svg = write_target(tmp_path / "t.svg", tag_id=0, size_mm=20.0).read_text()
+    # the first patch after the page background is the black square, in points
+    square = svg[svg.index('id="patch_2"'):]
+    xy = np.array(re.findall(r"[ML] ([\d.]+) ([\d.]+)", square[: square.index("z")]), float)
+    side_pt = xy.max(axis=0) - xy.min(axis=0)
+    np.testing.assert_allclose(side_pt / 72 * 25.4, [20.0, 20.0], atol=1e-4)
+    page = re.search(r'width="([\d.]+)pt" height="([\d.]+)pt"', svg).groups()
+    pdf = write_target(tmp_path / "t.pdf", tag_id=0, size_mm=20.0).read_bytes()
+    box = re.search(rb"/MediaBox \[ 0 0 ([\d.]+) ([\d.]+) \]", pdf).groups()
+    np.testing.assert_allclose(np.array(box, float), np.array(page, float), atol=1e-3)
+
+
 def test_target_errors(tmp_path):
     with pytest.raises(InvalidInputError, match=r"unsupported format '\.jpg'"):
         write_target(tmp_path / "t.jpg")
