@@ -654,7 +654,7 @@ def _summary(cal: Calibration) -> str:
          f"{_fmt(res.get('loo_max_mm'), 1000, 3)} µm"),
         ("config", f"{cell.get('config_file') or '—'} (sha256 "
          f"{str(cell.get('config_sha256') or '—')[:12]}…)"),
-        ("calibration file", str(cal.path) if cal.path else "—"),
+        ("calibration file", str(cal.path.resolve()) if cal.path else "—"),
     ]
     sc = d.get("scale_check")
     if sc:

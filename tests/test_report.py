@@ -439,3 +439,10 @@ def test_a_malformed_calibration_is_an_error_naming_the_file(session, tmp_path, 
     assert main(["report", str(p)]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"calib report: error: {p}: ") and "Traceback" not in err
+
+
+def test_the_summary_names_the_calibration_by_absolute_path(session, monkeypatch):
+    monkeypatch.chdir(session.parent)
+    text = write_report(session.name, session.parent / "rel.html").read_text(encoding="utf-8")
+    assert (f"<td>calibration file</td><td>{html.escape(str(session / 'calibration.json'))}"
+            "</td>") in text
