@@ -386,8 +386,14 @@ def _theta_group(obs: Sequence[Observation]) -> list[int]:
     return best
 
 
+#: |θ| up to this (degrees) counts as θ = 0: the last digit of a controller's report
+#: (GRBL prints 3 decimals) or an encoder's read-back jitter must not take a grid point
+#: out of the xy fit. 0.001° moves a mark 10 mm off the axis by 0.17 µm.
+THETA_ZERO_TOL_DEG = 1e-3
+
+
 def _is_rotated(o: Observation) -> bool:
-    return o.theta is not None and abs(o.theta) > 1e-9
+    return o.theta is not None and abs(o.theta) > THETA_ZERO_TOL_DEG
 
 
 def _grid_sigma(result: Any, size: tuple[int, int] | None, n: int = 9) -> dict[str, Any] | None:
@@ -1133,7 +1139,7 @@ class _RunningFit:
         from calib.fit import fit
 
         th = r.readback.get("theta")
-        if not r.ok or (th is not None and abs(th) > 1e-9):
+        if not r.ok or (th is not None and abs(th) > THETA_ZERO_TOL_DEG):
             return None, None
         self.pix.append(np.asarray(r.center, dtype=float))
         self.stage.append(np.array([r.readback["x"], r.readback["y"]], dtype=float))

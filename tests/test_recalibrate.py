@@ -228,3 +228,18 @@ def test_read_back_jitter_does_not_split_the_theta_points(tmp_path: Path) -> Non
     (f / "poses.csv").write_text("\n".join(lines) + "\n")
     rc = recalibrate(f, tag_id=3).solution.data["rotation_centre"]
     assert rc is not None and rc["n_points"] == 4
+
+
+def test_theta_read_back_in_its_last_digit_keeps_the_grid_points_in_the_fit(
+    tmp_path: Path
+) -> None:
+    f = tmp_path / "rec"
+    record_folder(f, theta=[-60.0, -30.0, 30.0, 60.0], extras=False)
+    lines = (f / "poses.csv").read_text().splitlines()
+    last = iter(["0.001", "-0.001"] * 10)
+    lines = [ln[:-2] + "," + next(last) if ln.endswith(",0") else ln for ln in lines]
+    assert sum(ln.endswith("0.001") for ln in lines) == 12
+    (f / "poses.csv").write_text("\n".join(lines) + "\n")
+    res = recalibrate(f, tag_id=3)
+    assert res.solution.result.n_points == 12
+    within_4_sigma(res.solution.result, TRUTH)
