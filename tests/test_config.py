@@ -273,3 +273,30 @@ def test_toml_syntax_error_names_line_and_column(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=rf"{re.escape(str(path))}: TOML syntax error: "
                                           rf".*\(at line {line}, column 11\)"):
         load_config(path)
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "key", "where"),
+    [
+        ("[cell]", "colour = 1\n[cell]", "colour", "the top level"),
+        ('name = "sim"', 'name = "sim"\nnmae = 1', "cell.nmae", "[cell]"),
+        ("home = false", "home = false\nhoming = true", "stage.homing", "[stage]"),
+        ("max_feed_mm_min = 6000.0", "max_feed_mm_min = 6000.0\nz = [0, 1]",
+         "stage.limits.z", "[stage.limits]"),
+        ('id = "sim-1280x1024"', 'id = "sim-1280x1024"\nfps = 30', "camera.fps", "[camera]"),
+        ("size_mm = 2.0", "size_mm = 2.0\nsize = 2.0", "mark.size", "[mark]"),
+        ('mode = "fixed_camera"', 'mode = "fixed_camera"\nflip = true', "mount.flip", "[mount]"),
+        ("nx = 5", "nx = 5\nn = 5", "pattern.n", "[pattern]"),
+        ('model = "auto"', 'model = "auto"\nloss = "huber"', "fit.loss", "[fit]"),
+        ("max_rms_mm = 0.005", "max_rms_mm = 0.005\nrms = 1", "tolerances.rms",
+         "[tolerances]"),
+        ('folder = "runs"', 'folder = "runs"\nformat = "json"', "output.format", "[output]"),
+        ("seed = 0\nwidth", "seed = 0\nnoise = 1\nwidth", "sim.noise", "[sim]"),
+        ("mirrored = true", "mirrored = true\nskew = 0", "sim.truth.skew", "[sim.truth]"),
+    ],
+)
+def test_unknown_key_at_every_level_is_named_with_its_table(old: str, new: str, key: str,
+                                                            where: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_config(_sim_with(old, new), path="sim.toml")
+    assert f"sim.toml: `{key}`: unknown key in {where} (known keys: " in str(info.value)
