@@ -32,7 +32,8 @@ How each is solved (all vectorised over points):
   Gram matrix (one Gauss–Newton step usually converges from the DLT), or
   :func:`scipy.optimize.least_squares` when a robust ``loss`` is asked for.
 * robust losses (any model): :func:`scipy.optimize.least_squares` with that loss,
-  from the closed form.
+  from the closed form (through a soft_l1 fit first for huber, cauchy and arctan,
+  where trf otherwise stalls or finds a local minimum).
 * RANSAC (``ransac=``): MSAC over minimal samples (unweighted), then the model is
   refitted (with the weights) on the inliers until the inlier set is stable.
 
@@ -44,9 +45,11 @@ to first order for rigid and similarity maps (which keep it isotropic).
 Uncertainty: ``cov = s² (Jᵀ W J)⁻¹`` with ``s² = Σ wᵢ|rᵢ|² / (2n - k)``, J the
 analytic Jacobian of the mapped points with respect to the model parameters at
 the solution (``JᵀWJ`` from moment sums for the closed forms and the homography,
-so no 2N×k matrix is formed). With a robust loss, W includes the IRLS weights
-ρ'(r²) (an approximation). Derived parameters (x, y, θ, λ of an affine or
-projective fit) get their 1σ by the delta method.
+so no 2N×k matrix is formed). With a robust loss it is the M-estimator's sandwich
+``A⁻¹BA⁻¹·2n/dof`` (A from the loss curvature ψ', B from ψ²), so an outlier the loss
+discounts does not inflate the σ (checked by Monte Carlo in the tests). Derived
+parameters (x, y, θ, λ of an affine or projective fit) get their 1σ by the delta
+method.
 
 Leave-one-out prediction errors are computed on first access (lazily), so a
 10⁶-pair fit does not pay for them: exactly by down-dating the closed-form sums
@@ -504,6 +507,54 @@ def _loss_weights(loss: str, r: FloatArray, f_scale: float) -> FloatArray:
     return np.ones_like(r)
 
 
+def _loss_curvature(loss: str, z: FloatArray) -> FloatArray:
+    """ψ'(r)/1 = ρ'(z) + 2zρ''(z) at z = (r/f)², the M-estimator's curvature weight."""
+    if loss == "huber":
+        return np.where(z <= 1.0, 1.0, 0.0)
+    if loss == "soft_l1":
+        return (1.0 + z) ** -1.5
+    if loss == "cauchy":
+        return (1.0 - z) / (1.0 + z) ** 2
+    if loss == "arctan":
+        return (1.0 - 3.0 * z * z) / (1.0 + z * z) ** 2
+    return np.ones_like(z)
+
+
+def _robust_cov(
+    model: str,
+    est: _Estimate,
+    fixed_scale: float | None,
+    s_in: FloatArray,
+    r_in: FloatArray,
+    w_in: FloatArray | None,
+    loss: str,
+    f_scale: float,
+    dof: int,
+) -> tuple[FloatArray, float]:
+    """Sandwich covariance ``A⁻¹ B A⁻¹ · 2n/dof`` of an M-estimate, and its effective s².
+
+    ``A = Σ ψ'(eᵢ) JᵢᵀJᵢ`` and ``B = Σ ψ(eᵢ)² JᵢᵀJᵢ`` over the whitened residual
+    components ``e = √w r`` (ψ' clipped at 0 for the redescending losses). With
+    ``s² = Σψ²/dof`` instead, an outlier the loss has already discounted would still
+    inflate every σ (a 0.5 mm outlier among 2 µm pairs: ×3 for soft_l1).
+    """
+    k = len(_NATIVE[model])
+    n = s_in.shape[0]
+    if dof <= 0:
+        return np.full((k, k), np.nan), math.nan
+    sw = np.ones(n) if w_in is None else np.sqrt(w_in)
+    e = (r_in * sw[:, None]).T.ravel()  # (2n,), x components first as in _jac_cols
+    g = _jac_cols(model, est.p, est.mirrored, fixed_scale, s_in).reshape(k, -1) * np.tile(sw, 2)
+    z = (e / f_scale) ** 2
+    psi = _loss_weights(loss, e, f_scale) * e
+    dpsi = np.clip(_loss_curvature(loss, z), 0.0, None)
+    a_inv = _safe_inv_psd((g * dpsi) @ g.T)
+    cov = a_inv @ ((g * psi * psi) @ g.T) @ a_inv * (2 * n / dof)
+    mean_dpsi = float(np.mean(dpsi))
+    s2 = float(psi @ psi) / dof / mean_dpsi**2 if mean_dpsi > 0 else math.nan
+    return cov, s2
+
+
 def _robust_cost(loss: str, r: FloatArray, f_scale: float) -> float:
     z = (r / f_scale) ** 2
     if loss == "huber":
@@ -558,6 +609,10 @@ def _refine(
     kw: dict[str, Any] = {"method": method, "x_scale": "jac"}
     if method == "trf":
         kw.update(loss=loss, f_scale=f_scale)
+    if loss in ("huber", "cauchy", "arctan"):
+        # from a start the outliers pulled away, trf stalls with these losses (seen: a
+        # similarity 0.08° off at 1.5-4× the cost of the truth); soft_l1 first
+        p0 = least_squares(res, p0, jac=jac, **{**kw, "loss": "soft_l1"}).x
     out = least_squares(res, p0, jac=jac, **kw)
     return out.x
 
@@ -1282,6 +1337,8 @@ def _build_result(
         else:
             jtj = (g * comp_w.T.reshape(1, -1)) @ g.T
     cov = (est.cov_unscaled if jtj is None else _safe_inv_psd(jtj)) * s2
+    if loss != "linear":
+        cov, s2 = _robust_cov(model, est, fixed_scale, s_in, r_in, w_in, loss, f_scale, dof)
 
     # parameters and 1σ
     native = dict(zip(_NATIVE[model], est.p.tolist(), strict=True))

@@ -347,6 +347,39 @@ def test_one_sigma_from_covariance_matches_monte_carlo_scatter(model):
     assert 0.8 < corner_ratio < 1.25
 
 
+def _outlier_trials(n_trials, seed):
+    """Pairs with 3 µm noise and one 0.5 mm outlier at a random pair, per trial."""
+    rng = np.random.default_rng(seed)
+    t = truth("similarity", mirrored=True)
+    src = grid()
+    for _ in range(n_trials):
+        dst = t.apply(src) + rng.normal(0, 0.003, src.shape)
+        dst[rng.integers(len(src))] += rng.normal(0, 0.5, 2)
+        yield t, src, dst
+
+
+@pytest.mark.parametrize("loss", ["soft_l1", "huber", "cauchy"])
+def test_robust_one_sigma_matches_monte_carlo_scatter_despite_an_outlier(loss):
+    # s² = Σρ'r²/dof let the discounted outlier inflate every σ about 3×
+    est, pred = [], []
+    for _, src, dst in _outlier_trials(100, 26):
+        r = fit(src, dst, loss=loss)
+        est.append([r.params["x"], r.params["theta_deg"], r.params["scale"]])
+        pred.append([r.sigma["x"], r.sigma["theta_deg"], r.sigma["scale"]])
+    ratios = np.std(np.array(est), axis=0, ddof=1) / np.mean(pred, axis=0)
+    assert np.all((ratios > 0.8) & (ratios < 1.25)), ratios
+
+
+@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+def test_robust_refinement_does_not_stall_short_of_the_optimum(loss):
+    # trials 229 and 252 of this seed: trf stopped 0.08-0.1° off, at 1.5-4× the cost
+    trials = list(_outlier_trials(253, 1))
+    for i in (229, 252):
+        t, src, dst = trials[i]
+        r = fit(src, dst, loss=loss)
+        assert abs(r.params["theta_deg"] - t.theta_deg) < 0.02
+
+
 def test_predicted_sigma_is_smallest_at_the_centroid_and_grows_outwards():
     rng = np.random.default_rng(13)
     src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.002, rng)
