@@ -487,6 +487,10 @@ def _inside(ctx: _Ctx, key: str, rng: tuple[float, float], lim: tuple[float, flo
 
 
 def _cross_check(ctx: _Ctx, cfg: Config) -> None:
+    name = cfg.cell.name
+    if not name.strip() or any(c in name for c in '/\\:') or name.startswith("."):
+        raise ctx.fail("cell.name", "expected a non-empty name without /, \\, : or a leading "
+                       f"dot (it names the session folders), got {name!r}")
     lim = cfg.stage.limits
     p = cfg.pattern
     _inside(ctx, "pattern.x", p.x, lim.x, "stage.limits.x")

@@ -300,3 +300,9 @@ def test_unknown_key_at_every_level_is_named_with_its_table(old: str, new: str, 
     with pytest.raises(ConfigError) as info:
         parse_config(_sim_with(old, new), path="sim.toml")
     assert f"sim.toml: `{key}`: unknown key in {where} (known keys: " in str(info.value)
+
+
+@pytest.mark.parametrize("name", ["a/b", "", "..", "c:1"])
+def test_cell_name_that_cannot_name_a_session_folder_is_refused(name: str) -> None:
+    with pytest.raises(ConfigError, match=r"sim.toml: `cell.name`: expected a non-empty name"):
+        parse_config(_sim_with('name = "sim"', f'name = "{name}"'), path="sim.toml")
