@@ -318,6 +318,19 @@ def test_resume_with_another_configuration_is_refused(tmp_path: Path, reference,
         capsys.readouterr().err)
 
 
+def test_resume_of_a_folder_that_is_not_a_session_and_out_with_resume_are_errors(
+    tmp_path: Path, capsys
+) -> None:
+    (tmp_path / "photos").mkdir()
+    (tmp_path / "photos" / "poses.csv").write_text("image,x,y\na.png,1,2\n")
+    assert main(["session", "--resume", str(tmp_path / "photos"), "-q"]) == 2
+    assert "photos: not a session folder (no session.json)" in capsys.readouterr().err
+    assert main(["session", "--resume", str(tmp_path / "photos"), "--out",
+                 str(tmp_path / "x"), "-q"]) == 2
+    assert "do not pass --out with it" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "photos").iterdir()) == ["poses.csv"]
+
+
 def test_resume_of_a_folder_whose_config_toml_was_edited_is_refused(
     tmp_path: Path, reference, capsys
 ) -> None:
