@@ -77,7 +77,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calib import mount as _mount
-from calib.errors import CalibrationFileError, FrameMismatchError, InvalidInputError
+from calib.errors import (
+    CalibrationFileError,
+    FrameMismatchError,
+    InvalidInputError,
+    UnknownFrameError,
+)
 from calib.frames import FrameGraph
 from calib.transform import Points, Transform2D, as_xy
 
@@ -362,8 +367,26 @@ class Calibration:
         return c + (p - c) @ r.T
 
     def transform_between(self, target: str, source: str) -> Transform2D:
-        """``target_T_source`` through the frame graph (pixel, stage/head, your frames)."""
-        return self.frames.get(target, source)
+        """``target_T_source`` through the frame graph (pixel, stage/head, your frames).
+
+        Raises
+        ------
+        UnknownFrameError
+            A frame not in the graph. For camera_on_stage, ``stage`` is there only once
+            you add ``stage_T_head`` for a stage position (the head moves with it).
+        """
+        try:
+            return self.frames.get(target, source)
+        except UnknownFrameError as exc:
+            if (self.mount_mode == "camera_on_stage" and "stage" in (target, source)
+                    and "stage" not in self.frames):
+                raise UnknownFrameError(
+                    f"{exc}; with the camera on the stage the head frame moves with the "
+                    "carriage: add stage_T_head for the stage position s first, "
+                    "cal.frames.add(Transform2D.from_xytheta(sx, sy, 0, target=\"stage\", "
+                    "source=\"head\"), replace=True), or use pixel_to_stage(uv, stage_xy=s)"
+                ) from None
+            raise
 
     def predict_sigma(self, uv: ArrayLike) -> NDArray[np.float64]:
         """Predicted 1σ position error (mm) of the map at pixel positions.

@@ -421,3 +421,16 @@ def test_without_hard_links_the_previous_calibration_is_copied(tmp_path: Path, s
     backup = write_calibration(p, {**solution.data, "created": "2030-01-01T00:00:00+00:00"})
     assert backup is not None and backup.read_bytes() == first
     assert json.loads(p.read_text())["created"].startswith("2030")
+
+
+def test_camera_on_stage_graph_reaches_stage_once_stage_T_head_is_added() -> None:
+    from calib.errors import UnknownFrameError
+
+    cal = _head_calibration()
+    with pytest.raises(UnknownFrameError, match=r"unknown frame 'stage'.*add stage_T_head"):
+        cal.transform_between("stage", "pixel")
+    s = np.array([148.0, 101.0])
+    cal.frames.add(Transform2D.from_xytheta(*s, 0.0, target="stage", source="head"))
+    uv = np.array([[640.0, 512.0], [10.0, 20.0]])
+    np.testing.assert_allclose(cal.transform_between("stage", "pixel").apply(uv),
+                               cal.pixel_to_stage(uv, stage_xy=s), atol=1e-12)
