@@ -262,6 +262,11 @@ def _safe_inv_psd(jtj: FloatArray) -> FloatArray:
 
 
 # =============================================================================== validation
+def _a(model: str) -> str:
+    """'a rigid' / 'an affine': the article for a model name."""
+    return f"{'an' if model[0] in 'aeiou' else 'a'} {model}"
+
+
 def _check_geometry(model: str, mo: _Moments, mirror: MirrorOption) -> None:
     """Raise DegenerateGeometryError when the points cannot determine the model."""
     for name, cov, c in (("source", mo.cpp, mo.pbar), ("target", mo.cqq, mo.qbar)):
@@ -270,13 +275,13 @@ def _check_geometry(model: str, mo: _Moments, mirror: MirrorOption) -> None:
         if ev[1] <= (1e-9 * mag) ** 2:
             raise DegenerateGeometryError(
                 f"{name} points are coincident (spread {math.sqrt(max(ev[1], 0.0)):.3g}): "
-                f"a {model} fit needs points spread over the field"
+                f"{_a(model)} fit needs points spread over the field"
             )
         collinear = ev[0] <= 1e-10 * ev[1]
         needs_area = model in ("anisotropic", "affine", "projective")
         if collinear and needs_area:
             raise DegenerateGeometryError(
-                f"{name} points are collinear: a {model} fit needs at least "
+                f"{name} points are collinear: {_a(model)} fit needs at least "
                 f"{MIN_PAIRS[model]} points not on one line"
             )
         if collinear and mirror == "auto" and name == "source" and model in _HANDED:
@@ -321,7 +326,10 @@ def _validate(
         )
     w = None
     if weights is not None:
-        w = np.asarray(weights, dtype=np.float64)
+        try:
+            w = np.asarray(weights, dtype=np.float64)
+        except (ValueError, TypeError) as exc:
+            raise InvalidInputError(f"weights must be numbers, one per pair: {exc}") from None
         if w.shape != (src.shape[0],):
             raise InvalidInputError(
                 f"weights must have shape ({src.shape[0]},) (one per pair), got {w.shape}"
@@ -1497,6 +1505,8 @@ def fit(
     src, dst, w = _validate(source_pts, target_pts, model, mirror, scale, weights, loss)
     n = src.shape[0]
     fixed_scale = float(scale) if scale is not None else None
+    if f_scale is not None and not (np.isfinite(f_scale) and f_scale > 0):
+        raise InvalidInputError(f"f_scale must be a positive number, got {f_scale!r}")
     if ransac is not None:
         if not (np.isfinite(ransac) and ransac > 0):
             raise InvalidInputError(f"ransac threshold must be positive, got {ransac!r}")

@@ -68,7 +68,12 @@ def as_xy(points: ArrayLike, what: str = "points") -> tuple[FloatArray, bool]:
     InvalidInputError
         Wrong shape, or NaN/inf values.
     """
-    arr = np.asarray(points, dtype=np.float64)
+    try:
+        arr = np.asarray(points, dtype=np.float64)
+    except (ValueError, TypeError) as exc:  # ragged lists, strings, None
+        raise InvalidInputError(
+            f"{what} must be numbers of shape (2,) or (N, 2): {exc}"
+        ) from None
     single = arr.shape == (2,)
     if single:
         arr = arr.reshape(1, 2)

@@ -690,6 +690,12 @@ def test_different_lengths_are_rejected():
         fit(grid(3), grid(3)[:8])
 
 
+@pytest.mark.parametrize("bad", [[[1.0, 2.0], [3.0]], [["1", "x"], ["2", "3"]], None])
+def test_ragged_or_non_numeric_points_are_invalid_input(bad):
+    with pytest.raises(InvalidInputError, match="source points must"):
+        fit(bad, [[1.0, 2.0], [3.0, 4.0]])
+
+
 def test_wrong_shape_is_rejected():
     with pytest.raises(InvalidInputError, match=r"source points must have shape"):
         fit(np.zeros((5, 3)), np.zeros((5, 2)))
@@ -708,6 +714,9 @@ def test_wrong_shape_is_rejected():
         ({"weights": np.ones(3)}, r"weights must have shape \(9,\)"),
         ({"weights": -np.ones(9)}, "finite and >= 0"),
         ({"weights": np.zeros(9)}, "all zero"),
+        ({"weights": ["a"] * 9}, "weights must be numbers"),
+        ({"loss": "soft_l1", "f_scale": -1.0}, "f_scale must be a positive number"),
+        ({"loss": "huber", "f_scale": float("nan")}, "f_scale must be a positive number"),
     ],
 )
 def test_bad_options_raise_invalid_input(kwargs, match):

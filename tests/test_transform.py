@@ -149,6 +149,15 @@ def test_apply_keeps_single_point_shape_and_rejects_bad_shapes():
         t.apply([[0.0, np.inf]])
 
 
+@pytest.mark.parametrize("bad", [[[0.0, 1.0], [2.0]], ["a", "b"], [[0.0, "x"]]])
+def test_ragged_or_non_numeric_points_raise_invalid_input(bad):
+    t = Transform2D.from_xytheta(1, 2, 0, target="a", source="b")
+    with pytest.raises(InvalidInputError, match=r"points must be numbers of shape"):
+        t.apply(bad)
+    with pytest.raises(InvalidInputError, match=r"points must be numbers of shape"):
+        Points(bad, "b")
+
+
 def test_mirrored_transform_reports_its_rotation_not_a_flip_disguised_as_one():
     t = Transform2D.from_xytheta(0, 0, 30.0, target="stage", source="pixel", mirrored=True)
     assert t.mirrored
