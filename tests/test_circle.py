@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from calib.circle import fit_circle
 from calib.errors import DegenerateGeometryError, InsufficientDataError, InvalidInputError
@@ -109,3 +111,22 @@ def test_to_dict_is_json_friendly():
     d = fit_circle(arc(0.0, 90.0, 3, 0.0)).to_dict()
     json.dumps(d, allow_nan=False)
     assert d["sigma_radius"] is None and d["n_points"] == 3
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    cx=st.floats(-1e3, 1e3),
+    cy=st.floats(-1e3, 1e3),
+    radius=st.floats(1.0, 500.0),
+    start=st.floats(-180.0, 180.0),
+    span=st.floats(40.0, 350.0),
+    n=st.integers(3, 30),
+)
+def test_exact_points_on_any_arc_give_the_exact_circle(cx, cy, radius, start, span, n):
+    ang = np.radians(start + np.linspace(0.0, span, n))
+    pts = np.column_stack([cx + radius * np.cos(ang), cy + radius * np.sin(ang)])
+    c = fit_circle(pts)
+    tol = 1e-6 * (radius + abs(cx) + abs(cy))
+    np.testing.assert_allclose(c.center, [cx, cy], atol=tol)
+    assert c.radius == pytest.approx(radius, abs=tol)
+    assert c.inliers.all()

@@ -210,6 +210,48 @@ def test_fit_is_invariant_to_a_similarity_of_the_source(params, model):
     )
 
 
+@settings(max_examples=25, deadline=None)
+@given(
+    params=transforms, model=st.sampled_from(["similarity", "anisotropic", "affine", "projective"])
+)
+def test_fit_is_equivariant_to_a_similarity_of_the_target(params, model):
+    """fit(p, S(q)) = S ∘ fit(p, q): residuals in target units scale uniformly under S."""
+    rng = np.random.default_rng(27)
+    t = truth(model, mirrored=True)
+    src, dst = noisy_pairs(t, 0.002, rng)
+    x, y, th, lam, _, mir = params
+    s = Transform2D.from_xytheta(x, y, th, target="stage", source="stage", scale=lam, mirrored=mir)
+    direct = fit(src, dst, model)
+    moved = fit(src, s.apply(dst), model)
+    assert moved.mirrored == (direct.mirrored != mir)
+    np.testing.assert_allclose(
+        moved.transform.apply(grid(5)), s.apply(direct.transform.apply(grid(5))),
+        atol=1e-7 * lam * 30.0, rtol=0,
+    )  # fmt: skip
+    assert moved.rms == pytest.approx(lam * direct.rms, rel=1e-6)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    params=transforms,
+    n=st.integers(4, 12),
+    seed=st.integers(0, 2**31 - 1),
+    model=st.sampled_from(["similarity", "anisotropic"]),
+)
+def test_mirror_auto_gives_the_true_handedness_or_says_it_is_weak(params, n, seed, model):
+    """A mirrored (or not) camera never comes back silently as a rotation of the other."""
+    rng = np.random.default_rng(seed)
+    t = _make(params, "similarity" if model == "similarity" else "anisotropic")
+    src = rng.uniform([0, 0], FOV, (n, 2))
+    extent = float(np.ptp(t.apply(src), axis=0).max())
+    dst = t.apply(src) + rng.normal(0, 1e-4 * extent, src.shape)
+    try:
+        r = fit(src, dst, model, source="a", target="b")
+    except DegenerateGeometryError:
+        return
+    assert r.mirrored == t.mirrored or any("weakly determined" in w for w in r.warnings)
+
+
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_fit_does_not_depend_on_the_order_of_the_pairs(seed):
