@@ -290,8 +290,13 @@ class Transform2D:
 
     @property
     def mirrored(self) -> bool:
-        """True when the transform flips handedness (linear determinant < 0)."""
-        return bool(np.linalg.det(self.linear) < 0)
+        """True when the transform flips handedness (determinant < 0).
+
+        For a homography the local Jacobian at a point with ``w > 0`` has the sign of
+        ``det(H)`` (``w`` = 1 at the source origin), not of the linear block, which a
+        large translation times the tilt row can flip: use the whole matrix.
+        """
+        return bool(np.linalg.det(self._m) < 0)
 
     def _unmirrored_linear(self) -> FloatArray:
         a = self.linear

@@ -167,6 +167,21 @@ def test_mirrored_transform_reports_its_rotation_not_a_flip_disguised_as_one():
     np.testing.assert_allclose(t.apply([0.0, 1.0]), [0.5, -math.cos(math.pi / 6)])
 
 
+def test_handedness_of_a_homography_is_that_of_its_local_jacobian():
+    # tilt row times a large translation flips the sign of the linear block alone
+    m = np.array([[0.02, 0.0, 0.0], [0.0, 0.02, -300.0], [0.0, 3e-6, 1.0]])
+    t = Transform2D(m, "stage", "pixel")
+    tri = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])  # right-handed, near the origin
+    def orientation(p):  # z of (b - a) x (c - a)
+        (ax, ay), (bx, by), (cx, cy) = p
+        return (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+
+    assert (orientation(t.apply(tri)) < 0) == t.mirrored
+    shifted = Transform2D.from_xytheta(0, -312, 0, target="s2", source="stage", scale=0.03) @ t
+    assert np.linalg.det(shifted.linear) < 0  # the linear block alone says "mirrored"
+    assert orientation(shifted.apply(tri)) > 0 and not shifted.mirrored
+
+
 def test_compose_chain_and_empty_chain():
     a_T_b = Transform2D.from_xytheta(1, 0, 0, target="a", source="b")
     b_T_c = Transform2D.from_xytheta(1, 0, 0, target="b", source="c")
