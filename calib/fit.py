@@ -1564,7 +1564,45 @@ def fit(
     )
     if ransac is not None:
         _warn_beyond_threshold(result, float(ransac))
+        _warn_second_consensus(result, src, dst, float(ransac), mirror, fixed_scale, seed)
     return result
+
+
+_SECOND_SET = "form a second consistent set"
+
+
+def _warn_second_consensus(
+    result: FitResult,
+    src: FloatArray,
+    dst: FloatArray,
+    threshold: float,
+    mirror: MirrorOption,
+    fixed_scale: float | None,
+    seed: int | None,
+) -> None:
+    """Warn when the rejected pairs agree among themselves (lost steps, a moved mark).
+
+    RANSAC keeps the larger consistent set; if the rejected pairs hold another one of
+    at least half its size, the data cannot say which is right.
+    """
+    model = result.model
+    rej = result.rejected
+    need = MIN_PAIRS[model] + 1
+    n_in = int(result.inliers.sum())
+    if rej.size < max(need, n_in // 2):
+        return
+    mask = _msac(model, src[rej], dst[rej], threshold, mirror, fixed_scale, seed)
+    k = int(mask.sum())
+    if k < need or 2 * k < n_in:
+        return
+    second = rej[mask]
+    offset = np.median(result.residuals[second], axis=0)
+    result.warnings.append(
+        f"the rejected pairs {second[:10].tolist()}{' ...' if k > 10 else ''} {_SECOND_SET} "
+        f"({k} pairs vs {n_in} inliers, offset by {float(np.hypot(*offset)):.3g} target "
+        "units from the fit): lost steps or a moved mark? RANSAC kept the other set; "
+        "check which one is right"
+    )
 
 
 def _warn_beyond_threshold(result: FitResult, threshold: float) -> None:
@@ -1677,6 +1715,7 @@ def compare_models(
         # good pairs with shifted ones as large as the true one; a simpler model cannot)
         errors = []
         best_n = -1
+        consensus_warnings: list[str] = []
         for gm in models:
             try:
                 cand = fit(
@@ -1694,6 +1733,7 @@ def compare_models(
             if int(cand.inliers.sum()) > best_n:
                 best_n = int(cand.inliers.sum())
                 keep = cand.inliers
+                consensus_warnings = [w for w in cand.warnings if _SECOND_SET in w]
         if best_n < 0:
             raise errors[0]
     results: dict[str, FitResult] = {}
@@ -1714,6 +1754,7 @@ def compare_models(
         res = _expand(r_kept, src, dst, keep) if ransac is not None else r_kept
         if ransac is not None:
             _warn_beyond_threshold(res, float(ransac))
+            res.warnings.extend(consensus_warnings)
         results[m] = res
         nobs = 2 * kept.size
         k = len(_NATIVE[m])

@@ -345,6 +345,25 @@ def test_ransac_inliers_beyond_the_threshold_after_the_refit_are_warned_about():
     assert cases > 0
 
 
+def test_ransac_warns_when_the_rejected_pairs_are_a_second_consistent_set():
+    # lost steps: the last 5 of 10 stage positions are 5 mm off; either half fits
+    rng = np.random.default_rng(3)
+    t = truth("similarity", mirrored=True)
+    src = rng.uniform([40, 40], [1240, 984], (10, 2))
+    dst = t.apply(src) + rng.normal(0, 0.002, src.shape)
+    dst[5:] += [4.0, -3.0]
+    r = fit(src, dst, ransac=0.05)
+    second = [w for w in r.warnings if "second consistent set" in w]
+    assert len(second) == 1 and "offset by 5 target units" in second[0]
+    cmp = compare_models(src, dst, ransac=0.05)
+    assert any("second consistent set" in w for w in cmp.results[cmp.recommended].warnings)
+    # as many outliers, each off in its own direction, are not a consistent set
+    dst[5:] = t.apply(src[5:]) + rng.uniform(-5.0, 5.0, (5, 2))
+    r = fit(src, dst, ransac=0.05)
+    assert r.rejected.tolist() == [5, 6, 7, 8, 9]
+    assert not any("second consistent" in w for w in r.warnings)
+
+
 def test_ransac_is_deterministic_with_a_seed():
     rng = np.random.default_rng(10)
     src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.002, rng)
