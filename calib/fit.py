@@ -990,7 +990,9 @@ class FitResult:
     n_points, n_rejected, dof : int
         Number of pairs, of rejected pairs, and degrees of freedom ``2n - k``.
     sigma0 : float
-        Residual standard deviation per coordinate, ``sqrt(Σw|r|² / dof)``.
+        Residual standard deviation per coordinate, ``sqrt(Σw|r|² / dof)``; with a
+        robust loss the M-estimator's ``sqrt(Σψ² / dof) / mean(ψ')`` (outliers
+        discounted, the scale its covariance uses).
     warnings : list of str
         Things worth knowing (weak handedness decision, no degrees of freedom, ...).
     """
