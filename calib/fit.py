@@ -1670,6 +1670,8 @@ def compare_models(
     source_pts: ArrayLike,
     target_pts: ArrayLike,
     models: Sequence[str] | None = None,
+    *,
+    same_units: bool = True,
     **fit_kwargs: Any,
 ) -> ModelComparison:
     """Fit several models on the same pairs and recommend one.
@@ -1679,8 +1681,9 @@ def compare_models(
     ``AIC = n ln(SSE/n) + 2k + c`` and ``BIC = n ln(SSE/n) + k ln n + c``, both with
     the small-sample correction of AICc, ``c = 2K(K+1)/(n-K-1)``, ``K = k + 1``
     (infinite when ``n ≤ K + 1``; negligible for many pairs); the model with the
-    lowest BIC is recommended. With ``ransac=`` the inliers are found once,
-    with the most general model of the list, and every model is fitted to them.
+    lowest BIC is recommended. With ``ransac=`` one inlier set serves every model:
+    the largest consensus any model of the list finds (the simplest model's on a
+    tie), and every model is fitted to it.
 
     Parameters
     ----------
@@ -1688,6 +1691,10 @@ def compare_models(
     models : sequence of str, optional
         Defaults to rigid, similarity, anisotropic, affine, projective (plus
         rigid_scale when ``scale=`` is given), keeping those with enough pairs.
+    same_units : bool
+        Whether source and target share a unit. False for pixel → mm pairs: then
+        rigid (its scale fixed at 1) is no candidate by default — its residuals
+        would be the size of the field of view and only confuse the table.
     **fit_kwargs
         Passed to :func:`fit` (``scale`` only reaches rigid_scale).
 
@@ -1700,6 +1707,8 @@ def compare_models(
     scale = fit_kwargs.pop("scale", None)
     if models is None:
         models = ["rigid", "similarity", "anisotropic", "affine", "projective"]
+        if not same_units:
+            models.remove("rigid")
         if scale is not None:
             models.insert(1, "rigid_scale")
         models = [m for m in models if src.shape[0] >= MIN_PAIRS[m] + 1] or ["similarity"]

@@ -463,7 +463,7 @@ def solve(
                           "source": "pixel", "target": frame}
     comparison = None
     try:
-        comparison = compare_models(pix, tgt, scale=settings.scale, **kw)
+        comparison = compare_models(pix, tgt, scale=settings.scale, same_units=False, **kw)
     except CalibError as exc:
         warnings.append(f"model comparison failed: {exc}")
     if model_req == "auto":

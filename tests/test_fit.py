@@ -783,3 +783,14 @@ def test_wrong_shape_is_rejected():
 def test_bad_options_raise_invalid_input(kwargs, match):
     with pytest.raises(InvalidInputError, match=match):
         fit(grid(3), grid(3) * 0.02, **kwargs)
+
+
+def test_compare_models_for_pixel_to_mm_pairs_leaves_rigid_out():
+    rng = np.random.default_rng(7)
+    src = rng.uniform(0, 1000, (20, 2))
+    t = Transform2D.from_xytheta(5, 6, 1.0, target="stage", source="pixel", scale=0.02,
+                                 mirrored=True)
+    dst = t.apply(src) + rng.normal(0, 0.001, src.shape)
+    assert "rigid" in compare_models(src, dst).results
+    cmp = compare_models(src, dst, same_units=False)
+    assert "rigid" not in cmp.results and [r["model"] for r in cmp.rows][0] == "similarity"

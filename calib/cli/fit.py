@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     comparison = None
     comparison_error = None
     try:
-        comparison = compare_models(uv, xy, scale=args.scale, **common)
+        comparison = compare_models(uv, xy, scale=args.scale, same_units=False, **common)
     except CalibError as exc:
         comparison_error = str(exc)
     if model == "auto":
