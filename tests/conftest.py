@@ -2,9 +2,18 @@
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import pytest
+from hypothesis import settings
+
+# No per-example deadline: a 2-core machine running the suite has timing noise, and
+# timings belong in bench/, not in tests. In CI the examples are derandomised (the same
+# every run, so a landing never depends on luck); locally hypothesis keeps exploring.
+settings.register_profile("dev", deadline=None, print_blob=True)
+settings.register_profile("ci", deadline=None, derandomize=True, print_blob=True)
+settings.load_profile("ci" if os.environ.get("CI") else "dev")
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
