@@ -132,18 +132,22 @@ _PROJ_LM_N = 0
 
 
 # =============================================================================== model algebra
+def _scales(model: str, p: FloatArray, fixed_scale: float | None) -> tuple[float, float]:
+    """(λx, λy) of a handed model from its native parameter vector."""
+    if model == "rigid":
+        return 1.0, 1.0
+    if model == "rigid_scale":
+        return float(fixed_scale), float(fixed_scale)  # type: ignore[arg-type]
+    if model == "similarity":
+        return p[3], p[3]
+    return p[3], p[4]
+
+
 def _matrix(model: str, p: FloatArray, mirrored: bool, fixed_scale: float | None) -> FloatArray:
     """3×3 matrix of a model from its native parameter vector."""
     if model in _HANDED:
         x, y, th = p[0], p[1], p[2]
-        if model == "rigid":
-            lx = ly = 1.0
-        elif model == "rigid_scale":
-            lx = ly = float(fixed_scale)  # type: ignore[arg-type]
-        elif model == "similarity":
-            lx = ly = p[3]
-        else:
-            lx, ly = p[3], p[4]
+        lx, ly = _scales(model, p, fixed_scale)
         c, s = math.cos(th), math.sin(th)
         my = -1.0 if mirrored else 1.0
         return np.array([[c * lx, -s * ly * my, x], [s * lx, c * ly * my, y], [0.0, 0.0, 1.0]])
@@ -172,14 +176,7 @@ def _jac_cols(
         th = p[2]
         c, s = math.cos(th), math.sin(th)
         my = -1.0 if mirrored else 1.0
-        if model == "rigid":
-            lx = ly = 1.0
-        elif model == "rigid_scale":
-            lx = ly = float(fixed_scale)  # type: ignore[arg-type]
-        elif model == "similarity":
-            lx = ly = p[3]
-        else:
-            lx, ly = p[3], p[4]
+        lx, ly = _scales(model, p, fixed_scale)
         a = lx * u
         b = (ly * my) * v
         jac[0, 0] = 1.0
