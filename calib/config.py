@@ -265,8 +265,11 @@ class SimConfig:
                                unit="deg", lo=-180.0, hi=180.0)
     controller: dict[str, Any] = _f("keyword options of drivers.sim.SimController "
                                     "(acceleration, start position, ...)", {})
-    faults: dict[str, Any] = _f("fault-injection settings of the simulated controller "
-                                "(drivers.sim faults)", {})
+    faults: dict[str, Any] = _f("settings of `drivers.sim.Faults`: the stage's "
+                                "`repeatability_mm` (sim.toml: 0.001) and the fault "
+                                "injections (`lost_steps_mm`, `alarm_mid_move`, "
+                                "`disconnect_mid_move`, ...); an unknown field is an error",
+                                {})
 
 
 @dataclass(frozen=True)
