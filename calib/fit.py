@@ -1388,9 +1388,9 @@ def _build_result(
         margin = (est.other_cost - est.cost) / s2
         # with few degrees of freedom s² itself is uncertain (and the wrong handedness
         # can overfit): ask for the F(1, dof) quantile as well
-        from scipy.stats import f as f_dist
+        from scipy.special import fdtri  # the F quantile; scipy.stats costs 0.6 s to import
 
-        if margin < max(_MIRROR_MARGIN, float(f_dist.ppf(0.999, 1, dof))):
+        if margin < max(_MIRROR_MARGIN, float(fdtri(1, dof, 0.999))):
             warnings.append(
                 f"the handedness (mirrored={est.mirrored}) is only weakly determined: "
                 f"the other handedness fits worse by {margin:.3g} s² only; check the "

@@ -1011,6 +1011,14 @@ def _write_report(folder: Path, console: Any) -> Path | None:
         return None
 
 
+def _warm_imports() -> None:
+    """Import now what the detection worker will need, so that no first-time import
+    (hundreds of ms, holding the GIL) stalls the stage loop in the middle of a move."""
+    import scipy.special  # noqa: F401  (calib.fit's handedness test)
+
+    import calib.detect  # noqa: F401
+
+
 def _run_acquisition(cfg: Config, recording: Recording, pending: list[PlannedPoint],
                      dset: DetectSettings, und: Any, view: _View,
                      on_point: Callable[[PointEvent], None] | None, pipeline: bool, *,
@@ -1022,6 +1030,7 @@ def _run_acquisition(cfg: Config, recording: Recording, pending: list[PlannedPoi
             if cfg.stage.home:
                 cell.stage.home()
             view.start(len(recording.records), resumed=resumed, folder=recording.folder)
+            _warm_imports()
             t0 = time.perf_counter()
             _acquire(cfg, cell, recording, pending, dset, und, view, on_point, pipeline)
             wall = time.perf_counter() - t0
