@@ -1456,6 +1456,7 @@ def fit(
     f_scale: float | None = None,
     source: str = "pixel",
     target: str = "stage",
+    unit: str = "target units",
 ) -> FitResult:
     """Fit ``target_T_source`` to point pairs.
 
@@ -1487,6 +1488,10 @@ def fit(
         threshold, or else 3× a robust (MAD) estimate of the residual scale.
     source, target : str
         Frame names of the returned transform (``target_T_source``).
+
+    unit : str
+        Name of the target unit in warning and error messages (``"mm"`` for stage
+        coordinates).
 
     Returns
     -------
@@ -1539,7 +1544,7 @@ def fit(
         n_in = int(inliers.sum())
         if n_in < need_in:
             raise InsufficientDataError(
-                f"RANSAC kept {n_in} of {n} pairs within {ransac} target units; model "
+                f"RANSAC kept {n_in} of {n} pairs within {ransac} {unit}; model "
                 f"{model!r} needs at least {need_in} (its minimum {MIN_PAIRS[model]} plus "
                 "one that confirms it)"
             )
@@ -1563,7 +1568,8 @@ def fit(
     )
     if ransac is not None:
         _warn_beyond_threshold(result, float(ransac))
-        _warn_second_consensus(result, src, dst, float(ransac), mirror, fixed_scale, seed)
+        _warn_second_consensus(result, src, dst, float(ransac), mirror, fixed_scale, seed,
+                               unit)
     return result
 
 
@@ -1578,6 +1584,7 @@ def _warn_second_consensus(
     mirror: MirrorOption,
     fixed_scale: float | None,
     seed: int | None,
+    unit: str = "target units",
 ) -> None:
     """Warn when the rejected pairs agree among themselves (lost steps, a moved mark).
 
@@ -1598,8 +1605,8 @@ def _warn_second_consensus(
     offset = np.median(result.residuals[second], axis=0)
     result.warnings.append(
         f"the rejected pairs {second[:10].tolist()}{' ...' if k > 10 else ''} {_SECOND_SET} "
-        f"({k} pairs vs {n_in} inliers, offset by {float(np.hypot(*offset)):.3g} target "
-        "units from the fit): lost steps or a moved mark? RANSAC kept the other set; "
+        f"({k} pairs vs {n_in} inliers, offset by {float(np.hypot(*offset)):.3g} {unit} "
+        "from the fit): lost steps or a moved mark? RANSAC kept the other set; "
         "check which one is right"
     )
 

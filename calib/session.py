@@ -460,7 +460,7 @@ def solve(
     tgt = _mount.fit_targets(settings.mode, stage, settings.fixed_mark_xy)
     frame = _mount.target_frame(settings.mode)
     kw: dict[str, Any] = {"mirror": settings.mirror, "ransac": settings.ransac_mm,
-                          "source": "pixel", "target": frame}
+                          "source": "pixel", "target": frame, "unit": "mm"}
     comparison = None
     try:
         comparison = compare_models(pix, tgt, scale=settings.scale, same_units=False, **kw)

@@ -355,8 +355,11 @@ def test_ransac_warns_when_the_rejected_pairs_are_a_second_consistent_set():
     r = fit(src, dst, ransac=0.05)
     second = [w for w in r.warnings if "second consistent set" in w]
     assert len(second) == 1 and "offset by 5 target units" in second[0]
-    cmp = compare_models(src, dst, ransac=0.05)
-    assert any("second consistent set" in w for w in cmp.results[cmp.recommended].warnings)
+    in_mm = fit(src, dst, ransac=0.05, unit="mm")
+    assert any("offset by 5 mm from the fit" in w for w in in_mm.warnings)
+    cmp = compare_models(src, dst, ransac=0.05, unit="mm")
+    assert any("second consistent set" in w and " mm " in w
+               for w in cmp.results[cmp.recommended].warnings)
     # as many outliers, each off in its own direction, are not a consistent set
     dst[5:] = t.apply(src[5:]) + rng.uniform(-5.0, 5.0, (5, 2))
     r = fit(src, dst, ransac=0.05)

@@ -99,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
                 f"--scale fixes the scale, which model {model!r} fits; use --model "
                 "rigid_scale (or leave --model out)"
             )
-    common: dict[str, Any] = {"mirror": mirror, "ransac": args.ransac}
+    common: dict[str, Any] = {"mirror": mirror, "ransac": args.ransac, "unit": "mm"}
 
     comparison = None
     comparison_error = None
