@@ -62,6 +62,7 @@ beyond.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -1815,36 +1816,19 @@ def compare_models(
 
 def _expand(r: FitResult, src: FloatArray, dst: FloatArray, keep: NDArray[np.bool_]) -> FitResult:
     """Re-express a fit of the kept pairs over all pairs (the others as rejected)."""
-    m = r.transform.matrix
-    residuals = dst - _apply(m, src)
+    residuals = dst - _apply(r.transform.matrix, src)
     rejected = np.flatnonzero(~keep)
-    return FitResult(
-        transform=r.transform,
-        model=r.model,
-        mirrored=r.mirrored,
-        params=r.params,
-        sigma=r.sigma,
-        cov=r.cov,
-        param_names=r.param_names,
+    return dataclasses.replace(
+        r,
         residuals=residuals,
         residual_norms=np.hypot(residuals[:, 0], residuals[:, 1]),
-        rms=r.rms,
-        max=r.max,
         inliers=keep.copy(),
         rejected=rejected,
         n_points=int(src.shape[0]),
         n_rejected=int(rejected.size),
-        dof=r.dof,
-        sigma0=r.sigma0,
-        loss=r.loss,
-        warnings=r.warnings,
-        _p=r._p,
-        _fixed_scale=r._fixed_scale,
         _src=src,
         _dst=dst,
         _w=None if r._w is None else _scatter(r._w, keep),
-        _closed=r._closed,
-        _f_scale=r._f_scale,
     )
 
 
