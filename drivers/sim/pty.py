@@ -12,15 +12,15 @@ import os
 import select
 import struct
 import termios
-import threading
 import tty
 
 from drivers.sim.controller import SimController, SimDisconnected
+from drivers.sim.serving import _ThreadedServer
 
 __all__ = ["PtyServer"]
 
 
-class PtyServer:
+class PtyServer(_ThreadedServer):
     """A pseudo-terminal whose other end is ``controller``.
 
     Use as a context manager, or :meth:`start` (returns the device path) and :meth:`stop`.
@@ -32,15 +32,14 @@ class PtyServer:
     and a client flushing its input buffer (pyserial does on open) counts as opening it.
     """
 
+    _thread_name = "sim-pty"
+
     def __init__(self, controller: SimController, *, reset_on_open: bool = True) -> None:
-        self.controller = controller
+        super().__init__(controller)
         self.reset_on_open = reset_on_open
         self.path: str | None = None
         self._master: int | None = None
         self._slave: int | None = None
-        self._wake_r, self._wake_w = os.pipe()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
 
     def start(self) -> str:
         """Open the pty, start serving, return the device path (e.g. ``/dev/pts/3``)."""
@@ -50,39 +49,13 @@ class PtyServer:
             fcntl.ioctl(master, termios.TIOCPKT, struct.pack("i", 1))
         self._master, self._slave = master, slave
         self.path = os.ttyname(slave)
-        self.controller.output_listeners.append(self._wake)
-        if self.reset_on_open:
-            self.controller.host_flush_input()  # the banner comes when a client opens it
-        else:
-            self.controller.connect()
-        self._thread = threading.Thread(target=self._serve, name="sim-pty", daemon=True)
-        self._thread.start()
+        # with reset_on_open the banner comes when a client opens the port
+        self._start_thread(self.controller.host_flush_input if self.reset_on_open
+                           else self.controller.connect)
         return self.path
 
-    def _wake(self) -> None:
-        try:
-            os.write(self._wake_w, b"x")
-        except OSError:
-            pass
-
-    def stop(self) -> None:
-        """Stop serving and close the pty (idempotent)."""
-        self._stop.set()
-        self._wake()
-        try:
-            self.controller.output_listeners.remove(self._wake)
-        except ValueError:
-            pass
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
+    def _close_resources(self) -> None:
         self._close_pty()
-        for fd in (self._wake_r, self._wake_w):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        self._wake_r = self._wake_w = -1
 
     def _close_pty(self) -> None:
         for fd in (self._master, self._slave):
@@ -93,22 +66,13 @@ class PtyServer:
                     pass
         self._master = self._slave = None
 
-    def __enter__(self) -> PtyServer:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
-
     def _serve(self) -> None:
         ctrl = self.controller
         master = self._master
         assert master is not None
         while not self._stop.is_set():
-            wait = ctrl.wall_until_next_event()
-            wait = 0.05 if wait is None else min(max(wait, 0.0), 0.05)
             try:
-                readable, _, _ = select.select([master, self._wake_r], [], [], wait)
+                readable, _, _ = select.select([master, self._wake_r], [], [], self._wait_s())
             except (OSError, ValueError):
                 return
             try:

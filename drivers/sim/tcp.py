@@ -11,23 +11,22 @@ from __future__ import annotations
 import os
 import select
 import socket
-import threading
 
 from drivers.sim.controller import SimController, SimDisconnected
+from drivers.sim.serving import _ThreadedServer
 
 __all__ = ["TcpServer"]
 
 
-class TcpServer:
+class TcpServer(_ThreadedServer):
     """A TCP port whose other end is ``controller``; ``url`` is ``socket://host:port``."""
 
+    _thread_name = "sim-tcp"
+
     def __init__(self, controller: SimController, host: str = "127.0.0.1", port: int = 0) -> None:
-        self.controller = controller
+        super().__init__(controller)
         self._sock = socket.create_server((host, port))
         self.host, self.port = self._sock.getsockname()[:2]
-        self._wake_r, self._wake_w = os.pipe()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
 
     @property
     def url(self) -> str:
@@ -36,51 +35,19 @@ class TcpServer:
 
     def start(self) -> str:
         """Start serving; return :attr:`url`."""
-        self.controller.output_listeners.append(self._wake)
-        self._thread = threading.Thread(target=self._serve, name="sim-tcp", daemon=True)
-        self._thread.start()
+        self._start_thread()
         return self.url
 
-    def _wake(self) -> None:
-        try:
-            os.write(self._wake_w, b"x")
-        except OSError:
-            pass
-
-    def stop(self) -> None:
-        """Stop serving and close the sockets (idempotent)."""
-        self._stop.set()
-        self._wake()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        try:
-            self.controller.output_listeners.remove(self._wake)
-        except ValueError:
-            pass
+    def _close_resources(self) -> None:
         self._sock.close()
-        for fd in (self._wake_r, self._wake_w):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-
-    def __enter__(self) -> TcpServer:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     def _serve(self) -> None:
         ctrl = self.controller
         client: socket.socket | None = None
         while not self._stop.is_set():
-            wait = ctrl.wall_until_next_event()
-            wait = 0.05 if wait is None else min(max(wait, 0.0), 0.05)
             fds: list = [self._sock, self._wake_r] + ([client] if client else [])
             try:
-                readable, _, _ = select.select(fds, [], [], wait)
+                readable, _, _ = select.select(fds, [], [], self._wait_s())
             except (OSError, ValueError):
                 return
             if self._wake_r in readable:
