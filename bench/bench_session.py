@@ -23,8 +23,10 @@ import cv2
 import numpy as np
 
 from calib.camera import SimCamera
+from calib.cell import truth_transform
 from calib.config import parse_config
-from calib.session import recalibrate, run_session, truth_transform
+from calib.recalibrate import recalibrate
+from calib.session import run_session
 
 ROOT = Path(__file__).resolve().parent.parent
 

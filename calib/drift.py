@@ -502,7 +502,7 @@ def run_check(
     """Visit check positions on the cell, measure, compare with the calibration.
 
     Uses the session's own cell, capture and detection code
-    (:func:`calib.session.open_cell`, :func:`calib.session.detect_frames`).
+    (:func:`calib.cell.open_cell`, :func:`calib.observe.detect_frames`).
 
     Parameters
     ----------
@@ -525,8 +525,9 @@ def run_check(
     drivers.errors.StageError
         The stage fails (nothing is appended then).
     """
+    from calib.cell import open_cell
+    from calib.observe import detect_frames, detect_settings
     from calib.recording import now_iso
-    from calib.session import detect_frames, detect_settings, open_cell
 
     cal = calibration
     mode = cal.mount_mode

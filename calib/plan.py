@@ -8,15 +8,37 @@ is saved in the session folder so an interrupted session resumes the same plan.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
-from calib.config import PatternConfig
 from calib.errors import RecordingError
 
-__all__ = ["PlannedPoint", "plan_points", "plan_to_list", "plan_from_list"]
+__all__ = ["Pattern", "PlannedPoint", "plan_points", "plan_to_list", "plan_from_list"]
+
+
+class Pattern(Protocol):
+    """What the plan reads of a pattern: ``calib.config.PatternConfig`` (``[pattern]``) or
+    any object with these attributes (the plan does not depend on the configuration)."""
+
+    @property
+    def x(self) -> Sequence[float]: ...  # (min, max), mm
+    @property
+    def y(self) -> Sequence[float]: ...
+    @property
+    def nx(self) -> int: ...
+    @property
+    def ny(self) -> int: ...
+    @property
+    def shuffle(self) -> bool: ...
+    @property
+    def seed(self) -> int: ...
+    @property
+    def theta_deg(self) -> Sequence[float]: ...
+    @property
+    def theta_xy(self) -> Sequence[float] | None: ...
 
 
 @dataclass(frozen=True)
@@ -42,7 +64,7 @@ class PlannedPoint:
     theta: float | None = None
 
 
-def _grid(p: PatternConfig) -> np.ndarray:
+def _grid(p: Pattern) -> np.ndarray:
     """Grid positions (nx*ny, 2) in serpentine order (rows alternate direction)."""
     xs = np.linspace(p.x[0], p.x[1], p.nx)
     ys = np.linspace(p.y[0], p.y[1], p.ny)
@@ -51,13 +73,14 @@ def _grid(p: PatternConfig) -> np.ndarray:
     return np.column_stack([gx.ravel(), gy.ravel()])
 
 
-def plan_points(pattern: PatternConfig, *, has_theta: bool = False) -> list[PlannedPoint]:
+def plan_points(pattern: Pattern, *, has_theta: bool = False) -> list[PlannedPoint]:
     """Plan the session's points.
 
     Parameters
     ----------
-    pattern : PatternConfig
-        Grid size and area, shuffle and seed, θ angles and where to take them.
+    pattern : Pattern
+        ``calib.config.PatternConfig`` or alike: grid size and area, shuffle and seed,
+        θ angles and where to take them.
     has_theta : bool
         The stage has a θ axis: grid points are commanded at θ = 0.
 

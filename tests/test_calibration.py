@@ -15,7 +15,8 @@ import calib
 from calib.calibration import Calibration, load, schema_path, write_calibration
 from calib.errors import CalibrationFileError, FrameMismatchError, InvalidInputError
 from calib.mount import fit_targets, mark_in_target
-from calib.session import Observation, SolveSettings, solve
+from calib.observe import Observation
+from calib.solve import SolveSettings, solve
 from calib.transform import Points, Transform2D
 
 TRUTH = Transform2D.from_xytheta(100.0, 110.0, 0.7, target="stage", source="pixel",

@@ -15,7 +15,8 @@ from calib.calibration import schema_path, write_calibration
 from calib.cli import main
 from calib.errors import CalibrationFileError, InvalidInputError
 from calib.export import FORMATS, export_file, export_text, to_toml
-from calib.session import Observation, SolveSettings, solve
+from calib.observe import Observation
+from calib.solve import SolveSettings, solve
 from calib.transform import Transform2D
 
 

@@ -12,8 +12,9 @@ import pytest
 from calib.camera import SimCamera
 from calib.cli import main
 from calib.errors import InsufficientDataError
+from calib.recalibrate import recalibrate
 from calib.render import MarkSpec, render_marks
-from calib.session import recalibrate, run_session
+from calib.session import run_session
 from calib.transform import Transform2D
 
 ROOT = Path(__file__).resolve().parent.parent

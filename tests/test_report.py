@@ -54,15 +54,12 @@ def session(tmp_path_factory) -> Path:
     """A simulated session, re-solved with one point's stage read-back 0.1 mm off (an
     outlier the fit must reject), and two drift checks in its history."""
     from calib.calibration import write_calibration
+    from calib.cell import truth_transform
     from calib.config import parse_config
+    from calib.observe import observations_from_records
     from calib.recording import Recording
-    from calib.session import (
-        observations_from_records,
-        run_session,
-        solve,
-        solve_settings,
-        truth_transform,
-    )
+    from calib.session import run_session
+    from calib.solve import solve, solve_settings
 
     d = tmp_path_factory.mktemp("report")
     cfg_path = d / "cell.toml"
@@ -391,7 +388,8 @@ def test_an_unwritable_output_is_an_error_naming_it(session, tmp_path, capsys):
 
 def test_a_camera_on_stage_report_speaks_of_the_head_frame(tmp_path):
     from calib.calibration import write_calibration
-    from calib.session import Observation, SolveSettings, solve
+    from calib.observe import Observation
+    from calib.solve import SolveSettings, solve
 
     rng = np.random.default_rng(0)
     truth = Transform2D.from_xytheta(-6.4, 5.1, 0.3, target="head", source="pixel",

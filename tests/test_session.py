@@ -363,8 +363,8 @@ def test_readme_script_api_example_runs(reference) -> None:
 
 
 def test_lens_distortion_is_removed_with_the_configured_intrinsics(tmp_path: Path) -> None:
+    from calib.recalibrate import recalibrate
     from calib.render import camera_model
-    from calib.session import recalibrate
 
     k, d = camera_model((1280, 1024), 0.02)
     (tmp_path / "intrinsics.json").write_text(json.dumps(

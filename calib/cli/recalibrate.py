@@ -42,8 +42,9 @@ def run(args: argparse.Namespace) -> int:
 
     from calib.calibration import write_calibration
     from calib.config import load_config
+    from calib.recalibrate import recalibrate
     from calib.recording import finite_json
-    from calib.session import print_summary, recalibrate
+    from calib.summary import print_summary
 
     cfg = load_config(args.config) if args.config else None
     res = recalibrate(args.folder, cfg, family=args.family, tag_id=args.tag_id,

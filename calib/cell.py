@@ -1,0 +1,198 @@
+"""The cell: its stage, camera and limits, the simulator of a simulated cell, its ground truth."""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import uuid
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+from calib import mount as _mount
+from calib.camera import Camera, FolderCamera, OpenCVCamera, SimCamera
+from calib.config import Config
+from calib.errors import ConfigError
+from calib.transform import Transform2D
+
+__all__ = ["Cell", "open_cell", "truth_transform", "cell_meta"]
+
+
+@dataclass
+class Cell:
+    """An open cell: stage and camera, and the simulator when simulated.
+
+    Attributes
+    ----------
+    stage : drivers.base.Stage
+    camera : Camera
+    controller : drivers.sim.SimController or None
+    settle_wall_s : float
+        Settle time per move, wall seconds.
+    time_scale : float
+        Wall seconds per simulated second (1 for a real cell).
+    """
+
+    stage: Any
+    camera: Camera
+    controller: Any = None
+    settle_wall_s: float = 0.0
+    time_scale: float = 1.0
+    moves: int = 0
+    _closers: list[Callable[[], None]] = field(default_factory=list)
+
+    def true_position(self) -> tuple[float, float, float | None] | None:
+        """Simulated cells: where the stage really is."""
+        return None if self.controller is None else tuple(self.controller.true_position)
+
+    def accounted_s(self) -> dict[str, float]:
+        """Motion, settle and exposure time accounted so far (wall seconds)."""
+        motion = (float(self.controller.motion_time_s) * self.time_scale
+                  if self.controller is not None else math.nan)
+        return {"motion_s": motion, "settle_s": self.moves * self.settle_wall_s,
+                "exposure_s": float(self.camera.exposure_accounted_s)}
+
+    def close(self) -> None:
+        for fn in reversed(self._closers):
+            with contextlib.suppress(Exception):
+                fn()
+        self._closers.clear()
+
+
+def _limits(cfg: Config) -> Any:
+    from drivers.base import Limits
+
+    lim = cfg.stage.limits
+    return Limits(x=lim.x, y=lim.y, theta=lim.theta, max_feed=lim.max_feed_mm_min)
+
+
+@contextlib.contextmanager
+def open_cell(cfg: Config) -> Iterator[Cell]:
+    """Open the stage and camera of a configuration (the simulator too, when simulated).
+
+    Raises
+    ------
+    ConfigError
+        Simulator options the controller rejects.
+    drivers.errors.StageError
+        The stage cannot be opened.
+    """
+    from drivers import open_stage
+
+    time_scale = 1.0
+    controller = None
+    closers: list[Callable[[], None]] = []
+    url = cfg.stage.port
+    try:
+        if cfg.is_simulated:
+            assert cfg.sim is not None
+            controller, url, time_scale, sim_closer = _start_simulator(cfg)
+            closers.append(sim_closer)
+        settle = cfg.stage.settle_s * time_scale
+        opts: dict[str, Any] = {"limits": _limits(cfg), "baudrate": cfg.stage.baud,
+                                "settle_s": settle, "feed": cfg.stage.feed_mm_min,
+                                "command_timeout_s": cfg.stage.timeout_s}
+        if cfg.is_simulated:
+            opts["time_scale"] = time_scale
+        stage = open_stage(cfg.stage.driver, url, **opts)  # opened
+        closers.append(stage.close)
+        camera = _make_camera(cfg, controller, time_scale)
+        camera.open()
+        closers.append(camera.close)
+        cell = Cell(stage, camera, controller, settle, time_scale, 0, closers)
+    except BaseException:
+        for fn in reversed(closers):
+            with contextlib.suppress(Exception):
+                fn()
+        raise
+    try:
+        yield cell
+    finally:
+        cell.close()
+
+
+def _start_simulator(cfg: Config) -> tuple[Any, str, float, Callable[[], None]]:
+    import drivers.sim as dsim
+    from drivers.errors import StageConfigError
+
+    assert cfg.sim is not None
+    lim = cfg.stage.limits
+    sim = cfg.sim
+    opts: dict[str, Any] = {
+        "axes": "XYZA" if lim.theta is not None else "XYZ",
+        "travel": {"X": lim.x, "Y": lim.y, **({"A": lim.theta} if lim.theta else {})},
+        "homing": cfg.stage.home, "time_scale": sim.time_scale,
+        "max_rate_mm_min": {"X": lim.max_feed_mm_min, "Y": lim.max_feed_mm_min},
+    }
+    opts.update(sim.controller)
+    try:
+        faults = dsim.Faults(**sim.faults)
+    except TypeError as exc:
+        raise ConfigError(f"{cfg.path}: `sim.faults`: {exc}") from None
+    except StageConfigError as exc:
+        raise ConfigError(f"{cfg.path}: `sim.{exc}`") from None
+    try:
+        controller = dsim.SimController(faults=faults, **opts)
+    except TypeError as exc:
+        raise ConfigError(f"{cfg.path}: `sim.controller`: {exc}") from None
+    except StageConfigError as exc:
+        raise ConfigError(f"{cfg.path}: `sim.controller`: {exc}") from None
+    name = f"{cfg.stage.port[len('sim://'):].split('?')[0] or 'cell'}-{uuid.uuid4().hex[:8]}"
+    if sim.transport == "pty":
+        server = dsim.PtyServer(controller)
+        server.start()
+        return controller, server.path, sim.time_scale, server.stop
+    dsim.register(name, controller)
+    return controller, f"sim://{name}", sim.time_scale, lambda: dsim.unregister(name)
+
+
+def _make_camera(cfg: Config, controller: Any, time_scale: float) -> Camera:
+    c = cfg.camera
+    if c.source == "opencv":
+        return OpenCVCamera(c.device, width=c.width, height=c.height, exposure=c.exposure,
+                            flush_frames=c.flush_frames, camera_id=cfg.camera_id())
+    if c.source == "folder":
+        return FolderCamera(cfg.resolve(c.folder), camera_id=cfg.camera_id())
+    assert cfg.sim is not None and controller is not None
+    s = cfg.sim
+    if cfg.mark.id is None:
+        raise ConfigError(f"{cfg.path}: `mark.id`: the simulated camera needs the id of the "
+                          "mark it renders")
+    return SimCamera(
+        lambda: controller.true_position, truth=truth_transform(cfg), mode=cfg.mount.mode,
+        family=cfg.mark.family, tag_id=cfg.mark.id, size_mm=cfg.mark.size_mm,
+        size_wh=(s.width, s.height), mark_offset=s.mark_offset_mm,
+        fixed_mark_xy=cfg.mount.fixed_mark_xy, mark_theta_deg=s.mark_theta_deg,
+        exposure_s=s.exposure_ms / 1000.0 * time_scale, seed=s.seed,
+        camera_id=cfg.camera_id(),
+        render_options={"blur_sigma": s.blur_sigma, "noise_sigma": s.noise_sigma,
+                        "supersample": s.supersample, "vignetting": s.vignetting,
+                        "radial_k1": s.radial_k1},
+    )
+
+
+def truth_transform(cfg: Config) -> Transform2D:
+    """The simulated cell's ground truth ``stage_T_pixel`` (or ``head_T_pixel``)."""
+    if cfg.sim is None:
+        raise ConfigError(f"{cfg.path}: no [sim] table: not a simulated cell")
+    tr = cfg.sim.truth
+    return Transform2D.from_xytheta(
+        tr.x, tr.y, tr.theta_deg, target=_mount.target_frame(cfg.mount.mode), source="pixel",
+        scale=(tr.scale, tr.scale_y if tr.scale_y is not None else tr.scale),
+        mirrored=tr.mirrored,
+    )
+
+
+def cell_meta(cfg: Config) -> dict[str, Any]:
+    """The ``cell``, ``camera``, ``mark`` and ``mount`` entries a configuration gives to
+    ``session.json`` and ``calibration.json``."""
+    return {
+        "cell": {"name": cfg.cell.name, "config_sha256": cfg.sha256,
+                 "config_file": str(cfg.path) if cfg.path else None},
+        "camera": {"id": cfg.camera_id(), "source": cfg.camera.source,
+                   "intrinsics": str(cfg.resolve(cfg.camera.intrinsics))
+                   if cfg.camera.intrinsics else None},
+        "mark": {"family": cfg.mark.family, "id": cfg.mark.id, "size_mm": cfg.mark.size_mm},
+        "mount": {"mode": cfg.mount.mode, "fixed_mark_xy": list(cfg.mount.fixed_mark_xy)},
+    }
+

@@ -1,0 +1,252 @@
+"""Observations: detection settings, frames -> observations (live points or a recorded folder)."""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.config import Config
+from calib.errors import DetectionError, RecordingError
+from calib.recording import FrameObs, PointRecord, read_poses
+
+__all__ = [
+    "DetectSettings",
+    "Observation",
+    "detect_settings",
+    "detect_frames",
+    "observations_from_records",
+    "observations_from_folder",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class DetectSettings:
+    """How marks are detected (from ``[mark]`` and ``camera.intrinsics``)."""
+
+    family: str = "tag36h11"
+    tag_id: int | None = None
+    backend: str = "opencv"
+    intrinsics: str | None = None
+
+    def undistorter(self) -> Any:
+        if not self.intrinsics:
+            return None
+        from calib.detect import Undistorter
+
+        return Undistorter.from_file(self.intrinsics)
+
+
+
+def detect_settings(cfg: Config) -> DetectSettings:
+    """Detection settings of a configuration."""
+    intr = str(cfg.resolve(cfg.camera.intrinsics)) if cfg.camera.intrinsics else None
+    return DetectSettings(cfg.mark.family, cfg.mark.id, cfg.mark.backend, intr)
+
+
+# =============================================================================== detection
+def _side_px(corners: FloatArray) -> float:
+    c = np.asarray(corners, dtype=float)
+    return float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+
+
+def detect_frames(
+    images: Sequence[NDArray], names: Sequence[str], settings: DetectSettings,
+    undistorter: Any = None,
+) -> tuple[list[FrameObs], Any]:
+    """Detect the mark in the frames of one point and average them.
+
+    Parameters
+    ----------
+    images : sequence of ndarray
+        The frames.
+    names : sequence of str
+        Their file names (recorded; used in messages).
+    settings : DetectSettings
+    undistorter : calib.detect.Undistorter, optional
+
+    Returns
+    -------
+    frames : list of FrameObs
+        One per image; ``ok`` false with the reason when no single mark was found.
+    average : calib.detect.AveragedDetection or None
+        The average over the frames where the mark was found (None if none).
+    """
+    from calib.detect import average_detections, detect_one
+
+    frames: list[FrameObs] = []
+    dets = []
+    for img, name in zip(images, names, strict=True):
+        try:
+            d = detect_one(img, family=settings.family, backend=settings.backend,
+                           tag_id=settings.tag_id, undistorter=undistorter)
+        except DetectionError as exc:
+            frames.append(FrameObs(name, False, f"{type(exc).__name__}: {exc}"))
+            continue
+        dets.append(d)
+        frames.append(FrameObs(
+            name, True, None, [float(v) for v in d.center], np.asarray(d.corners).tolist(),
+            _side_px(d.corners), _num(d.decision_margin), _num(d.sharpness),
+        ))
+    return frames, (average_detections(dets) if dets else None)
+
+
+def _num(v: float) -> float | None:
+    return float(v) if v is not None and math.isfinite(v) else None
+
+
+# =============================================================================== observations
+@dataclass
+class Observation:
+    """One point ready for the fit.
+
+    Attributes
+    ----------
+    index : int
+    images : list of str
+    pixel : ndarray, shape (2,)
+        Mean detected centre, px.
+    scatter_px : ndarray, shape (2,) or None
+        Per-axis frame-to-frame scatter, px.
+    stage : ndarray, shape (2,)
+        Stage position at capture (read back), mm.
+    commanded : ndarray, shape (2,) or None
+    theta : float or None
+        Stage θ at capture, degrees.
+    side_px : float
+        Mean side length of the detected mark, px.
+    kind : str
+        ``grid`` or ``theta`` (assigned by :func:`solve` when not known).
+    """
+
+    index: int
+    images: list[str]
+    pixel: FloatArray
+    scatter_px: FloatArray | None
+    stage: FloatArray
+    commanded: FloatArray | None
+    theta: float | None
+    side_px: float
+    kind: str = ""
+
+
+def observations_from_records(
+    records: Sequence[PointRecord],
+) -> tuple[list[Observation], list[dict[str, str]]]:
+    """Observations (and skipped frames) from a session's point records."""
+    obs: list[Observation] = []
+    skipped: list[dict[str, str]] = []
+    for r in sorted(records, key=lambda r: r.index):
+        skipped += [{"image": f.image, "reason": f.error or "no mark"} for f in r.frames
+                    if not f.ok]
+        if not r.ok:
+            continue
+        sides = [f.side_px for f in r.frames if f.ok and f.side_px is not None]
+        cmd = r.commanded
+        obs.append(Observation(
+            r.index, r.images, np.asarray(r.center, dtype=float),
+            None if r.scatter_px is None or None in r.scatter_px
+            else np.asarray(r.scatter_px, dtype=float),
+            np.array([r.readback["x"], r.readback["y"]], dtype=float),
+            np.array([cmd["x"], cmd["y"]], dtype=float),
+            None if r.readback.get("theta") is None else float(r.readback["theta"]),
+            float(np.mean(sides)) if sides else math.nan, r.kind,
+        ))
+    return obs, skipped
+
+
+def observations_from_folder(
+    folder: str | Path, settings: DetectSettings, *, workers: int | None = None,
+) -> tuple[list[Observation], list[dict[str, str]], tuple[int, int] | None]:
+    """Re-detect every image of a recorded folder.
+
+    Parameters
+    ----------
+    folder : str or Path
+        A folder with ``poses.csv`` (columns ``image,x,y`` at least; see
+        :mod:`calib.recording`) and the images it names.
+    settings : DetectSettings
+    workers : int, optional
+        Detection threads (default: the number of CPUs, at most 8). OpenCV
+        releases the GIL, so threads run in parallel.
+
+    Returns
+    -------
+    observations : list of Observation
+        One per point (rows sharing a ``point`` value are frames of one point;
+        without that column every row is a point).
+    skipped : list of dict
+        ``{"image", "reason"}`` for every frame without a usable mark.
+    image_size : (int, int) or None
+        (width, height) of the first readable image.
+
+    Raises
+    ------
+    RecordingError
+        Missing or malformed ``poses.csv`` (names file, line and column).
+    """
+    from calib.detect import load_image
+
+    f = Path(folder)
+    if not f.is_dir():
+        raise RecordingError(f"{f}: not a folder")
+    rows = read_poses(f / "poses.csv")
+    und = settings.undistorter()
+    groups: dict[Any, list[Any]] = {}
+    for i, row in enumerate(rows):
+        groups.setdefault(("p", row.point) if row.point is not None else ("r", i), []).append(row)
+    size: list[tuple[int, int]] = []
+    size_lock = threading.Lock()
+
+    def work(key: Any) -> tuple[list[FrameObs], Any]:
+        imgs, names, errs = [], [], []
+        for row in groups[key]:
+            try:
+                img = load_image(f / row.image)
+            except DetectionError as exc:
+                errs.append(FrameObs(row.image, False, f"{type(exc).__name__}: {exc}"))
+                continue
+            with size_lock:
+                if not size:
+                    size.append((int(img.shape[1]), int(img.shape[0])))
+            imgs.append(img)
+            names.append(row.image)
+        frames, avg = detect_frames(imgs, names, settings, und)
+        return errs + frames, avg
+
+    n = workers or min(8, os.cpu_count() or 1)
+    keys = list(groups)
+    with ThreadPoolExecutor(max_workers=n) as pool:
+        results = list(pool.map(work, keys))
+    obs: list[Observation] = []
+    skipped: list[dict[str, str]] = []
+    for k, key in enumerate(keys):
+        frames, avg = results[k]
+        skipped += [{"image": fr.image, "reason": fr.error or "no mark"} for fr in frames
+                    if not fr.ok]
+        if avg is None:
+            continue
+        rs = groups[key]
+        thetas = [r.theta for r in rs if r.theta is not None]
+        sides = [fr.side_px for fr in frames if fr.ok and fr.side_px is not None]
+        sc = avg.scatter_xy_px
+        obs.append(Observation(
+            rs[0].point if rs[0].point is not None else k, [r.image for r in rs],
+            np.asarray(avg.center, dtype=float),
+            None if not np.all(np.isfinite(sc)) else np.asarray(sc, dtype=float),
+            np.array([np.mean([r.x for r in rs]), np.mean([r.y for r in rs])]), None,
+            float(np.mean(thetas)) if thetas else None,
+            float(np.mean(sides)) if sides else math.nan,
+        ))
+    return obs, skipped, (size[0] if size else None)
+

@@ -1,0 +1,443 @@
+"""Solving: observations -> Solution (model choice, outliers, rotation centre, λ check, truth)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+import calib
+from calib import mount as _mount
+from calib.calibration import SCHEMA_NAME, SCHEMA_VERSION, Calibration
+from calib.config import Config
+from calib.errors import CalibError, InsufficientDataError
+from calib.observe import Observation
+from calib.recording import now_iso
+from calib.transform import Transform2D
+
+__all__ = [
+    "SolveSettings",
+    "Solution",
+    "solve_settings",
+    "solve",
+    "compare_to_truth",
+    "THETA_ZERO_TOL_DEG",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class SolveSettings:
+    """How the fit is done (from ``[fit]``, ``[mount]``, ``[tolerances]``, ``[mark]``)."""
+
+    model: str = "auto"
+    mirror: bool | str = "auto"
+    ransac_mm: float | None = 0.05
+    scale: float | None = None
+    mode: str = "fixed_camera"
+    fixed_mark_xy: tuple[float, float] = (0.0, 0.0)
+    mark_size_mm: float | None = None
+    scale_check_rel: float = 0.05
+    max_rms_mm: float | None = None
+    max_rejected_fraction: float | None = None
+
+
+def solve_settings(cfg: Config) -> SolveSettings:
+    """Fit settings of a configuration."""
+    return SolveSettings(
+        model=cfg.fit.model, mirror=cfg.fit.mirror, ransac_mm=cfg.fit.ransac_mm,
+        scale=cfg.fit.scale, mode=cfg.mount.mode,
+        fixed_mark_xy=tuple(cfg.mount.fixed_mark_xy),  # type: ignore[arg-type]
+        mark_size_mm=cfg.mark.size_mm, scale_check_rel=cfg.tolerances.scale_check_rel,
+        max_rms_mm=cfg.tolerances.max_rms_mm,
+        max_rejected_fraction=cfg.tolerances.max_rejected_fraction,
+    )
+
+
+
+@dataclass
+class Solution:
+    """What :func:`solve` found.
+
+    Attributes
+    ----------
+    data : dict
+        The calibration.json content.
+    result : calib.fit.FitResult
+        The final fit.
+    comparison : calib.fit.ModelComparison or None
+    circle : calib.circle.CircleFit or None
+    warnings : list of str
+    failed : list of str
+        Tolerances the result violates (the session exits non-zero).
+    """
+
+    data: dict[str, Any]
+    result: Any
+    comparison: Any
+    circle: Any
+    warnings: list[str] = field(default_factory=list)
+    failed: list[str] = field(default_factory=list)
+
+    @property
+    def calibration(self) -> Calibration:
+        return Calibration(self.data)
+
+
+#: Positions closer than this (mm) count as one θ position (read-back jitter of a
+#: foreign recording must not split the θ points of one position).
+THETA_POSITION_TOL_MM = 0.02
+
+
+def _theta_group(obs: Sequence[Observation]) -> list[int]:
+    """Indices (into obs) of the θ points: the position with the most distinct θ (≥ 3)."""
+    anchors: list[FloatArray] = []
+    groups: list[list[int]] = []
+    for i, o in enumerate(obs):
+        if o.theta is None:
+            continue
+        pos = np.asarray(o.commanded if o.commanded is not None else o.stage, dtype=float)
+        for k, a in enumerate(anchors):
+            if float(np.max(np.abs(pos - a))) <= THETA_POSITION_TOL_MM:
+                groups[k].append(i)
+                break
+        else:
+            anchors.append(pos)
+            groups.append([i])
+    best: list[int] = []
+    for members in groups:
+        distinct = {round(obs[i].theta, 6) for i in members}  # type: ignore[arg-type]
+        if len(distinct) >= 3 and len(distinct) > len({round(obs[i].theta, 6)  # type: ignore[arg-type]
+                                                      for i in best}):
+            best = members
+    return best
+
+
+#: |θ| up to this (degrees) counts as θ = 0: the last digit of a controller's report
+#: (GRBL prints 3 decimals) or an encoder's read-back jitter must not take a grid point
+#: out of the xy fit. 0.001° moves a mark 10 mm off the axis by 0.17 µm.
+THETA_ZERO_TOL_DEG = 1e-3
+
+
+def _is_rotated(o: Observation) -> bool:
+    return o.theta is not None and abs(o.theta) > THETA_ZERO_TOL_DEG
+
+
+def _grid_sigma(result: Any, size: tuple[int, int] | None, n: int = 9) -> dict[str, Any] | None:
+    if size is None:
+        return None
+    u = np.linspace(0.0, size[0] - 1.0, n)
+    v = np.linspace(0.0, size[1] - 1.0, n)
+    uu, vv = np.meshgrid(u, v)
+    s = result.predict_sigma(np.column_stack([uu.ravel(), vv.ravel()])).reshape(n, n)
+    return {"u": u.tolist(), "v": v.tolist(), "sigma_mm": s.tolist()}
+
+
+def _jacobian(t: Transform2D, p: FloatArray, h: float = 0.5) -> FloatArray:
+    """d t(p) / d p, 2×2, by central differences (exact for affine maps)."""
+    e = np.eye(2) * h
+    return np.column_stack([(t.apply(p + e[k]) - t.apply(p - e[k])) / (2 * h) for k in range(2)])
+
+
+
+
+def _num(v: float) -> float | None:
+    return float(v) if v is not None and math.isfinite(v) else None
+
+
+def solve(
+    obs: Sequence[Observation],
+    settings: SolveSettings,
+    *,
+    skipped: Sequence[dict[str, str]] = (),
+    image_size: tuple[int, int] | None = None,
+    meta: dict[str, Any] | None = None,
+) -> Solution:
+    """Fit the calibration from observations and assemble calibration.json.
+
+    Parameters
+    ----------
+    obs : sequence of Observation
+    settings : SolveSettings
+    skipped : sequence of dict
+        Frames without a usable mark (recorded in the file).
+    image_size : (int, int), optional
+        (width, height), for the σ map and the field corners.
+    meta : dict, optional
+        ``cell``, ``camera``, ``mark``, ``source`` and ``truth`` entries of the file.
+
+    Raises
+    ------
+    InsufficientDataError
+        Too few usable points for the model.
+    """
+    meta = dict(meta or {})
+    warnings: list[str] = []
+    obs = list(obs)
+    tgroup = _assign_kinds(obs)
+    used = _usable_points(obs, settings.model)
+    pix = np.array([obs[i].pixel for i in used])
+    stage = np.array([obs[i].stage for i in used])
+    tgt = _mount.fit_targets(settings.mode, stage, settings.fixed_mark_xy)
+    frame = _mount.target_frame(settings.mode)
+    model, result, comparison = _fit_model(pix, tgt, frame, settings, warnings)
+    circle, rc = _rotation_centre(obs, tgroup, result, settings, warnings)
+    scale_check = _scale_check(obs, used, result, settings, warnings)
+    points = _points_table(obs, used, tgroup, result, circle)
+    failed = _failed_tolerances(result, settings)
+    warnings += failed
+    data = _calibration_data(
+        result, settings, meta, model=model, frame=frame, comparison=comparison, rc=rc,
+        scale_check=scale_check, points=points, skipped=skipped, image_size=image_size,
+        warnings=warnings, failed=failed,
+    )
+    truth = meta.get("truth_transform")
+    if truth is not None:
+        data["truth"] = compare_to_truth(result, truth, image_size)
+    return Solution(data, result, comparison, circle, warnings, failed)
+
+
+def _assign_kinds(obs: list[Observation]) -> set[int]:
+    """Mark each observation without a kind ``theta`` or ``grid``; return the θ group."""
+    tgroup = set(_theta_group(obs))
+    for i, o in enumerate(obs):
+        if not o.kind:
+            o.kind = "theta" if i in tgroup else "grid"
+    return tgroup
+
+
+def _usable_points(obs: Sequence[Observation], model_req: str) -> list[int]:
+    """Indices of the points the xy fit uses (θ = 0); too few for the model is an error."""
+    from calib.fit import MIN_PAIRS
+
+    used = [i for i, o in enumerate(obs) if not _is_rotated(o)]
+    need = MIN_PAIRS.get(model_req if model_req != "auto" else "similarity", 2) + 1
+    if len(used) < need:
+        raise InsufficientDataError(
+            f"only {len(used)} usable point(s) with the mark found (θ = 0); model "
+            f"{model_req!r} needs at least {need}"
+        )
+    return used
+
+
+def _fit_model(pix: FloatArray, tgt: FloatArray, frame: str, settings: SolveSettings,
+               warnings: list[str]) -> tuple[str, Any, Any]:
+    """The model comparison and the final fit: (model, FitResult, ModelComparison or None)."""
+    from calib.fit import compare_models, fit
+
+    kw: dict[str, Any] = {"mirror": settings.mirror, "ransac": settings.ransac_mm,
+                          "source": "pixel", "target": frame, "unit": "mm"}
+    comparison = None
+    try:
+        comparison = compare_models(pix, tgt, scale=settings.scale, same_units=False, **kw)
+    except CalibError as exc:
+        warnings.append(f"model comparison failed: {exc}")
+    if settings.model == "auto":
+        if comparison is None:
+            model = "similarity"
+            result = fit(pix, tgt, model, **kw)
+        else:
+            model = comparison.recommended
+            result = comparison.results[model]
+    else:
+        model = settings.model
+        result = fit(pix, tgt, model, scale=settings.scale, **kw)
+    warnings += list(result.warnings)
+    return model, result, comparison
+
+
+def _rotation_centre(obs: Sequence[Observation], tgroup: set[int], result: Any,
+                     settings: SolveSettings,
+                     warnings: list[str]) -> tuple[Any, dict[str, Any] | None]:
+    """The circle through the θ points and the rotation centre entry (both None if none)."""
+    if len(tgroup) < 3:
+        if any(_is_rotated(o) for o in obs):
+            warnings.append("θ points present, but fewer than 3 distinct angles at one "
+                            "position: no rotation centre")
+        return None, None
+    from calib.circle import fit_circle
+
+    t = result.transform
+    members = sorted(tgroup)
+    cpix = np.array([obs[i].pixel for i in members])
+    thr = None
+    if settings.ransac_mm is not None:
+        thr = settings.ransac_mm / max(result.params["scale"], 1e-12)
+    try:
+        circle = fit_circle(cpix, outlier_threshold=thr)
+    except CalibError as exc:
+        warnings.append(f"rotation centre not determined: {exc}")
+        return None, None
+    warnings += [f"rotation centre: {w}" for w in circle.warnings]
+    c = np.asarray(circle.center, dtype=float)
+    j = _jacobian(t, c)
+    cov = j @ np.diag(np.asarray(circle.sigma_center, dtype=float) ** 2) @ j.T
+    cov = cov + result.predict_cov(c)[0]
+    o0 = obs[members[0]]
+    at = o0.commanded if o0.commanded is not None else o0.stage
+    rc = {
+        "pixel": c.tolist(), "pixel_sigma": np.asarray(circle.sigma_center).tolist(),
+        "stage": t.apply(c).tolist(), "stage_sigma": np.sqrt(np.diag(cov)).tolist(),
+        "measured_at": np.asarray(at, dtype=float).tolist(),
+        "radius_px": float(circle.radius), "arc_deg": float(circle.arc_deg),
+        "rms_px": _num(float(circle.rms)), "n_points": len(members),
+    }
+    return circle, rc
+
+
+def _scale_check(obs: Sequence[Observation], used: list[int], result: Any,
+                 settings: SolveSettings, warnings: list[str]) -> dict[str, Any] | None:
+    """λ from the mark's physical size against the fitted λ (None without a size)."""
+    sides = np.array([obs[i].side_px for i in used], dtype=float)
+    sides = sides[np.isfinite(sides)]
+    if not (settings.mark_size_mm and sides.size):
+        return None
+    side = float(np.median(sides))
+    from_mark = settings.mark_size_mm / side
+    fitted = float(result.params["scale"])
+    rel = from_mark / fitted - 1.0
+    ok = abs(rel) <= settings.scale_check_rel
+    if not ok:
+        warnings.append(
+            f"λ check: the mark's size ({settings.mark_size_mm:g} mm over {side:.1f} px) "
+            f"gives {from_mark * 1000:.4f} µm/px but the fit says {fitted * 1000:.4f} µm/px "
+            f"({rel * 100:+.2f} %): check mark.size_mm, or the stage's steps/mm"
+        )
+    return {
+        "mark_side_px": side, "scale_from_mark": from_mark, "scale_fit": fitted,
+        "relative_difference": rel, "tolerance": settings.scale_check_rel, "ok": ok,
+    }
+
+
+def _points_table(obs: Sequence[Observation], used: list[int], tgroup: set[int], result: Any,
+                  circle: Any) -> list[dict[str, Any]]:
+    """One row per observation: what was measured and how the fit treats it."""
+    loo = np.asarray(result.loo_errors, dtype=float)
+    pos_in_fit = {i: k for k, i in enumerate(used)}
+    circle_in = {}
+    if circle is not None:
+        for k, i in enumerate(sorted(tgroup)):
+            circle_in[i] = bool(np.asarray(circle.inliers)[k])
+    points = []
+    for i, o in enumerate(obs):
+        k = pos_in_fit.get(i)
+        row: dict[str, Any] = {
+            "index": int(o.index), "kind": o.kind, "images": list(o.images),
+            "pixel": o.pixel.tolist(),
+            "scatter_px": None if o.scatter_px is None else o.scatter_px.tolist(),
+            "stage": o.stage.tolist(),
+            "commanded": None if o.commanded is None else o.commanded.tolist(),
+            "theta": o.theta, "side_px": _num(o.side_px), "used": k is not None,
+        }
+        if k is not None:
+            row.update(residual_mm=result.residuals[k].tolist(),
+                       residual_norm_mm=float(result.residual_norms[k]),
+                       loo_error_mm=_num(float(loo[k])), inlier=bool(result.inliers[k]))
+        else:
+            row.update(residual_mm=None, residual_norm_mm=None, loo_error_mm=None,
+                       inlier=circle_in.get(i, False))
+        points.append(row)
+    return points
+
+
+def _failed_tolerances(result: Any, settings: SolveSettings) -> list[str]:
+    """The ``[tolerances]`` the fit violates (the session then exits non-zero)."""
+    failed = []
+    if settings.max_rms_mm is not None and result.rms > settings.max_rms_mm:
+        failed.append(f"fit RMS {result.rms * 1000:.2f} µm exceeds tolerances.max_rms_mm = "
+                      f"{settings.max_rms_mm * 1000:g} µm")
+    frac = result.n_rejected / max(result.n_points, 1)
+    if settings.max_rejected_fraction is not None and frac > settings.max_rejected_fraction:
+        failed.append(f"{result.n_rejected} of {result.n_points} points rejected as outliers "
+                      f"({frac:.0%} > tolerances.max_rejected_fraction = "
+                      f"{settings.max_rejected_fraction:.0%})")
+    return failed
+
+
+def _calibration_data(
+    result: Any, settings: SolveSettings, meta: dict[str, Any], *, model: str, frame: str,
+    comparison: Any, rc: dict[str, Any] | None, scale_check: dict[str, Any] | None,
+    points: list[dict[str, Any]], skipped: Sequence[dict[str, str]],
+    image_size: tuple[int, int] | None, warnings: list[str], failed: list[str],
+) -> dict[str, Any]:
+    """The calibration.json content (``truth`` still None)."""
+    loo = np.asarray(result.loo_errors, dtype=float)
+    in_loo = loo[np.isfinite(loo)]
+    fd = result.to_dict()
+    return {
+        "schema": SCHEMA_NAME, "schema_version": SCHEMA_VERSION, "created": now_iso(),
+        "calib_version": calib.__version__,
+        "cell": meta.get("cell", {"name": "", "config_sha256": None, "config_file": None}),
+        "camera": {**meta.get("camera", {"id": "", "intrinsics": None}),
+                   "image_size": list(image_size) if image_size else None},
+        "mark": meta.get("mark", {"family": "", "id": None, "size_mm": settings.mark_size_mm}),
+        "mount": {"mode": settings.mode, "fixed_mark_xy": list(settings.fixed_mark_xy)},
+        "model": model, "mirrored": bool(result.mirrored),
+        "transforms": {f"{frame}_T_pixel": result.transform.to_dict()},
+        "params": fd["params"], "sigma": fd["sigma"], "param_names": list(result.param_names),
+        "cov": np.asarray(result.cov).tolist(),
+        "fit": fd,
+        "residuals": {
+            "rms_mm": float(result.rms), "max_mm": float(result.max),
+            "loo_rms_mm": float(np.sqrt(np.mean(in_loo**2))) if in_loo.size else None,
+            "loo_max_mm": float(in_loo.max()) if in_loo.size else None,
+            "n_points": int(result.n_points), "n_inliers": int(np.sum(result.inliers)),
+            "n_rejected": int(result.n_rejected),
+        },
+        "points": points,
+        "model_comparison": None if comparison is None else {
+            "rows": comparison.rows, "recommended": comparison.recommended,
+            "reason": comparison.reason, "requested": settings.model,
+        },
+        "rotation_centre": rc,
+        "scale_check": scale_check,
+        "sigma_map": _grid_sigma(result, image_size),
+        "skipped": list(skipped),
+        "truth": None,
+        "warnings": warnings,
+        "accepted": not failed,
+        "failed_checks": list(failed),
+        "source": meta.get("source", {"kind": "recalibrate", "folder": None}),
+    }
+
+
+def compare_to_truth(result: Any, truth: Transform2D,
+                     image_size: tuple[int, int] | None) -> dict[str, Any]:
+    """How far a fit is from the ground truth.
+
+    Returns
+    -------
+    dict
+        ``params`` (true values), ``param_error`` (fit - truth), ``param_error_sigma``
+        (in units of the fit's own 1σ), and at the field corners (when the image
+        size is known) ``corners_px``, ``corner_error_um`` and ``corner_sigma_um``
+        (the fit's predicted 1σ there).
+    """
+    tp = truth.params()
+    out: dict[str, Any] = {"params": {k: v for k, v in tp.items() if k != "mirrored"},
+                           "mirrored": bool(tp["mirrored"]), "param_error": {},
+                           "param_error_sigma": {}}
+    keys = ["x", "y", "theta_deg", "scale"]
+    if result.model in ("anisotropic", "affine", "projective"):
+        keys += ["scale_x", "scale_y"]
+    for k in keys:
+        err = float(result.params[k]) - float(tp[k])
+        if k == "theta_deg":
+            err = (err + 180.0) % 360.0 - 180.0
+        s = float(result.sigma.get(k, math.nan))
+        out["param_error"][k] = err
+        out["param_error_sigma"][k] = err / s if s > 0 else None
+    if image_size is not None:
+        w, h = image_size
+        c = np.array([[0.0, 0.0], [w - 1.0, 0.0], [w - 1.0, h - 1.0], [0.0, h - 1.0]])
+        err = np.linalg.norm(result.transform.apply(c) - truth.apply(c), axis=1)
+        out["corners_px"] = c.tolist()
+        out["corner_error_um"] = (err * 1000).tolist()
+        out["corner_sigma_um"] = (result.predict_sigma(c) * 1000).tolist()
+    return out
+

@@ -1,0 +1,91 @@
+"""The printed summary of a session or recalibration, for a person."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from calib.solve import Solution
+
+__all__ = ["print_summary"]
+
+
+def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: Path | None,
+                  timing: dict[str, float] | None = None) -> None:
+    """Print the result of a session or recalibration for a person."""
+    from rich.table import Table
+
+    d = sol.data
+    r = sol.result
+    frame = next(iter(d["transforms"]))
+    console.print(f"\n[bold]{frame}[/]: model [bold]{d['model']}[/]"
+                  f"{' (mirrored)' if d['mirrored'] else ''}, mount {d['mount']['mode']}")
+    tab = Table(show_header=True, header_style="bold", box=None)
+    tab.add_column("parameter")
+    tab.add_column("value", justify="right")
+    tab.add_column("1σ", justify="right")
+    for k in ("x", "y", "theta_deg", "scale", "scale_x", "scale_y"):
+        if k in ("scale_x", "scale_y") and d["model"] not in ("anisotropic", "affine",
+                                                               "projective"):
+            continue
+        v, s = r.params[k], r.sigma.get(k, math.nan)
+        unit = {"x": "mm", "y": "mm", "theta_deg": "°"}.get(k, "µm/px")
+        f = 1000.0 if unit == "µm/px" else 1.0
+        tab.add_row(f"{k} [{unit}]", f"{v * f:.6f}", f"{s * f:.2g}")
+    console.print(tab)
+    res = d["residuals"]
+    loo = res["loo_rms_mm"]
+    console.print(f"residuals: rms {res['rms_mm'] * 1000:.2f} µm, max {res['max_mm'] * 1000:.2f} "
+                  f"µm over {res['n_inliers']} points; leave-one-out rms "
+                  f"{'—' if loo is None else f'{loo * 1000:.2f} µm'}; "
+                  f"{res['n_rejected']} rejected")
+    rej = [p for p in d["points"] if p["used"] and not p["inlier"]]
+    for p in rej:
+        console.print(f"  [yellow]rejected[/] point {p['index']} at stage "
+                      f"({p['stage'][0]:.3f}, {p['stage'][1]:.3f}): "
+                      f"{p['residual_norm_mm'] * 1000:.1f} µm off")
+    if sol.comparison is not None:
+        console.print(f"model comparison: {d['model_comparison']['reason']}")
+    rc = d["rotation_centre"]
+    if rc:
+        console.print(
+            f"rotation centre: pixel ({rc['pixel'][0]:.2f}, {rc['pixel'][1]:.2f}) ± "
+            f"({rc['pixel_sigma'][0]:.2g}, {rc['pixel_sigma'][1]:.2g}) px = stage "
+            f"({rc['stage'][0]:.4f}, {rc['stage'][1]:.4f}) mm ± "
+            f"({rc['stage_sigma'][0] * 1000:.2g}, {rc['stage_sigma'][1] * 1000:.2g}) µm"
+        )
+    sc = d["scale_check"]
+    if sc:
+        colour = "green" if sc["ok"] else "yellow"
+        console.print(f"λ check: mark {sc['mark_side_px']:.1f} px → "
+                      f"{sc['scale_from_mark'] * 1000:.4f} µm/px vs fit "
+                      f"{sc['scale_fit'] * 1000:.4f} µm/px: [{colour}]"
+                      f"{sc['relative_difference'] * 100:+.2f} %[/]")
+    if d["skipped"]:
+        console.print(f"[yellow]{len(d['skipped'])} frame(s) skipped[/] (no usable mark): "
+                      + ", ".join(s["image"] for s in d["skipped"][:10])
+                      + (" ..." if len(d["skipped"]) > 10 else ""))
+    tr = d.get("truth")
+    if tr:
+        console.print("[bold]against the simulated ground truth:[/]")
+        if "corner_error_um" in tr:
+            errs = ", ".join(f"{e:.2f}" for e in tr["corner_error_um"])
+            sig = ", ".join(f"{s:.2f}" for s in tr["corner_sigma_um"])
+            console.print(f"  error at the field corners: {errs} µm (predicted 1σ {sig} µm)")
+        z = ", ".join(f"{k} {v:+.2f}σ" for k, v in tr["param_error_sigma"].items()
+                      if v is not None)
+        console.print(f"  parameter errors: {z}")
+    for w in d["warnings"]:
+        console.print(f"[yellow]warning:[/] {w}")
+    if timing:
+        console.print(
+            f"acquisition {timing['wall_s']:.2f} s for motion {timing['motion_s']:.2f} s + "
+            f"settle {timing['settle_s']:.2f} s + exposure {timing['exposure_s']:.2f} s "
+            f"(ratio {timing['ratio']:.3f})"
+        )
+    if backup is not None:
+        console.print(f"previous calibration kept as [cyan]{backup}[/]")
+    verdict = "[bold red]FAILED[/]" if sol.failed else "[bold green]OK[/]"
+    where = f"wrote [cyan]{path}[/]" if path is not None else "not written (use --out FILE)"
+    console.print(f"{verdict}: {where}")
