@@ -52,7 +52,6 @@ class RunningFit:
         return float(res.rms), out
 
 
-
 class View:
     """Live progress with rich (no-op without a console)."""
 

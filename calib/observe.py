@@ -47,7 +47,6 @@ class DetectSettings:
         return Undistorter.from_file(self.intrinsics)
 
 
-
 def detect_settings(cfg: Config) -> DetectSettings:
     """Detection settings of a configuration."""
     intr = str(cfg.resolve(cfg.camera.intrinsics)) if cfg.camera.intrinsics else None
@@ -126,7 +125,7 @@ class Observation:
     side_px : float
         Mean side length of the detected mark, px.
     kind : str
-        ``grid`` or ``theta`` (assigned by :func:`solve` when not known).
+        ``grid`` or ``theta`` (assigned by :func:`calib.solve.solve` when not known).
     """
 
     index: int

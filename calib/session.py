@@ -104,7 +104,6 @@ def new_session_folder(cfg: Config, parent: str | Path | None = None) -> Path:
     return p
 
 
-
 def _load_resumed_config(folder: Path, meta: dict[str, Any], given: Config | None) -> Config:
     text_path = folder / "config.toml"
     try:

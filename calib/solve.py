@@ -59,7 +59,6 @@ def solve_settings(cfg: Config) -> SolveSettings:
     )
 
 
-
 @dataclass
 class Solution:
     """What :func:`solve` found.
@@ -142,8 +141,6 @@ def _jacobian(t: Transform2D, p: FloatArray, h: float = 0.5) -> FloatArray:
     """d t(p) / d p, 2×2, by central differences (exact for affine maps)."""
     e = np.eye(2) * h
     return np.column_stack([(t.apply(p + e[k]) - t.apply(p - e[k])) / (2 * h) for k in range(2)])
-
-
 
 
 def _num(v: float) -> float | None:
