@@ -7,12 +7,18 @@ origin at the mark centre, x to the right and y down as printed) to ideal
 1. area-samples the mark exactly: every pixel of the mark's bounding box is
    supersampled ``supersample``² times on a symmetric grid, each sample is
    mapped back to the mark plane through the exact inverse homography (and the
-   exact inverse of the radial distortion), and the samples are box-filtered;
+   exact inverse of the lens distortion), and the samples are box-filtered;
    only the bounding box is rendered at supersampling, the rest of the frame is
    flat paper;
 2. blurs with a Gaussian PSF (``blur_sigma`` px);
 3. applies vignetting, gain and offset, Gaussian read noise and shot noise, and
    quantises to ``bit_depth`` bits.
+
+Lens distortion: ``lens=`` takes OpenCV's model (a :class:`calib.lens.Lens`, or
+any object with ``distort(xy)`` / ``undistort(xy)`` on pixel arrays): the image
+is rendered through it, so a raw pixel p shows the mark-plane point
+``pixel_H_mark⁻¹ · undistort(p)``. ``radial_k1=`` is the older one-coefficient
+model about the image centre (:func:`camera_model`), kept for existing callers.
 
 Pixel convention: OpenCV's, the centre of the top-left pixel is (0, 0) and
 pixel (i, j) covers [j - 0.5, j + 0.5] × [i - 0.5, i + 0.5].
@@ -28,8 +34,9 @@ Grey levels (``background``, ``foreground``, ``offset``, ``noise_sigma``) are in
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -116,7 +123,8 @@ class Rendered:
     camera_matrix : ndarray, shape (3, 3)
         OpenCV intrinsics whose distortion model equals the rendered one.
     dist_coeffs : ndarray, shape (5,)
-        OpenCV distortion coefficients ``(k1, 0, 0, 0, 0)``.
+        OpenCV distortion coefficients ``(k1, k2, p1, p2, k3)`` (``(radial_k1, 0, 0, 0, 0)``
+        without a lens).
     """
 
     image: NDArray
@@ -265,11 +273,11 @@ _EDGE_SAMPLES = _fibonacci_lattice()
 
 def _reflectance(
     hinv: FloatArray, padded: NDArray[np.float32], scale: float, half: float,
-    px: NDArray, py: NDArray, cam: FloatArray, k1: float,
+    px: NDArray, py: NDArray, undistort: Callable[[FloatArray], FloatArray] | None,
 ) -> NDArray[np.float32]:
     """Reflectance at (distorted) pixel points (px, py), broadcast together."""
-    if k1 != 0.0:
-        pts = undistort_points_exact(np.stack(np.broadcast_arrays(px, py), axis=-1), cam, k1)
+    if undistort is not None:
+        pts = undistort(np.stack(np.broadcast_arrays(px, py), axis=-1))
         px, py = pts[..., 0], pts[..., 1]
     # float32 is ample: 6e-5 px resolution at 1000 px, far below the 1/466 px lattice step
     px = np.asarray(px, dtype=np.float32)
@@ -298,8 +306,7 @@ def _render_coverage(
     size_mm: float,
     box: tuple[int, int, int, int],
     ss: int,
-    cam: FloatArray,
-    k1: float,
+    undistort: Callable[[FloatArray], FloatArray] | None,
 ) -> NDArray[np.float32]:
     """Reflectance (0 black .. 1 white) of the pixels in ``box`` = (x0, y0, x1, y1).
 
@@ -318,7 +325,7 @@ def _render_coverage(
     args = (hinv, padded, n / size_mm, n / 2.0)
     xs = x0 - 0.5 + np.arange(w * ss + 1) / ss
     ys = y0 - 0.5 + np.arange(h * ss + 1) / ss
-    lat = _reflectance(*args, xs[None, :], ys[:, None], cam, k1)  # (h*ss+1, w*ss+1)
+    lat = _reflectance(*args, xs[None, :], ys[:, None], undistort)  # (h*ss+1, w*ss+1)
     lat8 = (lat > 0.5).astype(np.uint8)
     kernel = np.ones((ss + 1, ss + 1), np.uint8)
     hi = cv2.dilate(lat8, kernel, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
@@ -329,7 +336,7 @@ def _render_coverage(
     if mixed[0].size:
         cy = (mixed[0] + y0)[:, None] + _EDGE_SAMPLES[None, :, 1]
         cx = (mixed[1] + x0)[:, None] + _EDGE_SAMPLES[None, :, 0]
-        out[mixed] = _reflectance(*args, cx, cy, cam, k1).mean(axis=1)
+        out[mixed] = _reflectance(*args, cx, cy, undistort).mean(axis=1)
     return out
 
 
@@ -365,6 +372,7 @@ def render_marks(
     foreground: float = 30,
     vignetting: float = 0.0,
     radial_k1: float = 0.0,
+    lens: Any = None,
     bit_depth: int = 8,
     supersample: int = 4,
     seed: int | np.random.Generator | None = None,
@@ -390,7 +398,14 @@ def render_marks(
     vignetting : float
         Relative fall-off at the image corners: ``1 - vignetting · (r / r_corner)²``.
     radial_k1 : float
-        Radial distortion about the image centre, see :func:`camera_model`.
+        Radial distortion about the image centre, see :func:`camera_model` (the older
+        one-coefficient model; use ``lens`` for OpenCV's full model).
+    lens : calib.lens.Lens or None
+        OpenCV's lens model (k1, k2, p1, p2, k3, focal length, principal point),
+        or any object with vectorised ``distort(xy)`` and ``undistort(xy)`` on
+        pixel arrays (..., 2). The marks' ``pixel_H_mark`` map to ideal pixels and
+        the image is rendered through the lens; the truth holds both. Exclusive
+        with ``radial_k1``.
     bit_depth : {8, 16}
     supersample : int
         Samples per pixel along each axis for the area sampling (>= 1).
@@ -406,7 +421,8 @@ def render_marks(
     Raises
     ------
     InvalidInputError
-        Bad sizes, bit depth, supersampling, unknown family or id.
+        Bad sizes, bit depth, supersampling, unknown family or id, or both
+        ``radial_k1`` and ``lens``.
     """
     w, h = (int(v) for v in size_wh)
     if w < 1 or h < 1:
@@ -430,6 +446,26 @@ def render_marks(
     ss = int(supersample)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     cam, dist = camera_model((w, h), radial_k1)
+    if lens is not None:
+        if radial_k1 != 0.0:
+            raise InvalidInputError("pass either lens= (OpenCV's model) or radial_k1=, not both")
+        distort, undistort = lens.distort, lens.undistort
+        lens_k, lens_d = getattr(lens, "camera_matrix", None), getattr(lens, "dist_coeffs", None)
+        if lens_k is not None and lens_d is not None:
+            cam_out = np.asarray(lens_k, dtype=np.float64)
+            dist_out = np.asarray(lens_d, dtype=np.float64).reshape(-1)
+        else:
+            cam_out, dist_out = cam, np.full(5, np.nan)
+    elif radial_k1 != 0.0:
+        def distort(xy: FloatArray) -> FloatArray:
+            return distort_points(xy, cam, radial_k1)
+
+        def undistort(xy: FloatArray) -> FloatArray:
+            return undistort_points_exact(xy, cam, radial_k1)
+        cam_out, dist_out = cam, dist
+    else:
+        distort, undistort = np.copy, None
+        cam_out, dist_out = cam, dist
 
     refl = np.ones((h, w), dtype=np.float32)
     truths: list[MarkTruth] = []
@@ -453,19 +489,19 @@ def render_marks(
         truths.append(
             MarkTruth(
                 tag_id=int(spec.tag_id), family=fam.name,
-                corners=distort_points(ci, cam, radial_k1),
-                center=distort_points(cc, cam, radial_k1),
+                corners=np.asarray(distort(ci), dtype=np.float64),
+                center=np.asarray(distort(cc), dtype=np.float64),
                 corners_ideal=ci, center_ideal=cc,
             )
         )
-        outline = distort_points(_apply_h(hmat, border * s), cam, radial_k1)
+        outline = np.asarray(distort(_apply_h(hmat, border * s)), dtype=np.float64)
         x0 = max(int(math.floor(outline[:, 0].min())) - 1, 0)
         y0 = max(int(math.floor(outline[:, 1].min())) - 1, 0)
         x1 = min(int(math.ceil(outline[:, 0].max())) + 2, w)
         y1 = min(int(math.ceil(outline[:, 1].max())) + 2, h)
         if x1 <= x0 or y1 <= y0:
             continue  # entirely outside the frame
-        cov = _render_coverage(hmat, bits, s, (x0, y0, x1, y1), ss, cam, radial_k1)
+        cov = _render_coverage(hmat, bits, s, (x0, y0, x1, y1), ss, undistort)
         np.minimum(refl[y0:y1, x0:x1], cov, out=refl[y0:y1, x0:x1])
         dirty.append((x0, y0, x1, y1))
 
@@ -515,4 +551,5 @@ def render_marks(
         top = 65535.0
     np.rint(out, out=out)
     np.clip(out, 0, top, out=out)
-    return Rendered(out.astype(np.uint16 if bit_depth == 16 else np.uint8), truths, cam, dist)
+    return Rendered(out.astype(np.uint16 if bit_depth == 16 else np.uint8), truths, cam_out,
+                    dist_out)

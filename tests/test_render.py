@@ -185,3 +185,52 @@ def test_unknown_family_and_id_raise():
         render_marks((100, 100), [MarkSpec("tag16h5", 30, 10.0, h)])
     with pytest.raises(InvalidInputError, match="not available in OpenCV"):
         render_marks((100, 100), [MarkSpec("tagStandard41h12", 0, 10.0, h)])
+
+
+def _cv_lens(k1=-0.08, k2=0.02, p1=4e-4, p2=-3e-4, f=700.0, cx=330.0, cy=250.0):
+    from calib.detect import Undistorter
+
+    return Undistorter([[f, 0, cx], [0, f, cy], [0, 0, 1]], [k1, k2, p1, p2, 0.0])
+
+
+def test_lens_truth_is_the_lens_image_of_the_ideal_mark():
+    lens = _cv_lens()
+    r = render_marks((640, 512), [_spec((520.0, 400.0), 6.0, 20.0)], lens=lens, **CLEAN)
+    t = r.marks[0]
+    np.testing.assert_allclose(t.center_ideal, [520.0, 400.0], atol=1e-9)
+    np.testing.assert_allclose(t.corners, lens.distort(t.corners_ideal), atol=1e-9)
+    np.testing.assert_allclose(t.center, lens.distort(t.center_ideal), atol=1e-9)
+    assert np.linalg.norm(t.center - t.center_ideal) > 2.0
+    np.testing.assert_allclose(r.camera_matrix, lens.camera_matrix)
+    np.testing.assert_allclose(r.dist_coeffs, lens.dist_coeffs)
+
+
+def test_lens_image_is_the_ideal_image_seen_through_the_lens():
+    # sample the lens render at distort(p): it must equal the ideal render at p
+    import cv2
+
+    lens = _cv_lens()
+    spec = _spec((500.0, 380.0), 6.0, 10.0)
+    opts = dict(blur_sigma=0.0, noise_sigma=0.0, shot_noise=False, bit_depth=16, supersample=4)
+    ideal = render_marks((640, 512), [spec], **opts).image.astype(np.float32)
+    bent = render_marks((640, 512), [spec], lens=lens, **opts).image.astype(np.float32)
+    ys, xs = np.mgrid[350:410, 470:530].astype(np.float64)
+    d = lens.distort(np.stack([xs, ys], axis=-1)).astype(np.float32)
+    through = cv2.remap(bent, d[..., 0], d[..., 1], cv2.INTER_LINEAR)
+    # bilinear resampling of hard edges differs pixel by pixel; the means agree closely
+    # and the black area is where the ideal image has it
+    assert abs(float(through.mean() - ideal[350:410, 470:530].mean())) < 0.01 * 257 * 170
+    black = ideal[350:410, 470:530] < 40 * 257
+    assert np.mean(through[black] < 100 * 257) > 0.97
+
+
+def test_identity_lens_renders_as_no_lens():
+    lens = _cv_lens(0.0, 0.0, 0.0, 0.0)
+    a = render_marks((320, 256), [_spec((160.3, 128.6), 5.0, 12.0)], seed=1)
+    b = render_marks((320, 256), [_spec((160.3, 128.6), 5.0, 12.0)], lens=lens, seed=1)
+    assert np.abs(a.image.astype(int) - b.image.astype(int)).max() <= 1
+
+
+def test_lens_and_radial_k1_are_exclusive():
+    with pytest.raises(InvalidInputError, match="not both"):
+        render_marks((64, 64), [], lens=_cv_lens(), radial_k1=0.01)

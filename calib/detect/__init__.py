@@ -32,7 +32,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from calib.detect.families import (
     FAMILIES,
@@ -59,6 +59,7 @@ __all__ = [
     "detect",
     "detect_one",
     "average_detections",
+    "refine_detection",
     "load_image",
     "to_gray8",
     "Undistorter",
@@ -105,6 +106,11 @@ class Detection:
         True when the edge refinement succeeded.
     undistorted : bool
         True when corners and centre are ideal (undistorted) pixels.
+    lens_refined : bool
+        True when the mark was measured through a given lens (``lens=``): corners
+        and centre are raw image pixels, the images through the lens of the ideal
+        corners and of the ideal centre (the intersection of the ideal diagonals;
+        not that of the raw corners, which a lens bends).
     """
 
     family: str
@@ -119,6 +125,7 @@ class Detection:
     edge_rms: float = float("nan")
     refined: bool = False
     undistorted: bool = False
+    lens_refined: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly dict (lists for arrays, None for NaN)."""
@@ -138,6 +145,7 @@ class Detection:
             "edge_rms": num(self.edge_rms),
             "refined": bool(self.refined),
             "undistorted": bool(self.undistorted),
+            "lens_refined": bool(self.lens_refined),
             "backend": self.backend,
         }
 
@@ -252,6 +260,7 @@ def detect(
     tag_id: int | None = None,
     undistorter: Undistorter | None = None,
     refine: str = "edges",
+    lens: Any = None,
 ) -> list[Detection]:
     """Detect every mark of a family in an image (full-resolution search).
 
@@ -268,6 +277,13 @@ def detect(
         Return ideal (undistorted) pixel coordinates; the border lines are fitted
         to undistorted edge points, so the centre stays perspective-exact.
     refine : {"edges", "library"}
+    lens : calib.lens.Lens or None
+        The camera's lens (an estimate, or the truth on a simulated cell): the
+        border is measured as the curved image of a straight square (see
+        :mod:`calib.detect.refine`) but the results stay in raw image pixels:
+        ``corners`` = distort(ideal corners), ``center`` = distort(ideal centre),
+        ``lens_refined`` True. A lens fit given these centres sees no bias from the
+        bent edges. Exclusive with ``undistorter``.
 
     Returns
     -------
@@ -280,61 +296,97 @@ def detect(
         Unreadable file, or a file whose pixels cannot be used (NaN, 2 channels).
     InvalidInputError
         Unknown family, backend or refinement, a tag id out of the family's range,
-        or a bad image array.
+        a bad image array, or both ``lens`` and ``undistorter``.
     """
     return _detect(image, family=family, backend=backend, tag_id=tag_id,
-                   undistorter=undistorter, refine=refine, fast=False)
+                   undistorter=undistorter, refine=refine, fast=False, lens=lens)
 
 
 def _detect(
     image: NDArray | str | os.PathLike[str], *, family: str, backend: str,
     tag_id: int | None, undistorter: Undistorter | None, refine: str, fast: bool,
+    lens: Any = None,
 ) -> list[Detection]:
     """:func:`detect`; ``fast``: with a ``tag_id``, quads from half resolution when the id
     is among them (a further, smaller copy of the id may then go unseen)."""
     fam = resolve_family(family)
     _check_choice(backend, BACKENDS, "backend")
     _check_choice(refine, REFINEMENTS, "refinement")
+    _check_lens(lens, undistorter)
     if tag_id is not None:
         tag_id = check_tag_id(fam, tag_id)
     gray8 = _gray8(image)
     n_cells = _n_cells(fam)
-    out: list[Detection] = []
-    for tid, corners, margin, hamming in _raw(gray8, fam, backend, refine, tag_id, fast):
-        if tag_id is not None and tid != tag_id:
-            continue
-        und = undistorter.undistort_points if undistorter is not None else None
-        sharp = contrast = edge_rms = math.nan
-        refined = False
-        image_corners = corners  # in the (distorted) image, for reading the bits
-        final = None
-        if refine == "edges":
-            fit = refine_edges(gray8, corners, n_cells, undistort=und)
-            if fit.ok:
-                refined = True
-                sharp, contrast, edge_rms = fit.sharpness, fit.contrast, fit.edge_rms
-                final = fit.corners  # ideal pixels when undistorting
-                if und is None:
-                    image_corners = fit.corners
-        if final is None:
-            final = corners if und is None else und(corners)
-        if backend == "opencv" and fam.cv_name is not None:
-            try:
-                bits, margin, _ = read_bits(gray8, image_corners, n_cells)
-                hamming = _hamming_cv(fam, tid, bits)
-            except Exception:  # noqa: BLE001 - diagnostics only, never fail a detection
-                hamming = -1
-        corners = np.asarray(final, dtype=np.float64)
-        out.append(
-            Detection(
-                family=fam.name, id=tid, corners=corners, center=center_from_corners(corners),
-                decision_margin=float(margin), hamming=int(hamming), sharpness=float(sharp),
-                backend=backend, contrast=float(contrast), edge_rms=float(edge_rms),
-                refined=refined, undistorted=undistorter is not None,
-            )
-        )
+    out = [
+        _measure(gray8, fam, n_cells, tid, corners, margin, hamming, backend=backend,
+                 refine=refine, undistorter=undistorter, lens=lens)
+        for tid, corners, margin, hamming in _raw(gray8, fam, backend, refine, tag_id, fast)
+        if tag_id is None or tid == tag_id
+    ]
     out.sort(key=lambda d: (d.id, float(d.center[1]), float(d.center[0])))
     return out
+
+
+def _check_lens(lens: Any, undistorter: Undistorter | None) -> None:
+    if lens is None:
+        return
+    if undistorter is not None:
+        raise InvalidInputError(
+            "pass either lens= (results in raw image pixels) or undistorter= (results in "
+            "ideal pixels), not both"
+        )
+    if not (callable(getattr(lens, "distort", None))
+            and callable(getattr(lens, "undistort", None))):
+        raise InvalidInputError(
+            f"lens must have distort(xy) and undistort(xy) methods (calib.lens.Lens), got "
+            f"{type(lens).__name__}"
+        )
+
+
+def _measure(
+    gray8: NDArray[np.uint8], fam: Family, n_cells: int, tid: int, corners: FloatArray,
+    margin: float, hamming: int, *, backend: str, refine: str,
+    undistorter: Undistorter | None, lens: Any, read: bool = True,
+) -> Detection:
+    """One mark from the library's quad: edge refinement (through the lens or the
+    undistorter when given), bits re-read on the refined corners, the centre."""
+    corners = np.asarray(corners, dtype=np.float64)
+    through = lens if lens is not None else undistorter
+    sharp = contrast = edge_rms = math.nan
+    refined = False
+    ideal = None  # corners in ideal pixels (with a lens or an undistorter)
+    image_corners = corners  # in the (distorted) image, for reading the bits
+    if refine == "edges":
+        fit = refine_edges(gray8, corners, n_cells, lens=through)
+        if fit.ok:
+            refined = True
+            sharp, contrast, edge_rms = fit.sharpness, fit.contrast, fit.edge_rms
+            if through is None:
+                image_corners = fit.corners
+            else:
+                ideal = fit.corners
+                image_corners = np.asarray(through.distort(ideal), dtype=np.float64)
+    if through is not None and ideal is None:
+        ideal = np.asarray(through.undistort(corners), dtype=np.float64)
+    if read and backend == "opencv" and fam.cv_name is not None:
+        try:
+            bits, margin, _ = read_bits(gray8, image_corners, n_cells)
+            hamming = _hamming_cv(fam, tid, bits)
+        except Exception:  # noqa: BLE001 - diagnostics only, never fail a detection
+            hamming = -1
+    if lens is not None:
+        final = image_corners
+        center = np.asarray(lens.distort(center_from_corners(ideal)), dtype=np.float64)
+    else:
+        final = ideal if undistorter is not None else image_corners
+        center = center_from_corners(final)
+    return Detection(
+        family=fam.name, id=int(tid), corners=np.asarray(final, dtype=np.float64),
+        center=center.reshape(2), decision_margin=float(margin), hamming=int(hamming),
+        sharpness=float(sharp), backend=backend, contrast=float(contrast),
+        edge_rms=float(edge_rms), refined=refined, undistorted=undistorter is not None,
+        lens_refined=lens is not None,
+    )
 
 
 def detect_one(
@@ -345,6 +397,7 @@ def detect_one(
     tag_id: int | None = None,
     undistorter: Undistorter | None = None,
     refine: str = "edges",
+    lens: Any = None,
 ) -> Detection:
     """Detect exactly one mark (of ``tag_id`` if given).
 
@@ -367,7 +420,8 @@ def detect_one(
     name = image_name(image)
     fam = resolve_family(family)
     image = _gray8(image)  # once, for both searches below
-    kw = dict(family=fam.name, backend=backend, undistorter=undistorter, refine=refine)
+    kw = dict(family=fam.name, backend=backend, undistorter=undistorter, refine=refine,
+              lens=lens)
     dets = _detect(image, tag_id=tag_id, fast=True, **kw)  # with an id: the fast search
     if not dets:
         others = detect(image, **kw) if tag_id is not None else []
@@ -383,6 +437,79 @@ def detect_one(
             f"{len(dets)} candidate {fam.name} marks in {name}: {where}; {hint}"
         )
     return dets[0]
+
+
+def refine_detection(
+    image: NDArray | str | os.PathLike[str],
+    detection: Detection | ArrayLike,
+    *,
+    lens: Any = None,
+    family: str | None = None,
+    tag_id: int | None = None,
+    backend: str = "opencv",
+) -> Detection:
+    """Measure a mark again from its recorded corners, without searching or decoding.
+
+    The cheap step of "detect, fit the lens, re-detect with the estimated lens": the
+    edge refinement of :func:`detect` restarted from the recorded corners (raw image
+    pixels) through ``lens``. Nothing is decoded: id, family and backend come from
+    ``detection`` (or the keywords), decision margin and Hamming distance are kept.
+
+    Parameters
+    ----------
+    image : ndarray or path
+        The frame the detection came from.
+    detection : Detection or array_like, shape (4, 2)
+        A detection in raw image pixels (``undistorted`` False), refined through a
+        lens or not; or just its corners in the documented order (as a session's
+        point record keeps them), with ``family`` and ``tag_id``.
+    lens : calib.lens.Lens or None
+        None measures without a lens (as :func:`detect` does).
+    family, tag_id, backend
+        The mark, when ``detection`` is an array of corners.
+
+    Returns
+    -------
+    Detection
+        As :func:`detect` with ``lens=`` returns it (``refined`` False when the edge
+        fit failed: the recorded corners are kept, the centre still taken through
+        the lens).
+
+    Raises
+    ------
+    InvalidInputError
+        An undistorted (ideal-pixel) detection, corners that are not (4, 2) finite
+        numbers, corners without ``family`` and ``tag_id``, or a lens without
+        distort/undistort.
+    ImageReadError
+        Unreadable image.
+    """
+    if isinstance(detection, Detection):
+        if detection.undistorted:
+            raise InvalidInputError(
+                "refine_detection needs a detection in raw image pixels; this one is in "
+                "ideal (undistorted) pixels"
+            )
+        fam_name, tid, backend = detection.family, detection.id, detection.backend
+        corners = detection.corners
+        margin, hamming = detection.decision_margin, detection.hamming
+    else:
+        if family is None or tag_id is None:
+            raise InvalidInputError(
+                "refine_detection given corners needs family= and tag_id= (or pass a Detection)"
+            )
+        corners = np.asarray(detection, dtype=np.float64)
+        if corners.shape != (4, 2) or not np.all(np.isfinite(corners)):
+            raise InvalidInputError(
+                f"refine_detection needs 4 finite corners, shape (4, 2), got {corners.shape}"
+            )
+        fam_name, tid, margin, hamming = family, int(tag_id), math.nan, -1
+        _check_choice(backend, BACKENDS, "backend")
+    _check_lens(lens, None)
+    fam = resolve_family(fam_name)
+    gray8 = _gray8(image)
+    return _measure(gray8, fam, _n_cells(fam), tid, corners, margin, hamming,
+                    backend=backend, refine="edges", undistorter=None, lens=lens, read=False)
 
 
 def average_detections(dets: Sequence[Detection]) -> AveragedDetection:
@@ -425,8 +552,16 @@ def average_detections(dets: Sequence[Detection]) -> AveragedDetection:
             f"average_detections: {n_und} of {len(dets)} detections are undistorted (ideal) "
             "pixels and the others raw pixels; detect all frames with the same undistorter"
         )
+    if len({d.lens_refined for d in dets}) > 1:
+        n_lens = sum(d.lens_refined for d in dets)
+        raise InvalidInputError(
+            f"average_detections: {n_lens} of {len(dets)} detections were measured through "
+            "a lens and the others not; detect all frames with the same lens"
+        )
     centers = np.array([d.center for d in dets], dtype=np.float64)
     corners = np.mean([d.corners for d in dets], axis=0)
+    # through a lens the centre is not the raw corners' diagonal intersection: average it
+    mean_center = centers.mean(axis=0) if dets[0].lens_refined else center_from_corners(corners)
     n = len(dets)
     if n > 1:
         sxy = centers.std(axis=0, ddof=1)
@@ -441,7 +576,7 @@ def average_detections(dets: Sequence[Detection]) -> AveragedDetection:
         return float(v[np.isfinite(v)].min()) if np.isfinite(v).any() else math.nan
 
     avg = replace(
-        first, corners=corners, center=center_from_corners(corners),
+        first, corners=corners, center=mean_center,
         decision_margin=worst([d.decision_margin for d in dets]),
         sharpness=worst([d.sharpness for d in dets]),
         refined=all(d.refined for d in dets),

@@ -16,11 +16,20 @@ leaves the centre where it is). A total-least-squares line is fitted to each
 edge's points (outliers beyond 3.5 MAD rejected) and adjacent lines are
 intersected. A further pass, re-centred on the new lines, runs only when the
 blurred transition came near the end of the window (at most three passes).
+
+Under lens distortion the border is straight only in undistorted (ideal)
+pixels. Given the lens, the same steps run with the lines kept in ideal pixels:
+each profile is placed on the image of the current ideal line, across the image
+of the edge (the window follows the curved edge), sampled in the raw image, and
+its edge point is undistorted before the line fit; corners are intersected in
+ideal pixels. The centre is then the intersection of the ideal diagonals, which
+the caller maps back through the lens (:func:`calib.detect.detect`, ``lens=``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -102,7 +111,7 @@ class EdgeFit:
     Attributes
     ----------
     corners : ndarray, shape (4, 2)
-        Refined corners (ideal pixels when an undistorter was given).
+        Refined corners (ideal pixels when a lens was given).
     ok : bool
         False when refinement failed and ``corners`` are the input corners.
     contrast : float
@@ -217,7 +226,7 @@ def refine_edges(
     corners: FloatArray,
     n_cells: int,
     *,
-    undistort=None,  # noqa: ANN001 - callable (N,2)->(N,2) or None
+    lens: Any = None,
     passes: int = 3,
 ) -> EdgeFit:
     """Refine the outer corners of a square mark from its four edges.
@@ -231,9 +240,14 @@ def refine_edges(
     n_cells : int
         Cells across the black square (marker bits + 2 border cells); sets the
         profile half-length (at most 0.45 of a cell, at most 5 px).
-    undistort : callable or None
-        Maps distorted pixel points (N, 2) to ideal ones; the final lines are then
-        fitted to the undistorted edge points and the corners are ideal pixels.
+    lens : calib.lens.Lens, calib.detect.Undistorter or None
+        The camera's lens (any object with vectorised ``distort(xy)`` and
+        ``undistort(xy)`` on pixel arrays (..., 2)). The border is then a straight
+        square in undistorted (ideal) pixels and curved in the image: the profiles
+        are placed along the image of the current ideal lines, across the image of
+        the edge (so the window stays centred on the curved edge), sampled in the
+        raw image, and the edge points found there are undistorted; the lines are
+        fitted and intersected in ideal pixels, and ``corners`` are ideal pixels.
     passes : int
         Most passes; another pass, centred on the new lines, runs only while an
         edge's blur (3σ, from the measured profile slope) plus its offset from the
@@ -245,10 +259,10 @@ def refine_edges(
     """
     c0 = np.asarray(corners, dtype=np.float64)
     fail = EdgeFit(c0, False, _FAIL, _FAIL, _FAIL)
-    lens = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)
-    if not np.all(np.isfinite(c0)) or lens.min() < 8:
+    lens_px = np.linalg.norm(np.roll(c0, -1, axis=0) - c0, axis=1)  # side lengths
+    if not np.all(np.isfinite(c0)) or lens_px.min() < 8:
         return fail
-    cell = lens.min() / n_cells
+    cell = lens_px.min() / n_cells
     half = float(np.clip(0.45 * cell, 1.0, 5.0))
     n_s = 2 * int(np.ceil(half / SAMPLE_STEP)) + 1
     s = np.linspace(-half, half, n_s)  # (S,) symmetric, ends exactly at +-half
@@ -263,23 +277,35 @@ def refine_edges(
     roi = np.ascontiguousarray(gray[y0:y1, x0:x1], dtype=np.float32)
     off = np.array([x0, y0], dtype=np.float64)
 
-    m = int(np.clip(round(0.76 * lens.min() / PROFILE_SPACING), 6, 400))
-    t = np.linspace(0.12, 0.88, m)[None, :]  # (1, m)
+    m = int(np.clip(round(0.76 * lens_px.min() / PROFILE_SPACING), 6, 400))
+    t = np.linspace(0.12, 0.88, m)[None, :, None]  # (1, m, 1)
     nxt = [1, 2, 3, 0]
-    cur = c0
-    centroid = c0.mean(axis=0)
+    start = c0 if lens is None else np.asarray(lens.undistort(c0), dtype=np.float64)
+    if not np.all(np.isfinite(start)):
+        return fail
+    cur = start  # ideal pixels with a lens
     s32 = s.astype(np.float32)
     for _ in range(max(1, passes)):
         d = cur[nxt] - cur  # edge vectors (4, 2)
         u = d / np.sqrt((d * d).sum(axis=1))[:, None]
         nrm = np.column_stack([-u[:, 1], u[:, 0]])
-        mid = 0.5 * (cur + cur[nxt]) - centroid
+        mid = 0.5 * (cur + cur[nxt]) - cur.mean(axis=0)
         nrm *= np.where((mid * nrm).sum(axis=1) < 0, -1.0, 1.0)[:, None]  # outward
-        # profile bases on the current lines (4, m), relative to the ROI
-        bx = (cur[:, 0:1] - off[0]) + t * d[:, 0:1]
-        by = (cur[:, 1:2] - off[1]) + t * d[:, 1:2]
-        mapx = (bx.astype(np.float32)[..., None] + s32 * nrm[:, 0, None, None].astype(np.float32))
-        mapy = (by.astype(np.float32)[..., None] + s32 * nrm[:, 1, None, None].astype(np.float32))
+        base = cur[:, None, :] + t * d[:, None, :]  # profile bases on the current lines (4, m, 2)
+        if lens is None:
+            normal = np.broadcast_to(nrm[:, None, :], base.shape)
+        else:
+            # the image of the ideal line through the lens, and its normal there
+            tan = (np.asarray(lens.distort(base + 0.5 * u[:, None, :]), dtype=np.float64)
+                   - np.asarray(lens.distort(base - 0.5 * u[:, None, :]), dtype=np.float64))
+            base = np.asarray(lens.distort(base), dtype=np.float64)
+            tan /= np.linalg.norm(tan, axis=-1, keepdims=True)
+            normal = np.stack([-tan[..., 1], tan[..., 0]], axis=-1)
+            normal *= np.where((normal * nrm[:, None, :]).sum(axis=-1) < 0, -1.0, 1.0)[..., None]
+        bx, by = base[..., 0] - off[0], base[..., 1] - off[1]
+        nx32, ny32 = normal[..., 0:1].astype(np.float32), normal[..., 1:2].astype(np.float32)
+        mapx = bx.astype(np.float32)[..., None] + s32 * nx32
+        mapy = by.astype(np.float32)[..., None] + s32 * ny32
         prof = _remap(roi, mapx, mapy)  # (4, m, S)
         valid = np.isfinite(prof).all(axis=2)
         all_valid = bool(valid.all())
@@ -301,11 +327,12 @@ def refine_edges(
         e = half - step * (q.sum(axis=2) - 0.5 * (q[..., 0] + q[..., -1]))
         if not all_valid:
             e = np.where(valid, e, 0.0)
-        edge_pts = np.stack([bx + off[0] + e * nrm[:, 0:1], by + off[1] + e * nrm[:, 1:2]],
-                            axis=-1)
+        edge_pts = base + e[..., None] * normal  # in the image
+        if lens is not None:
+            edge_pts = np.asarray(lens.undistort(edge_pts), dtype=np.float64)
         c, u, res, keep = _fit_lines(edge_pts, valid)
         new = _corners_from_lines(c, u)
-        if not np.all(np.isfinite(new)) or np.abs(new - c0).max() > 3.0:
+        if not np.all(np.isfinite(new)) or np.abs(new - start).max() > 3.0:
             return fail
         cur = new
         mean_prof = (q if all_valid else q[valid][None]).reshape(-1, n_s).mean(axis=0)
@@ -314,10 +341,6 @@ def refine_edges(
         shift = float(np.abs(np.median(e, axis=1)).max())
         if shift + spread < 0.9 * half:
             break  # the transition lay inside the window: re-centring changes nothing
-    if undistort is not None:
-        ideal = np.asarray(undistort(edge_pts.reshape(-1, 2)), dtype=np.float64)
-        c, u, res, keep = _fit_lines(ideal.reshape(edge_pts.shape), valid)
-        cur = _corners_from_lines(c, u)
     edge_rms = float(np.sqrt(np.mean(res[keep] ** 2)))
     return EdgeFit(cur, True, contrast, sharp, edge_rms)
 

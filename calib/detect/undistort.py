@@ -209,5 +209,34 @@ class Undistorter:
         )
         return out.reshape(shape)
 
+    def undistort(self, pts: ArrayLike) -> NDArray[np.float64]:
+        """Alias of :meth:`undistort_points` (the lens interface of :mod:`calib.detect.refine`)."""
+        return self.undistort_points(pts)
+
+    def distort(self, pts: ArrayLike) -> NDArray[np.float64]:
+        """Map ideal pixel points to distorted (raw) pixel points: ``cv2.projectPoints``.
+
+        Parameters
+        ----------
+        pts : array_like, shape (..., 2)
+
+        Returns
+        -------
+        ndarray, same shape as ``pts``
+        """
+        import cv2
+
+        a = np.asarray(pts, dtype=np.float64)
+        shape = a.shape
+        if shape[-1:] != (2,):
+            raise InvalidInputError(f"points must have shape (..., 2), got {shape}")
+        k = self.camera_matrix
+        flat = a.reshape(-1, 2)
+        xn = (flat[:, 0] - k[0, 2] - k[0, 1] * (flat[:, 1] - k[1, 2]) / k[1, 1]) / k[0, 0]
+        yn = (flat[:, 1] - k[1, 2]) / k[1, 1]
+        obj = np.column_stack([xn, yn, np.ones_like(xn)]).reshape(-1, 1, 3)
+        out, _ = cv2.projectPoints(obj, np.zeros(3), np.zeros(3), k, self.dist_coeffs)
+        return out.reshape(shape)
+
     def __repr__(self) -> str:
         return f"Undistorter(source={self.source!r}, dist_coeffs={self.dist_coeffs.tolist()})"
