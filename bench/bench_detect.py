@@ -17,7 +17,23 @@ Methods (all find the quad with the same library call as the "raw" line below th
 Times are medians per frame; each frame is run by every method in turn, so load
 from other processes hits all methods alike.
 
-Run: python bench/bench_detect.py [--frames N]
+Distortion group (``--group distortion``): the same 200 px mark seen through lenses
+of OpenCV's model (f = 1280 px = the image width, |k1| up to 0.1, tangential terms,
+barrel and pincushion, principal point off centre), anywhere in the field (centre
+10..160 px from the corners inward, random angle, tilt <= 5 deg), blur 1.2 px; each
+frame rendered once noise-free and then given read + shot noise (2 DN) as the
+simulated camera does. Errors against the exact truth, px:
+  no distortion          the same ideal marks rendered without a lens, ours (the floor)
+  ours, no lens          detect_one(img): centre vs the raw truth centre
+  ours, no lens -> und   its corners undistorted with the true lens, diagonal centre vs
+                         the ideal truth (undistorting afterwards: the straight-edge bias)
+  ours, true lens        detect_one(img, lens=true lens): raw centre vs the raw truth
+  cv2 SUBPIX -> und      cv2.aruco CORNER_REFINE_SUBPIX corners undistorted with the
+                         true lens, diagonal centre vs the ideal truth
+RMS per run (one seed, --frames-lens frames per lens); median over --runs seeds with
+the spread (min..max).
+
+Run: python bench/bench_detect.py [--frames N] [--group all|plain|distortion] [--runs R]
 """
 
 from __future__ import annotations
@@ -94,10 +110,126 @@ def _methods():
     }
 
 
+#: name -> (k1, k2, p1, p2, cx, cy) at f = 1280 px on 1280 x 1024
+LENSES = {
+    "barrel k1 -0.08": (-0.08, 0.02, 4e-4, -3e-4, 639.5, 511.5),
+    "barrel k1 -0.10": (-0.10, 0.01, -6e-4, 5e-4, 630.0, 520.0),
+    "pincushion k1 +0.08": (0.08, -0.01, 3e-4, 4e-4, 645.0, 505.0),
+    "pincushion k1 +0.10": (0.10, -0.02, -5e-4, 6e-4, 652.0, 498.0),
+}
+DIST_METHODS = ("no distortion", "ours, no lens", "ours, no lens -> und", "ours, true lens",
+                "cv2 SUBPIX -> und")
+
+
+def _add_noise(clean16, rng, noise=2.0):
+    """8-bit frame from a noise-free 16-bit render: read + shot noise (40 e-/DN)."""
+    c = clean16.astype(np.float32) / np.float32(257.0)
+    sd = np.sqrt(np.float32(noise**2) + np.maximum(c, 0) / np.float32(40.0))
+    return np.clip(np.rint(c + rng.standard_normal(c.shape, dtype=np.float32) * sd), 0,
+                   255).astype(np.uint8)
+
+
+def _distortion_frames(lens, n, seed):
+    """(noisy, noise-free, noisy undistorted-scene, noise-free undistorted-scene, truth)."""
+    rng = np.random.default_rng(seed)
+    opts = dict(blur_sigma=1.2, noise_sigma=0.0, shot_noise=False, bit_depth=16,
+                supersample=2)
+    for _ in range(n):
+        raw_c = rng.uniform([170, 170], [SIZE[0] - 170, SIZE[1] - 170])
+        c = lens.undistort(raw_c)
+        h = homography_from_pose(c, 20.0, rng.uniform(0, 360), tilt_x_deg=rng.uniform(-5, 5),
+                                 tilt_y_deg=rng.uniform(-5, 5))
+        spec = [MarkSpec("tag36h11", 0, 10.0, h)]
+        bent = render_marks(SIZE, spec, lens=lens, **opts)
+        flat = render_marks(SIZE, spec, **opts)
+        out = {}
+        for key, r in (("bent", bent), ("flat", flat)):
+            out[key, "noisy"] = _add_noise(r.image, rng)
+            out[key, "clean"] = np.rint(r.image / 257.0).astype(np.uint8)
+        yield out, bent.marks[0], flat.marks[0]
+
+
+def _distortion_errors(lens, frames, raw_cv):
+    """Per method and noise level: list of (error (2,), seconds)."""
+    from calib.detect import detect_one as det1
+
+    out = {(m, k): [] for m in DIST_METHODS for k in ("noisy", "clean")}
+    for imgs, t, t_flat in frames:
+        for k in ("noisy", "clean"):
+            img = imgs["bent", k]
+            t0 = time.perf_counter()
+            d = det1(img, tag_id=0)
+            t_plain = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            dl = det1(img, tag_id=0, lens=lens)
+            t_lens = time.perf_counter() - t0
+            out["ours, no lens", k].append((d.center - t.center, t_plain))
+            out["ours, no lens -> und", k].append(
+                (center_from_corners(lens.undistort(d.corners)) - t.center_ideal, t_plain))
+            out["ours, true lens", k].append((dl.center - t.center, t_lens))
+            t0 = time.perf_counter()
+            corners, ids, _ = raw_cv.detectMarkers(img)
+            t_cv = time.perf_counter() - t0
+            if ids is not None and len(corners) == 1:
+                c = lens.undistort(np.asarray(corners[0], float).reshape(4, 2))
+                out["cv2 SUBPIX -> und", k].append((center_from_corners(c) - t.center_ideal,
+                                                     t_cv))
+            f = det1(imgs["flat", k], tag_id=0)
+            out["no distortion", k].append((f.center - t_flat.center, t_plain))
+    return out
+
+
+def run_distortion(runs: int, frames: int) -> None:
+    from calib.lens import Lens
+
+    p = cv2.aruco.DetectorParameters()
+    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    raw_cv = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(
+        cv2.aruco.DICT_APRILTAG_36h11), p)
+    print(f"detection under distortion: {SIZE[0]}x{SIZE[1]}, f 1280 px, tag36h11 200 px, blur "
+          f"1.2 px, {frames} frames per lens and run, median of {runs} runs (seeds) [min..max]")
+    head = (f"{'lens':<20} {'noise':>5}  {'method':<21} {'rms px':>7} {'spread':>15} "
+            f"{'max px':>7} {'ms/frame':>8}")
+    print(head)
+    print("-" * len(head))
+    for li, (name, (k1, k2, p1, p2, cx, cy)) in enumerate(LENSES.items()):
+        lens = Lens(1280.0, 1280.0, cx, cy, k1=k1, k2=k2, p1=p1, p2=p2)
+        per_run = []
+        for run in range(runs):
+            fr = list(_distortion_frames(lens, frames, seed=1000 * (li + 1) + run))
+            per_run.append(_distortion_errors(lens, fr, raw_cv))
+        for k, noise in (("noisy", 2.0), ("clean", 0.0)):
+            for m in DIST_METHODS:
+                rms, mx, ms = [], [], []
+                for res in per_run:
+                    e = np.array([v[0] for v in res[m, k]])
+                    rms.append(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+                    mx.append(np.max(np.linalg.norm(e, axis=1)))
+                    ms.append(1000 * np.median([v[1] for v in res[m, k]]))
+                spread = f"[{min(rms):.4f}..{max(rms):.4f}]"
+                print(f"{name:<20} {noise:>5.1f}  {m:<21} {np.median(rms):>7.4f} {spread:>15} "
+                      f"{np.median(mx):>7.4f} {np.median(ms):>8.2f}")
+        print()
+    print("target: ours, true lens <= 0.01 px rms (as without distortion)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--frames", type=int, default=30, help="frames per condition (default 30)")
+    ap.add_argument("--group", choices=("all", "plain", "distortion"), default="all",
+                    help="which row groups to run (default all)")
+    ap.add_argument("--runs", type=int, default=5,
+                    help="distortion group: runs (seeds) per lens (default 5)")
+    ap.add_argument("--frames-lens", type=int, default=12,
+                    help="distortion group: frames per lens and run (default 12)")
     args = ap.parse_args()
+    if args.group in ("all", "plain"):
+        run_plain(args)
+    if args.group in ("all", "distortion"):
+        run_distortion(args.runs, args.frames_lens)
+
+
+def run_plain(args: argparse.Namespace) -> None:
     methods = _methods()
     print(f"{SIZE[0]}x{SIZE[1]} frames, tag36h11, {args.frames} frames per condition; "
           "errors in px against the rendered truth")

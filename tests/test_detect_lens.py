@@ -14,6 +14,7 @@ from calib.detect import (
 )
 from calib.detect.refine import center_from_corners
 from calib.errors import InvalidInputError
+from calib.lens import Lens
 from calib.render import MarkSpec, homography_from_pose, render_marks
 
 SIZE = (1280, 1024)
@@ -21,9 +22,7 @@ CLEAN = dict(blur_sigma=1.0, noise_sigma=0.0, shot_noise=False, supersample=2)
 
 
 def _lens(k1, k2, p1, p2, cx=639.5, cy=511.5, f=1280.0):
-    """OpenCV's model (through cv2), independent of the project's own lens maths."""
-    k = np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
-    return Undistorter(k, [k1, k2, p1, p2, 0.0])
+    return Lens(f, f, cx, cy, k1=k1, k2=k2, p1=p1, p2=p2)
 
 
 LENSES = {
@@ -63,7 +62,8 @@ def test_centre_through_the_true_lens_is_unbiased_where_the_edges_bend(name):
 def test_undistorter_results_follow_the_curved_edges_too():
     lens = LENSES["barrel"]
     r = _render(lens, WHERE[0])
-    d = detect_one(r.image, tag_id=0, undistorter=lens)
+    und = Undistorter(lens.camera_matrix, lens.dist_coeffs)  # OpenCV's own maths
+    d = detect_one(r.image, tag_id=0, undistorter=und)
     assert d.undistorted and not d.lens_refined
     assert np.linalg.norm(d.center - r.marks[0].center_ideal) < 0.004
     np.testing.assert_allclose(d.corners, r.marks[0].corners_ideal, atol=0.01)
@@ -90,7 +90,8 @@ def test_refine_detection_remeasures_recorded_corners_without_decoding():
 def test_refine_detection_refuses_what_it_cannot_remeasure():
     lens = LENSES["barrel"]
     r = _render(lens, WHERE[2])
-    ideal = detect_one(r.image, tag_id=0, undistorter=lens)
+    und = Undistorter(lens.camera_matrix, lens.dist_coeffs)
+    ideal = detect_one(r.image, tag_id=0, undistorter=und)
     with pytest.raises(InvalidInputError, match="raw image pixels"):
         refine_detection(r.image, ideal, lens=lens)
     with pytest.raises(InvalidInputError, match="family= and tag_id="):
@@ -105,7 +106,8 @@ def test_lens_and_undistorter_are_exclusive():
     lens = LENSES["barrel"]
     r = _render(lens, WHERE[3])
     with pytest.raises(InvalidInputError, match="not both"):
-        detect(r.image, lens=lens, undistorter=lens)
+        detect(r.image, lens=lens, undistorter=Undistorter(lens.camera_matrix,
+                                                           lens.dist_coeffs))
 
 
 def test_average_of_lens_detections_averages_the_centres():

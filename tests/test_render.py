@@ -188,9 +188,9 @@ def test_unknown_family_and_id_raise():
 
 
 def _cv_lens(k1=-0.08, k2=0.02, p1=4e-4, p2=-3e-4, f=700.0, cx=330.0, cy=250.0):
-    from calib.detect import Undistorter
+    from calib.lens import Lens
 
-    return Undistorter([[f, 0, cx], [0, f, cy], [0, 0, 1]], [k1, k2, p1, p2, 0.0])
+    return Lens(f, f, cx, cy, k1=k1, k2=k2, p1=p1, p2=p2)
 
 
 def test_lens_truth_is_the_lens_image_of_the_ideal_mark():
@@ -200,6 +200,13 @@ def test_lens_truth_is_the_lens_image_of_the_ideal_mark():
     np.testing.assert_allclose(t.center_ideal, [520.0, 400.0], atol=1e-9)
     np.testing.assert_allclose(t.corners, lens.distort(t.corners_ideal), atol=1e-9)
     np.testing.assert_allclose(t.center, lens.distort(t.center_ideal), atol=1e-9)
+    # and OpenCV's own projection of the ideal corners agrees
+    import cv2
+
+    k = lens.camera_matrix
+    n = np.column_stack([(t.corners_ideal - k[:2, 2]) / k[0, 0], np.ones(4)])
+    cvp, _ = cv2.projectPoints(n, np.zeros(3), np.zeros(3), k, lens.dist_coeffs)
+    np.testing.assert_allclose(t.corners, cvp.reshape(4, 2), atol=1e-9)
     assert np.linalg.norm(t.center - t.center_ideal) > 2.0
     np.testing.assert_allclose(r.camera_matrix, lens.camera_matrix)
     np.testing.assert_allclose(r.dist_coeffs, lens.dist_coeffs)
