@@ -218,6 +218,8 @@ class SimController:
         self._modal_reset()
         #: Called (without arguments, under the controller's lock) whenever output is queued.
         self.output_listeners: list[Callable[[], None]] = []
+        #: Called with (M number, true (x, y, theta)) when an M-code line executes.
+        self.mcode_listeners: list[Callable[[int, tuple], None]] = []
         #: Every line the controller received (commands, not realtime bytes).
         self.received_lines: list[str] = []
         #: The most recent lines it sent, before fault corruption.
@@ -886,6 +888,9 @@ class SimController:
         for mm in ms:
             if mm not in (0, 1, 2, 3, 4, 5, 7, 8, 9, 30):
                 return self._error(20)
+        for mm in ms:  # e.g. drivers.sim.world: M8/M9 switch the nozzle's vacuum
+            for fn in list(self.mcode_listeners):
+                fn(int(mm), self._xyt(self._true(t)))
         if "F" in words:
             if words["F"] < 0:
                 return self._error(4)

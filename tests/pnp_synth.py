@@ -1,0 +1,82 @@
+"""Synthetic observations of a pick-and-place cell with known links (for the pnp tests)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from calib.pnp.geometry import CellLinks, link_values, rot
+from calib.pnp.solve import CellObservations, image_centre
+from calib.transform import Transform2D
+
+DOWN_SIZE, UP_SIZE = (640, 480), (640, 480)
+
+
+def truth_links(*, runout=(0.03, -0.02), nozzle=(30.2, -5.1)) -> CellLinks:
+    lin = Transform2D.from_xytheta(0, 0, 1.5, scale=0.02, mirrored=True, target="head",
+                                   source="downpixel")
+    t = -lin.apply(image_centre(DOWN_SIZE))
+    d = Transform2D.from_xytheta(t[0], t[1], 1.5, scale=0.02, mirrored=True, target="head",
+                                 source="downpixel")
+    ulin = Transform2D.from_xytheta(0, 0, 92.0, scale=0.025, target="stage", source="uppixel")
+    tu = np.array([150.0, 40.0]) - ulin.apply(image_centre(UP_SIZE))
+    u = Transform2D.from_xytheta(tu[0], tu[1], 92.0, scale=0.025, target="stage",
+                                 source="uppixel")
+    return CellLinks(link_values(d, u, nozzle, runout), np.zeros((12, 12)), True, False)
+
+
+def observe(links: CellLinks, *, seed=0, stage_sigma=0.001, px_sigma=0.01,
+            mark=(40.0, 30.0), pick_theta=0.0, place_theta=90.0, slip=(0.0, 0.0)):
+    """Observations of every step; returns (obs, truth dict)."""
+    rng = np.random.default_rng(seed)
+    d, u = links.head_T_downpixel, links.stage_T_uppixel
+    a, r = links.nozzle_xy, links.runout_xy
+    m = np.asarray(mark, float)
+
+    def eps(n):
+        return rng.normal(0, stage_sigma, (n, 2))
+
+    def px(n):
+        return rng.normal(0, px_sigma, (n, 2))
+
+    gx, gy = np.meshgrid(np.linspace(-3, 3, 4), np.linspace(-2, 2, 4))
+    grid = np.column_stack([gx.ravel(), gy.ravel()])
+    down_s = m + grid
+    down_uv = d.inverse().apply(m - (down_s + eps(len(grid)))) + px(len(grid))
+    grip = np.array([-3.0, 0.5])
+    pick_s = m + grip - a + rng.normal(0, 0.3, 2)
+    q = rot(-math.radians(pick_theta)) @ (m - (pick_s + eps(1)[0]) - a)
+    c_up = np.array([150.0, 40.0]) - a
+    up_s = c_up - q + grid * 0.8
+    up_uv = u.inverse().apply(up_s + eps(len(grid)) + a + q) + px(len(grid))
+    th = np.array([-150.0, -90.0, -30.0, 30.0, 90.0, 150.0])
+    theta_s = np.tile(c_up, (len(th), 1))
+    world = theta_s + eps(len(th)) + a + (rot_all(th) @ q)
+    theta_uv = u.inverse().apply(world) + px(len(th))
+    q2 = q + np.asarray(slip, float)
+    slip_s = up_s[0]
+    slip_uv = u.inverse().apply(slip_s + eps(1)[0] + a + q2) + px(1)[0]
+    place_s = pick_s.copy()
+    w = place_s + eps(1)[0] + a + rot(math.radians(place_theta)) @ q2
+    look_s = w + np.array([[0, 0], [1.5, 0], [-1.5, 0], [0, 1.2], [0, -1.2]])
+    look_uv = d.inverse().apply(w - (look_s + eps(5))) + px(5)
+    tth = np.arange(0.0, 360.0, 45.0)
+    tip_s = np.tile(c_up, (len(tth), 1))
+    tip_world = tip_s + eps(len(tth)) + a + rot_all(tth) @ r
+    tip_uv = u.inverse().apply(tip_world) + px(len(tth))
+    obs = CellObservations(
+        DOWN_SIZE, UP_SIZE, down_uv, down_s, pick_s, pick_theta, up_uv, up_s, theta_uv,
+        theta_s, th, place_s, place_theta, look_uv, look_s, tip_uv, tip_s, tth,
+        slip_uv=slip_uv, slip_s=slip_s, slip_ref=0)
+    return obs, {"q": q, "mark": m}
+
+
+def rot_all(theta_deg):
+    """(K,) angles -> function applying each rotation to one vector: (K, 2)."""
+    class _R:
+        def __matmul__(self, vec):
+            t = np.radians(np.asarray(theta_deg, float))
+            c, s = np.cos(t), np.sin(t)
+            return np.column_stack([c * vec[0] - s * vec[1], s * vec[0] + c * vec[1]])
+    return _R()

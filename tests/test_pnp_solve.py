@@ -1,0 +1,123 @@
+"""The cell solver and operations against synthetic observations with known links."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pnp_synth import observe, truth_links
+
+from calib.errors import FrameMismatchError, InsufficientDataError
+from calib.pnp.geometry import LINK_NAMES, CellLinks, rot
+from calib.pnp.ops import CellCalibration, angle_from_corners
+from calib.pnp.solve import solve_cell
+from calib.transform import Points
+
+
+def test_every_link_is_recovered_within_its_predicted_sigma():
+    truth = truth_links()
+    z = []
+    for seed in range(12):
+        obs, _ = observe(truth, seed=seed)
+        sol = solve_cell(obs)
+        z.append((sol.links.values - truth.values) / np.sqrt(np.diag(sol.links.cov)))
+    z = np.array(z)
+    assert np.all(np.abs(z) < 5), dict(zip(LINK_NAMES, np.abs(z).max(0), strict=True))
+    # the covariance is calibrated: normalised errors have unit spread (loosely, 12 draws)
+    spread = np.sqrt((z**2).mean(0))
+    assert np.all((spread > 0.4) & (spread < 1.8)), dict(zip(LINK_NAMES, spread, strict=True))
+
+
+def test_noise_free_observations_give_the_exact_links_and_closed_loops():
+    truth = truth_links()
+    obs, info = observe(truth, seed=1, stage_sigma=0.0, px_sigma=0.0)
+    sol = solve_cell(obs, ransac_mm=None, )
+    np.testing.assert_allclose(sol.links.values, truth.values, atol=1e-7)
+    np.testing.assert_allclose(sol.arm_mm, info["q"], atol=1e-7)
+    assert all(lp.norm_mm < 1e-7 for lp in sol.loops)
+    assert sol.theta_gain == pytest.approx(1.0, abs=1e-9)
+    assert sol.slip_mm == pytest.approx(0.0, abs=1e-7)
+
+
+def test_a_slide_that_slipped_is_named_in_a_warning_and_breaks_the_loop_closure():
+    truth = truth_links()
+    obs, _ = observe(truth, seed=2, slip=(0.02, 0.0))
+    sol = solve_cell(obs)
+    assert sol.slip_mm == pytest.approx(0.02, abs=0.004)
+    assert any("step 'slip'" in w and "vacuum" in w for w in sol.warnings)
+    assert not sol.loops[0].ok and "nozzle_offset" in " ".join(sol.warnings)
+
+
+def test_a_step_without_points_is_an_error_naming_the_step():
+    truth = truth_links()
+    obs, _ = observe(truth, seed=3)
+    obs.look_uv, obs.look_s = obs.look_uv[:0], obs.look_s[:0]
+    with pytest.raises(InsufficientDataError, match="step 'look'"):
+        solve_cell(obs)
+
+
+def test_links_round_trip_through_json_and_build_the_frame_graph():
+    truth = truth_links()
+    sol = solve_cell(observe(truth, seed=4)[0])
+    back = CellLinks.from_dict(sol.links.to_dict())
+    np.testing.assert_array_equal(back.values, sol.links.values)
+    g = back.frame_graph(head_xy=(10.0, 20.0), theta_deg=30.0)
+    # a tip point seen from the stage: s + a + R(θ) r
+    p = g.get("stage", "tip").apply([0.0, 0.0])
+    want = np.array([10.0, 20.0]) + back.nozzle_xy + rot(math.radians(30)) @ back.runout_xy
+    np.testing.assert_allclose(p, want, atol=1e-12)
+    assert g.path("downpixel", "uppixel") == ["downpixel", "head", "stage", "uppixel"]
+
+
+def _cal(seed=5):
+    truth = truth_links()
+    sol = solve_cell(observe(truth, seed=seed)[0])
+    return truth, CellCalibration(sol.links, stage_sigma_mm=sol.stage_sigma_mm)
+
+
+def test_nozzle_over_puts_the_true_tip_on_the_point_the_head_camera_saw():
+    truth, cal = _cal()
+    s1 = np.array([50.0, 40.0])
+    uv = np.array([100.0, 400.0])
+    point = s1 + truth.head_T_downpixel.apply(uv)
+    mv = cal.nozzle_over(Points(uv, "downpixel"), head_xy=s1, theta_deg=45.0)
+    tip = mv.xy + truth.nozzle_xy + rot(math.radians(45)) @ truth.runout_xy
+    err = np.linalg.norm(tip - point)
+    assert err < 4 * np.hypot(*mv.sigma[:2])
+    with pytest.raises(FrameMismatchError, match="downpixel"):
+        cal.nozzle_over(Points(uv, "uppixel"), head_xy=s1)
+
+
+def test_placement_loop_lands_parts_within_microns_and_as_predicted():
+    truth, cal = _cal(seed=6)
+    rng = np.random.default_rng(0)
+    u, a, r = truth.stage_T_uppixel, truth.nozzle_xy, truth.runout_xy
+    errs, preds = [], []
+    for _ in range(40):
+        off, prot = rng.uniform(-0.3, 0.3, 2), rng.uniform(-5, 5)
+        s_m = np.array([150.0, 40.0]) - cal.links.nozzle_xy
+        world = s_m + rng.normal(0, 0.001, 2) + a + r + off
+        d = np.linalg.solve(u.linear, [math.cos(math.radians(prot)), math.sin(math.radians(prot))])
+        uv = u.inverse().apply(world) + rng.normal(0, 0.01, 2)
+        part = cal.part_on_nozzle(Points(uv, "uppixel"), head_xy=s_m, theta_deg=0.0,
+                                  angle_px_deg=math.degrees(math.atan2(d[1], d[0])),
+                                  uv_sigma_px=0.01)
+        tgt, tdeg = rng.uniform(60, 100, 2), rng.uniform(-180, 180)
+        mv = cal.place(part, target_xy=tgt, target_deg=tdeg)
+        placed = mv.xy + rng.normal(0, 0.001, 2) + a + rot(math.radians(mv.theta_deg)) @ (r + off)
+        errs.append(placed - tgt)
+        preds.append(mv.sigma[:2])
+        assert (prot + mv.theta_deg - tdeg + 180) % 360 - 180 == pytest.approx(0, abs=0.05)
+    e = np.array(errs)
+    rms = math.sqrt((e**2).sum(1).mean())
+    assert rms < 0.005
+    pred = math.sqrt((np.array(preds) ** 2).sum(1).mean())
+    assert 0.4 < rms / pred < 2.5
+
+
+def test_angle_from_corners_reads_the_printed_x_axis():
+    c = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
+    assert angle_from_corners(c) == pytest.approx(0.0)
+    r = rot(math.radians(30))
+    assert angle_from_corners(c @ r.T) == pytest.approx(30.0)
