@@ -4,8 +4,9 @@
 >>> cal = calib.load("runs/sim-20261213-220000/calibration.json")   # doctest: +SKIP
 >>> cal.pixel_to_stage([[640.0, 512.0], [0.0, 0.0]])                 # doctest: +SKIP
 
-File format (schema ``calib.calibration``, ``schema_version`` 1; the JSON Schema
-ships as ``calib/schemas/calibration.schema.json``). Top-level keys:
+File format (schema ``calib.calibration``, ``schema_version`` 2; version 1 files, which
+have no ``lens``, still load; the JSON Schema ships as
+``calib/schemas/calibration.schema.json``). Top-level keys:
 
 ``schema``, ``schema_version``, ``created`` (ISO 8601 UTC), ``calib_version``
     Identification.
@@ -23,7 +24,15 @@ ships as ``calib/schemas/calibration.schema.json``). Top-level keys:
 ``transforms``
     ``{"stage_T_pixel": {"target": "stage", "source": "pixel", "matrix": 3×3}}``
     (``head_T_pixel`` for camera_on_stage; see :mod:`calib.mount`). The matrix
-    maps (u, v, 1) to (x, y, 1).
+    maps (u, v, 1) to (x, y, 1). With a ``lens`` it is ``stage_T_undistorted``
+    (``head_T_undistorted``): the matrix maps *undistorted* pixels (frame
+    ``undistorted``: the lens removed, same camera matrix) to the stage.
+``lens``
+    null, or OpenCV's camera model of the raw image (model ``lens``): ``fx, fy, cx, cy``
+    (px) and ``k1, k2, p1, p2, k3``, plus ``fitted`` (the coefficients estimated),
+    ``sigma`` (their 1σ), ``base`` (the plane map's model), ``displacement_px`` (largest
+    distortion over the image). ``pixel_to_stage`` undistorts first (iteratively, to
+    1e-10 px), ``stage_to_pixel`` distorts last (closed form): exact inverses.
 ``params``, ``sigma``, ``param_names``, ``cov``
     Parameters of the model (x, y in mm, theta_deg, scale in mm/px, ...), their
     1σ, and the covariance in ``param_names`` order.
@@ -84,6 +93,7 @@ from calib.errors import (
     UnknownFrameError,
 )
 from calib.frames import FrameGraph
+from calib.lens import Lens
 from calib.transform import Points, Transform2D, as_xy
 
 __all__ = [
@@ -98,7 +108,9 @@ __all__ = [
 ]
 
 SCHEMA_NAME = "calib.calibration"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: Versions :func:`load` reads (1: no ``lens`` key, written before the lens model).
+READABLE_VERSIONS = (1, 2)
 
 _REQUIRED = ("schema", "schema_version", "created", "mount", "model", "mirrored",
              "transforms", "params", "sigma")
@@ -178,7 +190,9 @@ class Calibration:
         self.path = Path(path) if path is not None else None
         self.mount_mode: str = data["mount"]["mode"]
         self.fixed_mark_xy = np.asarray(data["mount"].get("fixed_mark_xy", [0.0, 0.0]), float)
-        name = f"{_mount.target_frame(self.mount_mode)}_T_pixel"
+        self.lens: Lens | None = _read_lens(data.get("lens"), where)
+        source = "pixel" if self.lens is None else "undistorted"
+        name = f"{_mount.target_frame(self.mount_mode)}_T_{source}"
         try:
             self.transform: Transform2D = Transform2D.from_dict(data["transforms"][name])
         except KeyError:
@@ -187,7 +201,7 @@ class Calibration:
         except InvalidInputError as exc:
             raise CalibrationFileError(f"{where}: transforms.{name}: {exc}") from None
         if (self.transform.target, self.transform.source) != (
-            _mount.target_frame(self.mount_mode), "pixel"
+            _mount.target_frame(self.mount_mode), source
         ):
             raise CalibrationFileError(
                 f"{where}: transforms.{name} has frames {self.transform.target}_T_"
@@ -213,9 +227,19 @@ class Calibration:
         """ISO 8601 time the calibration was computed."""
         return str(self.data["created"])
 
+    def _no_lens(self, name: str) -> None:
+        if self.lens is not None:
+            frame = _mount.target_frame(self.mount_mode)
+            raise InvalidInputError(
+                f"this calibration has a lens model: {name} is not a matrix (pixels are "
+                f"undistorted first); use pixel_to_stage()/stage_to_pixel(), or "
+                f"{frame}_T_undistorted (cal.transform) with cal.undistort(uv)"
+            )
+
     @property
     def stage_T_pixel(self) -> Transform2D:
-        """The fitted map of a fixed camera (raises for camera_on_stage)."""
+        """The fitted map of a fixed camera (raises for camera_on_stage, or with a lens)."""
+        self._no_lens("stage_T_pixel")
         if self.mount_mode != "fixed_camera":
             raise InvalidInputError("camera_on_stage calibrations hold head_T_pixel; use "
                                     "pixel_to_stage(uv, stage_xy=...) or head_T_pixel")
@@ -223,7 +247,8 @@ class Calibration:
 
     @property
     def head_T_pixel(self) -> Transform2D:
-        """The fitted map of a camera on the stage (raises for fixed_camera)."""
+        """The fitted map of a camera on the stage (raises for fixed_camera, or with a lens)."""
+        self._no_lens("head_T_pixel")
         if self.mount_mode != "camera_on_stage":
             raise InvalidInputError("fixed_camera calibrations hold stage_T_pixel")
         return self.transform
@@ -286,6 +311,24 @@ class Calibration:
                               float(rc.get("rms_px", math.nan)))
 
     # ------------------------------------------------------------- mapping
+    def undistort(self, uv: ArrayLike) -> NDArray[np.float64]:
+        """Raw pixels -> undistorted pixels (frame of :attr:`transform`); a copy without a lens.
+
+        Raises
+        ------
+        calib.lens.LensError
+            A point where the lens cannot be inverted (far outside the image).
+        """
+        pts, single = as_xy(uv, "pixel positions")
+        out = pts.copy() if self.lens is None else self.lens.undistort(pts)
+        return out[0] if single else out
+
+    def distort(self, uv: ArrayLike) -> NDArray[np.float64]:
+        """Undistorted pixels -> raw pixels (inverse of :meth:`undistort`)."""
+        pts, single = as_xy(uv, "undistorted pixel positions")
+        out = pts.copy() if self.lens is None else self.lens.distort(pts)
+        return out[0] if single else out
+
     def pixel_to_stage(
         self,
         uv: ArrayLike | Points,
@@ -321,6 +364,8 @@ class Calibration:
             Bad shapes, or ``theta_deg``/``stage_xy`` not applicable here.
         """
         xy, single, is_points = _take(uv, "pixel")
+        if self.lens is not None:
+            xy = self.lens.undistort(xy)
         if theta_deg is not None:
             out = self._derotate(xy, float(theta_deg), stage_xy)
         else:
@@ -346,6 +391,8 @@ class Calibration:
         """
         pts, single, is_points = _take(xy, "stage")
         out = _mount.stage_to_pixel(self.mount_mode, self.transform, pts, stage_xy)
+        if self.lens is not None:
+            out = self.lens.distort(out)
         if is_points:
             return Points(out, "pixel")
         return out[0] if single else out
@@ -375,6 +422,13 @@ class Calibration:
             A frame not in the graph. For camera_on_stage, ``stage`` is there only once
             you add ``stage_T_head`` for a stage position (the head moves with it).
         """
+        if self.lens is not None and "pixel" in (target, source) and "pixel" not in self.frames:
+            raise UnknownFrameError(
+                f"no transform {target}_T_{source}: this calibration has a lens model, so raw "
+                "pixels reach the other frames only through the lens (not a matrix); the frame "
+                "graph holds the frame 'undistorted' instead: use cal.undistort(uv) with "
+                "transform_between(..., 'undistorted'), or pixel_to_stage()"
+            )
         try:
             return self.frames.get(target, source)
         except UnknownFrameError as exc:
@@ -443,6 +497,22 @@ def _take(pts: ArrayLike | Points, frame: str) -> tuple[NDArray[np.float64], boo
     return xy, single, False
 
 
+def _read_lens(d: Any, where: str) -> Lens | None:
+    """The ``lens`` block as a :class:`~calib.lens.Lens` (None when absent or null)."""
+    if d is None:
+        return None
+    if not isinstance(d, dict):
+        raise CalibrationFileError(f"{where}: lens must be an object or null, got {d!r:.60}")
+    keys = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+    missing = [k for k in keys if k not in d]
+    if missing:
+        raise CalibrationFileError(f"{where}: lens lacks key(s) {', '.join(missing)}")
+    try:
+        return Lens(**{k: d[k] for k in keys})
+    except InvalidInputError as exc:
+        raise CalibrationFileError(f"{where}: lens: {exc}") from None
+
+
 def _sigma_interpolator(sm: dict[str, Any] | None) -> Any:
     if not sm:
         return None
@@ -460,11 +530,13 @@ def _validate(d: Any, where: str) -> None:
     if d.get("schema") != SCHEMA_NAME:
         raise CalibrationFileError(f"{where}: not a calibration file (schema "
                                    f"{d.get('schema')!r}, expected {SCHEMA_NAME!r})")
-    if d.get("schema_version") != SCHEMA_VERSION:
+    if d.get("schema_version") not in READABLE_VERSIONS:
         raise CalibrationFileError(
             f"{where}: unsupported schema_version {d.get('schema_version')!r} (this calib "
-            f"reads version {SCHEMA_VERSION})"
+            f"reads versions {', '.join(map(str, READABLE_VERSIONS))})"
         )
+    if d.get("schema_version") == 1 and d.get("lens") is not None:
+        raise CalibrationFileError(f"{where}: schema_version 1 has no 'lens' key (found one)")
     missing = [k for k in _REQUIRED if k not in d]
     if missing:
         raise CalibrationFileError(f"{where}: missing key(s) {', '.join(missing)}")

@@ -569,19 +569,21 @@ def run_check(
             pix.append(np.asarray(avg.center, dtype=float))
             stage.append(s)
             if on_point is not None:
-                d = drift_vectors(cal.transform, mode, pix[-1:], stage[-1:], mark)[0]
+                d = drift_vectors(cal.transform, mode, cal.undistort(pix[-1:]), stage[-1:],
+                                  mark)[0]
                 on_point({"index": i, "stage": s, "pixel": pix[-1], "drift_mm": d})
     result = None
     points: list[dict[str, Any]] = []
     if pix:
         uv, st = np.array(pix), np.array(stage)
-        d = drift_vectors(cal.transform, mode, uv, st, mark)
+        ideal = cal.undistort(uv)  # a lens model's plane map takes undistorted pixels
+        d = drift_vectors(cal.transform, mode, ideal, st, mark)
         try:
             sig = cal.predict_sigma(uv)
         except Exception:  # noqa: BLE001 - no σ map: the σ column stays empty
             sig = np.full(len(uv), np.nan)
         result = evaluate_drift(d, tol, sig)
-        predicted = _mount.pixel_to_stage(mode, cal.transform, uv,
+        predicted = _mount.pixel_to_stage(mode, cal.transform, ideal,
                                           None if mode == "fixed_camera" else st)
         points = [{"stage": st[j], "pixel": uv[j], "predicted": predicted[j],
                    "drift_mm": d[j], "drift_norm_mm": result.norms_mm[j],

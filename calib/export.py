@@ -12,7 +12,13 @@
     projective model), the parameters and their 1σ as scalars, residuals, the
     rotation centre when measured, identification strings, and ``accepted`` (1 or
     0) with ``failed_checks`` (a sequence of strings, only when not accepted): an
-    export of a calibration that failed its acceptance checks says so.
+    export of a calibration that failed its acceptance checks says so. With a lens
+    model also ``camera_matrix`` (3×3) and ``distortion_coefficients`` (1×5, k1 k2 p1
+    p2 k3: OpenCV's names and layout, as ``cv2.calibrateCamera`` writes them), and the
+    plane matrix is ``<frame>_T_undistorted``: ``cv2.undistortPoints(uv, K, D, P=K,
+    criteria=(COUNT + EPS, 50, 1e-12))`` followed by that matrix is ``pixel_to_stage``
+    (OpenCV's default criteria stop after 5 iterations, ~0.01 px short at the corners of
+    a strong lens).
 ``toml``
     The same content as the YAML for configuration-minded users, readable by
     :mod:`tomllib`: top-level identification, ``[transform]`` with the matrix as an
@@ -61,7 +67,8 @@ def summary_dict(cal: Calibration) -> dict[str, Any]:
         (why it was not accepted; empty when it was), ``cell``, ``camera_id``,
         ``image_size``, ``mount_mode``, ``fixed_mark_xy``, ``model``, ``mirrored``,
         ``transform`` (``name``, ``target``, ``source``, ``matrix``, ``inverse``),
-        ``params``, ``sigma``, ``residuals`` and ``rotation_centre`` (or None).
+        ``params``, ``sigma``, ``residuals``, ``rotation_centre`` (or None) and ``lens``
+        (None, or ``camera_matrix`` 3×3 and ``distortion_coefficients`` [k1, k2, p1, p2, k3]).
     """
     d = cal.data
     t = cal.transform
@@ -93,6 +100,10 @@ def summary_dict(cal: Calibration) -> dict[str, Any]:
                       "matrix": np.asarray(t.matrix, float).tolist(),
                       "inverse": np.asarray(t.inverse().matrix, float).tolist()},
         "params": params, "sigma": sigma, "residuals": res, "rotation_centre": rcd,
+        "lens": None if cal.lens is None else {
+            "camera_matrix": cal.lens.camera_matrix.tolist(),
+            "distortion_coefficients": cal.lens.dist_coeffs.tolist(),
+        },
     }
 
 
@@ -132,6 +143,15 @@ def to_opencv_yaml(cal: Calibration) -> str:
     fs.write("fixed_mark_xy", np.asarray(s["fixed_mark_xy"], float).reshape(1, 2))
     fs.write("model", s["model"])
     fs.write("mirrored", int(s["mirrored"]))
+    if s["lens"]:
+        fs.writeComment(
+            f"lens model: raw pixel -> cv2.undistortPoints(uv, camera_matrix, "
+            f"distortion_coefficients, P=camera_matrix, criteria=(COUNT+EPS, 50, 1e-12)) -> "
+            f"{name} -> {tr['target']} mm"
+        )
+        fs.write("camera_matrix", np.asarray(s["lens"]["camera_matrix"], dtype=np.float64))
+        fs.write("distortion_coefficients",
+                 np.asarray(s["lens"]["distortion_coefficients"], np.float64).reshape(1, 5))
     fs.write("transform_name", name)
     fs.write(name, np.asarray(tr["matrix"], dtype=np.float64))
     fs.write(inv, np.asarray(tr["inverse"], dtype=np.float64))
@@ -206,10 +226,14 @@ def to_toml_text(cal: Calibration) -> str:
     """The TOML export of a calibration."""
     s = summary_dict(cal)
     tr = s.pop("transform")
-    body = {**s, "transform": tr}
+    lens = s.pop("lens")
+    body = {**s, "transform": tr, "lens": lens}
     src = f" from {cal.path}" if cal.path else ""
-    head = (f"calib calibration{src}\n{tr['name']} maps pixel (u, v, 1) to {tr['target']} "
-            "(x, y, 1), mm; inverse is the reverse map")
+    head = (f"calib calibration{src}\n{tr['name']} maps {tr['source']} (u, v, 1) to "
+            f"{tr['target']} (x, y, 1), mm; inverse is the reverse map")
+    if lens:
+        head += ("\nlens: undistort raw pixels with [lens] camera_matrix and "
+                 "distortion_coefficients (OpenCV's model) first")
     if not s["accepted"]:
         head += "\nNOT ACCEPTED: " + "; ".join(s["failed_checks"] or ["no reason recorded"])
     return to_toml(body, header=head)

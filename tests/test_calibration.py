@@ -277,8 +277,8 @@ def test_invalid_calibration_files_are_named(tmp_path: Path, solution) -> None:
     p.write_text('{"schema": "calib.calibration",\n "x": }')
     with pytest.raises(CalibrationFileError, match=r"c.json:2:\d+: invalid JSON"):
         load(p)
-    p.write_text(json.dumps({**solution.data, "schema_version": 2}))
-    with pytest.raises(CalibrationFileError, match="unsupported schema_version 2"):
+    p.write_text(json.dumps({**solution.data, "schema_version": 99}))
+    with pytest.raises(CalibrationFileError, match="unsupported schema_version 99"):
         load(p)
     p.write_text(json.dumps({"schema": "other"}))
     with pytest.raises(CalibrationFileError, match="not a calibration file"):
