@@ -525,6 +525,13 @@ def _sigma_interpolator(sm: dict[str, Any] | None) -> Any:
 
 
 def _validate(d: Any, where: str) -> None:
+    """Check a calibration dict: identification, the JSON Schema, then numeric sanity.
+
+    Raises
+    ------
+    CalibrationFileError
+        Naming ``where`` (the file) and the field, with what was expected.
+    """
     if not isinstance(d, dict):
         raise CalibrationFileError(f"{where}: expected a JSON object at the top level")
     if d.get("schema") != SCHEMA_NAME:
@@ -544,6 +551,165 @@ def _validate(d: Any, where: str) -> None:
     if mode not in _mount.MODES:
         raise CalibrationFileError(f"{where}: mount.mode must be one of {_mount.MODES}, got "
                                    f"{mode!r}")
+    _check_schema(d, where)
+    _check_numbers(d, where)
+
+
+def _field(path: Any) -> str:
+    """``params.scale``, ``points[3].pixel``: a JSON path as a person writes it."""
+    out = ""
+    for k in path:
+        out += f"[{k}]" if isinstance(k, int) else (f".{k}" if out else str(k))
+    return out or "(top level)"
+
+
+_validator_cache: list[Any] = []
+
+
+def _schema_validator() -> Any:
+    if not _validator_cache:
+        import jsonschema
+
+        schema = json.loads(schema_path().read_text(encoding="utf-8"))
+        _validator_cache.append(jsonschema.Draft202012Validator(schema))
+    return _validator_cache[0]
+
+
+def _most_relevant(err: Any) -> Any:
+    """Descend into a ``oneOf`` (value or null) to the branch the value was meant for."""
+    from jsonschema.exceptions import best_match
+
+    while err.context:
+        meant = [c for c in err.context
+                 if not (c.validator == "type" and not list(c.relative_path))]
+        if not meant:
+            break
+        err = best_match(meant)
+    return err
+
+
+def _check_schema(d: dict[str, Any], where: str) -> None:
+    from jsonschema.exceptions import best_match
+
+    err = best_match(_schema_validator().iter_errors(d))
+    if err is None:
+        return
+    err = _most_relevant(err)
+    path = list(err.absolute_path)
+    if err.validator == "required":
+        msg = err.message.replace(" is a required property", "")
+        raise CalibrationFileError(f"{where}: {_field(path)}: missing key {msg}")
+    if err.validator == "additionalProperties" and not path:
+        raise CalibrationFileError(f"{where}: unknown top-level key(s): {err.message}")
+    value = json.dumps(err.instance, default=str)
+    value = value if len(value) <= 60 else value[:57] + "..."
+    expected = {
+        "type": lambda: f"expected {_or(err.validator_value)}",
+        "enum": lambda: f"expected one of {', '.join(map(str, err.validator_value))}",
+        "const": lambda: f"expected {err.validator_value!r}",
+    }.get(err.validator, lambda: err.message if len(err.message) < 160
+          else f"fails the schema's {err.validator!r} rule ({err.validator_value!r:.60})")()
+    raise CalibrationFileError(f"{where}: {_field(path)}: {expected}, got {value} (the layout "
+                               f"is calib/schemas/{schema_path().name})")
+
+
+def _or(types: Any) -> str:
+    names = {"number": "a number", "integer": "an integer", "string": "a string",
+             "boolean": "true or false", "null": "null", "array": "an array",
+             "object": "an object"}
+    ts = [types] if isinstance(types, str) else list(types)
+    return " or ".join(names.get(t, t) for t in ts)
+
+
+def _check_numbers(d: dict[str, Any], where: str) -> None:
+    """Numeric sanity the schema cannot express (NaN/inf, shapes, agreement with the matrix)."""
+
+    def fail(field: str, why: str) -> CalibrationFileError:
+        return CalibrationFileError(f"{where}: {field}: {why}")
+
+    def finite(field: str, v: Any) -> NDArray[np.float64]:
+        a = np.asarray(v, dtype=float)
+        if not np.all(np.isfinite(a)):
+            raise fail(field, "expected finite numbers (NaN or Infinity found)")
+        return a
+
+    name = f"{_mount.target_frame(d['mount']['mode'])}_T_pixel"
+    if name not in d["transforms"]:
+        raise fail("transforms", f"lacks {name!r} (mount mode {d['mount']['mode']})")
+    m = finite(f"transforms.{name}.matrix", d["transforms"][name]["matrix"])
+    det = float(np.linalg.det(m))
+    if not abs(det) > 1e-300:
+        raise fail(f"transforms.{name}.matrix", "is singular (determinant 0): it maps the "
+                   "image onto a line or a point")
+    projective = d["model"] == "projective"
+    if not projective and not np.allclose(m[2], [0.0, 0.0, 1.0], rtol=0, atol=1e-12):
+        raise fail(f"transforms.{name}.matrix", f"last row must be [0, 0, 1] for model "
+                   f"{d['model']!r}, got {m[2].tolist()}")
+    if bool(d["mirrored"]) != (det < 0):
+        raise fail("mirrored", f"is {str(d['mirrored']).lower()} but the matrix "
+                   f"{'flips' if det < 0 else 'keeps'} handedness (determinant {det:.3g})")
+    for k in ("x", "y", "theta_deg", "scale"):
+        v = d["params"][k]
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise fail(f"params.{k}", f"expected a finite number, got {json.dumps(v)}")
+    for k, v in d["sigma"].items():
+        if isinstance(v, int | float) and not isinstance(v, bool) and v < 0:
+            raise fail(f"sigma.{k}", f"expected a 1σ >= 0 (or null), got {v}")
+    if not projective:
+        # every stored parameter the matrix determines must agree with it (a hand edit of
+        # one of them would make the exports disagree with the map)
+        truth = Transform2D(m, name.split("_T_")[0], "pixel").params()
+        for k, ref in truth.items():
+            v = d["params"].get(k)
+            if k == "mirrored" or isinstance(v, bool) or not isinstance(v, int | float):
+                continue
+            diff = abs(v - ref)
+            if k == "theta_deg":
+                diff = abs((v - ref + 180.0) % 360.0 - 180.0)
+            if diff > 1e-6 * max(1.0, abs(ref)):
+                raise fail(f"params.{k}", f"{v!r} disagrees with the matrix "
+                           f"transforms.{name} ({ref:.10g}): edit both or neither")
+    names = d.get("param_names") or []
+    cov = d.get("cov")
+    if cov is not None:
+        try:
+            c = np.asarray([[math.nan if x is None else x for x in row] for row in cov], float)
+        except (TypeError, ValueError):
+            raise fail("cov", "expected a square matrix of numbers") from None
+        n = len(names)
+        if c.shape != (n, n):
+            raise fail("cov", f"expected {n}×{n} (param_names has {n} names), got shape "
+                       f"{'×'.join(map(str, c.shape))}")
+        diag = np.diag(c)
+        if np.any(diag[np.isfinite(diag)] < 0):
+            raise fail("cov", "negative variance on the diagonal")
+    sm = d.get("sigma_map")
+    if sm:
+        u = finite("sigma_map.u", sm["u"])
+        v = finite("sigma_map.v", sm["v"])
+        for axis, a in (("u", u), ("v", v)):
+            if np.any(np.diff(a) <= 0):
+                raise fail(f"sigma_map.{axis}", "expected strictly increasing positions")
+        try:
+            s = np.asarray(sm["sigma_mm"], dtype=float)
+        except (TypeError, ValueError):
+            raise fail("sigma_map.sigma_mm", "expected len(v) rows of len(u) numbers") from None
+        if s.shape != (v.size, u.size):
+            raise fail("sigma_map.sigma_mm", f"expected {v.size}×{u.size} (len(v)×len(u)), "
+                       f"got shape {'×'.join(map(str, s.shape))}")
+        if not np.all(np.isfinite(s) & (s >= 0)):
+            raise fail("sigma_map.sigma_mm", "expected finite values >= 0")
+    rc = d.get("rotation_centre")
+    if rc:
+        for k in ("pixel", "stage", "measured_at", "radius_px"):
+            finite(f"rotation_centre.{k}", rc[k])
+    for i, pt in enumerate(d.get("points") or []):
+        finite(f"points[{i}].pixel", pt["pixel"])
+        finite(f"points[{i}].stage", pt["stage"])
+    try:
+        datetime.fromisoformat(str(d["created"]))
+    except ValueError:
+        raise fail("created", f"expected an ISO 8601 time, got {d['created']!r}") from None
 
 
 def load(path: str | Path, *, allow_failed: bool = False) -> Calibration:
@@ -560,8 +726,11 @@ def load(path: str | Path, *, allow_failed: bool = False) -> Calibration:
     Raises
     ------
     CalibrationFileError
-        Missing file, invalid JSON (with line and column), wrong schema or version,
-        or a calibration that failed its acceptance checks (unless ``allow_failed``).
+        Missing file, invalid JSON (with line and column), wrong schema or version, a
+        field that breaks the JSON Schema or numeric sanity (NaN, a singular matrix,
+        ``params`` or ``mirrored`` disagreeing with the matrix, a ``cov`` of the wrong
+        shape; the message names the field), or a calibration that failed its
+        acceptance checks (unless ``allow_failed``).
     """
     p = Path(path)
     if p.is_dir():
@@ -577,6 +746,9 @@ def load(path: str | Path, *, allow_failed: bool = False) -> Calibration:
     except json.JSONDecodeError as exc:
         raise CalibrationFileError(f"{p}:{exc.lineno}:{exc.colno}: invalid JSON: "
                                    f"{exc.msg}") from None
+    except RecursionError:
+        raise CalibrationFileError(f"{p}: invalid calibration: nested too deeply to "
+                                   "read") from None
     cal = Calibration(data, path=p)
     if not allow_failed and data.get("accepted") is False:
         reasons = "; ".join(data.get("failed_checks") or ["no reason recorded"])

@@ -128,6 +128,9 @@ def to_opencv_yaml(cal: Calibration) -> str:
     tr = s["transform"]
     name = tr["name"]
     inv = f"{tr['source']}_T_{tr['target']}"
+    if not s["accepted"]:
+        fs.writeComment("NOT ACCEPTED: " + "; ".join(s["failed_checks"]
+                                                      or ["no reason recorded"]))
     fs.write("schema", s["schema"])
     fs.write("schema_version", s["schema_version"])
     fs.write("created", s["created"])
@@ -240,7 +243,8 @@ def to_toml_text(cal: Calibration) -> str:
 
 
 # ------------------------------------------------------------------ entry points
-def export_text(source: str | Path | Calibration, fmt: str) -> str:
+def export_text(source: str | Path | Calibration, fmt: str, *,
+                allow_failed: bool = False) -> str:
     """Export a calibration as text.
 
     Parameters
@@ -248,17 +252,27 @@ def export_text(source: str | Path | Calibration, fmt: str) -> str:
     source : path or Calibration
         ``calibration.json`` (or its folder), or a loaded calibration.
     fmt : {"json", "yaml-opencv", "toml"}
+    allow_failed : bool
+        Also export a calibration that failed its acceptance checks; the output then
+        says so (``accepted`` 0 / false, ``failed_checks``, a ``NOT ACCEPTED`` comment
+        in YAML and TOML).
 
     Raises
     ------
     CalibrationFileError
-        Missing file, not a calibration, unsupported schema version (names the file).
+        Missing or invalid file (names the file and the field), or a calibration that
+        failed its acceptance checks without ``allow_failed``.
     InvalidInputError
         Unknown format.
     """
     if fmt not in FORMATS:
         raise InvalidInputError(f"--format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
     cal = source if isinstance(source, Calibration) else load(source, allow_failed=True)
+    if not cal.accepted and not allow_failed:
+        why = "; ".join(cal.failed_checks) or "no reason recorded"
+        raise CalibrationFileError(
+            f"{cal.path or 'calibration'}: this calibration was NOT accepted ({why}); it is "
+            "not exported unless asked with allow_failed=True, which marks the output")
     if fmt == "json":
         return to_json(cal)
     if fmt == "yaml-opencv":
@@ -266,7 +280,8 @@ def export_text(source: str | Path | Calibration, fmt: str) -> str:
     return to_toml_text(cal)
 
 
-def export_file(source: str | Path, fmt: str, out: str | Path | None = None) -> Path:
+def export_file(source: str | Path, fmt: str, out: str | Path | None = None, *,
+                allow_failed: bool = False) -> Path:
     """Write an export next to the calibration (or to ``out``), atomically.
 
     An existing, different file at the output path is kept first (see
@@ -279,11 +294,11 @@ def export_file(source: str | Path, fmt: str, out: str | Path | None = None) -> 
         JSON export defaults to ``calibration.normalised.json`` so it never
         replaces the original).
     """
-    return write_export(source, fmt, out)[0]
+    return write_export(source, fmt, out, allow_failed=allow_failed)[0]
 
 
-def write_export(source: str | Path, fmt: str, out: str | Path | None = None
-                 ) -> tuple[Path, Path | None]:
+def write_export(source: str | Path, fmt: str, out: str | Path | None = None, *,
+                 allow_failed: bool = False) -> tuple[Path, Path | None]:
     """:func:`export_file`, also returning where a replaced file was kept.
 
     Like :func:`calib.calibration.write_calibration`, an existing file with other
@@ -300,13 +315,13 @@ def write_export(source: str | Path, fmt: str, out: str | Path | None = None
     ------
     CalibrationFileError
         The output is the source calibration itself, is a folder, or cannot be
-        written (names it).
+        written (names it); the calibration was not accepted (see :func:`export_text`).
     """
     import os
     import shutil
     from datetime import UTC, datetime
 
-    text = export_text(source, fmt)
+    text = export_text(source, fmt, allow_failed=allow_failed)
     src = Path(source)
     if src.is_dir():
         src = src / "calibration.json"

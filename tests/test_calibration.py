@@ -435,3 +435,81 @@ def test_camera_on_stage_graph_reaches_stage_once_stage_T_head_is_added() -> Non
     uv = np.array([[640.0, 512.0], [10.0, 20.0]])
     np.testing.assert_allclose(cal.transform_between("stage", "pixel").apply(uv),
                                cal.pixel_to_stage(uv, stage_xy=s), atol=1e-12)
+
+
+def _set(d: dict, path: tuple, value) -> dict:
+    """A deep copy of ``d`` with the field at ``path`` replaced (a hand edit)."""
+    out = json.loads(json.dumps(d, allow_nan=True))
+    t = out
+    for k in path[:-1]:
+        t = t[k]
+    t[path[-1]] = value
+    return out
+
+
+_HAND_EDITS = [
+    (("transforms", "stage_T_pixel", "matrix", 0, 1), "0.0x", r"transforms\.stage_T_pixel"
+     r"\.matrix\[0\]\[1\]: expected a number, got \"0\.0x\""),
+    (("params", "scale"), "big", r"params\.scale: expected a number, got \"big\""),
+    (("params", "scale"), 1.0, r"params\.scale: 1\.0 disagrees with the matrix"),
+    (("params", "x"), math.nan, r"params\.x: expected a finite number, got NaN"),
+    (("mirrored",), "yes", r"mirrored: expected true or false, got \"yes\""),
+    (("mirrored",), False, r"mirrored: is false but the matrix flips handedness"),
+    (("cov",), "oops", r"cov: expected an array or null, got \"oops\""),
+    (("cov",), [[1.0, 0.0], [0.0, 1.0]], r"cov: expected 4×4 \(param_names has 4 names\)"),
+    (("transforms", "stage_T_pixel", "matrix", 1, 1), math.inf,
+     r"transforms\.stage_T_pixel\.matrix: expected finite numbers"),
+    (("transforms", "stage_T_pixel", "matrix"), [[0, 0, 1], [0, 0, 2], [0, 0, 1]],
+     r"transforms\.stage_T_pixel\.matrix: is singular"),
+    (("sigma_map", "sigma_mm"), [[0.001]], r"sigma_map\.sigma_mm: expected \d+×\d+"),
+    (("created",), "yesterday", r"created: expected an ISO 8601 time"),
+    (("points", 3, "pixel"), [1.0], r"points\[3\]\.pixel: .*1\.0"),
+    (("mount", "mode"), "hanging", r"mount\.mode must be one of"),
+    (("rotation_centre",), {"pixel": [1, 2]}, r"rotation_centre: missing key 'pixel_sigma'"),
+]
+
+
+@pytest.mark.parametrize(("path", "value", "message"), _HAND_EDITS,
+                         ids=[".".join(map(str, e[0])) + f"={e[1]!r:.12}" for e in _HAND_EDITS])
+def test_a_hand_edited_calibration_is_refused_naming_file_and_field(tmp_path: Path, solution,
+                                                                    path, value, message) -> None:
+    good = tmp_path / "calibration.json"
+    write_calibration(good, solution.data)
+    data = json.loads(good.read_text())
+    if path[0] == "rotation_centre":
+        assert data["rotation_centre"] is None  # the fixture has no θ points: add a bad one
+    p = tmp_path / "edited.json"
+    p.write_text(json.dumps(_set(data, path, value)))
+    with pytest.raises(CalibrationFileError, match=rf"edited\.json: {message}"):
+        load(p)
+
+
+def test_a_file_nested_too_deeply_is_a_calibration_file_error(tmp_path: Path) -> None:
+    p = tmp_path / "deep.json"
+    p.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(CalibrationFileError, match="deep.json: .*nested too deeply"):
+        load(p)
+
+
+def test_what_the_session_writes_passes_the_numeric_checks(solution) -> None:
+    head = _head_calibration()
+    for data in (solution.data, head.data):
+        Calibration(json.loads(json.dumps(data, default=float)))
+
+
+@pytest.mark.parametrize("command", ["export", "report", "check"])
+def test_every_command_reading_a_hand_edited_calibration_exits_2_naming_the_field(
+        tmp_path: Path, solution, command, capsys) -> None:
+    from calib.cli import main
+
+    good = tmp_path / "calibration.json"
+    write_calibration(good, solution.data)
+    data = _set(json.loads(good.read_text()), ("params", "scale"), "big")
+    good.write_text(json.dumps(data))
+    argv = {"export": ["export", str(good), "--format", "yaml-opencv"],
+            "report": ["report", str(good)],
+            "check": ["check", "--calibration", str(good)]}[command]
+    assert main(argv) == 2
+    out = capsys.readouterr()
+    assert f"calib {command}: error: {good}: params.scale: expected a number" in out.err
+    assert "Traceback" not in out.err and out.out == ""

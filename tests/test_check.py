@@ -243,7 +243,7 @@ def test_points_without_commanded_positions_revisit_their_read_back(session, tmp
     folder, cfg_path = session
     d = json.loads((folder / "calibration.json").read_text(encoding="utf-8"))
     for p in d["points"]:
-        p.pop("commanded", None)
+        p["commanded"] = None  # as recalibrate writes for a poses.csv without cmd_x, cmd_y
     pts = tmp_path / "calibration.json"
     pts.write_text(json.dumps(d), encoding="utf-8")
     rc = main(["check", "--config", str(cfg_path), "--calibration", str(pts), "--points", "1",

@@ -220,8 +220,9 @@ def _failed(tmp_path):
 
 def test_the_yaml_of_a_failed_calibration_says_it_was_not_accepted(tmp_path):
     p, why = _failed(tmp_path)
-    fs = cv2.FileStorage(export_text(p, "yaml-opencv"), cv2.FILE_STORAGE_READ
-                         | cv2.FILE_STORAGE_MEMORY)
+    text = export_text(p, "yaml-opencv", allow_failed=True)
+    assert "# NOT ACCEPTED: fit RMS 6.93" in text
+    fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
     assert int(fs.getNode("accepted").real()) == 0
     n = fs.getNode("failed_checks")
     assert n.isSeq() and [n.at(i).string() for i in range(n.size())] == why
@@ -237,7 +238,7 @@ def test_the_yaml_of_an_accepted_calibration_says_so(cal_path):
 
 def test_the_toml_of_a_failed_calibration_says_it_was_not_accepted(tmp_path):
     p, why = _failed(tmp_path)
-    text = export_text(p, "toml")
+    text = export_text(p, "toml", allow_failed=True)
     t = tomllib.loads(text)
     assert t["accepted"] is False and t["failed_checks"] == why
     assert "# NOT ACCEPTED: fit RMS" in text
@@ -278,3 +279,41 @@ def test_export_into_a_missing_folder_is_an_error_naming_it(cal_path, tmp_path, 
     out = tmp_path / "no_such_dir" / "cal.toml"
     assert main(["export", str(cal_path), "--format", "toml", "--out", str(out)]) == 2
     assert str(out) in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_a_failed_calibration_is_not_exported_unless_allowed(tmp_path, fmt):
+    p, _ = _failed(tmp_path)
+    with pytest.raises(CalibrationFileError, match=r"c\w*\.json: .*NOT accepted.*fit RMS 6\.93"
+                       r".*allow_failed=True"):
+        export_text(p, fmt)
+    with pytest.raises(CalibrationFileError, match="NOT accepted"):
+        export_file(p, fmt, tmp_path / f"out{fmt}")
+    assert not (tmp_path / f"out{fmt}").exists()
+
+
+def test_calib_export_refuses_a_failed_calibration_and_names_the_option(tmp_path, capsys):
+    p, _ = _failed(tmp_path)
+    out = tmp_path / "cal.yml"
+    assert main(["export", str(p), "--format", "yaml-opencv", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert str(p) in err and "NOT accepted" in err and "fit RMS 6.93" in err
+    assert "--allow-failed" in err and "allow_failed" not in err
+    assert not out.exists()
+
+
+def test_calib_export_allow_failed_marks_the_output(tmp_path, capsys):
+    p, _ = _failed(tmp_path)
+    out = tmp_path / "cal.yml"
+    assert main(["export", str(p), "--format", "yaml-opencv", "--out", str(out),
+                 "--allow-failed"]) == 0
+    err = capsys.readouterr().err
+    assert "warning" in err and "NOT accepted" in err
+    text = out.read_text(encoding="utf-8")
+    assert any(ln.startswith("# NOT ACCEPTED: fit RMS 6.93") for ln in text.splitlines()[:4])
+    fs = cv2.FileStorage(str(out), cv2.FILE_STORAGE_READ)
+    assert int(fs.getNode("accepted").real()) == 0
+    fs.release()
+    assert main(["export", str(p), "--format", "toml", "--allow-failed"]) == 0
+    toml_text = capsys.readouterr().out
+    assert tomllib.loads(toml_text)["accepted"] is False and "# NOT ACCEPTED" in toml_text

@@ -14,7 +14,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
             "Export calibration.json: json (normalised: sorted keys, NaN as null), yaml-opencv "
             "(cv2.FileStorage: the 3×3 matrix and its inverse as CV_64F matrices, parameters "
             "as scalars) or toml (tomllib-readable). Written to --out, or stdout without it; an "
-            "existing, different --out file is kept as NAME.<its time>.EXT first."
+            "existing, different --out file is kept as NAME.<its time>.EXT first. A "
+            "calibration that was NOT ACCEPTED (failed its acceptance checks) is refused "
+            "unless --allow-failed, which marks the output."
         ),
     )
     p.add_argument("file", metavar="FILE", help="calibration.json (or its session folder)")
@@ -22,6 +24,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
                    help="output format")
     p.add_argument("--out", metavar="PATH",
                    help="output file (default: stdout); an existing one is kept as a backup")
+    p.add_argument("--allow-failed", action="store_true",
+                   help="also export a calibration that was NOT ACCEPTED (failed its "
+                        "acceptance checks); the output is marked so")
     p.set_defaults(func=run)
 
 
@@ -29,13 +34,25 @@ def run(args: argparse.Namespace) -> int:
     """Run the subcommand; returns the exit status."""
     import sys
 
+    from calib.calibration import load
+    from calib.errors import CalibrationFileError
     from calib.export import export_text, write_export
 
+    cal = load(args.file, allow_failed=True)  # names the file and the field when invalid
+    if not cal.accepted:
+        why = "; ".join(cal.failed_checks) or "no reason recorded"
+        if not args.allow_failed:
+            raise CalibrationFileError(
+                f"{cal.path}: this calibration was NOT accepted ({why}); it is not exported "
+                "for use. Fix the cause and run `calib session` again, or pass "
+                "--allow-failed to export it anyway (the output is marked NOT ACCEPTED)")
+        print(f"calib export: warning: {cal.path} was NOT accepted ({why}); the export is "
+              "marked so", file=sys.stderr)
     if args.out:
-        path, backup = write_export(args.file, args.format, args.out)
+        path, backup = write_export(args.file, args.format, args.out, allow_failed=True)
         if backup is not None:
             print(f"calib export: kept the previous {path.name} as {backup}", file=sys.stderr)
         print(f"calib export: wrote {path}", file=sys.stderr)
     else:
-        sys.stdout.write(export_text(args.file, args.format))
+        sys.stdout.write(export_text(cal, args.format, allow_failed=True))
     return 0
