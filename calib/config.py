@@ -684,6 +684,9 @@ def parse_config(text: str, *, path: str | Path | None = None) -> Config:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{file}: TOML syntax error: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{file}: arrays or tables nested too deeply to read (a cell "
+                          "configuration needs at most a few levels)") from None
     cfg = _build(ctx, Config, table, "")
     cfg = dataclasses.replace(
         cfg,

@@ -358,7 +358,7 @@ def read_history(path: str | Path) -> tuple[list[dict[str, Any]], list[int]]:
             continue
         try:
             d = json.loads(line.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError):
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
             bad.append(i)
             continue
         if not isinstance(d, dict):

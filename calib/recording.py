@@ -33,6 +33,7 @@ import io
 import json
 import math
 import os
+import secrets
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
@@ -73,16 +74,37 @@ def now_iso() -> str:
 
 
 # ------------------------------------------------------------------ atomic writes
+def _open_temporary(p: Path) -> tuple[int, Path]:
+    """Create a new temporary file beside ``p``: exclusive, unpredictable, no symlinks.
+
+    ``O_CREAT | O_EXCL`` (never opens an existing file or follows a symlink planted at
+    the name), ``O_NOFOLLOW`` where the platform has it, a random name
+    (``.{name}.{16 hex}.tmp``), and mode 0o666 minus the umask like any new file.
+    """
+    flags = (os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+             | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_BINARY", 0))
+    for _ in range(100):
+        tmp = p.with_name(f".{p.name}.{secrets.token_hex(8)}.tmp")
+        try:
+            return os.open(tmp, flags, 0o666), tmp
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{p.parent}: cannot create a temporary file for {p.name}")
+
+
 def atomic_write_bytes(path: str | Path, data: bytes, *, fsync: bool = False) -> None:
     """Write ``data`` to ``path`` atomically (temporary file + :func:`os.replace`).
 
     Readers see the old file or the new one, never a partial one, even when the
-    writer is killed. ``fsync`` also survives a power cut (slower).
+    writer is killed. The temporary file is created exclusively under an
+    unpredictable name in the target's folder, never through a symlink.
+    ``fsync`` also survives a power cut (slower): the data are flushed to disk
+    before the rename.
     """
     p = Path(path)
-    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    fd, tmp = _open_temporary(p)
     try:
-        with open(tmp, "wb") as fh:
+        with open(fd, "wb", closefd=True) as fh:
             fh.write(data)
             if fsync:
                 fh.flush()
@@ -346,6 +368,8 @@ class Recording:
             meta = json.loads(sj.read_text(encoding="utf-8"))
         except json.JSONDecodeError as exc:
             raise RecordingError(f"{sj}: invalid JSON at line {exc.lineno}: {exc.msg}") from None
+        except RecursionError:
+            raise RecordingError(f"{sj}: invalid JSON: nested too deeply") from None
         if meta.get("schema") != SESSION_SCHEMA:
             raise RecordingError(f"{sj}: not a calib session (schema {meta.get('schema')!r})")
         if meta.get("schema_version") != SESSION_VERSION:
@@ -363,6 +387,8 @@ class Recording:
             except json.JSONDecodeError as exc:
                 raise RecordingError(f"{p}: invalid JSON at line {exc.lineno}: "
                                      f"{exc.msg}") from None
+            except RecursionError:
+                raise RecordingError(f"{p}: invalid JSON: nested too deeply") from None
             r = PointRecord.from_dict(d, where=str(p))
             records[r.index] = r
         rec = cls(f, meta, plan, records, fsync=fsync)

@@ -128,6 +128,14 @@ def test_toml_syntax_error_names_file_and_line(tmp_path: Path) -> None:
         load_config(path)
 
 
+@pytest.mark.parametrize("value", ["[" * 100_000 + "]" * 100_000,
+                                   "{a = " * 5_000 + "1" + "}" * 5_000])
+def test_deeply_nested_toml_is_a_config_error(tmp_path: Path, value: str) -> None:
+    path = write(tmp_path, MINIMAL + f"\n[sim.controller]\nx = {value}\n")
+    with pytest.raises(ConfigError, match=rf"{re.escape(str(path))}: .*nested too deeply"):
+        load_config(path)
+
+
 def test_missing_file_is_a_config_error(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="configuration file not found"):
         load_config(tmp_path / "nope.toml")

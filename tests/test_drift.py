@@ -265,3 +265,33 @@ def test_history_arrays_for_plotting():
     np.testing.assert_allclose(a["max_mm"], [0.001, 0.002])
     assert a["passed"].tolist() == [True, False]
     assert a["mean_mm"].shape == (2, 2)
+
+
+def test_each_appended_check_is_fsynced_once_whole(tmp_path, monkeypatch):
+    import calib.drift as drift
+
+    p = tmp_path / HISTORY_NAME
+    sizes: list[int] = []
+    real = os.fsync
+
+    def spy(fd: int) -> None:
+        sizes.append(os.fstat(fd).st_size)
+        real(fd)
+
+    monkeypatch.setattr(drift.os, "fsync", spy)
+    append_history(p, _entry(0))
+    append_history(p, _entry(1))
+    assert len(sizes) == 2  # one fsync per check, after its whole line is written
+    assert sizes[1] == p.stat().st_size and sizes[0] == len(p.read_bytes().splitlines(True)[0])
+    append_history(p, _entry(2), fsync=False)
+    assert len(sizes) == 2
+
+
+def test_a_line_nested_too_deeply_is_a_bad_line(tmp_path):
+    p = tmp_path / HISTORY_NAME
+    append_history(p, _entry(0))
+    with open(p, "ab") as fh:
+        fh.write(b"[" * 100_000 + b"]" * 100_000 + b"\n")
+    append_history(p, _entry(1))
+    entries, bad = read_history(p)
+    assert [e["max_mm"] for e in entries] == [0.001, 0.002] and bad == [2]

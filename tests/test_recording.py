@@ -175,3 +175,109 @@ def test_a_session_folder_that_cannot_be_created_is_a_recording_error(tmp_path: 
     (tmp_path / "a_file").write_text("x")
     with pytest.raises(RecordingError, match=r"a_file/s: cannot create the session folder"):
         Recording.create(tmp_path / "a_file" / "s", config_text="", plan=[], meta={})
+
+
+# ------------------------------------------------------------------ temporary files, fsync
+def _spy_open(monkeypatch: pytest.MonkeyPatch) -> list[tuple[str, int]]:
+    import os
+
+    calls: list[tuple[str, int]] = []
+    real = os.open
+
+    def spy(path, flags, *a, **kw):  # type: ignore[no-untyped-def]
+        calls.append((str(path), flags))
+        return real(path, flags, *a, **kw)
+
+    monkeypatch.setattr(os, "open", spy)
+    return calls
+
+
+def test_temporary_files_are_created_exclusively_under_unpredictable_names(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    calls = _spy_open(monkeypatch)
+    for _ in range(3):
+        atomic_write_bytes(tmp_path / "a.bin", b"x")
+    tmps = [(p, f) for p, f in calls if p.endswith(".tmp")]
+    assert len(tmps) == 3 and len({p for p, _ in tmps}) == 3  # a new random name each time
+    for p, flags in tmps:
+        assert Path(p).parent == tmp_path and Path(p).name.startswith(".a.bin.")
+        assert str(os.getpid()) not in Path(p).name.split(".")[-2]
+        assert flags & os.O_CREAT and flags & os.O_EXCL
+        assert flags & getattr(os, "O_NOFOLLOW", 0) == getattr(os, "O_NOFOLLOW", 0)
+    assert [f.name for f in tmp_path.iterdir()] == ["a.bin"]
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "symlink"), reason="needs symlinks")
+def test_a_symlink_planted_at_a_temporary_name_is_never_followed(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+    import secrets
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep me")
+    names = iter(["0" * 16, "1" * 16])  # the first name is taken by the attacker's link
+    monkeypatch.setattr(secrets, "token_hex", lambda n: next(names))
+    os.symlink(victim, tmp_path / f".out.json.{'0' * 16}.tmp")
+    atomic_write_json(tmp_path / "out.json", {"v": 2})
+    assert victim.read_text() == "keep me"
+    assert json.loads((tmp_path / "out.json").read_text()) == {"v": 2}
+    assert (tmp_path / "out.json").is_file() and not (tmp_path / "out.json").is_symlink()
+
+
+@pytest.mark.skipif(__import__("os").name != "posix", reason="POSIX permission bits")
+def test_atomically_written_files_get_the_usual_permissions(tmp_path: Path) -> None:
+    import os
+
+    old = os.umask(0o022)
+    try:
+        atomic_write_bytes(tmp_path / "m.bin", b"x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "m.bin").stat().st_mode & 0o777 == 0o644
+
+
+def _count_fsync(monkeypatch: pytest.MonkeyPatch, module: object) -> list[int]:
+    """Patch ``module.os.fsync``; each call records the size of the file behind the fd."""
+    import os
+
+    seen: list[int] = []
+    real = os.fsync
+
+    def spy(fd: int) -> None:
+        seen.append(os.fstat(fd).st_size)
+        real(fd)
+
+    monkeypatch.setattr(module.os, "fsync", spy)  # type: ignore[attr-defined]
+    return seen
+
+
+def test_fsync_flushes_the_data_before_the_rename(tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    import calib.recording as recording
+
+    seen = _count_fsync(monkeypatch, recording)
+    atomic_write_bytes(tmp_path / "f.bin", b"payload")
+    assert seen == []  # not asked for
+    atomic_write_bytes(tmp_path / "f.bin", b"payload2", fsync=True)
+    assert seen == [len(b"payload2")]  # the whole content was written when fsync ran
+
+
+def test_a_recording_with_fsync_syncs_the_record_and_poses_csv_of_every_point(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import calib.recording as recording
+
+    rec = Recording.create(tmp_path / "s", config_text="# cfg\n", plan=PLAN,
+                           meta={"cell": {"name": "t"}}, fsync=True)
+    seen = _count_fsync(monkeypatch, recording)
+    rec.commit_point(record(0))
+    rec.commit_point(record(1))
+    # points/p0000.json, poses.csv, points/p0001.json, poses.csv, each complete
+    assert len(seen) == 4
+    assert seen[2:] == [(rec.folder / "points" / "p0001.json").stat().st_size,
+                        (rec.folder / "poses.csv").stat().st_size]
+    again = Recording.open(rec.folder, fsync=True)
+    n = len(seen)
+    again.commit_point(record(2))
+    assert len(seen) == n + 2
