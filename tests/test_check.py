@@ -98,8 +98,43 @@ def test_lost_steps_fail(session, capsys):
     folder, _ = session
     lost = _variant(session, "lost.toml", **{r"^\[sim\.faults\]$": "[sim.faults]\n"
                                                                   "lost_steps_mm = 0.05"})
-    rc = main(["check", "--config", str(lost), "--calibration", str(folder), "--no-history"])
-    assert rc == 1, capsys.readouterr().out
+    rc = main(["check", "--config", str(lost), "--calibration", str(folder), "--no-history",
+               "--json"])
+    captured = capsys.readouterr()
+    assert rc == 1, captured.err
+    assert "DRIFT: exceeds the tolerance of 10 µm" in captured.err
+    e = json.loads(captured.out.strip().splitlines()[-1])
+    assert e["passed"] is False and e["n_points"] == 3 and len(e["points"]) == 3
+    # the first move falls 50 µm short of its target while the stage reports the target:
+    # the stored map puts the mark 50 µm from where the stage says it is (1 µm stage noise)
+    assert e["points"][0]["drift_norm_mm"] == pytest.approx(0.05, abs=0.005)
+    assert e["max_mm"] > e["tolerance_mm"] and e["max_mm"] >= 0.045
+
+
+def test_the_check_compares_with_the_read_back_position_not_the_commanded_one(
+        session, capsys, monkeypatch):
+    """A stage that lands 15 µm from where it was asked and says so truthfully (coarse
+    steps, a work offset): the drift is measured against where it says it is."""
+    from drivers.base import SerialStage
+
+    folder, cfg_path = session
+    delta = np.array([0.012, -0.009])
+    real = SerialStage.move_to
+
+    def off_target(self, x, y, theta=None, **kw):
+        return real(self, x + delta[0], y + delta[1], theta, **kw)
+
+    monkeypatch.setattr(SerialStage, "move_to", off_target)
+    rc = main(["check", "--config", str(cfg_path), "--calibration", str(folder), "--points", "3",
+               "--no-history", "--json"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    e = json.loads(captured.out.strip().splitlines()[-1])
+    grid = np.array([p["commanded"] for p in calib.load(folder).points if p["kind"] == "grid"])
+    for p in e["points"]:  # the read-back, not the position asked for, is what counts
+        asked = grid[np.argmin(np.linalg.norm(grid - p["stage"], axis=1))]
+        np.testing.assert_allclose(np.asarray(p["stage"]) - asked, delta, atol=0.002)
+    assert e["max_mm"] < 0.006  # noise; the commanded position would show the 15 µm
 
 
 def test_no_history_leaves_the_history_alone(session, capsys):

@@ -96,7 +96,24 @@ def test_consistent_loop_closes_to_zero_and_inconsistent_loop_reports_error():
         provenance="measured again", replace=True)
     (loop,) = g.check_consistency()
     assert loop.translation > 0.005
-    assert abs(loop.rotation_deg) == pytest.approx(0.1, abs=1e-9)
+    # the cycle stage -> board -> nozzle -> stage is S·B·D·B⁻¹·S⁻¹: D's rotation, signed
+    assert loop.cycle == ("stage", "board", "nozzle", "stage")
+    assert loop.rotation_deg == pytest.approx(0.1, abs=1e-9)
+
+
+@pytest.mark.parametrize("theta", [0.1, -0.25, 3.0])
+def test_loop_closure_rotation_has_the_sign_of_the_cycle_transform(theta):
+    g = _cell()
+    board_T_nozzle = g.get("board", "nozzle")
+    bad = board_T_nozzle.matrix @ Transform2D.from_xytheta(0, 0, theta, target="x",
+                                                           source="y").matrix
+    g.add(Transform2D.from_matrix(bad, target="board", source="nozzle"), provenance="m")
+    (loop,) = g.check_consistency()
+    steps = [g.get(a, b) for a, b in zip(loop.cycle, loop.cycle[1:], strict=False)]
+    cycle_T = steps[0] @ steps[1] @ steps[2]
+    assert loop.rotation_deg == pytest.approx(cycle_T.theta_deg, abs=1e-9)
+    expected = theta if loop.cycle[1] == "board" else -theta  # the other way round: inverse
+    assert loop.rotation_deg == pytest.approx(expected, abs=1e-9)
 
 
 @given(st.lists(st.tuples(st.floats(-100, 100), st.floats(-100, 100), st.floats(-179, 179)),

@@ -130,7 +130,12 @@ def test_the_outlier_is_rejected_marked_and_shown_first(session, report):
     assert worst_points(cal.points)[0]["index"] == OUTLIER_INDEX
     first_thumb = re.search(r'id="thumb-(\d+)"', text)
     assert first_thumb and int(first_thumb.group(1)) == OUTLIER_INDEX
-    assert "outlier (rejected)" in text or "OUTLIER" in text
+    row = re.search(rf"<tr class='outlier'><td>{OUTLIER_INDEX}</td>.*?</tr>", text)
+    assert row and row.group(0).endswith("<td class=l>OUTLIER</td></tr>")
+    assert text.count("<td class=l>OUTLIER</td>") == 1
+    caption = re.search(rf'id="thumb-{OUTLIER_INDEX}"[^>]*><figcaption>(.*?)</figcaption>', text)
+    assert caption and re.match(rf"point {OUTLIER_INDEX}: \|r\| [\d.]+ µm <span class=bad>"
+                                r"outlier</span><br>", caption.group(1))
 
 
 def test_report_states_parameters_model_mount_and_rotation_centre(session, report):
@@ -411,7 +416,10 @@ def test_a_camera_on_stage_report_speaks_of_the_head_frame(tmp_path):
     assert "fixed mark is in the head frame" in text and "mapped head-frame position" in text
     assert "measured stage position" not in text
     assert 'id="fig-quiver"' in text and 'id="fig-sigma"' in text
-    assert "No image recorded" in text or "no image recorded" in text
+    captions = re.findall(r"<figure><figcaption>point \d+: .*?<span class=muted>(.*?)</span>"
+                          r"</figcaption></figure>", text)
+    assert captions and set(captions) == {"no image recorded"}
+    assert 'id="thumb-' not in text
 
 
 def test_a_null_in_the_simulated_truth_is_shown_as_a_dash(session, tmp_path):
