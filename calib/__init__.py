@@ -85,6 +85,11 @@ __all__ = [
 ]
 
 
+def __dir__() -> list[str]:
+    """The public API (``__all__``) and ``__version__``, not the module's helpers."""
+    return sorted({*__all__, "__version__"})
+
+
 def __getattr__(name: str) -> Any:
     if name == "detect":
         return importlib.import_module("calib.detect")

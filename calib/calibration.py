@@ -416,6 +416,20 @@ class Calibration:
     def transform_between(self, target: str, source: str) -> Transform2D:
         """``target_T_source`` through the frame graph (pixel, stage/head, your frames).
 
+        Target first, like every transform name here: ``transform_between("nozzle",
+        "pixel")`` returns ``nozzle_T_pixel``, which maps pixel points to nozzle
+        coordinates (``nozzle_T_pixel @ Points(uv, "pixel")`` is in frame ``nozzle``).
+
+        Parameters
+        ----------
+        target, source : str
+            Frame names: the result maps points in ``source`` to points in ``target``.
+
+        Returns
+        -------
+        Transform2D
+            ``target_T_source``, composed along the graph's path (inverses as needed).
+
         Raises
         ------
         UnknownFrameError

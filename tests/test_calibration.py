@@ -134,6 +134,7 @@ def test_user_frames_join_the_frame_graph(solution) -> None:
     stage_T_nozzle = Transform2D.from_xytheta(1.5, -2.0, 0.0, target="stage", source="nozzle")
     cal.frames.add(stage_T_nozzle, provenance="nozzle offset")
     nozzle_T_pixel = cal.transform_between("nozzle", "pixel")
+    assert (nozzle_T_pixel.target, nozzle_T_pixel.source) == ("nozzle", "pixel")
     uv = np.array([[10.0, 20.0], [600.0, 700.0]])
     np.testing.assert_allclose(nozzle_T_pixel.apply(uv),
                                stage_T_nozzle.inverse().apply(cal.pixel_to_stage(uv)), atol=1e-9)

@@ -176,3 +176,39 @@ def test_cli_detect_json_names_the_canonical_family(tmp_path, capsys):
     assert main(["detect", str(out), "--family", "DICT_APRILTAG_36h11", "--json"]) == 0
     rec = json.loads(capsys.readouterr().out)
     assert rec["family"] == "tag36h11" and rec["detections"][0]["family"] == "tag36h11"
+
+
+def test_cli_detect_table_names_the_columns_u_v_in_pixels(tmp_path, capsys):
+    out = write_target(tmp_path / "t.png", tag_id=2, dpi=300)
+    assert main(["detect", str(out)]) == 0
+    header = capsys.readouterr().out.splitlines()[0].split()
+    assert header[:6] == ["image", "id", "u", "[px]", "v", "[px]"]
+
+
+def test_cli_detect_warns_when_the_tag_id_is_in_view_twice(tmp_path, capsys):
+    import cv2
+
+    from calib.render import MarkSpec, homography_from_pose, render_marks
+
+    marks = [MarkSpec("tag36h11", 0, 5.0, homography_from_pose((c, 150.0), 20.0))
+             for c in (150.0, 450.0)]
+    img = tmp_path / "two.png"
+    cv2.imwrite(str(img), render_marks((600, 300), marks, seed=0).image)
+    assert main(["detect", str(img), "--tag-id", "0"]) == 0
+    captured = capsys.readouterr()
+    assert (f"calib detect: warning: {img}: 2 marks with id 0 in view (at (150.0, 150.0), "
+            "(450.0, 150.0) px): ambiguous" in captured.err)
+    assert len(captured.out.splitlines()) == 3  # header and both marks
+    assert main(["detect", str(img), "--tag-id", "0", "--json"]) == 0
+    rec = json.loads(capsys.readouterr().out)
+    assert len(rec["detections"]) == 2 and rec["warning"].startswith("2 marks with id 0")
+    assert main(["detect", str(img)]) == 0  # without --tag-id both are simply listed
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_an_empty_image_is_reported_once_not_wrapped_in_cannot_be_read(tmp_path, capsys):
+    empty = tmp_path / "zero.png"
+    empty.write_bytes(b"")
+    assert main(["detect", str(empty), "--json"]) == 2
+    err = json.loads(capsys.readouterr().out)["error"]
+    assert err == f"image file {str(empty)!r} is empty (0 bytes)"

@@ -30,10 +30,14 @@ COMMANDS: tuple[str, ...] = (
 
 def build_parser() -> argparse.ArgumentParser:
     """Build the top-level parser with every available subcommand."""
+    from calib import __version__
+
     parser = argparse.ArgumentParser(
         prog="calib",
         description="Camera-to-stage calibration for pick-and-place cells.",
     )
+    parser.add_argument("--version", action="version", version=f"calib {__version__}",
+                        help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMANDS:

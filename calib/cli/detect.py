@@ -11,8 +11,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "detect",
         help="detect AprilTag/ArUco marks in images (sub-pixel centres)",
-        description="Detect marks and print their centres (OpenCV pixel convention: the "
-        "centre of the top-left pixel is (0, 0)). Exit status 0 when every image has a "
+        description="Detect marks and print their centres u, v in pixels (OpenCV convention: "
+        "the centre of the top-left pixel is (0, 0)). With --tag-id, more than one mark of "
+        "that id in an image is a warning. Exit status 0 when every image has a "
         "detection, 1 when some have none, 2 when some cannot be read.",
     )
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files")
@@ -43,8 +44,8 @@ def run(args: argparse.Namespace) -> int:
     und = Undistorter.from_file(args.intrinsics) if args.intrinsics else None
     status = 0
     if not args.json:
-        print(f"{'image':<32} {'id':>4} {'x':>10} {'y':>10} {'margin':>7} {'ham':>3} "
-              f"{'sharp':>6} {'contrast':>8}")
+        print(f"{'image':<32} {'id':>4} {'u [px]':>10} {'v [px]':>10} {'margin':>7} "
+              f"{'ham':>3} {'sharp':>6} {'contrast':>8}")
     for path in args.images:
         try:
             dets = detect(path, family=family, backend=args.backend, tag_id=args.tag_id,
@@ -58,9 +59,18 @@ def run(args: argparse.Namespace) -> int:
             continue
         if not dets:
             status = max(status, 1)
+        warning = None
+        if args.tag_id is not None and len(dets) > 1:
+            at = ", ".join(f"({d.center[0]:.1f}, {d.center[1]:.1f})" for d in dets)
+            warning = (f"{len(dets)} marks with id {args.tag_id} in view (at {at} px): "
+                       "ambiguous, a session or recalibrate skips such a frame")
+            print(f"calib detect: warning: {path}: {warning}", file=sys.stderr)
         if args.json:
-            print(json.dumps({"image": path, "family": family, "backend": args.backend,
-                              "detections": [d.to_dict() for d in dets]}))
+            rec = {"image": path, "family": family, "backend": args.backend,
+                   "detections": [d.to_dict() for d in dets]}
+            if warning:
+                rec["warning"] = warning
+            print(json.dumps(rec))
             continue
         if not dets:
             print(f"{path:<32} {'-':>4} (no {family} mark)")

@@ -10,7 +10,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "target",
         help="write a printable target (PNG, PDF or SVG) with one mark",
         description="Write one mark at an exact physical size, with its family, id, size "
-        "and a scale bar printed beside it. Print at 100 %% scale and check the bar.",
+        "and a scale bar printed beside it. Print at 100 % scale and check the bar.",
     )
     p.add_argument("--family", default="tag36h11", help="marker family (default tag36h11)")
     p.add_argument("--id", dest="tag_id", type=int, default=0, help="marker id (default 0)")

@@ -39,13 +39,14 @@ def load_image(path: str | os.PathLike[str]) -> NDArray:
     if not p.is_file():
         raise ImageReadError(f"image file {str(p)!r} does not exist or is not a file")
     try:
-        if p.stat().st_size == 0:
-            raise ImageReadError(f"image file {str(p)!r} is empty (0 bytes)")
+        empty = p.stat().st_size == 0
         data = np.fromfile(p, dtype=np.uint8)  # works with non-ASCII paths too
     except OSError as exc:  # permission denied, I/O error, file vanished
         raise ImageReadError(
             f"image file {str(p)!r} cannot be read: {exc.strerror or exc}"
         ) from exc
+    if empty or data.size == 0:
+        raise ImageReadError(f"image file {str(p)!r} is empty (0 bytes)")
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
         raise ImageReadError(
