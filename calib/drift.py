@@ -50,6 +50,7 @@ from calib.transform import Transform2D, as_xy
 __all__ = [
     "HISTORY_NAME",
     "HISTORY_SCHEMA",
+    "HISTORY_VERSION",
     "DriftResult",
     "spread_points",
     "check_positions",
@@ -66,6 +67,7 @@ __all__ = [
 
 HISTORY_NAME = "drift_history.jsonl"
 HISTORY_SCHEMA = "calib.drift"
+HISTORY_VERSION = 1
 FloatArray = NDArray[np.float64]
 
 
@@ -299,7 +301,8 @@ def append_history(path: str | Path, entry: dict[str, Any], *, fsync: bool = Tru
         The file cannot be written (names it).
     """
     p = Path(path)
-    line = json.dumps({"schema": HISTORY_SCHEMA, "schema_version": 1, **_clean(entry)},
+    line = json.dumps({"schema": HISTORY_SCHEMA, "schema_version": HISTORY_VERSION,
+                       **_clean(entry)},
                       allow_nan=False, ensure_ascii=False, separators=(",", ":"))
     data = (line + "\n").encode("utf-8")
     try:

@@ -331,7 +331,12 @@ class Recording:
             The folder exists and is not empty (a session is never overwritten).
         """
         f = Path(folder)
-        if f.exists() and (not f.is_dir() or any(f.iterdir())):
+        if f.exists() and not f.is_dir():
+            raise RecordingError(
+                f"{f}: is a file, not a folder; a session is recorded into a new (or empty) "
+                "folder: choose another --out"
+            )
+        if f.exists() and any(f.iterdir()):
             raise RecordingError(
                 f"{f}: folder exists and is not empty; a session is never overwritten "
                 "(choose another --out, or --resume it)"

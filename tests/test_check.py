@@ -288,3 +288,31 @@ def test_points_without_commanded_positions_revisit_their_read_back(session, tmp
     e = json.loads(captured.out.strip().splitlines()[-1])
     stages = np.array([p["stage"] for p in d["points"] if p["kind"] == "grid"])
     assert np.min(np.linalg.norm(stages - e["points"][0]["stage"], axis=1)) < 0.01
+
+
+def test_piped_output_is_not_wrapped_mid_phrase(session, capsys):
+    folder, cfg_path = session
+    rc = main(["check", "--config", str(cfg_path), "--calibration", str(folder), "--points", "1",
+               "--no-history"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    lines = out.splitlines()
+    assert any(ln.startswith("calib check ") and ln.endswith(f"({cfg_path.resolve()})")
+               for ln in lines), lines[:2]
+    assert any("1σ cal [µm]" in ln and ln.lstrip().startswith("point") for ln in lines)
+    header = next(ln for ln in lines if "1σ cal" in ln)
+    assert "stage x [mm]" in header and "stage y [mm]" in header  # not eaten as markup
+    assert any(ln.startswith("drift: max ") and ln.endswith(" µm") and "tolerance" in ln
+               for ln in lines)
+
+
+def test_check_json_is_the_history_line_with_its_schema(session, capsys):
+    folder, cfg_path = session
+    rc = main(["check", "--config", str(cfg_path), "--calibration", str(folder), "--points", "1",
+               "--json"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    e = json.loads(captured.out.strip().splitlines()[-1])
+    assert (e["schema"], e["schema_version"]) == ("calib.drift", 1)
+    assert list(e)[:2] == ["schema", "schema_version"]
+    assert e == _history(folder)[-1]

@@ -244,3 +244,34 @@ def test_theta_read_back_in_its_last_digit_keeps_the_grid_points_in_the_fit(
     res = recalibrate(f, tag_id=3)
     assert res.solution.result.n_points == 12
     within_4_sigma(res.solution.result, TRUTH)
+
+
+def _strict_config(tmp_path: Path) -> Path:
+    """configs/sim.toml with sample_data's mark and a tolerance no fit can meet."""
+    text = (ROOT / "configs" / "sim.toml").read_text(encoding="utf-8")
+    text = text.replace("id = 3\n", "id = 0\n", 1).replace("max_rms_mm = 0.005",
+                                                           "max_rms_mm = 1e-9", 1)
+    p = tmp_path / "strict.toml"
+    p.write_text(text, encoding="utf-8")
+    return p
+
+
+def test_quiet_prints_only_the_file_written(tmp_path, capsys):
+    out = tmp_path / "cal.json"
+    assert main(["recalibrate", str(ROOT / "sample_data"), "-q", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert captured.out == f"{out}\n" and captured.err == "" and out.is_file()
+    assert main(["recalibrate", str(ROOT / "sample_data"), "--quiet"]) == 0
+    assert capsys.readouterr().out == ""
+
+
+def test_a_result_outside_the_tolerances_exits_1_and_says_why(tmp_path, capsys):
+    cfg = _strict_config(tmp_path)
+    for extra in ([], ["-q"], ["--json"]):
+        rc = main(["recalibrate", str(ROOT / "sample_data"), "--config", str(cfg), *extra])
+        captured = capsys.readouterr()
+        assert rc == 1, (extra, captured.err)
+        text = captured.out + captured.err
+        assert "max_rms_mm" in text, extra
+        if extra:
+            assert "calib recalibrate: NOT ACCEPTED: fit RMS" in captured.err

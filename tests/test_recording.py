@@ -281,3 +281,11 @@ def test_a_recording_with_fsync_syncs_the_record_and_poses_csv_of_every_point(
     n = len(seen)
     again.commit_point(record(2))
     assert len(seen) == n + 2
+
+
+def test_a_file_in_place_of_the_session_folder_is_named_as_a_file(tmp_path: Path) -> None:
+    f = tmp_path / "taken.txt"
+    f.write_text("mine")
+    with pytest.raises(RecordingError, match=r"taken.txt: is a file, not a folder; .* --out"):
+        Recording.create(f, config_text="", plan=PLAN, meta={})
+    assert f.read_text() == "mine"

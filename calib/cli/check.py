@@ -40,11 +40,12 @@ def run(args: argparse.Namespace) -> int:
     """Run the subcommand; returns the exit status."""
     import json
 
-    from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     from calib.calibration import load
-    from calib.drift import resolve_check_config, run_check
+    from calib.cli.console import make_console
+    from calib.drift import HISTORY_SCHEMA, HISTORY_VERSION, resolve_check_config, run_check
     from calib.errors import CalibrationFileError, InvalidInputError
 
     if args.points < 1:
@@ -62,9 +63,9 @@ def run(args: argparse.Namespace) -> int:
             f"{cal.path.parent}` shows the details)")
     cfg = resolve_check_config(cal, args.config)
     tol = None if args.tolerance_um is None else args.tolerance_um / 1000.0
-    console = Console(stderr=args.json)
-    console.print(f"[bold]calib check[/] {cal.path} (created {cal.created}) on cell "
-                  f"[cyan]{cfg.cell.name}[/] ({cfg.path})")
+    console = make_console(stderr=args.json)
+    console.print(f"[bold]calib check[/] {escape(str(cal.path))} (created {cal.created}) on "
+                  f"cell [cyan]{escape(cfg.cell.name)}[/] ({escape(str(cfg.path))})")
     if cfg.sha256 != (cal.data.get("cell") or {}).get("config_sha256"):
         console.print("[yellow]note:[/] the configuration differs from the one the "
                       "calibration was made with")
@@ -73,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         s = p["stage"]
         if p.get("pixel") is None:
             console.print(f"  point {p['index'] + 1}: stage ({s[0]:.3f}, {s[1]:.3f}) mm: "
-                          f"[red]no mark[/] ({p['reason'][:120]})")
+                          f"[red]no mark[/] ({escape(p['reason'][:120])})")
         else:
             d = p["drift_mm"] * 1000
             console.print(f"  point {p['index'] + 1}: stage ({s[0]:.3f}, {s[1]:.3f}) mm: "
@@ -89,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     tab = Table(box=None, header_style="bold")
     for col in ("point", "stage x [mm]", "stage y [mm]", "u [px]", "v [px]", "dx [µm]",
                 "dy [µm]", "|d| [µm]", "1σ cal [µm]"):
-        tab.add_column(col, justify="right")
+        tab.add_column(escape(col), justify="right")  # "[mm]" is not a style
     for j, p in enumerate(e["points"], start=1):
         sig = p["sigma_mm"]
         tab.add_row(str(j), f"{p['stage'][0]:.3f}", f"{p['stage'][1]:.3f}",
@@ -107,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
     if out.missing:
         console.print(f"[red]{len(out.missing)} position(s) without a usable mark[/]")
     if out.history_file is not None:
-        console.print(f"appended to [cyan]{out.history_file}[/]")
+        console.print(f"appended to [cyan]{escape(str(out.history_file))}[/]")
     if out.passed:
         console.print("[bold green]OK[/]: the calibration holds")
     else:
@@ -115,5 +116,7 @@ def run(args: argparse.Namespace) -> int:
                       if out.result is not None and not out.result.passed
                       else "[bold red]FAILED[/]: not every position could be measured")
     if args.json:
-        print(json.dumps(e, allow_nan=False))
+        # the history line itself: schema and version first, like drift_history.jsonl
+        print(json.dumps({"schema": HISTORY_SCHEMA, "schema_version": HISTORY_VERSION, **e},
+                         allow_nan=False))
     return 0 if out.passed else 1

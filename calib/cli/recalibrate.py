@@ -15,7 +15,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
             "header and columns image,x,y (stage mm at capture; optional theta in degrees, "
             "optional point to group frames); a session folder works as is. Frames without "
             "a usable mark are skipped and listed. Settings: the options below, else "
-            "--config, else DIR/config.toml of a session folder, else the defaults."
+            "--config, else DIR/config.toml of a session folder, else the defaults. Exit "
+            "status 0 good, 1 outside the configured tolerances (NOT ACCEPTED), 2 error."
         ),
     )
     p.add_argument("folder", metavar="DIR", help="recorded folder")
@@ -32,6 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--json", action="store_true",
                    help="print one JSON object on stdout (the keys of calib fit --json plus "
                         "skipped)")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="no summary: print only the calibration file written (with --out); "
+                        "a result that is not accepted is still said on stderr")
     p.set_defaults(func=run)
 
 
@@ -52,13 +56,20 @@ def run(args: argparse.Namespace) -> int:
     backup = None
     if args.out:
         backup = write_calibration(args.out, res.solution.data)
-    if args.json:
-        print(json.dumps(finite_json(res.to_json()), allow_nan=False))
+    status = 1 if res.solution.failed else 0  # 1: outside the configured tolerances
+    if args.json or args.quiet:
+        if args.json:
+            print(json.dumps(finite_json(res.to_json()), allow_nan=False))
+        elif args.out:
+            print(args.out)
         if backup is not None:
             print(f"calib recalibrate: previous {args.out} kept as {backup}", file=sys.stderr)
-        return 0
-    from rich.console import Console
+        if status:
+            why = "; ".join(res.solution.data.get("failed_checks") or [])
+            print(f"calib recalibrate: NOT ACCEPTED: {why}", file=sys.stderr)
+        return status
+    from calib.cli.console import make_console
 
-    console = Console()
+    console = make_console()
     print_summary(console, res.solution, args.out, backup)
-    return 0
+    return status

@@ -31,6 +31,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
 
 def run(args: argparse.Namespace) -> int:
     """Run the subcommand; returns the exit status."""
+    from calib.cli.console import make_console
     from calib.config import load_config
     from calib.errors import ConfigError
     from calib.session import run_session
@@ -38,7 +39,9 @@ def run(args: argparse.Namespace) -> int:
     if args.resume and args.out:
         raise ConfigError("--resume DIR continues that folder; do not pass --out with it")
     cfg = load_config(args.config) if args.config else None
-    result = run_session(cfg, out=args.out, resume=args.resume, quiet=args.quiet)
+    console = None if args.quiet else make_console(stderr=True)
+    result = run_session(cfg, out=args.out, resume=args.resume, quiet=args.quiet,
+                         console=console)
     if args.quiet:
         print(result.calibration_path)
     return 1 if result.solution.failed else 0
