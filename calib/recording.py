@@ -23,6 +23,11 @@ Every file is written atomically (a temporary file in the same folder, then
 :func:`os.replace`), images first, then the point record, then ``poses.csv``:
 killing the process at any instant leaves complete files only and loses at most
 the point in progress. :meth:`Recording.open` reads the records back to resume.
+
+A run holds the folder for its life (:class:`FolderLock`: ``.lock`` with the pid, under
+``fcntl.flock``): a second run on the same folder (two ``--resume``) gets a
+:class:`RecordingError`, while the lock of a killed run is released with its process and
+never blocks ``--resume``.
 """
 
 from __future__ import annotations
@@ -53,6 +58,7 @@ __all__ = [
     "PointRecord",
     "PoseRow",
     "Recording",
+    "FolderLock",
     "atomic_write_bytes",
     "atomic_write_text",
     "atomic_write_json",
@@ -290,6 +296,54 @@ def poses_csv_text(records: Sequence[PointRecord]) -> str:
 
 
 # ------------------------------------------------------------------ the folder
+class FolderLock:
+    """Exclusive hold of a session folder by one run (POSIX ``flock``; a no-op elsewhere).
+
+    The lock is the kernel's, on ``<folder>/.lock`` (which holds the pid, for the message):
+    it ends with the process, so a lock file left behind by a killed run is no obstacle.
+    """
+
+    NAME = ".lock"
+
+    def __init__(self, folder: Path) -> None:
+        self.path = Path(folder) / self.NAME
+        self._file: Any = None
+
+    def acquire(self) -> None:
+        """Take the lock, or raise :class:`RecordingError` naming the run that holds it."""
+        try:
+            import fcntl
+        except ImportError:  # (Windows: no advisory locks here)
+            return
+        try:
+            f = open(self.path, "a+", encoding="ascii")  # noqa: SIM115 - held while running
+        except OSError as exc:
+            raise RecordingError(f"{self.path}: cannot create the session lock: "
+                                 f"{exc.strerror or exc}") from None
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            holder = f.read().strip() or "unknown"
+            f.close()
+            raise RecordingError(
+                f"{self.path.parent}: the session folder is in use by another run "
+                f"(pid {holder}); wait for it to end, or stop it, before resuming"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"{os.getpid()}\n")
+        f.flush()
+        self._file = f
+
+    def release(self) -> None:
+        """Give the folder up (idempotent)."""
+        f, self._file = self._file, None
+        if f is not None:
+            with contextlib.suppress(OSError):
+                f.close()  # (closing the file drops the flock)
+
+
 class Recording:
     """A session folder being written (or resumed).
 
@@ -304,6 +358,16 @@ class Recording:
         self.plan = plan
         self.records = records
         self.fsync = fsync
+        self._lock: FolderLock | None = None
+
+    def close(self) -> None:
+        """End the run's hold of the folder (also done by a final :meth:`set_status`)."""
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def __del__(self) -> None:
+        self.close()
 
     # -------------------------------------------------------------- paths
     @property
@@ -323,12 +387,13 @@ class Recording:
     @classmethod
     def create(cls, folder: str | Path, *, config_text: str, plan: list[PlannedPoint],
                meta: dict[str, Any], fsync: bool = False) -> Recording:
-        """Start a new session folder.
+        """Start a new session folder, held by this run (see :class:`FolderLock`).
 
         Raises
         ------
         RecordingError
-            The folder exists and is not empty (a session is never overwritten).
+            The folder exists and is not empty (a session is never overwritten), or
+            another run holds it.
         """
         f = Path(folder)
         if f.exists() and not f.is_dir():
@@ -348,22 +413,35 @@ class Recording:
         try:
             (f / "images").mkdir(parents=True, exist_ok=True)
             (f / "points").mkdir(exist_ok=True)
+        except OSError as exc:
+            raise RecordingError(f"{f}: cannot create the session folder: "
+                                 f"{exc.strerror or exc} ({exc.filename or f})") from None
+        lock = FolderLock(f)
+        lock.acquire()  # (two runs racing for one new folder: the second stops here)
+        try:
             atomic_write_text(f / "config.toml", config_text)
             atomic_write_json(f / "session.json", full)
             atomic_write_text(f / "poses.csv", poses_csv_text([]))
         except OSError as exc:
+            lock.release()
             raise RecordingError(f"{f}: cannot create the session folder: "
                                  f"{exc.strerror or exc} ({exc.filename or f})") from None
-        return cls(f, full, plan, {}, fsync=fsync)
+        rec = cls(f, full, plan, {}, fsync=fsync)
+        rec._lock = lock
+        return rec
 
     @classmethod
-    def open(cls, folder: str | Path, *, fsync: bool = False) -> Recording:
+    def open(cls, folder: str | Path, *, fsync: bool = False, lock: bool = False) -> Recording:
         """Open an existing session folder (to resume it or read it).
+
+        With ``lock=True`` (a run that will write: ``--resume``) the folder is held for the
+        run (see :class:`FolderLock`) before anything in it is touched.
 
         Raises
         ------
         RecordingError
-            Not a session folder, unsupported version, or a malformed record.
+            Not a session folder, unsupported version, a malformed record, or (with
+            ``lock``) another run holds it.
         """
         f = Path(folder)
         sj = f / "session.json"
@@ -381,6 +459,9 @@ class Recording:
             raise RecordingError(f"{sj}: unsupported session version "
                                  f"{meta.get('schema_version')!r} (expected {SESSION_VERSION})")
         plan = plan_from_list(meta.get("plan", []), where=str(sj))
+        held = FolderLock(f) if lock else None
+        if held is not None:
+            held.acquire()  # (before removing temporary files another run may be writing)
         for d in (f, f / "images", f / "points"):  # leftovers of writes cut short by a kill
             for tmp in d.glob(".*.tmp"):
                 with contextlib.suppress(OSError):
@@ -397,6 +478,7 @@ class Recording:
             r = PointRecord.from_dict(d, where=str(p))
             records[r.index] = r
         rec = cls(f, meta, plan, records, fsync=fsync)
+        rec._lock = held
         # a kill between a record and poses.csv leaves poses.csv one point behind
         atomic_write_text(f / "poses.csv", poses_csv_text(list(records.values())))
         return rec
@@ -424,9 +506,15 @@ class Recording:
                           fsync=self.fsync)
 
     def set_status(self, status: str, **extra: Any) -> None:
-        """Update ``session.json``'s status (``running``, ``interrupted``, ``complete``)."""
+        """Update ``session.json``'s status (``running``, ``interrupted``, ``complete``).
+
+        ``interrupted`` and ``complete`` end the run: the folder is released."""
         self.meta = {**self.meta, "status": status, "updated": now_iso(), **extra}
-        atomic_write_json(self.folder / "session.json", self.meta)
+        try:
+            atomic_write_json(self.folder / "session.json", self.meta)
+        finally:
+            if status in ("interrupted", "complete"):
+                self.close()
 
 
 # ------------------------------------------------------------------ reading poses.csv

@@ -179,7 +179,7 @@ def run_session(
         cfg = load_config(cfg)
     if resume is not None:
         folder = Path(resume)
-        recording = Recording.open(folder)
+        recording = Recording.open(folder, lock=True)  # (held for the run)
         cfg = _load_resumed_config(folder, recording.meta, cfg)
         plan = recording.plan
     else:

@@ -13,7 +13,9 @@ from typing import Any
 from drivers.base import Limits, Position, Stage
 from drivers.errors import (
     CommandError,
+    InvalidCommandError,
     LimitError,
+    PortBusyError,
     ProtocolError,
     StageAlarmError,
     StageConfigError,
@@ -21,6 +23,7 @@ from drivers.errors import (
     StageError,
     StageResetError,
     StageTimeoutError,
+    StageWarning,
 )
 
 __all__ = [
@@ -38,6 +41,9 @@ __all__ = [
     "CommandError",
     "StageResetError",
     "StageConfigError",
+    "InvalidCommandError",
+    "PortBusyError",
+    "StageWarning",
 ]
 
 #: Driver names accepted by :func:`open_stage`.

@@ -331,8 +331,12 @@ class SerialStage(Stage):
         line = self.move_line(x, y, th, f)
         try:
             start = self._commanded or self.position()
-            target = Position(x, y, th if th is not None else start.theta)
-            self._queue_move(line, start, target, f)
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+        target = Position(x, y, th if th is not None else start.theta)
+        self._queue_move(line, start, target, f)  # (its errors come before anything is sent)
+        try:
             self._command(line)
             self._commanded = target
             if not wait:

@@ -16,6 +16,9 @@ __all__ = [
     "CommandError",
     "StageResetError",
     "StageConfigError",
+    "InvalidCommandError",
+    "PortBusyError",
+    "StageWarning",
 ]
 
 
@@ -53,3 +56,19 @@ class StageResetError(StageError):
 
 class StageConfigError(StageError, ValueError):
     """A driver or simulator option has an invalid value; the message names the option."""
+
+
+class InvalidCommandError(StageError, ValueError):
+    """A command line the driver refuses to send: it holds a byte the controller would act on
+    at once (a realtime command such as ``?`` ``!`` ``~`` 0x18), a comment (``;``) that would
+    cut it short, a control character or non-ASCII text. Nothing was sent."""
+
+
+class StageWarning(UserWarning):
+    """Something about the stage an operator should know that does not stop it (e.g. the
+    reported position lies outside the configured limits at open)."""
+
+
+class PortBusyError(StageDisconnectedError):
+    """The port is held by another program (another ``calib session``?): a stage has one
+    owner. The message names the port and, where the OS tells, the process holding it."""

@@ -25,6 +25,7 @@ from __future__ import annotations
 import collections
 import math
 import time
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
@@ -41,6 +42,7 @@ from drivers.errors import (
     StageError,
     StageResetError,
     StageTimeoutError,
+    StageWarning,
 )
 from drivers.grbl_protocol import (
     AXIS_ORDER,
@@ -57,6 +59,20 @@ from drivers.motion import move_profile
 from drivers.transport import LineTransport
 
 __all__ = ["GrblStage"]
+
+
+def _override(name: str, value: Any) -> float | dict[str, float] | None:
+    """A ``max_rate_mm_min`` / ``accel_mm_s2`` option: None, a number or axis -> number."""
+    if value is None:
+        return None
+    if isinstance(value, Mapping):
+        return {str(k).upper(): _positive(f"{name}[{k!r}]", v) for k, v in value.items()}
+    return _positive(name, value)
+
+
+#: Controller settings the driver relies on: base number, what, unit.
+_AXIS_SETTINGS = ((100, "steps per unit", "steps/mm"), (110, "max rate", "mm/min"),
+                  (120, "acceleration", "mm/s²"))
 
 
 def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
@@ -89,7 +105,10 @@ class GrblStage(SerialStage):
         Default feed (mm/min) of :meth:`move_to`; defaults to ``limits.max_feed``.
     tolerance_mm : float
         Largest difference (mm or degrees) between the reported and commanded position for
-        a move to count as arrived. GRBL reports 3 decimals.
+        a move to count as arrived. GRBL reports 3 decimals and moves in whole steps, so
+        the tolerance used (:attr:`arrival_tolerance_mm`) is at least half a step of the
+        coarsest axis (``$100``..) plus the report's rounding: with ``$100=80`` a target of
+        1.006 mm ends at 1.000 mm (80 steps) and still counts as arrived.
     theta_axis : str
         Axis letter of θ (default ``"A"``, grblHAL's 4th axis); used when ``limits.theta``.
     coordinates : {"work", "machine"}
@@ -107,6 +126,15 @@ class GrblStage(SerialStage):
         A move times out after ``factor * predicted + margin`` seconds.
     poll_interval_s : float
         Pause between status polls once the predicted end of a move has passed.
+    poll_pacing : bool
+        Pace the polls to the link: the pause after a status report is at least the time
+        the report took on the wire at ``baudrate`` (so status traffic fills at most half
+        of a serial line; at 115200 baud a 45-character report takes 3.9 ms).
+    max_move_s : float
+        Longest wall time a single move may take. A move whose predicted duration (from the
+        controller's ``$11x``/``$12x``) exceeds it is refused before anything is sent
+        (:class:`LimitError`), and no wait for a move lasts longer, whatever the controller
+        reports.
     stable_polls : int
         Consecutive ``Idle``-at-target reports needed for a move to count as complete
         (1 for steppers; 2 or more for servo controllers whose reported position rings).
@@ -126,7 +154,10 @@ class GrblStage(SerialStage):
         For a simulator running faster than real time (its ``time_scale``): predicted
         durations are multiplied by it. 1.0 for real machines.
     startup_commands : sequence of str
-        Sent after open (when not in alarm) and after homing.
+        The modal state moves rely on (``G21 G90``: mm, absolute). Sent after open, after
+        homing or unlocking and after every reset, then checked with ``$G``: a controller's
+        own ``$N0``/``$N1`` startup blocks run after each reset and could leave ``G91`` or
+        ``G20`` active. The position is read again afterwards.
     """
 
     def __init__(
@@ -150,6 +181,8 @@ class GrblStage(SerialStage):
         move_timeout_factor: float = 2.0,
         move_timeout_margin_s: float = 1.0,
         poll_interval_s: float = 0.002,
+        poll_pacing: bool = True,
+        max_move_s: float = 120.0,
         stable_polls: int = 1,
         heartbeat_s: float = 0.25,
         adapt_prediction: bool = True,
@@ -186,6 +219,8 @@ class GrblStage(SerialStage):
         self.move_timeout_margin_s = _positive("move_timeout_margin_s", move_timeout_margin_s,
                                                allow_zero=True)
         self.poll_interval_s = _positive("poll_interval_s", poll_interval_s, allow_zero=True)
+        self.poll_pacing = bool(poll_pacing)
+        self.max_move_s = _positive("max_move_s", max_move_s)
         self.heartbeat_s = _positive("heartbeat_s", heartbeat_s)
         if not (isinstance(stable_polls, int) and stable_polls >= 1):
             raise StageConfigError(
@@ -197,8 +232,8 @@ class GrblStage(SerialStage):
         self.time_scale = _positive("time_scale", time_scale)
         self.read_settings = bool(read_settings)
         self.startup_commands = tuple(startup_commands)
-        self._rate_override = max_rate_mm_min
-        self._accel_override = accel_mm_s2
+        self._rate_override = _override("max_rate_mm_min", max_rate_mm_min)
+        self._accel_override = _override("accel_mm_s2", accel_mm_s2)
         self.transport = LineTransport(url, baudrate=baudrate)
 
         self._axes = ["X", "Y"] + ([self.theta_axis] if self.limits.theta is not None else [])
@@ -207,6 +242,7 @@ class GrblStage(SerialStage):
         self.messages: collections.deque[str] = collections.deque(maxlen=50)
         self.stats: dict[str, int] = collections.Counter()
         self.last_status: StatusReport | None = None
+        self._last_status_line = ""
         self.version: str | None = None
         self._wco: tuple[float, ...] | None = None
         self._alarm: int | None = None  # active alarm (0 = alarm state, code unknown)
@@ -214,6 +250,8 @@ class GrblStage(SerialStage):
         self._needs_home: str | bool = False  # the reason, when set
         self._commanded: Position | None = None
         self._motion: tuple[str, float, float, Position] | None = None
+        self._unanswered: str | None = None  # a line sent whose ok/error has not come yet
+        self.arrival_tolerance_mm = self.tolerance_mm
 
     # ------------------------------------------------------------------ lifecycle
     def close(self) -> None:
@@ -241,6 +279,7 @@ class GrblStage(SerialStage):
             for r in self._command("$$"):
                 if r.kind == "setting" and r.code is not None and r.value is not None:
                     self.settings[r.code] = r.value
+            self._check_settings()
         self._read_offsets()
         st = self._status()
         pos = st.mpos or st.wpos or ()
@@ -249,6 +288,7 @@ class GrblStage(SerialStage):
                 f"{self.url}: the controller reports {len(pos)} axes but the stage needs "
                 f"{', '.join(self._axes)} (theta_axis={self.theta_axis!r}); check limits.theta"
             )
+        self._warn_outside_limits(self._to_position(st))
         if self.home_on_open:
             self.home()
             return
@@ -256,9 +296,63 @@ class GrblStage(SerialStage):
             self.unlock()
             return
         if self._alarm is None:
-            for c in self.startup_commands:
-                self._command(c)
+            self._establish_modal_state()
             self._commanded = self.position()
+
+    def _check_settings(self) -> None:
+        """The ``$100``/``$110``/``$120`` of the axes in use must be finite and > 0 (unless
+        overridden), and give the arrival tolerance; else a :class:`ProtocolError`."""
+        half_step = 0.0
+        for base, what, unit in _AXIS_SETTINGS:
+            override = {110: self._rate_override, 120: self._accel_override}.get(base)
+            for a, i in zip(self._axes, self._idx, strict=True):
+                if override is not None and (not isinstance(override, Mapping) or a in override):
+                    continue
+                v = self.settings.get(base + i)
+                if v is None:
+                    continue
+                if not (math.isfinite(v) and v > 0):
+                    raise ProtocolError(
+                        f"{self.url}: the controller's ${base + i}={v:g} ({a} {what}, {unit}) "
+                        f"must be > 0: correct it on the controller (${base + i}=...)"
+                        + ("" if base == 100 else
+                           f" or pass {'max_rate_mm_min' if base == 110 else 'accel_mm_s2'}=")
+                    )
+                if base == 100:
+                    half_step = max(half_step, 0.5 / v)
+        # reports have 3 decimals in mm, 4 in inches ($13=1)
+        rounding = 0.5e-4 * 25.4 if self.settings.get(13) == 1 else 0.5e-3
+        self.arrival_tolerance_mm = max(self.tolerance_mm,
+                                        half_step + rounding + 1e-9 if half_step else 0.0)
+
+    def _warn_outside_limits(self, pos: Position) -> None:
+        if not self.limits.contains(pos.x, pos.y, pos.theta if self.limits.theta else None):
+            lim = self.limits
+            msg = (f"{self.url}: the controller reports {pos} ({self.coordinates} coordinates), "
+                   f"outside the configured limits x [{lim.x[0]:g}, {lim.x[1]:g}], "
+                   f"y [{lim.y[0]:g}, {lim.y[1]:g}]"
+                   + (f", theta [{lim.theta[0]:g}, {lim.theta[1]:g}]" if lim.theta else "")
+                   + ": check the limits, the coordinates option and the work offset "
+                   "before moving")
+            self.messages.append(msg)
+            warnings.warn(msg, StageWarning, stacklevel=4)
+
+    def _establish_modal_state(self) -> None:
+        """Send the startup commands (``G21 G90``) and check with ``$G`` that they hold."""
+        for c in self.startup_commands:
+            self._command(c)
+        want = {"G21", "G90"}  # (every move line is absolute mm)
+        state = next((r.text for r in self._command("$G")
+                      if r.kind == "feedback" and r.text.startswith("GC:")), None)
+        if state is None:
+            raise ProtocolError(f"{self.url}: no [GC:...] parser state in the reply to '$G'")
+        missing = want - set(state[3:].split())
+        if missing:
+            raise ProtocolError(
+                f"{self.url}: after {' '.join(self.startup_commands)!r} the controller's "
+                f"parser state is [{state}], without {' '.join(sorted(missing))}: moves "
+                "would be scaled or relative; refusing to move"
+            )
 
     # -------------------------------------------------------------- line handling
     def _handle(self, line: str, expect: Iterable[str] = ()) -> Reply:
@@ -266,6 +360,7 @@ class GrblStage(SerialStage):
         if r.kind == "status" and r.status is not None:
             st = r.status
             self.last_status = st
+            self._last_status_line = line
             if st.wco is not None:
                 self._wco = st.wco
             if st.state == "Alarm":
@@ -292,6 +387,9 @@ class GrblStage(SerialStage):
                 )
         elif r.kind == "msg":
             self.messages.append(line)
+        elif r.kind == "startup":  # a $N0/$N1 block ran (after a reset or homing)
+            self.messages.append(line)
+            self.stats["startup_blocks"] += 1
         elif r.kind == "unknown":
             self.stats["unrecognised_lines"] += 1
         return r
@@ -325,16 +423,21 @@ class GrblStage(SerialStage):
         self.transport.discard_partial()  # junk (a line without its end) is not our reply
         limit = self.command_timeout_s if timeout is None else timeout
         self.transport.write_line(line)
+        self._unanswered = line
         self.stats["commands"] += 1
         deadline = time.monotonic() + limit
         got: list[Reply] = []
         while True:
             r = self._read(deadline - time.monotonic())
             if r is None:
+                self._unanswered = None  # (we waited for it long enough)
                 raise StageTimeoutError(f"{self.url}: no reply to {line!r} within {limit:.2f} s")
             if r.kind == "ok":
+                self._unanswered = None
                 return got
             if r.kind == "error":
+                self._unanswered = None
+                self._clear_error()
                 raise CommandError(f"{self.url}: {line!r} rejected: error:{r.code}: {r.text}")
             if r.kind == "unknown":
                 if any(c in r.line for c in "<>|"):
@@ -350,6 +453,39 @@ class GrblStage(SerialStage):
                     f"{self.url}: no reply to {line!r} within {limit:.2f} s "
                     f"(only other output, last {r.line!r})"
                 )
+
+    def _clear_error(self) -> None:
+        """After an ``error:N``: send an empty line and take its ``ok``. grblHAL (at its
+        default compatibility level) answers every G-code line after an error with the same
+        error until an empty line, a successful ``$`` command or a reset; GRBL just answers
+        ``ok``. The original error is reported once, by the caller."""
+        self.transport.write_line("")
+        self.stats["error_clears"] += 1
+        deadline = time.monotonic() + self.command_timeout_s
+        while (r := self._read(deadline - time.monotonic())) is not None:
+            if r.kind in ("ok", "error"):
+                return
+        self.messages.append("no reply to the empty line sent to clear an error")
+
+    def _await_reply(self) -> None:
+        """Wait (up to ``command_timeout_s``) for the ok/error of a line sent whose reply
+        has not come: until the controller has parsed it, a feed hold does not hold it
+        (the hold acts at once, the line is still in the receive buffer and starts moving
+        afterwards)."""
+        line, self._unanswered = self._unanswered, None
+        if line is None or not self.is_open:
+            return
+        deadline = time.monotonic() + self.command_timeout_s
+        while (remaining := deadline - time.monotonic()) > 0:
+            try:
+                r = self._read(remaining, expect=("alarm",))
+            except StageResetError:
+                continue  # (marked for homing; a line that came after it is still answered)
+            if r is None:
+                break
+            if r.kind in ("ok", "error"):
+                return
+        self.messages.append(f"no reply to {line!r} before stopping")
 
     def _status(self, expect: Iterable[str] = ()) -> StatusReport:
         """Ask ``?`` and return the next well-formed status report.
@@ -444,6 +580,8 @@ class GrblStage(SerialStage):
             self._command("$H", timeout=self.home_timeout_s)
             self._motion = None
             return self._ready_after_unlock()
+        except CommandError:
+            raise  # $H refused (error:5 homing disabled, error:8 not idle): nothing moved
         except BaseException as exc:
             self._abort(exc)
             raise
@@ -461,8 +599,7 @@ class GrblStage(SerialStage):
         """After ``$H`` or ``$X``: no alarm, startup commands, offsets, position."""
         self._alarm = None
         self._needs_home = False
-        for c in self.startup_commands:
-            self._command(c)
+        self._establish_modal_state()
         self._read_offsets()
         self._commanded = self.position()
         return self._commanded
@@ -485,17 +622,57 @@ class GrblStage(SerialStage):
         return pick(self._rate_override, 110, math.inf), pick(self._accel_override, 120, 1000.0)
 
     def predict_move_s(self, start: Position, target: Position, feed: float) -> float:
-        """Predicted pure motion time (controller seconds) from ``start`` to ``target``."""
+        """Predicted pure motion time (controller seconds) from ``start`` to ``target``.
+
+        Raises
+        ------
+        ProtocolError
+            The controller's numbers (settings, the start position it reported) give no
+            finite prediction.
+        """
         rate, acc = self._rates()
-        return move_profile(self._deltas(start, target), feed, rate, acc).duration
+        try:
+            t = move_profile(self._deltas(start, target), feed, rate, acc).duration
+        except (ValueError, ZeroDivisionError, OverflowError, FloatingPointError) as exc:
+            t, why = math.nan, f" ({exc})"
+        else:
+            why = ""
+        if not math.isfinite(t):
+            raise ProtocolError(
+                f"{self.url}: no finite duration for the move from {start} to {target} at "
+                f"F{feed:g} with the controller's max rates {rate.tolist()} mm/min and "
+                f"accelerations {acc.tolist()} mm/s²{why}"
+            )
+        return t
 
     def _queue_move(self, line: str, start: Position, target: Position, feed: float) -> None:
         predicted = self.predict_move_s(start, target, feed)
+        if predicted * self.time_scale > self.max_move_s:
+            rate, acc = self._rates()
+            raise LimitError(
+                f"{self.url}: move {line!r} is predicted to take {predicted:.4g} s (the "
+                f"controller's max rates {rate.tolist()} mm/min, accelerations "
+                f"{acc.tolist()} mm/s²: check $110.. and $120..), more than max_move_s="
+                f"{self.max_move_s:g} s; nothing was sent"
+            )
         t_start = time.monotonic()
         if self._motion is not None:  # queued behind a move not waited for
             _, t_prev, p_prev, _ = self._motion
             t_start = max(t_start, t_prev + p_prev * self.time_scale)
         self._motion = (line, t_start, predicted, target)
+
+    def _arrived(self, st: StatusReport, pos: Position, target: Position) -> bool:
+        return st.state == "Idle" and pos.distance_to(target) <= self.arrival_tolerance_mm
+
+    def _poll_gap(self) -> float:
+        """Pause between two status polls: ``poll_interval_s``, and with ``poll_pacing`` at
+        least the time the last report took on the wire (so polls fill at most half the
+        link)."""
+        gap = self.poll_interval_s
+        if self.poll_pacing and self.last_status is not None:
+            n = len(self._last_status_line) + 2  # (CR LF)
+            gap = max(gap, n * 10.0 / self.transport.baudrate)
+        return gap
 
     def _wait_complete(self, timeout: float | None) -> Position:
         if self._motion is None:
@@ -505,12 +682,15 @@ class GrblStage(SerialStage):
         limit = (
             timeout
             if timeout is not None
-            else predicted_wall * self.move_timeout_factor + self.move_timeout_margin_s
+            else min(predicted_wall * self.move_timeout_factor + self.move_timeout_margin_s,
+                     self.max_move_s + self.move_timeout_margin_s)
         )
         deadline = t0 + limit
         # sleep (listening) until the predicted end, corrected by what past moves taught
         t_end = min(deadline, t0 + predicted_wall * (self._ratio if self.adapt_prediction else 1.0))
-        # until the predicted end: listen (ALARM, reset), with a heartbeat poll on long moves
+        # until the predicted end: listen (ALARM, reset), with a heartbeat poll on long
+        # moves that also sees a move finished early (the prediction comes from controller
+        # settings, which may be wrong)
         last_poll = time.monotonic()
         while (now := time.monotonic()) < t_end:
             if now - last_poll >= self.heartbeat_s and t_end - now > self.heartbeat_s / 2:
@@ -518,6 +698,8 @@ class GrblStage(SerialStage):
                 last_poll = time.monotonic()
                 if st.state == "Alarm":
                     raise StageAlarmError(f"{self.url}: controller in alarm during {line!r}")
+                if self._arrived(st, self._to_position(st), target):
+                    break
                 continue
             self._read(min(t_end - now, self.heartbeat_s - (now - last_poll)))
         stable = 0
@@ -528,10 +710,10 @@ class GrblStage(SerialStage):
             pos = self._to_position(st)
             if st.state == "Alarm":
                 raise StageAlarmError(f"{self.url}: controller in alarm during {line!r}")
-            if st.state == "Idle" and pos.distance_to(target) <= self.tolerance_mm:
+            if self._arrived(st, pos, target):
                 stable += 1
-                if stable >= self.stable_polls:
-                    break
+                if stable >= self.stable_polls or time.monotonic() > deadline:
+                    break  # (a move that has arrived never times out)
             else:
                 stable = 0
             if time.monotonic() > deadline:
@@ -540,8 +722,8 @@ class GrblStage(SerialStage):
                     f"(predicted {predicted_wall:.3f} s); last status {st.state} at {pos}, "
                     f"target {target}"
                 )
-            if self.poll_interval_s > 0:
-                self._read(self.poll_interval_s)
+            if (gap := self._poll_gap()) > 0:
+                self._read(gap)
         if self.adapt_prediction and predicted_wall > 0.01:
             if polls == self.stable_polls:  # done at the first look: perhaps we slept too long
                 self._ratio = max(0.5, self._ratio * 0.9)
@@ -552,9 +734,26 @@ class GrblStage(SerialStage):
             settle_end = time.monotonic() + self.settle_s
             while (remaining := settle_end - time.monotonic()) > 0:
                 self._read(remaining)
-            pos = self._to_position(self._status())
+            st = self._status()
+            pos = self._to_position(st)
+            self._check_readback(st, pos, target, line)
         self._motion = None
         return pos
+
+    def _check_readback(self, st: StatusReport, pos: Position, target: Position,
+                        line: str) -> None:
+        """The position read after ``settle_s`` must still be Idle, finite, at the target."""
+        if st.state == "Alarm":
+            raise StageAlarmError(f"{self.url}: controller in alarm after {line!r} settled")
+        values = [pos.x, pos.y] + ([pos.theta] if pos.theta is not None else [])
+        if st.state != "Idle" or not all(math.isfinite(v) for v in values) \
+                or pos.distance_to(target) > self.arrival_tolerance_mm:
+            raise ProtocolError(
+                f"{self.url}: after {line!r} had arrived and settled the controller reports "
+                f"{st.state} at {pos}, not Idle at the target {target} (within "
+                f"{self.arrival_tolerance_mm:g} mm): the stage moved after arriving, or the "
+                "report is wrong"
+            )
 
     def feed_hold(self) -> None:
         """Pause motion (realtime ``!``): the stage decelerates and holds; see :meth:`resume`."""
@@ -578,6 +777,10 @@ class GrblStage(SerialStage):
         self._require_open()
         self._motion = None
         self._commanded = None
+        try:  # a move line still unparsed would start after the hold: let it be parsed
+            self._await_reply()
+        except (StageTimeoutError, ProtocolError, StageResetError, StageAlarmError):
+            pass
         self.transport.write_realtime(REALTIME_HOLD)
         deadline = time.monotonic() + self.reset_timeout_s
         try:  # (a banner before our own reset is a real one: it marks the stage for homing)
@@ -585,7 +788,7 @@ class GrblStage(SerialStage):
                 st = self._status(expect=("alarm",))
                 if st.state in ("Idle", "Alarm") or (st.state == "Hold" and st.substate == 0):
                     break
-                self._read(self.poll_interval_s, expect=("alarm",))
+                self._read(self._poll_gap(), expect=("alarm",))
         except (StageTimeoutError, ProtocolError, StageResetError):
             pass  # reset anyway
         self.transport.write_realtime(REALTIME_RESET)
@@ -596,7 +799,9 @@ class GrblStage(SerialStage):
         st = self._status(expect=("alarm",))  # (work offsets survive a soft reset)
         if st.state != "Alarm":
             self._alarm = None
-            self._commanded = self._to_position(st)
+            # the reset restored the controller's defaults and ran its startup blocks
+            self._establish_modal_state()
+            self._commanded = self.position()
 
     def _abort(self, exc: BaseException) -> None:
         """After an error or Ctrl-C in a move: stop the machine if the link still works."""

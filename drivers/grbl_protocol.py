@@ -8,6 +8,7 @@ alarm table are grblHAL's.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 
@@ -167,10 +168,18 @@ _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)"
 _CSV_RE = re.compile(rf"^{_NUM}(?:,{_NUM})*$")
 
 
+#: Largest magnitude a reported coordinate or feed may have (mm): a km. A 300-digit number
+#: (1e300) or one that overflows to inf is a garbled report, not a position.
+MAX_ABS = 1e6
+
+
 def _floats(text: str) -> tuple[float, ...] | None:
+    """The numbers of a field, ``None`` unless it is a clean list of plausible numbers
+    (finite, below :data:`MAX_ABS` in magnitude)."""
     if not _CSV_RE.match(text):
         return None
-    return tuple(float(v) for v in text.split(","))
+    values = tuple(float(v) for v in text.split(","))
+    return values if all(abs(v) < MAX_ABS for v in values) else None
 
 
 def parse_status(line: str) -> StatusReport | None:
@@ -226,6 +235,7 @@ _BANNER_RE = re.compile(r"^Grbl(?:HAL)?\s+(\d+\.\d+\w*)\s+\[.*help\]")
 _ERROR_RE = re.compile(r"^error:(\d+)$")
 _ALARM_RE = re.compile(r"^ALARM:(\d+)$")
 _SETTING_RE = re.compile(rf"^\$(\d+)=({_NUM})$")
+_STARTUP_RE = re.compile(r"^>(.*):(?:ok|error:(\d+))$")
 
 
 @dataclass(frozen=True)
@@ -234,7 +244,9 @@ class Reply:
 
     ``kind`` is one of ``ok``, ``error``, ``alarm``, ``status``, ``banner``, ``msg``,
     ``feedback`` (other ``[...]`` lines: ``[GC:...]``, ``[VER:...]``, ``[G54:...]``),
-    ``setting`` (``$N=V``), ``unknown`` (not valid GRBL: garbled or foreign).
+    ``setting`` (``$N=V``), ``startup`` (``>G20G54:ok``: a ``$N0``/``$N1`` startup block the
+    controller ran after a reset or homing; ``text`` is the block, ``code`` its error code or
+    ``None`` for ok), ``unknown`` (not valid GRBL: garbled or foreign).
     """
 
     kind: str
@@ -265,5 +277,11 @@ def classify(line: str) -> Reply:
     if line.startswith("[") and line.endswith("]") and line[1:2].isalpha():
         return Reply("feedback", line, text=line[1:-1])
     if m := _SETTING_RE.match(line):
-        return Reply("setting", line, code=int(m.group(1)), value=float(m.group(2)))
+        value = float(m.group(2))
+        if not math.isfinite(value):  # 400 digits overflow to inf: not a usable setting
+            return Reply("unknown", line)
+        return Reply("setting", line, code=int(m.group(1)), value=value)
+    if m := _STARTUP_RE.match(line):
+        code = None if m.group(2) is None else int(m.group(2))
+        return Reply("startup", line, code=code, text=m.group(1))
     return Reply("unknown", line)

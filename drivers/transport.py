@@ -9,14 +9,81 @@ paths, ``loop://``, ``socket://host:port``, ``rfc2217://`` and ``spy://`` work a
 from __future__ import annotations
 
 import collections
+import errno
+import os
 import time
 from collections.abc import Callable
 
 import serial
 
-from drivers.errors import StageConfigError, StageDisconnectedError, StageTimeoutError
+from drivers.errors import (
+    InvalidCommandError,
+    PortBusyError,
+    StageConfigError,
+    StageDisconnectedError,
+    StageTimeoutError,
+)
 
 __all__ = ["LineTransport"]
+
+
+def _holders(url: str) -> str:
+    """`` (held by pid N: command line)`` from /proc/*/fd where the OS tells, else ``""``."""
+    path = url[6:].partition("?")[0] if url.lower().startswith("spy://") else url
+    try:
+        dev = os.path.realpath(path)
+        pids = [p for p in os.listdir("/proc") if p.isdigit()]
+    except OSError:
+        return ""
+    found = []
+    for pid in pids:
+        try:
+            fds = os.listdir(f"/proc/{pid}/fd")
+        except OSError:
+            continue  # gone, or not ours to look at
+        for fd in fds:
+            try:
+                if os.readlink(f"/proc/{pid}/fd/{fd}") == dev:
+                    break
+            except OSError:
+                continue
+        else:
+            continue
+        try:
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmd = f.read().replace(b"\0", b" ").decode(errors="replace").strip()
+        except OSError:
+            cmd = "?"
+        me = " (this process)" if int(pid) == os.getpid() else ""
+        found.append(f"pid {pid}{me}: {cmd[:120]}")
+    return f" (held by {'; '.join(found)})" if found else ""
+
+
+#: Characters a command line must not carry, and why.
+_FORBIDDEN = {
+    "?": "'?' is the realtime status request",
+    "!": "'!' is the realtime feed hold",
+    "~": "'~' is the realtime cycle start",
+    ";": "';' starts a comment (the rest of the line would be ignored)",
+}
+
+
+def _bad_character(text: str) -> str | None:
+    """Why ``text`` cannot be sent as a command line, or ``None`` if it can."""
+    if not isinstance(text, str):
+        return f"a line must be a str, got {type(text).__name__}"
+    for i, c in enumerate(text):
+        if c in _FORBIDDEN:
+            return f"{_FORBIDDEN[c]} (at column {i + 1})"
+        o = ord(c)
+        if o in (0x0A, 0x0D):
+            return f"a line must not contain a line break (at column {i + 1})"
+        if o < 0x20 or o == 0x7F:
+            what = "soft reset" if o == 0x18 else "control character"
+            return f"byte 0x{o:02x} is a {what} (at column {i + 1})"
+        if o > 0x7E:
+            return f"non-ASCII character {c!r} (at column {i + 1})"
+    return None
 
 
 class LineTransport:
@@ -91,12 +158,17 @@ class LineTransport:
             )
         if self.url.lower().startswith("sim://"):
             import drivers.sim  # noqa: F401  (registers the sim:// handler)
-        try:
+        try:  # exclusive: flock on a device (another exclusive opener is refused)
             self._port = serial.serial_for_url(
                 self.url, baudrate=self.baudrate, timeout=self.chunk_s,
-                write_timeout=self.write_timeout_s,
+                write_timeout=self.write_timeout_s, exclusive=True,
             )
         except (serial.SerialException, OSError, ValueError) as exc:
+            if "exclusively lock" in str(exc) or getattr(exc, "errno", None) == errno.EBUSY:
+                raise PortBusyError(
+                    f"port {self.url!r} is already open elsewhere{_holders(self.url)}: a "
+                    "stage has one owner (is another calib session or check running?)"
+                ) from exc
             raise StageDisconnectedError(f"cannot open port {self.url!r}: {exc}") from exc
         self._buf.clear()
 
@@ -111,9 +183,18 @@ class LineTransport:
 
     # -- writing ------------------------------------------------------------------
     def write_line(self, text: str) -> None:
-        """Send one line (the terminator is appended)."""
-        if "\n" in text or "\r" in text:
-            raise ValueError(f"a line must not contain a line break: {text!r}")
+        """Send one line (the terminator is appended).
+
+        Raises
+        ------
+        InvalidCommandError
+            The line holds a line break or another control character, a realtime byte
+            (``?`` ``!`` ``~`` 0x18: the controller would act on it at once, out of turn),
+            a ``;`` (the rest would be a comment) or non-ASCII text. Nothing is sent.
+        """
+        bad = _bad_character(text)
+        if bad is not None:
+            raise InvalidCommandError(f"port {self.url!r}: refusing to send {text!r}: {bad}")
         self._write(text.encode("ascii") + self.eol)
         self.history.append((time.monotonic(), ">", text))
 

@@ -22,9 +22,33 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         default=None,
         metavar="URL",
         help="run the stage driver tests against a real GRBL controller at this device "
-        "path or pyserial URL instead of the simulator (it will home and move within "
-        "x, y in [0, 20] mm)",
+        "path or pyserial URL instead of the simulator (it moves within the 20 x 20 mm "
+        "square of --stage-workspace and homes as --stage-home says)",
     )
+    parser.addoption(
+        "--stage-workspace",
+        default=(0.0, 0.0),
+        type=_corner,
+        metavar="X0,Y0",
+        help="with --stage-port: lower-left corner (work coordinates, mm) of the 20 x 20 mm "
+        "square the tests move in (default 0,0; a stock GRBL homed to its switches has "
+        "machine coordinates <= 0: e.g. -30,-30)",
+    )
+    parser.addoption(
+        "--stage-home",
+        default="auto",
+        choices=("auto", "yes", "no"),
+        help="with --stage-port: home before the tests (auto: when the controller reports "
+        "$22=1, homing enabled; otherwise an alarm lock is cleared with $X)",
+    )
+
+
+def _corner(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise pytest.UsageError(f"--stage-workspace: expected X0,Y0 in mm, got {text!r}") from None
+    return x, y
 
 
 @pytest.fixture(scope="session")

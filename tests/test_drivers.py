@@ -1,8 +1,9 @@
 """GrblStage against the simulated controller (in-process and over a pty) or a real port.
 
 ``pytest --stage-port /dev/ttyUSB0`` runs the behaviour tests against a real GRBL
-controller (it homes and moves within x, y in [0, 20] mm); the fault-injection tests
-always use the simulator.
+controller (it moves within a 20 x 20 mm square, ``--stage-workspace X0,Y0``, and homes
+when ``--stage-home`` says so: by default when the controller has ``$22=1``); the
+fault-injection tests always use the simulator.
 """
 
 from __future__ import annotations
@@ -13,11 +14,22 @@ import math
 import re
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
 from conftest import HeldBack
+from stagekit import (
+    FAST,
+    LIMITS,
+    TIME_SCALE,
+    ManualClock,
+    Rig,
+    any_rig,
+    attach,
+    homed,
+    sent_bytes,
+    wait_for_input,
+)
 
 import drivers.sim as dsim
 from drivers import open_stage
@@ -36,65 +48,12 @@ from drivers.grbl import GrblStage
 from drivers.motion import trapezoid
 from drivers.sim import Faults, SimController
 
-#: Wall seconds per simulated second in these tests: moves run 50x faster than real time.
-TIME_SCALE = 0.02
-LIMITS = {"x": (0.0, 20.0), "y": (0.0, 20.0), "theta": (-90.0, 90.0), "max_feed": 4000.0}
-LIMITS_XY = {k: v for k, v in LIMITS.items() if k != "theta"}  # a real port: no θ assumed
-FAST = dict(
-    banner_timeout_s=0.05,
-    command_timeout_s=0.5,
-    status_timeout_s=0.2,
-    reset_timeout_s=0.5,
-    move_timeout_margin_s=0.5,
-    home_timeout_s=2.0,
-)
-_names = itertools.count()
-
-
-@dataclass
-class Rig:
-    """Where the driver under test is connected."""
-
-    kind: str  # "inproc" | "pty" | "real"
-    url: str
-    controller: SimController | None
-    options: dict[str, Any] = field(default_factory=dict)
-
-    def stage(self, **kw: Any) -> GrblStage:
-        opts = {**self.options, **kw}
-        limits = opts.pop("limits", LIMITS)
-        return GrblStage(self.url, limits=limits, **opts)
-
-    @property
-    def sim(self) -> SimController:
-        assert self.controller is not None
-        return self.controller
-
-
-def attach(kind: str, controller: SimController, stack: contextlib.ExitStack) -> Rig:
-    """Serve ``controller`` in-process (sim://) or on a pty; return the rig."""
-    opts = dict(FAST, time_scale=controller.time_scale)
-    if kind == "inproc":
-        name = f"test{next(_names)}"
-        dsim.register(name, controller)
-        stack.callback(dsim.unregister, name)
-        return Rig(kind, f"sim://{name}", controller, opts)
-    server = dsim.PtyServer(controller)
-    path = server.start()
-    stack.callback(server.stop)
-    return Rig(kind, path, controller, opts)
-
 
 @pytest.fixture(params=["inproc", "pty"])
-def rig(request: pytest.FixtureRequest, stage_port: str | None) -> Iterator[Rig]:
+def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
     """The simulator (both transports), or the real port given with --stage-port."""
-    if stage_port:
-        if request.param == "pty":
-            pytest.skip("--stage-port given: the behaviour tests run once, on the real port")
-        yield Rig("real", stage_port, None, {"home_on_open": True, "limits": LIMITS_XY})
-        return
-    with contextlib.ExitStack() as stack:
-        yield attach(request.param, SimController(time_scale=TIME_SCALE), stack)
+    with any_rig(request, request.param) as r:
+        yield r
 
 
 @pytest.fixture(params=["inproc", "pty"])
@@ -110,44 +69,13 @@ def inproc() -> Iterator[Rig]:
         yield attach("inproc", SimController(time_scale=TIME_SCALE), stack)
 
 
-class ManualClock:
-    """A clock that only moves when told: the simulated stage stands still otherwise."""
-
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
-
-
-def sent_bytes(stage: GrblStage) -> bytearray:
-    buf = bytearray()
-    stage.transport.listeners.append(buf.extend)
-    return buf
-
-
-def wait_for_input(stage: GrblStage, timeout: float = 2.0) -> None:
-    """Test synchronisation: wait until bytes from the controller reached the port."""
-    end = time.monotonic() + timeout
-    port = stage.transport._port
-    while port is not None and not port.in_waiting and time.monotonic() < end:
-        time.sleep(0.001)
-
-
-def homed(rig: Rig, **kw: Any) -> GrblStage:
-    stage = rig.stage(**kw)
-    stage.open()
-    if rig.kind != "real" or not kw.get("home_on_open", rig.options.get("home_on_open")):
-        stage.home()
-    return stage
-
-
 # --------------------------------------------------------------------------- behaviour
 def test_move_reads_back_the_commanded_position(rig: Rig) -> None:
+    x, y = rig.p(12.5, 7.25)
     with homed(rig) as stage:
-        pos = stage.move_to(12.5, 7.25, feed=3000)
-        assert pos.x == pytest.approx(12.5, abs=stage.tolerance_mm)
-        assert pos.y == pytest.approx(7.25, abs=stage.tolerance_mm)
+        pos = stage.move_to(x, y, feed=3000)
+        assert pos.x == pytest.approx(x, abs=stage.arrival_tolerance_mm)
+        assert pos.y == pytest.approx(y, abs=stage.arrival_tolerance_mm)
         again = stage.position()
         assert again.distance_to(pos) <= stage.tolerance_mm
 
@@ -163,30 +91,35 @@ def test_theta_axis_moves_and_reads_back_in_degrees(rig: Rig) -> None:
 
 
 def test_move_outside_limits_is_refused_before_any_byte_is_sent(rig: Rig) -> None:
+    (x0, y0), (x1, y1) = rig.p(0, 0), rig.p(20, 20)
+    inside = rig.p(1.0, 1.0)
     with homed(rig) as stage:
         sent = sent_bytes(stage)
-        with pytest.raises(LimitError, match=r"x=20\.5 mm is outside the limit x in \[0, 20\]"):
-            stage.move_to(20.5, 1.0)
-        with pytest.raises(LimitError, match=r"y=-0\.1 mm is outside the limit y in \[0, 20\]"):
-            stage.move_to(1.0, -0.1)
+        beyond, below = rig.p(20.5, -0.1)
+        with pytest.raises(LimitError, match=re.escape(
+                f"x={beyond!r} mm is outside the limit x in [{x0:g}, {x1:g}]")):
+            stage.move_to(beyond, inside[1])
+        with pytest.raises(LimitError, match=re.escape(
+                f"y={below!r} mm is outside the limit y in [{y0:g}, {y1:g}]")):
+            stage.move_to(inside[0], below)
         if stage.limits.theta is not None:
             with pytest.raises(LimitError, match=r"theta=91.0 ° is outside the limit theta"):
-                stage.move_to(1.0, 1.0, 91.0)
+                stage.move_to(*inside, 91.0)
         with pytest.raises(LimitError, match=r"feed=5000 mm/min is outside .*max_feed=4000"):
-            stage.move_to(1.0, 1.0, feed=5000)
+            stage.move_to(*inside, feed=5000)
         with pytest.raises(LimitError, match=r"x=nan"):
-            stage.move_to(math.nan, 1.0)
+            stage.move_to(math.nan, inside[1])
         assert sent == b""
 
 
 def test_theta_move_is_refused_when_no_theta_axis_is_configured(rig: Rig) -> None:
-    limits = {k: v for k, v in LIMITS.items() if k != "theta"}
+    limits = {k: v for k, v in rig.options.get("limits", LIMITS).items() if k != "theta"}
     with homed(rig, limits=limits) as stage:
         sent = sent_bytes(stage)
         with pytest.raises(LimitError, match="no θ axis configured"):
-            stage.move_to(1.0, 1.0, 10.0)
+            stage.move_to(*rig.p(1.0, 1.0), 10.0)
         assert sent == b""
-        assert stage.move_to(1.0, 2.0).theta is None
+        assert stage.move_to(*rig.p(1.0, 2.0)).theta is None
 
 
 def test_moves_are_refused_while_the_controller_is_in_alarm(rig: Rig) -> None:
@@ -241,18 +174,19 @@ def test_move_that_never_completes_times_out_naming_the_command(inproc: Rig) -> 
 
 
 def test_wait_false_then_wait_until_complete(rig: Rig) -> None:
+    x, y = rig.p(15.0, 2.0)
     with homed(rig) as stage:
-        assert stage.move_to(15.0, 2.0, wait=False).distance_to(Position(15.0, 2.0)) == 0.0
+        assert stage.move_to(x, y, wait=False).distance_to(Position(x, y)) == 0.0
         pos = stage.wait_until_complete()
-        assert pos.distance_to(Position(15.0, 2.0)) <= stage.tolerance_mm
+        assert pos.distance_to(Position(x, y)) <= stage.arrival_tolerance_mm
 
 
 def test_moves_queued_without_waiting_complete_in_order(rig: Rig) -> None:
     with homed(rig) as stage:
-        stage.move_to(18.0, 0.0, wait=False)
-        stage.move_to(18.0, 18.0, wait=False)
+        stage.move_to(*rig.p(18.0, 0.0), wait=False)
+        stage.move_to(*rig.p(18.0, 18.0), wait=False)
         pos = stage.wait_until_complete()
-        assert pos.distance_to(Position(18.0, 18.0)) <= stage.tolerance_mm
+        assert pos.distance_to(Position(*rig.p(18.0, 18.0))) <= stage.arrival_tolerance_mm
 
 
 def test_feed_hold_pauses_and_resume_finishes_the_move(sim_rig: Rig) -> None:
@@ -448,8 +382,11 @@ def test_missing_ok_times_out_naming_the_command_and_stops(sim_rig: Rig) -> None
             stage.move_to(8.0, 2.0)
         assert sent.index(b"!") < sent.index(b"\x18")
         sim_rig.sim.faults.clear()
-        if sim_rig.sim.state == "Alarm":
-            stage.home()
+        # without oks the stop could not re-establish G21 G90 after its reset: the stage
+        # refuses moves until homed
+        with pytest.raises(StageResetError, match=r"no reply to 'G21'.*call home\(\) first"):
+            stage.move_to(1.0, 2.0)
+        stage.home()
         assert stage.move_to(1.0, 2.0).x == pytest.approx(1.0, abs=0.005)
 
 

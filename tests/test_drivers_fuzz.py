@@ -64,6 +64,7 @@ def _check_line(line: bytes, lim: Limits) -> None:
             pytest.fail(f"unexpected axis word in {line!r}")
 
 
+@pytest.mark.filterwarnings("ignore::drivers.errors.StageWarning")  # (MPos 0 outside lim)
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(lim=limits(), moves=st.lists(move, min_size=1, max_size=8))
 def test_no_command_ever_sent_carries_a_coordinate_outside_the_limits(

@@ -215,7 +215,7 @@ def test_lost_steps_become_rejected_outliers(tmp_path: Path) -> None:
 
 
 def test_disconnect_stops_cleanly_and_the_recording_survives(tmp_path: Path) -> None:
-    from drivers.errors import StageError
+    from drivers.errors import StageDisconnectedError
 
     cfg = write_config(tmp_path, **{"pattern.theta_deg": "[]"})
 
@@ -224,7 +224,7 @@ def test_disconnect_stops_cleanly_and_the_recording_survives(tmp_path: Path) -> 
         if ev.record.index == 3:
             ev.cell.controller.faults.set(disconnect_mid_move=True)
 
-    with pytest.raises(StageError):
+    with pytest.raises(StageDisconnectedError, match=r"port 'sim://.*(read|write) failed"):
         run_session(cfg, out=tmp_path / "s", quiet=True, on_point=pull_the_cable_after_3)
     rec = Recording.open(tmp_path / "s")
     # point 4 was captured before the cable went: it is committed too

@@ -14,8 +14,11 @@ MPos or WPos (``$10``) and a periodic WCO, ``$$`` settings, ``$#``, ``$G``, ``$I
 ``$H`` (homing), ``$N=V``; G0 G1 G4 G10 L2/L20 G17 G20 G21 G53 G54 G90 G91 G92 G94, M0-M9,
 F, N; realtime ``?`` ``!`` ``~`` 0x18; feed hold with deceleration; soft limits (ALARM:2)
 and hard limit switches (ALARM:1); a 15-block planner (the ``ok`` waits while it is full).
+Also: ``$N0``/``$N1`` startup blocks, run after every reset and homing as GRBL does
+(``>G20:ok``); optional step quantisation (targets on the ``$100``.. step grid, as GRBL
+converts them to whole steps); optional grblHAL-style sticky errors.
 Not emulated: arcs, probing, jogging, junction blending between queued moves (each block
-starts and ends at rest), step quantisation.
+starts and ends at rest).
 """
 
 from __future__ import annotations
@@ -85,7 +88,22 @@ class SimController(LineInterpreter):
         Version letter in the banner (``Grbl 1.1h ['$' for help]``).
     clock : callable, optional
         Monotonic wall clock (seconds), for tests.
+    steps_per_mm : mapping axis -> float, optional
+        ``$100``.. (default 250 steps/mm, steps/degree for rotary axes).
+    quantise_steps : bool
+        Move targets land on the step grid (``round(target * steps_per_mm)``), as GRBL
+        plans whole steps; reports show the quantised position. Off by default.
+    startup_blocks : sequence of str
+        The ``$N0``, ``$N1`` startup blocks (at most two), run after every reset that does
+        not leave the controller in alarm and after homing, each answered by ``>BLOCK:ok``
+        (or ``>BLOCK:error:N``). ``$N0=G91`` leaves relative distance mode active.
+    sticky_errors : bool
+        grblHAL at its default compatibility level: after an ``error:N`` every following
+        G-code line is answered with the same error, without being executed, until an empty
+        line, a successful ``$`` command or a reset.
     """
+
+    _startup_after_homing = True  # GRBL: startup blocks run after $H too
 
     def __init__(
         self,
@@ -108,6 +126,10 @@ class SimController(LineInterpreter):
         version: str = "1.1h",
         planner_blocks: int = 15,
         clock: Callable[[], float] = time.monotonic,
+        steps_per_mm: Mapping[str, float] | None = None,
+        quantise_steps: bool = False,
+        startup_blocks: Sequence[str] = (),
+        sticky_errors: bool = False,
     ) -> None:
         axes = axes.upper()
         if not axes or any(a not in _DEFAULTS for a in axes) or len(set(axes)) != len(axes):
@@ -126,6 +148,24 @@ class SimController(LineInterpreter):
             return np.array([float(m.get(a, _DEFAULTS[a][idx])) for a in axes])
 
         self._rate = per_axis(max_rate_mm_min, 0, "max_rate_mm_min")
+        spm = dict(steps_per_mm or {})
+        if set(spm) - set(axes):
+            raise StageConfigError(f"sim steps_per_mm: unknown axis {sorted(set(spm) - set(axes))}")
+        self._steps = np.array([float(spm.get(a, 250.0)) for a in axes])
+        if not np.all(np.isfinite(self._steps) & (self._steps > 0)):
+            raise StageConfigError(f"sim steps_per_mm must be > 0, got {steps_per_mm!r}")
+        self.quantise_steps = bool(quantise_steps)
+        if isinstance(startup_blocks, str) or len(startup_blocks) > 2:
+            raise StageConfigError(
+                f"sim startup_blocks must be a list of at most two lines ($N0, $N1), "
+                f"got {startup_blocks!r}"
+            )
+        self.startup_blocks = [str(b) for b in startup_blocks] + [""] * (2 - len(startup_blocks))
+        self.sticky_errors = bool(sticky_errors)
+        self._sticky: int | None = None  # the error repeated (sticky_errors)
+        self._capture: list[int | None] | None = None  # replies of a startup block
+        self._last_ok = False
+        self._last_byte = 0
         self._accel = per_axis(accel_mm_s2, 1, "accel_mm_s2")
         tr = dict(travel or {})
         if set(tr) - set(axes):
@@ -285,7 +325,7 @@ class SimController(LineInterpreter):
         }
         for i, a in enumerate(self.axes):
             k = "XYZABC".index(a)
-            s[100 + k] = 250.0
+            s[100 + k] = float(self._steps[i])
             s[110 + k] = float(self._rate[i])
             s[120 + k] = float(self._accel[i])
             s[130 + k] = float(self._hi[i] - self._lo[i])
@@ -302,10 +342,13 @@ class SimController(LineInterpreter):
             for b in bytes(data):
                 if self._realtime(b, now):
                     continue
+                prev, self._last_byte = self._last_byte, b
+                if b == 0x0A and prev == 0x0D and not self._rx:
+                    continue  # the LF of a CR LF pair
                 if b in (0x0A, 0x0D):
-                    if self._rx:
-                        self._pending.append(self._rx.decode("ascii", errors="replace"))
-                        self._rx.clear()
+                    # an empty line is answered by ok, as GRBL does ("for syncing")
+                    self._pending.append(self._rx.decode("ascii", errors="replace"))
+                    self._rx.clear()
                 elif len(self._rx) < 255:
                     self._rx.append(b)
                 else:  # serial rx overflow: GRBL drops the line
@@ -418,6 +461,9 @@ class SimController(LineInterpreter):
         return self._seg.pos(t) if self._seg is not None else self._pos.copy()
 
     def _reported(self, t: float) -> np.ndarray:
+        seg = self._seg
+        if self._faults.report_target_early and seg is not None and seg.kind == "move":
+            return seg.start + seg.delta  # (still Run: the report says where it is going)
         p = self._nominal(t)
         if self._faults.settle_reported:
             p = p + self._settle_offset(t)
@@ -456,6 +502,10 @@ class SimController(LineInterpreter):
                 fn()
 
     def _ok(self, t: float) -> None:
+        self._last_ok = True
+        if self._capture is not None:
+            self._capture.append(None)
+            return
         f = self._faults
         if f.missing_ok_rate and self._rng.random() < f.missing_ok_rate:
             return
@@ -465,7 +515,27 @@ class SimController(LineInterpreter):
             self._emit("ok", "reply")
 
     def _error(self, code: int) -> None:
+        if self._capture is not None:
+            self._capture.append(code)
+            return
+        if self.sticky_errors:
+            self._sticky = code
         self._emit(f"error:{code}", "reply")
+
+    def _run_startup_blocks(self, t: float) -> None:
+        """Run ``$N0``/``$N1`` as GRBL does after a reset or homing: ``>BLOCK:ok``."""
+        if self._state == "Alarm":
+            return  # GRBL does not run startup blocks in alarm
+        for block in self.startup_blocks:
+            if not block:
+                continue
+            self._capture = []
+            try:
+                self._exec_line(t, block, startup=True)
+            finally:
+                replies, self._capture = self._capture, None
+            code = next((c for c in replies if c is not None), None)
+            self._emit(f">{block}:ok" if code is None else f">{block}:error:{code}")
 
     def _status_report(self, t: float) -> None:
         p = self._reported(t)
@@ -531,9 +601,11 @@ class SimController(LineInterpreter):
         self._pending.clear()
         self._modal_reset()
         self._settle = None
+        self._sticky = None
         if self._state != "Alarm":
             self._state = "Idle"
         self._emit_banner()
+        self._run_startup_blocks(t)
 
     def _power_glitch(self, t: float) -> None:
         true = self._true(t)
@@ -550,7 +622,9 @@ class SimController(LineInterpreter):
         self._modal_reset()
         self._state = "Alarm" if self.homing_enabled else "Idle"
         self._alarm_code = None
+        self._sticky = None
         self._emit_banner()
+        self._run_startup_blocks(t)
 
     def _link_down(self, t: float) -> None:
         self._freeze(t)
@@ -680,6 +754,8 @@ class SimController(LineInterpreter):
             self._plan_pos = self._pos.copy()
             self._state = "Idle"
             self._alarm_code = None
+            if self._startup_after_homing:
+                self._run_startup_blocks(t)  # GRBL runs them after homing, before the ok
             self._ok(t)
             self._process_pending(t)
             return

@@ -53,6 +53,10 @@ class Faults:
     settle_reported : bool
         Whether status reports show the ringing (a servo with encoders) or only the
         true position has it (open-loop steppers: reports show the target).
+    report_target_early : bool
+        During a G0/G1 move, status reports show its target while the state is still
+        ``Run`` (firmware reporting the planned position): only the state tells that the
+        move is not complete.
     """
 
     seed: int = 0
@@ -71,6 +75,7 @@ class Faults:
     settle_amplitude_mm: float = 0.0
     settle_frequency_hz: float = 8.0
     settle_reported: bool = True
+    report_target_early: bool = False
 
     def __post_init__(self) -> None:
         self.validate()

@@ -23,8 +23,9 @@ class LineInterpreter:
     """``$`` system commands and G-code blocks (mixed into SimController)."""
 
     # -- line execution ------------------------------------------------------------
-    def _exec_line(self, t: float, raw: str) -> None:
-        self.received_lines.append(raw)
+    def _exec_line(self, t: float, raw: str, *, startup: bool = False) -> None:
+        if not startup:
+            self.received_lines.append(raw)
         if self._need_reset:
             return  # critical alarm: GRBL ignores everything but a reset
         if len(raw) > 80:
@@ -32,9 +33,16 @@ class LineInterpreter:
         line = re.sub(r"\([^)]*\)", "", raw)
         line = line.split(";", 1)[0].replace(" ", "").replace("\t", "").upper()
         if not line:
+            self._sticky = None  # grblHAL: an empty line clears a sticky error
             return self._ok(t)
         if line.startswith("$"):
-            return self._system(t, line)
+            self._last_ok = False
+            self._system(t, line)
+            if self._last_ok:
+                self._sticky = None  # a successful $ command clears it too
+            return None
+        if self._sticky is not None:
+            return self._error(self._sticky)  # grblHAL: the previous error, not executed
         if self._state == "Alarm":
             return self._error(9)
         self._gcode(t, line)
@@ -58,6 +66,14 @@ class LineInterpreter:
             units = "G20" if self._inches else "G21"
             feed = 0 if self._feed is None else self._feed
             self._emit(f"[GC:{mode} G54 G17 {units} {dist} G94 M5 M9 T0 F{feed:g} S0]")
+            return self._ok(t)
+        if line == "$N":
+            for i, block in enumerate(self.startup_blocks):
+                self._emit(f"$N{i}={block}")
+            return self._ok(t)
+        m = re.fullmatch(r"\$N([01])=(.*)", line)
+        if m:
+            self.startup_blocks[int(m.group(1))] = m.group(2)
             return self._ok(t)
         if line == "$I":
             self._emit(f"[VER:{self.version}.20190825:]")
@@ -221,6 +237,8 @@ class LineInterpreter:
             if clipped is None:
                 return
             target = clipped
+        if self.quantise_steps:  # GRBL plans whole steps: lround(target * steps_per_mm)
+            target = np.round(target * self._steps) / self._steps
         feed = math.inf if mode == 0 else float(self._feed or 0.0)
         self._planner.append(Block("move", target, feed, line))
         self._plan_pos = target

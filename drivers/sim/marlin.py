@@ -19,7 +19,11 @@ __all__ = ["MarlinSim"]
 
 
 class MarlinSim(SimController):
-    """Marlin 2.x style controller emulation (see the module docstring)."""
+    """Marlin 2.x style controller emulation (see the module docstring).
+
+    ``startup_blocks`` play Marlin's ``STARTUP_COMMANDS``: run silently after each reset."""
+
+    _startup_after_homing = False
 
     def __init__(self, **kw: Any) -> None:
         kw.setdefault("homing", True)
@@ -49,7 +53,20 @@ class MarlinSim(SimController):
     def _soft_limit(self, t: float, target: np.ndarray) -> np.ndarray | None:
         return np.clip(target, self._lo, self._hi)  # soft endstops clamp silently
 
+    def _run_startup_blocks(self, t: float) -> None:
+        """Marlin's STARTUP_COMMANDS: run after a reset, silently."""
+        for block in self.startup_blocks:
+            if block:
+                self._capture = []
+                try:
+                    self._exec_line(t, block, startup=True)
+                finally:
+                    self._capture = None
+
     def _error(self, code: int) -> None:
+        if self._capture is not None:
+            self._capture.append(code)
+            return
         if code == 20:
             self._emit(f'echo:Unknown command: "{self._line}"')
         else:
@@ -69,8 +86,9 @@ class MarlinSim(SimController):
                 return
             self._exec_line(t, self._pending.popleft())
 
-    def _exec_line(self, t: float, raw: str) -> None:
-        self.received_lines.append(raw)
+    def _exec_line(self, t: float, raw: str, *, startup: bool = False) -> None:
+        if not startup:
+            self.received_lines.append(raw)
         if self._need_reset:
             return  # killed: only a reset (reconnect) helps
         line = raw.split(";", 1)[0].strip().upper()
