@@ -19,10 +19,7 @@ PACKAGES = ("calib", "drivers")
 MAX_LINES = 900
 
 #: Known exceptions, each with the reason and who removes it.
-#: drivers/sim/controller.py is being split by the drivers engineer (issue 10);
-#: remove this entry when that lands.
 OVERSIZED_ALLOWED = {
-    "drivers/sim/controller.py",  # engineer C (issue 10) is splitting it
     "calib/fit.py",  # engineer A (issue 9 item 1) is turning it into the calib/fit/ package
 }
 
