@@ -539,7 +539,7 @@ def _sigma_interpolator(sm: dict[str, Any] | None) -> Any:
 
 
 def _validate(d: Any, where: str) -> None:
-    """Check a calibration dict: identification, the JSON Schema, then numeric sanity.
+    """Check what a :class:`Calibration` needs: identification, the keys it reads, the mode.
 
     Raises
     ------
@@ -565,6 +565,20 @@ def _validate(d: Any, where: str) -> None:
     if mode not in _mount.MODES:
         raise CalibrationFileError(f"{where}: mount.mode must be one of {_mount.MODES}, got "
                                    f"{mode!r}")
+
+
+def validate_file(d: Any, where: str) -> None:
+    """Check a whole ``calibration.json``: the JSON Schema, then numeric sanity.
+
+    Done by :func:`load` (and before :func:`write_calibration` writes), so every command
+    that reads a calibration refuses a hand-edited one naming the field.
+
+    Raises
+    ------
+    CalibrationFileError
+        Naming ``where`` (the file) and the field, with what was expected.
+    """
+    _validate(d, where)
     _check_schema(d, where)
     _check_numbers(d, where)
 
@@ -647,7 +661,8 @@ def _check_numbers(d: dict[str, Any], where: str) -> None:
             raise fail(field, "expected finite numbers (NaN or Infinity found)")
         return a
 
-    name = f"{_mount.target_frame(d['mount']['mode'])}_T_pixel"
+    source = "pixel" if d.get("lens") is None else "undistorted"
+    name = f"{_mount.target_frame(d['mount']['mode'])}_T_{source}"
     if name not in d["transforms"]:
         raise fail("transforms", f"lacks {name!r} (mount mode {d['mount']['mode']})")
     m = finite(f"transforms.{name}.matrix", d["transforms"][name]["matrix"])
@@ -672,7 +687,7 @@ def _check_numbers(d: dict[str, Any], where: str) -> None:
     if not projective:
         # every stored parameter the matrix determines must agree with it (a hand edit of
         # one of them would make the exports disagree with the map)
-        truth = Transform2D(m, name.split("_T_")[0], "pixel").params()
+        truth = Transform2D(m, name.split("_T_")[0], source).params()
         for k, ref in truth.items():
             v = d["params"].get(k)
             if k == "mirrored" or isinstance(v, bool) or not isinstance(v, int | float):
@@ -763,6 +778,7 @@ def load(path: str | Path, *, allow_failed: bool = False) -> Calibration:
     except RecursionError:
         raise CalibrationFileError(f"{p}: invalid calibration: nested too deeply to "
                                    "read") from None
+    validate_file(data, str(p))
     cal = Calibration(data, path=p)
     if not allow_failed and data.get("accepted") is False:
         reasons = "; ".join(data.get("failed_checks") or ["no reason recorded"])
@@ -789,7 +805,8 @@ def write_calibration(path: str | Path, data: dict[str, Any]) -> Path | None:
     CalibrationFileError
         ``path`` is a folder, its folder does not exist, or the file cannot be written.
     """
-    Calibration(data, path=path)  # validate before writing anything
+    validate_file(data, str(path))  # validate before writing anything
+    Calibration(data, path=path)
     p = Path(path)
     if p.is_dir():
         raise CalibrationFileError(f"{p}: is a folder; expected the calibration file's name "

@@ -36,7 +36,25 @@ def lens_data(lens: Lens | None = LENS, *, mode: str = "fixed_camera",
     }
     if version >= 2:
         d["lens"] = None if lens is None else {**lens.to_dict(), "fitted": ["k1", "k2", "p1", "p2"]}
-    return d
+    return {**_REST_OF_THE_FILE, **d, "fit": {**_REST_OF_THE_FILE["fit"],
+                                              "matrix": PLANE.matrix.tolist()}}
+
+
+#: The keys of a complete calibration.json the tests above do not vary (calib.load checks
+#: a file against the whole JSON Schema).
+_REST_OF_THE_FILE: dict = {
+    "calib_version": "test", "cell": {"name": "t", "config_sha256": None, "config_file": None},
+    "mark": {"family": "tag36h11", "id": 0, "size_mm": 2.0},
+    "param_names": ["x", "y", "theta_deg", "scale"], "cov": None,
+    "fit": {"model": "similarity", "matrix": None, "scale": 0.01, "theta_deg": 0.7, "x": 100.0,
+            "y": 110.0, "mirrored": True, "rms": 0.001, "max": 0.002, "n_points": 0,
+            "n_rejected": 0, "sigma": {}},
+    "residuals": {"rms_mm": 0.001, "max_mm": 0.002, "loo_rms_mm": None, "loo_max_mm": None,
+                  "n_points": 0, "n_inliers": 0, "n_rejected": 0},
+    "points": [], "model_comparison": None, "rotation_centre": None, "scale_check": None,
+    "sigma_map": None, "skipped": [], "truth": None, "warnings": [],
+    "source": {"kind": "session", "folder": None},
+}
 
 
 def whole_image(n: int = 41) -> np.ndarray:
