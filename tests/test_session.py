@@ -385,7 +385,8 @@ def test_lens_distortion_is_removed_with_the_configured_intrinsics(tmp_path: Pat
 
 def test_the_fit_sigma_is_honest_on_the_simulated_camera() -> None:
     """The 4σ tolerance above relies on σ: over independent seeds the normalised
-    errors must scatter like N(0, 1) (their RMS well below 2)."""
+    errors must scatter like N(0, 1): their RMS well below 2 (σ not too small) and
+    above 0.67, the 1 % quantile of the RMS of 24 N(0, 1) values (σ not inflated)."""
     from calib.camera import SimCamera
     from calib.detect import detect_one
     from calib.fit import fit
@@ -410,4 +411,4 @@ def test_the_fit_sigma_is_honest_on_the_simulated_camera() -> None:
         r = fit(np.array(pix), stage, "similarity")
         tp = truth.params()
         z += [(r.params[k] - tp[k]) / r.sigma[k] for k in ("x", "y", "theta_deg", "scale")]
-    assert float(np.sqrt(np.mean(np.square(z)))) < 2.0, np.round(z, 2)
+    assert 0.67 < float(np.sqrt(np.mean(np.square(z)))) < 2.0, np.round(z, 2)

@@ -1,0 +1,184 @@
+"""Exact checks of the estimators' bookkeeping on fixed data.
+
+The Monte Carlo tests in test_fit.py bound σ within 0.8–1.25, which cannot see a
+degrees-of-freedom slip (``s² = SSE/(dof + 1)`` is a 1–7 % change). These tests
+recompute each number from its definition, independently of calib.fit's code:
+the residual variance ``s² = Σw|r|²/(2n − k)``, the covariance ``s²(JᵀWJ)⁻¹``
+with J a numeric Jacobian built here, the circle fit's ``Σr²/(n − 3)``, the
+information criteria of compare_models, and the MSAC inlier test.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from calib.circle import fit_circle
+from calib.fit import MODELS, compare_models, fit
+from calib.transform import Transform2D
+
+FOV = (1280.0, 1024.0)
+
+
+def _grid(n: int = 6) -> np.ndarray:
+    u, v = np.meshgrid(np.linspace(40, FOV[0] - 40, n), np.linspace(40, FOV[1] - 40, n))
+    return np.column_stack([u.ravel(), v.ravel()])
+
+
+def _truth(model: str) -> Transform2D:
+    lam = (0.02, 0.02 * 1.004) if model == "anisotropic" else 0.02
+    if model == "rigid":
+        return Transform2D.from_xytheta(12.0, -4.0, 1.3, target="stage", source="pixel",
+                                        mirrored=True)
+    t = Transform2D.from_xytheta(150.0, 80.0, 1.3, target="stage", source="pixel", scale=lam,
+                                 mirrored=True)
+    m = t.matrix.copy()
+    if model == "affine":
+        m[:2, :2] = m[:2, :2] @ np.array([[1.0, 0.004], [0.0, 1.0]])
+    if model == "projective":
+        m[2, :2] = [3e-6, -2e-6]
+    return Transform2D(m, "stage", "pixel")
+
+
+def _matrix(model: str, p: np.ndarray, mirrored: bool, scale: float | None) -> np.ndarray:
+    """The model's 3×3 matrix from its native parameters, written from the definitions
+    in calib.fit's docstring (A = R(θ)·diag(λx, λy)·M), not from its code."""
+    if model in ("rigid", "rigid_scale", "similarity", "anisotropic"):
+        x, y, th = p[:3]
+        lx, ly = {"rigid": (1.0, 1.0), "rigid_scale": (scale, scale),
+                  "similarity": (p[3:4].sum(), p[3:4].sum())}.get(model, tuple(p[3:5]))
+        rot = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+        lin = rot @ np.diag([lx, ly]) @ np.diag([1.0, -1.0 if mirrored else 1.0])
+        return np.array([[*lin[0], x], [*lin[1], y], [0.0, 0.0, 1.0]])
+    if model == "affine":
+        x, y, a11, a12, a21, a22 = p
+        return np.array([[a11, a12, x], [a21, a22, y], [0.0, 0.0, 1.0]])
+    return np.append(p, 1.0).reshape(3, 3)
+
+
+def _native(r) -> np.ndarray:
+    """The native parameter vector of a result, from its public params (θ from degrees)."""
+    return np.array([math.radians(r.params["theta_deg"]) if n == "theta" else r.params[n]
+                     for n in r.param_names])
+
+
+def _numeric_jacobian(model, p, mirrored, scale, src) -> np.ndarray:
+    """∂T(src)/∂p by central differences, shape (2N, k), x and y rows interleaved."""
+    def mapped(q):
+        return Transform2D(_matrix(model, q, mirrored, scale), "stage", "pixel").apply(src)
+
+    cols = []
+    for j in range(p.size):
+        h = 1e-6 * max(abs(p[j]), 1e-3)
+        dp = np.zeros(p.size)
+        dp[j] = h
+        cols.append(((mapped(p + dp) - mapped(p - dp)) / (2 * h)).ravel())
+    return np.column_stack(cols)
+
+
+@pytest.mark.parametrize("weighted", [False, True], ids=["unweighted", "weighted"])
+@pytest.mark.parametrize("model", MODELS)
+def test_sigma0_and_covariance_follow_their_definitions(model, weighted):
+    rng = np.random.default_rng(41)
+    src = _grid()
+    dst = _truth(model).apply(src) + rng.normal(0.0, 0.003, src.shape)
+    w = rng.uniform(0.5, 2.0, len(src)) if weighted else None
+    scale = 0.02 if model == "rigid_scale" else None
+    kw = {"scale": scale} if scale is not None else {}
+    r = fit(src, dst, model, weights=w, **kw)
+    n, k = len(src), len(r.param_names)
+    assert r.dof == 2 * n - k
+    ww = np.ones(n) if w is None else w
+    resid = dst - Transform2D(_matrix(model, _native(r), r.mirrored, scale), "s", "p").apply(src)
+    np.testing.assert_allclose(resid, r.residuals, atol=1e-9)
+    s2 = float(np.sum(ww[:, None] * resid**2)) / (2 * n - k)
+    assert r.sigma0**2 == pytest.approx(s2, rel=1e-9)
+    jac = _numeric_jacobian(model, _native(r), r.mirrored, scale, src)
+    wj = jac * np.repeat(ww, 2)[:, None]
+    cov = s2 * np.linalg.inv(jac.T @ wj)
+    scale_ = np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
+    np.testing.assert_allclose(r.cov / scale_, cov / scale_, atol=1e-5)
+    np.testing.assert_allclose(np.diag(r.cov), np.diag(cov), rtol=1e-5)
+
+
+def test_circle_fit_sigma_uses_n_minus_3_degrees_of_freedom():
+    rng = np.random.default_rng(42)
+    ang = np.radians(np.linspace(-70.0, 80.0, 9))
+    c, radius = np.array([3.0, -2.0]), 12.5
+    pts = c + radius * np.column_stack([np.cos(ang), np.sin(ang)])
+    pts += rng.normal(0.0, 0.004, pts.shape)
+    f = fit_circle(pts)
+    assert f.inliers.all()
+    d = pts - f.center
+    rr = np.hypot(d[:, 0], d[:, 1])
+    res = rr - f.radius
+    np.testing.assert_allclose(res, f.residuals, atol=1e-9)
+    s2 = float(res @ res) / (len(pts) - 3)
+    jac = np.column_stack([-d[:, 0] / rr, -d[:, 1] / rr, -np.ones(len(pts))])
+    cov = s2 * np.linalg.inv(jac.T @ jac)
+    np.testing.assert_allclose(f.cov, cov, rtol=1e-6, atol=1e-15)
+    assert f.sigma_radius == pytest.approx(math.sqrt(cov[2, 2]), rel=1e-6)
+    np.testing.assert_allclose(f.sigma_center, np.sqrt(np.diag(cov)[:2]), rtol=1e-6)
+
+
+def _aspect_pairs(eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Similarity-like pairs whose y scale is (1 + eps) × the x scale."""
+    t = Transform2D.from_xytheta(150.0, 80.0, 1.3, target="stage", source="pixel",
+                                 scale=(0.02, 0.02 * (1 + eps)), mirrored=True)
+    rng = np.random.default_rng(5)
+    src = _grid()
+    return src, t.apply(src) + rng.normal(0.0, 0.002, src.shape)
+
+
+def test_information_criteria_have_their_documented_values():
+    src, dst = _aspect_pairs(1.5e-4)
+    cmp = compare_models(src, dst)
+    nobs = 2 * len(src)
+    for row in cmp.rows:
+        r = cmp.results[row["model"]]
+        k = row["k"]
+        assert k == len(r.param_names)
+        sse = float(np.sum(r.residuals**2))
+        ll = nobs * math.log(sse / nobs)
+        corr = 2.0 * (k + 1) * (k + 2) / (nobs - k - 2)
+        assert row["aic"] == pytest.approx(ll + 2 * k + corr, abs=1e-9), row["model"]
+        assert row["bic"] == pytest.approx(ll + k * math.log(nobs) + corr, abs=1e-9), row["model"]
+
+
+def test_aic_and_bic_can_rank_two_models_differently():
+    # an aspect ratio just large enough for AIC (penalty 2 per parameter) but not
+    # for BIC (ln 72 = 4.3 per parameter): the recommendation follows BIC
+    src, dst = _aspect_pairs(1.5e-4)
+    cmp = compare_models(src, dst, models=["similarity", "anisotropic"])
+    rows = {r["model"]: r for r in cmp.rows}
+    assert rows["anisotropic"]["aic"] < rows["similarity"]["aic"]
+    assert rows["similarity"]["bic"] < rows["anisotropic"]["bic"]
+    assert cmp.recommended == "similarity"
+
+
+# ------------------------------------------------------------------ MSAC inlier test
+def _msac_mask(src, dst, threshold):
+    import importlib
+
+    fitmod = importlib.import_module("calib.fit")
+    return fitmod._msac("similarity", src, dst, threshold, False, None, 0)
+
+
+@pytest.mark.parametrize("threshold", [0.05, 4.0])
+def test_msac_inliers_compare_squared_residuals_with_the_squared_threshold(threshold):
+    # exact pairs plus three displaced: by 0.9·thr (in), 1.1·thr (out), and by a
+    # distance between thr and √thr, which a mask r² < thr gets wrong either way
+    t = Transform2D.from_xytheta(5.0, 3.0, 20.0, target="stage", source="pixel", scale=1.0)
+    src = _grid(5)
+    dst = t.apply(src)
+    between = math.sqrt(threshold) * (0.9 if threshold > 1 else 1.1)
+    between = 0.5 * (between + threshold)
+    offsets = {3: 0.9 * threshold, 7: 1.1 * threshold, 11: between}
+    for i, d in offsets.items():
+        dst[i] += [d, 0.0]
+    mask = _msac_mask(src, dst, threshold)
+    assert mask[3] and not mask[7]
+    assert mask[11] == (between < threshold)
+    assert mask.sum() == len(src) - 1 - (0 if between < threshold else 1)
