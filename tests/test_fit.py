@@ -654,18 +654,19 @@ def test_residuals_are_target_minus_mapped_source():
 
 
 def test_normal_equation_refinement_agrees_with_scipy(monkeypatch):
-    fitmod = importlib.import_module("calib.fit")  # the package attribute is the function
+    lsq = importlib.import_module("calib.fit.lsq")  # calib.fit the attribute is the function
+    proj = importlib.import_module("calib.fit.models.projective")
 
     rng = np.random.default_rng(23)
     t = truth("projective", mirrored=True)
     src = rng.uniform([0, 0], FOV, (3000, 2))
     dst = t.apply(src) + rng.normal(0, 0.005, src.shape)
     for model in ("projective", "anisotropic"):
-        monkeypatch.setattr(fitmod, "_LARGE_N", 20_000)
-        monkeypatch.setattr(fitmod, "_PROJ_LM_N", 20_000)
+        monkeypatch.setattr(lsq, "_LARGE_N", 20_000)
+        monkeypatch.setattr(proj, "_PROJ_LM_N", 20_000)
         scipy_fit = fit(src, dst, model)
-        monkeypatch.setattr(fitmod, "_LARGE_N", 100)
-        monkeypatch.setattr(fitmod, "_PROJ_LM_N", 0)
+        monkeypatch.setattr(lsq, "_LARGE_N", 100)
+        monkeypatch.setattr(proj, "_PROJ_LM_N", 0)
         normal_fit = fit(src, dst, model)
         assert fov_error(scipy_fit.transform, normal_fit.transform) < 1e-6
 
@@ -673,17 +674,18 @@ def test_normal_equation_refinement_agrees_with_scipy(monkeypatch):
 @pytest.mark.parametrize("model", ["projective", "anisotropic"])
 def test_normal_equation_lm_gives_scipys_weighted_fit_and_covariance(monkeypatch, model):
     """The hand-written LM (used above 20 000 pairs) against least_squares, with weights."""
-    fitmod = importlib.import_module("calib.fit")
+    lsq = importlib.import_module("calib.fit.lsq")  # calib.fit the attribute is the function
+    proj = importlib.import_module("calib.fit.models.projective")
     rng = np.random.default_rng(25)
     t = truth(model, mirrored=True)
     src = rng.uniform([0, 0], FOV, (3000, 2))
     dst = t.apply(src) + rng.normal(0, 0.005, src.shape)
     w = rng.uniform(0.5, 2.0, len(src))
-    monkeypatch.setattr(fitmod, "_LARGE_N", 20_000)
-    monkeypatch.setattr(fitmod, "_PROJ_LM_N", 20_000)
+    monkeypatch.setattr(lsq, "_LARGE_N", 20_000)
+    monkeypatch.setattr(proj, "_PROJ_LM_N", 20_000)
     ref = fit(src, dst, model, weights=w)
-    monkeypatch.setattr(fitmod, "_LARGE_N", 100)
-    monkeypatch.setattr(fitmod, "_PROJ_LM_N", 0)
+    monkeypatch.setattr(lsq, "_LARGE_N", 100)
+    monkeypatch.setattr(proj, "_PROJ_LM_N", 0)
     ours = fit(src, dst, model, weights=w)
     assert fov_error(ref.transform, ours.transform) < 1e-6
     assert ours.sigma0 == pytest.approx(ref.sigma0, rel=1e-9)

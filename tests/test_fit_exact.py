@@ -160,10 +160,10 @@ def test_aic_and_bic_can_rank_two_models_differently():
 
 # ------------------------------------------------------------------ MSAC inlier test
 def _msac_mask(src, dst, threshold):
-    import importlib
+    from calib.fit import get_model
+    from calib.fit.msac import msac
 
-    fitmod = importlib.import_module("calib.fit")
-    return fitmod._msac("similarity", src, dst, threshold, False, None, 0)
+    return msac(get_model("similarity"), src, dst, threshold, False, 0)
 
 
 @pytest.mark.parametrize("threshold", [0.05, 4.0])
