@@ -19,9 +19,7 @@ PACKAGES = ("calib", "drivers")
 MAX_LINES = 900
 
 #: Known exceptions, each with the reason and who removes it.
-OVERSIZED_ALLOWED = {
-    "calib/fit.py",  # engineer A (issue 9 item 1) is turning it into the calib/fit/ package
-}
+OVERSIZED_ALLOWED: set[str] = set()
 
 
 def _module_name(path: Path) -> str:

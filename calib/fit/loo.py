@@ -9,7 +9,7 @@ linearised hat matrix beyond.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,9 +17,6 @@ from numpy.typing import NDArray
 from calib.errors import DegenerateGeometryError
 from calib.fit.lsq import safe_inv_psd
 from calib.fit.solve import estimate
-
-if TYPE_CHECKING:
-    from calib.fit.result import FitResult
 
 FloatArray = NDArray[np.float64]
 
@@ -30,8 +27,11 @@ __all__ = ["leave_one_out"]
 _LOO_REFIT_N = 60
 
 
-def leave_one_out(r: FitResult) -> FloatArray:
-    """``|qᵢ - T₋ᵢ(pᵢ)|`` of every pair, NaN for rejected ones (see the module docstring)."""
+def leave_one_out(r: Any) -> FloatArray:
+    """``|qᵢ - T₋ᵢ(pᵢ)|`` of every pair of the FitResult ``r``, NaN for rejected ones.
+
+    (``r`` is typed Any: calib.fit.result imports this module.)
+    """
     model = r._model
     assert model is not None
     out = np.full(r.n_points, np.nan)
@@ -65,7 +65,7 @@ def leave_one_out(r: FitResult) -> FloatArray:
 
 
 def _loo_refit(
-    r: FitResult, src: FloatArray, dst: FloatArray, w: FloatArray | None
+    r: Any, src: FloatArray, dst: FloatArray, w: FloatArray | None
 ) -> FloatArray:
     """Exact leave-one-out errors by refitting without each pair (few pairs only), (n,)."""
     model = r._model

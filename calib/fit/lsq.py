@@ -7,15 +7,25 @@ Everything here goes through the model protocol (``predict``, ``jacobian``,
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-if TYPE_CHECKING:
-    from calib.fit.model import Model
-
 FloatArray = NDArray[np.float64]
+
+
+class Model(Protocol):
+    """What this module needs of a model (see :class:`calib.fit.model.Model`)."""
+
+    @property
+    def k(self) -> int: ...
+
+    def predict(self, p: FloatArray, src: FloatArray) -> FloatArray: ...
+
+    def jacobian(self, p: FloatArray, src: FloatArray) -> FloatArray: ...
+
+    def prior(self, p: FloatArray) -> tuple[FloatArray, FloatArray] | None: ...
 
 __all__ = [
     "LOSSES",
