@@ -452,3 +452,20 @@ def test_the_summary_names_the_calibration_by_absolute_path(session, monkeypatch
     text = write_report(session.name, session.parent / "rel.html").read_text(encoding="utf-8")
     assert (f"<td>calibration file</td><td>{html.escape(str(session / 'calibration.json'))}"
             "</td>") in text
+
+
+def test_every_report_section_module_is_registered_in_page_order() -> None:
+    import importlib
+    import pkgutil
+
+    import calib.report.sections as sections
+
+    def flat(items):
+        for s in items:
+            yield from (flat((s.left, s.right)) if isinstance(s, sections.SideBySide) else [s])
+
+    registered = {(f.__module__, f.__name__) for f in flat(sections.SECTIONS)}
+    for info in pkgutil.iter_modules(sections.__path__):
+        mod = importlib.import_module(f"calib.report.sections.{info.name}")
+        for name in mod.__all__:
+            assert (mod.__name__, name) in registered, f"{mod.__name__}.{name} not in SECTIONS"

@@ -1,0 +1,209 @@
+"""The report's figures: matplotlib (Agg) plots as base64 PNG text."""
+
+from __future__ import annotations
+
+import base64
+import io
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.calibration import Calibration
+from calib.report.analysis import residuals_in_image_axes, sigma_grid
+
+__all__ = ["fig_quiver", "fig_histogram", "fig_sigma", "fig_history"]
+
+FloatArray = NDArray[np.float64]
+
+
+def _figure(w_in: float, h_in: float) -> Any:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w_in, h_in), dpi=100, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _png(fig: Any) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _nice(x: float) -> float:
+    """A round number (1, 2, 5 × 10^k) close to x."""
+    if not x > 0 or not math.isfinite(x):
+        return 1.0
+    e = math.floor(math.log10(x))
+    m = x / 10**e
+    return (1.0 if m < 1.5 else 2.0 if m < 3.5 else 5.0 if m < 7.5 else 10.0) * 10**e
+
+
+def _fov(ax: Any, size: tuple[int, int] | None, pix: FloatArray) -> tuple[float, float]:
+    if size is not None:
+        w, h = float(size[0]), float(size[1])
+    else:
+        w, h = float(pix[:, 0].max() + 50), float(pix[:, 1].max() + 50)
+    ax.add_patch(_rect(w, h))
+    ax.set_xlim(-0.5 - 0.02 * w, w - 0.5 + 0.02 * w)
+    ax.set_ylim(h - 0.5 + 0.02 * h, -0.5 - 0.02 * h)  # image v grows down
+    ax.set_aspect("equal")
+    ax.set_xlabel("u [px]")
+    ax.set_ylabel("v [px]")
+    return w, h
+
+
+def _rect(w: float, h: float) -> Any:
+    from matplotlib.patches import Rectangle
+
+    return Rectangle((-0.5, -0.5), w, h, fill=False, ec="0.3", lw=1.0, ls="--")
+
+
+def fig_quiver(cal: Calibration) -> str | None:
+    """Residual arrows over the field of view (base64 PNG)."""
+    pts = [p for p in cal.points if p.get("used") and p.get("residual_mm") is not None]
+    if not pts:
+        return None
+    uv = np.array([p["pixel"] for p in pts], dtype=float)
+    r = np.array([p["residual_mm"] for p in pts], dtype=float)
+    inl = np.array([bool(p.get("inlier")) for p in pts])
+    d_um = residuals_in_image_axes(cal.transform, uv, r)
+    lengths = np.linalg.norm(d_um, axis=1)
+    fig = _figure(5.7, 4.9)
+    ax = fig.add_subplot()
+    w, h = _fov(ax, cal.image_size, uv)
+    ref = float(np.max(lengths[inl])) if inl.any() else float(lengths.max())
+    key = _nice(ref)
+    px_per_um = 0.12 * w / max(ref, 1e-12)  # the longest inlier arrow ≈ 12 % of the width
+    cap = 3.0 * ref
+    shown = d_um * np.minimum(1.0, cap / np.maximum(lengths, 1e-300))[:, None]
+    q = ax.quiver(uv[inl, 0], uv[inl, 1], shown[inl, 0], shown[inl, 1], angles="xy",
+                  scale_units="xy", scale=1.0 / px_per_um, color="tab:blue", width=0.004,
+                  label="inlier")
+    if (~inl).any():
+        ax.quiver(uv[~inl, 0], uv[~inl, 1], shown[~inl, 0], shown[~inl, 1], angles="xy",
+                  scale_units="xy", scale=1.0 / px_per_um, color="tab:red", width=0.005,
+                  label="outlier (rejected)")
+        for (u, v), L in zip(uv[~inl], lengths[~inl], strict=True):
+            ax.annotate(f"{L:.1f} µm", (u, v), xytext=(4, -6), textcoords="offset points",
+                        color="tab:red", fontsize=8)
+    ax.plot(uv[:, 0], uv[:, 1], ".", color="0.2", ms=3)
+    th = [p for p in cal.points if p.get("kind") == "theta" and not p.get("used")]
+    if th:
+        tuv = np.array([p["pixel"] for p in th], dtype=float)
+        ax.plot(tuv[:, 0], tuv[:, 1], "^", mfc="none", color="tab:purple", ms=6,
+                label="θ points (not in the xy fit)")
+    rc = cal.rotation_centre
+    if rc is not None:
+        ax.plot(*rc.pixel, "+", color="tab:purple", ms=14, mew=2, label="rotation centre")
+    ax.quiverkey(q, 0.80, 1.025, key, f"{key:g} µm", labelpos="E", coordinates="axes")
+    ax.set_title("residuals (measured − fitted)", loc="left", fontsize=10)
+    # below the plot, not over the arrows (constrained layout makes room)
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncols=4,
+               fontsize=8, frameon=False)
+    return _png(fig)
+
+
+def fig_histogram(cal: Calibration) -> str | None:
+    """Histogram of residual lengths, µm (base64 PNG)."""
+    pts = [p for p in cal.points if p.get("used") and p.get("residual_norm_mm") is not None]
+    if not pts:
+        return None
+    n = np.array([p["residual_norm_mm"] for p in pts], dtype=float) * 1000
+    inl = np.array([bool(p.get("inlier")) for p in pts])
+    fig = _figure(5.7, 3.0)
+    ax = fig.add_subplot()
+    top = float(n[inl].max()) if inl.any() else float(n.max())
+    bins = np.linspace(0.0, top * 1.05 + 1e-12, 21)
+    ax.hist(n[inl], bins=bins, color="tab:blue", alpha=0.8, label=f"inliers ({inl.sum()})")
+    if (~inl).any():
+        over = np.minimum(n[~inl], bins[-1] * 0.999)
+        ax.hist(over, bins=bins, color="tab:red", alpha=0.8,
+                label=f"outliers ({(~inl).sum()}, clipped at the right edge)")
+    rms = cal.rms * 1000
+    if math.isfinite(rms):
+        ax.axvline(rms, color="k", ls="--", lw=1, label=f"RMS {rms:.3g} µm")
+    ax.set_xlabel("residual length [µm]")
+    ax.set_ylabel("points")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))  # counts: no "2.5 points"
+    ax.legend(fontsize=8)
+    return _png(fig)
+
+
+def fig_sigma(cal: Calibration) -> tuple[str, str] | None:
+    """The predicted 1σ map with the points (base64 PNG, how it was computed)."""
+    g = sigma_grid(cal)
+    if g is None:
+        return None
+    u, v, s, how = g
+    s_um = s * 1000
+    fig = _figure(5.7, 4.6)
+    ax = fig.add_subplot()
+    pix = np.array([p["pixel"] for p in cal.points], dtype=float).reshape(-1, 2)
+    _fov(ax, cal.image_size, pix if len(pix) else np.array([[u[-1], v[-1]]]))
+    du, dv = (u[1] - u[0]) / 2, (v[1] - v[0]) / 2
+    im = ax.imshow(s_um, extent=(u[0] - du, u[-1] + du, v[-1] + dv, v[0] - dv),
+                   origin="upper", cmap="viridis", interpolation="bilinear")
+    lo, hi = float(np.nanmin(s_um)), float(np.nanmax(s_um))
+    if hi > lo * 1.001:
+        cs = ax.contour(u, v, s_um, levels=6, colors="white", linewidths=0.7)
+        ax.clabel(cs, fmt=lambda x: f"{x:.3g}", fontsize=7)
+    fig.colorbar(im, ax=ax, label="predicted 1σ position error [µm]", shrink=0.85)
+    used = [p for p in cal.points if p.get("used")]
+    if used:
+        a = np.array([p["pixel"] for p in used], dtype=float)
+        ok = np.array([bool(p.get("inlier")) for p in used])
+        ax.plot(a[ok, 0], a[ok, 1], "o", mfc="white", mec="k", ms=5, label="measured (inlier)")
+        if (~ok).any():
+            ax.plot(a[~ok, 0], a[~ok, 1], "x", color="tab:red", ms=8, mew=2,
+                    label="rejected")
+        fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncols=2,
+                   fontsize=8, frameon=False)
+    ax.set_title("predicted 1σ error of the map over the field of view", loc="left",
+                 fontsize=10)
+    return _png(fig), how
+
+
+def fig_history(entries: Sequence[dict[str, Any]]) -> str | None:
+    """Drift over time from the check history (base64 PNG)."""
+    import matplotlib.dates as mdates
+
+    from calib.drift import history_arrays
+
+    a = history_arrays(entries)
+    if not a["time"]:
+        return None
+    t = a["time"]
+    fig = _figure(5.7, 3.0)
+    ax = fig.add_subplot()
+    ax.plot(t, a["max_mm"] * 1000, "o-", color="tab:blue", label="max over points")
+    ax.plot(t, a["rms_mm"] * 1000, "s--", color="tab:green", ms=4, label="RMS")
+    bad = ~a["passed"]
+    if bad.any():
+        ax.plot([t[i] for i in np.flatnonzero(bad)], a["max_mm"][bad] * 1000, "o", ms=10,
+                mfc="none", mec="tab:red", mew=2, label="failed")
+    tol = a["tolerance_mm"] * 1000
+    fin = tol[np.isfinite(tol)]
+    if fin.size and np.allclose(fin, fin[0]):
+        ax.axhline(fin[0], color="tab:red", ls=":", label=f"tolerance {fin[0]:g} µm")
+    elif fin.size:
+        ax.step(t, tol, where="post", color="tab:red", ls=":", label="tolerance")
+    span = (max(t) - min(t)).total_seconds()
+    if span < 3600:  # one check, or a few in a row: an hour either side
+        from datetime import timedelta
+
+        ax.set_xlim(min(t) - timedelta(hours=1), max(t) + timedelta(hours=1))
+    loc = mdates.AutoDateLocator()
+    ax.xaxis.set_major_locator(loc)
+    ax.xaxis.set_major_formatter(mdates.ConciseDateFormatter(loc))
+    ax.set_ylabel("drift [µm]")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=8)
+    ax.set_title("drift checks over time (UTC)", loc="left", fontsize=10)
+    return _png(fig)
