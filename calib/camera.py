@@ -12,6 +12,7 @@ from __future__ import annotations
 import abc
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -223,11 +224,16 @@ class SimCamera(Camera):
         Noise seed; frame j of point ``tag`` uses ``(seed, tag, j)``.
     render_options : dict
         Passed to :func:`calib.render.render_marks` (blur_sigma, noise_sigma, ...).
+    lens : calib.lens.Lens or None
+        The camera's lens (OpenCV's model): ``truth`` maps *ideal* pixels to the stage
+        and the image is rendered through the lens, so a raw pixel p sees the stage
+        point ``truth(lens.undistort(p))``.
 
     Notes
     -----
-    Without vignetting or distortion (which depend on the absolute pixel position)
-    a frame is a window around the mark pasted into one of a few pre-rendered
+    Without vignetting (which depends on the absolute pixel position; a lens is
+    rendered in a window by shifting its principal point) a frame is a window
+    around the mark pasted into one of a few pre-rendered
     noisy backgrounds. The window is rendered noise-free once per true pose (the
     k frames of a settled point share it; a ringing stage renders every frame)
     and each frame gets fresh noise with the renderer's model (Gaussian read
@@ -253,8 +259,10 @@ class SimCamera(Camera):
         seed: int = 0,
         camera_id: str = "sim",
         render_options: dict[str, Any] | None = None,
+        lens: Any = None,
     ) -> None:
         super().__init__()
+        self.lens = lens
         self.true_pose = true_pose
         self.truth = truth
         self.mode = mode
@@ -313,6 +321,9 @@ class SimCamera(Camera):
         s = self.size_mm / 2
         c = np.array([[-s, -s, 1.0], [s, -s, 1.0], [s, s, 1.0], [-s, s, 1.0]]) @ h.T
         c = c[:, :2] / c[:, 2:]
+        if self.lens is not None:  # the outline bends: its image, 8 points per edge
+            t = np.linspace(0.0, 1.0, 8, endpoint=False)[:, None, None]
+            c = self.lens.distort((c + t * (np.roll(c, -1, axis=0) - c)).reshape(-1, 2))
         pad = int(4 * float(opts.get("blur_sigma", 1.0))) + 8
         x0 = max(int(np.floor(c[:, 0].min())) - pad, 0)
         y0 = max(int(np.floor(c[:, 1].min())) - pad, 0)
@@ -323,6 +334,9 @@ class SimCamera(Camera):
         else:
             shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
             clean_opts = {**opts, "noise_sigma": 0.0, "shot_noise": False, "bit_depth": 16}
+            if self.lens is not None:  # the same lens seen from the window's origin
+                clean_opts["lens"] = replace(self.lens, cx=self.lens.cx - x0,
+                                             cy=self.lens.cy - y0)
             r = render_marks((x1 - x0, y1 - y0),
                              [MarkSpec(self.family, self.tag_id, self.size_mm, shift @ h)],
                              **clean_opts)
@@ -341,7 +355,7 @@ class SimCamera(Camera):
         opts = self.render_options
         if opts.get("vignetting") or opts.get("radial_k1"):
             r = render_marks(self.size_wh, [MarkSpec(self.family, self.tag_id, self.size_mm, h)],
-                             seed=rng, **opts)
+                             seed=rng, lens=self.lens, **opts)
             return r.image, r.marks[0]
         win = self._clean_window(h)
         img = self._background(j).copy()

@@ -15,7 +15,7 @@ from calib.config import Config
 from calib.errors import ConfigError
 from calib.transform import Transform2D
 
-__all__ = ["Cell", "open_cell", "truth_transform", "cell_meta"]
+__all__ = ["Cell", "open_cell", "truth_transform", "truth_lens", "cell_meta"]
 
 
 @dataclass
@@ -166,8 +166,8 @@ def _make_camera(cfg: Config, controller: Any, time_scale: float) -> Camera:
         exposure_s=s.exposure_ms / 1000.0 * time_scale, seed=s.seed,
         camera_id=cfg.camera_id(),
         render_options={"blur_sigma": s.blur_sigma, "noise_sigma": s.noise_sigma,
-                        "supersample": s.supersample, "vignetting": s.vignetting,
-                        "radial_k1": s.radial_k1},
+                        "supersample": s.supersample, "vignetting": s.vignetting},
+        lens=truth_lens(cfg),
     )
 
 
@@ -181,6 +181,17 @@ def truth_transform(cfg: Config) -> Transform2D:
         scale=(tr.scale, tr.scale_y if tr.scale_y is not None else tr.scale),
         mirrored=tr.mirrored,
     )
+
+
+def truth_lens(cfg: Config) -> Any:
+    """The simulated cell's true lens (:class:`calib.lens.Lens`), or None without distortion.
+
+    With a lens the true map from a raw pixel p is ``truth_transform(cfg)`` applied to
+    ``lens.undistort(p)``.
+    """
+    if cfg.sim is None:
+        raise ConfigError(f"{cfg.path}: no [sim] table: not a simulated cell")
+    return cfg.sim.lens_model()
 
 
 def cell_meta(cfg: Config) -> dict[str, Any]:

@@ -44,6 +44,7 @@ __all__ = [
     "OutputConfig",
     "SimConfig",
     "SimTruthConfig",
+    "SimLensConfig",
     "load_config",
     "parse_config",
     "default_config_path",
@@ -238,10 +239,31 @@ class SimTruthConfig:
 
 
 @dataclass(frozen=True)
+class SimLensConfig:
+    """``[sim.lens]``: the simulated camera's lens, OpenCV's model (see calib.lens.Lens)."""
+
+    k1: float = _f("radial distortion coefficient k1 (OpenCV; negative = barrel)", 0.0,
+                   lo=-1.0, hi=1.0)
+    k2: float = _f("radial distortion coefficient k2", 0.0, lo=-1.0, hi=1.0)
+    k3: float = _f("radial distortion coefficient k3", 0.0, lo=-1.0, hi=1.0)
+    p1: float = _f("tangential (decentring) coefficient p1", 0.0, lo=-0.05, hi=0.05)
+    p2: float = _f("tangential (decentring) coefficient p2", 0.0, lo=-0.05, hi=0.05)
+    focal_px: float | None = _f("focal length fx = fy; absent = calib.lens.nominal_focal_px "
+                                "(the larger image side)", None, unit="px", lo=0.0,
+                                lo_open=True, hi=1e6)
+    cx: float | None = _f("principal point u; absent = the image centre (width - 1) / 2",
+                          None, unit="px")
+    cy: float | None = _f("principal point v; absent = the image centre (height - 1) / 2",
+                          None, unit="px")
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """``[sim]``: the simulated cell (stage controller + rendered camera)."""
 
     truth: SimTruthConfig = _f("ground truth")
+    lens: SimLensConfig | None = _f("the camera's lens distortion (OpenCV's model); absent = "
+                                    "none (or `sim.radial_k1`)", None)
     transport: str = _f("inprocess: sim:// URL in this process; pty: the controller served "
                         "on a pseudo-terminal and opened as a serial port", "inprocess",
                         choices=("inprocess", "pty"))
@@ -256,9 +278,10 @@ class SimConfig:
     noise_sigma: float = _f("read noise σ", 2.0, unit="DN", lo=0.0, hi=1000.0)
     supersample: int = _f("render supersampling factor", 2, lo=1, hi=16)
     vignetting: float = _f("vignetting strength (0 = none)", 0.0, lo=0.0, hi=1.0)
-    radial_k1: float = _f("radial lens distortion k1 about the image centre (relative "
-                          "distortion at the corners; see calib.render.camera_model)", 0.0,
-                          lo=-0.5, hi=0.5)
+    radial_k1: float = _f("older one-coefficient lens: k1 about the image centre with the "
+                          "focal length the half diagonal (relative distortion at the "
+                          "corners); exclusive with [sim.lens], which has OpenCV's full model",
+                          0.0, lo=-0.5, hi=0.5)
     mark_offset_mm: Pair = _f("fixed_camera: offset of the mark from the θ axis", (0.0, 0.0),
                               unit="mm")
     mark_theta_deg: float = _f("rotation of the mark on the stage (or table)", 0.0,
@@ -270,6 +293,27 @@ class SimConfig:
                                 "injections (`lost_steps_mm`, `alarm_mid_move`, "
                                 "`disconnect_mid_move`, ...); an unknown field is an error",
                                 {})
+
+    def lens_model(self) -> Any:
+        """The simulated lens as a :class:`calib.lens.Lens`, or None without distortion.
+
+        From ``[sim.lens]`` (defaults: focal length :func:`calib.lens.nominal_focal_px`,
+        principal point the image centre), or from ``radial_k1`` (focal length the
+        half diagonal, principal point the image centre: :func:`calib.render.camera_model`).
+        """
+        from calib.lens import Lens, nominal_focal_px
+
+        w, h = self.width, self.height
+        if self.lens is not None:
+            ln = self.lens
+            f = ln.focal_px if ln.focal_px is not None else nominal_focal_px((w, h))
+            return Lens(f, f, (w - 1) / 2.0 if ln.cx is None else ln.cx,
+                        (h - 1) / 2.0 if ln.cy is None else ln.cy,
+                        k1=ln.k1, k2=ln.k2, p1=ln.p1, p2=ln.p2, k3=ln.k3)
+        if self.radial_k1 != 0.0:
+            f = math.hypot(w, h) / 2.0
+            return Lens(f, f, (w - 1) / 2.0, (h - 1) / 2.0, k1=self.radial_k1)
+        return None
 
 
 @dataclass(frozen=True)
@@ -546,8 +590,27 @@ def _cross_check(ctx: _Ctx, cfg: Config) -> None:
     _check_mark(ctx, cfg)
     if cfg.sim is not None:
         _check_sim_options(ctx, cfg.sim)
+        _check_sim_lens(ctx, cfg.sim)
         if cfg.is_simulated:
             _check_sim_view(ctx, cfg)
+
+
+def _check_sim_lens(ctx: _Ctx, sim: SimConfig) -> None:
+    """``[sim.lens]`` and ``sim.radial_k1`` exclusive; the lens one-to-one over the image."""
+    if sim.lens is None and sim.radial_k1 == 0.0:
+        return
+    if sim.lens is not None and sim.radial_k1 != 0.0:
+        raise ctx.fail("sim.radial_k1", "give the lens either as [sim.lens] (OpenCV's model) "
+                       "or as sim.radial_k1 (the older one-coefficient model), not both; "
+                       "sim.radial_k1 = k equals [sim.lens] k1 = k · (focal_px / (half "
+                       "diagonal))² with that focal_px")
+    lens = sim.lens_model()
+    margin = lens.fold_margin((sim.width, sim.height))
+    if not margin > 0.05:
+        key = "sim.lens" if sim.lens is not None else "sim.radial_k1"
+        raise ctx.fail(key, f"the lens ({lens.describe()}) folds back on itself or nearly "
+                       f"so inside the {sim.width}×{sim.height} image (smallest Jacobian "
+                       f"determinant {margin:.3g}): coefficients too large for this field")
 
 
 def _check_sim_view(ctx: _Ctx, cfg: Config) -> None:
@@ -572,8 +635,13 @@ def _check_sim_view(ctx: _Ctx, cfg: Config) -> None:
         mirrored=tr.mirrored,
     )
     pixel_T = truth.inverse()
+    lens = sim.lens_model()  # the image is the ideal one seen through it: edges bend
     h = cfg.mark.size_mm / 2
-    square = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+    t = np.linspace(-h, h, 9)[:-1]
+    square = np.concatenate([np.column_stack([t, np.full_like(t, -h)]),
+                             np.column_stack([np.full_like(t, h), t]),
+                             np.column_stack([-t, np.full_like(t, h)]),
+                             np.column_stack([np.full_like(t, -h), -t])])  # the outline
     w, hh = sim.width, sim.height
     for p in plan_points(cfg.pattern, has_theta=cfg.stage.limits.theta is not None):
         t_mark = mark_in_target(
@@ -582,11 +650,18 @@ def _check_sim_view(ctx: _Ctx, cfg: Config) -> None:
             mark_theta_deg=sim.mark_theta_deg, mirrored=tr.mirrored,
         )
         c = pixel_T.apply(t_mark.apply(square))
-        side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+        side = float(np.mean(np.linalg.norm(c[::8] - np.roll(c[::8], -1, axis=0), axis=1)))
+        folded = False
+        if lens is not None:
+            ideal, c = c, lens.distort(c)
+            # far outside the field a lens model folds back: such a point is not seen
+            back = lens.undistort(c, strict=False)
+            folded = not np.all(np.abs(back - ideal) < 0.01)
         q = side / 8
-        if (c[:, 0].min() < q or c[:, 1].min() < q or c[:, 0].max() > w - 1 - q
+        if (folded or c[:, 0].min() < q or c[:, 1].min() < q or c[:, 0].max() > w - 1 - q
                 or c[:, 1].max() > hh - 1 - q):
-            fov = truth.apply(np.array([[0.0, 0.0], [w - 1.0, hh - 1.0]]))
+            corners_px = np.array([[0.0, 0.0], [w - 1.0, hh - 1.0]])
+            fov = truth.apply(corners_px if lens is None else lens.undistort(corners_px))
             (x0, x1), (y0, y1) = np.sort(fov[:, 0]), np.sort(fov[:, 1])
             key = "pattern.theta_deg" if p.kind == "theta" else "pattern"
             th = "" if p.theta is None else f" θ {p.theta:g}°"

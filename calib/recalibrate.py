@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from calib.cell import cell_meta, truth_transform
+from calib.cell import cell_meta, truth_lens, truth_transform
 from calib.config import Config, parse_config
 from calib.errors import ConfigError, InvalidInputError
 from calib.observe import DetectSettings, Observation, detect_settings, observations_from_folder
@@ -101,5 +101,6 @@ def recalibrate(
     obs, skipped, size = observations_from_folder(f, dset, workers=workers)
     if cfg is not None and cfg.is_simulated:
         meta["truth_transform"] = truth_transform(cfg)
+        meta["truth_lens"] = truth_lens(cfg)
     sol = solve(obs, sset, skipped=skipped, image_size=size, meta=meta)
     return RecalibrationResult(f, sol, skipped, obs)

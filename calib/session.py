@@ -32,7 +32,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.calibration import write_calibration
-from calib.cell import Cell, cell_meta, open_cell, truth_transform
+from calib.cell import Cell, cell_meta, open_cell, truth_lens, truth_transform
 from calib.config import Config, load_config, parse_config
 from calib.errors import ConfigError, RecordingError
 from calib.live import RunningFit, View
@@ -207,6 +207,7 @@ def run_session(
     meta = {**cell_meta(cfg), "source": {"kind": "session", "folder": str(folder)}}
     if cfg.is_simulated:
         meta["truth_transform"] = truth_transform(cfg)
+        meta["truth_lens"] = truth_lens(cfg)
     solution = solve(obs, sset, skipped=skipped, image_size=size, meta=meta)
     path = folder / "calibration.json"
     backup = write_calibration(path, solution.data)

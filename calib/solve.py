@@ -195,7 +195,7 @@ def solve(
     )
     truth = meta.get("truth_transform")
     if truth is not None:
-        data["truth"] = compare_to_truth(result, truth, image_size)
+        data["truth"] = compare_to_truth(result, truth, image_size, lens=meta.get("truth_lens"))
     return Solution(data, result, comparison, circle, warnings, failed)
 
 
@@ -404,8 +404,11 @@ def _calibration_data(
 
 
 def compare_to_truth(result: Any, truth: Transform2D,
-                     image_size: tuple[int, int] | None) -> dict[str, Any]:
+                     image_size: tuple[int, int] | None, *, lens: Any = None) -> dict[str, Any]:
     """How far a fit is from the ground truth.
+
+    ``truth`` maps ideal pixels; with the simulated cell's ``lens`` (calib.lens.Lens)
+    the true position of a raw pixel p is ``truth(lens.undistort(p))``.
 
     Returns
     -------
@@ -432,7 +435,8 @@ def compare_to_truth(result: Any, truth: Transform2D,
     if image_size is not None:
         w, h = image_size
         c = np.array([[0.0, 0.0], [w - 1.0, 0.0], [w - 1.0, h - 1.0], [0.0, h - 1.0]])
-        err = np.linalg.norm(result.transform.apply(c) - truth.apply(c), axis=1)
+        true_xy = truth.apply(c if lens is None else lens.undistort(c))
+        err = np.linalg.norm(result.transform.apply(c) - true_xy, axis=1)
         out["corners_px"] = c.tolist()
         out["corner_error_um"] = (err * 1000).tolist()
         out["corner_sigma_um"] = (result.predict_sigma(c) * 1000).tolist()

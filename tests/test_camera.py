@@ -162,3 +162,26 @@ def test_opencv_camera_that_cannot_open_names_the_device(tmp_path: Path) -> None
     cam = OpenCVCamera(str(tmp_path / "missing_%02d.png"))
     with pytest.raises(CameraError, match="missing_%02d.png.*cannot open"):
         cam.open()
+
+
+def test_a_lens_moves_the_mark_where_the_lens_maps_the_ideal_pixel() -> None:
+    from calib.lens import Lens
+
+    lens = Lens.nominal((1280, 1024), k1=-0.08, k2=0.02, p1=4e-4, p2=-3e-4, cx=650.0)
+    pose = [(102.0, 108.5, None)]  # near the field corner: ~10 px of distortion
+    cam = sim(pose, lens=lens)
+    img = cam.capture(1, tag=0)[0]
+    ideal = TRUTH.inverse().apply(np.array(pose[0][:2]))
+    t = cam.last_truth[0]
+    np.testing.assert_allclose(t.center_ideal, ideal, atol=1e-9)
+    np.testing.assert_allclose(t.center, lens.distort(ideal), atol=1e-9)
+    assert np.linalg.norm(t.center - ideal) > 5.0
+    d = detect_one(img, family="tag36h11", tag_id=3, lens=lens)
+    np.testing.assert_allclose(d.center, t.center, atol=0.05)
+    np.testing.assert_allclose(d.corners, t.corners, atol=0.1)
+    # the windowed render (principal point shifted into the window) and the full frame agree
+    full = sim(pose, lens=lens, render_options={**RENDER, "vignetting": 1e-9})
+    full_img = full.capture(1, tag=0)[0]
+    np.testing.assert_allclose(full.last_truth[0].corners, t.corners, atol=1e-9)
+    df = detect_one(full_img, family="tag36h11", tag_id=3, lens=lens)
+    np.testing.assert_allclose(df.center, d.center, atol=0.05)

@@ -314,3 +314,70 @@ def test_unknown_key_at_every_level_is_named_with_its_table(old: str, new: str, 
 def test_cell_name_that_cannot_name_a_session_folder_is_refused(name: str) -> None:
     with pytest.raises(ConfigError, match=r"sim.toml: `cell.name`: expected a non-empty name"):
         parse_config(_sim_with('name = "sim"', f'name = "{name}"'), path="sim.toml")
+
+
+# --- the simulated lens ----------------------------------------------------------
+LENS = "[sim.lens]\nk1 = -0.08\nk2 = 0.02\np1 = 0.0004\np2 = -0.0003\n"
+
+
+def _with_lens(lens: str = LENS, *edits: tuple[str, str]) -> str:
+    text = _sim_with("[sim.controller]", lens + "\n[sim.controller]")
+    for old, new in edits:
+        assert old in text
+        text = text.replace(old, new, 1)
+    return text
+
+
+def test_sim_lens_block_gives_opencvs_model_with_nominal_defaults() -> None:
+    cfg = parse_config(_with_lens(), path="sim.toml")
+    lens = cfg.sim.lens_model()
+    assert (lens.fx, lens.fy, lens.cx, lens.cy) == (1280.0, 1280.0, 639.5, 511.5)
+    assert (lens.k1, lens.k2, lens.p1, lens.p2, lens.k3) == (-0.08, 0.02, 4e-4, -3e-4, 0.0)
+    cfg = parse_config(_with_lens(LENS + "focal_px = 1500.0\ncx = 650.0\ncy = 500.0\n"),
+                       path="sim.toml")
+    lens = cfg.sim.lens_model()
+    assert (lens.fx, lens.cx, lens.cy) == (1500.0, 650.0, 500.0)
+    assert parse_config(SIM.read_text(), path="sim.toml").sim.lens_model() is None
+
+
+def test_radial_k1_still_works_as_the_one_coefficient_lens() -> None:
+    import math
+
+    cfg = parse_config(_sim_with("supersample = 2", "supersample = 2\nradial_k1 = 0.02"),
+                       path="sim.toml")
+    lens = cfg.sim.lens_model()
+    assert lens.k1 == 0.02 and lens.fx == pytest.approx(math.hypot(1280, 1024) / 2)
+
+
+def test_sim_lens_and_radial_k1_together_are_refused() -> None:
+    text = _with_lens(LENS, ("supersample = 2", "supersample = 2\nradial_k1 = 0.02"))
+    with pytest.raises(ConfigError, match=r"`sim.radial_k1`: give the lens either as "
+                                          r"\[sim.lens\].*not both"):
+        parse_config(text, path="sim.toml")
+
+
+@pytest.mark.parametrize(
+    ("lens", "key", "expected"),
+    [
+        ("[sim.lens]\nk1 = 'a'\n", "sim.lens.k1", "expected a number"),
+        ("[sim.lens]\np1 = 0.5\n", "sim.lens.p1", "≤ 0.05"),
+        ("[sim.lens]\nfocal_px = 0.0\n", "sim.lens.focal_px", "> 0 px"),
+        ("[sim.lens]\nk4 = 0.1\n", "sim.lens.k4", "unknown key in [sim.lens]"),
+        ("[sim.lens]\nk1 = -0.9\n", "sim.lens", "folds back on itself"),
+    ],
+)
+def test_bad_sim_lens_names_the_key(lens: str, key: str, expected: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        parse_config(_with_lens(lens), path="sim.toml")
+    assert f"sim.toml: `{key}`" in str(info.value) and expected in str(info.value)
+
+
+def test_field_of_view_check_sees_the_mark_through_the_lens() -> None:
+    # pincushion pushes the field corners outward: a pattern that fits the ideal image
+    # takes the mark out of the raw one
+    edge = ("x = [102.0, 110.8]", "x = [101.55, 110.8]")
+    parse_config(_sim_with(*edge), path="sim.toml")
+    with pytest.raises(ConfigError, match="not inside the simulated 1280×1024"):
+        parse_config(_with_lens("[sim.lens]\nk1 = 0.1\n", edge), path="sim.toml")
+    # barrel pulls them in: the same mark fits
+    parse_config(_with_lens("[sim.lens]\nk1 = -0.1\n", edge), path="sim.toml")
