@@ -173,18 +173,32 @@ class MountConfig:
 class PatternConfig:
     """``[pattern]``: the points the stage visits."""
 
-    x: Range = _f("x range of the grid (inside stage.limits.x)", unit="mm")
-    y: Range = _f("y range of the grid (inside stage.limits.y)", unit="mm")
-    nx: int = _f("grid columns", 5, lo=2, hi=1000)
-    ny: int = _f("grid rows", 5, lo=2, hi=1000)
+    x: Range | None = _f("x range of the grid (inside stage.limits.x); absent (with y) = the "
+                         "whole field of view, found from the first moves (see pattern.fill)",
+                         None, unit="mm")
+    y: Range | None = _f("y range of the grid (inside stage.limits.y); absent with x", None,
+                         unit="mm")
+    nx: int = _f("grid columns", 7, lo=2, hi=1000)
+    ny: int = _f("grid rows", 7, lo=2, hi=1000)
+    fill: float = _f("no pattern.x/y: fraction of the image width and height the marks' "
+                     "outlines span (each keeps 1/8 of its side to the edge)", 0.9, lo=0.0,
+                     lo_open=True, hi=1.0)
+    start_xy: Pair | None = _f("no pattern.x/y: where the field-of-view search starts (the "
+                               "mark must be in view there); absent = where the stage is at "
+                               "the start", None, unit="mm")
     shuffle: bool = _f("visit the grid in random order (decorrelates drift from position)",
                        False)
     seed: int = _f("seed of the shuffle", 0, lo=0)
     frames_per_point: int = _f("frames captured and averaged per point (k)", 3, lo=1, hi=1000)
     theta_deg: list[float] = _f("θ angles visited at theta_xy for the rotation centre; "
                                 "empty = none (needs stage.limits.theta)", [], unit="deg")
-    theta_xy: Pair | None = _f("where the θ points are taken; absent = the grid centre", None,
-                               unit="mm")
+    theta_xy: Pair | None = _f("where the θ points are taken; absent = the grid centre (the "
+                               "image centre without pattern.x/y)", None, unit="mm")
+
+    @property
+    def whole_field(self) -> bool:
+        """No area configured: the grid covers the field of view found at the start."""
+        return self.x is None
 
 
 @dataclass(frozen=True)
@@ -540,8 +554,18 @@ def _cross_check(ctx: _Ctx, cfg: Config) -> None:
                        f"dot (it names the session folders), got {name!r}")
     lim = cfg.stage.limits
     p = cfg.pattern
-    _inside(ctx, "pattern.x", p.x, lim.x, "stage.limits.x")
-    _inside(ctx, "pattern.y", p.y, lim.y, "stage.limits.y")
+    if (p.x is None) != (p.y is None):
+        given, missing = ("pattern.x", "pattern.y") if p.y is None else ("pattern.y", "pattern.x")
+        raise ctx.fail(missing, f"{given} is given but {missing} is not: give both (the grid's "
+                       "area), or neither (the grid covers the whole field of view)")
+    if p.x is not None:
+        _inside(ctx, "pattern.x", p.x, lim.x, "stage.limits.x")
+        _inside(ctx, "pattern.y", p.y, lim.y, "stage.limits.y")
+    if p.start_xy is not None:
+        sx, sy = p.start_xy
+        if not (lim.x[0] <= sx <= lim.x[1] and lim.y[0] <= sy <= lim.y[1]):
+            raise ctx.fail("pattern.start_xy", f"{list(p.start_xy)} lies outside the stage "
+                           "limits")
     if cfg.stage.feed_mm_min > lim.max_feed_mm_min:
         raise ctx.fail("stage.feed_mm_min", f"{cfg.stage.feed_mm_min:g} mm/min exceeds "
                        f"`stage.limits.max_feed_mm_min` = {lim.max_feed_mm_min:g}")
@@ -589,90 +613,12 @@ def _cross_check(ctx: _Ctx, cfg: Config) -> None:
                            "\"grbl\"")
     _check_mark(ctx, cfg)
     if cfg.sim is not None:
+        from calib.simview import check_sim_lens, check_sim_view
+
         _check_sim_options(ctx, cfg.sim)
-        _check_sim_lens(ctx, cfg.sim)
+        check_sim_lens(cfg.sim, ctx.fail)
         if cfg.is_simulated:
-            _check_sim_view(ctx, cfg)
-
-
-def _check_sim_lens(ctx: _Ctx, sim: SimConfig) -> None:
-    """``[sim.lens]`` and ``sim.radial_k1`` exclusive; the lens one-to-one over the image."""
-    if sim.lens is None and sim.radial_k1 == 0.0:
-        return
-    if sim.lens is not None and sim.radial_k1 != 0.0:
-        raise ctx.fail("sim.radial_k1", "give the lens either as [sim.lens] (OpenCV's model) "
-                       "or as sim.radial_k1 (the older one-coefficient model), not both; "
-                       "sim.radial_k1 = k equals [sim.lens] k1 = k · (focal_px / (half "
-                       "diagonal))² with that focal_px")
-    lens = sim.lens_model()
-    margin = lens.fold_margin((sim.width, sim.height))
-    if not margin > 0.05:
-        key = "sim.lens" if sim.lens is not None else "sim.radial_k1"
-        raise ctx.fail(key, f"the lens ({lens.describe()}) folds back on itself or nearly "
-                       f"so inside the {sim.width}×{sim.height} image (smallest Jacobian "
-                       f"determinant {margin:.3g}): coefficients too large for this field")
-
-
-def _check_sim_view(ctx: _Ctx, cfg: Config) -> None:
-    """Every planned point of a simulated cell keeps the whole mark in the image.
-
-    The ground truth is known, so a pattern that walks the mark out of the field of
-    view (or a mark larger than it) is a configuration error, found before anything
-    moves rather than as "no mark" frames. The mark's corners must stay a quiet zone
-    of 1/8 of its side (one module of a tag36h11) inside the image.
-    """
-    import numpy as np
-
-    from calib.mount import mark_in_target, target_frame
-    from calib.plan import plan_points
-    from calib.transform import Transform2D
-
-    assert cfg.sim is not None
-    sim, tr = cfg.sim, cfg.sim.truth
-    truth = Transform2D.from_xytheta(
-        tr.x, tr.y, tr.theta_deg, target=target_frame(cfg.mount.mode), source="pixel",
-        scale=(tr.scale, tr.scale_y if tr.scale_y is not None else tr.scale),
-        mirrored=tr.mirrored,
-    )
-    pixel_T = truth.inverse()
-    lens = sim.lens_model()  # the image is the ideal one seen through it: edges bend
-    h = cfg.mark.size_mm / 2
-    t = np.linspace(-h, h, 9)[:-1]
-    square = np.concatenate([np.column_stack([t, np.full_like(t, -h)]),
-                             np.column_stack([np.full_like(t, h), t]),
-                             np.column_stack([-t, np.full_like(t, h)]),
-                             np.column_stack([np.full_like(t, -h), -t])])  # the outline
-    w, hh = sim.width, sim.height
-    for p in plan_points(cfg.pattern, has_theta=cfg.stage.limits.theta is not None):
-        t_mark = mark_in_target(
-            cfg.mount.mode, (p.x, p.y), 0.0 if p.theta is None else p.theta,
-            mark_offset=sim.mark_offset_mm, fixed_mark_xy=cfg.mount.fixed_mark_xy,
-            mark_theta_deg=sim.mark_theta_deg, mirrored=tr.mirrored,
-        )
-        c = pixel_T.apply(t_mark.apply(square))
-        side = float(np.mean(np.linalg.norm(c[::8] - np.roll(c[::8], -1, axis=0), axis=1)))
-        folded = False
-        if lens is not None:
-            ideal, c = c, lens.distort(c)
-            # far outside the field a lens model folds back: such a point is not seen
-            back = lens.undistort(c, strict=False)
-            folded = not np.all(np.abs(back - ideal) < 0.01)
-        q = side / 8
-        if (folded or c[:, 0].min() < q or c[:, 1].min() < q or c[:, 0].max() > w - 1 - q
-                or c[:, 1].max() > hh - 1 - q):
-            corners_px = np.array([[0.0, 0.0], [w - 1.0, hh - 1.0]])
-            fov = truth.apply(corners_px if lens is None else lens.undistort(corners_px))
-            (x0, x1), (y0, y1) = np.sort(fov[:, 0]), np.sort(fov[:, 1])
-            key = "pattern.theta_deg" if p.kind == "theta" else "pattern"
-            th = "" if p.theta is None else f" θ {p.theta:g}°"
-            raise ctx.fail(
-                key, f"at stage ({p.x:g}, {p.y:g}){th} the {cfg.mark.size_mm:g} mm mark "
-                f"({side:.0f} px) spans pixels u {c[:, 0].min():.0f}..{c[:, 0].max():.0f}, "
-                f"v {c[:, 1].min():.0f}..{c[:, 1].max():.0f}: not inside the simulated "
-                f"{w}×{hh} image with a {q:.0f} px margin; the camera sees "
-                f"{target_frame(cfg.mount.mode)} x {x0:.2f}..{x1:.2f}, y {y0:.2f}..{y1:.2f} "
-                "mm (see [sim.truth])"
-            )
+            check_sim_view(cfg, ctx.fail)
 
 
 def _check_mark(ctx: _Ctx, cfg: Config) -> None:

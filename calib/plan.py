@@ -1,7 +1,8 @@
 """Pattern planning: the points a session visits, in the order it visits them.
 
-A plan is a grid of ``nx × ny`` stage positions over the configured area
-(visited in serpentine order, or shuffled with a seed), followed by the θ points
+A plan is a grid of ``nx × ny`` stage positions over the configured area, or
+over the whole field of view found by :mod:`calib.field` when no area is
+configured (visited in serpentine order, or shuffled with a seed), followed by the θ points
 at one position when the configuration asks for them. Pure functions; the plan
 is saved in the session folder so an interrupted session resumes the same plan.
 """
@@ -16,7 +17,8 @@ import numpy as np
 
 from calib.errors import RecordingError
 
-__all__ = ["Pattern", "PlannedPoint", "plan_points", "plan_to_list", "plan_from_list"]
+__all__ = ["Pattern", "PlannedPoint", "plan_points", "plan_field_points", "plan_to_list",
+           "plan_from_list"]
 
 
 class Pattern(Protocol):
@@ -74,7 +76,7 @@ def _grid(p: Pattern) -> np.ndarray:
 
 
 def plan_points(pattern: Pattern, *, has_theta: bool = False) -> list[PlannedPoint]:
-    """Plan the session's points.
+    """Plan the session's points over the configured area.
 
     Parameters
     ----------
@@ -91,7 +93,58 @@ def plan_points(pattern: Pattern, *, has_theta: bool = False) -> list[PlannedPoi
         ``pattern.shuffle``), then one θ point per angle at ``pattern.theta_xy``
         (default: the centre of the area), in increasing angle.
     """
-    xy = _grid(pattern)
+    centre = (0.5 * (pattern.x[0] + pattern.x[1]), 0.5 * (pattern.y[0] + pattern.y[1]))
+    return _with_order(_grid(pattern), pattern, has_theta, centre)
+
+
+def plan_field_points(pattern: Pattern, field: Any, *, has_theta: bool = False,
+                      limits: Sequence[Sequence[float]] | None = None,
+                      notes: list[str] | None = None) -> list[PlannedPoint]:
+    """Plan the session's points over the whole field of view (no ``pattern.x/y``).
+
+    Parameters
+    ----------
+    pattern : Pattern
+        Grid size (``nx``, ``ny``), shuffle and seed, θ angles and ``theta_xy``
+        (``x`` and ``y`` are not read).
+    field : calib.field.Field
+        The field of view found by :func:`calib.field.probe_field`: the grid is laid
+        out between its four corners (in the image: a grid of the image).
+    has_theta : bool
+        The stage has a θ axis: grid points are commanded at θ = 0.
+    limits : ((x0, x1), (y0, y1)), optional
+        Stage limits: points outside are clipped to them, with a note.
+    notes : list of str, optional
+        Receives the notes (clipping).
+
+    Returns
+    -------
+    list of PlannedPoint
+        As :func:`plan_points`; θ points at ``pattern.theta_xy``, default the stage
+        position putting the mark at the image centre.
+    """
+    _, xy = field.grid(pattern.nx, pattern.ny)
+    xy = xy.reshape(pattern.ny, pattern.nx, 2)
+    xy[1::2] = xy[1::2, ::-1]
+    xy = xy.reshape(-1, 2)
+    centre = np.asarray(field.centre_xy, dtype=np.float64)
+    if limits is not None:
+        lo = np.array([limits[0][0], limits[1][0]], dtype=np.float64)
+        hi = np.array([limits[0][1], limits[1][1]], dtype=np.float64)
+        clipped = np.clip(xy, lo, hi)
+        n = int(np.sum(np.any(clipped != xy, axis=1)))
+        if n and notes is not None:
+            notes.append(f"{n} of {len(xy)} grid points clipped to the stage limits "
+                         f"x {list(limits[0])}, y {list(limits[1])}: the pattern covers less "
+                         "of the image there")
+        xy = clipped
+        centre = np.clip(centre, lo, hi)
+    return _with_order(xy, pattern, has_theta, (float(centre[0]), float(centre[1])))
+
+
+def _with_order(xy: np.ndarray, pattern: Pattern, has_theta: bool,
+                centre: tuple[float, float]) -> list[PlannedPoint]:
+    """Grid points (shuffled when asked), then the θ points."""
     if pattern.shuffle:
         xy = xy[np.random.default_rng(pattern.seed).permutation(len(xy))]
     th0 = 0.0 if has_theta else None
@@ -99,10 +152,7 @@ def plan_points(pattern: Pattern, *, has_theta: bool = False) -> list[PlannedPoi
         PlannedPoint(i, "grid", float(x), float(y), th0) for i, (x, y) in enumerate(xy)
     ]
     if pattern.theta_deg:
-        cx, cy = pattern.theta_xy if pattern.theta_xy is not None else (
-            0.5 * (pattern.x[0] + pattern.x[1]),
-            0.5 * (pattern.y[0] + pattern.y[1]),
-        )
+        cx, cy = pattern.theta_xy if pattern.theta_xy is not None else centre
         for t in sorted(set(pattern.theta_deg)):
             out.append(PlannedPoint(len(out), "theta", float(cx), float(cy), float(t)))
     return out

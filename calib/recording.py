@@ -505,6 +505,22 @@ class Recording:
         atomic_write_text(self.folder / "poses.csv", poses_csv_text(list(self.records.values())),
                           fsync=self.fsync)
 
+    def set_plan(self, plan: list[PlannedPoint], **extra: Any) -> None:
+        """Store the plan once it is known (a whole-field session plans it from its
+        first moves, after the folder exists); ``extra`` keys go to ``session.json`` too.
+
+        Raises
+        ------
+        RecordingError
+            Points are already recorded against another plan.
+        """
+        if self.records:
+            raise RecordingError(f"{self.folder}: {len(self.records)} points are recorded; "
+                                 "the plan cannot change under them")
+        self.plan = list(plan)
+        self.meta = {**self.meta, **extra, "plan": plan_to_list(self.plan), "updated": now_iso()}
+        atomic_write_json(self.folder / "session.json", self.meta)
+
     def set_status(self, status: str, **extra: Any) -> None:
         """Update ``session.json``'s status (``running``, ``interrupted``, ``complete``).
 

@@ -185,7 +185,9 @@ def run_session(
     else:
         if cfg is None:
             cfg = load_config(default_config_path())
-        plan = plan_points(cfg.pattern, has_theta=cfg.stage.limits.theta is not None)
+        # the whole field (no pattern.x/y) is planned from the first moves, cell open
+        plan = [] if cfg.pattern.whole_field else plan_points(
+            cfg.pattern, has_theta=cfg.stage.limits.theta is not None)
         folder = Path(out) if out is not None else new_session_folder(cfg)
         recording = Recording.create(folder, config_text=cfg.text, plan=plan,
                                      meta=cell_meta(cfg))
@@ -199,7 +201,7 @@ def run_session(
     und = dset.undistorter()
     pending = recording.pending()
     timing: dict[str, float] = {}
-    if pending:  # (a finished folder is only re-fitted: nothing moves)
+    if pending or not recording.plan:  # (a finished folder is only re-fitted: nothing moves)
         timing = _run_acquisition(cfg, recording, pending, dset, und, view, on_point, pipeline,
                                   resumed=resume is not None)
     obs, skipped = observations_from_records(list(recording.records.values()))
@@ -250,9 +252,15 @@ def _run_acquisition(cfg: Config, recording: Recording, pending: list[PlannedPoi
         with open_cell(cfg) as cell:
             if cfg.stage.home:
                 cell.stage.home()
+            t0 = time.perf_counter()
+            field_s = 0.0
+            if not recording.plan:  # the whole field: find it, plan, store the plan
+                _plan_whole_field(cfg, cell, recording, dset, view)
+                field_s = time.perf_counter() - t0
+                pending = recording.pending()
+                view.total = len(recording.plan)
             view.start(len(recording.records), resumed=resumed, folder=recording.folder)
             _warm_imports()
-            t0 = time.perf_counter()
             _acquire(cfg, cell, recording, pending, dset, und, view, on_point, pipeline)
             wall = time.perf_counter() - t0
             acc = cell.accounted_s()
@@ -266,7 +274,67 @@ def _run_acquisition(cfg: Config, recording: Recording, pending: list[PlannedPoi
     return {"wall_s": wall, **acc, "accounted_s": total,
             "ratio": wall / total if total > 0 else math.nan,
             "render_s": float(getattr(cell.camera, "render_s", 0.0)),
-            "points": float(len(pending))}
+            "points": float(len(pending)), "field_s": field_s}
+
+
+def _plan_whole_field(cfg: Config, cell: Cell, recording: Recording, dset: DetectSettings,
+                      view: View) -> None:
+    """Find the field of view from the first moves (:mod:`calib.field`), plan the grid
+    over it and store the plan (and the field) in ``session.json``."""
+    from calib.detect import detect_one
+    from calib.errors import DetectionError
+    from calib.field import FieldError, probe_field
+    from calib.plan import plan_field_points
+
+    lim = cfg.stage.limits
+    th0 = 0.0 if lim.theta is not None else None
+    feed = cfg.stage.feed_mm_min
+
+    def move(x: float, y: float) -> None:
+        cell.stage.move_to(x, y, th0, feed=feed)
+        cell.moves += 1
+
+    def look() -> tuple[Any, Any] | None:
+        img = cell.camera.capture(1)[0]
+        try:  # raw pixels: the search is about where the mark is in the image
+            d = detect_one(img, family=dset.family, tag_id=dset.tag_id, backend=dset.backend)
+        except DetectionError:
+            return None
+        h, w = img.shape[:2]
+        q = float(np.mean(np.linalg.norm(d.corners - np.roll(d.corners, -1, axis=0),
+                                         axis=1))) / 8
+        c = d.corners
+        if c[:, 0].min() < q or c[:, 1].min() < q or c[:, 0].max() > w - 1 - q \
+                or c[:, 1].max() > h - 1 - q:
+            return None  # at the edge: about to leave the image
+        return d.center, d.corners
+
+    if cfg.pattern.start_xy is not None:
+        start = cfg.pattern.start_xy
+    else:
+        pos = cell.stage.position()
+        start = (pos.x, pos.y)
+    move(float(start[0]), float(start[1]))
+    frame = cell.camera.capture(1)[0]
+    size = (int(frame.shape[1]), int(frame.shape[0]))
+    try:
+        field = probe_field(move, look, start_xy=start, size_wh=size,
+                            mark_size_mm=cfg.mark.size_mm, limits=(lim.x, lim.y),
+                            fill=cfg.pattern.fill)
+    except FieldError as exc:
+        raise ConfigError(f"{cfg.path}: `pattern`: {exc}") from None
+    notes = list(field.notes)
+    plan = plan_field_points(cfg.pattern, field, has_theta=lim.theta is not None,
+                             limits=(lim.x, lim.y), notes=notes)
+    recording.set_plan(plan, field={**field.to_dict(), "notes": notes})
+    if view.console is not None:
+        u0, u1, v0, v1 = field.rect
+        view.console.print(
+            f"field of view: {len(field.probes)} probe moves, {field.mm_per_px * 1000:.3f} µm/px; "
+            f"grid {cfg.pattern.nx}×{cfg.pattern.ny} over pixels u {u0:.0f}..{u1:.0f}, "
+            f"v {v0:.0f}..{v1:.0f} (marks span {cfg.pattern.fill:g} of the image)")
+        for n in notes:
+            view.console.print(f"[yellow]note:[/] {n}")
 
 
 def _image_size(recording: Recording) -> tuple[int, int] | None:

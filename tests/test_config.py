@@ -61,7 +61,7 @@ def test_every_shipped_config_is_valid(path: Path) -> None:
 def test_minimal_config_fills_defaults() -> None:
     cfg = parse_config(MINIMAL, path="cell.toml")
     assert cfg.stage.driver == "grbl" and cfg.stage.baud == 115200
-    assert cfg.pattern.nx == 5 and cfg.pattern.frames_per_point == 3
+    assert cfg.pattern.nx == 7 and cfg.pattern.frames_per_point == 3
     assert cfg.fit.model == "auto" and cfg.fit.mirror == "auto"
     assert cfg.mount.mode == "fixed_camera"
     assert cfg.stage.limits.x == (0.0, 300.0) and cfg.stage.limits.theta is None
