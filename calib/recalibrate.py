@@ -101,6 +101,7 @@ def recalibrate(
     obs, skipped, size = observations_from_folder(f, dset, workers=workers)
     if cfg is not None and cfg.is_simulated:
         meta["truth_transform"] = truth_transform(cfg)
-        meta["truth_lens"] = truth_lens(cfg)
+        # with camera.intrinsics the fit's pixels are undistorted (ideal) already
+        meta["truth_lens"] = None if cfg.camera.intrinsics else truth_lens(cfg)
     sol = solve(obs, sset, skipped=skipped, image_size=size, meta=meta)
     return RecalibrationResult(f, sol, skipped, obs)

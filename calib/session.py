@@ -209,7 +209,8 @@ def run_session(
     meta = {**cell_meta(cfg), "source": {"kind": "session", "folder": str(folder)}}
     if cfg.is_simulated:
         meta["truth_transform"] = truth_transform(cfg)
-        meta["truth_lens"] = truth_lens(cfg)
+        # with camera.intrinsics the fit's pixels are undistorted (ideal) already
+        meta["truth_lens"] = None if cfg.camera.intrinsics else truth_lens(cfg)
     solution = solve(obs, sset, skipped=skipped, image_size=size, meta=meta)
     path = folder / "calibration.json"
     backup = write_calibration(path, solution.data)
