@@ -1,6 +1,6 @@
 """Benchmark calib.fit against OpenCV, and against the Cramér–Rao bound.
 
-Run ``python bench/bench_fit.py`` (about half a minute). Prints two tables.
+Run ``python bench/bench_fit.py`` (about half a minute). Prints three tables.
 
 1. Speed and accuracy, side by side, for N = 9, 100, 10⁴, 10⁶ noisy pairs with a
    known truth (a 1280×1024 px camera at 0.02 mm/px, mirrored, rotated 1.3°):
@@ -21,7 +21,15 @@ Run ``python bench/bench_fit.py`` (about half a minute). Prints two tables.
    and covariance for ours). Error is the largest distance, over a 9×9 grid
    covering the image, between the fitted and the true map, in µm.
 
-2. Monte-Carlo check of the similarity estimator against the Cramér–Rao bound.
+2. RANSAC latency: N = 100 pairs of which 50 % are gross outliers (uniform over the
+   stage extent), over 100 seeds: median and worst time of
+   ``calib.fit(ransac=0.05)`` (similarity, mirror="auto", with its second-consensus
+   check) and of ``cv2.estimateAffinePartial2D(method=cv2.RANSAC,
+   ransacReprojThreshold=0.05)`` (told the handedness, its defaults otherwise), with
+   the share of seeds where each rejected exactly the outliers and the median
+   field-of-view error. One warm-up call each first (imports).
+
+3. Monte-Carlo check of the similarity estimator against the Cramér–Rao bound.
    The noise is put where the bound's derivation assumes it: isotropic Gaussian
    on the *stage* side, σ_stage = λ·σ_px, with the pixel positions exact (a fixed
    design, the same points in every trial). Then
@@ -159,6 +167,67 @@ def speed_table() -> list[str]:
     return failures
 
 
+def ransac_pairs(seed: int, n: int = 100, outliers: float = 0.5):
+    """Similarity pairs with 2 µm noise and a share of gross outliers; their indices."""
+    rng = np.random.default_rng(seed)
+    t = truth("similarity")
+    src = rng.uniform((0.0, 0.0), FOV, (n, 2))
+    dst = t.apply(src) + rng.normal(0.0, 0.002, (n, 2))
+    bad = np.sort(rng.permutation(n)[: int(round(outliers * n))])
+    dst[bad] = rng.uniform(dst.min(axis=0), dst.max(axis=0), (bad.size, 2))
+    return src, dst, bad
+
+
+def ransac_table(seeds: int = 100, threshold: float = 0.05) -> list[str]:
+    failures: list[str] = []
+    t = truth("similarity")
+
+    def ours_ransac(src, dst):
+        r = fit(src, dst, ransac=threshold)
+        return r.transform.matrix, np.flatnonzero(~r.inliers)
+
+    def cv_ransac(src, dst):
+        s = np.ascontiguousarray(src * [1.0, -1.0])
+        m, mask = cv2.estimateAffinePartial2D(
+            s, dst, method=cv2.RANSAC, ransacReprojThreshold=threshold
+        )
+        return np.vstack([m, [0.0, 0.0, 1.0]]) @ FLIP, np.flatnonzero(mask.ravel() == 0)
+
+    print()
+    print(
+        f"RANSAC latency: N = 100 pairs, 50 % outliers, threshold {threshold} mm, "
+        f"{seeds} seeds (median and worst over the seeds)"
+    )
+    print(
+        f"{'estimator':<34} | {'median ms':>9} {'worst ms':>9} | {'exact set':>9} "
+        f"{'median err µm':>13}"
+    )
+    data = [ransac_pairs(seed) for seed in range(seeds)]
+    for name, fn in (
+        ("calib.fit(ransac=0.05)", ours_ransac),
+        ("cv2.estimateAffinePartial2D RANSAC", cv_ransac),
+    ):
+        fn(*data[0][:2])  # warm-up
+        times, exact, errs = [], 0, []
+        for src, dst, bad in data:
+            t0 = time.perf_counter()
+            m, rejected = fn(src, dst)
+            times.append(time.perf_counter() - t0)
+            exact += int(np.array_equal(rejected, bad))
+            errs.append(fov_err_um(m, t))
+        ms = 1e3 * np.array(times)
+        print(
+            f"{name:<34} | {np.median(ms):>9.2f} {ms.max():>9.2f} | "
+            f"{exact:>5}/{seeds:<3} {np.median(errs):>13.2f}"
+        )
+        if fn is ours_ransac and (np.median(ms) > 20.0 or ms.max() > 100.0):
+            failures.append(
+                f"RANSAC N=100 50 % outliers: median {np.median(ms):.1f} ms (<= 20), "
+                f"worst {ms.max():.1f} ms (<= 100)"
+            )
+    return failures
+
+
 def crb_table() -> list[str]:
     failures: list[str] = []
     t = truth("similarity")
@@ -217,7 +286,7 @@ def main() -> int:
     )
     print()
     t0 = time.perf_counter()
-    failures = speed_table() + crb_table()
+    failures = speed_table() + ransac_table() + crb_table()
     print()
     print(f"total {time.perf_counter() - t0:.1f} s")
     if failures:
@@ -225,6 +294,7 @@ def main() -> int:
         return 1
     print(
         "targets met: 10^6-pair similarity <= 0.2 s, not slower than OpenCV at N >= 10^4, "
+        "RANSAC at N = 100 with 50 % outliers median <= 20 ms and worst <= 100 ms, "
         "errors within 1.05x of the Cramér–Rao bound"
     )
     return 0

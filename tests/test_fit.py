@@ -367,6 +367,25 @@ def test_ransac_warns_when_the_rejected_pairs_are_a_second_consistent_set():
     assert not any("second consistent" in w for w in r.warnings)
 
 
+@pytest.mark.parametrize("model", ["similarity", "affine", "projective"])
+def test_a_second_set_among_random_outliers_is_still_found(model):
+    # the second-consensus search is bounded by the size of the set worth a warning
+    # (half the inliers): 40 good pairs, 20 shifted by a lost step, 40 random outliers
+    t = truth(model, mirrored=True)
+    warned = 0
+    for seed in range(10):
+        rng = np.random.default_rng(seed)
+        src = rng.uniform([40, 40], [1240, 984], (100, 2))
+        dst = t.apply(src) + rng.normal(0, 0.002, src.shape)
+        dst[40:60] += [4.0, -3.0]
+        dst[60:] = rng.uniform(dst.min(axis=0), dst.max(axis=0), (40, 2))
+        r = fit(src, dst, model, ransac=0.05)
+        assert r.rejected.tolist() == list(range(40, 100)), seed
+        second = [w for w in r.warnings if "second consistent set" in w]
+        warned += len(second) == 1 and "(20 pairs vs 40 inliers, offset by 5 " in second[0]
+    assert warned == 10
+
+
 def test_ransac_is_deterministic_with_a_seed():
     rng = np.random.default_rng(10)
     src, dst = noisy_pairs(truth("similarity", mirrored=True), 0.002, rng)

@@ -47,7 +47,7 @@ def moments(src: FloatArray, dst: FloatArray, w: FloatArray | None) -> Moments:
     x = np.concatenate([src, dst], axis=1)
     if w is None:
         wsum = float(src.shape[0])
-        c = x.mean(axis=0)
+        c = np.add.reduce(x, axis=0) / wsum  # x.mean(axis=0), without its overhead
         x -= c
         m = x.T @ x
     else:

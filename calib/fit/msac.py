@@ -58,8 +58,10 @@ def iterations_needed(inlier_frac: float, size: int, confidence: float, max_iter
 def squared_residuals(hyp, src: FloatArray, dst: FloatArray) -> FloatArray:  # noqa: ANN001
     """|dst - hyp(src)|², infinite where the hypothesis maps to no finite point."""
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        r2 = np.sum((hyp(src) - dst) ** 2, axis=1)
-    return np.where(np.isfinite(r2), r2, np.inf)
+        d = hyp(src) - dst
+        r2 = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]
+    r2[~np.isfinite(r2)] = np.inf
+    return r2
 
 
 def msac(
@@ -122,13 +124,25 @@ def warn_second_consensus(
 
     RANSAC keeps the larger consistent set; if the rejected pairs hold another one of
     at least half its size, the data cannot say which is right.
+
+    The search only has to find a set of that size: its iteration count is the one
+    that draws an all-inlier sample from a set of ``max(need, n_in/2)`` of the
+    rejected pairs with the usual confidence (24 samples for a similarity when half
+    the rejected pairs would form it), not the 2 000 a search for an arbitrarily
+    small set would take (1.4 s at 100 pairs with 50 % random outliers). It keeps
+    the fit's handedness: a second set comes from the same camera.
     """
     rej = result.rejected
     need = model.min_pairs + 1
     n_in = int(result.inliers.sum())
-    if rej.size < max(need, n_in // 2):
+    smallest = max(need, math.ceil(n_in / 2))  # the smallest set worth a warning
+    if rej.size < smallest:
         return
-    mask = msac(model, src[rej], dst[rej], threshold, mirror, seed)
+    confidence = 0.999
+    bound = iterations_needed(smallest / rej.size, model.min_pairs, confidence, 2000)
+    handedness = result.mirrored if model.handed else mirror
+    mask = msac(model, src[rej], dst[rej], threshold, handedness, seed,
+                max_iter=max(bound, 1), confidence=confidence)
     k = int(mask.sum())
     if k < need or 2 * k < n_in:
         return

@@ -100,7 +100,7 @@ class ProcrustesModel(HandedModel):
 
     def minimal(self, src: FloatArray, dst: FloatArray) -> Hypothesis | None:
         mo = moments(src, dst, None)
-        if mo.spp <= 1e-18 * (1.0 + float(np.abs(mo.pbar).max())) ** 2:
+        if mo.spp <= 1e-18 * (1.0 + max(abs(mo.pbar[0]), abs(mo.pbar[1]))) ** 2:
             return None
         p, _ = self.procrustes(mo)
         if self.known_scale() is None and not p[3] > 0:
