@@ -1,13 +1,20 @@
 """Stage driver benchmark: time per point (move + wait-for-complete + read back).
 
 Runs a 5x5 calibration grid (2 mm pitch, feed 3000 mm/min, settle 0) on the simulated
-GRBL controller in real time (time_scale=1), in-process (sim://) and over a pty, and
-compares the wall time per point with the pure motion time the simulator computed.
-Side by side: our GrblStage (sleeps, listening, until the predicted end of the move, then
-polls ``?`` every 2 ms) against the obvious alternative, a loop that polls ``?`` at a fixed
-interval until the controller says Idle at the target; and GrblStage with a wrong guess of
-the acceleration (the simulator's prediction model is the driver's own, so the first rows
-are its best case).
+GRBL controller in real time (time_scale=1), in-process (sim://), over a pty, and over a
+pty whose output is paced like a 115200-baud UART (a status report takes ~3.9 ms on the
+wire), and compares the wall time per point with the pure motion time the simulator
+computed. Side by side: our GrblStage (sleeps, listening, until the predicted end of the
+move, then polls ``?``, paced to the link: the pause after a report is at least the
+report's own time on the wire) against the obvious alternative, a loop that polls ``?`` at
+a fixed interval until the controller says Idle at the target; GrblStage with a wrong
+guess of the acceleration (the simulator's prediction model is the driver's own, so the
+first rows are its best case); and on the UART, GrblStage waking far too early (3x the
+acceleration, no learning) with paced polls against unpaced 2 ms polls.
+
+Each row is the median of RUNS runs of the 25 points (the spread is the range of the
+runs' mean overheads). "link %" is the share of the wire's time taken by status reports
+at 115200 baud (polls x report length x 10 bits / wall time).
 
     python bench/bench_stage.py
 """
@@ -28,6 +35,8 @@ from drivers.sim import SimController
 
 FEED = 3000.0
 LIMITS = {"x": (0.0, 300.0), "y": (0.0, 200.0), "max_feed": 6000.0}
+RUNS = 5
+BAUD = 115200
 
 
 def grid() -> np.ndarray:
@@ -45,7 +54,8 @@ def serve(kind: str, sim: SimController) -> Iterator[str]:
         finally:
             dsim.unregister("bench")
     else:
-        with dsim.PtyServer(sim) as server:
+        baud = BAUD if kind == "uart" else None
+        with dsim.PtyServer(sim, baudrate=baud) as server:
             assert server.path is not None
             yield server.path
 
@@ -71,6 +81,7 @@ def fixed_poll(interval: float) -> Callable[[GrblStage, float, float], None]:
                 assert line is not None, "no status"
                 r = classify(line)
                 if r.kind == "status":
+                    stage._last_status_line = line
                     break
             st = r.status
             assert st is not None and st.mpos is not None
@@ -80,11 +91,11 @@ def fixed_poll(interval: float) -> Callable[[GrblStage, float, float], None]:
     return run
 
 
-def measure(kind: str, name: str, fn: Callable[[GrblStage, float, float], None],
-            **options: float) -> dict:
+def measure_once(kind: str, fn: Callable[[GrblStage, float, float], None],
+                 **options: float) -> dict:
     sim = SimController(time_scale=1.0, homing=False, axes="XYZ", home={"X": 98.0, "Y": 98.0})
     with serve(kind, sim) as url:
-        stage = GrblStage(url, limits=LIMITS, banner_timeout_s=0.5, **options)
+        stage = GrblStage(url, limits=LIMITS, banner_timeout_s=0.5, baudrate=BAUD, **options)
         with stage:
             stage.move_to(98.0, 98.0, feed=FEED)
             polls0 = stage.stats["status_polls"]
@@ -97,36 +108,56 @@ def measure(kind: str, name: str, fn: Callable[[GrblStage, float, float], None],
                 rx, ry, _ = sim.reported_position
                 assert abs(rx - x) < 0.005 and abs(ry - y) < 0.005
             polls = (stage.stats["status_polls"] - polls0) / len(walls)
+            report_bytes = len(stage._last_status_line) + 2
     over = np.array(walls) - np.array(motions)
+    wall = statistics.mean(walls)
     return {
-        "transport": kind,
-        "driver": name,
-        "wall_ms": 1e3 * statistics.mean(walls),
+        "wall_ms": 1e3 * wall,
         "motion_ms": 1e3 * statistics.mean(motions),
         "over_ms": 1e3 * float(np.mean(over)),
         "over_p95_ms": 1e3 * float(np.percentile(over, 95)),
         "polls": polls,
+        "link": polls * report_bytes * 10 / BAUD / wall,
     }
+
+
+def measure(kind: str, name: str, fn: Callable[[GrblStage, float, float], None],
+            **options: float) -> dict:
+    runs = [measure_once(kind, fn, **options) for _ in range(RUNS)]
+    med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+    overs = [r["over_ms"] for r in runs]
+    return {"transport": kind, "driver": name, **med,
+            "over_lo": min(overs), "over_hi": max(overs)}
 
 
 def main() -> None:
     rows = []
     # a wrong acceleration estimate (the controller really does 1000 mm/s²): predicting
-    # too early costs 2 ms polls, predicting too late costs the lateness
+    # too early costs polls, predicting too late costs the lateness
     rows.append(measure("sim://", "GrblStage, accel guessed 1300", ours, accel_mm_s2=1300.0))
     rows.append(measure("sim://", "GrblStage, accel guessed 700", ours, accel_mm_s2=700.0))
     for kind in ("sim://", "pty"):
-        rows.append(measure(kind, "GrblStage (adaptive, then 2 ms polls)", ours))
+        rows.append(measure(kind, "GrblStage (adaptive, paced polls)", ours))
         rows.append(measure(kind, "fixed 10 ms poll", fixed_poll(0.010)))
         rows.append(measure(kind, "fixed 50 ms poll", fixed_poll(0.050)))
-    hdr = (f"{'transport':<9} {'driver':<37} {'wall/pt ms':>10} {'motion ms':>9} "
-           f"{'overhead ms':>11} {'p95 ms':>7} {'polls/pt':>8}")
-    print(f"5x5 grid, 2 mm pitch, F{FEED:.0f}, accel 1000 mm/s², settle 0, time_scale 1")
+    rows.append(measure("uart", "GrblStage (adaptive, paced polls)", ours))
+    # waking far too early (accel guessed 3x, no learning): the polling phase dominates
+    early = dict(accel_mm_s2=3000.0, adapt_prediction=False)
+    rows.append(measure("uart", "GrblStage, wakes early, paced polls", ours, **early))
+    rows.append(measure("uart", "GrblStage, wakes early, 2 ms polls", ours, **early,
+                        poll_pacing=False))
+    rows.append(measure("uart", "fixed 10 ms poll", fixed_poll(0.010)))
+    hdr = (f"{'transport':<9} {'driver':<36} {'wall/pt ms':>10} {'motion ms':>9} "
+           f"{'overhead ms [range]':>21} {'p95 ms':>7} {'polls/pt':>8} {'link %':>6}")
+    print(f"5x5 grid, 2 mm pitch, F{FEED:.0f}, accel 1000 mm/s², settle 0, time_scale 1; "
+          f"median of {RUNS} runs; uart = pty paced at {BAUD} baud")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
-        print(f"{r['transport']:<9} {r['driver']:<37} {r['wall_ms']:>10.1f} {r['motion_ms']:>9.1f} "
-              f"{r['over_ms']:>11.2f} {r['over_p95_ms']:>7.2f} {r['polls']:>8.1f}")
+        rng = f"{r['over_ms']:.2f} [{r['over_lo']:.2f}-{r['over_hi']:.2f}]"
+        print(f"{r['transport']:<9} {r['driver']:<36} {r['wall_ms']:>10.1f} "
+              f"{r['motion_ms']:>9.1f} {rng:>21} {r['over_p95_ms']:>7.2f} {r['polls']:>8.1f} "
+              f"{100 * r['link']:>6.1f}")
 
 
 if __name__ == "__main__":

@@ -46,11 +46,19 @@ class Cell:
         return None if self.controller is None else tuple(self.controller.true_position)
 
     def accounted_s(self) -> dict[str, float]:
-        """Motion, settle and exposure time accounted so far (wall seconds)."""
-        motion = (float(self.controller.motion_time_s) * self.time_scale
-                  if self.controller is not None else math.nan)
+        """Motion, settle and exposure time accounted so far (wall seconds).
+
+        The motion time is the simulator's own on a simulated cell; on a real stage it is
+        the driver's prediction from the controller's rates and accelerations
+        (``motion_predicted`` = 1), NaN if the driver has none."""
+        if self.controller is not None:
+            motion, predicted = float(self.controller.motion_time_s) * self.time_scale, 0.0
+        else:
+            motion = float(getattr(self.stage, "motion_predicted_s", math.nan))
+            predicted = 1.0
         return {"motion_s": motion, "settle_s": self.moves * self.settle_wall_s,
-                "exposure_s": float(self.camera.exposure_accounted_s)}
+                "exposure_s": float(self.camera.exposure_accounted_s),
+                "motion_predicted": predicted}
 
     def close(self) -> None:
         for fn in reversed(self._closers):
@@ -69,6 +77,10 @@ def _limits(cfg: Config) -> Any:
 @contextlib.contextmanager
 def open_cell(cfg: Config) -> Iterator[Cell]:
     """Open the stage and camera of a configuration (the simulator too, when simulated).
+
+    ``camera.source = "sim"`` with a real stage is a rehearsal: the mark is rendered where
+    the stage reports it is, so a session's motion can be tried on the machine before a
+    camera is fitted.
 
     Raises
     ------
@@ -96,7 +108,7 @@ def open_cell(cfg: Config) -> Iterator[Cell]:
             opts["time_scale"] = time_scale
         stage = open_stage(cfg.stage.driver, url, **opts)  # opened
         closers.append(stage.close)
-        camera = _make_camera(cfg, controller, time_scale)
+        camera = _make_camera(cfg, controller, time_scale, stage)
         camera.open()
         closers.append(camera.close)
         cell = Cell(stage, camera, controller, settle, time_scale, 0, closers)
@@ -146,20 +158,24 @@ def _start_simulator(cfg: Config) -> tuple[Any, str, float, Callable[[], None]]:
     return controller, f"sim://{name}", sim.time_scale, lambda: dsim.unregister(name)
 
 
-def _make_camera(cfg: Config, controller: Any, time_scale: float) -> Camera:
+def _make_camera(cfg: Config, controller: Any, time_scale: float, stage: Any) -> Camera:
     c = cfg.camera
     if c.source == "opencv":
         return OpenCVCamera(c.device, width=c.width, height=c.height, exposure=c.exposure,
                             flush_frames=c.flush_frames, camera_id=cfg.camera_id())
     if c.source == "folder":
         return FolderCamera(cfg.resolve(c.folder), camera_id=cfg.camera_id())
-    assert cfg.sim is not None and controller is not None
+    assert cfg.sim is not None
     s = cfg.sim
     if cfg.mark.id is None:
         raise ConfigError(f"{cfg.path}: `mark.id`: the simulated camera needs the id of the "
                           "mark it renders")
+    # simulated stage: render where it really is; a real stage (a rehearsal of the motion
+    # before a camera is fitted): where it reports it is
+    pose = ((lambda: controller.true_position) if controller is not None
+            else (lambda: stage.position().as_tuple()))
     return SimCamera(
-        lambda: controller.true_position, truth=truth_transform(cfg), mode=cfg.mount.mode,
+        pose, truth=truth_transform(cfg), mode=cfg.mount.mode,
         family=cfg.mark.family, tag_id=cfg.mark.id, size_mm=cfg.mark.size_mm,
         size_wh=(s.width, s.height), mark_offset=s.mark_offset_mm,
         fixed_mark_xy=cfg.mount.fixed_mark_xy, mark_theta_deg=s.mark_theta_deg,

@@ -599,11 +599,13 @@ def _cross_check(ctx: _Ctx, cfg: Config) -> None:
     if cfg.camera.intrinsics and not cfg.resolve(cfg.camera.intrinsics).is_file():
         raise ctx.fail("camera.intrinsics", f"file {cfg.resolve(cfg.camera.intrinsics)} does "
                        "not exist")
-    if cfg.stage.port.startswith("sim://") != (cfg.camera.source == "sim"):
-        raise ctx.fail("camera.source", "the simulated camera and the simulated stage go "
-                       "together: use camera.source = \"sim\" exactly when stage.port is "
-                       f"sim://NAME (got source {cfg.camera.source!r}, port "
-                       f"{cfg.stage.port!r})")
+    if cfg.is_simulated and cfg.camera.source != "sim":
+        raise ctx.fail("camera.source", "a simulated stage (stage.port sim://NAME) moves "
+                       "no real mark: expected camera.source = \"sim\" (got "
+                       f"{cfg.camera.source!r})")
+    if cfg.camera.source == "sim" and cfg.sim is None:  # (also a rehearsal on a real stage)
+        raise ctx.fail("sim", "camera.source = \"sim\" renders the mark from a [sim] table "
+                       "with [sim.truth]")
     if cfg.is_simulated:
         if cfg.sim is None:
             raise ctx.fail("sim", "a simulated cell (stage.port sim://...) needs a [sim] "

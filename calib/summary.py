@@ -79,13 +79,25 @@ def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: 
     for w in d["warnings"]:
         console.print(f"[yellow]warning:[/] {w}")
     if timing:
-        console.print(
-            f"acquisition {timing['wall_s']:.2f} s for motion {timing['motion_s']:.2f} s + "
-            f"settle {timing['settle_s']:.2f} s + exposure {timing['exposure_s']:.2f} s "
-            f"(ratio {timing['ratio']:.3f})"
-        )
+        console.print(_timing_line(timing))
     if backup is not None:
         console.print(f"previous calibration kept as [cyan]{backup}[/]")
     verdict = "[bold red]FAILED[/]" if sol.failed else "[bold green]OK[/]"
     where = f"wrote [cyan]{path}[/]" if path is not None else "not written (use --out FILE)"
     console.print(f"{verdict}: {where}")
+
+
+def _timing_line(timing: dict[str, float]) -> str:
+    """``acquisition W s for motion M s + settle + exposure (ratio R)``; on a real stage the
+    motion time is the driver's prediction (said so), and an unknown one is not printed."""
+    motion = timing.get("motion_s", math.nan)
+    parts = []
+    if math.isfinite(motion):
+        label = " (predicted)" if timing.get("motion_predicted") else ""
+        parts.append(f"motion {motion:.2f} s{label}")
+    parts += [f"settle {timing['settle_s']:.2f} s", f"exposure {timing['exposure_s']:.2f} s"]
+    line = f"acquisition {timing['wall_s']:.2f} s for " + " + ".join(parts)
+    ratio = timing.get("ratio", math.nan)
+    if math.isfinite(motion) and math.isfinite(ratio):
+        line += f" (ratio {ratio:.3f})"
+    return line

@@ -244,6 +244,8 @@ class GcodeStage(SerialStage):
         self._commanded: Position | None = None
         self._needs_home: str | None = None
         self._pending: tuple[str, float, Position] | None = None
+        #: Sum of the predicted durations of the moves sent (wall seconds).
+        self.motion_predicted_s = 0.0
 
     # ------------------------------------------------------------------ lifecycle
     def _startup(self) -> None:
@@ -380,7 +382,9 @@ class GcodeStage(SerialStage):
             raise StageResetError(f"{self.url}: {self._needs_home}; call home() first")
 
     def _queue_move(self, line: str, start: Position, target: Position, feed: float) -> None:
-        self._pending = (line, self.predict_move_s(start, target, feed) * self.time_scale, target)
+        predicted = self.predict_move_s(start, target, feed) * self.time_scale
+        self._pending = (line, predicted, target)
+        self.motion_predicted_s += predicted
 
     def _wait_complete(self, timeout: float | None = None) -> Position:
         if self._pending is None:

@@ -251,6 +251,8 @@ class GrblStage(SerialStage):
         self._commanded: Position | None = None
         self._motion: tuple[str, float, float, Position] | None = None
         self._unanswered: str | None = None  # a line sent whose ok/error has not come yet
+        #: Sum of the predicted durations of the moves sent (wall seconds).
+        self.motion_predicted_s = 0.0
         self.arrival_tolerance_mm = self.tolerance_mm
 
     # ------------------------------------------------------------------ lifecycle
@@ -660,6 +662,7 @@ class GrblStage(SerialStage):
             _, t_prev, p_prev, _ = self._motion
             t_start = max(t_start, t_prev + p_prev * self.time_scale)
         self._motion = (line, t_start, predicted, target)
+        self.motion_predicted_s += predicted * self.time_scale
 
     def _arrived(self, st: StatusReport, pos: Position, target: Position) -> bool:
         return st.state == "Idle" and pos.distance_to(target) <= self.arrival_tolerance_mm

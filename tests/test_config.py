@@ -96,8 +96,10 @@ def test_config_hash_changes_with_the_text() -> None:
         (("size_mm = 5.0\n", ""), "mark.size_mm", "missing required key"),
         (('port = "/dev/ttyUSB0"', 'port = "/dev/ttyUSB0"\nfeed_mm_min = 9000.0'),
          "stage.feed_mm_min", "max_feed_mm_min"),
-        (('source = "opencv"', 'source = "sim"'), "camera.source", "go together"),
-        (('port = "/dev/ttyUSB0"', 'port = "sim://x"'), "camera.source", "go together"),
+        # (the simulated camera on a real stage is a rehearsal: it needs the [sim] table)
+        (('source = "opencv"', 'source = "sim"'), "sim", "renders the mark from a [sim] table"),
+        (('port = "/dev/ttyUSB0"', 'port = "sim://x"'), "camera.source",
+         'a simulated stage (stage.port sim://NAME) moves no real mark'),
     ],
 )
 def test_invalid_value_names_file_key_and_expectation(

@@ -5,14 +5,20 @@ sticky errors, paced polls, command hygiene. In-process and over a pty."""
 from __future__ import annotations
 
 import contextlib
+import os
 import re
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
-from stagekit import TIME_SCALE, Rig, attach, sent_bytes
+import serial
+from stagekit import LIMITS, TIME_SCALE, Rig, attach, sent_bytes
 
+import drivers.sim as dsim
 from drivers.errors import (
     CommandError,
     InvalidCommandError,
@@ -23,6 +29,7 @@ from drivers.errors import (
     StageWarning,
 )
 from drivers.gcode import GcodeStage
+from drivers.grbl import GrblStage
 from drivers.grbl_protocol import classify, parse_status
 from drivers.sim import SimController
 from drivers.sim.marlin import MarlinSim
@@ -309,3 +316,64 @@ def test_a_position_outside_the_limits_at_open_is_warned_about(kind: str) -> Non
             stage = rig.stage(limits=limits)
             stage.open()
         stage.close()
+
+
+# ---------------------------------------------------------------- 6: polls and the wire
+def test_the_simulated_uart_takes_a_report_s_time_on_the_wire() -> None:
+    sim = SimController(time_scale=1.0, homing=False)
+    with dsim.PtyServer(sim, baudrate=9600, reset_on_open=False) as server:
+        port = serial.Serial(server.path, timeout=1.0)
+        time.sleep(0.1)  # (the banner of connect() has gone through)
+        port.reset_input_buffer()
+        t0 = time.monotonic()
+        port.write(b"?")
+        line = port.read_until(b"\n")
+        elapsed = time.monotonic() - t0
+        port.close()
+    assert line.startswith(b"<Idle|")
+    assert elapsed >= 0.95 * len(line) * 10 / 9600  # 8N1: 10 bits a byte
+
+
+def test_status_polls_are_paced_to_the_link() -> None:
+    # the prediction says 'already there' (huge rate and acceleration), so the driver polls
+    # through the whole 0.5 s move; at 9600 baud a report takes ~50 ms on the wire and a
+    # paced poll waits as long again: at most one poll per two report times
+    sim = SimController(time_scale=1.0, homing=False)
+    with dsim.PtyServer(sim, baudrate=9600) as server:
+        with GrblStage(server.path, limits=LIMITS, baudrate=9600, banner_timeout_s=1.0,
+                       max_rate_mm_min=1e9, accel_mm_s2=1e9, adapt_prediction=False,
+                       status_timeout_s=0.5) as stage:
+            stage.move_to(5.0, 0.0, feed=600, wait=False)
+            polls = stage.stats["status_polls"]
+            t0 = time.monotonic()
+            stage.wait_until_complete()
+            elapsed = time.monotonic() - t0
+            polls = stage.stats["status_polls"] - polls
+            wire = (len(stage._last_status_line) + 2) * 10 / 9600
+            assert stage._poll_gap() == pytest.approx(wire)
+    assert polls <= elapsed / (2 * wire) + 2, (polls, elapsed, wire)
+
+
+# -------------------------------------------- 7: the hardware suite on stock firmware
+def test_the_real_port_suite_runs_on_a_stock_controller() -> None:
+    # stock GRBL: $22=0 (no homing), no θ axis, machine coordinates <= 0; the suite is
+    # pointed at a 20 mm square below the origin and reads $22 to skip homing
+    root = Path(__file__).resolve().parent.parent
+    sim = SimController(time_scale=0.1, homing=False, axes="XYZ",
+                        travel={"X": (-300.0, 0.0), "Y": (-300.0, 0.0)})
+    with dsim.PtyServer(sim) as server:
+        proc = subprocess.run(
+            [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+             str(root / "tests" / "test_drivers.py"), "--stage-port", server.path,
+             "--stage-workspace=-20,-20", "-k",
+             "move_reads_back or outside_limits_is_refused or theta_move_is_refused "
+             "or wait_false or queued_without_waiting",
+             "-W", "error::drivers.errors.StageWarning"],
+            capture_output=True, text=True, timeout=120, cwd=root,
+            env={**os.environ, "PYTHONPATH": str(root / "tests")},
+        )
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, out
+    assert re.search(r"\b5 passed\b", out), out
+    assert "$H" not in sim.received_lines
+    assert any(line.startswith("G1 X-") for line in sim.received_lines)

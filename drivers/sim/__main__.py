@@ -53,18 +53,23 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="wall seconds per simulated second (default 1: real time)")
     p.add_argument("--axes", default="XYZA", help="axis letters (default XYZA)")
     p.add_argument("--no-homing", action="store_true", help="$22=0: power up unlocked")
+    p.add_argument("--baud", type=int, default=None, metavar="N",
+                   help="--pty: pace the controller's output like a UART at N baud (8N1)")
+    p.add_argument("--startup-block", action="append", default=[], metavar="LINE",
+                   help="a $N0/$N1 startup block run after every reset (repeatable, max 2)")
     p.add_argument("--fault", action="append", type=_fault, default=[],
                    metavar="NAME=VALUE", help="switch a fault on (repeatable)")
     args = p.parse_args(argv)
     faults = Faults(**dict(args.fault))
     ctrl = SimController(axes=args.axes, homing=not args.no_homing,
-                         time_scale=args.time_scale, faults=faults)
+                         time_scale=args.time_scale, faults=faults,
+                         startup_blocks=args.startup_block)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     from drivers.sim.pty import PtyServer
     from drivers.sim.tcp import TcpServer
 
-    server = PtyServer(ctrl) if args.pty else TcpServer(ctrl, port=args.tcp)
+    server = PtyServer(ctrl, baudrate=args.baud) if args.pty else TcpServer(ctrl, port=args.tcp)
     with server:
         print(server.path if isinstance(server, PtyServer) else server.url, flush=True)
         try:
