@@ -30,6 +30,7 @@ from drivers.base import Limits, Position, SerialStage
 from drivers.errors import (
     CommandError,
     LimitError,
+    ProtocolError,
     StageAlarmError,
     StageConfigError,
     StageDisconnectedError,
@@ -37,6 +38,7 @@ from drivers.errors import (
     StageResetError,
     StageTimeoutError,
 )
+from drivers.grbl_protocol import MAX_ABS
 from drivers.motion import move_profile
 from drivers.transport import LineTransport
 
@@ -184,6 +186,9 @@ class GcodeStage(SerialStage):
         Wall-clock limits; every timeout raises :class:`StageTimeoutError` naming the command.
     move_timeout_factor, move_timeout_margin_s : float
         The wait command times out after ``factor * predicted + margin`` seconds.
+    max_move_s : float
+        Longest wall time a move may take: one predicted longer is refused before sending
+        (:class:`LimitError`), and no wait lasts longer.
     time_scale : float
         Multiplies predicted move times (for a simulator running faster than real time).
     """
@@ -207,6 +212,7 @@ class GcodeStage(SerialStage):
         move_timeout_factor: float = 2.0,
         move_timeout_margin_s: float = 1.0,
         time_scale: float = 1.0,
+        max_move_s: float = 120.0,
     ) -> None:
         self.limits = Limits.from_mapping(limits)
         self.url = url
@@ -224,7 +230,7 @@ class GcodeStage(SerialStage):
                         ("accel_mm_s2", accel_mm_s2), ("command_timeout_s", command_timeout_s),
                         ("home_timeout_s", home_timeout_s),
                         ("move_timeout_factor", move_timeout_factor),
-                        ("time_scale", time_scale)):
+                        ("time_scale", time_scale), ("max_move_s", max_move_s)):
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise StageConfigError(f"GcodeStage option {name} must be > 0, got {v!r}")
         self.settle_s = float(settle_s)
@@ -238,6 +244,7 @@ class GcodeStage(SerialStage):
         self.move_timeout_factor = float(move_timeout_factor)
         self.move_timeout_margin_s = float(move_timeout_margin_s)
         self.time_scale = float(time_scale)
+        self.max_move_s = float(max_move_s)
         self.transport = LineTransport(url, baudrate=baudrate)
         self.messages: collections.deque[str] = collections.deque(maxlen=50)
         self.stats: dict[str, int] = collections.Counter()
@@ -339,9 +346,12 @@ class GcodeStage(SerialStage):
                         f"{self.url}: no {self.theta_axis} axis in the reply to {query!r} "
                         f"({text!r}) but limits.theta is set"
                     )
-                return Position(float(m.group("x")), float(m.group("y")), theta)
-        from drivers.errors import ProtocolError
-
+                pos = Position(float(m.group("x")), float(m.group("y")), theta)
+                values = [pos.x, pos.y] + ([theta] if theta is not None else [])
+                if not all(abs(v) < MAX_ABS for v in values):  # (inf is not < MAX_ABS)
+                    raise ProtocolError(f"{self.url}: implausible position in the reply to "
+                                        f"{query!r}: {text!r}")
+                return pos
         raise ProtocolError(
             f"{self.url}: no position matching the dialect's position_pattern in the reply to "
             f"{query!r}: {list(lines)!r}"
@@ -383,6 +393,10 @@ class GcodeStage(SerialStage):
 
     def _queue_move(self, line: str, start: Position, target: Position, feed: float) -> None:
         predicted = self.predict_move_s(start, target, feed) * self.time_scale
+        if not predicted <= self.max_move_s:  # (NaN too)
+            raise LimitError(f"{self.url}: move {line!r} from {start} is predicted to take "
+                             f"{predicted:.4g} s, more than max_move_s={self.max_move_s:g} s; "
+                             "nothing was sent")
         self._pending = (line, predicted, target)
         self.motion_predicted_s += predicted
 
@@ -391,7 +405,8 @@ class GcodeStage(SerialStage):
             return self.position()
         line, predicted, target = self._pending
         limit = (timeout if timeout is not None
-                 else predicted * self.move_timeout_factor + self.move_timeout_margin_s)
+                 else min(predicted * self.move_timeout_factor,
+                          self.max_move_s) + self.move_timeout_margin_s)
         try:
             self._command(self.dialect.wait_command, timeout=limit)
         except StageTimeoutError as exc:
@@ -406,6 +421,9 @@ class GcodeStage(SerialStage):
         if self.settle_s > 0:
             time.sleep(self.settle_s)
             pos = self.position()
+            if pos.distance_to(target) > self.tolerance_mm:
+                raise ProtocolError(f"{self.url}: after {line!r} had arrived and settled the "
+                                    f"controller reports {pos}, not the target {target}")
         self._pending = None
         return pos
 

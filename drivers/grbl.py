@@ -129,7 +129,8 @@ class GrblStage(SerialStage):
     poll_pacing : bool
         Pace the polls to the link: the pause after a status report is at least the time
         the report took on the wire at ``baudrate`` (so status traffic fills at most half
-        of a serial line; at 115200 baud a 45-character report takes 3.9 ms).
+        of a serial line; at 115200 baud a 45-character report takes 3.9 ms). Not on
+        ``sim://`` and ``loop://``, which have no wire.
     max_move_s : float
         Longest wall time a single move may take. A move whose predicted duration (from the
         controller's ``$11x``/``$12x``) exceeds it is refused before anything is sent
@@ -672,7 +673,7 @@ class GrblStage(SerialStage):
         least the time the last report took on the wire (so polls fill at most half the
         link)."""
         gap = self.poll_interval_s
-        if self.poll_pacing and self.last_status is not None:
+        if self.poll_pacing and self.last_status is not None and self.transport.has_wire:
             n = len(self._last_status_line) + 2  # (CR LF)
             gap = max(gap, n * 10.0 / self.transport.baudrate)
         return gap

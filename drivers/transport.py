@@ -254,6 +254,11 @@ class LineTransport:
         return len(self._buf) - (self._buf.rfind(b"\n") + 1)
 
     @property
+    def has_wire(self) -> bool:
+        """False for links without a serial line behind them (``sim://``, ``loop://``)."""
+        return not self.url.lower().startswith(("sim://", "loop://"))
+
+    @property
     def line_time_s(self) -> float:
         """How long the rest of a line may take to arrive: 128 characters at the baud
         rate plus 50 ms of latency (USB, pty, network)."""

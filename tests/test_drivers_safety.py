@@ -377,3 +377,24 @@ def test_the_real_port_suite_runs_on_a_stock_controller() -> None:
     assert re.search(r"\b5 passed\b", out), out
     assert "$H" not in sim.received_lines
     assert any(line.startswith("G1 X-") for line in sim.received_lines)
+
+
+def test_the_gcode_driver_refuses_an_overflowing_position() -> None:
+    sim = MarlinSim(time_scale=TIME_SCALE)
+    real_emit = sim._emit
+    glitch = [False]
+
+    def emit(text: str, k: str = "other") -> None:
+        if glitch[0] and text.startswith("X:"):
+            text = re.sub(r"^X:\S+", "X:" + "9" * 400, text)  # float(): inf
+        real_emit(text, k)
+
+    sim._emit = emit  # type: ignore[method-assign]
+    with serve("inproc", sim) as rig:
+        with GcodeStage(rig.url, limits=WIDE, time_scale=TIME_SCALE, banner_timeout_s=0.3,
+                        command_timeout_s=0.5, settle_s=0.01) as stage:
+            assert stage.move_to(5.0, 5.0).x == pytest.approx(5.0, abs=0.01)
+            glitch[0] = True
+            with pytest.raises(ProtocolError, match=r"implausible position in the reply to "
+                                                    r"'M114': 'X:9999"):
+                stage.position()
