@@ -55,8 +55,9 @@ class RunningFit:
 class View:
     """Live progress with rich (no-op without a console)."""
 
-    def __init__(self, console: Any, total: int) -> None:
+    def __init__(self, console: Any, total: int, *, title: str = "calib session") -> None:
         self.console = console
+        self.title = title
         self.total = total
         self.progress: Any = None
         self.task: Any = None
@@ -74,7 +75,7 @@ class View:
         )
 
         verb = "resuming" if resumed else "recording"
-        self.console.print(f"[bold]calib session[/] {verb} into [cyan]{folder}[/]")
+        self.console.print(f"[bold]{self.title}[/] {verb} into [cyan]{folder}[/]")
         self.progress = Progress(
             TextColumn("[progress.description]{task.description}"), BarColumn(),
             MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("{task.fields[info]}"),

@@ -18,6 +18,7 @@ __all__ = ["main", "build_parser"]
 #: Subcommand modules, in the order ``calib --help`` lists them.
 COMMANDS: tuple[str, ...] = (
     "session",
+    "cell",
     "recalibrate",
     "fit",
     "detect",

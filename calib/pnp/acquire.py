@@ -1,0 +1,399 @@
+"""``calib cell``: every step of a cell calibration in one crash-safe, resumable recording.
+
+The folder is a :mod:`calib.recording` session folder (``session.json`` with
+``procedure = "calib cell"`` and the plan of :func:`calib.pnp.plan.plan_cell`,
+``config.toml``, ``images/``, ``points/``, ``poses.csv``); every point is committed as
+it is taken (an action such as ``pick`` is a point without frames). A step that must
+see its mark and does not (the slide was not picked, the placed slide is out of the
+head camera's view, no nozzle tip) stops the run with an error naming the step and
+what to check, after committing the point: nothing recorded is lost, and
+``--resume`` retakes that point (the failed record and its images move to
+``points/failed/`` and ``images/failed/``) and continues. A simulated cell keeps its
+world (what lies where, what the nozzle holds) in ``sim_world.json``, so a resumed
+simulation continues from the same physical state, as a real cell would.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calib.errors import CalibError, ConfigError, RecordingError
+from calib.plan import PlannedPoint
+from calib.pnp.plan import STEPS, plan_cell
+from calib.recording import PointRecord, Recording, atomic_write_json, now_iso
+
+__all__ = ["CellStepError", "CellRunResult", "PointDone", "run_cell", "observations_from"]
+
+#: Steps whose every point must see its mark (a miss stops the run).
+_MUST_SEE = ("theta", "slip", "look", "tip")
+
+
+class CellStepError(CalibError):
+    """A step of ``calib cell`` failed (the message names the step and what to check)."""
+
+
+_HINTS = {
+    "down": "the slide lies at slide.park_xy, the head camera's light and focus",
+    "up": "the nozzle picked the slide (slide.park_xy + slide.grip_mm against "
+          "nozzle.nominal_offset_mm; the vacuum), and bottom_camera.head_xy",
+    "theta": "the slide is still on the nozzle (vacuum), and that the mark's circle "
+             "(slide.grip_mm from the axis) fits the bottom camera's view: the θ axis is "
+             "where bottom_camera.head_xy + nozzle.nominal_offset_mm put it only if both "
+             "are right to a few mm",
+    "slip": "the vacuum and the nozzle tip: the slide moved on the nozzle",
+    "look": "nozzle.nominal_offset_mm: the head camera cannot see the placed slide where the "
+            "nominal offset puts it (the true offset may be larger than about half the "
+            "head camera's field), or the slide was not put down",
+    "tip": "the nozzle tip is visible from below (lit background, nothing carried) and "
+           "steps.tip_diameter_mm",
+}
+
+
+@dataclass
+class PointDone:
+    """What a hook sees after each committed point (tests inject faults here)."""
+
+    record: PointRecord
+    done: int
+    total: int
+    cell: Any
+    recording: Recording
+
+
+@dataclass
+class CellRunResult:
+    folder: Path
+    solution: Any
+    calibration_path: Path
+    data: dict[str, Any]
+
+
+def new_cell_folder(cfg: Any) -> Path:
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    return Path(cfg.output.folder) / f"{cfg.cell.name}-{stamp}"
+
+
+def _meta(cfg: Any) -> dict[str, Any]:
+    return {"procedure": "calib cell",
+            "cell": {"name": cfg.cell.name, "config_sha256": cfg.sha256,
+                     "config_file": str(cfg.path) if cfg.path else None},
+            "mark": {"family": cfg.slide.family, "id": cfg.slide.id,
+                     "size_mm": cfg.slide.size_mm}}
+
+
+def _pos(p: Any) -> dict[str, float | None]:
+    if p is None:
+        return {"x": None, "y": None, "theta": None}
+    if isinstance(p, tuple | list):
+        x, y, th = (list(p) + [None])[:3]
+    else:
+        x, y, th = p.x, p.y, getattr(p, "theta", None)
+    return {"x": float(x), "y": float(y), "theta": None if th is None else float(th)}
+
+
+def _failed_points(recording: Recording) -> list[int]:
+    f = recording.folder / "failed_points.json"
+    if not f.exists():
+        return []
+    try:
+        return [int(i) for i in json.loads(f.read_text(encoding="utf-8"))]
+    except (ValueError, TypeError, OSError) as exc:
+        raise RecordingError(f"{f}: unreadable ({exc})") from None
+
+
+def _retire_failed(recording: Recording) -> list[int]:
+    """Move the records (and images) of failed points aside so that they are retaken."""
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S")
+    out = []
+    for idx in _failed_points(recording):
+        r = recording.records.pop(idx, None)
+        if r is None:
+            continue
+        (recording.points_dir / "failed").mkdir(exist_ok=True)
+        (recording.images_dir / "failed").mkdir(exist_ok=True)
+        src = recording.points_dir / f"p{idx:04d}.json"
+        if src.exists():
+            src.replace(recording.points_dir / "failed" / f"p{idx:04d}-{stamp}.json")
+        for f in r.frames:
+            p = recording.folder / f.image
+            if p.exists():
+                p.replace(recording.images_dir / "failed" / f"{stamp}-{p.name}")
+        out.append(idx)
+    (recording.folder / "failed_points.json").unlink(missing_ok=True)
+    return out
+
+
+def _flag_failed(recording: Recording, idx: int) -> None:
+    atomic_write_json(recording.folder / "failed_points.json",
+                      sorted({*_failed_points(recording), idx}))
+
+
+class _Running:
+    """The running similarity fit of a camera step (for the live view)."""
+
+    def __init__(self) -> None:
+        self.pts: dict[str, tuple[list[Any], list[Any]]] = {}
+
+    def add(self, r: PointRecord) -> tuple[float | None, float | None]:
+        from calib.fit import fit
+
+        if r.kind not in ("down", "up") or not r.ok:
+            return None, None
+        uv, xy = self.pts.setdefault(r.kind, ([], []))
+        s = np.array([r.readback["x"], r.readback["y"]], float)
+        uv.append(np.asarray(r.center, float))
+        xy.append(-s if r.kind == "down" else s)
+        if len(uv) < 5:
+            return None, None
+        try:
+            res = fit(np.array(uv), np.array(xy), "similarity", ransac=0.05)
+        except CalibError:
+            return None, None
+        out = float(res.residual_norms[-1]) if not res.inliers[-1] else None
+        return float(res.rms), out
+
+
+def _slip_check(recording: Recording, r: PointRecord, cfg: Any) -> float | None:
+    """Shift of the slide on the nozzle: the slip point against the first ``up`` point."""
+    from calib.fit import fit
+
+    ups = [x for x in sorted(recording.records.values(), key=lambda x: x.index)
+           if x.kind == "up" and x.ok]
+    if len(ups) < 3 or not r.ok:
+        return None
+    ref = next((x for x in ups if abs(x.commanded["x"] - r.commanded["x"]) < 1e-9
+                and abs(x.commanded["y"] - r.commanded["y"]) < 1e-9), None)
+    if ref is None:
+        return None
+    res = fit(np.array([x.center for x in ups]),
+              np.array([[x.readback["x"], x.readback["y"]] for x in ups]), "similarity")
+    t = res.transform
+    d = (t.apply(np.asarray(r.center)) - np.array([r.readback["x"], r.readback["y"]])) - (
+        t.apply(np.asarray(ref.center)) - np.array([ref.readback["x"], ref.readback["y"]]))
+    return float(np.linalg.norm(d))
+
+
+def _process(cfg: Any, cell: Any, recording: Recording, p: PlannedPoint, readback: Any,
+             true: Any) -> PointRecord:
+    from calib.pnp.observe import detect_mark_frames, detect_tip_frames, settings_for
+
+    which = STEPS.get(p.kind)
+    stamp = now_iso()
+    if which is None:  # an action: pick or place
+        cell.vacuum(p.kind == "pick")
+        rec = PointRecord(p.index, p.kind, {"x": p.x, "y": p.y, "theta": p.theta},
+                          _pos(readback), [], None if true is None else _pos(true), None, None,
+                          0, stamp)
+        recording.commit_point(rec)
+        return rec
+    cam_cfg = cfg.head_camera if which == "head" else cfg.bottom_camera
+    images = cell.camera(which).capture(cam_cfg.frames_per_point, tag=p.index)
+    names = recording.write_images(p.index, images)
+    if p.kind == "tip":
+        scale = _nominal_scale(cfg, "bottom")
+        frames, c, s = detect_tip_frames(images, names, cfg.steps.tip_diameter_mm / scale)
+    else:
+        frames, c, s = detect_mark_frames(images, names, settings_for(cfg),
+                                          flip=which == "bottom" and cam_cfg.flip)
+    rec = PointRecord(p.index, p.kind, {"x": p.x, "y": p.y, "theta": p.theta}, _pos(readback),
+                      frames, None if true is None else _pos(true), c, s,
+                      sum(1 for f in frames if f.ok), stamp)
+    recording.commit_point(rec)
+    return rec
+
+
+def _nominal_scale(cfg: Any, which: str) -> float:
+    """mm/px to expect (the simulator's truth; a real cell would configure it)."""
+    if cfg.sim is not None:
+        return float((cfg.sim.bottom_camera if which == "bottom" else cfg.sim.head_camera).scale)
+    return 0.02
+
+
+def _check_point(cfg: Any, recording: Recording, r: PointRecord) -> None:
+    """Raise a :class:`CellStepError` when the point shows that its step failed."""
+    if r.kind in _MUST_SEE and not r.ok:
+        errs = "; ".join(f.error or "" for f in r.frames if not f.ok)[:200]
+        _flag_failed(recording, r.index)
+        raise CellStepError(f"step {r.kind!r} (point {r.index}, head at ({r.commanded['x']:.3f}, "
+                            f"{r.commanded['y']:.3f}) θ {r.commanded['theta']:+.1f}°): "
+                            f"{'nozzle tip' if r.kind == 'tip' else 'mark'} not found ({errs}); "
+                            f"check {_HINTS[r.kind]}. The point is recorded; fix the cause and "
+                            "continue with --resume")
+    if r.kind == "slip":
+        shift = _slip_check(recording, r, cfg)
+        if shift is not None and shift > cfg.tolerances.slip_mm:
+            _flag_failed(recording, r.index)
+            raise CellStepError(
+                f"step 'slip' (point {r.index}): the slide moved {shift * 1000:.1f} µm on the "
+                f"nozzle since the first 'up' point (tolerance {cfg.tolerances.slip_mm * 1000:.1f}"
+                f" µm): check {_HINTS['slip']}. The carry's data are inconsistent: start a new "
+                "`calib cell` run (this folder keeps everything recorded)")
+    plan_kinds = [p.kind for p in recording.plan]
+    if r.kind in ("down", "up") and r.index == max(i for i, k in enumerate(plan_kinds)
+                                                   if k == r.kind):
+        n = [x for x in recording.records.values() if x.kind == r.kind]
+        ok = sum(1 for x in n if x.ok)
+        if ok < max(3, plan_kinds.count(r.kind) // 2):
+            raise CellStepError(f"step {r.kind!r}: the mark was found at only {ok} of "
+                                f"{plan_kinds.count(r.kind)} points; check {_HINTS[r.kind]}")
+
+
+def _load_cfg(folder: Path, given: Any) -> Any:
+    from calib.pnp.config import parse_pnp_config
+
+    text = (folder / "config.toml").read_text(encoding="utf-8")
+    cfg = parse_pnp_config(text, path=folder / "config.toml")
+    if given is not None and given.sha256 != cfg.sha256:
+        raise ConfigError(f"{folder}: recorded with another configuration; resume it without "
+                          "--config (or with the same file)")
+    return cfg
+
+
+def run_cell(cfg: Any = None, *, out: str | Path | None = None,
+             resume: str | Path | None = None, console: Any = None, quiet: bool = False,
+             on_point: Callable[[PointDone], None] | None = None) -> CellRunResult:
+    """Run (or resume) a cell calibration and write ``cell_calibration.json``.
+
+    Parameters
+    ----------
+    cfg : PnpConfig, path or None
+        Default ``configs/pnp_sim.toml``; with ``resume`` the recorded one.
+    out, resume : path, optional
+        A new (or empty) folder; or an interrupted run to continue.
+    on_point : callable, optional
+        Called after each committed point (tests inject faults through it).
+
+    Raises
+    ------
+    CellStepError
+        A step failed (the run is marked ``interrupted``; resume it).
+    ConfigError, RecordingError, drivers.errors.StageError
+    """
+    from calib.live import View
+    from calib.pnp.config import default_pnp_config_path, load_pnp_config
+
+    if isinstance(cfg, str | Path):
+        cfg = load_pnp_config(cfg)
+    if resume is not None:
+        folder = Path(resume)
+        recording = Recording.open(folder)
+        if recording.meta.get("procedure") != "calib cell":
+            raise RecordingError(f"{folder}: not a `calib cell` recording")
+        cfg = _load_cfg(folder, cfg)
+        _retire_failed(recording)
+    else:
+        if cfg is None:
+            cfg = load_pnp_config(default_pnp_config_path())
+        folder = Path(out) if out is not None else new_cell_folder(cfg)
+        recording = Recording.create(folder, config_text=cfg.text, plan=plan_cell(cfg),
+                                     meta=_meta(cfg))
+    if console is None and not quiet:
+        from rich.console import Console
+
+        console = Console(stderr=True)
+    view = View(console if not quiet else None, len(recording.plan), title="calib cell")
+    pending = recording.pending()
+    if pending:
+        _acquire(cfg, recording, pending, view, on_point, resumed=resume is not None)
+    from calib.pnp.result import solve_recording, write_result
+
+    solution, data = solve_recording(cfg, recording)
+    path = write_result(folder, data)
+    recording.set_status("complete")
+    if console is not None and not quiet:
+        from calib.pnp.result import print_summary
+
+        print_summary(console, data, path)
+    return CellRunResult(folder, solution, path, data)
+
+
+def _acquire(cfg: Any, recording: Recording, pending: list[PlannedPoint], view: Any,
+             on_point: Callable[[PointDone], None] | None, *, resumed: bool) -> None:
+    from calib.pnp.simcell import make_world, open_pnp_cell
+
+    world = make_world(cfg)
+    state = recording.folder / "sim_world.json"
+    if state.exists():
+        world.load_state(json.loads(state.read_text(encoding="utf-8")))
+    world.listeners.append(lambda w: atomic_write_json(state, w.to_dict()))
+    running = _Running()
+    for r in sorted(recording.records.values(), key=lambda r: r.index):
+        running.add(r)
+    done_ok = False
+    try:
+        with open_pnp_cell(cfg, world=world) as cell:
+            if cfg.stage.home:
+                cell.stage.home()
+            view.start(len(recording.records), resumed=resumed, folder=recording.folder)
+            for p in pending:
+                view.moving(p)
+                readback = cell.stage.move_to(p.x, p.y, p.theta, feed=cfg.stage.feed_mm_min)
+                cell.moves += 1
+                rec = _process(cfg, cell, recording, p, readback, cell.true_position())
+                rms, outlier = running.add(rec)
+                if STEPS.get(p.kind) is not None:
+                    view.point_done(rec, rms, outlier, len(recording.records))
+                _check_point(cfg, recording, rec)
+                if on_point is not None:
+                    on_point(PointDone(rec, len(recording.records), len(recording.plan), cell,
+                                       recording))
+        done_ok = True
+    finally:
+        view.stop()
+        if not done_ok:
+            with contextlib.suppress(Exception):
+                recording.set_status("interrupted")
+
+
+def observations_from(recording: Recording, cfg: Any) -> Any:
+    """The solver's observations from a recording's records (points without marks left out)."""
+    from calib.pnp.solve import CellObservations
+
+    recs = sorted(recording.records.values(), key=lambda r: r.index)
+
+    def take(kind: str) -> list[PointRecord]:
+        return [r for r in recs if r.kind == kind and r.ok]
+
+    def uv(rs: list[PointRecord]) -> np.ndarray:
+        return np.array([r.center for r in rs], float).reshape(-1, 2)
+
+    def xy(rs: list[PointRecord]) -> np.ndarray:
+        return np.array([[r.readback["x"], r.readback["y"]] for r in rs], float).reshape(-1, 2)
+
+    def th(rs: list[PointRecord]) -> np.ndarray:
+        return np.array([r.readback["theta"] if r.readback["theta"] is not None
+                         else r.commanded["theta"] for r in rs], float)
+
+    def one(kind: str) -> PointRecord:
+        r = next((r for r in recs if r.kind == kind), None)
+        if r is None:
+            raise CellStepError(f"step {kind!r} was not recorded: resume the run to finish it")
+        return r
+
+    pick, place = one("pick"), one("place")
+    up = take("up")
+    slip = take("slip")
+    ref = 0
+    if slip:
+        ref = next((i for i, r in enumerate(up)
+                    if abs(r.commanded["x"] - slip[0].commanded["x"]) < 1e-9
+                    and abs(r.commanded["y"] - slip[0].commanded["y"]) < 1e-9), 0)
+    tip = take("tip")
+    hc, bc = cfg.sim.head_camera, cfg.sim.bottom_camera  # image sizes (the cameras')
+    return CellObservations(
+        (hc.width, hc.height), (bc.width, bc.height), uv(take("down")), xy(take("down")),
+        xy([pick])[0], float(th([pick])[0]), uv(up), xy(up), uv(take("theta")),
+        xy(take("theta")), th(take("theta")), xy([place])[0], float(th([place])[0]),
+        uv(take("look")), xy(take("look")),
+        uv(tip) if tip else None, xy(tip) if tip else None, th(tip) if tip else None,
+        slip_uv=uv(slip)[0] if slip else None, slip_s=xy(slip)[0] if slip else None,
+        slip_ref=ref)
+

@@ -1,0 +1,158 @@
+"""Frames of one cell-calibration point -> its detection (the slide's mark or the nozzle tip).
+
+A camera that looks up sees the printed mark mirrored; AprilTag/ArUco decoders read
+only the printed side, so its frames are flipped left-right before detection and the
+detected centre and corners are flipped back (``u -> W - 1 - u``): results are always
+in the camera's own pixels. The nozzle tip is a dark disc on a lit background: its
+centre is the intensity-weighted centroid of the darkening in a disc-sized window
+(unbiased for any symmetric blur), started from the largest dark blob.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.errors import DetectionError, NoMarkError
+from calib.observe import DetectSettings
+from calib.recording import FrameObs
+
+__all__ = ["detect_mark_frames", "detect_disc", "detect_tip_frames", "flip_obs"]
+
+FloatArray = NDArray[np.float64]
+
+
+def flip_obs(f: FrameObs, width: int) -> FrameObs:
+    """A detection made on a left-right flipped image, in the original image's pixels."""
+    if not f.ok or f.center is None:
+        return f
+    w1 = float(width - 1)
+    c = [w1 - f.center[0], f.center[1]]
+    corners = None if f.corners is None else [[w1 - u, v] for u, v in f.corners]
+    return FrameObs(f.image, True, None, c, corners, f.side_px, f.decision_margin, f.sharpness)
+
+
+def _mean(frames: Sequence[FrameObs]) -> tuple[list[float] | None, list[float] | None]:
+    ok = [f for f in frames if f.ok and f.center is not None]
+    if not ok:
+        return None, None
+    c = np.array([f.center for f in ok], dtype=float)
+    scatter = c.std(axis=0, ddof=1) if len(c) > 1 else np.full(2, math.nan)
+    return c.mean(axis=0).tolist(), scatter.tolist()
+
+
+def _detect_refined(img: NDArray, settings: DetectSettings) -> Any:
+    """``detect_one``; when its edge fit failed (the half-resolution quad it started from
+    was too far off: seen 1.3 px errors at some poses), the full-resolution search."""
+    from calib.detect import detect, detect_one
+
+    d = detect_one(img, family=settings.family, backend=settings.backend,
+                   tag_id=settings.tag_id)
+    if d.refined:
+        return d
+    full = [x for x in detect(img, family=settings.family, backend=settings.backend,
+                              tag_id=settings.tag_id) if x.refined]
+    return full[0] if len(full) == 1 else d
+
+
+def _frame(name: str, d: Any) -> FrameObs:
+    c = np.asarray(d.corners, dtype=float)
+    side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+    num = [float(v) if v is not None and math.isfinite(v) else None
+           for v in (d.decision_margin, d.sharpness)]
+    return FrameObs(name, True, None, [float(v) for v in d.center], c.tolist(), side, *num)
+
+
+def detect_mark_frames(images: Sequence[NDArray], names: Sequence[str],
+                       settings: DetectSettings, *, flip: bool = False
+                       ) -> tuple[list[FrameObs], list[float] | None, list[float] | None]:
+    """Detect the slide's mark in each frame.
+
+    Returns
+    -------
+    frames : list of FrameObs
+    center, scatter_px : list or None
+        Mean centre and per-axis scatter over the frames where the mark was found.
+    """
+    frames = []
+    for img, name in zip(images, names, strict=True):
+        src = np.ascontiguousarray(img[:, ::-1]) if flip else img
+        try:
+            f = _frame(name, _detect_refined(src, settings))
+        except DetectionError as exc:
+            frames.append(FrameObs(name, False, f"{type(exc).__name__}: {exc}"))
+            continue
+        frames.append(flip_obs(f, img.shape[1]) if flip else f)
+    c, s = _mean(frames)
+    return frames, c, s
+
+
+def detect_disc(image: NDArray, diameter_px: float) -> FloatArray:
+    """Centre of a dark disc (the nozzle tip seen from below), pixels.
+
+    Raises
+    ------
+    NoMarkError
+        No dark blob of about the expected size.
+    """
+    import cv2
+
+    img = np.asarray(image, dtype=np.float32)
+    if img.ndim == 3:
+        img = img.mean(axis=2)
+    bg = float(np.median(img))
+    lo = float(np.percentile(img, 0.05))
+    if bg - lo < 20:
+        raise NoMarkError("no dark disc (nozzle tip) in the image: nothing darker than the "
+                          "background")
+    mask = (img < (bg + lo) / 2).astype(np.uint8)
+    n, _, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    want = math.pi * (diameter_px / 2) ** 2
+    best, err = None, math.inf
+    for i in range(1, n):
+        area = float(stats[i, cv2.CC_STAT_AREA])
+        e = abs(math.log(max(area, 1.0) / want))
+        if e < err:
+            best, err = i, e
+    if best is None or err > math.log(3.0):
+        raise NoMarkError(f"no dark disc of about {diameter_px:.0f} px (nozzle tip) in the image")
+    c = np.asarray(cents[best], dtype=float)
+    r = diameter_px / 2 + 6.0
+    h, w = img.shape
+    for _ in range(3):
+        x0, x1 = max(int(c[0] - r), 0), min(int(c[0] + r) + 2, w)
+        y0, y1 = max(int(c[1] - r), 0), min(int(c[1] + r) + 2, h)
+        yy, xx = np.mgrid[y0:y1, x0:x1]
+        inside = (xx - c[0]) ** 2 + (yy - c[1]) ** 2 <= r**2
+        wgt = (bg - img[y0:y1, x0:x1]) * inside
+        tot = float(wgt.sum())
+        if tot <= 0:
+            break
+        c = np.array([float((wgt * xx).sum() / tot), float((wgt * yy).sum() / tot)])
+    return c
+
+
+def detect_tip_frames(images: Sequence[NDArray], names: Sequence[str], diameter_px: float
+                      ) -> tuple[list[FrameObs], list[float] | None, list[float] | None]:
+    """Detect the nozzle tip in each frame (like :func:`detect_mark_frames`)."""
+    frames = []
+    for img, name in zip(images, names, strict=True):
+        try:
+            c = detect_disc(img, diameter_px)
+        except DetectionError as exc:
+            frames.append(FrameObs(name, False, f"{type(exc).__name__}: {exc}"))
+            continue
+        frames.append(FrameObs(name, True, None, [float(c[0]), float(c[1])], None,
+                               float(diameter_px)))
+    c, s = _mean(frames)
+    return frames, c, s
+
+
+def settings_for(cfg: Any) -> DetectSettings:
+    """Detection settings of the slide's mark."""
+    s = cfg.slide
+    return DetectSettings(s.family, s.id, s.backend, None)

@@ -1,0 +1,302 @@
+"""The simulated pick-and-place cell: its two cameras, the world they look at, its truth.
+
+Both cameras render with :func:`calib.render.render_marks` what is really there: the
+head camera the objects lying on the bed (seen from above), the bottom camera what the
+nozzle carries (seen from below: a mirror image of the printed mark) and, when the
+nozzle carries nothing, its tip (a dark disc). Noise follows the renderer's model
+(read noise plus shot noise at 40 e⁻/DN), seeded per point and frame.
+
+Ground truth: ``[sim]`` gives the head camera and the nozzle relative to the
+controller's head reference. The calibration's head frame has its origin at the head
+camera's image centre (see :mod:`calib.pnp.geometry`), so :func:`truth_links`
+returns the truth in that frame: every head and stage coordinate shifted by the head
+camera's offset ``d0``. :func:`true_to_cal` converts a true bed position likewise.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.camera import Camera
+from calib.pnp.geometry import CellLinks, link_values
+from calib.pnp.solve import image_centre
+from calib.transform import Transform2D
+
+__all__ = ["SceneCamera", "PnpCell", "open_pnp_cell", "truth_links", "true_to_cal",
+           "make_world", "head_offset"]
+
+FloatArray = NDArray[np.float64]
+
+
+def _camera_truth(t: Any, target: str, source: str, centre_xy: Sequence[float]) -> Transform2D:
+    """A similarity whose image centre maps to ``centre_xy``."""
+    lin = Transform2D.from_xytheta(0.0, 0.0, t.theta_deg, scale=t.scale, mirrored=t.mirrored,
+                                   target=target, source=source)
+    off = np.asarray(centre_xy, float) - lin.apply(image_centre((t.width, t.height)))
+    return Transform2D.from_xytheta(float(off[0]), float(off[1]), t.theta_deg, scale=t.scale,
+                                    mirrored=t.mirrored, target=target, source=source)
+
+
+def head_offset(cfg: Any) -> FloatArray:
+    """``d0``: the head camera's image centre relative to the controller's head reference."""
+    return np.asarray(cfg.sim.head_camera.center_xy, float)
+
+
+def true_head_T_downpixel(cfg: Any) -> Transform2D:
+    """The head camera's truth relative to the controller's head reference."""
+    return _camera_truth(cfg.sim.head_camera, "head", "downpixel", head_offset(cfg))
+
+
+def true_stage_T_uppixel(cfg: Any) -> Transform2D:
+    """The bottom camera's truth in the controller's coordinates."""
+    b = cfg.sim.bottom_camera
+    return _camera_truth(b, "stage", "uppixel", b.center_xy)
+
+
+def truth_links(cfg: Any) -> CellLinks:
+    """Every link's truth, in the calibration's frames (head origin at the camera centre)."""
+    d0 = head_offset(cfg)
+    d = _camera_truth(cfg.sim.head_camera, "head", "downpixel", (0.0, 0.0))
+    u = true_stage_T_uppixel(cfg)
+    u = Transform2D.from_xytheta(u.x - d0[0], u.y - d0[1], u.theta, unit="rad", scale=u.scale,
+                                 mirrored=u.mirrored, target="stage", source="uppixel")
+    a = np.asarray(cfg.sim.nozzle.offset_mm, float) - d0
+    v = link_values(d, u, a, cfg.sim.nozzle.runout_mm)
+    return CellLinks(v, np.zeros((12, 12)), bool(d.mirrored), bool(u.mirrored),
+                     {k: "simulator truth" for k in ("head_T_downpixel", "stage_T_uppixel",
+                                                     "head_T_nozzle", "nozzle_T_tip")})
+
+
+def true_to_cal(cfg: Any, xy: Any) -> FloatArray:
+    """A true bed position (controller coordinates) in the calibration's stage coordinates."""
+    return np.asarray(xy, float) - head_offset(cfg)
+
+
+def make_world(cfg: Any) -> Any:
+    """The simulated world: the nozzle's truth and the slide at its true place."""
+    from drivers.sim.world import World, WorldObject
+
+    n = cfg.sim.nozzle
+    w = World(axis=n.offset_mm, runout=n.runout_mm, grip_radius_mm=n.grip_radius_mm)
+    s = cfg.slide
+    w.add(WorldObject("slide", s.family, s.id, s.size_mm, float(cfg.sim.slide.xy[0]),
+                      float(cfg.sim.slide.xy[1]), float(cfg.sim.slide.theta_deg),
+                      grip=(float(s.grip_mm[0]), float(s.grip_mm[1]))))
+    return w
+
+
+def _disc_coverage(shape: tuple[int, int], center: FloatArray, radius: float,
+                   ss: int = 8) -> tuple[NDArray[np.float32], tuple[int, int]] | None:
+    """Area coverage of a disc on the pixels of a window around it (supersampled)."""
+    h, w = shape
+    pad = 3
+    x0 = int(math.floor(center[0] - radius)) - pad
+    y0 = int(math.floor(center[1] - radius)) - pad
+    x1 = int(math.ceil(center[0] + radius)) + pad + 1
+    y1 = int(math.ceil(center[1] + radius)) + pad + 1
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return None
+    off = (np.arange(ss) + 0.5) / ss - 0.5
+    xs = (np.arange(x0, x1)[:, None] + off[None, :]).reshape(-1)
+    ys = (np.arange(y0, y1)[:, None] + off[None, :]).reshape(-1)
+    inside = ((xs[None, :] - center[0]) ** 2 + (ys[:, None] - center[1]) ** 2) <= radius**2
+    cov = inside.reshape(y1 - y0, ss, x1 - x0, ss).mean(axis=(1, 3)).astype(np.float32)
+    return cov, (x0, y0)
+
+
+class SceneCamera(Camera):
+    """A simulated camera of the pick-and-place cell.
+
+    Parameters
+    ----------
+    kind : {"head", "bottom"}
+    true_pose : callable
+        The controller's true ``(x, y, θ)``.
+    world : drivers.sim.world.World
+    truth : Transform2D
+        ``head_T_downpixel`` (head reference frame) or ``stage_T_uppixel``.
+    size_wh : (int, int)
+    tip_diameter_mm : float, optional
+        Bottom camera: the nozzle tip's disc (shown when nothing is carried).
+    render_options : dict
+        blur_sigma, noise_sigma, supersample, radial_k1.
+    """
+
+    def __init__(self, kind: str, true_pose: Callable[[], Sequence[float | None]], world: Any,
+                 truth: Transform2D, *, size_wh: tuple[int, int], seed: int = 0,
+                 exposure_s: float = 0.0, tip_diameter_mm: float | None = None,
+                 render_options: dict[str, Any] | None = None, camera_id: str = "") -> None:
+        super().__init__()
+        self.kind = kind
+        self.true_pose = true_pose
+        self.world = world
+        self.truth = truth
+        self.size_wh = (int(size_wh[0]), int(size_wh[1]))
+        self.seed = int(seed)
+        self.exposure_s = float(exposure_s)
+        self.tip_diameter_mm = tip_diameter_mm
+        self.render_options = dict(render_options or {})
+        self.id = camera_id or f"sim-{kind}"
+        self.render_s = 0.0
+        self._cache: tuple[bytes, NDArray[np.float32]] | None = None
+
+    def _marks(self, head: Sequence[float | None]) -> list[Any]:
+        from calib.render import MarkSpec
+
+        inv = self.truth.inverse()
+        w, h = self.size_wh
+        out = []
+        for obj, (x, y, phi) in self.world.visible(head, carried=self.kind == "bottom"):
+            t_mark = Transform2D.from_xytheta(x, y, phi, mirrored=True, target="stage",
+                                              source="mark")
+            if self.kind == "head":
+                t_mark = Transform2D.from_xytheta(-float(head[0] or 0), -float(head[1] or 0), 0,
+                                                  target="head", source="stage") @ t_mark
+            hm = (inv @ t_mark).matrix
+            s = obj.size_mm
+            c = np.array([[-s, -s, 1], [s, -s, 1], [s, s, 1], [-s, s, 1]]) @ hm.T
+            c = c[:, :2] / c[:, 2:]
+            if c[:, 0].max() < 0 or c[:, 1].max() < 0 or c[:, 0].min() > w or c[:, 1].min() > h:
+                continue
+            out.append(MarkSpec(obj.family, obj.tag_id, obj.size_mm, hm))
+        return out
+
+    def _clean(self, head: Sequence[float | None]) -> NDArray[np.float32]:
+        """The noise-free frame (float DN, 8-bit scale), cached while nothing moves."""
+        from calib.render import render_marks
+
+        marks = self._marks(head)
+        tip = None
+        if self.kind == "bottom" and self.tip_diameter_mm and not self.world.carrying():
+            tip_uv = self.truth.inverse().apply(self.world.tip(head))
+            tip = (tip_uv, self.tip_diameter_mm / 2 / self.truth.scale)
+        key = b"".join(m.pixel_H_mark.tobytes() + bytes([m.tag_id % 256]) for m in marks)
+        if tip is not None:
+            key += np.asarray([*tip[0], tip[1]]).tobytes()
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        opts = {k: v for k, v in self.render_options.items() if k != "noise_sigma"}
+        r = render_marks(self.size_wh, marks, noise_sigma=0.0, shot_noise=False, bit_depth=16,
+                         **opts)
+        img = r.image.astype(np.float32) / np.float32(257.0)
+        if tip is not None:
+            cov = _disc_coverage(img.shape, tip[0], tip[1])
+            if cov is not None:
+                import cv2
+
+                c, (x0, y0) = cov
+                sig = float(opts.get("blur_sigma", 1.0))
+                if sig > 0:
+                    c = cv2.GaussianBlur(c, (0, 0), sig, borderType=cv2.BORDER_CONSTANT)
+                hh, ww = c.shape
+                win = img[y0:y0 + hh, x0:x0 + ww]
+                img[y0:y0 + hh, x0:x0 + ww] = win - (win - np.float32(30.0)) * c
+        self._cache = (key, img)
+        return img
+
+    def capture(self, k: int = 1, *, tag: int | None = None) -> list[NDArray]:
+        out = []
+        sigma = np.float32(float(self.render_options.get("noise_sigma", 2.0)) ** 2)
+        for j in range(k):
+            t0 = time.perf_counter()
+            clean = self._clean(self.true_pose())
+            rng = np.random.default_rng(np.random.SeedSequence(
+                [self.seed, 1 if self.kind == "head" else 2, 0 if tag is None else tag + 1, j]))
+            var = sigma + np.maximum(clean, 0) / np.float32(40.0)
+            noisy = clean + rng.standard_normal(clean.shape, dtype=np.float32) * np.sqrt(var)
+            out.append(np.clip(np.rint(noisy), 0, 255).astype(np.uint8))
+            spent = time.perf_counter() - t0
+            self.render_s += spent
+            if spent < self.exposure_s:
+                time.sleep(self.exposure_s - spent)
+            self.exposure_accounted_s += self.exposure_s
+        return out
+
+
+@dataclass
+class PnpCell:
+    """An open pick-and-place cell: stage, both cameras, and the simulator's world."""
+
+    stage: Any
+    head_camera: Camera
+    bottom_camera: Camera
+    controller: Any = None
+    world: Any = None
+    time_scale: float = 1.0
+    moves: int = 0
+    _closers: list[Callable[[], None]] = field(default_factory=list)
+
+    def camera(self, which: str) -> Camera:
+        return self.head_camera if which == "head" else self.bottom_camera
+
+    def true_position(self) -> tuple[float, float, float | None] | None:
+        return None if self.controller is None else tuple(self.controller.true_position)
+
+    def vacuum(self, on: bool) -> None:
+        """Switch the nozzle's vacuum (``M8`` on, ``M9`` off), after the move has ended."""
+        line = "M8" if on else "M9"
+        send = getattr(self.stage, "command", None) or self.stage._command
+        send(line)
+
+    def close(self) -> None:
+        for fn in reversed(self._closers):
+            with contextlib.suppress(Exception):
+                fn()
+        self._closers.clear()
+
+
+@contextlib.contextmanager
+def open_pnp_cell(cfg: Any, *, world: Any = None) -> Iterator[PnpCell]:
+    """Open the stage and both cameras of a (simulated) pick-and-place cell.
+
+    Parameters
+    ----------
+    cfg : calib.pnp.config.PnpConfig
+    world : drivers.sim.world.World, optional
+        The world to simulate (default :func:`make_world`; a resumed run passes the
+        recorded one).
+    """
+    from calib.cell import _limits, _start_simulator
+    from drivers import open_stage
+
+    closers: list[Callable[[], None]] = []
+    try:
+        controller, url, time_scale, stop = _start_simulator(cfg)
+        closers.append(stop)
+        world = world if world is not None else make_world(cfg)
+        world.attach(controller)
+        stage = open_stage(cfg.stage.driver, url, limits=_limits(cfg), baudrate=cfg.stage.baud,
+                           settle_s=cfg.stage.settle_s * time_scale, feed=cfg.stage.feed_mm_min,
+                           command_timeout_s=cfg.stage.timeout_s, time_scale=time_scale)
+        closers.append(stage.close)
+        s = cfg.sim
+        common = {"seed": s.seed, "exposure_s": s.exposure_ms / 1000.0 * time_scale}
+        ro = {"blur_sigma": s.blur_sigma, "noise_sigma": s.noise_sigma,
+              "supersample": s.supersample}
+        hc, bc = s.head_camera, s.bottom_camera
+        head = SceneCamera("head", lambda: controller.true_position, world,
+                           true_head_T_downpixel(cfg), size_wh=(hc.width, hc.height),
+                           render_options={**ro, "radial_k1": hc.radial_k1}, **common)
+        bottom = SceneCamera("bottom", lambda: controller.true_position, world,
+                             true_stage_T_uppixel(cfg), size_wh=(bc.width, bc.height),
+                             tip_diameter_mm=cfg.steps.tip_diameter_mm,
+                             render_options={**ro, "radial_k1": bc.radial_k1}, **common)
+        cell = PnpCell(stage, head, bottom, controller, world, time_scale, 0, closers)
+    except BaseException:
+        for fn in reversed(closers):
+            with contextlib.suppress(Exception):
+                fn()
+        raise
+    try:
+        yield cell
+    finally:
+        cell.close()

@@ -1,0 +1,128 @@
+"""`calib cell` on the simulated pick-and-place cell: every link against the truth, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calib.cli import main
+from calib.errors import ConfigError
+from calib.pnp.acquire import CellStepError, run_cell
+from calib.pnp.config import default_pnp_config_path, parse_pnp_config
+from calib.pnp.ops import CellCalibration
+from calib.pnp.plan import plan_cell
+
+BASE = default_pnp_config_path().read_text(encoding="utf-8")
+
+
+def _cfg(tmp_path: Path, **replace: str):
+    text = BASE.replace("time_scale = 0.02", "time_scale = 0.002")
+    text = text.replace("down_n = 4", "down_n = 3").replace("up_n = 4", "up_n = 3")
+    for old, new in replace.items():
+        assert old in text, old
+        text = text.replace(old, new)
+    p = tmp_path / "pnp.toml"
+    p.write_text(text, encoding="utf-8")
+    return parse_pnp_config(text, path=p)
+
+
+def test_cell_calibration_recovers_every_link_and_closes_its_loops(tmp_path):
+    res_cfg = _cfg(tmp_path)
+    res = run_cell(res_cfg, out=tmp_path / "run", quiet=True)
+    d = res.data
+    assert d["accepted"], d["failed_checks"]
+    z = {k: v for k, v in d["truth"]["error_sigma"].items() if v is not None}
+    assert len(z) == 12 and max(abs(v) for v in z.values()) < 5, z
+    err = d["truth"]["error"]
+    assert abs(err["nozzle.x"]) < 0.005 and abs(err["nozzle.y"]) < 0.005
+    assert abs(err["runout.x"]) < 0.003 and abs(err["runout.y"]) < 0.003
+    assert [lp["name"] for lp in d["loop_closures"]] == ["nozzle_offset", "theta_axis"]
+    assert all(lp["ok"] for lp in d["loop_closures"])
+    assert d["theta_gain"] == pytest.approx(1.0, abs=1e-3)
+    cal = CellCalibration.load(res.calibration_path)
+    assert cal.links.cov.shape == (12, 12)
+    assert {e["source"] for e in d["frame_graph"]["edges"]} >= {"downpixel", "uppixel",
+                                                                 "nozzle", "tip"}
+    assert len(list((tmp_path / "run" / "points").glob("p*.json"))) == len(plan_cell(res_cfg))
+    meta = json.loads((tmp_path / "run" / "session.json").read_text())
+    assert meta["procedure"] == "calib cell" and meta["status"] == "complete"
+
+
+def test_a_nozzle_offset_too_large_for_the_head_camera_is_an_error_naming_the_look_step(
+        tmp_path):
+    # 3.2 mm off in x: the nozzle grips the slide 3.2 mm off too, so the bottom camera sees
+    # the mark where it expects it (on a shorter arm), but put down at 180° the slide lands
+    # 6.4 mm from where the nominal offset puts it: out of the head camera's view
+    cfg = _cfg(tmp_path, **{"offset_mm = [31.1, -4.6]": "offset_mm = [34.3, -4.6]",
+                            "grip_radius_mm = 1.0": "grip_radius_mm = 5.0",
+                            "place_theta_deg = 90.0": "place_theta_deg = 180.0"})
+    with pytest.raises(CellStepError, match=r"step 'look'.*nozzle.nominal_offset_mm"):
+        run_cell(cfg, out=tmp_path / "run", quiet=True)
+    meta = json.loads((tmp_path / "run" / "session.json").read_text())
+    assert meta["status"] == "interrupted"
+    first_look = next(p.index for p in plan_cell(cfg) if p.kind == "look")
+    assert (tmp_path / "run" / "points" / f"p{first_look:04d}.json").exists()  # recorded
+
+
+def test_a_slide_that_slips_on_the_nozzle_stops_the_run_at_the_slip_step(tmp_path):
+    def slip(ev):
+        if ev.record.kind == "up" and ev.record.index == 12:
+            ev.cell.world.slip("slide", 0.03, 0.0)
+
+    with pytest.raises(CellStepError, match=r"step 'slip'.*moved 3\d\.\d µm"):
+        run_cell(_cfg(tmp_path), out=tmp_path / "run", quiet=True, on_point=slip)
+
+
+def test_a_lost_slide_fails_the_theta_step_and_resume_retakes_the_failed_point(tmp_path):
+    cfg = _cfg(tmp_path)
+    saved = {}
+
+    def drop(ev):
+        if ev.record.kind == "theta" and "rel" not in saved:
+            o = ev.cell.world.objects["slide"]
+            saved["rel"] = o.rel
+            ev.cell.world.slip("slide", 20.0, 0.0)  # the slide hangs off the view
+
+    folder = tmp_path / "run"
+    with pytest.raises(CellStepError, match=r"step 'theta'.*mark not found.*--resume"):
+        run_cell(cfg, out=folder, quiet=True, on_point=drop)
+    failed = json.loads((folder / "failed_points.json").read_text())
+    assert len(failed) == 1
+    # the operator puts the slide back as it was (here: the simulator's world state)
+    state = json.loads((folder / "sim_world.json").read_text())
+    for o in state["objects"]:
+        if o["name"] == "slide":
+            o["rel"] = list(saved["rel"])
+    (folder / "sim_world.json").write_text(json.dumps(state))
+    res = run_cell(resume=folder, quiet=True)
+    assert res.data["accepted"], res.data["failed_checks"]
+    assert list((folder / "points" / "failed").glob(f"p{failed[0]:04d}-*.json"))
+    assert list((folder / "images" / "failed").glob("*.png"))
+
+
+def test_cli_cell_quiet_prints_the_calibration_path(tmp_path, capsys):
+    cfg = _cfg(tmp_path, **{"tip_theta_deg = [0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, "
+                            "315.0]": "tip_theta_deg = []"})
+    rc = main(["cell", "--config", str(cfg.path), "--out", str(tmp_path / "run"), "-q"])
+    out = capsys.readouterr().out.strip()
+    assert rc == 0 and out.endswith("cell_calibration.json")
+    d = json.loads(Path(out).read_text())
+    assert any("runout not measured" in w for w in d["warnings"])
+    assert np.allclose(d["links"]["values"][10:12], 0.0)
+
+
+def test_config_errors_name_the_file_and_key(tmp_path):
+    with pytest.raises(ConfigError, match=r"pnp.toml: `slide.colour`: unknown key"):
+        _cfg(tmp_path, **{"size_mm = 2.0": "size_mm = 2.0\ncolour = 'red'"})
+    with pytest.raises(ConfigError, match=r"`stage.limits.x`: step 'pick'.*slide.park_xy"):
+        _cfg(tmp_path, **{"park_xy = [60.0, 50.0]": "park_xy = [10.0, 50.0]"})
+    with pytest.raises(ConfigError, match=r"`bottom_camera.head_xy`: missing"):
+        _cfg(tmp_path, **{"head_xy = [120.0, 45.0]": ""})
+
+
+def test_the_packaged_config_is_the_repository_copy():
+    repo = Path(__file__).resolve().parent.parent / "configs" / "pnp_sim.toml"
+    assert repo.read_text(encoding="utf-8") == BASE
