@@ -43,7 +43,7 @@ def _provenance(sol_steps: dict[str, Any], stamp: str) -> dict[str, str]:
 
 def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]]:
     """Solve a finished recording; returns the solution and the calibration file's content."""
-    from calib.pnp.acquire import observations_from
+    from calib.pnp.records import observations_from
     from calib.pnp.solve import solve_cell
 
     obs = observations_from(recording, cfg)

@@ -1,0 +1,62 @@
+"""A cell calibration's recorded points -> the solver's observations."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from calib.errors import CalibError
+from calib.recording import PointRecord, Recording
+
+__all__ = ["CellStepError", "observations_from"]
+
+
+class CellStepError(CalibError):
+    """A step of ``calib cell`` failed (the message names the step and what to check)."""
+
+
+def observations_from(recording: Recording, cfg: Any) -> Any:
+    """The solver's observations from a recording's records (points without marks left out)."""
+    from calib.pnp.solve import CellObservations
+
+    recs = sorted(recording.records.values(), key=lambda r: r.index)
+
+    def take(kind: str) -> list[PointRecord]:
+        return [r for r in recs if r.kind == kind and r.ok]
+
+    def uv(rs: list[PointRecord]) -> np.ndarray:
+        return np.array([r.center for r in rs], float).reshape(-1, 2)
+
+    def xy(rs: list[PointRecord]) -> np.ndarray:
+        return np.array([[r.readback["x"], r.readback["y"]] for r in rs], float).reshape(-1, 2)
+
+    def th(rs: list[PointRecord]) -> np.ndarray:
+        return np.array([r.readback["theta"] if r.readback["theta"] is not None
+                         else r.commanded["theta"] for r in rs], float)
+
+    def one(kind: str) -> PointRecord:
+        r = next((r for r in recs if r.kind == kind), None)
+        if r is None:
+            raise CellStepError(f"step {kind!r} was not recorded: resume the run to finish it")
+        return r
+
+    pick, place = one("pick"), one("place")
+    up = take("up")
+    slip = take("slip")
+    ref = 0
+    if slip:
+        ref = next((i for i, r in enumerate(up)
+                    if abs(r.commanded["x"] - slip[0].commanded["x"]) < 1e-9
+                    and abs(r.commanded["y"] - slip[0].commanded["y"]) < 1e-9), 0)
+    tip = take("tip")
+    hc, bc = cfg.sim.head_camera, cfg.sim.bottom_camera  # image sizes (the cameras')
+    return CellObservations(
+        (hc.width, hc.height), (bc.width, bc.height), uv(take("down")), xy(take("down")),
+        xy([pick])[0], float(th([pick])[0]), uv(up), xy(up), uv(take("theta")),
+        xy(take("theta")), th(take("theta")), xy([place])[0], float(th([place])[0]),
+        uv(take("look")), xy(take("look")),
+        uv(tip) if tip else None, xy(tip) if tip else None, th(tip) if tip else None,
+        slip_uv=uv(slip)[0] if slip else None, slip_s=xy(slip)[0] if slip else None,
+        slip_ref=ref)
+
