@@ -54,7 +54,12 @@ def test_packaged_default_config_is_identical_to_configs_sim_toml() -> None:
 
 @pytest.mark.parametrize("path", sorted((ROOT / "configs").glob("*.toml")), ids=lambda p: p.name)
 def test_every_shipped_config_is_valid(path: Path) -> None:
-    cfg = load_config(path)
+    if path.name.startswith("pnp_"):  # a pick-and-place cell (calib cell)
+        from calib.pnp.config import load_pnp_config
+
+        cfg = load_pnp_config(path)
+    else:
+        cfg = load_config(path)
     assert cfg.sha256 and cfg.path == path.resolve()
 
 
