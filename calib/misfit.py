@@ -1,0 +1,275 @@
+"""No silent misfit: are a fit's residuals explained by the noise, and do they have a shape?
+
+Two questions about the inlier residuals of a fitted map, asked after every solve:
+
+1. **Size.** Each point's expected residual scatter is known independently of the
+   fit: the stage's positioning repeatability (σ per axis, configured) and the
+   scatter of the k frames averaged at that point (``scatter_px / √k`` times λ).
+   ``s0 = √(Σ |rᵢ|²/σᵢ² / dof)`` is ~1 when the model is right; a value far above 1
+   (and significant for the χ² distribution) means the model does not describe
+   the cell.
+2. **Shape.** The residuals (in the image's axes) are regressed on smooth fields
+   a model *beyond* the fitted one would add — radial and decentring distortion
+   (what model ``lens`` adds), projective tilt (``projective``), aspect ratio and
+   shear (``affine``) — each on top of an affine field; an F-test (which needs no
+   noise level) says whether a group explains a significant, material part of the
+   residuals. The message names the group and the model to use ("residuals grow
+   with radius: lens distortion; use model lens").
+
+Pure functions on numpy arrays; the solve step (:mod:`calib.solve`) turns a
+finding into a failed acceptance check.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = ["Structure", "MisfitReport", "check_misfit", "point_sigma", "GROUPS"]
+
+FloatArray = NDArray[np.float64]
+
+#: Structure groups: name -> (what it suggests, the model that contains it, models that
+#: already contain it (its test is skipped for them)).
+GROUPS: dict[str, tuple[str, str, tuple[str, ...]]] = {
+    "radial": ("residuals grow with radius: lens distortion", "lens", ("lens",)),
+    "projective": ("residuals grow linearly across the image: a tilted camera",
+                   "projective", ("projective", "lens")),
+    "affine": ("residuals are linear in position: unequal pixel scales or shear",
+               "affine", ("anisotropic", "affine", "projective", "lens")),
+}
+
+#: Significance of the χ² (size) and F (shape) tests, and the smallest share of the
+#: residual sum of squares left by the reference fields (translation, rotation, scale
+#: and, except for the affine group itself, the affine ones) that a shape must explain
+#: to count (pure noise: ~m/2n).
+P_LIMIT = 1e-4
+MIN_EXPLAINED = 0.25
+#: s0 above this is "far above what the noise explains".
+RATIO_LIMIT = 2.0
+
+
+@dataclass(frozen=True)
+class Structure:
+    """A spatial pattern found in the residuals."""
+
+    group: str
+    suggestion: str
+    model: str
+    f_stat: float
+    p_value: float
+    explained: float  # share of the residual sum of squares this group explains
+    rms_mm: float  # RMS of the explained part
+
+    def describe(self) -> str:
+        return (f"{self.suggestion} (explains {self.explained:.0%} of the residuals, "
+                f"{self.rms_mm * 1000:.2f} µm rms; F-test p = {self.p_value:.1g}); use model "
+                f"{self.model}")
+
+
+@dataclass(frozen=True)
+class MisfitReport:
+    """Outcome of :func:`check_misfit`.
+
+    Attributes
+    ----------
+    ratio : float or None
+        ``s0``: residual scatter over the scatter the noise explains (None when the
+        noise is unknown).
+    expected_rms_mm : float or None
+        RMS residual the noise alone would give (per point, both axes).
+    p_value : float or None
+        Probability of a χ² this large under the noise model.
+    structures : list of Structure
+        Significant patterns, the most significant first.
+    """
+
+    ratio: float | None
+    expected_rms_mm: float | None
+    p_value: float | None
+    dof: int
+    rms_mm: float
+    structures: list[Structure] = field(default_factory=list)
+
+    @property
+    def too_large(self) -> bool:
+        return (self.ratio is not None and self.ratio > RATIO_LIMIT
+                and self.p_value is not None and self.p_value < P_LIMIT)
+
+    @property
+    def ok(self) -> bool:
+        return not self.too_large and not self.structures
+
+    @property
+    def suggested_model(self) -> str | None:
+        return self.structures[0].model if self.structures else None
+
+    def message(self) -> str:
+        """One sentence for the acceptance check ('' when ok)."""
+        if self.ok:
+            return ""
+        parts = []
+        if self.too_large:
+            parts.append(
+                f"misfit: residual RMS {self.rms_mm * 1000:.2f} µm is {self.ratio:.1f}x what "
+                f"the noise explains ({self.expected_rms_mm * 1000:.2f} µm from the stage "
+                "repeatability and the scatter of the frames)"
+            )
+        else:
+            parts.append(f"misfit: the residuals (RMS {self.rms_mm * 1000:.2f} µm) have a "
+                         "spatial structure")
+        if self.structures:
+            parts.append(self.structures[0].describe())
+        elif self.too_large:
+            parts.append("no simple spatial pattern: check the stage repeatability setting, "
+                         "mark detection and the stage (lost steps, backlash)")
+        return ": ".join(parts[:1]) + ("; " + "; ".join(parts[1:]) if parts[1:] else "")
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "ok": self.ok, "ratio": self.ratio, "expected_rms_mm": self.expected_rms_mm,
+            "p_value": self.p_value, "dof": self.dof, "rms_mm": self.rms_mm,
+            "structures": [
+                {"group": s.group, "suggestion": s.suggestion, "model": s.model,
+                 "f_stat": s.f_stat, "p_value": s.p_value, "explained": s.explained,
+                 "rms_mm": s.rms_mm} for s in self.structures
+            ],
+            "message": self.message(),
+        }
+
+
+def point_sigma(
+    scatter_px: ArrayLike | None,
+    n_frames: ArrayLike,
+    scale_mm_per_px: float,
+    repeatability_mm: float | None,
+) -> FloatArray | None:
+    """Expected 1σ residual per axis of each point (mm), or None when unknown.
+
+    ``σᵢ² = repeatability² + λ² · mean(scatter_pxᵢ²) / kᵢ`` (the averaged centre of kᵢ
+    frames). Without a repeatability the stage part is unknown: None.
+    """
+    if repeatability_mm is None:
+        return None
+    k = np.maximum(np.asarray(n_frames, dtype=float).reshape(-1), 1.0)
+    if scatter_px is None:
+        det = np.zeros_like(k)
+    else:
+        s = np.asarray(scatter_px, dtype=float).reshape(k.size, -1)
+        det = np.nan_to_num(np.mean(s * s, axis=1), nan=0.0) / k
+    # k = 1: a single frame has no scatter; the detector floor (~0.01 px) stands in
+    det = np.where(k > 1, det, (0.01**2))
+    return np.sqrt(repeatability_mm**2 + scale_mm_per_px**2 * det)
+
+
+def _fields(uv: FloatArray, centre: FloatArray, half: float, group: str) -> FloatArray:
+    """Displacement fields of a group in pixel axes, shape (2N, m)."""
+    x = (uv[:, 0] - centre[0]) / half
+    y = (uv[:, 1] - centre[1]) / half
+    r2 = x * x + y * y
+    z = np.zeros_like(x)
+    if group == "radial":
+        cols = [(x * r2, y * r2), (x * r2 * r2, y * r2 * r2),
+                (2 * x * y, r2 + 2 * y * y), (r2 + 2 * x * x, 2 * x * y)]
+    elif group == "projective":
+        cols = [(x * x, x * y), (x * y, y * y)]
+    elif group == "affine":
+        cols = [(x, z), (y, z), (z, x), (z, y)]
+    else:  # base: translation, rotation, scale (what every model already has)
+        cols = [(np.ones_like(x), z), (z, np.ones_like(x)), (x, y), (-y, x)]
+    return np.column_stack([np.concatenate(c) for c in cols])
+
+
+def _rss(a: FloatArray, r: FloatArray) -> float:
+    coef, *_ = np.linalg.lstsq(a, r, rcond=None)
+    e = r - a @ coef
+    return float(e @ e)
+
+
+def check_misfit(
+    uv: ArrayLike,
+    residuals_mm: ArrayLike,
+    linear_part: ArrayLike,
+    *,
+    model: str,
+    n_params: int,
+    sigma_mm: ArrayLike | None = None,
+    image_size: tuple[int, int] | None = None,
+) -> MisfitReport:
+    """Test the inlier residuals of a fit for size and spatial structure.
+
+    Parameters
+    ----------
+    uv : array_like, shape (N, 2)
+        Pixel positions of the inliers.
+    residuals_mm : array_like, shape (N, 2)
+        Their residuals (target units, mm).
+    linear_part : array_like, shape (2, 2)
+        The map's linear part (mm/px), to express residuals in the image's axes.
+    model : str
+        The fitted model (structure groups it already contains are not tested).
+    n_params : int
+        Its number of parameters (for the degrees of freedom).
+    sigma_mm : array_like, shape (N,), optional
+        Expected 1σ per axis of each residual (:func:`point_sigma`); None: the size
+        test is skipped.
+    image_size : (int, int), optional
+        For the centre of the radial fields (default: the points' bounding box).
+    """
+    from scipy.special import fdtrc, gammaincc
+
+    uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+    r = np.asarray(residuals_mm, dtype=float).reshape(-1, 2)
+    n = uv.shape[0]
+    dof = 2 * n - int(n_params)
+    rms = float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) if n else math.nan
+    ratio = expected = p_chi = None
+    if sigma_mm is not None and dof > 0:
+        s = np.asarray(sigma_mm, dtype=float).reshape(-1)
+        chi2 = float(np.sum(np.sum(r * r, axis=1) / (s * s)))
+        ratio = math.sqrt(chi2 / dof)
+        expected = float(np.sqrt(np.mean(2 * s * s)))
+        p_chi = float(gammaincc(dof / 2.0, chi2 / 2.0))
+    structures: list[Structure] = []
+    a = np.asarray(linear_part, dtype=float).reshape(2, 2)
+    if n >= 8 and abs(np.linalg.det(a)) > 0:
+        rp = np.linalg.solve(a, r.T).T  # residuals as pixel displacements
+        rv = np.concatenate([rp[:, 0], rp[:, 1]])
+        if image_size is not None:
+            centre = np.array([(image_size[0] - 1) / 2.0, (image_size[1] - 1) / 2.0])
+            half = max(image_size) / 2.0
+        else:
+            lo, hi = uv.min(axis=0), uv.max(axis=0)
+            centre, half = (lo + hi) / 2.0, max(float(np.max(hi - lo)) / 2.0, 1.0)
+        base = _fields(uv, centre, half, "base")
+        aff = np.column_stack([base, _fields(uv, centre, half, "affine")])
+        total = float(rv @ rv)
+        for group, (suggestion, better, contained) in GROUPS.items():
+            if model in contained:
+                continue
+            ref = base if group == "affine" else aff
+            g = _fields(uv, centre, half, group)
+            full = np.column_stack([ref, g])
+            m = g.shape[1]
+            dof1 = 2 * n - max(int(n_params), 0) - m
+            if dof1 <= 0 or total <= 0:
+                continue
+            rss0, rss1 = _rss(ref, rv), _rss(full, rv)
+            if rss1 <= 0:
+                f_stat, p = math.inf, 0.0
+            else:
+                f_stat = ((rss0 - rss1) / m) / (rss1 / dof1)
+                p = float(fdtrc(m, dof1, max(f_stat, 0.0)))
+            explained = (rss0 - rss1) / total
+            # material: a large share of what the reference fields leave unexplained
+            if p < P_LIMIT and (rss0 - rss1) >= MIN_EXPLAINED * rss0:
+                lam = math.sqrt(abs(np.linalg.det(a)))
+                structures.append(Structure(
+                    group, suggestion, better, float(f_stat), p, float(explained),
+                    float(math.sqrt(max(rss0 - rss1, 0.0) / n)) * lam,
+                ))
+    structures.sort(key=lambda s: (s.p_value, -s.explained))
+    return MisfitReport(ratio, expected, p_chi, dof, rms, structures)
