@@ -53,7 +53,8 @@ __all__ = [
 ]
 
 #: Models the estimator offers (calib.fit.MODELS), plus "auto" in the configuration.
-FIT_MODELS = ("rigid", "rigid_scale", "similarity", "anisotropic", "affine", "projective")
+FIT_MODELS = ("rigid", "rigid_scale", "similarity", "anisotropic", "affine", "projective",
+              "lens_similarity", "lens")
 
 _REQUIRED = dataclasses.MISSING
 
@@ -227,6 +228,12 @@ class TolerancesConfig:
                                 "by more than this fraction", 0.05, lo=0.0, lo_open=True)
     max_rejected_fraction: float = _f("session fails when more points than this fraction are "
                                       "rejected as outliers", 0.2, lo=0.0, hi=1.0)
+    # lens/misfit (issue 12): the noise the residuals are compared with
+    repeatability_mm: float | None = _f(
+        "stage positioning repeatability (1σ per axis); a fit whose residuals are far above "
+        "it and the frames' scatter is not accepted; absent = sim.faults.repeatability_mm on a "
+        "simulated cell, else only the residuals' spatial structure is checked", None,
+        unit="mm", lo=0.0)
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["Structure", "MisfitReport", "check_misfit", "point_sigma", "GROUPS"]
+__all__ = ["Structure", "MisfitReport", "check_misfit", "point_sigma", "GROUPS",
+           "DETECTOR_FLOOR_PX"]
 
 FloatArray = NDArray[np.float64]
 
@@ -141,16 +142,24 @@ class MisfitReport:
         }
 
 
+#: The detector's position-dependent error (px, 1σ per axis) that averaging frames does
+#: not remove (sub-pixel phase, the mark's pose): 0.016 px measured on the simulated
+#: camera with a perfect stage (camera_on_stage session: 0.22 µm rms at 10 µm/px).
+DETECTOR_FLOOR_PX = 0.02
+
+
 def point_sigma(
     scatter_px: ArrayLike | None,
     n_frames: ArrayLike,
     scale_mm_per_px: float,
     repeatability_mm: float | None,
+    floor_px: float = DETECTOR_FLOOR_PX,
 ) -> FloatArray | None:
     """Expected 1σ residual per axis of each point (mm), or None when unknown.
 
-    ``σᵢ² = repeatability² + λ² · mean(scatter_pxᵢ²) / kᵢ`` (the averaged centre of kᵢ
-    frames). Without a repeatability the stage part is unknown: None.
+    ``σᵢ² = repeatability² + λ² (mean(scatter_pxᵢ²) / kᵢ + floor_px²)``: the stage, the
+    averaged centre of kᵢ frames, and the detector's static floor. Without a
+    repeatability the stage part is unknown: None.
     """
     if repeatability_mm is None:
         return None
@@ -160,8 +169,8 @@ def point_sigma(
     else:
         s = np.asarray(scatter_px, dtype=float).reshape(k.size, -1)
         det = np.nan_to_num(np.mean(s * s, axis=1), nan=0.0) / k
-    # k = 1: a single frame has no scatter; the detector floor (~0.01 px) stands in
-    det = np.where(k > 1, det, (0.01**2))
+    # k = 1: a single frame has no scatter; the detector's frame noise (~0.01 px) stands in
+    det = np.where(k > 1, det, (0.01**2)) + floor_px**2
     return np.sqrt(repeatability_mm**2 + scale_mm_per_px**2 * det)
 
 

@@ -61,7 +61,7 @@ def recalibrate(
     InsufficientDataError
         Too few images with a usable mark.
     """
-    from calib.fit import MODELS
+    from calib.config import FIT_MODELS as MODELS
 
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
                                 or workers < 1):

@@ -45,6 +45,17 @@ class SolveSettings:
     scale_check_rel: float = 0.05
     max_rms_mm: float | None = None
     max_rejected_fraction: float | None = None
+    #: Stage positioning repeatability (1σ per axis, mm) the residuals are compared with
+    #: (None: unknown, only their spatial structure is checked).
+    repeatability_mm: float | None = None
+
+
+def _repeatability(cfg: Config) -> float | None:
+    """``tolerances.repeatability_mm``, or on a simulated cell the simulator's own."""
+    rep = getattr(cfg.tolerances, "repeatability_mm", None)
+    if rep is None and cfg.is_simulated and cfg.sim is not None:
+        rep = float(cfg.sim.faults.get("repeatability_mm", 0.0))
+    return rep
 
 
 def solve_settings(cfg: Config) -> SolveSettings:
@@ -56,6 +67,7 @@ def solve_settings(cfg: Config) -> SolveSettings:
         mark_size_mm=cfg.mark.size_mm, scale_check_rel=cfg.tolerances.scale_check_rel,
         max_rms_mm=cfg.tolerances.max_rms_mm,
         max_rejected_fraction=cfg.tolerances.max_rejected_fraction,
+        repeatability_mm=_repeatability(cfg),
     )
 
 
@@ -137,10 +149,16 @@ def _grid_sigma(result: Any, size: tuple[int, int] | None, n: int = 9) -> dict[s
     return {"u": u.tolist(), "v": v.tolist(), "sigma_mm": s.tolist()}
 
 
-def _jacobian(t: Transform2D, p: FloatArray, h: float = 0.5) -> FloatArray:
-    """d t(p) / d p, 2×2, by central differences (exact for affine maps)."""
+def _map(result: Any, p: FloatArray) -> FloatArray:
+    """The fitted map at one pixel (2,) (any model, the lens model included)."""
+    return np.asarray(result.predict(np.asarray(p, dtype=float).reshape(1, 2)))[0]
+
+
+def _jacobian(result: Any, p: FloatArray, h: float = 0.5) -> FloatArray:
+    """d map(p) / d p, 2×2, by central differences (exact for affine maps)."""
     e = np.eye(2) * h
-    return np.column_stack([(t.apply(p + e[k]) - t.apply(p - e[k])) / (2 * h) for k in range(2)])
+    return np.column_stack([(_map(result, p + e[k]) - _map(result, p - e[k])) / (2 * h)
+                            for k in range(2)])
 
 
 def _num(v: float) -> float | None:
@@ -182,17 +200,21 @@ def solve(
     stage = np.array([obs[i].stage for i in used])
     tgt = _mount.fit_targets(settings.mode, stage, settings.fixed_mark_xy)
     frame = _mount.target_frame(settings.mode)
-    model, result, comparison = _fit_model(pix, tgt, frame, settings, warnings)
+    model, result, comparison = _fit_model(pix, tgt, frame, settings, warnings, image_size)
     circle, rc = _rotation_centre(obs, tgroup, result, settings, warnings)
     scale_check = _scale_check(obs, used, result, settings, warnings)
     points = _points_table(obs, used, tgroup, result, circle)
     failed = _failed_tolerances(result, settings)
+    misfit = _misfit(obs, used, result, settings, image_size, comparison, pix, tgt, frame)
+    if misfit is not None and not misfit["ok"]:
+        failed.append(misfit["message"])
     warnings += failed
     data = _calibration_data(
         result, settings, meta, model=model, frame=frame, comparison=comparison, rc=rc,
         scale_check=scale_check, points=points, skipped=skipped, image_size=image_size,
         warnings=warnings, failed=failed,
     )
+    data["misfit"] = misfit
     truth = meta.get("truth_transform")
     if truth is not None:
         data["truth"] = compare_to_truth(result, truth, image_size, lens=meta.get("truth_lens"))
@@ -222,16 +244,38 @@ def _usable_points(obs: Sequence[Observation], model_req: str) -> list[int]:
     return used
 
 
+def _model_spec(name: str, image_size: tuple[int, int] | None) -> Any:
+    """The model to fit for a configured name (a lens model configured for the image)."""
+    from calib.fit.models.lens import lens_model
+
+    if name not in ("lens", "lens_similarity"):
+        return name
+    if image_size is None:
+        raise InsufficientDataError(
+            f"model {name!r} needs the image size (it fixes the nominal focal length and "
+            "the principal point), and none is known for these observations"
+        )
+    return lens_model(image_size, base="projective" if name == "lens" else "similarity")
+
+
 def _fit_model(pix: FloatArray, tgt: FloatArray, frame: str, settings: SolveSettings,
-               warnings: list[str]) -> tuple[str, Any, Any]:
-    """The model comparison and the final fit: (model, FitResult, ModelComparison or None)."""
+               warnings: list[str], image_size: tuple[int, int] | None = None,
+               ) -> tuple[str, Any, Any]:
+    """The model comparison and the final fit: (model, FitResult, ModelComparison or None).
+
+    The comparison has the lens models as candidates when the image size is known.
+    """
     from calib.fit import compare_models, fit
+    from calib.fit.compare import _default_models
+    from calib.fit.models.lens import lens_candidates
 
     kw: dict[str, Any] = {"mirror": settings.mirror, "ransac": settings.ransac_mm,
                           "source": "pixel", "target": frame, "unit": "mm"}
     comparison = None
+    models = [*_default_models(len(pix), False, settings.scale), *lens_candidates(image_size)]
     try:
-        comparison = compare_models(pix, tgt, scale=settings.scale, same_units=False, **kw)
+        comparison = compare_models(pix, tgt, models, scale=settings.scale, same_units=False,
+                                    **kw)
     except CalibError as exc:
         warnings.append(f"model comparison failed: {exc}")
     if settings.model == "auto":
@@ -243,9 +287,76 @@ def _fit_model(pix: FloatArray, tgt: FloatArray, frame: str, settings: SolveSett
             result = comparison.results[model]
     else:
         model = settings.model
-        result = fit(pix, tgt, model, scale=settings.scale, **kw)
+        result = fit(pix, tgt, _model_spec(model, image_size), scale=settings.scale, **kw)
     warnings += list(result.warnings)
     return model, result, comparison
+
+
+def _linear_part(result: Any) -> FloatArray:
+    """The fitted map's 2×2 linear part (mm/px) at the image: its Jacobian at the centroid."""
+    from calib.fit.models.lens import lens_parts
+
+    parts = lens_parts(result)
+    m = parts[1] if parts is not None else result.transform.matrix
+    return np.asarray(m, dtype=float)[:2, :2] / float(m[2, 2])
+
+
+def _misfit(obs: Sequence[Observation], used: list[int], result: Any, settings: SolveSettings,
+            image_size: tuple[int, int] | None, comparison: Any, pix: FloatArray,
+            tgt: FloatArray, frame: str) -> dict[str, Any] | None:
+    """Residuals against the noise and their spatial structure (:mod:`calib.misfit`)."""
+    from calib.misfit import check_misfit, point_sigma
+
+    inl = np.asarray(result.inliers, dtype=bool)
+    if inl.sum() < 3:
+        return None
+    idx = [used[k] for k in np.flatnonzero(inl)]
+    scatter = np.array([np.full(2, np.nan) if obs[i].scatter_px is None
+                        else np.asarray(obs[i].scatter_px, dtype=float) for i in idx])
+    frames = np.array([max(len(obs[i].images), 1) for i in idx])
+    sigma = point_sigma(scatter, frames, float(result.params["scale"]), settings.repeatability_mm)
+    report = check_misfit(pix[inl], result.residuals[inl], _linear_part(result),
+                          model=result.model, n_params=len(result.param_names), sigma_mm=sigma,
+                          image_size=image_size)
+    out = report.to_dict()
+    out["repeatability_mm"] = settings.repeatability_mm
+    if report.ok:
+        return out
+    better = report.suggested_model
+    if better is not None and comparison is not None and better in comparison.skipped:
+        out["message"] += f" (model {better} could not be fitted here: " \
+                          f"{comparison.skipped[better]})"
+    elif better is not None and result.n_rejected:
+        out.update(_not_outliers(result, better, settings, image_size, pix, tgt, frame, used,
+                                 obs))
+        if out.get("not_outliers"):
+            pts = ", ".join(str(p) for p in out["not_outliers"])
+            out["message"] += (f"; the {len(out['not_outliers'])} point(s) rejected as outliers "
+                               f"(point {pts}) fit model {better} within "
+                               f"{out['not_outliers_max_mm'] * 1000:.1f} µm: they are not "
+                               "outliers, the model is wrong")
+    return out
+
+
+def _not_outliers(result: Any, better: str, settings: SolveSettings,
+                  image_size: tuple[int, int] | None, pix: FloatArray, tgt: FloatArray,
+                  frame: str, used: list[int], obs: Sequence[Observation]) -> dict[str, Any]:
+    """The rejected points that the better model fits (they were no outliers)."""
+    from calib.fit import fit
+
+    try:
+        spec = _model_spec("lens_similarity" if better == "lens" and result.model in (
+            "rigid", "rigid_scale", "similarity") else better, image_size)
+        alt = fit(pix, tgt, spec, mirror=settings.mirror, ransac=settings.ransac_mm,
+                  source="pixel", target=frame, unit="mm")
+    except CalibError:
+        return {}
+    rej = np.asarray(result.rejected, dtype=int)
+    ok = rej[np.asarray(alt.inliers, dtype=bool)[rej]]
+    if not ok.size:
+        return {}
+    return {"not_outliers": [int(obs[used[k]].index) for k in ok],
+            "not_outliers_max_mm": float(np.max(alt.residual_norms[ok]))}
 
 
 def _rotation_centre(obs: Sequence[Observation], tgroup: set[int], result: Any,
@@ -259,7 +370,6 @@ def _rotation_centre(obs: Sequence[Observation], tgroup: set[int], result: Any,
         return None, None
     from calib.circle import fit_circle
 
-    t = result.transform
     members = sorted(tgroup)
     cpix = np.array([obs[i].pixel for i in members])
     thr = None
@@ -272,14 +382,14 @@ def _rotation_centre(obs: Sequence[Observation], tgroup: set[int], result: Any,
         return None, None
     warnings += [f"rotation centre: {w}" for w in circle.warnings]
     c = np.asarray(circle.center, dtype=float)
-    j = _jacobian(t, c)
+    j = _jacobian(result, c)
     cov = j @ np.diag(np.asarray(circle.sigma_center, dtype=float) ** 2) @ j.T
     cov = cov + result.predict_cov(c)[0]
     o0 = obs[members[0]]
     at = o0.commanded if o0.commanded is not None else o0.stage
     rc = {
         "pixel": c.tolist(), "pixel_sigma": np.asarray(circle.sigma_center).tolist(),
-        "stage": t.apply(c).tolist(), "stage_sigma": np.sqrt(np.diag(cov)).tolist(),
+        "stage": _map(result, c).tolist(), "stage_sigma": np.sqrt(np.diag(cov)).tolist(),
         "measured_at": np.asarray(at, dtype=float).tolist(),
         "radius_px": float(circle.radius), "arc_deg": float(circle.arc_deg),
         "rms_px": _num(float(circle.rms)), "n_points": len(members),
@@ -363,9 +473,26 @@ def _calibration_data(
     image_size: tuple[int, int] | None, warnings: list[str], failed: list[str],
 ) -> dict[str, Any]:
     """The calibration.json content (``truth`` still None)."""
+    from calib.fit.models.lens import COEFFS, lens_parts
+
     loo = np.asarray(result.loo_errors, dtype=float)
     in_loo = loo[np.isfinite(loo)]
     fd = result.to_dict()
+    parts = lens_parts(result)
+    lens_block = None
+    if parts is None:
+        transforms = {f"{frame}_T_pixel": result.transform.to_dict()}
+    else:
+        lens, plane = parts
+        transforms = {f"{frame}_T_undistorted":
+                      Transform2D(plane, target=frame, source="undistorted").to_dict()}
+        fd["matrix"] = np.asarray(plane, dtype=float).tolist()  # of undistorted pixels
+        lens_block = {
+            **lens.to_dict(), "fitted": list(COEFFS),
+            "sigma": {k: _num(result.sigma.get(k, math.nan)) for k in COEFFS},
+            "base": "similarity" if result.model == "lens_similarity" else "projective",
+            "displacement_px": None if image_size is None else lens.displacement_px(image_size),
+        }
     return {
         "schema": SCHEMA_NAME, "schema_version": SCHEMA_VERSION, "created": now_iso(),
         "calib_version": calib.__version__,
@@ -375,7 +502,8 @@ def _calibration_data(
         "mark": meta.get("mark", {"family": "", "id": None, "size_mm": settings.mark_size_mm}),
         "mount": {"mode": settings.mode, "fixed_mark_xy": list(settings.fixed_mark_xy)},
         "model": model, "mirrored": bool(result.mirrored),
-        "transforms": {f"{frame}_T_pixel": result.transform.to_dict()},
+        "transforms": transforms,
+        "lens": lens_block,
         "params": fd["params"], "sigma": fd["sigma"], "param_names": list(result.param_names),
         "cov": np.asarray(result.cov).tolist(),
         "fit": fd,
@@ -416,14 +544,15 @@ def compare_to_truth(result: Any, truth: Transform2D,
         ``params`` (true values), ``param_error`` (fit - truth), ``param_error_sigma``
         (in units of the fit's own 1σ), and at the field corners (when the image
         size is known) ``corners_px``, ``corner_error_um`` and ``corner_sigma_um``
-        (the fit's predicted 1σ there).
+        (the fit's predicted 1σ there), and ``map_error_um`` (``rms``, ``max`` over a
+        17×13 grid of the whole image).
     """
     tp = truth.params()
     out: dict[str, Any] = {"params": {k: v for k, v in tp.items() if k != "mirrored"},
                            "mirrored": bool(tp["mirrored"]), "param_error": {},
                            "param_error_sigma": {}}
     keys = ["x", "y", "theta_deg", "scale"]
-    if result.model in ("anisotropic", "affine", "projective"):
+    if result.model in ("anisotropic", "affine", "projective", "lens"):
         keys += ["scale_x", "scale_y"]
     for k in keys:
         err = float(result.params[k]) - float(tp[k])
@@ -435,8 +564,15 @@ def compare_to_truth(result: Any, truth: Transform2D,
     if image_size is not None:
         w, h = image_size
         c = np.array([[0.0, 0.0], [w - 1.0, 0.0], [w - 1.0, h - 1.0], [0.0, h - 1.0]])
-        true_xy = truth.apply(c if lens is None else lens.undistort(c))
-        err = np.linalg.norm(result.transform.apply(c) - true_xy, axis=1)
+        def true_map(p: FloatArray) -> FloatArray:
+            return truth.apply(p if lens is None else lens.undistort(p))
+
+        err = np.linalg.norm(result.predict(c) - true_map(c), axis=1)
+        gu, gv = np.meshgrid(np.linspace(0.0, w - 1.0, 17), np.linspace(0.0, h - 1.0, 13))
+        g = np.column_stack([gu.ravel(), gv.ravel()])
+        e = np.linalg.norm(result.predict(g) - true_map(g), axis=1)
+        out["map_error_um"] = {"rms": float(np.sqrt(np.mean(e * e))) * 1000,
+                               "max": float(e.max()) * 1000}
         out["corners_px"] = c.tolist()
         out["corner_error_um"] = (err * 1000).tolist()
         out["corner_sigma_um"] = (result.predict_sigma(c) * 1000).tolist()

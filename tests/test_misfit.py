@@ -80,6 +80,8 @@ def test_correct_models_pass_nearly_always():
 
 
 def test_point_sigma_combines_stage_and_frames():
-    s = point_sigma([[0.1, 0.1]], [4], 0.01, 0.001)
+    s = point_sigma([[0.1, 0.1]], [4], 0.01, 0.001, floor_px=0.0)
     assert s[0] == pytest.approx(np.hypot(0.001, 0.01 * 0.1 / 2))
+    s = point_sigma([[0.1, 0.1]], [4], 0.01, 0.0)
+    assert s[0] == pytest.approx(0.01 * np.hypot(0.1 / 2, 0.02))
     assert point_sigma([[0.1, 0.1]], [4], 0.01, None) is None

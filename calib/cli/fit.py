@@ -7,7 +7,8 @@ import json
 import math
 from typing import Any
 
-_MODELS = ("rigid", "rigid_scale", "similarity", "anisotropic", "affine", "projective", "auto")
+_MODELS = ("rigid", "rigid_scale", "similarity", "anisotropic", "affine", "projective",
+           "lens_similarity", "lens", "auto")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -46,6 +47,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
         type=float,
         metavar="THRESHOLD",
         help="reject pairs farther than THRESHOLD mm from the best RANSAC (MSAC) fit",
+    )
+    p.add_argument(
+        "--image-size",
+        type=int,
+        nargs=2,
+        metavar=("W", "H"),
+        help="image width and height in px: needed by the lens models (nominal focal length "
+        "max(W, H), principal point at the centre); with it, auto also compares them",
+    )
+    p.add_argument(
+        "--principal-point",
+        type=float,
+        nargs=2,
+        metavar=("CX", "CY"),
+        help="lens models: principal point in px (default: the image centre)",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=run)
@@ -100,11 +116,35 @@ def run(args: argparse.Namespace) -> int:
                 "rigid_scale (or leave --model out)"
             )
     common: dict[str, Any] = {"mirror": mirror, "ransac": args.ransac, "unit": "mm"}
+    size = tuple(args.image_size) if args.image_size else None
+    pp = tuple(args.principal_point) if args.principal_point else None
+    if pp is not None and size is None:
+        raise InvalidInputError("--principal-point needs --image-size W H as well")
+    lens_spec = None
+    if model in ("lens", "lens_similarity"):
+        if size is None:
+            raise InvalidInputError(
+                f"--model {model} needs --image-size W H (the camera's image size: it fixes "
+                "the nominal focal length and the principal point; --principal-point CX CY "
+                "overrides the centre)"
+            )
+        from calib.fit.models.lens import lens_model
+
+        lens_spec = lens_model(size, principal_point=pp,  # type: ignore[arg-type]
+                               base="projective" if model == "lens" else "similarity")
 
     comparison = None
     comparison_error = None
     try:
-        comparison = compare_models(uv, xy, scale=args.scale, same_units=False, **common)
+        models = None
+        if size is not None:
+            from calib.fit.compare import _default_models
+            from calib.fit.models.lens import lens_candidates
+
+            models = [*_default_models(uv.shape[0], False, args.scale),
+                      *lens_candidates(size, principal_point=pp)]  # type: ignore[arg-type]
+        comparison = compare_models(uv, xy, models, scale=args.scale, same_units=False,
+                                    **common)
     except CalibError as exc:
         comparison_error = str(exc)
     if model == "auto":
@@ -113,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
         model = comparison.recommended
         result = comparison.results[model]
     else:
-        result = fit(uv, xy, model, scale=args.scale, **common)
+        result = fit(uv, xy, lens_spec or model, scale=args.scale, **common)
 
     suspects, hint = _suspects(result)
     if args.json:
@@ -121,6 +161,12 @@ def run(args: argparse.Namespace) -> int:
         out["file"] = str(args.pairs)
         out["rejected_lines"] = lines[result.rejected].tolist()
         out["suspects"] = suspects.tolist()
+        from calib.fit.models.lens import lens_parts
+
+        parts = lens_parts(result)
+        if parts is not None:  # raw pixel -> lens.undistort -> matrix (of undistorted pixels)
+            out["matrix"] = parts[1].tolist()
+            out["lens"] = parts[0].to_dict()
         if comparison is not None:
             out["recommendation"] = {"model": comparison.recommended, "reason": comparison.reason}
             out["comparison"] = comparison.rows

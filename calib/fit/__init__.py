@@ -168,7 +168,7 @@ from calib.fit.registry import (
 )
 from calib.fit.result import FitResult
 
-for _m in _models.BUILTIN:
+for _m in (*_models.BUILTIN, *_models.CAMERA):
     register_model(_m)
 
 #: The built-in models, simplest first (:func:`model_names` adds registered ones).

@@ -51,11 +51,12 @@ class ModelComparison:
     def table(self, *, unit: str | None = None) -> str:
         """The rows as a fixed-width text table (``unit``: of rms and max, in the header)."""
         rms, mx = ("rms", "max") if unit is None else (f"rms {unit}", f"max {unit}")
-        out = [f"{'model':<12} {'k':>2} {rms:>10} {mx:>10} {'AIC':>10} {'BIC':>10}"]
+        wm = max([12, *(len(r["model"]) for r in self.rows)])  # lens_similarity: 15
+        out = [f"{'model':<{wm}} {'k':>2} {rms:>10} {mx:>10} {'AIC':>10} {'BIC':>10}"]
         for r in self.rows:
             mark = "  <- recommended" if r["model"] == self.recommended else ""
             out.append(
-                f"{r['model']:<12} {r['k']:>2} {r['rms']:>10.4g} {r['max']:>10.4g} "
+                f"{r['model']:<{wm}} {r['k']:>2} {r['rms']:>10.4g} {r['max']:>10.4g} "
                 f"{r['aic']:>10.2f} {r['bic']:>10.2f}{mark}"
             )
         return "\n".join(out)

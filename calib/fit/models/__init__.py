@@ -9,6 +9,7 @@ from __future__ import annotations
 from calib.fit.model import Model
 from calib.fit.models.affine import Affine
 from calib.fit.models.anisotropic import Anisotropic
+from calib.fit.models.lens import LensModel, LensSimilarity
 from calib.fit.models.projective import Projective
 from calib.fit.models.rigid import Rigid
 from calib.fit.models.rigid_scale import RigidScale
@@ -22,6 +23,12 @@ BUILTIN: tuple[Model, ...] = (
     Affine(),
     Projective(),
 )
+#: Models of a camera that need its image size (fit(model=lens_model(size))); registered by
+#: name like the built-ins, but not in calib.fit.MODELS (they cannot fit bare pairs).
+CAMERA: tuple[Model, ...] = (
+    LensSimilarity(),
+    LensModel(),
+)
 
 __all__ = ["BUILTIN", "Rigid", "RigidScale", "Similarity", "Anisotropic", "Affine",
-           "Projective"]
+           "Projective", "CAMERA", "LensModel", "LensSimilarity"]
