@@ -182,3 +182,41 @@ def test_msac_inliers_compare_squared_residuals_with_the_squared_threshold(thres
     assert mask[3] and not mask[7]
     assert mask[11] == (between < threshold)
     assert mask.sum() == len(src) - 1 - (0 if between < threshold else 1)
+
+
+# ------------------------------------------------------------------ model choice stability
+def test_a_bic_only_1_lower_does_not_make_the_richer_model_the_choice():
+    # the interrupted-and-resumed kind of case: anisotropic's BIC a little lower
+    # (ΔBIC ≈ 1.3, "not worth more than a bare mention"): similarity stays
+    src, dst = _aspect_pairs(1.8e-4)
+    cmp = compare_models(src, dst, same_units=False)
+    rows = {r["model"]: r for r in cmp.rows}
+    gap = rows["similarity"]["bic"] - rows["anisotropic"]["bic"]
+    assert 1.0 < gap < 2.0
+    assert min(cmp.rows, key=lambda r: r["bic"])["model"] == "anisotropic"
+    assert cmp.recommended == "similarity"
+    assert (cmp.versus, cmp.delta_bic) == ("anisotropic", pytest.approx(-gap))
+    assert f"anisotropic's BIC is only {gap:.1f} lower (ΔBIC < 2: weak evidence)" in cmp.reason
+
+
+def test_positive_evidence_makes_the_richer_model_the_choice():
+    src, dst = _aspect_pairs(1.9e-4)
+    cmp = compare_models(src, dst, same_units=False)
+    rows = {r["model"]: r for r in cmp.rows}
+    gap = rows["similarity"]["bic"] - rows["anisotropic"]["bic"]
+    assert 2.0 <= gap < 2.5
+    assert cmp.recommended == "anisotropic"
+    assert (cmp.versus, cmp.delta_bic) == ("similarity", pytest.approx(gap))
+    assert f"(BIC {gap:.1f} lower than similarity: positive evidence)" in cmp.reason
+
+
+@pytest.mark.parametrize("eps", [0.0, 1.2e-4, 1.7e-4, 1.8e-4, 2.2e-4, 4e-4])
+def test_the_recommendation_is_the_simplest_model_within_2_of_the_lowest_bic(eps):
+    src, dst = _aspect_pairs(eps)
+    cmp = compare_models(src, dst)
+    low = min(r["bic"] for r in cmp.rows)
+    names = [r["model"] for r in cmp.rows]  # simplest first
+    rec = names.index(cmp.recommended)
+    assert cmp.rows[rec]["bic"] - low < 2.0
+    assert all(r["bic"] - low >= 2.0 for r in cmp.rows[:rec])
+    assert "BIC" in cmp.reason

@@ -102,7 +102,7 @@ Class attributes (descriptions; all but the first four have defaults):
 points), ``linear_in_params`` (hat-matrix leave-one-out is exact),
 ``scale_fixed``, ``summary_scales`` ("one" or "xy"), ``summary_native`` (list the
 native parameters in the summary), ``compare_by_default``, ``needs_same_units``,
-``comparison_baseline``, ``quote_gain``, ``reason`` (compare_models' text,
+``comparison_baseline``, ``reason`` (compare_models' text,
 ``{aspect}`` = λy/λx).
 
 Dataclass fields are the options of one fit (the handedness ``mirrored``, a

@@ -21,7 +21,13 @@ from calib.transform import as_xy
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["ModelComparison", "compare_models"]
+__all__ = ["ModelComparison", "compare_models", "evidence", "POSITIVE_EVIDENCE"]
+
+#: ΔBIC a richer model needs over a simpler one to be recommended: "positive" evidence
+#: on Kass & Raftery's (1995) scale (0–2 bare mention, 2–6 positive, 6–10 strong, > 10
+#: very strong). With ΔBIC ≈ 1 an interrupted and resumed run of the same cell picked
+#: anisotropic where the straight run picked similarity (and was worse against the truth).
+POSITIVE_EVIDENCE = 2.0
 
 
 @dataclass
@@ -35,11 +41,20 @@ class ModelComparison:
     rows : list of dict
         One per model: model, k (number of parameters), rms, max, aic, bic.
     recommended : str
-        The model with the lowest (small-sample corrected) BIC.
+        The simplest model whose (small-sample corrected) BIC is within
+        :data:`POSITIVE_EVIDENCE` (2) of the lowest.
     reason : str
-        Why, in words (e.g. "projective: tilt is significant ...").
+        Why, in words, with the evidence (e.g. "projective: tilt is significant
+        (BIC 12.3 lower than affine: very strong evidence)").
     skipped : dict
         Model name -> why it could not be fitted (too few pairs, degenerate).
+    delta_bic : float or None
+        ``BIC(versus) - BIC(recommended)``: the evidence for the recommendation
+        against ``versus`` (negative when ``versus`` fits a little better, by
+        less than positive evidence, and the simpler model is kept).
+    versus : str or None
+        The model the evidence is quoted against: the next simpler one if the
+        recommendation beats it, else the best richer one (None if alone).
     """
 
     results: dict[str, FitResult]
@@ -47,6 +62,8 @@ class ModelComparison:
     recommended: str
     reason: str
     skipped: dict[str, str] = field(default_factory=dict)
+    delta_bic: float | None = None
+    versus: str | None = None
 
     def table(self, *, unit: str | None = None) -> str:
         """The rows as a fixed-width text table (``unit``: of rms and max, in the header)."""
@@ -87,8 +104,10 @@ def compare_models(
     variance over the ``n = 2·inliers`` residual components:
     ``AIC = n ln(SSE/n) + 2k + c`` and ``BIC = n ln(SSE/n) + k ln n + c``, both with
     the small-sample correction of AICc, ``c = 2K(K+1)/(n-K-1)``, ``K = k + 1``
-    (infinite when ``n ≤ K + 1``; negligible for many pairs); the model with the
-    lowest BIC is recommended. With ``ransac=`` one inlier set serves every model:
+    (infinite when ``n ≤ K + 1``; negligible for many pairs). The recommendation is
+    the simplest model whose BIC is within 2 of the lowest: a richer model must
+    beat it by at least "positive" evidence (ΔBIC ≥ 2 on Kass & Raftery's scale),
+    and the reason quotes the ΔBIC. With ``ransac=`` one inlier set serves every model:
     the largest consensus any model of the list finds (the simplest model's on a
     tie), and every model is fitted to it.
 
@@ -119,7 +138,6 @@ def compare_models(
         spec = get_model(m)
         specs[spec.name] = spec
     ordered = sorted(specs.values(), key=complexity)
-    order = {m.name: i for i, m in enumerate(ordered)}
     ransac = fit_kwargs.pop("ransac", None)
     weights = fit_kwargs.pop("weights", None)
 
@@ -193,24 +211,76 @@ def compare_models(
             "no model could be fitted: " + "; ".join(f"{m}: {e}" for m, e in skipped.items())
         )
     finite = [r for r in rows if math.isfinite(r["bic"])]
-    best = min(finite, key=lambda r: r["bic"]) if finite else min(rows, key=lambda r: r["_bic_raw"])
+    key = "bic" if finite else "_bic_raw"
+    pool = finite or rows  # in order of complexity
+    rec, versus, delta, reason = _choose(pool, key, specs, results)
     for r in rows:
         del r["_bic_raw"]
-    rec = best["model"]
+    return ModelComparison(results, rows, rec, reason, skipped, delta_bic=delta, versus=versus)
+
+
+def evidence(delta_bic: float) -> str:
+    """Kass & Raftery's (1995) grade of a BIC difference (2 ln of the Bayes factor).
+
+    "weak" (their "not worth more than a bare mention", below 2), "positive" (2–6),
+    "strong" (6–10), "very strong" (above 10).
+    """
+    d = abs(delta_bic)
+    if d < POSITIVE_EVIDENCE:
+        return "weak"
+    if d < 6.0:
+        return "positive"
+    if d < 10.0:
+        return "strong"
+    return "very strong"
+
+
+def _choose(
+    pool: list[dict[str, Any]],
+    key: str,
+    specs: dict[str, Model],
+    results: dict[str, FitResult],
+) -> tuple[str, str | None, float | None, str]:
+    """The recommendation, the model the evidence is quoted against, ΔBIC, and why.
+
+    The simplest model whose BIC is within :data:`POSITIVE_EVIDENCE` of the lowest:
+    a richer model must be better by at least positive evidence to be preferred.
+    ``delta`` is BIC(versus) - BIC(recommended).
+    """
+    low = min(pool, key=lambda r: r[key])
+    rec_row = next(r for r in pool if r[key] - low[key] < POSITIVE_EVIDENCE)
+    rec = rec_row["model"]
     res = results[rec]
     reason = specs[rec].reason.format(
         model=rec, aspect=res.params["scale_y"] / res.params["scale_x"]
     )
-    simpler = [
-        r for r in rows if order[r["model"]] < order[rec] and specs[r["model"]].comparison_baseline
-    ]
-    if simpler and specs[rec].quote_gain:
+    i = pool.index(rec_row)
+    simpler = [r for r in pool[:i] if specs[r["model"]].comparison_baseline]
+    richer = pool[i + 1 :]
+    versus: str | None = None
+    delta: float | None = None
+    if low is not rec_row:
+        # a richer model fits a little better, but not by positive evidence
+        versus, delta = low["model"], low[key] - rec_row[key]
+        reason += (
+            f"; {versus}'s BIC is only {-delta:.1f} lower (ΔBIC < {POSITIVE_EVIDENCE:g}: "
+            "weak evidence), not enough for its extra parameters"
+        )
+        return rec, versus, delta, reason
+    if simpler:
         nxt = simpler[-1]
-        reason += f" (BIC {nxt['bic'] - best['bic']:.1f} lower than {nxt['model']})"
-    richer = [r for r in rows if order[r["model"]] > order[rec]]
+        versus, delta = nxt["model"], nxt[key] - rec_row[key]
+        reason += f" (BIC {delta:.1f} lower than {versus}: {evidence(delta)} evidence)"
     if richer:
-        reason += f"; {richer[0]['model']} does not improve the fit enough for its extra parameters"
-    return ModelComparison(results, rows, rec, reason, skipped)
+        nxt = richer[0]
+        d_richer = nxt[key] - rec_row[key]
+        if versus is None:
+            versus, delta = nxt["model"], d_richer
+        reason += (
+            f"; {nxt['model']} does not improve the fit enough for its extra parameters "
+            f"(its BIC is {d_richer:.1f} higher)"
+        )
+    return rec, versus, delta, reason
 
 
 def _expand(r: FitResult, src: FloatArray, dst: FloatArray, keep: NDArray[np.bool_]) -> FitResult:

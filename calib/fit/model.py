@@ -159,8 +159,6 @@ class Model:
     #: compare_models: a simpler model the recommendation's BIC gain is quoted
     #: against (False for rigid_scale, whose λ comes from outside).
     comparison_baseline: ClassVar[bool] = True
-    #: compare_models: quote the BIC gain over the next simpler model when recommended.
-    quote_gain: ClassVar[bool] = False
     #: compare_models: why it is recommended ({aspect} = λy/λx, and the params).
     reason: ClassVar[str] = "{model}: fits best"
 

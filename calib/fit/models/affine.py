@@ -49,7 +49,6 @@ class Affine(Model):
     min_pairs = 3
     linear_in_params = True
     summary_native = True
-    quote_gain = True
     reason = "affine: shear (non-perpendicular axes) is significant"
 
     def matrix(self, p: FloatArray) -> FloatArray:

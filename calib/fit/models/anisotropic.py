@@ -24,7 +24,6 @@ class Anisotropic(HandedModel):
     param_units = ("{t}", "{t}", "rad", "{t}/{s}", "{t}/{s}")
     min_pairs = 3
     summary_scales = "xy"
-    quote_gain = True
     reason = "anisotropic: the pixel aspect ratio λy/λx = {aspect:.6f} differs from 1"
 
     def scales(self, p: FloatArray) -> tuple[float, float]:

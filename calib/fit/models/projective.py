@@ -130,7 +130,6 @@ class Projective(Model):
     param_units = ("{t}/{s}", "{t}/{s}", "{t}", "{t}/{s}", "{t}/{s}", "{t}", "1/{s}", "1/{s}")
     min_pairs = 4
     summary_native = True
-    quote_gain = True
     reason = "projective: tilt is significant"
 
     def matrix(self, p: FloatArray) -> FloatArray:
