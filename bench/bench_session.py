@@ -5,6 +5,9 @@
    moves to i+1, the default) against the obvious alternative, everything in turn.
    "accounted" is the motion time the simulated controller computed + the settle
    time + the exposure time; the target is wall ≤ 1.05 × accounted.
+   And the whole-field default (no pattern.x/y: the field of view found from the
+   first moves, a 7×7 grid whose marks span 0.9 of the image, + the 5 θ points):
+   the cost of the denser pattern and of the search ("field s", included in wall).
 2. Offline recalibration of a generated 100-image 1280×1024 recording (images +
    image,x,y poses.csv): detection over 2 threads against 1 thread. Target ≤ 3 s.
 
@@ -43,6 +46,14 @@ def session_rows(time_scale: float) -> list[tuple[str, dict[str, float], dict[st
             cfg = parse_config(text, path=cfg_path)
             res = run_session(cfg, out=Path(tmp) / "s", quiet=True, pipeline=pipeline)
             rows.append((name, res.timing, res.solution.data["truth"]))
+    whole = text.replace("x = [102.0, 110.8]\n", "").replace("y = [101.6, 108.2]\n", "")
+    whole = whole.replace("nx = 5\n", "").replace("ny = 5\n", "")
+    if "start_xy" not in whole:
+        whole = whole.replace("[pattern]\n", "[pattern]\nstart_xy = [106.4, 104.9]\n", 1)
+    with tempfile.TemporaryDirectory() as tmp:
+        cfg = parse_config(whole, path=Path(tmp) / "sim.toml")
+        res = run_session(cfg, out=Path(tmp) / "s", quiet=True)
+        rows.append(("whole field 7×7 (pipelined)", res.timing, res.solution.data["truth"]))
     return rows
 
 
@@ -92,11 +103,12 @@ def main() -> None:
     print(f"# {os.cpu_count()} CPUs; session on configs/sim.toml at time_scale "
           f"{args.time_scale}")
     print("\n## Session wall time vs what the cell needs (target: ratio ≤ 1.05)\n")
-    print("| mode | wall s | motion s | settle s | exposure s | accounted s | ratio | "
-          "sim render s | corner error µm (max) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| mode | points | wall s | field s | motion s | settle s | exposure s | "
+          "accounted s | ratio | sim render s | corner error µm (max) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, t, truth in session_rows(args.time_scale):
-        print(f"| {name} | {t['wall_s']:.2f} | {t['motion_s']:.2f} | {t['settle_s']:.2f} | "
+        print(f"| {name} | {t['points']:.0f} | {t['wall_s']:.2f} | {t.get('field_s', 0.0):.2f} | "
+              f"{t['motion_s']:.2f} | {t['settle_s']:.2f} | "
               f"{t['exposure_s']:.2f} | {t['accounted_s']:.2f} | {t['ratio']:.3f} | "
               f"{t['render_s']:.2f} | {max(truth['corner_error_um']):.3f} |")
     print(f"\n## Offline recalibration, {args.images} images 1280×1024 (target ≤ 3 s)\n")
