@@ -7,14 +7,16 @@ feeds. Every move is checked against :class:`Limits` before a single byte is sen
 from __future__ import annotations
 
 import abc
+import collections
 import math
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from drivers.errors import LimitError, StageConfigError, StageDisconnectedError
+from drivers.errors import LimitError, StageConfigError, StageDisconnectedError, StageWarning
 from drivers.transport import LineTransport
 
 __all__ = ["Limits", "Position", "Stage", "SerialStage", "format_coordinate"]
@@ -244,6 +246,7 @@ class SerialStage(Stage):
     theta_axis: str
     transport: LineTransport
     feed: float
+    messages: collections.deque[str]
     _commanded: Position | None  # target of the last move sent (None: unknown)
 
     def _default_feed(self, feed: float | None) -> float:
@@ -274,6 +277,19 @@ class SerialStage(Stage):
     @abc.abstractmethod
     def _startup(self) -> None:
         """Bring the controller, just connected, to a known state."""
+
+    def _warn_outside_limits(self, pos: Position, where: str) -> None:
+        """A :class:`StageWarning` (and a message) when ``pos`` lies outside the limits."""
+        lim = self.limits
+        if lim.contains(pos.x, pos.y, pos.theta if lim.theta else None):
+            return
+        msg = (f"{self.url}: the controller reports {pos} ({where}), outside the "
+               f"configured limits x [{lim.x[0]:g}, {lim.x[1]:g}], y [{lim.y[0]:g}, "
+               f"{lim.y[1]:g}]" + (f", theta [{lim.theta[0]:g}, {lim.theta[1]:g}]"
+                                   if lim.theta else "")
+               + ": check the limits, the coordinates and the work offset before moving")
+        self.messages.append(msg)
+        warnings.warn(msg, StageWarning, stacklevel=4)
 
     def _require_open(self) -> None:
         if not self.is_open:

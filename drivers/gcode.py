@@ -269,6 +269,7 @@ class GcodeStage(SerialStage):
             self._command(c)
         self._needs_home = None
         self._commanded = self.position()
+        self._warn_outside_limits(self._commanded, f"in reply to {self.dialect.position_query}")
 
     def close(self) -> None:
         """Close the port."""

@@ -25,7 +25,6 @@ from __future__ import annotations
 import collections
 import math
 import time
-import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
@@ -42,7 +41,6 @@ from drivers.errors import (
     StageError,
     StageResetError,
     StageTimeoutError,
-    StageWarning,
 )
 from drivers.grbl_protocol import (
     AXIS_ORDER,
@@ -291,7 +289,7 @@ class GrblStage(SerialStage):
                 f"{self.url}: the controller reports {len(pos)} axes but the stage needs "
                 f"{', '.join(self._axes)} (theta_axis={self.theta_axis!r}); check limits.theta"
             )
-        self._warn_outside_limits(self._to_position(st))
+        self._warn_outside_limits(self._to_position(st), f"{self.coordinates} coordinates")
         if self.home_on_open:
             self.home()
             return
@@ -327,18 +325,6 @@ class GrblStage(SerialStage):
         rounding = 0.5e-4 * 25.4 if self.settings.get(13) == 1 else 0.5e-3
         self.arrival_tolerance_mm = max(self.tolerance_mm,
                                         half_step + rounding + 1e-9 if half_step else 0.0)
-
-    def _warn_outside_limits(self, pos: Position) -> None:
-        if not self.limits.contains(pos.x, pos.y, pos.theta if self.limits.theta else None):
-            lim = self.limits
-            msg = (f"{self.url}: the controller reports {pos} ({self.coordinates} coordinates), "
-                   f"outside the configured limits x [{lim.x[0]:g}, {lim.x[1]:g}], "
-                   f"y [{lim.y[0]:g}, {lim.y[1]:g}]"
-                   + (f", theta [{lim.theta[0]:g}, {lim.theta[1]:g}]" if lim.theta else "")
-                   + ": check the limits, the coordinates option and the work offset "
-                   "before moving")
-            self.messages.append(msg)
-            warnings.warn(msg, StageWarning, stacklevel=4)
 
     def _establish_modal_state(self) -> None:
         """Send the startup commands (``G21 G90``) and check with ``$G`` that they hold."""

@@ -309,11 +309,18 @@ def test_a_second_open_of_a_device_port_is_refused_naming_the_holder() -> None:
 # ------------------------------------------------------------- 7: open on stock firmware
 def test_a_position_outside_the_limits_at_open_is_warned_about(kind: str) -> None:
     sim = SimController(time_scale=TIME_SCALE, homing=False)  # MPos 0, 0 at power-up
+    limits = {"x": (10.0, 30.0), "y": (10.0, 30.0), "max_feed": 4000.0}
     with serve(kind, sim) as rig:
-        limits = {"x": (10.0, 30.0), "y": (10.0, 30.0), "max_feed": 4000.0}
         with pytest.warns(StageWarning, match=r"reports \(x=0.0000, y=0.0000\) .*outside the "
                                               r"configured limits x \[10, 30\]"):
             stage = rig.stage(limits=limits)
+            stage.open()
+        stage.close()
+    with serve(kind, MarlinSim(time_scale=TIME_SCALE)) as rig:
+        with pytest.warns(StageWarning, match=r"reports \(x=0.0000, y=0.0000\) \(in reply to "
+                                              r"M114\), outside the configured limits"):
+            stage = GcodeStage(rig.url, limits=limits, banner_timeout_s=0.3,
+                               command_timeout_s=0.5)
             stage.open()
         stage.close()
 
