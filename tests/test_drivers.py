@@ -563,7 +563,12 @@ def test_reset_between_the_last_read_and_the_send_is_caught_in_the_reply(
     sim_rig: Rig,
 ) -> None:
     # the controller resets just before the move's bytes reach it: the banner comes back
-    # ahead of the move's ok, so the move is stopped and refused until homed
+    # ahead of the move's ok, so the move is stopped and refused until homed. (It was flaky
+    # over the pty, ALARM:3 instead of the reset error for the second move: the stop sent
+    # its feed hold before the controller had parsed the move line, the hold acted at once
+    # on an idle machine, the line then started moving and the stop's soft reset landed in
+    # motion. The stop now takes the line's reply first, so the hold holds it: the reset
+    # the controller did on its own is what the operator must hear about, and it is.)
     sim = SimController(time_scale=TIME_SCALE, homing=False)  # no alarm lock after reset
     with contextlib.ExitStack() as stack:
         rig = attach(sim_rig.kind, sim, stack)
