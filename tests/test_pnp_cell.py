@@ -49,6 +49,12 @@ def test_cell_calibration_recovers_every_link_and_closes_its_loops(tmp_path):
     assert len(list((tmp_path / "run" / "points").glob("p*.json"))) == len(plan_cell(res_cfg))
     meta = json.loads((tmp_path / "run" / "session.json").read_text())
     assert meta["procedure"] == "calib cell" and meta["status"] == "complete"
+    # the report: a section per link and the loop closures, plots embedded
+    html = (tmp_path / "run" / "cell_report.html").read_text()
+    for ident in ("head_T_downpixel", "stage_T_uppixel", "head_T_nozzle", "nozzle_T_tip",
+                  "loop-closures", "fig-down", "fig-up", "fig-tip"):
+        assert f"id='{ident}'" in html or f'id="{ident}"' in html, ident
+    assert "NOT ACCEPTED" not in html
 
 
 def test_a_nozzle_offset_too_large_for_the_head_camera_is_an_error_naming_the_look_step(
@@ -101,6 +107,27 @@ def test_a_lost_slide_fails_the_theta_step_and_resume_retakes_the_failed_point(t
     assert res.data["accepted"], res.data["failed_checks"]
     assert list((folder / "points" / "failed").glob(f"p{failed[0]:04d}-*.json"))
     assert list((folder / "images" / "failed").glob("*.png"))
+
+
+def test_a_run_killed_mid_way_resumes_at_the_next_point_with_the_same_result(tmp_path):
+    cfg = _cfg(tmp_path)
+    folder = tmp_path / "run"
+
+    def crash(ev):
+        if ev.record.kind == "up" and ev.record.index == 14:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_cell(cfg, out=folder, quiet=True, on_point=crash)
+    assert json.loads((folder / "session.json").read_text())["status"] == "interrupted"
+    assert json.loads((folder / "sim_world.json").read_text())["vacuum"]  # slide on the nozzle
+    done = sorted(p.name for p in (folder / "points").glob("p*.json"))
+    res = run_cell(resume=folder, quiet=True)
+    assert res.data["accepted"], res.data["failed_checks"]
+    assert done == sorted(p.name for p in (folder / "points").glob("p*.json"))[: len(done)]
+    with pytest.raises(ConfigError, match="another configuration"):
+        other = _cfg(tmp_path, **{"look_n = 5": "look_n = 4"})
+        run_cell(other, resume=folder, quiet=True)
 
 
 def test_cli_cell_quiet_prints_the_calibration_path(tmp_path, capsys):

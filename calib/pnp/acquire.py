@@ -305,11 +305,26 @@ def run_cell(cfg: Any = None, *, out: str | Path | None = None,
     solution, data = solve_recording(cfg, recording)
     path = write_result(folder, data)
     recording.set_status("complete")
+    report = _write_report(folder, console if not quiet else None)
     if console is not None and not quiet:
         from calib.pnp.result import print_summary
 
         print_summary(console, data, path)
+        if report is not None:
+            console.print(f"report: {report}")
     return CellRunResult(folder, solution, path, data)
+
+
+def _write_report(folder: Path, console: Any) -> Path | None:
+    """The HTML report; a failure here is a warning, never a lost calibration."""
+    from calib.report.cell import write_cell_report
+
+    try:
+        return write_cell_report(folder)
+    except Exception as exc:  # noqa: BLE001 - the calibration is already safely written
+        if console is not None:
+            console.print(f"[yellow]warning: could not write the report: {exc}[/]")
+        return None
 
 
 def _acquire(cfg: Any, recording: Recording, pending: list[PlannedPoint], view: Any,

@@ -1,0 +1,104 @@
+"""Benchmark: placement accuracy of the whole cell calibration, and what each link is worth.
+
+Each run: `calib cell` on the simulated cell (configs/pnp_sim.toml, 1 µm stage
+repeatability, rendered cameras), then N parts at random poses on the bed: located by
+the head camera, picked with a random error (up to 0.3 mm and 5°), measured on the
+nozzle by the bottom camera, placed at a random target pose; the placed pose comes from
+the simulator's truth. The same loop then runs with each link left at its nominal
+value (the obvious alternative: no calibration of that link). Runs differ in the image
+noise, stage repeatability and part seeds; the table shows the median over the runs
+and the spread [min, max].
+
+Columns: position error RMS and max over the parts (µm), the RMS position error the
+calibration's covariance predicts (µm) and the ratio measured/predicted, the angle
+error RMS and max and its prediction (degrees), and the pick error (where the tip
+landed against where nozzle_over meant it to, µm).
+Targets (calibrated, default repeatability 1 µm): RMS ≤ 5 µm, max ≤ 15 µm,
+measured/predicted within [1/1.5, 1.5].
+
+Usage: python bench/bench_placement.py [--runs 5] [--parts 50]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from calib.pnp.acquire import run_cell
+from calib.pnp.config import parse_pnp_config
+from calib.pnp.ops import CellCalibration
+from calib.pnp.simplace import NOMINAL_LINKS, nominal_calibration, run_placements
+
+ROOT = Path(__file__).resolve().parent.parent
+
+ROWS = ("calibrated", *(f"{link} nominal" for link in NOMINAL_LINKS))
+COLS = ("rms_um", "max_um", "pred_um", "ratio", "rms_deg", "max_deg", "pred_deg", "pick_um")
+
+
+def config_text(seed: int, time_scale: float) -> str:
+    text = (ROOT / "configs" / "pnp_sim.toml").read_text(encoding="utf-8")
+    text = text.replace("time_scale = 0.02", f"time_scale = {time_scale}", 1)
+    text = text.replace("\nseed = 0\n", f"\nseed = {seed}\n", 1)
+    return text.replace("faults = { repeatability_mm = 0.001 }",
+                        f"faults = {{ repeatability_mm = 0.001, seed = {seed} }}", 1)
+
+
+def one_run(seed: int, n_parts: int, time_scale: float) -> dict[str, dict[str, float]]:
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "pnp_sim.toml"
+        path.write_text(config_text(seed, time_scale), encoding="utf-8")
+        cfg = parse_pnp_config(path.read_text(encoding="utf-8"), path=path)
+        res = run_cell(cfg, out=Path(tmp) / "run", quiet=True)
+        cal = CellCalibration.load(res.calibration_path)
+        out = {}
+        for row in ROWS:
+            c = cal if row == "calibrated" else nominal_calibration(cal, cfg, row.split()[0])
+            s = run_placements(cfg, c, n_parts=n_parts, seed=1000 + seed).summary()
+            s["ratio"] = s["rms_um"] / s["pred_um"]
+            out[row] = s
+        out["_loops"] = {lp["name"]: lp["norm_mm"] * 1000 for lp in res.data["loop_closures"]}
+        return out
+
+
+def fmt(values: list[float], prec: int) -> str:
+    med = statistics.median(values)
+    return f"{med:.{prec}f} [{min(values):.{prec}f}, {max(values):.{prec}f}]"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--parts", type=int, default=50)
+    ap.add_argument("--time-scale", type=float, default=0.002)
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    runs = [one_run(seed, args.parts, args.time_scale) for seed in range(args.runs)]
+    print(f"{args.runs} runs x {args.parts} parts, pick error <= 0.3 mm / 5 deg, stage "
+          f"repeatability 1 um (median [min, max] over the runs; {time.perf_counter() - t0:.0f} s)")
+    prec = {"rms_um": 2, "max_um": 2, "rms_deg": 4, "max_deg": 4, "pred_um": 2, "ratio": 2,
+            "pred_deg": 4, "pick_um": 1}
+    head = f"{'links':26s}" + "".join(f"{c:>24s}" for c in COLS)
+    print(head)
+    for row in ROWS:
+        # the prediction is the calibration's: it does not describe a link left nominal
+        cells = [fmt([r[row][c] for r in runs], prec[c])
+                 if row == "calibrated" or c not in ("pred_um", "ratio", "pred_deg") else "—"
+                 for c in COLS]
+        print(f"{row:26s}" + "".join(f"{c:>24s}" for c in cells))
+    fails = sum(r[row]["failed"] for r in runs for row in ROWS)
+    print(f"parts not placed (not found / not picked): {fails}")
+    loops = {k: [r["_loops"][k] for r in runs] for k in runs[0]["_loops"]}
+    print("loop closures (um): " + ", ".join(f"{k} {fmt(v, 2)}" for k, v in loops.items()))
+    cal = [r["calibrated"] for r in runs]
+    ok = (statistics.median(c["rms_um"] for c in cal) <= 5.0
+          and statistics.median(c["max_um"] for c in cal) <= 15.0
+          and 1 / 1.5 <= statistics.median(c["ratio"] for c in cal) <= 1.5)
+    print(f"targets (RMS <= 5 um, max <= 15 um, measured/predicted within 1.5x): "
+          f"{'met' if ok else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main()

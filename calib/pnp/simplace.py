@@ -1,0 +1,220 @@
+"""Proof by placement on the simulated cell: locate, pick, measure on the nozzle, place.
+
+For each part (a small slide with its own printed mark, lying at a random pose on the
+bed): the head camera locates it (``calib.pnp.ops`` maps the detection to the stage),
+the nozzle picks it with a deliberate random error (up to ``pick_error_mm`` and
+``pick_error_deg``), the bottom camera measures it on the nozzle
+(:meth:`~calib.pnp.ops.CellCalibration.part_on_nozzle`), and the head puts it at a
+random target pose (:meth:`~calib.pnp.ops.CellCalibration.place`). The placed pose is
+then read from the simulator's truth and compared with the target; the covariance
+``place`` returns is the error it predicts. :func:`nominal_calibration` builds the
+calibration with one link left at its nominal value, to show what each link is worth.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from calib.errors import CalibError
+from calib.pnp.geometry import CellLinks
+from calib.pnp.ops import CellCalibration, angle_from_corners
+from calib.pnp.solve import image_centre
+from calib.transform import Points, Transform2D
+
+__all__ = ["PlacementResult", "run_placements", "nominal_calibration", "NOMINAL_LINKS"]
+
+FloatArray = NDArray[np.float64]
+
+#: The links :func:`nominal_calibration` can leave at their nominal value.
+NOMINAL_LINKS = ("head_T_downpixel", "stage_T_uppixel", "head_T_nozzle", "nozzle_T_tip")
+
+
+@dataclass
+class PlacementResult:
+    """Placement errors against the simulator's truth.
+
+    Attributes
+    ----------
+    errors : ndarray, shape (N, 3)
+        Placed minus target: x, y (mm), angle (degrees), one row per placed part.
+    predicted : ndarray, shape (N, 3)
+        The 1σ :meth:`CellCalibration.place` predicted for each (mm, mm, degrees).
+    failed : list of str
+        Parts that could not be placed, and why (not found, not picked, ...).
+    pick_errors : ndarray, shape (M, 2)
+        Where the nozzle tip really landed at each pick, minus where
+        :meth:`CellCalibration.nozzle_over` (plus the deliberate pick error) meant it to
+        land (mm): the error of the pick operation itself.
+    """
+
+    errors: FloatArray
+    predicted: FloatArray
+    failed: list[str] = field(default_factory=list)
+    pick_errors: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    @property
+    def radial_um(self) -> FloatArray:
+        return np.hypot(self.errors[:, 0], self.errors[:, 1]) * 1000.0
+
+    def summary(self) -> dict[str, float]:
+        """RMS and max position error (µm), angle error (deg), predicted RMS (µm, deg)."""
+        if len(self.errors) == 0:
+            nan = math.nan
+            return {"rms_um": nan, "max_um": nan, "rms_deg": nan, "max_deg": nan,
+                    "pred_um": nan, "pred_deg": nan, "placed": 0, "failed": len(self.failed)}
+        r = self.radial_um
+        a = np.abs(self.errors[:, 2])
+        return {
+            "rms_um": float(np.sqrt(np.mean(r**2))), "max_um": float(r.max()),
+            "rms_deg": float(np.sqrt(np.mean(a**2))), "max_deg": float(a.max()),
+            "pred_um": float(np.sqrt(np.mean(self.predicted[:, 0] ** 2
+                                             + self.predicted[:, 1] ** 2)) * 1000.0),
+            "pred_deg": float(np.sqrt(np.mean(self.predicted[:, 2] ** 2))),
+            "placed": int(len(self.errors)), "failed": len(self.failed),
+            "pick_um": float(np.sqrt(np.mean(np.sum(self.pick_errors**2, axis=1))) * 1000.0)
+            if len(self.pick_errors) else math.nan,
+        }
+
+
+def nominal_calibration(cal: CellCalibration, cfg: Any, link: str) -> CellCalibration:
+    """``cal`` with one link replaced by the value known before calibrating.
+
+    Nominal values: the cameras at their datasheet scale (the simulator's, exactly),
+    unrotated (the bottom camera at the 90° it is mounted at), centred where the
+    configuration's nominal positions put them; the nozzle at
+    ``nozzle.nominal_offset_mm``; no runout.
+    """
+    v = cal.links.values.copy()
+    s = cfg.sim
+    if link == "head_T_downpixel":
+        lam = s.head_camera.scale
+        c = image_centre((s.head_camera.width, s.head_camera.height))
+        lin = Transform2D.from_xytheta(0, 0, 0.0, scale=lam, mirrored=cal.links.down_mirrored,
+                                       target="head", source="downpixel")
+        t = -lin.apply(c)
+        v[0:4] = [t[0], t[1], 0.0, lam]
+    elif link == "stage_T_uppixel":
+        lam = s.bottom_camera.scale
+        c = image_centre((s.bottom_camera.width, s.bottom_camera.height))
+        lin = Transform2D.from_xytheta(0, 0, 90.0, scale=lam, mirrored=cal.links.up_mirrored,
+                                       target="stage", source="uppixel")
+        centre = np.asarray(cfg.bottom_camera.head_xy) + np.asarray(cfg.nozzle.nominal_offset_mm)
+        t = centre - lin.apply(c)
+        v[4:8] = [t[0], t[1], math.pi / 2, lam]
+    elif link == "head_T_nozzle":
+        v[8:10] = cfg.nozzle.nominal_offset_mm
+    elif link == "nozzle_T_tip":
+        v[10:12] = 0.0
+    else:
+        raise ValueError(f"unknown link {link!r}; one of {', '.join(NOMINAL_LINKS)}")
+    links = CellLinks(v, cal.links.cov, cal.links.down_mirrored, cal.links.up_mirrored,
+                      {**cal.links.provenance, link: "nominal"})
+    return CellCalibration(links, stage_sigma_mm=cal.stage_sigma_mm, meta=cal.meta)
+
+
+def _parts(rng: np.random.Generator, n: int, cfg: Any) -> tuple[list[Any], FloatArray]:
+    """Parts on a feeder area (true coordinates) and their target poses (calibration's)."""
+    from drivers.sim.world import WorldObject
+
+    cols = 10
+    rows = math.ceil(n / cols)
+    gx, gy = np.meshgrid(np.arange(cols) * 5.0 + 80.0, np.arange(rows) * 5.0 + 100.0)
+    spots = np.column_stack([gx.ravel(), gy.ravel()])[:n]
+    parts = []
+    for k, (x, y) in enumerate(spots):
+        j = rng.uniform(-0.5, 0.5, 2)
+        parts.append(WorldObject(f"part{k}", "tag36h11", 1 + k, 1.5, float(x + j[0]),
+                                 float(y + j[1]), float(rng.uniform(-180, 180))))
+    tx, ty = np.meshgrid(np.arange(cols) * 5.0 + 80.0, np.arange(rows) * 5.0 + 140.0)
+    tgt = np.column_stack([tx.ravel(), ty.ravel()])[:n] + rng.uniform(-0.5, 0.5, (n, 2))
+    targets = np.column_stack([tgt, rng.uniform(-180, 180, n)])
+    return parts, targets
+
+
+def _detect(cell: Any, which: str, tag_id: int, tag: int, flip: bool) -> Any:
+    from calib.observe import DetectSettings
+    from calib.pnp.observe import detect_mark_frames
+
+    images = cell.camera(which).capture(1, tag=tag)
+    frames, c, _ = detect_mark_frames(images, ["frame"], DetectSettings("tag36h11", tag_id),
+                                      flip=flip)
+    if c is None:
+        raise CalibError(frames[0].error or "not found")
+    return np.asarray(c), np.asarray(frames[0].corners)
+
+
+def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: int = 0,
+                   pick_error_mm: float = 0.3, pick_error_deg: float = 5.0,
+                   uv_sigma_px: float = 0.02) -> PlacementResult:
+    """Place ``n_parts`` parts on the simulated cell of ``cfg`` with ``cal``; errors vs truth."""
+    from calib.pnp.simcell import head_offset, make_world, open_pnp_cell
+
+    rng = np.random.default_rng(seed)
+    world = make_world(cfg)
+    parts, targets = _parts(rng, n_parts, cfg)
+    for p in parts:
+        world.add(p)
+    d0 = head_offset(cfg)
+    errors, predicted, failed, picks = [], [], [], []
+    bottom_uv = image_centre((cfg.sim.bottom_camera.width, cfg.sim.bottom_camera.height))
+    with open_pnp_cell(cfg, world=world) as cell:
+        st = cell.stage
+        for k, part in enumerate(parts):
+            try:
+                # 1. locate with the head camera (from a rough feeder position)
+                s0 = np.array([part.x, part.y]) - d0 + rng.uniform(-0.5, 0.5, 2)
+                rb = st.move_to(float(s0[0]), float(s0[1]), 0.0)
+                uv, corners = _detect(cell, "head", part.tag_id, 10 * k, False)
+                s_loc = np.array([rb.x, rb.y])
+                d_lin = cal.links.head_T_downpixel.linear
+                a_px = math.radians(angle_from_corners(corners))
+                dv = d_lin @ np.array([math.cos(a_px), math.sin(a_px)])
+                phi = math.degrees(math.atan2(dv[1], dv[0]))
+                # 2. pick, deliberately off by up to pick_error_mm / pick_error_deg
+                th_pick = phi + rng.uniform(-pick_error_deg, pick_error_deg)
+                mv = cal.nozzle_over(Points(uv, "downpixel"), head_xy=s_loc,
+                                     theta_deg=th_pick)
+                r, ang = pick_error_mm * math.sqrt(rng.uniform()), rng.uniform(0, 2 * math.pi)
+                sp = mv.xy + r * np.array([math.cos(ang), math.sin(ang)])
+                st.move_to(float(sp[0]), float(sp[1]), float(th_pick))
+                want = np.array([part.x, part.y]) + (sp - mv.xy)  # true part + deliberate
+                picks.append(world.tip(cell.true_position()) - want)
+                cell.vacuum(True)
+                if not part.carried:
+                    failed.append(f"part {k}: not picked")
+                    cell.vacuum(False)
+                    continue
+                # 3. measure it on the nozzle with the bottom camera
+                s_m = cal.links.stage_T_uppixel.apply(bottom_uv) - cal.links.nozzle_xy
+                rb = st.move_to(float(s_m[0]), float(s_m[1]), 0.0)
+                uv_b, corners_b = _detect(cell, "bottom", part.tag_id, 10 * k + 1,
+                                          cfg.bottom_camera.flip)
+                on = cal.part_on_nozzle(Points(uv_b, "uppixel"), head_xy=(rb.x, rb.y),
+                                        theta_deg=float(rb.theta or 0.0), corners=corners_b,
+                                        uv_sigma_px=uv_sigma_px,
+                                        angle_sigma_deg=math.degrees(
+                                            uv_sigma_px / max(np.linalg.norm(
+                                                corners_b[1] - corners_b[0]), 1.0)))
+                # 4. place it at the target pose
+                tgt = targets[k]
+                place = cal.place(on, target_xy=tgt[:2], target_deg=float(tgt[2]))
+                st.move_to(float(place.xy[0]), float(place.xy[1]), float(place.theta_deg))
+                cell.vacuum(False)
+            except CalibError as exc:
+                failed.append(f"part {k}: {exc}")
+                if part.carried:
+                    cell.vacuum(False)
+                continue
+            got = np.array([part.x, part.y]) - d0
+            da = (part.phi_deg - tgt[2] + 180.0) % 360.0 - 180.0
+            errors.append([got[0] - tgt[0], got[1] - tgt[1], da])
+            predicted.append(place.sigma)
+    return PlacementResult(np.array(errors, float).reshape(-1, 3),
+                           np.array(predicted, float).reshape(-1, 3), failed,
+                           np.array(picks, float).reshape(-1, 2))
+
