@@ -34,6 +34,14 @@ def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: 
         f = 1000.0 if unit == "µm/px" else 1.0
         tab.add_row(f"{k} [{unit}]", f"{v * f:.6f}", f"{s * f:.2g}")
     console.print(tab)
+    lens = d.get("lens")
+    if lens:
+        sig = lens.get("sigma") or {}
+        co = ", ".join(f"{k} {lens[k]:+.5f}" + (f" ± {sig[k]:.1g}" if sig.get(k) else "")
+                       for k in lens.get("fitted", ()))
+        disp = lens.get("displacement_px")
+        console.print(f"lens (OpenCV, f {lens['fx']:g} px, c ({lens['cx']:g}, {lens['cy']:g})): "
+                      f"{co}" + (f"; up to {disp:.1f} px in the image" if disp else ""))
     res = d["residuals"]
     loo = res["loo_rms_mm"]
     console.print(f"residuals: rms {res['rms_mm'] * 1000:.2f} µm, max {res['max_mm'] * 1000:.2f} "

@@ -93,3 +93,44 @@ def test_forced_lens_with_too_few_points_is_a_clear_error():
 
     with pytest.raises(InsufficientDataError, match="at least 16 points"):
         _solve(lens_obs(LENS, n=3), model="lens")
+
+
+def test_report_shows_the_distortion_field_and_the_residuals_before_and_after(tmp_path):
+    from calib.calibration import write_calibration
+    from calib.report import write_report
+
+    sol = _solve(lens_obs(LENS))
+    p = tmp_path / "calibration.json"
+    write_calibration(p, json.loads(json.dumps(sol.data, default=float)))
+    html = write_report(p).read_text()
+    assert "<h2>Lens distortion</h2>" in html and "fig-distortion" in html
+    assert "Residuals without and with the lens" in html and "fig-before-after" in html
+    assert "re-fitted from the recorded pairs (exact)" in html  # the σ map of the lens fit
+
+
+def test_check_and_export_of_a_lens_calibration(tmp_path):
+    import cv2
+
+    from calib.calibration import load, write_calibration
+    from calib.drift import drift_vectors
+    from calib.export import export_file
+
+    sol = _solve(lens_obs(LENS))
+    p = tmp_path / "calibration.json"
+    write_calibration(p, json.loads(json.dumps(sol.data, default=float)))
+    cal = load(p)
+    # calib check's drift: the stored map at the re-measured (raw) centres minus the stage
+    raw = np.array([[100.0, 80.0], [1200.0, 950.0]])
+    st = cal.pixel_to_stage(raw)
+    d = drift_vectors(cal.transform, cal.mount_mode, cal.undistort(raw), st, cal.fixed_mark_xy)
+    np.testing.assert_allclose(d, 0.0, atol=1e-12)
+    out = export_file(p, "yaml-opencv", tmp_path / "cal.yml")
+    fs = cv2.FileStorage(str(out), cv2.FILE_STORAGE_READ)
+    k, dist = fs.getNode("camera_matrix").mat(), fs.getNode("distortion_coefficients").mat()
+    plane = fs.getNode("stage_T_undistorted").mat()
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+    u, v = np.meshgrid(np.linspace(0, 1279, 17), np.linspace(0, 1023, 13))
+    whole = np.column_stack([u.ravel(), v.ravel()])
+    ideal = cv2.undistortPoints(whole.reshape(-1, 1, 2), k, dist, None, None, k, crit)
+    xy = cv2.perspectiveTransform(ideal, plane).reshape(-1, 2)
+    np.testing.assert_allclose(xy, cal.pixel_to_stage(whole), rtol=0, atol=1e-6)

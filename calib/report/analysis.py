@@ -105,7 +105,16 @@ def refit(cal: Calibration) -> Any:
     pix = np.array([p["pixel"] for p in pts], dtype=float)
     stage = np.array([p["stage"] for p in pts], dtype=float)
     tgt = _mount.fit_targets(cal.mount_mode, stage, cal.fixed_mark_xy)
-    model = cal.model
+    model: Any = cal.model
+    if cal.lens is not None:  # the lens model, configured as it was fitted
+        from calib.fit.models.lens import lens_model
+
+        if cal.image_size is None:
+            return None
+        lens = cal.lens
+        model = lens_model(cal.image_size, principal_point=(lens.cx, lens.cy),
+                           focal_px=lens.fx,
+                           base="similarity" if cal.model == "lens_similarity" else "projective")
     scale = cal.params["scale"].value if model == "rigid_scale" else None
     mirror: Any = cal.mirrored if model in ("rigid", "rigid_scale", "similarity",
                                             "anisotropic") else "auto"
@@ -117,6 +126,7 @@ def refit(cal: Calibration) -> Any:
     size = cal.image_size or (int(pix[:, 0].max()) + 1, int(pix[:, 1].max()) + 1)
     c = np.array([[0.0, 0.0], [size[0] - 1.0, 0.0], [0.0, size[1] - 1.0],
                   [size[0] - 1.0, size[1] - 1.0]])
-    if np.max(np.abs(res.transform.apply(c) - cal.transform.apply(c))) > 1e-6:
+    stored = cal.transform.apply(cal.undistort(c))
+    if np.max(np.abs(res.predict(c) - stored)) > 1e-6:
         return None  # not the stored fit (e.g. weights we do not know about)
     return res

@@ -13,7 +13,15 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from calib.report.inputs import ReportInput
-from calib.report.sections import drift, parameters, points, residuals, summary, worst_points
+from calib.report.sections import (
+    drift,
+    lens,
+    parameters,
+    points,
+    residuals,
+    summary,
+    worst_points,
+)
 
 __all__ = ["Section", "SECTIONS", "SideBySide"]
 
@@ -37,6 +45,8 @@ SECTIONS: tuple[Section, ...] = (
     summary.summary,
     SideBySide(parameters.parameters, parameters.model_comparison),
     SideBySide(residuals.quiver, residuals.sigma_map),
+    lens.distortion,
+    lens.before_after,
     SideBySide(residuals.histogram, drift.drift_history),
     worst_points.worst_points,
     points.skipped_frames,
