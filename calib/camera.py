@@ -93,6 +93,22 @@ class Camera(abc.ABC):
         """
 
 
+def _quiet_capture(device: int | str) -> Any:
+    """``cv2.VideoCapture(device)`` without OpenCV's ``[ WARN:0@…]`` lines on stderr when
+    it fails (the :class:`~calib.errors.CameraError` says what went wrong)."""
+    import cv2
+
+    log = getattr(getattr(cv2, "utils", None), "logging", None)
+    if log is None:  # pragma: no cover - every OpenCV 4 has cv2.utils.logging
+        return cv2.VideoCapture(device)
+    level = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_ERROR)
+    try:
+        return cv2.VideoCapture(device)
+    finally:
+        log.setLogLevel(level)
+
+
 class OpenCVCamera(Camera):
     """A camera (or stream) through :class:`cv2.VideoCapture`.
 
@@ -128,7 +144,7 @@ class OpenCVCamera(Camera):
             return
         import cv2
 
-        cap = cv2.VideoCapture(self.device)
+        cap = _quiet_capture(self.device)
         if not cap.isOpened():
             raise CameraError(f"camera {self.device!r}: cannot open with OpenCV VideoCapture "
                               "(wrong index or URL, or in use by another program)")

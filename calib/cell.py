@@ -12,7 +12,7 @@ from typing import Any
 from calib import mount as _mount
 from calib.camera import Camera, FolderCamera, OpenCVCamera, SimCamera
 from calib.config import Config
-from calib.errors import ConfigError
+from calib.errors import CameraError, ConfigError
 from calib.transform import Transform2D
 
 __all__ = ["Cell", "open_cell", "truth_transform", "truth_lens", "cell_meta"]
@@ -90,6 +90,7 @@ def open_cell(cfg: Config) -> Iterator[Cell]:
         The stage cannot be opened.
     """
     from drivers import open_stage
+    from drivers.errors import StageError
 
     time_scale = 1.0
     controller = None
@@ -106,10 +107,24 @@ def open_cell(cfg: Config) -> Iterator[Cell]:
                                 "command_timeout_s": cfg.stage.timeout_s}
         if cfg.is_simulated:
             opts["time_scale"] = time_scale
-        stage = open_stage(cfg.stage.driver, url, **opts)  # opened
+        try:
+            stage = open_stage(cfg.stage.driver, url, **opts)  # opened
+        except StageError as exc:
+            new = _reworded(exc, cfg)
+            if not cfg.is_simulated:
+                (new or exc).add_note(f"`stage.port` = {cfg.stage.port!r} in {cfg.path}; the "
+                                      "serial ports of this computer: python -m "
+                                      "serial.tools.list_ports")
+            if new is not None:
+                raise new from None
+            raise
         closers.append(stage.close)
         camera = _make_camera(cfg, controller, time_scale, stage)
-        camera.open()
+        try:
+            camera.open()
+        except CameraError as exc:
+            exc.add_note(_camera_hint(cfg))
+            raise
         closers.append(camera.close)
         cell = Cell(stage, camera, controller, settle, time_scale, 0, closers)
     except BaseException:
@@ -119,8 +134,45 @@ def open_cell(cfg: Config) -> Iterator[Cell]:
         raise
     try:
         yield cell
+    except StageError as exc:
+        new = _reworded(exc, cfg)
+        if new is None:
+            raise
+        raise new from None
     finally:
         cell.close()
+
+
+def _reworded(exc: Exception, cfg: Config) -> Exception | None:
+    """The same error in the configuration's words, or None when it needs none."""
+    worded = _config_words(str(exc), cfg)
+    if worded == str(exc):
+        return None
+    new = type(exc)(worded)
+    for note in getattr(exc, "__notes__", ()):
+        new.add_note(note)
+    return new
+
+
+def _config_words(message: str, cfg: Config) -> str:
+    """A driver message that asks for a method call, in the configuration's words."""
+    if cfg.stage.home:
+        key = (f"the stage needs homing again: check the controller (`stage.home` = true in "
+               f"{cfg.path} homes it at the start of the next run)")
+    else:
+        key = (f"set `stage.home = true` in {cfg.path} so that calib homes the stage before "
+               "moving (or clear the alarm at the controller)")
+    for lib in ("call home() (or unlock()) first", "call home() first"):
+        message = message.replace(lib, key)
+    return message
+
+
+def _camera_hint(cfg: Config) -> str:
+    c = cfg.camera
+    if c.source == "folder":
+        return f"`camera.folder` = {c.folder!r} in {cfg.path}"
+    return (f"`camera.device` = {c.device!r} in {cfg.path} (an index or a stream URL); the "
+            "cameras of this computer: v4l2-ctl --list-devices, or ls /dev/video* (Linux)")
 
 
 def _start_simulator(cfg: Config) -> tuple[Any, str, float, Callable[[], None]]:

@@ -25,6 +25,10 @@ __all__ = [
     "detect_frames",
     "observations_from_records",
     "observations_from_folder",
+    "SKIP_KINDS",
+    "skip_kind",
+    "leaves_folder",
+    "duplicate_rows",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -104,6 +108,60 @@ def _num(v: float) -> float | None:
     return float(v) if v is not None and math.isfinite(v) else None
 
 
+# =============================================================================== skips
+#: Why a frame was skipped, as :func:`skip_kind` names it (``kind`` in ``skipped``).
+SKIP_KINDS = ("outside the folder", "file not found", "unreadable", "no mark", "wrong id",
+              "ambiguous", "other")
+
+
+def skip_kind(reason: str) -> str:
+    """The kind of a skip reason (``"NoMarkError: ..."`` -> ``"no mark"``, see SKIP_KINDS)."""
+    head, _, text = reason.partition(": ")
+    if head == "OutsideFolder":
+        return "outside the folder"
+    if head == "ImageReadError":
+        return "file not found" if "does not exist" in text else "unreadable"
+    return {"NoMarkError": "no mark", "WrongIdError": "wrong id",
+            "AmbiguousMarkError": "ambiguous"}.get(head, "no mark" if reason == "no mark"
+                                                    else "other")
+
+
+def _skip(image: str, reason: str) -> dict[str, str]:
+    return {"image": image, "reason": reason, "kind": skip_kind(reason)}
+
+
+def leaves_folder(name: str) -> bool:
+    """True when a file name from ``poses.csv`` is absolute or climbs out of its folder.
+
+    Lexical (either separator, a Windows drive too): a symlink inside the folder is the
+    folder's own business.
+    """
+    import posixpath
+    from pathlib import PurePosixPath, PureWindowsPath
+
+    w = PureWindowsPath(name)
+    if PurePosixPath(name).is_absolute() or w.drive or w.root:
+        return True
+    return posixpath.normpath(name.replace("\\", "/")).split("/")[0] == ".."
+
+
+def duplicate_rows(rows: Sequence[Any]) -> list[str]:
+    """Warnings for an image named on more than one row of ``poses.csv`` with another pose."""
+    first: dict[str, Any] = {}
+    out = []
+    for r in rows:
+        prev = first.setdefault(r.image, r)
+        if prev is r:
+            continue
+        if (prev.x, prev.y, prev.theta) != (r.x, r.y, r.theta):
+            th = lambda v: "" if v is None else f", θ {v:g}°"  # noqa: E731
+            out.append(f"poses.csv lines {prev.line} and {r.line} both name {r.image} with "
+                       f"different poses ({prev.x:g}, {prev.y:g}{th(prev.theta)}) and "
+                       f"({r.x:g}, {r.y:g}{th(r.theta)}) mm: the same image cannot have "
+                       "been taken at both; both rows are used")
+    return out
+
+
 # =============================================================================== observations
 @dataclass
 class Observation:
@@ -146,8 +204,7 @@ def observations_from_records(
     obs: list[Observation] = []
     skipped: list[dict[str, str]] = []
     for r in sorted(records, key=lambda r: r.index):
-        skipped += [{"image": f.image, "reason": f.error or "no mark"} for f in r.frames
-                    if not f.ok]
+        skipped += [_skip(f.image, f.error or "no mark") for f in r.frames if not f.ok]
         if not r.ok:
             continue
         sides = [f.side_px for f in r.frames if f.ok and f.side_px is not None]
@@ -185,7 +242,8 @@ def observations_from_folder(
         One per point (rows sharing a ``point`` value are frames of one point;
         without that column every row is a point).
     skipped : list of dict
-        ``{"image", "reason"}`` for every frame without a usable mark.
+        ``{"image", "reason", "kind"}`` for every frame without a usable mark (``kind``
+        one of :data:`SKIP_KINDS`; a name that leaves the folder is refused, never read).
     image_size : (int, int) or None
         (width, height) of the first readable image.
 
@@ -210,6 +268,10 @@ def observations_from_folder(
     def work(key: Any) -> tuple[list[FrameObs], Any]:
         imgs, names, errs = [], [], []
         for row in groups[key]:
+            if leaves_folder(row.image):  # a recording's images are inside it
+                errs.append(FrameObs(row.image, False, f"OutsideFolder: poses.csv line "
+                                     f"{row.line} names a file outside {f}; refused"))
+                continue
             try:
                 img = load_image(f / row.image)
             except DetectionError as exc:
@@ -231,8 +293,7 @@ def observations_from_folder(
     skipped: list[dict[str, str]] = []
     for k, key in enumerate(keys):
         frames, avg = results[k]
-        skipped += [{"image": fr.image, "reason": fr.error or "no mark"} for fr in frames
-                    if not fr.ok]
+        skipped += [_skip(fr.image, fr.error or "no mark") for fr in frames if not fr.ok]
         if avg is None:
             continue
         rs = groups[key]

@@ -9,8 +9,16 @@ from typing import Any
 
 from calib.cell import cell_meta, truth_lens, truth_transform
 from calib.config import Config, parse_config
-from calib.errors import ConfigError, InvalidInputError
-from calib.observe import DetectSettings, Observation, detect_settings, observations_from_folder
+from calib.errors import ConfigError, InsufficientDataError, InvalidInputError
+from calib.observe import (
+    DetectSettings,
+    Observation,
+    detect_settings,
+    duplicate_rows,
+    observations_from_folder,
+    skip_kind,
+)
+from calib.recording import read_poses
 from calib.solve import Solution, SolveSettings, solve, solve_settings
 
 __all__ = ["RecalibrationResult", "recalibrate"]
@@ -26,9 +34,12 @@ class RecalibrationResult:
     observations: list[Observation]
 
     def to_json(self) -> dict[str, Any]:
-        """The ``calib fit --json`` keys plus ``skipped`` (image names)."""
+        """The ``calib fit --json`` keys plus ``skipped`` (``image``, ``kind``, ``reason``)
+        and ``warnings``."""
         return {**self.solution.result.to_dict(),
-                "skipped": [s["image"] for s in self.skipped]}
+                "skipped": [{"image": s["image"], "kind": s.get("kind") or skip_kind(
+                    s["reason"]), "reason": s["reason"]} for s in self.skipped],
+                "warnings": list(self.solution.data.get("warnings") or [])}
 
 
 def recalibrate(
@@ -103,5 +114,54 @@ def recalibrate(
         meta["truth_transform"] = truth_transform(cfg)
         # with camera.intrinsics the fit's pixels are undistorted (ideal) already
         meta["truth_lens"] = None if cfg.camera.intrinsics else truth_lens(cfg)
-    sol = solve(obs, sset, skipped=skipped, image_size=size, meta=meta)
+    rows = read_poses(f / "poses.csv")
+    try:
+        sol = solve(obs, sset, skipped=skipped, image_size=size, meta=meta)
+    except InsufficientDataError as exc:
+        why = nothing_usable(skipped, len(rows), f, dset)
+        if why is None:
+            raise
+        raise InsufficientDataError(f"{exc}: {why}") from None
+    dup = duplicate_rows(rows)
+    if dup:
+        if sol.data.get("warnings") is not sol.warnings:
+            sol.data["warnings"] = [*dup, *sol.data.get("warnings", [])]
+        sol.warnings[:0] = dup
     return RecalibrationResult(f, sol, skipped, obs)
+
+
+_ADVICE = {
+    "outside the folder": "poses.csv names files outside the folder, which are never read",
+    "file not found": "check the image column of poses.csv (names relative to {folder})",
+    "unreadable": "the files are not images OpenCV can read (truncated, empty?)",
+    "no mark": "check the mark family ({family}) and that the mark is in view",
+    "wrong id": "other ids are in view: the expected id is {tag_id} (--tag-id, mark.id)",
+    "ambiguous": "more than one candidate mark per image: cover the others, or pass --tag-id",
+    "other": "see the reasons in the skipped list",
+}
+
+
+def nothing_usable(skipped: list[dict[str, str]], total: int, folder: Path,
+                   dset: DetectSettings) -> str | None:
+    """The most common reason the frames were skipped, and what to do about it."""
+    from collections import Counter
+
+    if not skipped:
+        return None
+    kinds = Counter(s.get("kind") or skip_kind(s["reason"]) for s in skipped)
+    kind, n = kinds.most_common(1)[0]
+    noun = {"file not found": "files not found", "unreadable": "files unreadable",
+            "outside the folder": "files outside the folder (refused)",
+            "no mark": "frames without a mark", "wrong id": "frames with other ids only",
+            "ambiguous": "frames with more than one candidate mark"}.get(kind,
+                                                                         "frames skipped")
+    advice = _ADVICE[kind].format(folder=folder, family=dset.family, tag_id=dset.tag_id)
+    seen = ""
+    if kind == "wrong id":
+        import re
+
+        ids = sorted({int(i) for s in skipped if (s.get("kind") or "") == "wrong id"
+                      for m in [re.search(r"ids seen: \[([\d, ]*)\]", s["reason"])] if m
+                      for i in m.group(1).split(",") if i.strip()})
+        seen = f" (ids seen: {ids})" if ids else ""
+    return f"{n} of {total} {noun}{seen}: {advice}"

@@ -116,9 +116,11 @@ def atomic_write_bytes(path: str | Path, data: bytes, *, fsync: bool = False) ->
                 fh.flush()
                 os.fsync(fh.fileno())
         os.replace(tmp, p)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             tmp.unlink()
+        if isinstance(exc, OSError) and exc.filename is None:
+            exc.filename = str(p)  # a failed write() names no file: name the one meant
         raise
 
 
@@ -396,16 +398,7 @@ class Recording:
             another run holds it.
         """
         f = Path(folder)
-        if f.exists() and not f.is_dir():
-            raise RecordingError(
-                f"{f}: is a file, not a folder; a session is recorded into a new (or empty) "
-                "folder: choose another --out"
-            )
-        if f.exists() and any(f.iterdir()):
-            raise RecordingError(
-                f"{f}: folder exists and is not empty; a session is never overwritten "
-                "(choose another --out, or --resume it)"
-            )
+        cls.check_new(f)
         full = {
             "schema": SESSION_SCHEMA, "schema_version": SESSION_VERSION, "created": now_iso(),
             "status": "running", **meta, "plan": plan_to_list(plan),
@@ -429,6 +422,27 @@ class Recording:
         rec = cls(f, full, plan, {}, fsync=fsync)
         rec._lock = lock
         return rec
+
+    @staticmethod
+    def check_new(folder: str | Path) -> None:
+        """Raise unless :meth:`create` may use ``folder`` (absent, or an empty folder).
+
+        Raises
+        ------
+        RecordingError
+            It is a file, or a folder that is not empty (a session is never overwritten).
+        """
+        f = Path(folder)
+        if f.exists() and not f.is_dir():
+            raise RecordingError(
+                f"{f}: is a file, not a folder; a session is recorded into a new (or empty) "
+                "folder: choose another --out"
+            )
+        if f.exists() and any(f.iterdir()):
+            raise RecordingError(
+                f"{f}: folder exists and is not empty; a session is never overwritten "
+                "(choose another --out, or --resume it)"
+            )
 
     @classmethod
     def open(cls, folder: str | Path, *, fsync: bool = False, lock: bool = False) -> Recording:

@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import contextlib
 import math
+import re
+import shlex
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -34,7 +36,7 @@ from numpy.typing import NDArray
 from calib.calibration import write_calibration
 from calib.cell import Cell, cell_meta, open_cell, truth_lens, truth_transform
 from calib.config import Config, load_config, parse_config
-from calib.errors import ConfigError, RecordingError
+from calib.errors import CalibError, CalibrationFileError, ConfigError, RecordingError
 from calib.live import RunningFit, View
 from calib.observe import (
     DetectSettings,
@@ -189,8 +191,14 @@ def run_session(
         plan = [] if cfg.pattern.whole_field else plan_points(
             cfg.pattern, has_theta=cfg.stage.limits.theta is not None)
         folder = Path(out) if out is not None else new_session_folder(cfg)
-        recording = Recording.create(folder, config_text=cfg.text, plan=plan,
-                                     meta=cell_meta(cfg))
+        Recording.check_new(folder)  # before any hardware is touched
+        recording = None  # created once the cell is open: a failed start leaves no folder
+    new_cfg = cfg
+
+    def create() -> Recording:
+        return Recording.create(folder, config_text=new_cfg.text, plan=plan,
+                                meta=cell_meta(new_cfg))
+
     if console is None and not quiet:
         from rich.console import Console
 
@@ -199,11 +207,16 @@ def run_session(
     dset = detect_settings(cfg)
     sset = solve_settings(cfg)
     und = dset.undistorter()
-    pending = recording.pending()
+    pending = recording.pending() if recording is not None else list(plan)
     timing: dict[str, float] = {}
-    if pending or not recording.plan:  # (a finished folder is only re-fitted: nothing moves)
-        timing = _run_acquisition(cfg, recording, pending, dset, und, view, on_point, pipeline,
-                                  resumed=resume is not None)
+    if recording is None or pending or not recording.plan:
+        # (a finished folder is only re-fitted: nothing moves)
+        space = free_space_warning(folder, cfg, recording, len(pending) or _planned(cfg))
+        if space:
+            _warn(console if not quiet else None, space)
+        recording, timing = _run_acquisition(cfg, recording, create, pending, dset, und, view,
+                                             on_point, pipeline, resumed=resume is not None)
+    assert recording is not None
     obs, skipped = observations_from_records(list(recording.records.values()))
     size = _image_size(recording)
     meta = {**cell_meta(cfg), "source": {"kind": "session", "folder": str(folder)}}
@@ -213,8 +226,13 @@ def run_session(
         meta["truth_lens"] = None if cfg.camera.intrinsics else truth_lens(cfg)
     solution = solve(obs, sset, skipped=skipped, image_size=size, meta=meta)
     path = folder / "calibration.json"
-    backup = write_calibration(path, solution.data)
-    recording.set_status("complete", timing=timing)
+    try:
+        backup = write_calibration(path, solution.data)
+        recording.set_status("complete", timing=timing)
+    except (CalibrationFileError, OSError) as exc:
+        if isinstance(exc, OSError) and isinstance(exc, CalibError):
+            raise
+        raise RecordingError(f"{exc}. {kept_message(recording)}") from None
     report = _write_report(folder, console if not quiet else None)
     if console is not None and not quiet:
         print_summary(console, solution, path, backup, timing)
@@ -243,16 +261,27 @@ def _warm_imports() -> None:
     import calib.detect  # noqa: F401
 
 
-def _run_acquisition(cfg: Config, recording: Recording, pending: list[PlannedPoint],
+def _run_acquisition(cfg: Config, recording: Recording | None,
+                     create: Callable[[], Recording], pending: list[PlannedPoint],
                      dset: DetectSettings, und: Any, view: View,
                      on_point: Callable[[PointEvent], None] | None, pipeline: bool, *,
-                     resumed: bool) -> dict[str, float]:
-    """Open the cell, acquire the pending points; returns the timing account."""
+                     resumed: bool) -> tuple[Recording, dict[str, float]]:
+    """Open the cell, then (a new session) create the folder, acquire the pending points.
+
+    Returns the recording and the timing account. Whatever stops the run (a stage error,
+    Ctrl-C, a full disk) leaves the folder marked ``interrupted`` and the exception
+    carries a note with the points kept and the ``--resume`` command; a write that fails
+    (disk full, file size limit, permissions) becomes a :class:`RecordingError`.
+    """
+    from drivers.errors import StageError
+
     done = False
     try:
         with open_cell(cfg) as cell:
             if cfg.stage.home:
                 cell.stage.home()
+            if recording is None:
+                recording = create()
             t0 = time.perf_counter()
             field_s = 0.0
             if not recording.plan:  # the whole field: find it, plan, store the plan
@@ -266,16 +295,24 @@ def _run_acquisition(cfg: Config, recording: Recording, pending: list[PlannedPoi
             wall = time.perf_counter() - t0
             acc = cell.accounted_s()
         done = True
+    except OSError as exc:
+        if isinstance(exc, CalibError | StageError) or recording is None:
+            raise
+        raise RecordingError(_write_failure(exc, recording)) from None
+    except BaseException as exc:
+        if recording is not None:
+            exc.add_note(kept_message(recording))
+        raise
     finally:
         view.stop()
-        if not done:
+        if not done and recording is not None:
             with contextlib.suppress(Exception):
                 recording.set_status("interrupted")
     total = acc["motion_s"] + acc["settle_s"] + acc["exposure_s"]
-    return {"wall_s": wall, **acc, "accounted_s": total,
-            "ratio": wall / total if total > 0 else math.nan,
-            "render_s": float(getattr(cell.camera, "render_s", 0.0)),
-            "points": float(len(pending)), "field_s": field_s}
+    return recording, {"wall_s": wall, **acc, "accounted_s": total,
+                       "ratio": wall / total if total > 0 else math.nan,
+                       "render_s": float(getattr(cell.camera, "render_s", 0.0)),
+                       "points": float(len(pending)), "field_s": field_s}
 
 
 def _plan_whole_field(cfg: Config, cell: Cell, recording: Recording, dset: DetectSettings,
@@ -336,6 +373,104 @@ def _plan_whole_field(cfg: Config, cell: Cell, recording: Recording, dset: Detec
             f"v {v0:.0f}..{v1:.0f} (marks span {cfg.pattern.fill:g} of the image)")
         for n in notes:
             view.console.print(f"[yellow]note:[/] {n}")
+
+
+def _planned(cfg: Config) -> int:
+    """Points a whole-field session will plan once it has found the field."""
+    return cfg.pattern.nx * cfg.pattern.ny + len(cfg.pattern.theta_deg)
+
+
+def kept_message(recording: Recording, *, hint: str = "") -> str:
+    """What a stopped run kept, and the command that continues it (after ``hint``)."""
+    n, total = len(recording.records), len(recording.plan)
+    cmd = f"calib session --resume {shlex.quote(str(recording.folder))}"
+    kept = (f"no point was recorded yet in {recording.folder}" if n == 0 else
+            f"{n} of {total} points are kept in {recording.folder}")
+    return f"{kept}; {hint}continue with: {cmd}"
+
+
+def _write_failure(exc: OSError, recording: Recording) -> str:
+    """The message for a write that failed mid-session (disk full, file too large, ...)."""
+    import errno
+
+    name = ""
+    if exc.filename:
+        f = Path(exc.filename)
+        m = re.fullmatch(r"\.(.+)\.[0-9a-f]{16}\.tmp", f.name)  # an atomic write's temporary
+        f = f.with_name(m.group(1)) if m else f
+        try:
+            name = str(f.relative_to(recording.folder))
+        except ValueError:
+            name = str(f)
+    why = {errno.ENOSPC: "the disk is full", errno.EFBIG: "the file is larger than the file "
+           "size limit (ulimit -f)", getattr(errno, "EDQUOT", -1): "the disk quota is exceeded",
+           errno.EROFS: "the file system is read-only", errno.EACCES: "permission denied"
+           }.get(exc.errno or 0, exc.strerror or str(exc))
+    what = f" {name}" if name else ""
+    hint = {errno.ENOSPC: "free some space, then ", getattr(errno, "EDQUOT", -1):
+            "free some space, then ", errno.EFBIG: "raise the limit, then "
+            }.get(exc.errno or 0, "fix that, then ")
+    return (f"{recording.folder}: cannot write{what}: {why} ({exc.strerror or exc}); "
+            f"nothing recorded is lost: {kept_message(recording, hint=hint)}")
+
+
+#: Bytes per pixel of a recorded PNG frame, for the free-space estimate: the simulated
+#: camera's frames compress to ~0.54 B/px (a default session: 90 frames, 61 MB); a real
+#: camera's noise compresses less.
+_PNG_BYTES_PER_PX = {"sim": 0.55, "other": 1.0}
+
+
+def expected_session_bytes(cfg: Config, recording: Recording | None, n_points: int) -> int:
+    """Expected size of the images still to record: ``n_points`` × frames × bytes/frame.
+
+    From the frames already recorded when resuming, else from the image size
+    (``sim.width`` × ``sim.height``, ``camera.width`` × ``camera.height``, or 1280 × 1024).
+    """
+    k = cfg.pattern.frames_per_point
+    if recording is not None and recording.records:
+        sizes = [(recording.folder / f.image).stat().st_size
+                 for r in recording.records.values() for f in r.frames
+                 if (recording.folder / f.image).is_file()]
+        if sizes:
+            return int(n_points * k * float(np.mean(sizes)) * 1.1)
+    if cfg.is_simulated and cfg.sim is not None:
+        w, h, b = cfg.sim.width, cfg.sim.height, _PNG_BYTES_PER_PX["sim"]
+    else:
+        w, h = (cfg.camera.width or 1280), (cfg.camera.height or 1024)
+        b = _PNG_BYTES_PER_PX["other"]
+    return int(n_points * k * w * h * b)
+
+
+def free_space_warning(folder: Path, cfg: Config, recording: Recording | None,
+                       n_points: int) -> str | None:
+    """A warning when the file system of ``folder`` has less space than the session needs."""
+    import shutil
+
+    where = folder
+    while not where.exists() and where != where.parent:
+        where = where.parent
+    try:
+        free = shutil.disk_usage(where).free
+    except OSError:
+        return None
+    need = expected_session_bytes(cfg, recording, n_points)
+    if free >= need:
+        return None
+    return (f"only {free / 1e6:.1f} MB free on the file system of {where}, the session needs "
+            f"about {need / 1e6:.0f} MB ({n_points} points × {cfg.pattern.frames_per_point} "
+            "frames): it will stop when the disk is full (nothing recorded is lost; free "
+            "space and --resume)")
+
+
+def _warn(console: Any, message: str) -> None:
+    if console is not None:
+        from rich.markup import escape
+
+        console.print(f"[bold yellow]warning:[/] {escape(message)}")
+    else:
+        import sys
+
+        print(f"calib session: warning: {message}", file=sys.stderr)
 
 
 def _image_size(recording: Recording) -> tuple[int, int] | None:

@@ -200,7 +200,13 @@ def solve(
     stage = np.array([obs[i].stage for i in used])
     tgt = _mount.fit_targets(settings.mode, stage, settings.fixed_mark_xy)
     frame = _mount.target_frame(settings.mode)
-    model, result, comparison = _fit_model(pix, tgt, frame, settings, warnings, image_size)
+    try:
+        model, result, comparison = _fit_model(pix, tgt, frame, settings, warnings, image_size)
+    except CalibError as exc:  # in the configuration's words, not the library's
+        worded = config_words(str(exc))
+        if worded == str(exc):
+            raise
+        raise type(exc)(worded) from None
     circle, rc = _rotation_centre(obs, tgroup, result, settings, warnings)
     scale_check = _scale_check(obs, used, result, settings, warnings)
     points = _points_table(obs, used, tgroup, result, circle)
@@ -209,6 +215,7 @@ def solve(
     if misfit is not None and not misfit["ok"]:
         failed.append(misfit["message"])
     warnings += failed
+    warnings[:] = [config_words(w) for w in warnings]
     data = _calibration_data(
         result, settings, meta, model=model, frame=frame, comparison=comparison, rc=rc,
         scale_check=scale_check, points=points, skipped=skipped, image_size=image_size,
@@ -256,6 +263,21 @@ def _model_spec(name: str, image_size: tuple[int, int] | None) -> Any:
             "the principal point), and none is known for these observations"
         )
     return lens_model(image_size, base="projective" if name == "lens" else "similarity")
+
+
+#: The fitting library's words for an option, and the configuration key that sets it.
+_CONFIG_WORDS = (
+    ("pass mirror=True or False", "set fit.mirror = true or false in the configuration"),
+    ("pass mirror explicitly", "set fit.mirror = true or false in the configuration"),
+    ("mirror='auto'", 'fit.mirror = "auto"'),
+)
+
+
+def config_words(text: str) -> str:
+    """A fitting message in the words of the cell configuration (sessions, recalibrate)."""
+    for lib, key in _CONFIG_WORDS:
+        text = text.replace(lib, key)
+    return text
 
 
 def _fit_model(pix: FloatArray, tgt: FloatArray, frame: str, settings: SolveSettings,

@@ -8,12 +8,13 @@ from typing import Any
 
 from calib.solve import Solution
 
-__all__ = ["print_summary"]
+__all__ = ["print_summary", "print_skipped"]
 
 
 def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: Path | None,
                   timing: dict[str, float] | None = None) -> None:
     """Print the result of a session or recalibration for a person."""
+    from rich.markup import escape
     from rich.table import Table
 
     d = sol.data
@@ -32,7 +33,7 @@ def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: 
         v, s = r.params[k], r.sigma.get(k, math.nan)
         unit = {"x": "mm", "y": "mm", "theta_deg": "°"}.get(k, "µm/px")
         f = 1000.0 if unit == "µm/px" else 1.0
-        tab.add_row(f"{k} [{unit}]", f"{v * f:.6f}", f"{s * f:.2g}")
+        tab.add_row(escape(f"{k} [{unit}]"), f"{v * f:.6f}", f"{s * f:.2g}")  # not markup
     console.print(tab)
     lens = d.get("lens")
     if lens:
@@ -71,9 +72,7 @@ def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: 
                       f"{sc['scale_fit'] * 1000:.4f} µm/px: [{colour}]"
                       f"{sc['relative_difference'] * 100:+.2f} %[/]")
     if d["skipped"]:
-        console.print(f"[yellow]{len(d['skipped'])} frame(s) skipped[/] (no usable mark): "
-                      + ", ".join(s["image"] for s in d["skipped"][:10])
-                      + (" ..." if len(d["skipped"]) > 10 else ""))
+        print_skipped(console, d["skipped"])
     tr = d.get("truth")
     if tr:
         console.print("[bold]against the simulated ground truth:[/]")
@@ -85,7 +84,7 @@ def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: 
                       if v is not None)
         console.print(f"  parameter errors: {z}")
     for w in d["warnings"]:
-        console.print(f"[yellow]warning:[/] {w}")
+        console.print(f"[yellow]warning:[/] {escape(w)}")
     if timing:
         console.print(_timing_line(timing))
     if backup is not None:
@@ -109,3 +108,25 @@ def _timing_line(timing: dict[str, float]) -> str:
     if math.isfinite(motion) and math.isfinite(ratio):
         line += f" (ratio {ratio:.3f})"
     return line
+
+
+def print_skipped(console: Any, skipped: list[dict[str, Any]], *, limit: int = 10) -> None:
+    """The skipped frames, counted by reason, then each (up to ``limit``) with its reason."""
+    from collections import Counter
+
+    from rich.markup import escape
+
+    from calib.observe import skip_kind
+
+    kinds = [s.get("kind") or skip_kind(str(s.get("reason", ""))) for s in skipped]
+    counts = ", ".join(f"{n} {k}" for k, n in Counter(kinds).most_common())
+    console.print(f"[yellow]{len(skipped)} frame(s) skipped[/]: {escape(counts)}")
+    for s, kind in list(zip(skipped, kinds, strict=True))[:limit]:
+        reason = str(s.get("reason", ""))
+        detail = reason.partition(": ")[2] if kind in ("wrong id", "ambiguous", "unreadable",
+                                                       "other") else ""
+        console.print(f"  {escape(str(s['image']))}: {kind}"
+                      + (f" ({escape(detail[:160])})" if detail else ""))
+    if len(skipped) > limit:
+        console.print(f"  ... and {len(skipped) - limit} more (all in calibration.json, "
+                      "`skipped`)")

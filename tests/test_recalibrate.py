@@ -103,8 +103,12 @@ def test_frames_without_a_usable_mark_are_skipped_and_listed(foreign: Path) -> N
 def test_json_output_has_the_fit_keys_and_the_skipped_images(foreign: Path, capsys) -> None:
     assert main(["recalibrate", str(foreign), "--tag-id", "3", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert FIT_KEYS | {"skipped"} <= set(out)
-    assert sorted(out["skipped"]) == ["blank.png", "missing.png", "other_id.png", "two.png"]
+    assert FIT_KEYS | {"skipped", "warnings"} <= set(out)
+    kinds = {s["image"]: s["kind"] for s in out["skipped"]}
+    assert kinds == {"blank.png": "no mark", "two.png": "ambiguous",
+                     "other_id.png": "wrong id", "missing.png": "file not found"}
+    reasons = {s["image"]: s["reason"] for s in out["skipped"]}
+    assert "ids seen: [9]" in reasons["other_id.png"]
     m = np.array(out["matrix"])
     np.testing.assert_allclose(m @ [640.0, 512.0, 1.0], [*TRUTH.apply([640.0, 512.0]), 1.0],
                                atol=1e-3)
@@ -275,3 +279,82 @@ def test_a_result_outside_the_tolerances_exits_1_and_says_why(tmp_path, capsys):
         assert "max_rms_mm" in text, extra
         if extra:
             assert "calib recalibrate: NOT ACCEPTED: fit RMS" in captured.err
+
+
+def _copy(foreign: Path, dest: Path, extra_rows: list[str]) -> Path:
+    import shutil
+
+    shutil.copytree(foreign, dest)
+    with open(dest / "poses.csv", "a", encoding="utf-8") as fh:
+        fh.write("".join(f"{r}\n" for r in extra_rows))
+    return dest
+
+
+def test_each_skip_has_its_reason_in_the_text_output(foreign: Path, tmp_path, capsys) -> None:
+    rec = _copy(foreign, tmp_path / "rec", ["cut.png,104,104", "empty.png,104,104"])
+    (rec / "cut.png").write_bytes((rec / "img000.png").read_bytes()[:300])  # truncated
+    (rec / "empty.png").write_bytes(b"")
+    assert main(["recalibrate", str(rec), "--tag-id", "3"]) == 0
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    assert any(ln.startswith("6 frame(s) skipped: ") and "2 unreadable" in ln for ln in lines)
+    for name, kind in [("blank.png", "no mark"), ("missing.png", "file not found"),
+                       ("two.png", "ambiguous (2 candidate"), ("other_id.png", "wrong id ("),
+                       ("cut.png", "unreadable ("), ("empty.png", "unreadable (")]:
+        assert any(ln.startswith(f"  {name}: {kind}") for ln in lines), (name, out)
+    assert "ids seen: [9]" in out
+
+
+def test_names_that_leave_the_folder_are_refused_never_read(foreign: Path, tmp_path,
+                                                          capsys, monkeypatch) -> None:
+    import calib.detect
+
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "x.png").write_bytes((foreign / "img000.png").read_bytes())  # a good image
+    rec = _copy(foreign, tmp_path / "rec", ["../outside/x.png,104,104",
+                                            f"{outside / 'x.png'},104,104"])
+    read: list[str] = []
+    real = calib.detect.load_image
+    monkeypatch.setattr(calib.detect, "load_image",
+                        lambda p: read.append(str(p)) or real(p))
+    assert main(["recalibrate", str(rec), "--tag-id", "3", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    refused = [s for s in out["skipped"] if s["kind"] == "outside the folder"]
+    assert [s["image"] for s in refused] == ["../outside/x.png", str(outside / "x.png")]
+    assert "names a file outside" in refused[0]["reason"]
+    assert not any("outside" in p for p in read)
+    assert out["n_points"] == 12
+
+
+def test_nothing_usable_says_the_most_common_reason(tmp_path, capsys) -> None:
+    rec = tmp_path / "moved"
+    rec.mkdir()
+    (rec / "poses.csv").write_text("image,x,y\n" + "".join(f"img{i:03d}.png,{i},1\n"
+                                                            for i in range(12)))
+    with pytest.raises(InsufficientDataError,
+                       match=r"12 of 12 files not found: check the image column of poses.csv"):
+        recalibrate(rec)
+    assert main(["recalibrate", str(rec)]) == 2
+    err = capsys.readouterr().err
+    assert "12 of 12 files not found" in err and "Traceback" not in err
+
+
+def test_nothing_usable_with_another_id_lists_the_ids_seen(foreign: Path, capsys) -> None:
+    assert main(["recalibrate", str(foreign), "--tag-id", "5"]) == 2
+    err = capsys.readouterr().err
+    assert "frames with other ids only (ids seen: [3, 9])" in err and "--tag-id" in err
+
+
+def test_a_duplicate_image_row_with_another_pose_is_a_warning(foreign: Path, tmp_path,
+                                                              capsys) -> None:
+    rec = _copy(foreign, tmp_path / "rec", ["img000.png,150.0,90.0"])
+    res = recalibrate(rec, tag_id=3)
+    dup = [w for w in res.solution.data["warnings"] if "both name img000.png" in w]
+    assert len(dup) == 1 and "different poses" in dup[0] and "(150, 90)" in dup[0]
+    assert main(["recalibrate", str(rec), "--tag-id", "3"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("both name img000.png with different poses") == 1
+    same = _copy(foreign, tmp_path / "same", ["img000.png,102.000,101.600"])
+    assert not [w for w in recalibrate(same, tag_id=3).solution.data["warnings"]
+                if "both name" in w]

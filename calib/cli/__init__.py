@@ -67,9 +67,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except (CalibError, StageError) as exc:
         print(f"calib {args.command}: error: {exc}", file=sys.stderr)
+        _print_notes(exc)
         return 2
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         print(f"calib {args.command}: interrupted", file=sys.stderr)
+        _print_notes(exc)
         return 130
     except BrokenPipeError:  # `calib detect ... | head`: the reader left, not an error of ours
         import os
@@ -77,6 +79,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # keep the interpreter's final flush quiet
         return 0
+
+
+def _print_notes(exc: BaseException) -> None:
+    """What the code added to an error on its way up (PEP 678 notes): where the data are,
+    the config key to change, the command that continues."""
+    for note in getattr(exc, "__notes__", ()):
+        print(f"  {note}", file=sys.stderr)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -99,8 +99,36 @@ def _suspects(result: Any) -> tuple[Any, float]:
     return bad, 3.0 * sigma * math.sqrt(2.0)
 
 
+#: The library's words for an option, and the command line's.
+_CLI_WORDS = (
+    ("pass mirror=True or False", "pass --mirror yes or --mirror no"),
+    ("pass mirror explicitly", "pass --mirror yes or --mirror no"),
+    ("mirror='auto'", "--mirror auto"),
+    ("ransac=", "--ransac "),
+)
+
+
+def cli_words(text: str) -> str:
+    """A library message in the words of ``calib fit``'s options."""
+    for lib, cli in _CLI_WORDS:
+        text = text.replace(lib, cli)
+    return text
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``calib fit``; returns the exit code."""
+    from calib.errors import CalibError
+
+    try:
+        return _run(args)
+    except CalibError as exc:
+        worded = cli_words(str(exc))
+        if worded == str(exc):
+            raise
+        raise type(exc)(worded) from None
+
+
+def _run(args: argparse.Namespace) -> int:
     from calib.errors import CalibError, InvalidInputError
     from calib.fit import compare_models, fit, read_pairs_csv
 
@@ -174,7 +202,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
 
     print(f"{args.pairs}: {result.n_points} pairs")
-    print(result.summary(target_unit="mm", source_unit="px"))
+    print(cli_words(result.summary(target_unit="mm", source_unit="px")))
     if result.n_rejected:
         print(f"  rejected pairs are on CSV line(s) {lines[result.rejected].tolist()}")
     if suspects.size:
@@ -187,7 +215,7 @@ def run(args: argparse.Namespace) -> int:
         print(comparison.table(unit="mm"))
         print(f"recommended: {comparison.reason}")
         for name, why in comparison.skipped.items():
-            print(f"not compared: {name}: {why}")
+            print(f"not compared: {name}: {cli_words(str(why))}")
     else:
-        print(f"model comparison unavailable: {comparison_error}")
+        print(f"model comparison unavailable: {cli_words(str(comparison_error))}")
     return 0
