@@ -186,11 +186,16 @@ def test_a_report_at_the_target_while_still_running_is_not_completion(kind: str)
 
 
 # -------------------------------------------- 3: controller numbers are not trusted
-def test_a_tiny_max_rate_cannot_make_a_move_wait_for_hours(kind: str) -> None:
-    sim = SimController(time_scale=1.0, homing=False, max_rate_mm_min={"X": 0.001})
+@pytest.mark.parametrize("setting", [{"max_rate_mm_min": {"X": 0.001}},
+                                     {"accel_mm_s2": {"X": 0.01}}])
+def test_a_tiny_max_rate_or_acceleration_cannot_make_a_move_wait_for_hours(
+    kind: str, setting: dict
+) -> None:
+    sim = SimController(time_scale=1.0, homing=False, **setting)
     with serve(kind, sim) as rig, rig.stage(time_scale=1.0, max_move_s=30.0) as stage:
         sent = sent_bytes(stage)
-        with pytest.raises(LimitError, match=r"predicted to take .* s .*\$110.*max_move_s=30"):
+        with pytest.raises(LimitError, match=r"predicted to take .* s .*\$110.*\$120.*"
+                                              r"max_move_s=30 s; nothing was sent"):
             stage.move_to(14.0, 0.0)
         assert b"G1" not in sent and b"!" not in sent  # refused before anything was sent
         assert stage.move_to(0.0, 3.0).y == pytest.approx(3.0, abs=0.005)  # Y is fine
@@ -204,6 +209,15 @@ def test_a_zero_rate_acceleration_or_steps_setting_is_a_stage_error_at_open(sett
     with serve("inproc", sim) as rig:
         with pytest.raises(ProtocolError, match=rf"\${setting}=0 \(X .*must be > 0"):
             rig.stage().open()
+
+
+def test_rate_and_acceleration_options_are_checked_where_they_are_set() -> None:
+    from drivers.errors import StageConfigError
+
+    with pytest.raises(StageConfigError, match=r"option max_rate_mm_min must be a number > 0"):
+        GrblStage("sim://x", limits=LIMITS, max_rate_mm_min="fast")
+    with pytest.raises(StageConfigError, match=r"option accel_mm_s2\['Y'\] must be .*got 0"):
+        GrblStage("sim://x", limits=LIMITS, accel_mm_s2={"X": 500, "Y": 0})
 
 
 def test_controller_numbers_that_overflow_are_not_positions_or_settings() -> None:
