@@ -457,14 +457,17 @@ class GrblStage(SerialStage):
         self.messages.append("no reply to the empty line sent to clear an error")
 
     def _await_reply(self) -> None:
-        """Wait (up to ``command_timeout_s``) for the ok/error of a line sent whose reply
-        has not come: until the controller has parsed it, a feed hold does not hold it
-        (the hold acts at once, the line is still in the receive buffer and starts moving
-        afterwards)."""
+        """Wait briefly for the ok/error of a line sent whose reply has not come: until the
+        controller has parsed it, a feed hold does not hold it (the hold acts at once, the
+        line is still in the receive buffer and starts moving afterwards). The wait is the
+        time a line takes to arrive and be parsed (``line_time_s``, at least 0.1 s, at most
+        ``command_timeout_s``): a stop is never held up longer. A line whose ok is late
+        because the planner is full has been parsed already, and the hold holds it."""
         line, self._unanswered = self._unanswered, None
         if line is None or not self.is_open:
             return
-        deadline = time.monotonic() + self.command_timeout_s
+        wait = min(self.command_timeout_s, max(0.1, self.transport.line_time_s))
+        deadline = time.monotonic() + wait
         while (remaining := deadline - time.monotonic()) > 0:
             try:
                 r = self._read(remaining, expect=("alarm",))
