@@ -103,9 +103,6 @@ def write_result(folder: Path, data: dict[str, Any]) -> Path:
     return path
 
 
-_UNITS = {"x": "mm", "y": "mm", "theta": "°", "scale": "µm/px"}
-
-
 def print_summary(console: Any, data: dict[str, Any], path: Path | None = None) -> None:
     """The end-of-run summary: every link ± 1σ, the checks, and (simulated) the truth."""
     links = data["links"]
@@ -114,27 +111,30 @@ def print_summary(console: Any, data: dict[str, Any], path: Path | None = None) 
     console.print("[bold]cell calibration[/]: every link ± 1σ"
                   + ("  (error vs simulator truth in σ)" if truth else ""))
     groups = (("head_T_downpixel", "down"), ("stage_T_uppixel", "up"),
-              ("head_T_nozzle (θ axis)", "nozzle"), ("nozzle_T_tip (runout)", "runout"))
+              ("head_T_nozzle", "nozzle"), ("nozzle_T_tip", "runout"))
+    console.print(f"  {'link':18s}{'':9s}{'value':>14s}{'1σ':>12s}"
+                  + (f"{'error':>10s}" if truth else ""))
     for title, key in groups:
-        parts = []
         for n in LINK_NAMES:
             if not n.startswith(key + "."):
                 continue
             k = n.split(".")[1]
             v, sg = p[n], s[n]
             if k == "scale":
-                v, sg = v * 1000, sg * 1000
+                v, label, sd = v * 1000, "scale µm/px", f"{sg * 1e6:.3g} nm/px"
+            elif k == "theta":
+                label, sd = "theta °", f"{sg:.2g}°"
+            else:
+                label, sd = f"{k} mm", f"{sg * 1000:.2f} µm"
             tail = ""
             if truth and truth["error_sigma"].get(n) is not None:
-                tail = f" ({truth['error_sigma'][n]:+.1f}σ)"
-            unit = _UNITS[k] if k in _UNITS else "mm"
-            sd = f"{sg * 1000:.2f} µm" if unit == "mm" else f"{sg:.2g} {unit}"
-            parts.append(f"{k} {v:.6f} ± {sd}{tail}")
-        console.print(f"  {title:24s} " + ", ".join(parts))
+                tail = f"{truth['error_sigma'][n]:+9.1f}σ"
+            console.print(f"  {title:18s}{label:12s}{v:12.6f}{sd:>12s}{tail}")
+            title = ""
     mirror = f"head camera {'mirrored' if links['down_mirrored'] else 'not mirrored'}, " \
              f"bottom camera {'mirrored' if links['up_mirrored'] else 'not mirrored'}"
-    console.print(f"  {mirror}; θ gain {data['theta_gain']:.5f}; slide arm "
-                  f"({data['arm_mm'][0]:.4f}, {data['arm_mm'][1]:.4f}) mm")
+    console.print(f"  {mirror}; θ gain {data['theta_gain']:.5f}")
+    console.print(f"  the slide's mark {np.hypot(*data['arm_mm']):.4f} mm from the θ axis")
     for lp in data["loop_closures"]:
         ok = "[green]ok[/]" if lp["ok"] else "[bold red]FAILED[/]"
         console.print(f"  loop closure {lp['name']}: {lp['norm_mm'] * 1000:.2f} µm "
