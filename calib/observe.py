@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.config import Config
-from calib.errors import DetectionError, RecordingError
+from calib.errors import DetectionError, InvalidInputError, RecordingError
 from calib.recording import FrameObs, PointRecord, read_poses
 
 __all__ = [
@@ -29,6 +29,7 @@ __all__ = [
     "skip_kind",
     "leaves_folder",
     "duplicate_rows",
+    "LensRemeasure",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -310,3 +311,126 @@ def observations_from_folder(
         ))
     return obs, skipped, (size[0] if size else None)
 
+
+# =============================================================================== through a lens
+class _Shifted:
+    """A lens seen from a window whose origin is at ``offset`` of the full image."""
+
+    def __init__(self, lens: Any, offset: FloatArray) -> None:
+        self.lens, self.offset = lens, offset
+
+    def distort(self, xy: Any) -> FloatArray:
+        return np.asarray(self.lens.distort(np.asarray(xy) + self.offset)) - self.offset
+
+    def undistort(self, xy: Any) -> FloatArray:
+        return np.asarray(self.lens.undistort(np.asarray(xy) + self.offset)) - self.offset
+
+
+@dataclass
+class _Frame:
+    point: int  # position in LensRemeasure.points
+    image: str
+    window: NDArray  # 8-bit gray around the recorded mark
+    offset: FloatArray  # (x0, y0) of the window in the image
+    corners: FloatArray  # recorded corners, raw image pixels
+
+
+class LensRemeasure:
+    """Re-measure a session's recorded frames through a lens, cheaply and repeatedly.
+
+    The step "re-detect with the estimated lens" of an iterated lens fit (detect ->
+    fit the lens -> re-measure through it -> refit, to convergence). Built once from
+    the point records: every frame image is read once and only a window around its
+    recorded corners is kept (a few kB each). Calling it with a lens re-runs the edge
+    refinement (:func:`calib.detect.refine_detection`) on those windows through the
+    lens, from the recorded corners: no search, no decoding, no file access; about
+    2-4 ms per frame.
+
+    Parameters
+    ----------
+    folder : str or Path
+        The session folder (image paths in the records are relative to it).
+    records : sequence of PointRecord
+        The recorded points; frames without a usable mark are left out.
+    settings : DetectSettings
+        The mark's family and id.
+
+    Examples
+    --------
+    >>> remeasure = LensRemeasure(folder, recording.records.values(), settings)  # doctest: +SKIP
+    >>> obs, skipped = remeasure(lens)  # Observations in raw pixels, centres via the lens
+    """
+
+    def __init__(self, folder: str | Path, records: Sequence[PointRecord],
+                 settings: DetectSettings) -> None:
+        from calib.detect import load_image, to_gray8
+
+        if settings.intrinsics:
+            raise InvalidInputError(
+                "LensRemeasure needs corners in raw image pixels; with camera.intrinsics "
+                f"({settings.intrinsics}) the recorded corners are undistorted pixels"
+            )
+        self.folder = Path(folder)
+        self.settings = settings
+        self.records = sorted(records, key=lambda r: r.index)
+        self.frames: list[_Frame] = []
+        for k, r in enumerate(self.records):
+            for fr in r.frames:
+                if not fr.ok or fr.corners is None:
+                    continue
+                try:
+                    img = to_gray8(load_image(self.folder / fr.image))
+                except DetectionError:
+                    continue  # the image is gone: this frame is not re-measured
+                c = np.asarray(fr.corners, dtype=np.float64)
+                pad = 16
+                h, w = img.shape[:2]
+                x0 = max(int(np.floor(c[:, 0].min())) - pad, 0)
+                y0 = max(int(np.floor(c[:, 1].min())) - pad, 0)
+                x1 = min(int(np.ceil(c[:, 0].max())) + pad + 1, w)
+                y1 = min(int(np.ceil(c[:, 1].max())) + pad + 1, h)
+                off = np.array([x0, y0], dtype=np.float64)
+                self.frames.append(_Frame(k, fr.image, np.ascontiguousarray(img[y0:y1, x0:x1]),
+                                          off, c))
+
+    def __call__(self, lens: Any = None) -> tuple[list[Observation], list[dict[str, str]]]:
+        """Observations with every frame re-measured through ``lens`` (None: without one).
+
+        Returns
+        -------
+        observations : list of Observation
+            As :func:`observations_from_records`, with ``pixel`` the mean of the frames'
+            centres through the lens (raw image pixels) and their scatter.
+        skipped : list of dict
+            ``{"image", "reason"}`` for frames whose edges could not be refined again.
+        """
+        from calib.detect import refine_detection
+
+        s = self.settings
+        per_point: dict[int, list[tuple[FloatArray, float]]] = {}  # (centre, side) per frame
+        skipped: list[dict[str, str]] = []
+        for f in self.frames:
+            shifted = None if lens is None else _Shifted(lens, f.offset)
+            d = refine_detection(f.window, f.corners - f.offset, lens=shifted,
+                                 family=s.family, tag_id=int(s.tag_id or 0),
+                                 backend=s.backend)
+            if not d.refined:
+                skipped.append({"image": f.image, "reason": "the edge refinement failed"})
+                continue
+            side = float(np.mean(np.linalg.norm(d.corners - np.roll(d.corners, -1, axis=0),
+                                                axis=1)))
+            per_point.setdefault(f.point, []).append((d.center + f.offset, side))
+        obs: list[Observation] = []
+        for k, meas in sorted(per_point.items()):
+            r = self.records[k]
+            centres = np.array([m[0] for m in meas])
+            sc = centres.std(axis=0, ddof=1) if len(meas) > 1 else None
+            cmd = r.commanded
+            obs.append(Observation(
+                r.index, r.images, centres.mean(axis=0), sc,
+                np.array([r.readback["x"], r.readback["y"]], dtype=float),
+                np.array([cmd["x"], cmd["y"]], dtype=float),
+                None if r.readback.get("theta") is None else float(r.readback["theta"]),
+                float(np.mean([m[1] for m in meas])), r.kind,
+            ))
+        return obs, skipped

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from calib.config import load_config
 from calib.session import run_session
@@ -23,11 +24,26 @@ def write(tmp_path: Path, **edits: str) -> Path:
     return p
 
 
-def test_truth_of_a_lens_cell_is_the_ideal_map_through_the_lens(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def lens_session(tmp_path_factory: pytest.TempPathFactory):
+    tmp = tmp_path_factory.mktemp("lens")
+    cfg_path = write(tmp, **LENS, **{"pattern.frames_per_point": "2"})
+    return cfg_path, run_session(cfg_path, out=tmp / "s", quiet=True)
+
+
+def _true_raw_centre(cfg, lens, truth, r) -> np.ndarray:
+    from calib.mount import mark_in_target
+
+    t_mark = mark_in_target("fixed_camera", (r.true["x"], r.true["y"]), r.true["theta"] or 0,
+                            mark_offset=cfg.sim.mark_offset_mm,
+                            mark_theta_deg=cfg.sim.mark_theta_deg, mirrored=True)
+    return lens.distort(truth.inverse().apply(t_mark.apply(np.zeros(2))))
+
+
+def test_truth_of_a_lens_cell_is_the_ideal_map_through_the_lens(lens_session) -> None:
     from calib.cell import truth_lens, truth_transform
 
-    cfg_path = write(tmp_path, **LENS)
-    res = run_session(cfg_path, out=tmp_path / "s", quiet=True)
+    cfg_path, res = lens_session
     data = res.solution.data
     cfg = load_config(cfg_path)
     lens, truth = truth_lens(cfg), truth_transform(cfg)
@@ -38,12 +54,36 @@ def test_truth_of_a_lens_cell_is_the_ideal_map_through_the_lens(tmp_path: Path) 
     # a similarity cannot follow the lens: tens of µm off at the corners
     assert max(data["truth"]["corner_error_um"]) > 20.0
     # the recorded centres are where the lens puts the mark (raw pixels)
-    from calib.mount import mark_in_target
     from calib.recording import Recording
 
-    for r in Recording.open(res.folder).records.values():
-        t_mark = mark_in_target("fixed_camera", (r.true["x"], r.true["y"]), r.true["theta"] or 0,
-                                mark_offset=cfg.sim.mark_offset_mm,
-                                mark_theta_deg=cfg.sim.mark_theta_deg, mirrored=True)
-        raw = lens.distort(truth.inverse().apply(t_mark.apply(np.zeros(2))))
+    for r in Recording.open(res.folder, lock=False).records.values():
+        raw = _true_raw_centre(cfg, lens, truth, r)
         assert np.linalg.norm(np.array(r.center) - raw) < 0.5
+
+
+def test_recorded_frames_remeasured_through_the_true_lens_lose_the_bent_edge_bias(
+        lens_session) -> None:
+    from calib.cell import truth_lens, truth_transform
+    from calib.observe import LensRemeasure, detect_settings, observations_from_records
+    from calib.recording import Recording
+
+    cfg_path, res = lens_session
+    cfg = load_config(cfg_path)
+    lens, truth = truth_lens(cfg), truth_transform(cfg)
+    rec = Recording.open(res.folder, lock=False)
+    remeasure = LensRemeasure(res.folder, list(rec.records.values()), detect_settings(cfg))
+    assert len(remeasure.frames) == 2 * len(rec.records)
+    true = {r.index: _true_raw_centre(cfg, lens, truth, r) for r in rec.records.values()}
+
+    def rms(obs) -> float:
+        e = np.array([o.pixel - true[o.index] for o in obs])
+        return float(np.sqrt(np.mean(np.sum(e**2, axis=1))))
+
+    plain, _ = observations_from_records(list(rec.records.values()))
+    again, skipped = remeasure(None)  # without a lens: the recorded measurement again
+    assert not skipped
+    np.testing.assert_allclose([o.pixel for o in again], [o.pixel for o in plain], atol=2e-3)
+    through, skipped = remeasure(lens)
+    assert not skipped and [o.index for o in through] == [o.index for o in plain]
+    assert rms(plain) > 0.05 and rms(through) < 0.015, (rms(plain), rms(through))
+    assert all(o.scatter_px is not None for o in through)
