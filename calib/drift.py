@@ -32,6 +32,7 @@ skips; earlier lines are never rewritten.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -58,6 +59,7 @@ __all__ = [
     "evaluate_drift",
     "history_path",
     "append_history",
+    "check_history_writable",
     "read_history",
     "history_arrays",
     "CheckOutcome",
@@ -328,6 +330,33 @@ def append_history(path: str | Path, entry: dict[str, Any], *, fsync: bool = Tru
         os.close(fd)
 
 
+def check_history_writable(path: str | Path) -> None:
+    """Raise unless a check can be appended to the history file (run before moving).
+
+    Opens it for appending, as :func:`append_history` will, and closes it without
+    writing; a file this created is removed again.
+
+    Raises
+    ------
+    RecordingError
+        Naming the file and why (read-only folder or file system, a folder in its place),
+        and ``--no-history``.
+    """
+    p = Path(path)
+    existed = p.exists()
+    try:
+        fd = os.open(p, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise RecordingError(
+            f"{p}: the check could not be recorded in the drift history ({exc.strerror or exc});"
+            " nothing has moved. Make the folder writable, or pass --no-history to check "
+            "without recording it") from None
+    os.close(fd)
+    if not existed:
+        with contextlib.suppress(OSError):
+            p.unlink()
+
+
 def read_history(path: str | Path) -> tuple[list[dict[str, Any]], list[int]]:
     """Read a drift history file.
 
@@ -447,12 +476,16 @@ class CheckOutcome:
         the check.
     history_file : Path or None
         Where the entry was appended.
+    history_error : str or None
+        Why the entry could not be appended after all (the file became unwritable
+        during the check: a full disk): the measurement stands, the record is missing.
     """
 
     result: DriftResult | None
     entry: dict[str, Any]
     missing: list[dict[str, Any]]
     history_file: Path | None
+    history_error: str | None = None
 
     @property
     def passed(self) -> bool:
@@ -533,6 +566,8 @@ def run_check(
     from calib.recording import now_iso
 
     cal = calibration
+    if history and cal.path is not None:
+        check_history_writable(history_path(cal.path))  # before anything moves
     mode = cal.mount_mode
     mark = np.asarray(cal.fixed_mark_xy, dtype=float)
     recorded = [p.get("commanded") or p.get("stage") for p in cal.points
@@ -608,7 +643,11 @@ def run_check(
         "passed": bool(result is not None and result.passed and not missing),
     }
     hist = None
+    error = None
     if history and cal.path is not None:
         hist = history_path(cal.path)
-        append_history(hist, entry)
-    return CheckOutcome(result, _clean(entry), missing, hist)
+        try:
+            append_history(hist, entry)
+        except RecordingError as exc:
+            hist, error = None, str(exc)
+    return CheckOutcome(result, _clean(entry), missing, hist, error)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import re
 from pathlib import Path
 
@@ -316,3 +317,64 @@ def test_check_json_is_the_history_line_with_its_schema(session, capsys):
     assert (e["schema"], e["schema_version"]) == ("calib.drift", 1)
     assert list(e)[:2] == ["schema", "schema_version"]
     assert e == _history(folder)[-1]
+
+
+def _nothing_may_move(monkeypatch):
+    import calib.cell
+
+    def refuse(cfg):
+        raise AssertionError("the stage was opened")
+
+    monkeypatch.setattr(calib.cell, "open_cell", refuse)
+
+
+def test_an_unwritable_history_is_refused_before_anything_moves(session, tmp_path, capsys,
+                                                                monkeypatch):
+    _, cfg_path = session
+    p = _edited(session, tmp_path)
+    (tmp_path / HISTORY_NAME).mkdir()  # unwritable for anyone, root included
+    _nothing_may_move(monkeypatch)
+    rc = main(["check", "--config", str(cfg_path), "--calibration", str(p)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err
+    assert f"{tmp_path / HISTORY_NAME}: the check could not be recorded" in err
+    assert "nothing has moved" in err and "--no-history" in err
+    monkeypatch.undo()
+    assert main(["check", "--config", str(cfg_path), "--calibration", str(p), "--points", "1",
+                 "--no-history"]) == 0
+
+
+@pytest.mark.skipif(not hasattr(os, "geteuid") or os.geteuid() == 0,
+                    reason="root writes into read-only folders: chmod proves nothing")
+def test_a_read_only_folder_is_refused_before_anything_moves(session, tmp_path, capsys,
+                                                             monkeypatch):
+    _, cfg_path = session
+    p = _edited(session, tmp_path)
+    tmp_path.chmod(0o555)
+    try:
+        _nothing_may_move(monkeypatch)
+        assert main(["check", "--config", str(cfg_path), "--calibration", str(p)]) == 2
+        assert "--no-history" in capsys.readouterr().err
+    finally:
+        tmp_path.chmod(0o755)
+
+
+def test_a_history_that_fails_after_measuring_still_prints_the_verdict(session, tmp_path,
+                                                                        capsys, monkeypatch):
+    import calib.drift
+    from calib.errors import RecordingError
+
+    _, cfg_path = session
+    p = _edited(session, tmp_path)
+
+    def disk_full(path, entry, **kw):
+        raise RecordingError(f"{path}: cannot append to the drift history: [Errno 28] No "
+                             "space left on device")
+
+    monkeypatch.setattr(calib.drift, "append_history", disk_full)
+    rc = main(["check", "--config", str(cfg_path), "--calibration", str(p), "--points", "1"])
+    captured = capsys.readouterr()
+    assert rc == 2
+    assert "OK: the calibration holds" in captured.out  # the verdict, measured, is printed
+    assert "No space left on device (the verdict above was not recorded)" in captured.err
+    assert not (tmp_path / HISTORY_NAME).exists()

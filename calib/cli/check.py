@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from calib.calibration import load
     from calib.cli.console import make_console
     from calib.drift import HISTORY_SCHEMA, HISTORY_VERSION, resolve_check_config, run_check
-    from calib.errors import CalibrationFileError, InvalidInputError
+    from calib.errors import CalibrationFileError, InvalidInputError, RecordingError
 
     if args.points < 1:
         raise InvalidInputError(f"--points: expected at least 1, got {args.points}")
@@ -119,4 +119,6 @@ def run(args: argparse.Namespace) -> int:
         # the history line itself: schema and version first, like drift_history.jsonl
         print(json.dumps({"schema": HISTORY_SCHEMA, "schema_version": HISTORY_VERSION, **e},
                          allow_nan=False))
+    if out.history_error is not None:  # the verdict above stands; the record is missing
+        raise RecordingError(f"{out.history_error} (the verdict above was not recorded)")
     return 0 if out.passed else 1
