@@ -469,3 +469,46 @@ def test_every_report_section_module_is_registered_in_page_order() -> None:
         mod = importlib.import_module(f"calib.report.sections.{info.name}")
         for name in mod.__all__:
             assert (mod.__name__, name) in registered, f"{mod.__name__}.{name} not in SECTIONS"
+
+
+def test_after_a_refit_only_this_calibration_s_checks_count_older_are_marked(session,
+                                                                             tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(session, dst)
+    (dst / HISTORY_NAME).unlink()
+    created = calib.load(dst).created
+    for i, (made, mx, ok) in enumerate([("2026-12-01T08:00:00+00:00", 0.030, False),
+                                        ("2026-12-01T08:00:00+00:00", 0.025, False),
+                                        (created, 0.0006, True), (created, 0.0009, True)]):
+        append_history(dst / HISTORY_NAME, {
+            "time": f"2026-12-14T09:00:{10 + 7 * i:02d}+00:00", "calibration_created": made,
+            "max_mm": mx, "rms_mm": mx / 2, "mean_mm": [mx / 2, 0.0], "tolerance_mm": 0.01,
+            "passed": ok, "points": []})
+    text = write_report(dst).read_text(encoding="utf-8")
+    cap = re.search(r'id="fig-history"[^>]*><figcaption>(.*?)</figcaption>', text, re.S)
+    assert cap, "no drift figure"
+    caption = cap.group(1)
+    assert caption.startswith("2 check(s) of this calibration")
+    assert "max 0.9 µm, <span class=ok>passed</span>" in caption  # the last of its own
+    assert ("2 older check(s) (grey) were made against an earlier calibration (created "
+            "2026-12-01T08:00:00+00:00), not this one") in caption
+    # only the older checks: said so, not shown as this calibration's
+    (dst / HISTORY_NAME).write_text("\n".join((dst / HISTORY_NAME).read_text().splitlines()[:2])
+                                    + "\n")
+    text = write_report(dst).read_text(encoding="utf-8")
+    assert "No drift checks of this calibration yet" in text and "FAILED" not in text
+
+
+def test_the_drift_time_axis_spans_the_checks_not_hours():
+    from datetime import UTC, datetime, timedelta
+
+    from calib.report.plots import history_time_span
+
+    t0 = datetime(2026, 12, 14, 9, 0, 0, tzinfo=UTC)
+    lo, hi = history_time_span([t0, t0 + timedelta(seconds=7), t0 + timedelta(seconds=14)])
+    assert lo < t0 and hi > t0 + timedelta(seconds=14)
+    assert hi - lo <= timedelta(minutes=3)
+    lo, hi = history_time_span([t0])
+    assert hi - lo == timedelta(minutes=2)
+    lo, hi = history_time_span([t0, t0 + timedelta(days=10)])
+    assert timedelta(days=10) < hi - lo < timedelta(days=12)

@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 from calib.calibration import Calibration
 from calib.report.analysis import residuals_in_image_axes, sigma_grid
 
-__all__ = ["fig_quiver", "fig_histogram", "fig_sigma", "fig_history"]
+__all__ = ["fig_quiver", "fig_histogram", "fig_sigma", "fig_history", "history_time_span"]
 
 FloatArray = NDArray[np.float64]
 
@@ -170,36 +170,44 @@ def fig_sigma(cal: Calibration) -> tuple[str, str] | None:
     return _png(fig), how
 
 
-def fig_history(entries: Sequence[dict[str, Any]]) -> str | None:
-    """Drift over time from the check history (base64 PNG)."""
+def fig_history(entries: Sequence[dict[str, Any]],
+                older: Sequence[dict[str, Any]] = ()) -> str | None:
+    """Drift over time from the check history (base64 PNG).
+
+    ``older``: checks made against an earlier calibration (before a re-fit), drawn in
+    grey and labelled so. The time axis spans the checks with a margin (at least a
+    minute either side), never a fixed hour.
+    """
     import matplotlib.dates as mdates
 
     from calib.drift import history_arrays
 
     a = history_arrays(entries)
-    if not a["time"]:
+    b = history_arrays(older)
+    if not a["time"] and not b["time"]:
         return None
     t = a["time"]
     fig = _figure(5.7, 3.0)
     ax = fig.add_subplot()
-    ax.plot(t, a["max_mm"] * 1000, "o-", color="tab:blue", label="max over points")
-    ax.plot(t, a["rms_mm"] * 1000, "s--", color="tab:green", ms=4, label="RMS")
-    bad = ~a["passed"]
-    if bad.any():
-        ax.plot([t[i] for i in np.flatnonzero(bad)], a["max_mm"][bad] * 1000, "o", ms=10,
-                mfc="none", mec="tab:red", mew=2, label="failed")
-    tol = a["tolerance_mm"] * 1000
+    if b["time"]:
+        ax.plot(b["time"], b["max_mm"] * 1000, "x", color="0.6", ms=7,
+                label="against an earlier calibration")
+    if t:
+        ax.plot(t, a["max_mm"] * 1000, "o-", color="tab:blue", label="max over points")
+        ax.plot(t, a["rms_mm"] * 1000, "s--", color="tab:green", ms=4, label="RMS")
+        bad = ~a["passed"]
+        if bad.any():
+            ax.plot([t[i] for i in np.flatnonzero(bad)], a["max_mm"][bad] * 1000, "o", ms=10,
+                    mfc="none", mec="tab:red", mew=2, label="failed")
+    tol = np.concatenate([a["tolerance_mm"], b["tolerance_mm"]]) * 1000
     fin = tol[np.isfinite(tol)]
     if fin.size and np.allclose(fin, fin[0]):
         ax.axhline(fin[0], color="tab:red", ls=":", label=f"tolerance {fin[0]:g} µm")
-    elif fin.size:
-        ax.step(t, tol, where="post", color="tab:red", ls=":", label="tolerance")
-    span = (max(t) - min(t)).total_seconds()
-    if span < 3600:  # one check, or a few in a row: an hour either side
-        from datetime import timedelta
-
-        ax.set_xlim(min(t) - timedelta(hours=1), max(t) + timedelta(hours=1))
-    loc = mdates.AutoDateLocator()
+    elif t and np.isfinite(a["tolerance_mm"]).any():
+        ax.step(t, a["tolerance_mm"] * 1000, where="post", color="tab:red", ls=":",
+                label="tolerance")
+    ax.set_xlim(*history_time_span([*t, *b["time"]]))
+    loc = mdates.AutoDateLocator(minticks=3, maxticks=7)
     ax.xaxis.set_major_locator(loc)
     ax.xaxis.set_major_formatter(mdates.ConciseDateFormatter(loc))
     ax.set_ylabel("drift [µm]")
@@ -207,3 +215,13 @@ def fig_history(entries: Sequence[dict[str, Any]]) -> str | None:
     ax.legend(fontsize=8)
     ax.set_title("drift checks over time (UTC)", loc="left", fontsize=10)
     return _png(fig)
+
+
+def history_time_span(times: Sequence[Any]) -> tuple[Any, Any]:
+    """The time axis of the drift plot: the checks plus 8 % of their span either side,
+    at least one minute (a single check: ±1 min; checks 7 s apart: ~2 min, not 2 h)."""
+    from datetime import timedelta
+
+    lo, hi = min(times), max(times)
+    pad = max((hi - lo) * 0.08, timedelta(minutes=1))
+    return lo - pad, hi + pad
