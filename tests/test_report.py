@@ -512,3 +512,19 @@ def test_the_drift_time_axis_spans_the_checks_not_hours():
     assert hi - lo == timedelta(minutes=2)
     lo, hi = history_time_span([t0, t0 + timedelta(days=10)])
     assert timedelta(days=10) < hi - lo < timedelta(days=12)
+
+
+def test_images_named_outside_the_folder_are_never_embedded(session, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(session, dst)
+    outside = tmp_path / "outside.png"
+    first = sorted((dst / "images").glob("*.png"))[0]
+    outside.write_bytes(first.read_bytes())  # a good image, where a report must not look
+    d = json.loads((dst / "calibration.json").read_text(encoding="utf-8"))
+    for p in d["points"]:
+        p["images"] = ["../outside.png"]
+    (dst / "calibration.json").write_text(json.dumps(d), encoding="utf-8")
+    shutil.rmtree(dst / "points")  # no records: the report would detect in the image again
+    text = write_report(dst).read_text(encoding="utf-8")
+    assert 'id="thumb-' not in text
+    assert "image not shown (../outside.png is outside the recorded folder)" in text

@@ -79,6 +79,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())  # keep the interpreter's final flush quiet
         return 0
+    except OSError as exc:  # an I/O failure no command anticipated (disk full, I/O error)
+        print(f"calib {args.command}: error: {exc}", file=sys.stderr)
+        _print_notes(exc)
+        return 2
 
 
 def _print_notes(exc: BaseException) -> None:

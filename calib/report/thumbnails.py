@@ -85,6 +85,10 @@ def thumbnail(inp: ReportInput, p: dict[str, Any]) -> tuple[str | None, str]:
     imgs = p.get("images") or []
     if not imgs:
         return None, "no image recorded"
+    from calib.observe import leaves_folder
+
+    if leaves_folder(str(imgs[0])):  # a recording's images are inside it: never embed others
+        return None, f"image not shown ({imgs[0]} is outside the recorded folder)"
     src = (inp.cal.data.get("source") or {}).get("folder")
     dirs = [inp.folder] + ([Path(src)] if src else [])  # recalibrate --out FILE elsewhere
     path = next((d / imgs[0] for d in dirs if (d / imgs[0]).is_file()), inp.folder / imgs[0])
