@@ -100,3 +100,21 @@ def test_simulated_start_without_the_mark_in_view_is_a_config_error() -> None:
     with pytest.raises(ConfigError, match=r"`pattern.y`: pattern.x is given but pattern.y"):
         parse_config(text.replace("[pattern]\n", "[pattern]\nx = [102.0, 110.8]\n"),
                      path="sim.toml")
+
+
+def test_camera_on_stage_whole_field_is_planned_around_the_fixed_mark() -> None:
+    from calib.plan import plan_field_points
+    from calib.simview import SimView
+
+    root = Path(__file__).resolve().parent.parent
+    text = (root / "configs" / "camera_on_stage.toml").read_text()
+    text = text.replace("x = [145.5, 154.5]\n", "").replace("y = [96.5, 103.5]\n", "")
+    text = text.replace("[pattern]\n", "[pattern]\nstart_xy = [150.0, 100.0]\n")
+    cfg = parse_config(text, path="c.toml")  # the load-time search and view check pass
+    view = SimView(cfg)
+    field = view.probe(tuple(cfg.pattern.start_xy))
+    plan = plan_field_points(cfg.pattern, field, limits=(cfg.stage.limits.x,
+                                                         cfg.stage.limits.y))
+    out = np.array([view.outline(p.x, p.y, p.theta)[0] for p in plan])
+    assert all(view.outline(p.x, p.y, p.theta)[3] for p in plan)
+    assert np.ptp(out[..., 0]) / 1280 > 0.86 and np.ptp(out[..., 1]) / 1024 > 0.86
