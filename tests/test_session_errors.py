@@ -233,3 +233,21 @@ def test_a_session_fit_speaks_of_the_configuration_key():
     assert 'fit.mirror = "auto" cannot tell' in worded
     assert "set fit.mirror = true or false in the configuration" in worded
     assert "mirror=True" not in worded
+
+
+def test_a_calibration_that_cannot_be_written_says_the_points_are_all_kept(tmp_path, capsys,
+                                                                           monkeypatch):
+    import calib.session as session_module
+    from calib.errors import CalibrationFileError
+
+    def full(path, data):
+        raise CalibrationFileError(f"{path}: cannot write: No space left on device")
+
+    monkeypatch.setattr(session_module, "write_calibration", full)
+    out = tmp_path / "s"
+    assert main(["session", "--config", str(fast_config(tmp_path)), "--out", str(out),
+                 "-q"]) == 2
+    err = capsys.readouterr().err
+    assert f"{out / 'calibration.json'}: cannot write: No space left on device" in err
+    assert f"9 of 9 points are kept in {out}; continue with: calib session --resume {out}" \
+        in err
