@@ -99,7 +99,8 @@ def plan_points(pattern: Pattern, *, has_theta: bool = False) -> list[PlannedPoi
 
 def plan_field_points(pattern: Pattern, field: Any, *, has_theta: bool = False,
                       limits: Sequence[Sequence[float]] | None = None,
-                      notes: list[str] | None = None) -> list[PlannedPoint]:
+                      notes: list[str] | None = None,
+                      resolution_mm: float = 0.001) -> list[PlannedPoint]:
     """Plan the session's points over the whole field of view (no ``pattern.x/y``).
 
     Parameters
@@ -116,6 +117,9 @@ def plan_field_points(pattern: Pattern, field: Any, *, has_theta: bool = False,
         Stage limits: points outside are clipped to them, with a note.
     notes : list of str, optional
         Receives the notes (clipping).
+    resolution_mm : float
+        Positions are rounded to this (default 1 µm, what GRBL reports): a position the
+        controller cannot report exactly would put its rounding error into the pairs.
 
     Returns
     -------
@@ -128,9 +132,12 @@ def plan_field_points(pattern: Pattern, field: Any, *, has_theta: bool = False,
     xy[1::2] = xy[1::2, ::-1]
     xy = xy.reshape(-1, 2)
     centre = np.asarray(field.centre_xy, dtype=np.float64)
+    r = float(resolution_mm)
+    xy, centre = np.round(xy / r) * r, np.round(centre / r) * r
     if limits is not None:
-        lo = np.array([limits[0][0], limits[1][0]], dtype=np.float64)
-        hi = np.array([limits[0][1], limits[1][1]], dtype=np.float64)
+        # the limits rounded inwards to the resolution: a rounded point never leaves them
+        lo = np.ceil(np.array([limits[0][0], limits[1][0]], dtype=np.float64) / r - 1e-9) * r
+        hi = np.floor(np.array([limits[0][1], limits[1][1]], dtype=np.float64) / r + 1e-9) * r
         clipped = np.clip(xy, lo, hi)
         n = int(np.sum(np.any(clipped != xy, axis=1)))
         if n and notes is not None:
@@ -139,7 +146,9 @@ def plan_field_points(pattern: Pattern, field: Any, *, has_theta: bool = False,
                          "of the image there")
         xy = clipped
         centre = np.clip(centre, lo, hi)
-    return _with_order(xy, pattern, has_theta, (float(centre[0]), float(centre[1])))
+    xy = np.round(xy, 9)  # r * integer, without the binary fuzz (101.765000000001)
+    return _with_order(xy, pattern, has_theta,
+                       (round(float(centre[0]), 9), round(float(centre[1]), 9)))
 
 
 def _with_order(xy: np.ndarray, pattern: Pattern, has_theta: bool,

@@ -12,7 +12,7 @@ from calib.config import parse_config
 from calib.errors import ConfigError
 from calib.recording import Recording, read_poses
 from calib.session import PointEvent, run_session
-from tests.test_session import config_text
+from tests.test_session import assert_truth_recovered, config_text
 
 FAST = {"sim.time_scale": "0.01", "pattern.frames_per_point": "1",
         "sim.faults.repeatability_mm": "0.0", "pattern.theta_deg": "[-30.0, 0.0, 30.0]",
@@ -56,6 +56,11 @@ def test_default_grid_covers_the_whole_image_without_a_typed_area(whole) -> None
     assert 0.86 < span_u < 0.92 and 0.86 < span_v < 0.92, (span_u, span_v)
     assert whole.solution.data["accepted"]
     assert whole.timing["field_s"] > 0
+    # whole micrometres, as the controller reports them: no rounding error in the pairs
+    xy = np.array([[p["x"], p["y"]] for p in plan])
+    np.testing.assert_allclose(xy * 1000, np.round(xy * 1000), atol=1e-6)
+    assert whole.solution.result.rms < 0.0002  # mm: the detector's floor, no stage noise
+    assert_truth_recovered(whole.solution.data)
 
 
 def test_whole_field_session_resumes_with_its_stored_plan(tmp_path: Path, whole) -> None:
