@@ -345,9 +345,11 @@ def _misfit(obs: Sequence[Observation], used: list[int], result: Any, settings: 
     if report.ok:
         return out
     better = report.suggested_model
-    if better is not None and comparison is not None and better in comparison.skipped:
-        out["message"] += f" (model {better} could not be fitted here: " \
-                          f"{comparison.skipped[better]})"
+    names = ("lens_similarity", "lens") if better == "lens" else (better,)
+    skipped = [] if comparison is None else [m for m in names if m in comparison.skipped]
+    if better is not None and skipped and len(skipped) == len(names):
+        out["message"] += f" (model {skipped[0]} could not be fitted here: " \
+                          f"{comparison.skipped[skipped[0]]})"
     elif better is not None and result.n_rejected:
         out.update(_not_outliers(result, better, settings, image_size, pix, tgt, frame, used,
                                  obs))

@@ -1,0 +1,43 @@
+"""A simulated cell with a mild lens: the session finds it and is right over the whole image."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from calib.calibration import load
+from calib.cell import truth_lens, truth_transform
+from calib.config import load_config
+from calib.session import run_session
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+MILD_LENS = "[sim.lens]\nk1 = -0.02\nk2 = 0.004\np1 = 0.0001\np2 = -0.0001\n\n"  # ~6 px
+
+
+def test_a_cell_with_a_mild_lens_is_calibrated_with_it(tmp_path: Path) -> None:
+    text = (ROOT / "configs" / "sim.toml").read_text(encoding="utf-8")
+    text = text.replace("\n[sim.truth]", "\n" + MILD_LENS + "[sim.truth]", 1)
+    text = re.sub(r"(?m)^time_scale = .*$", "time_scale = 0.01", text)
+    text = re.sub(r"(?m)^frames_per_point = \d+", "frames_per_point = 2", text)
+    cfg_path = tmp_path / "sim.toml"
+    cfg_path.write_text(text)
+    res = run_session(cfg_path, out=tmp_path / "s", quiet=True)
+    data = res.solution.data
+    assert data["model"] == "lens_similarity" and data["accepted"], data["failed_checks"]
+    assert data["misfit"]["ok"] and 4.0 < data["lens"]["displacement_px"] < 8.0
+    cal = load(tmp_path / "s")
+    cfg = load_config(cfg_path)
+    u, v = np.meshgrid(np.linspace(0, 1279, 17), np.linspace(0, 1023, 13))
+    whole = np.column_stack([u.ravel(), v.ravel()])
+    true = truth_transform(cfg).apply(truth_lens(cfg).undistort(whole))
+    err = np.hypot(*(cal.pixel_to_stage(whole) - true).T)
+    sigma = cal.predict_sigma(whole)
+    # right over the whole image within its own 1σ map (the corners are extrapolated)
+    assert np.all(err < 4.0 * sigma + 0.001), (err.max(), sigma.max())
+    # a plane map of the same points is ~50 µm off at the corners, and not accepted
+    plane = res.solution.comparison.results["similarity"]
+    assert np.hypot(*(plane.predict(whole) - true).T).max() > 0.02
