@@ -5,7 +5,9 @@ repeatability, rendered cameras), then N parts at random poses on the bed: locat
 the head camera, picked with a random error (up to 0.3 mm and 5°), measured on the
 nozzle by the bottom camera, placed at a random target pose; the placed pose comes from
 the simulator's truth. The same loop then runs with each link left at its nominal
-value (the obvious alternative: no calibration of that link). Runs differ in the image
+value (the obvious alternative: no calibration of that link), and on the cell with lens
+distortion on both cameras, calibrated with the lenses known (measured through them)
+and with them ignored. Runs differ in the image
 noise, stage repeatability and part seeds; the table shows the median over the runs
 and the spread [min, max].
 
@@ -34,7 +36,13 @@ from calib.pnp.simplace import NOMINAL_LINKS, nominal_calibration, run_placement
 
 ROOT = Path(__file__).resolve().parent.parent
 
-ROWS = ("calibrated", *(f"{link} nominal" for link in NOMINAL_LINKS))
+ROWS = ("calibrated", *(f"{link} nominal" for link in NOMINAL_LINKS),
+        "lenses: calibrated", "lenses: ignored")
+
+#: Lenses for the "lenses" rows (OpenCV's model; 2-3 px of distortion at the corners):
+#: the truth in [sim.*] and, for "calibrated", the same as the cameras' known lens.
+HEAD_LENS = "lens = { k1 = 0.03, p2 = 0.0003 }"
+BOTTOM_LENS = "lens = { k1 = -0.05, k2 = 0.01, p1 = 0.0004 }"
 COLS = ("rms_um", "max_um", "pred_um", "ratio", "rms_deg", "max_deg", "pred_deg", "pick_um")
 
 
@@ -46,6 +54,23 @@ def config_text(seed: int, time_scale: float) -> str:
                         f"faults = {{ repeatability_mm = 0.001, seed = {seed} }}", 1)
 
 
+def with_lenses(text: str, *, known: bool) -> str:
+    """The configuration with lens distortion on both simulated cameras (and, when
+    ``known``, the same lenses as the cameras' calibrated ones)."""
+    out, section = [], ""
+    for line in text.split("\n"):
+        out.append(line)
+        if line.startswith("["):
+            section = line.strip("[] ").split("]")[0].strip()
+            lens = {"sim.head_camera": HEAD_LENS, "sim.bottom_camera": BOTTOM_LENS}.get(section)
+            if known:
+                lens = lens or {"head_camera": HEAD_LENS, "bottom_camera": BOTTOM_LENS}.get(
+                    section)
+            if lens:
+                out.append(lens)
+    return "\n".join(out)
+
+
 def one_run(seed: int, n_parts: int, time_scale: float) -> dict[str, dict[str, float]]:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "pnp_sim.toml"
@@ -55,8 +80,20 @@ def one_run(seed: int, n_parts: int, time_scale: float) -> dict[str, dict[str, f
         cal = CellCalibration.load(res.calibration_path)
         out = {}
         for row in ROWS:
-            c = cal if row == "calibrated" else nominal_calibration(cal, cfg, row.split()[0])
-            s = run_placements(cfg, c, n_parts=n_parts, seed=1000 + seed).summary()
+            use = cfg
+            if row == "calibrated":
+                c = cal
+            elif row.startswith("lenses"):  # the cell with lens distortion on both cameras
+                text = with_lenses(path.read_text(encoding="utf-8"),
+                                   known=row == "lenses: calibrated")
+                p2 = Path(tmp) / f"{row.split()[1]}.toml"
+                p2.write_text(text, encoding="utf-8")
+                use = parse_pnp_config(text, path=p2)
+                r2 = run_cell(use, out=Path(tmp) / f"run-{row.split()[1]}", quiet=True)
+                c = CellCalibration.load(r2.calibration_path)
+            else:
+                c = nominal_calibration(cal, cfg, row.split()[0])
+            s = run_placements(use, c, n_parts=n_parts, seed=1000 + seed).summary()
             s["ratio"] = s["rms_um"] / s["pred_um"]
             out[row] = s
         out["_loops"] = {lp["name"]: lp["norm_mm"] * 1000 for lp in res.data["loop_closures"]}
@@ -85,7 +122,7 @@ def main() -> None:
     for row in ROWS:
         # the prediction is the calibration's: it does not describe a link left nominal
         cells = [fmt([r[row][c] for r in runs], prec[c])
-                 if row == "calibrated" or c not in ("pred_um", "ratio", "pred_deg") else "—"
+                 if "nominal" not in row or c not in ("pred_um", "ratio", "pred_deg") else "—"
                  for c in COLS]
         print(f"{row:26s}" + "".join(f"{c:>24s}" for c in cells))
     fails = sum(r[row]["failed"] for r in runs for row in ROWS)

@@ -55,6 +55,8 @@ def test_cell_calibration_recovers_every_link_and_closes_its_loops(tmp_path):
                   "loop-closures", "fig-down", "fig-up", "fig-tip"):
         assert f"id='{ident}'" in html or f'id="{ident}"' in html, ident
     assert "NOT ACCEPTED" not in html
+    assert main(["report", str(tmp_path / "run"), "--out", str(tmp_path / "r.html")]) == 0
+    assert "id='nozzle_T_tip'" in (tmp_path / "r.html").read_text()
 
 
 def test_a_nozzle_offset_too_large_for_the_head_camera_is_an_error_naming_the_look_step(
@@ -148,6 +150,22 @@ def test_config_errors_name_the_file_and_key(tmp_path):
         _cfg(tmp_path, **{"park_xy = [60.0, 50.0]": "park_xy = [10.0, 50.0]"})
     with pytest.raises(ConfigError, match=r"`bottom_camera.head_xy`: missing"):
         _cfg(tmp_path, **{"head_xy = [120.0, 45.0]": ""})
+
+
+def test_with_lens_distortion_known_the_links_are_recovered_in_ideal_pixels(tmp_path):
+    head, bottom = "lens = { k1 = 0.03, p2 = 0.0003 }", "lens = { k1 = -0.05, k2 = 0.01 }"
+    cfg = _cfg(tmp_path, **{
+        "[head_camera]\n": f"[head_camera]\n{head}\n",
+        "[bottom_camera]\n": f"[bottom_camera]\n{bottom}\n",
+        "[sim.head_camera]": f"[sim.head_camera]\n{head}\n#",
+        "[sim.bottom_camera]": f"[sim.bottom_camera]\n{bottom}\n#",
+        "tip_theta_deg = [0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0]":
+            "tip_theta_deg = [0.0, 90.0, 180.0, 270.0]"})
+    assert cfg.sim.bottom_camera.lens.k1 == -0.05 and cfg.bottom_camera.lens.k1 == -0.05
+    d = run_cell(cfg, out=tmp_path / "run", quiet=True).data
+    assert d["accepted"], d["failed_checks"]
+    z = {k: v for k, v in d["truth"]["error_sigma"].items() if v is not None}
+    assert max(abs(v) for v in z.values()) < 5, z
 
 
 def test_the_packaged_config_is_the_repository_copy():

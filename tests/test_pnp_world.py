@@ -71,3 +71,18 @@ def test_world_state_round_trips():
     w2 = World(axis=w.axis, runout=w.runout)
     w2.load_state(w.to_dict())
     assert w2.objects["slide"] == w.objects["slide"] and w2.vacuum
+
+
+def test_the_mirrored_lens_distorts_the_flipped_image_as_the_lens_does_the_image():
+    from calib.lens import Lens
+    from calib.pnp.observe import mirrored_lens
+
+    lens = Lens.nominal((640, 480), cx=300.0, cy=250.0, k1=-0.05, k2=0.01, p1=0.0004,
+                        p2=-0.0006)
+    m = mirrored_lens(lens, 640)
+    rng = np.random.default_rng(0)
+    ideal = rng.uniform([0, 0], [639, 479], (20, 2))
+    flip = np.column_stack([639 - ideal[:, 0], ideal[:, 1]])
+    want = lens.distort(ideal)
+    got = m.distort(flip)
+    np.testing.assert_allclose(np.column_stack([639 - got[:, 0], got[:, 1]]), want, atol=1e-9)

@@ -25,8 +25,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
 
 def run(args: argparse.Namespace) -> int:
     """Run the subcommand; returns the exit status."""
+    from pathlib import Path
+
     from calib.report import write_report
 
-    path = write_report(args.source, args.out)
+    src = Path(args.source)
+    if (src / "cell_calibration.json").is_file() or src.name.startswith("cell_calibration"):
+        from calib.report.cell import write_cell_report  # a `calib cell` folder
+
+        path = write_cell_report(src, args.out)
+    else:
+        path = write_report(args.source, args.out)
     print(path)
     return 0

@@ -180,6 +180,7 @@ def _slip_check(recording: Recording, r: PointRecord, cfg: Any) -> float | None:
 
 def _process(cfg: Any, cell: Any, recording: Recording, p: PlannedPoint, readback: Any,
              true: Any) -> PointRecord:
+    from calib.pnp.config import camera_lens
     from calib.pnp.observe import detect_mark_frames, detect_tip_frames, settings_for
 
     which = STEPS.get(p.kind)
@@ -194,12 +195,14 @@ def _process(cfg: Any, cell: Any, recording: Recording, p: PlannedPoint, readbac
     cam_cfg = cfg.head_camera if which == "head" else cfg.bottom_camera
     images = cell.camera(which).capture(cam_cfg.frames_per_point, tag=p.index)
     names = recording.write_images(p.index, images)
+    lens = camera_lens(cfg, which)
     if p.kind == "tip":
         scale = _nominal_scale(cfg, "bottom")
-        frames, c, s = detect_tip_frames(images, names, cfg.steps.tip_diameter_mm / scale)
+        frames, c, s = detect_tip_frames(images, names, cfg.steps.tip_diameter_mm / scale,
+                                         lens)
     else:
         frames, c, s = detect_mark_frames(images, names, settings_for(cfg),
-                                          flip=which == "bottom" and cam_cfg.flip)
+                                          flip=which == "bottom" and cam_cfg.flip, lens=lens)
     rec = PointRecord(p.index, p.kind, {"x": p.x, "y": p.y, "theta": p.theta}, _pos(readback),
                       frames, None if true is None else _pos(true), c, s,
                       sum(1 for f in frames if f.ok), stamp)

@@ -21,6 +21,7 @@ from calib.config import (
     CellConfig,
     OutputConfig,
     Pair,
+    SimLensConfig,
     StageConfig,
     _build,
     _check_sim_options,
@@ -72,6 +73,9 @@ class PnpCameraConfig:
                               "over its image centre (nominal)", None, unit="mm")
     flip: bool = _f("the image is mirrored (a camera looking up): flipped left-right "
                     "before detection", False)
+    lens: SimLensConfig | None = _f("the camera's lens as calibrated (OpenCV's model, like "
+                                    "[sim.lens]): detections are corrected to ideal pixels; "
+                                    "absent = none", None)
 
 
 @dataclass(frozen=True)
@@ -128,8 +132,8 @@ class SimCameraTruth:
     center_xy: Pair = _f("head camera: where its image centre looks, relative to the head "
                          "reference; bottom camera: stage position its image centre sees",
                          (0.0, 0.0), unit="mm")
-    radial_k1: float = _f("radial distortion k1 (see calib.render.camera_model)", 0.0,
-                          lo=-0.5, hi=0.5)
+    lens: SimLensConfig | None = _f("the camera's true lens (OpenCV's model, like "
+                                    "[sim.lens]); absent = none", None)
 
 
 @dataclass(frozen=True)
@@ -238,6 +242,25 @@ def _cross_check(ctx: _Ctx, cfg: PnpConfig) -> None:
                                f"needs {axis} = {v:.3f}, outside [{rng[0]:g}, {rng[1]:g}]: "
                                "check slide.park_xy, bottom_camera.head_xy, "
                                "nozzle.nominal_offset_mm and [steps]")
+
+
+def lens_model(lens: SimLensConfig | None, size_wh: tuple[int, int]) -> Any:
+    """A ``[... .lens]`` table as a :class:`calib.lens.Lens` (None when absent)."""
+    if lens is None:
+        return None
+    from calib.lens import Lens
+
+    return Lens.nominal(size_wh, f=lens.focal_px, cx=lens.cx, cy=lens.cy, k1=lens.k1,
+                        k2=lens.k2, p1=lens.p1, p2=lens.p2, k3=lens.k3)
+
+
+def camera_lens(cfg: "PnpConfig", which: str) -> Any:
+    """The calibrated lens of the head (``"head"``) or bottom camera, or None."""
+    cam = cfg.head_camera if which == "head" else cfg.bottom_camera
+    if cam.lens is None or cfg.sim is None:
+        return None
+    t = cfg.sim.head_camera if which == "head" else cfg.sim.bottom_camera
+    return lens_model(cam.lens, (t.width, t.height))
 
 
 def parse_pnp_config(text: str, *, path: str | Path | None = None) -> PnpConfig:

@@ -45,18 +45,26 @@ def _mean(frames: Sequence[FrameObs]) -> tuple[list[float] | None, list[float] |
     return c.mean(axis=0).tolist(), scatter.tolist()
 
 
-def _detect_refined(img: NDArray, settings: DetectSettings) -> Any:
+def _detect_refined(img: NDArray, settings: DetectSettings, lens: Any = None) -> Any:
     """``detect_one``; when its edge fit failed (the half-resolution quad it started from
-    was too far off: seen 1.3 px errors at some poses), the full-resolution search."""
+    was too far off: seen 1.3 px errors at some poses), the full-resolution search.
+    With a lens the edges are measured through it and the results are ideal pixels."""
     from calib.detect import detect, detect_one
 
-    d = detect_one(img, family=settings.family, backend=settings.backend,
-                   tag_id=settings.tag_id)
+    kw = {"family": settings.family, "backend": settings.backend, "tag_id": settings.tag_id,
+          "undistorter": lens}
+    d = detect_one(img, **kw)
     if d.refined:
         return d
-    full = [x for x in detect(img, family=settings.family, backend=settings.backend,
-                              tag_id=settings.tag_id) if x.refined]
+    full = [x for x in detect(img, **kw) if x.refined]
     return full[0] if len(full) == 1 else d
+
+
+def mirrored_lens(lens: Any, width: int) -> Any:
+    """The lens of the left-right flipped image (principal point mirrored, p2 negated)."""
+    import dataclasses
+
+    return dataclasses.replace(lens, cx=(width - 1) - lens.cx, p2=-lens.p2)
 
 
 def _frame(name: str, d: Any) -> FrameObs:
@@ -68,9 +76,9 @@ def _frame(name: str, d: Any) -> FrameObs:
 
 
 def detect_mark_frames(images: Sequence[NDArray], names: Sequence[str],
-                       settings: DetectSettings, *, flip: bool = False
+                       settings: DetectSettings, *, flip: bool = False, lens: Any = None
                        ) -> tuple[list[FrameObs], list[float] | None, list[float] | None]:
-    """Detect the slide's mark in each frame.
+    """Detect the slide's mark in each frame (ideal pixels when ``lens`` is given).
 
     Returns
     -------
@@ -81,8 +89,9 @@ def detect_mark_frames(images: Sequence[NDArray], names: Sequence[str],
     frames = []
     for img, name in zip(images, names, strict=True):
         src = np.ascontiguousarray(img[:, ::-1]) if flip else img
+        use = mirrored_lens(lens, img.shape[1]) if flip and lens is not None else lens
         try:
-            f = _frame(name, _detect_refined(src, settings))
+            f = _frame(name, _detect_refined(src, settings, use))
         except DetectionError as exc:
             frames.append(FrameObs(name, False, f"{type(exc).__name__}: {exc}"))
             continue
@@ -136,13 +145,16 @@ def detect_disc(image: NDArray, diameter_px: float) -> FloatArray:
     return c
 
 
-def detect_tip_frames(images: Sequence[NDArray], names: Sequence[str], diameter_px: float
+def detect_tip_frames(images: Sequence[NDArray], names: Sequence[str], diameter_px: float,
+                      lens: Any = None
                       ) -> tuple[list[FrameObs], list[float] | None, list[float] | None]:
     """Detect the nozzle tip in each frame (like :func:`detect_mark_frames`)."""
     frames = []
     for img, name in zip(images, names, strict=True):
         try:
             c = detect_disc(img, diameter_px)
+            if lens is not None:
+                c = np.asarray(lens.undistort(c), float).reshape(2)
         except DetectionError as exc:
             frames.append(FrameObs(name, False, f"{type(exc).__name__}: {exc}"))
             continue

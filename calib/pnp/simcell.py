@@ -128,13 +128,17 @@ class SceneCamera(Camera):
     tip_diameter_mm : float, optional
         Bottom camera: the nozzle tip's disc (shown when nothing is carried).
     render_options : dict
-        blur_sigma, noise_sigma, supersample, radial_k1.
+        blur_sigma, noise_sigma, supersample.
+    lens : calib.lens.Lens, optional
+        The camera's true lens: marks are rendered through it (the truth maps ideal
+        pixels), the tip's centre is distorted.
     """
 
     def __init__(self, kind: str, true_pose: Callable[[], Sequence[float | None]], world: Any,
                  truth: Transform2D, *, size_wh: tuple[int, int], seed: int = 0,
                  exposure_s: float = 0.0, tip_diameter_mm: float | None = None,
-                 render_options: dict[str, Any] | None = None, camera_id: str = "") -> None:
+                 render_options: dict[str, Any] | None = None, camera_id: str = "",
+                 lens: Any = None) -> None:
         super().__init__()
         self.kind = kind
         self.true_pose = true_pose
@@ -145,9 +149,11 @@ class SceneCamera(Camera):
         self.exposure_s = float(exposure_s)
         self.tip_diameter_mm = tip_diameter_mm
         self.render_options = dict(render_options or {})
+        self.lens = lens
         self.id = camera_id or f"sim-{kind}"
         self.render_s = 0.0
         self._cache: tuple[bytes, NDArray[np.float32]] | None = None
+        self._blank: NDArray[np.float32] | None = None
 
     def _marks(self, head: Sequence[float | None]) -> list[Any]:
         from calib.render import MarkSpec
@@ -172,12 +178,12 @@ class SceneCamera(Camera):
 
     def _clean(self, head: Sequence[float | None]) -> NDArray[np.float32]:
         """The noise-free frame (float DN, 8-bit scale), cached while nothing moves."""
-        from calib.render import render_marks
-
         marks = self._marks(head)
         tip = None
         if self.kind == "bottom" and self.tip_diameter_mm and not self.world.carrying():
             tip_uv = self.truth.inverse().apply(self.world.tip(head))
+            if self.lens is not None:  # the disc is small: its centre goes through the lens
+                tip_uv = np.asarray(self.lens.distort(tip_uv), float).reshape(2)
             tip = (tip_uv, self.tip_diameter_mm / 2 / self.truth.scale)
         key = b"".join(m.pixel_H_mark.tobytes() + bytes([m.tag_id % 256]) for m in marks)
         if tip is not None:
@@ -185,9 +191,9 @@ class SceneCamera(Camera):
         if self._cache is not None and self._cache[0] == key:
             return self._cache[1]
         opts = {k: v for k, v in self.render_options.items() if k != "noise_sigma"}
-        r = render_marks(self.size_wh, marks, noise_sigma=0.0, shot_noise=False, bit_depth=16,
-                         **opts)
-        img = r.image.astype(np.float32) / np.float32(257.0)
+        img = self._paper(opts).copy()
+        for m in marks:  # each mark in a window around it (the paper is uniform)
+            self._paste(img, m, opts)
         if tip is not None:
             cov = _disc_coverage(img.shape, tip[0], tip[1])
             if cov is not None:
@@ -202,6 +208,44 @@ class SceneCamera(Camera):
                 img[y0:y0 + hh, x0:x0 + ww] = win - (win - np.float32(30.0)) * c
         self._cache = (key, img)
         return img
+
+    def _paper(self, opts: dict[str, Any]) -> NDArray[np.float32]:
+        from calib.render import render_marks
+
+        if self._blank is None:
+            r = render_marks(self.size_wh, [], noise_sigma=0.0, shot_noise=False, bit_depth=16,
+                             **opts)
+            self._blank = r.image.astype(np.float32) / np.float32(257.0)
+        return self._blank
+
+    def _paste(self, img: NDArray[np.float32], m: Any, opts: dict[str, Any]) -> None:
+        """Render one mark in a window of the frame (through a lens whose principal point is
+        moved with the window) and darken the frame with it."""
+        import dataclasses
+
+        from calib.render import MarkSpec, render_marks
+
+        w, h = self.size_wh
+        s = m.size_mm
+        c = np.array([[-s, -s, 1], [s, -s, 1], [s, s, 1], [-s, s, 1]]) @ m.pixel_H_mark.T
+        c = c[:, :2] / c[:, 2:]
+        if self.lens is not None:
+            c = np.asarray(self.lens.distort(c), float)
+        pad = int(4 * float(opts.get("blur_sigma", 1.0))) + 8
+        x0 = max(int(np.floor(c[:, 0].min())) - pad, 0)
+        y0 = max(int(np.floor(c[:, 1].min())) - pad, 0)
+        x1 = min(int(np.ceil(c[:, 0].max())) + pad + 1, w)
+        y1 = min(int(np.ceil(c[:, 1].max())) + pad + 1, h)
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            return
+        shift = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]])
+        lens = None if self.lens is None else dataclasses.replace(
+            self.lens, cx=self.lens.cx - x0, cy=self.lens.cy - y0)
+        r = render_marks((x1 - x0, y1 - y0), [MarkSpec(m.family, m.tag_id, m.size_mm,
+                                                       shift @ m.pixel_H_mark)],
+                         noise_sigma=0.0, shot_noise=False, bit_depth=16, lens=lens, **opts)
+        win = r.image.astype(np.float32) / np.float32(257.0)
+        np.minimum(img[y0:y1, x0:x1], win, out=img[y0:y1, x0:x1])
 
     def capture(self, k: int = 1, *, tag: int | None = None) -> list[NDArray]:
         out = []
@@ -266,6 +310,7 @@ def open_pnp_cell(cfg: Any, *, world: Any = None) -> Iterator[PnpCell]:
         recorded one).
     """
     from calib.cell import _limits, _start_simulator
+    from calib.pnp.config import lens_model
     from drivers import open_stage
 
     closers: list[Callable[[], None]] = []
@@ -285,11 +330,12 @@ def open_pnp_cell(cfg: Any, *, world: Any = None) -> Iterator[PnpCell]:
         hc, bc = s.head_camera, s.bottom_camera
         head = SceneCamera("head", lambda: controller.true_position, world,
                            true_head_T_downpixel(cfg), size_wh=(hc.width, hc.height),
-                           render_options={**ro, "radial_k1": hc.radial_k1}, **common)
+                           render_options=ro, lens=lens_model(hc.lens, (hc.width, hc.height)),
+                           **common)
         bottom = SceneCamera("bottom", lambda: controller.true_position, world,
                              true_stage_T_uppixel(cfg), size_wh=(bc.width, bc.height),
-                             tip_diameter_mm=cfg.steps.tip_diameter_mm,
-                             render_options={**ro, "radial_k1": bc.radial_k1}, **common)
+                             tip_diameter_mm=cfg.steps.tip_diameter_mm, render_options=ro,
+                             lens=lens_model(bc.lens, (bc.width, bc.height)), **common)
         cell = PnpCell(stage, head, bottom, controller, world, time_scale, 0, closers)
     except BaseException:
         for fn in reversed(closers):

@@ -136,13 +136,14 @@ def _parts(rng: np.random.Generator, n: int, cfg: Any) -> tuple[list[Any], Float
     return parts, targets
 
 
-def _detect(cell: Any, which: str, tag_id: int, tag: int, flip: bool) -> Any:
+def _detect(cell: Any, which: str, tag_id: int, tag: int, flip: bool, cfg: Any) -> Any:
     from calib.observe import DetectSettings
+    from calib.pnp.config import camera_lens
     from calib.pnp.observe import detect_mark_frames
 
     images = cell.camera(which).capture(1, tag=tag)
     frames, c, _ = detect_mark_frames(images, ["frame"], DetectSettings("tag36h11", tag_id),
-                                      flip=flip)
+                                      flip=flip, lens=camera_lens(cfg, which))
     if c is None:
         raise CalibError(frames[0].error or "not found")
     return np.asarray(c), np.asarray(frames[0].corners)
@@ -169,7 +170,7 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                 # 1. locate with the head camera (from a rough feeder position)
                 s0 = np.array([part.x, part.y]) - d0 + rng.uniform(-0.5, 0.5, 2)
                 rb = st.move_to(float(s0[0]), float(s0[1]), 0.0)
-                uv, corners = _detect(cell, "head", part.tag_id, 10 * k, False)
+                uv, corners = _detect(cell, "head", part.tag_id, 10 * k, False, cfg)
                 s_loc = np.array([rb.x, rb.y])
                 d_lin = cal.links.head_T_downpixel.linear
                 a_px = math.radians(angle_from_corners(corners))
@@ -193,7 +194,7 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                 s_m = cal.links.stage_T_uppixel.apply(bottom_uv) - cal.links.nozzle_xy
                 rb = st.move_to(float(s_m[0]), float(s_m[1]), 0.0)
                 uv_b, corners_b = _detect(cell, "bottom", part.tag_id, 10 * k + 1,
-                                          cfg.bottom_camera.flip)
+                                          cfg.bottom_camera.flip, cfg)
                 on = cal.part_on_nozzle(Points(uv_b, "uppixel"), head_xy=(rb.x, rb.y),
                                         theta_deg=float(rb.theta or 0.0), corners=corners_b,
                                         uv_sigma_px=uv_sigma_px,
