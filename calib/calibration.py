@@ -305,7 +305,9 @@ class Calibration:
         rc = self.data.get("rotation_centre")
         if not rc:
             return None
-        a = lambda k: np.asarray(rc[k], dtype=float)  # noqa: E731
+        # a σ is null when it is undetermined (a circle through exactly three points)
+        a = lambda k: np.asarray([math.nan if x is None else x for x in rc[k]],  # noqa: E731
+                                 dtype=float)
         return RotationCentre(a("pixel"), a("pixel_sigma"), a("stage"), a("stage_sigma"),
                               a("measured_at"), float(rc["radius_px"]), float(rc["arc_deg"]),
                               float(rc.get("rms_px", math.nan)))

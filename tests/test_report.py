@@ -528,3 +528,21 @@ def test_images_named_outside_the_folder_are_never_embedded(session, tmp_path):
     text = write_report(dst).read_text(encoding="utf-8")
     assert 'id="thumb-' not in text
     assert "image not shown (../outside.png is outside the recorded folder)" in text
+
+
+def test_a_rotation_centre_with_undetermined_sigma_loads_and_reports(session, tmp_path):
+    # three θ points fit a circle exactly: its σ is undetermined and written as null
+    d = json.loads((session / "calibration.json").read_text())
+    assert d["rotation_centre"] is not None
+    d["rotation_centre"]["pixel_sigma"] = [None, None]
+    d["rotation_centre"]["stage_sigma"] = [None, None]
+    d["rotation_centre"]["n_points"] = 3
+    p = tmp_path / "calibration.json"
+    p.write_text(json.dumps(d))
+    import calib
+
+    rc = calib.load(p).rotation_centre
+    assert np.isnan(rc.pixel_sigma).all() and np.isnan(rc.stage_sigma).all()
+    assert np.isfinite(rc.stage).all()
+    text = write_report(p, tmp_path / "r.html").read_text(encoding="utf-8")
+    assert "Rotation centre" in text or "rotation centre" in text
