@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from calib.errors import CalibError, InvalidInputError
@@ -79,9 +79,21 @@ def lenses(draw):
 @settings(max_examples=60, deadline=None)
 @given(lens=lenses(), seed=st.integers(0, 2**31 - 1))
 def test_round_trip_property(lens, seed):
+    # a lens that folds inside the image has no inverse there (test below): not a round trip
+    assume(lens.fold_margin(SIZE) > 0.05)
     pts = np.random.default_rng(seed).uniform([-0.5, -0.5], [1279.5, 1023.5], (50, 2))
     np.testing.assert_allclose(lens.distort(lens.undistort(pts)), pts, atol=1e-9)
     np.testing.assert_allclose(lens.undistort(lens.distort(pts)), pts, atol=1e-8)
+
+
+def test_a_lens_that_folds_inside_the_image_refuses_to_undistort_there():
+    # found by the round-trip property: at r = 1.08 f this barrel lens has already turned
+    # back (its distorted radius peaks at 1.06 f), so the image corner has no ideal point
+    lens = Lens.nominal(SIZE, f=800.0, cx=600.0, cy=470.0, k1=-0.09375, k2=-0.015625)
+    assert lens.fold_margin(SIZE) == 0.0
+    with pytest.raises(LensError, match="one-to-one"):
+        lens.undistort([[1275.9, 1003.9]])
+    assert np.isnan(lens.undistort([[1275.9, 1003.9]], strict=False)).all()
 
 
 @settings(max_examples=40, deadline=None)
