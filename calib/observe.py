@@ -27,6 +27,7 @@ __all__ = [
     "observations_from_folder",
     "SKIP_KINDS",
     "skip_kind",
+    "unrefined_reason",
     "leaves_folder",
     "duplicate_rows",
     "LensRemeasure",
@@ -82,9 +83,10 @@ def detect_frames(
     Returns
     -------
     frames : list of FrameObs
-        One per image; ``ok`` false with the reason when no single mark was found.
+        One per image; ``ok`` false with the reason when no single mark was found or
+        its edges could not be refined (see :func:`unrefined_reason`).
     average : calib.detect.AveragedDetection or None
-        The average over the frames where the mark was found (None if none).
+        The average over the frames where the mark was found and refined (None if none).
     """
     from calib.detect import average_detections, detect_one
 
@@ -96,6 +98,9 @@ def detect_frames(
                            tag_id=settings.tag_id, undistorter=undistorter)
         except DetectionError as exc:
             frames.append(FrameObs(name, False, f"{type(exc).__name__}: {exc}"))
+            continue
+        if not d.refined:
+            frames.append(FrameObs(name, False, unrefined_reason(name)))
             continue
         dets.append(d)
         frames.append(FrameObs(
@@ -112,7 +117,17 @@ def _num(v: float) -> float | None:
 # =============================================================================== skips
 #: Why a frame was skipped, as :func:`skip_kind` names it (``kind`` in ``skipped``).
 SKIP_KINDS = ("outside the folder", "file not found", "unreadable", "no mark", "wrong id",
-              "ambiguous", "other")
+              "ambiguous", "not refined", "other")
+
+#: Head of the reason of a frame whose mark was found but whose border edges could not be
+#: refined (its centre is the decoder's quad, 1-3 px off: never used as a measurement).
+UNREFINED = "UnrefinedMark"
+
+
+def unrefined_reason(name: str) -> str:
+    """The skip reason of a frame whose mark's edges could not be refined."""
+    return (f"{UNREFINED}: the border edges of the mark in {name} could not be refined "
+            "(also at full resolution); its centre is not precise, frame not used")
 
 
 def skip_kind(reason: str) -> str:
@@ -122,9 +137,9 @@ def skip_kind(reason: str) -> str:
         return "outside the folder"
     if head == "ImageReadError":
         return "file not found" if "does not exist" in text else "unreadable"
-    return {"NoMarkError": "no mark", "WrongIdError": "wrong id",
-            "AmbiguousMarkError": "ambiguous"}.get(head, "no mark" if reason == "no mark"
-                                                    else "other")
+    kinds = {"NoMarkError": "no mark", "WrongIdError": "wrong id",
+             "AmbiguousMarkError": "ambiguous", UNREFINED: "not refined"}
+    return kinds.get(head, "no mark" if reason == "no mark" else "other")
 
 
 def _skip(image: str, reason: str) -> dict[str, str]:

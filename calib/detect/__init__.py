@@ -103,7 +103,9 @@ class Detection:
     edge_rms : float
         RMS scatter of edge points about the fitted border lines, px.
     refined : bool
-        True when the edge refinement succeeded.
+        True when the edge refinement succeeded. False: corners and centre are the
+        decoder's quad (1-3 px off), not a precise measurement; the session skips
+        such frames ("not refined").
     undistorted : bool
         True when corners and centre are ideal (undistorted) pixels.
     lens_refined : bool
@@ -403,7 +405,11 @@ def detect_one(
 
     Parameters are those of :func:`detect`. With a ``tag_id`` (and ``refine="edges"``)
     quads are first searched at half resolution, which is 2-4x faster; only when the
-    id is not among them is the image searched at full resolution. A second copy of
+    id is not among them, or when the edge fit from its half-resolution quad fails
+    (that quad can be 1-3 px off), is the image searched at full resolution. When the
+    edges still cannot be refined the detection is returned with ``refined`` False:
+    its corners and centre are the library's quad, not a precise measurement (callers
+    that need one must check ``refined``; the session skips such frames). A second copy of
     the id that is visible at half resolution raises AmbiguousMarkError; a second copy
     too small to be seen there (under about 30 px) is not noticed: use :func:`detect`,
     which always searches at full resolution, to list every copy.
@@ -436,6 +442,12 @@ def detect_one(
         raise AmbiguousMarkError(
             f"{len(dets)} candidate {fam.name} marks in {name}: {where}; {hint}"
         )
+    if not dets[0].refined and refine == "edges" and tag_id is not None:
+        # the edge fit failed from the half-resolution quad (seen 3 in 324 rendered
+        # frames): the full-resolution quad, refined again
+        full = [d for d in _detect(image, tag_id=tag_id, fast=False, **kw) if d.refined]
+        if len(full) == 1:
+            return full[0]
     return dets[0]
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import DetectionError, NoMarkError
-from calib.observe import DetectSettings
+from calib.observe import DetectSettings, unrefined_reason
 from calib.recording import FrameObs
 
 __all__ = ["detect_mark_frames", "detect_disc", "detect_tip_frames", "flip_obs"]
@@ -46,18 +46,13 @@ def _mean(frames: Sequence[FrameObs]) -> tuple[list[float] | None, list[float] |
 
 
 def _detect_refined(img: NDArray, settings: DetectSettings, lens: Any = None) -> Any:
-    """``detect_one``; when its edge fit failed (the half-resolution quad it started from
-    was too far off: seen 1.3 px errors at some poses), the full-resolution search.
-    With a lens the edges are measured through it and the results are ideal pixels."""
-    from calib.detect import detect, detect_one
+    """``detect_one`` (which retries at full resolution when the edge fit from the
+    half-resolution quad fails). With a lens the edges are measured through it and the
+    results are ideal pixels."""
+    from calib.detect import detect_one
 
-    kw = {"family": settings.family, "backend": settings.backend, "tag_id": settings.tag_id,
-          "undistorter": lens}
-    d = detect_one(img, **kw)
-    if d.refined:
-        return d
-    full = [x for x in detect(img, **kw) if x.refined]
-    return full[0] if len(full) == 1 else d
+    return detect_one(img, family=settings.family, backend=settings.backend,
+                      tag_id=settings.tag_id, undistorter=lens)
 
 
 def mirrored_lens(lens: Any, width: int) -> Any:
@@ -91,10 +86,14 @@ def detect_mark_frames(images: Sequence[NDArray], names: Sequence[str],
         src = np.ascontiguousarray(img[:, ::-1]) if flip else img
         use = mirrored_lens(lens, img.shape[1]) if flip and lens is not None else lens
         try:
-            f = _frame(name, _detect_refined(src, settings, use))
+            d = _detect_refined(src, settings, use)
         except DetectionError as exc:
             frames.append(FrameObs(name, False, f"{type(exc).__name__}: {exc}"))
             continue
+        if not d.refined:  # the decoder's quad, 1-3 px off: not a measurement
+            frames.append(FrameObs(name, False, unrefined_reason(name)))
+            continue
+        f = _frame(name, d)
         frames.append(flip_obs(f, img.shape[1]) if flip else f)
     c, s = _mean(frames)
     return frames, c, s
