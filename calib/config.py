@@ -47,6 +47,8 @@ __all__ = [
     "SimLensConfig",
     "load_config",
     "parse_config",
+    "parse_toml",
+    "read_config_text",
     "default_config_path",
     "reference_table",
     "FIT_MODELS",
@@ -693,6 +695,52 @@ def _check_sim_options(ctx: _Ctx, sim: SimConfig) -> None:
                            f"keys: {', '.join(allowed)})")
 
 
+def parse_toml(text: str, file: str) -> dict[str, Any]:
+    """Parse configuration TOML text into a table, with errors that name the file.
+
+    Shared by every configuration format (:func:`parse_config`,
+    :func:`calib.pnp.config.parse_pnp_config`).
+
+    Parameters
+    ----------
+    text : str
+        TOML text.
+    file : str
+        The file the text came from (or ``"<config>"``), named in errors.
+
+    Raises
+    ------
+    ConfigError
+        A TOML syntax error, or arrays/tables nested too deeply to read.
+    """
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{file}: TOML syntax error: {exc}") from None
+    except RecursionError:
+        raise ConfigError(f"{file}: arrays or tables nested too deeply to read (a cell "
+                          "configuration needs at most a few levels)") from None
+
+
+def read_config_text(path: Path) -> str:
+    """The text of a configuration file (UTF-8), with errors that name the file.
+
+    Shared by every configuration format (:func:`load_config`,
+    :func:`calib.pnp.config.load_pnp_config`).
+
+    Raises
+    ------
+    ConfigError
+        The file does not exist, cannot be read, or is not UTF-8.
+    """
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: configuration file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: cannot read configuration: {exc}") from None
+
+
 def parse_config(text: str, *, path: str | Path | None = None) -> Config:
     """Parse and validate configuration text.
 
@@ -710,13 +758,7 @@ def parse_config(text: str, *, path: str | Path | None = None) -> Config:
     """
     file = str(path) if path is not None else "<config>"
     ctx = _Ctx(file)
-    try:
-        table = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{file}: TOML syntax error: {exc}") from None
-    except RecursionError:
-        raise ConfigError(f"{file}: arrays or tables nested too deeply to read (a cell "
-                          "configuration needs at most a few levels)") from None
+    table = parse_toml(text, file)
     cfg = _build(ctx, Config, table, "")
     cfg = dataclasses.replace(
         cfg,
@@ -737,13 +779,7 @@ def load_config(path: str | Path) -> Config:
         The file cannot be read, or is invalid (the message names file and key).
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: configuration file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: cannot read configuration: {exc}") from None
-    return parse_config(text, path=p)
+    return parse_config(read_config_text(p), path=p)
 
 
 def default_config_path() -> Path:

@@ -12,13 +12,13 @@ shared validator resolves them in :mod:`calib.config`'s namespace.
 
 import dataclasses
 import hashlib
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from calib.config import (
     CellConfig,
+    Config,
     OutputConfig,
     Pair,
     SimLensConfig,
@@ -27,6 +27,8 @@ from calib.config import (
     _check_sim_options,
     _Ctx,
     _f,
+    parse_toml,
+    read_config_text,
 )
 from calib.errors import ConfigError
 
@@ -193,15 +195,9 @@ class PnpConfig:
     text: str = field(default="", compare=False, repr=False)
     sha256: str = field(default="", compare=False, repr=False)
 
-    @property
-    def is_simulated(self) -> bool:
-        return self.stage.port.startswith("sim://")
-
-    def resolve(self, relative: str) -> Path:
-        p = Path(relative).expanduser()
-        if p.is_absolute() or self.path is None:
-            return p
-        return self.path.parent / p
+    # the core Config's, which use only ``stage`` and ``path``
+    is_simulated = Config.is_simulated
+    resolve = Config.resolve
 
 
 def _cross_check(ctx: _Ctx, cfg: PnpConfig) -> None:
@@ -274,10 +270,7 @@ def parse_pnp_config(text: str, *, path: str | Path | None = None) -> PnpConfig:
     """
     file = str(path) if path is not None else "<config>"
     ctx = _Ctx(file)
-    try:
-        table = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{file}: TOML syntax error: {exc}") from None
+    table = parse_toml(text, file)
     cfg = _build(ctx, PnpConfig, table, "")
     cfg = dataclasses.replace(
         cfg, steps=cfg.steps if cfg.steps is not None else StepsConfig(),
@@ -291,13 +284,7 @@ def parse_pnp_config(text: str, *, path: str | Path | None = None) -> PnpConfig:
 def load_pnp_config(path: str | Path) -> PnpConfig:
     """Read and validate a pick-and-place cell configuration file."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: configuration file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: cannot read configuration: {exc}") from None
-    return parse_pnp_config(text, path=p)
+    return parse_pnp_config(read_config_text(p), path=p)
 
 
 def default_pnp_config_path() -> Path:
