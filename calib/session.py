@@ -49,7 +49,8 @@ from calib.recording import PointRecord, Recording, now_iso
 from calib.solve import Solution, solve, solve_settings
 from calib.summary import print_summary
 
-__all__ = ["PointEvent", "SessionResult", "run_session", "new_session_folder"]
+__all__ = ["PointEvent", "SessionResult", "run_session", "new_session_folder",
+           "write_report_or_warn"]
 
 
 @dataclass
@@ -233,7 +234,7 @@ def run_session(
         if isinstance(exc, OSError) and isinstance(exc, CalibError):
             raise
         raise RecordingError(f"{exc}. {kept_message(recording)}") from None
-    report = _write_report(folder, console if not quiet else None)
+    report = write_report_or_warn(folder, console if not quiet else None)
     if console is not None and not quiet:
         print_summary(console, solution, path, backup, timing)
         if report is not None:
@@ -241,12 +242,30 @@ def run_session(
     return SessionResult(folder, solution, path, backup, timing)
 
 
-def _write_report(folder: Path, console: Any) -> Path | None:
-    """Write the HTML report; a failure here is a warning, never a lost calibration."""
-    from calib.report import write_report
+def write_report_or_warn(folder: Path, console: Any,
+                         write: Callable[[Path], Path] | None = None) -> Path | None:
+    """Write the HTML report; a failure here is a warning, never a lost calibration.
+
+    Parameters
+    ----------
+    folder : Path
+        The session folder (its calibration is already written).
+    console : rich.console.Console or None
+        Where a failure is reported as a warning (None: silently).
+    write : callable, optional
+        The report writer, ``write(folder) -> Path``; default
+        :func:`calib.report.write_report` (the pick-and-place cell passes its own).
+
+    Returns
+    -------
+    Path or None
+        The report, or None when it could not be written.
+    """
+    if write is None:
+        from calib.report import write_report as write
 
     try:
-        return write_report(folder)
+        return write(folder)
     except Exception as exc:  # noqa: BLE001 - the calibration is already safely written
         if console is not None:
             console.print(f"[yellow]warning: could not write the report: {exc}[/]")

@@ -321,13 +321,9 @@ def run_cell(cfg: Any = None, *, out: str | Path | None = None,
 def _write_report(folder: Path, console: Any) -> Path | None:
     """The HTML report; a failure here is a warning, never a lost calibration."""
     from calib.report.cell import write_cell_report
+    from calib.session import write_report_or_warn
 
-    try:
-        return write_cell_report(folder)
-    except Exception as exc:  # noqa: BLE001 - the calibration is already safely written
-        if console is not None:
-            console.print(f"[yellow]warning: could not write the report: {exc}[/]")
-        return None
+    return write_report_or_warn(folder, console, write_cell_report)
 
 
 def _acquire(cfg: Any, recording: Recording, pending: list[PlannedPoint], view: Any,
