@@ -66,6 +66,7 @@ __all__ = [
     "read_poses",
     "write_image",
     "now_iso",
+    "pose_dict",
 ]
 
 SESSION_SCHEMA = "calib.session"
@@ -280,6 +281,21 @@ class PointRecord:
 
 def _fmt(v: float | None) -> str:
     return "" if v is None else repr(float(v))
+
+
+def pose_dict(p: Any) -> dict[str, float | None]:
+    """A stage pose as a point record stores it: ``{"x", "y", "theta"}`` (mm, mm, deg).
+
+    ``p`` is a position object with ``x``, ``y`` (and optionally ``theta``), an
+    ``(x, y[, theta])`` sequence, or None (every field None).
+    """
+    if p is None:
+        return {"x": None, "y": None, "theta": None}
+    if isinstance(p, tuple | list):
+        x, y, th = (list(p) + [None])[:3]
+    else:
+        x, y, th = p.x, p.y, getattr(p, "theta", None)
+    return {"x": float(x), "y": float(y), "theta": None if th is None else float(th)}
 
 
 def poses_csv_text(records: Sequence[PointRecord]) -> str:

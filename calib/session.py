@@ -45,7 +45,7 @@ from calib.observe import (
     observations_from_records,
 )
 from calib.plan import PlannedPoint, plan_points
-from calib.recording import PointRecord, Recording, now_iso
+from calib.recording import PointRecord, Recording, now_iso, pose_dict
 from calib.solve import Solution, solve, solve_settings
 from calib.summary import print_summary
 
@@ -548,16 +548,6 @@ def _acquire(cfg: Config, cell: Cell, recording: Recording, pending: list[Planne
                     fut.result()
 
 
-def _pos(p: Any) -> dict[str, float | None]:
-    if p is None:
-        return {"x": None, "y": None, "theta": None}
-    if isinstance(p, tuple | list):
-        x, y, th = (list(p) + [None])[:3]
-    else:
-        x, y, th = p.x, p.y, getattr(p, "theta", None)
-    return {"x": float(x), "y": float(y), "theta": None if th is None else float(th)}
-
-
 def _process_point(recording: Recording, p: PlannedPoint, images: list[NDArray], readback: Any,
                    true: Any, stamp: str, dset: DetectSettings, und: Any,
                    running: RunningFit) -> tuple[PointRecord, float | None, float | None]:
@@ -565,7 +555,7 @@ def _process_point(recording: Recording, p: PlannedPoint, images: list[NDArray],
     frames, avg = detect_frames(images, names, dset, und)
     record = PointRecord(
         index=p.index, kind=p.kind, commanded={"x": p.x, "y": p.y, "theta": p.theta},
-        readback=_pos(readback), frames=frames, true=None if true is None else _pos(true),
+        readback=pose_dict(readback), frames=frames, true=None if true is None else pose_dict(true),
         center=None if avg is None else [float(v) for v in avg.center],
         scatter_px=None if avg is None or not np.all(np.isfinite(avg.scatter_xy_px))
         else [float(v) for v in avg.scatter_xy_px],

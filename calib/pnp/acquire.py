@@ -29,7 +29,7 @@ from calib.errors import CalibError, ConfigError, RecordingError
 from calib.plan import PlannedPoint
 from calib.pnp.plan import STEPS, plan_cell
 from calib.pnp.records import CellStepError, observations_from
-from calib.recording import PointRecord, Recording, atomic_write_json, now_iso
+from calib.recording import PointRecord, Recording, atomic_write_json, now_iso, pose_dict
 
 __all__ = ["CellStepError", "CellRunResult", "PointDone", "run_cell", "observations_from"]
 
@@ -84,16 +84,6 @@ def _meta(cfg: Any) -> dict[str, Any]:
                      "config_file": str(cfg.path) if cfg.path else None},
             "mark": {"family": cfg.slide.family, "id": cfg.slide.id,
                      "size_mm": cfg.slide.size_mm}}
-
-
-def _pos(p: Any) -> dict[str, float | None]:
-    if p is None:
-        return {"x": None, "y": None, "theta": None}
-    if isinstance(p, tuple | list):
-        x, y, th = (list(p) + [None])[:3]
-    else:
-        x, y, th = p.x, p.y, getattr(p, "theta", None)
-    return {"x": float(x), "y": float(y), "theta": None if th is None else float(th)}
 
 
 def _failed_points(recording: Recording) -> list[int]:
@@ -188,8 +178,8 @@ def _process(cfg: Any, cell: Any, recording: Recording, p: PlannedPoint, readbac
     if which is None:  # an action: pick or place
         cell.vacuum(p.kind == "pick")
         rec = PointRecord(p.index, p.kind, {"x": p.x, "y": p.y, "theta": p.theta},
-                          _pos(readback), [], None if true is None else _pos(true), None, None,
-                          0, stamp)
+                          pose_dict(readback), [], None if true is None else pose_dict(true),
+                          None, None, 0, stamp)
         recording.commit_point(rec)
         return rec
     cam_cfg = cfg.head_camera if which == "head" else cfg.bottom_camera
@@ -203,8 +193,8 @@ def _process(cfg: Any, cell: Any, recording: Recording, p: PlannedPoint, readbac
     else:
         frames, c, s = detect_mark_frames(images, names, settings_for(cfg),
                                           flip=which == "bottom" and cam_cfg.flip, lens=lens)
-    rec = PointRecord(p.index, p.kind, {"x": p.x, "y": p.y, "theta": p.theta}, _pos(readback),
-                      frames, None if true is None else _pos(true), c, s,
+    rec = PointRecord(p.index, p.kind, {"x": p.x, "y": p.y, "theta": p.theta}, pose_dict(readback),
+                      frames, None if true is None else pose_dict(true), c, s,
                       sum(1 for f in frames if f.ok), stamp)
     recording.commit_point(rec)
     return rec
