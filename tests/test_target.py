@@ -212,3 +212,35 @@ def test_an_empty_image_is_reported_once_not_wrapped_in_cannot_be_read(tmp_path,
     assert main(["detect", str(empty), "--json"]) == 2
     err = json.loads(capsys.readouterr().out)["error"]
     assert err == f"image file {str(empty)!r} is empty (0 bytes)"
+
+
+def test_cli_detect_warns_about_a_mark_whose_edges_were_not_refined(tmp_path, capsys,
+                                                                    monkeypatch):
+    """An unrefined detection (the library's quad, ~1 px) is never printed as if it were
+    a sub-pixel centre: the table marks it, stderr and the JSON record warn."""
+    from dataclasses import replace
+
+    import calib.detect as det
+
+    out = write_target(tmp_path / "t.png", tag_id=2, dpi=300)
+    real = det.detect
+
+    def unrefined(*args, **kw):
+        return [replace(d, refined=False) for d in real(*args, **kw)]
+
+    monkeypatch.setattr(det, "detect", unrefined)
+    assert main(["detect", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "not refined" in cap.out
+    assert "could not be refined" in cap.err and "id 2" in cap.err
+    assert main(["detect", str(out), "--json"]) == 0
+    rec = json.loads(capsys.readouterr().out)
+    assert rec["detections"][0]["refined"] is False
+    assert "could not be refined" in rec["warning"]
+    # the library's own refinement is not an edge fit: nothing to warn about
+    assert main(["detect", str(out), "--refine", "library"]) == 0
+    assert "could not be refined" not in capsys.readouterr().err
+    monkeypatch.setattr(det, "detect", real)
+    assert main(["detect", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "not refined" not in cap.out and "could not be refined" not in cap.err

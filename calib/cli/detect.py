@@ -13,7 +13,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="detect AprilTag/ArUco marks in images (sub-pixel centres)",
         description="Detect marks and print their centres u, v in pixels (OpenCV convention: "
         "the centre of the top-left pixel is (0, 0)). With --tag-id, more than one mark of "
-        "that id in an image is a warning. Exit status 0 when every image has a "
+        "that id in an image is a warning, and so is a mark whose border edges could not be "
+        "refined (its centre is the library's quad, good to about a pixel, and is marked "
+        "'not refined'). Exit status 0 when every image has a "
         "detection, 1 when some have none, 2 when some cannot be read.",
     )
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files")
@@ -65,6 +67,10 @@ def run(args: argparse.Namespace) -> int:
             warning = (f"{len(dets)} marks with id {args.tag_id} in view (at {at} px): "
                        "ambiguous, a session or recalibrate skips such a frame")
             print(f"calib detect: warning: {path}: {warning}", file=sys.stderr)
+        unrefined = unrefined_warning(dets) if args.refine == "edges" else None
+        if unrefined:
+            print(f"calib detect: warning: {path}: {unrefined}", file=sys.stderr)
+            warning = unrefined if warning is None else f"{warning}; {unrefined}"
         if args.json:
             rec = {"image": path, "family": family, "backend": args.backend,
                    "detections": [d.to_dict() for d in dets]}
@@ -77,5 +83,22 @@ def run(args: argparse.Namespace) -> int:
         for d in dets:
             print(f"{path:<32} {d.id:>4} {d.center[0]:>10.3f} {d.center[1]:>10.3f} "
                   f"{d.decision_margin:>7.1f} {d.hamming:>3} {d.sharpness:>6.3f} "
-                  f"{d.contrast:>8.1f}")
+                  f"{d.contrast:>8.1f}"
+                  + ("" if d.refined or args.refine != "edges" else "  not refined"))
     return status
+
+
+def unrefined_warning(dets: list) -> str | None:
+    """The warning for detections whose border edges could not be refined (None if all were).
+
+    Such a centre is the library's quad (about a pixel off), not a sub-pixel measurement;
+    a session, check or recalibrate skips the frame with the reason "not refined".
+    """
+    bad = [d for d in dets if not d.refined]
+    if not bad:
+        return None
+    ids = ", ".join(str(d.id) for d in bad)
+    return (f"{len(bad)} mark(s) (id {ids}) whose border edges could not be refined: the "
+            "centre is the library's quad, good to about 1 px, not a sub-pixel measurement "
+            "(a session skips such a frame: 'not refined'); check focus, contrast and that "
+            "the whole border is in view")
