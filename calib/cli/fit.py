@@ -166,10 +166,10 @@ def _run(args: argparse.Namespace) -> int:
     try:
         models = None
         if size is not None:
-            from calib.fit.compare import _default_models
+            from calib.fit import default_models
             from calib.fit.models.lens import lens_candidates
 
-            models = [*_default_models(uv.shape[0], False, args.scale),
+            models = [*default_models(uv.shape[0], False, args.scale),
                       *lens_candidates(size, principal_point=pp)]  # type: ignore[arg-type]
         comparison = compare_models(uv, xy, models, scale=args.scale, same_units=False,
                                     **common)

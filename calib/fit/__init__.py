@@ -156,7 +156,7 @@ from __future__ import annotations
 
 from calib.fit import models as _models
 from calib.fit.api import fit
-from calib.fit.compare import ModelComparison, compare_models
+from calib.fit.compare import ModelComparison, compare_models, default_models
 from calib.fit.csvio import read_pairs_csv
 from calib.fit.model import Model, Solution
 from calib.fit.registry import (
@@ -180,6 +180,7 @@ __all__ = [
     "fit",
     "FitResult",
     "compare_models",
+    "default_models",
     "ModelComparison",
     "read_pairs_csv",
     "Model",

@@ -21,7 +21,7 @@ from calib.transform import as_xy
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["ModelComparison", "compare_models", "evidence", "POSITIVE_EVIDENCE"]
+__all__ = ["ModelComparison", "compare_models", "default_models", "evidence", "POSITIVE_EVIDENCE"]
 
 #: ΔBIC a richer model needs over a simpler one to be recommended: "positive" evidence
 #: on Kass & Raftery's (1995) scale (0–2 bare mention, 2–6 positive, 6–10 strong, > 10
@@ -79,8 +79,15 @@ class ModelComparison:
         return "\n".join(out)
 
 
-def _default_models(n: int, same_units: bool, scale: float | None) -> list[str]:
-    """The default candidates that ``n`` pairs can fit with a degree of freedom to spare."""
+def default_models(n: int, same_units: bool, scale: float | None) -> list[str]:
+    """The default candidates of :func:`compare_models` for ``n`` pairs.
+
+    The registered models compared by default (``rigid_scale`` too when a ``scale`` is
+    given; those that need the same units on both sides only with ``same_units``) that
+    ``n`` pairs can fit with a degree of freedom to spare; ``["similarity"]`` if none.
+    Callers add the lens models (they need the image size:
+    :func:`calib.fit.models.lens.lens_candidates`).
+    """
     names = []
     for name in model_names():
         m = get_model(name)
@@ -88,6 +95,9 @@ def _default_models(n: int, same_units: bool, scale: float | None) -> list[str]:
         if default and not (m.needs_same_units and not same_units):
             names.append(name)
     return [m for m in names if n >= get_model(m).min_pairs + 1] or ["similarity"]
+
+
+_default_models = default_models  # the former private name
 
 
 def compare_models(
@@ -132,7 +142,7 @@ def compare_models(
     dst, _ = as_xy(target_pts, "target points")
     scale = fit_kwargs.pop("scale", None)
     if models is None:
-        models = _default_models(src.shape[0], same_units, scale)
+        models = default_models(src.shape[0], same_units, scale)
     specs: dict[str, Model] = {}
     for m in models:
         spec = get_model(m)
