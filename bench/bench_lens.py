@@ -12,7 +12,11 @@ cell's. Then, on the same detections:
 ``ours``
     the pipeline: plain detection, the model comparison with the lens models
     (``auto``), then — when a lens model was chosen — the marks re-measured
-    through the fitted lens (``calib.detect.refine_detection``) and refitted.
+    through the fitted lens (``calib.detect.refine_detection``) and refitted, then
+    the shape term (``calib.fit.shape.refine_with_shape``: the lens fit refined
+    jointly with the re-measured marks' four corners).
+``centres``
+    the same pipeline without the shape term (the fit of the mark centres only).
 ``reference``
     given the true lens: the mark measured through it (``detect(..., lens=true)``),
     its centre undistorted with it, then the closed-form similarity.
@@ -21,8 +25,9 @@ cell's. Then, on the same detections:
 
 Columns: the map error of ``pixel_to_stage`` over the whole image (a 33×27 grid
 to the image edges) against the true map, RMS and max in µm, medians over the
-seeds; ``ratio`` = ours / reference (RMS). Then the fit time of the lens model for
-100 points (median of 30) and of the whole comparison, and the session time with
+seeds; ``ratio`` = ours / reference (RMS), median over the seeds (``c.ratio``: the
+same for ``centres``). Then the fit time of the lens model for 100 points (median of
+30), of the shape term, and of the whole comparison, and the session time with
 the denser pattern (``bench/bench_session.py`` measures the session itself).
 """
 
@@ -43,6 +48,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from calib.fit import compare_models, fit  # noqa: E402
 from calib.fit.compare import _default_models  # noqa: E402
 from calib.fit.models.lens import lens_candidates, lens_model, lens_parts  # noqa: E402
+from calib.fit.shape import TEMPLATE, refine_with_shape  # noqa: E402
 from calib.lens import Lens  # noqa: E402
 from calib.transform import Transform2D  # noqa: E402
 
@@ -129,19 +135,25 @@ def measure(case: Case, seed: int, n: int) -> dict[str, object]:
     res = ours.results[ours.recommended]
     parts = lens_parts(res)
     iterations = 0
+    corners = np.array([d.corners for d in dets])
     if parts is not None:
         from calib.detect import refine_detection
 
         for _ in range(2):
             fitted = parts[0]
-            uv = np.array([refine_detection(img, d, lens=fitted).center
-                           for img, d in zip(images, dets, strict=True)])
+            again = [refine_detection(img, d, lens=fitted)
+                     for img, d in zip(images, dets, strict=True)]
+            uv = np.array([d.center for d in again])
+            corners = np.array([d.corners for d in again])
             ours = compare_models(uv, xy, models, same_units=False, ransac=0.05)
             res = ours.results[ours.recommended]
             iterations += 1
             parts = lens_parts(res)
             if parts is None:
                 break
+    t0 = time.perf_counter()
+    shaped = refine_with_shape(res, corners)
+    t_shape = time.perf_counter() - t0
     # reference: the true lens, the mark measured through it, a closed-form similarity
     ref_dets = [detect_one(img, family="tag36h11", tag_id=0,
                            lens=None if case.lens.is_identity else case.lens)
@@ -149,25 +161,39 @@ def measure(case: Case, seed: int, n: int) -> dict[str, object]:
     ref_ideal = case.lens.undistort(np.array([d.center for d in ref_dets]))
     ref = fit(ref_ideal, xy, "similarity")
     return {
-        "ours": err(res.predict(whole)), "model": ours.recommended,
+        "ours": err(shaped.predict(whole)), "centres": err(res.predict(whole)),
+        "model": ours.recommended, "shape_s": t_shape if shaped.shape else None,
+        "corner_px": shaped.shape["corner_sigma_px"] if shaped.shape else None,
         "ref": err(ref.predict(case.lens.undistort(whole))),
         "today": err(t_res.predict(whole)), "today_model": today.recommended,
         "compare_s": t_cmp, "rejected": int(res.n_rejected), "iterations": iterations,
     }
 
 
-def fit_timing(repeats: int = 30) -> tuple[float, float, float]:
-    """Median seconds: lens_similarity and lens fits of 100 points, and the comparison."""
+def fit_timing(repeats: int = 30) -> list[float]:
+    """Median seconds: lens_similarity and lens fits of 100 points, the shape term of
+    each, and the comparison."""
     case = CASES[2]
     rng = np.random.default_rng(0)
     uv = grid_centres(10) + rng.normal(0, 0.01, (100, 2))
-    xy = plane(True).apply(case.lens.undistort(uv)) + rng.normal(0, REPEATABILITY, (100, 2))
-    out = []
+    ideal = case.lens.undistort(uv)
+    xy = plane(True).apply(ideal) + rng.normal(0, REPEATABILITY, (100, 2))
+    corners = case.lens.distort((ideal[:, None, :] + MARK_PX * TEMPLATE[None]).reshape(-1, 2))
+    corners = corners.reshape(100, 4, 2) + rng.normal(0, 0.015, (100, 4, 2))
+    out, fits = [], []
     for spec in (lens_model(SIZE, base="similarity"), lens_model(SIZE)):
         ts = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            fit(uv, xy, spec)
+            r = fit(uv, xy, spec)
+            ts.append(time.perf_counter() - t0)
+        out.append(statistics.median(ts))
+        fits.append(r)
+    for r in fits:
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            refine_with_shape(r, corners)
             ts.append(time.perf_counter() - t0)
         out.append(statistics.median(ts))
     models = [*_default_models(100, False, None), *lens_candidates(SIZE)]
@@ -177,7 +203,7 @@ def fit_timing(repeats: int = 30) -> tuple[float, float, float]:
         compare_models(uv, xy, models, same_units=False)
         ts.append(time.perf_counter() - t0)
     out.append(statistics.median(ts))
-    return out[0], out[1], out[2]
+    return out
 
 
 def main() -> int:
@@ -194,10 +220,12 @@ def main() -> int:
           "[spread: min-max of the RMS]")
     print("map error of pixel_to_stage over the whole image against the truth, µm")
     head = (f"{'lens':<22}{'mir':>4}{'dist px':>8} | {'ours rms':>9}{'max':>7} {'model':<16}"
-            f"| {'ref rms':>8}{'max':>7} | {'ratio':>5} | {'today rms':>9}{'max':>7} "
-            f"{'model':<11}")
+            f"| {'centres':>8}{'max':>7} | {'ref rms':>8}{'max':>7} | {'ratio':>5} "
+            f"{'c.ratio':>7} | {'today rms':>9}{'max':>7} {'model':<11}")
     print(head)
     print("-" * len(head))
+    shape_t: list[float] = []
+    corner_px: list[float] = []
     for case in cases:
         rows = [measure(case, s, n) for s in range(seeds)]
 
@@ -208,16 +236,26 @@ def main() -> int:
         models = Counter(str(r["model"]) for r in rows).most_common(1)[0]
         tmodels = Counter(str(r["today_model"]) for r in rows).most_common(1)[0]
         ratio = statistics.median(r["ours"][0] / r["ref"][0] for r in rows)  # type: ignore[index]
+        cratio = statistics.median(r["centres"][0] / r["ref"][0]  # type: ignore[index]
+                                   for r in rows)
+        shape_t += [r["shape_s"] for r in rows if r["shape_s"] is not None]
+        corner_px += [r["corner_px"] for r in rows if r["corner_px"] is not None]
         print(f"{case.name:<22}{'y' if case.mirrored else 'n':>4}"
               f"{case.lens.displacement_px(SIZE):>8.1f} | {med('ours', 0):>9.3f}"
               f"{med('ours', 1):>7.2f} {models[0]:<12}{models[1]:>2}/{seeds} "
-              f"| {med('ref', 0):>8.3f}{med('ref', 1):>7.2f} | {ratio:>5.2f} | "
+              f"| {med('centres', 0):>8.3f}{med('centres', 1):>7.2f} "
+              f"| {med('ref', 0):>8.3f}{med('ref', 1):>7.2f} | {ratio:>5.2f} {cratio:>7.2f} | "
               f"{med('today', 0):>9.2f}{med('today', 1):>7.1f} {tmodels[0]:<11}"
               f"  [{min(ours_rms):.3f}-{max(ours_rms):.3f}]")
-    t_sim, t_proj, t_cmp = fit_timing()
+    t_sim, t_proj, t_sh_sim, t_sh_proj, t_cmp = fit_timing()
     print()
+    if shape_t:
+        print(f"shape term on the recordings: corner σ {statistics.median(corner_px):.4f} px "
+              f"(median; {min(corner_px):.4f}-{max(corner_px):.4f}), time "
+              f"{statistics.median(shape_t) * 1000:.1f} ms median")
     print(f"fit time, 100 points (median of 30): lens_similarity {t_sim * 1000:.1f} ms, "
-          f"lens {t_proj * 1000:.1f} ms; the whole comparison (6 models + 2 lens) "
+          f"lens {t_proj * 1000:.1f} ms; refine_with_shape of them {t_sh_sim * 1000:.1f} ms, "
+          f"{t_sh_proj * 1000:.1f} ms; the whole comparison (6 models + 2 lens) "
           f"{t_cmp * 1000:.1f} ms")
     return 0
 

@@ -68,6 +68,7 @@ Package layout
 ``loo``       leave-one-out errors
 ``result``    :class:`FitResult` and its assembly (covariance, delta method)
 ``compare``   :func:`compare_models`
+``shape``     :func:`refine_with_shape` (a lens fit refined with the marks' corners)
 ``csvio``     :func:`read_pairs_csv`
 
 Writing a model (the protocol)
@@ -167,6 +168,7 @@ from calib.fit.registry import (
     unregister_model,
 )
 from calib.fit.result import FitResult
+from calib.fit.shape import refine_with_shape
 
 for _m in (*_models.BUILTIN, *_models.CAMERA):
     register_model(_m)
@@ -182,6 +184,7 @@ __all__ = [
     "compare_models",
     "default_models",
     "ModelComparison",
+    "refine_with_shape",
     "read_pairs_csv",
     "Model",
     "Solution",

@@ -29,6 +29,17 @@ def _finite_or_none(v: float) -> float | None:
     return float(v) if np.isfinite(v) else None
 
 
+def _jsonable(v: Any) -> Any:
+    """Nested dicts/lists of numbers with non-finite floats as None."""
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, float):
+        return _finite_or_none(v)
+    return v
+
+
 @dataclass(eq=False)
 class FitResult:
     """What :func:`fit` found, with its uncertainty.
@@ -70,6 +81,10 @@ class FitResult:
         Things worth knowing (weak handedness decision, no degrees of freedom, ...).
     source, target : str
         Frame names (``target_T_source``).
+    shape : dict or None
+        What :func:`calib.fit.shape.refine_with_shape` did (the mark's corners fitted
+        jointly with a lens model: points and corner points used, σ of the stage
+        and of the corners, the mark's matrix, rounds); None for a plain fit.
     """
 
     transform: Transform2D | None
@@ -93,6 +108,7 @@ class FitResult:
     warnings: list[str] = field(default_factory=list)
     source: str = "pixel"
     target: str = "stage"
+    shape: dict[str, Any] | None = None
     _p: FloatArray = field(default_factory=lambda: np.zeros(0), repr=False)
     _model: Model | None = field(default=None, repr=False)
     _src: FloatArray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
@@ -183,7 +199,7 @@ class FitResult:
             "sigma": {k: _finite_or_none(v) for k, v in self.sigma.items()},
             "loss": self.loss,
             "warnings": list(self.warnings),
-        }
+        } | ({} if self.shape is None else {"shape": _jsonable(self.shape)})
 
     def summary(
         self, *, target_unit: str = "target units", source_unit: str = "source unit"
@@ -222,10 +238,17 @@ class FitResult:
                 + ", ".join(
                     f"{n}={p[n]:.6g}±{s[n]:.2g} {model.param_unit(n, tu, su)}"
                     for n in self.param_names
-                    if n not in "xy"
+                    if n not in ("x", "y", "theta")  # θ is listed as theta_deg above
                 )
             )
         lines.append(f"  rms      = {self.rms:.4g} {tu}, max = {self.max:.4g} {tu}")
+        if self.shape is not None:
+            sh = self.shape
+            lines.append(
+                f"  shape    = corners of {sh['n_corner_points']} marks fitted jointly "
+                f"({sh['n_groups']} orientation group(s)), corner σ "
+                f"{sh['corner_sigma_px']:.3g} {su}, stage σ {sh['stage_sigma']:.3g} {tu}"
+            )
         if self.n_rejected:
             lines.append(f"  rejected = pairs {self.rejected.tolist()} (0-based)")
         lines += [f"  warning: {w}" for w in self.warnings]
@@ -242,8 +265,15 @@ def build_result(
     f_scale: float,
     source: str,
     target: str,
+    *,
+    cov: FloatArray | None = None,
 ) -> FitResult:
-    """Residuals, covariance ``s²(JᵀWJ)⁻¹`` (or the sandwich), derived parameters, warnings."""
+    """Residuals, covariance ``s²(JᵀWJ)⁻¹`` (or the sandwich), derived parameters, warnings.
+
+    ``cov``: the covariance of ``sol.p`` when it was computed elsewhere (a joint fit
+    with other observations: :func:`calib.fit.shape.refine_with_shape`), used as is;
+    residuals, ``rms`` and ``sigma0`` are still those of the pairs.
+    """
     model = sol.model
     name = model.name
     p = sol.p
@@ -281,17 +311,20 @@ def build_result(
     s2 = sse / dof if dof > 0 else math.nan
 
     jtj = None
-    if not (sol.cov_unscaled is not None and loss == "linear"):
+    if cov is not None:
+        pass
+    elif not (sol.cov_unscaled is not None and loss == "linear"):
         if loss == "linear" and sol.mo is not None:
             jtj = model.normal_matrix(sol, s_in, w_in)
         if jtj is None:
             jtj = normal_from_jacobian(model, p, s_in, comp_w)
-    prior = model.prior(p)
-    if prior is not None and jtj is not None:
-        jtj = jtj + prior[1].T @ prior[1]
-    cov = (sol.cov_unscaled if jtj is None else safe_inv_psd(jtj)) * s2
-    if loss != "linear":
-        cov, s2 = robust_cov(model, p, s_in, r_in, w_in, loss, f_scale, dof)
+    if cov is None:
+        prior = model.prior(p)
+        if prior is not None and jtj is not None:
+            jtj = jtj + prior[1].T @ prior[1]
+        cov = (sol.cov_unscaled if jtj is None else safe_inv_psd(jtj)) * s2
+        if loss != "linear":
+            cov, s2 = robust_cov(model, p, s_in, r_in, w_in, loss, f_scale, dof)
 
     # parameters and 1σ (derived ones by the delta method, numerically)
     base = model.derived(p)

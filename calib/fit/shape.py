@@ -1,0 +1,353 @@
+"""The shape term: refine a lens fit with the four corners of the mark in every frame.
+
+A lens fit of the mark centres alone is limited by the stage: its repeatability
+(1 µm ≈ 0.1 px) is the noise of every pair, and four lens coefficients from the
+same centres cost a factor ~√(k/4) in map error against a fit that knows the lens
+(Cramér–Rao), more at the extrapolated image corners. The corners of the mark carry
+information the stage error does not touch: the mark is a rigid flat square fixed to
+the stage, so its corners in target coordinates are
+
+    corner_ik = target_i + e_i + M c_k
+
+with ``c_k`` the unit square in the detector's corner order (top-left, top-right,
+bottom-right, bottom-left of the printed mark), ``M`` one unknown 2×2 matrix per
+*group* of frames in which the mark has the same orientation in the target frame
+(mark size, rotation, mirror, print anisotropy) and ``e_i`` the stage's error at
+point i (a nuisance). The residuals of point i split into
+
+* the centre term ``T(centre_i) - target_i`` (weight ``1/σ_stage``, the fit's usual
+  residual: the stage error is in it), and
+* the centred corner term ``T(q_ik) - mean_k T(q_ik) - M c_k`` (weight
+  ``1/σ_corner``), which ``e_i`` cancels from exactly: only the detector's corner
+  noise (≈ 0.015 px per axis on rendered marks) is left, so the lens bends the
+  square measurably at every point.
+
+:func:`refine_with_shape` fits both jointly (the model's parameters and the 4
+entries of each group's ``M``), estimates ``σ_stage`` and ``σ_corner`` from the two
+residual groups (their degrees of freedom from the hat matrix, a few reweighting
+rounds) and returns a new :class:`FitResult` of the same model whose parameters and
+covariance are the joint ones (the covariance block of the model's parameters, M
+marginalised). Assumptions: a flat, rigid mark whose corners the detector measures
+without bias, and one orientation per group.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from calib.errors import CalibError, InvalidInputError
+from calib.fit.model import Solution
+from calib.fit.result import FitResult, build_result
+from calib.lens import LensError
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["refine_with_shape", "TEMPLATE", "MIN_CORNER_POINTS", "CORNER_SIGMA_WARN_PX",
+           "CORNER_OUTLIER_SIGMA"]
+
+#: The mark's corners in its own unit frame, in the detector's order (top-left,
+#: top-right, bottom-right, bottom-left); centred, so ``TEMPLATEᵀ TEMPLATE = I``.
+TEMPLATE = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]])
+#: Fewest inlier points with corners for the shape term (fewer: returned unchanged).
+MIN_CORNER_POINTS = 6
+#: Corner scatter (px, per axis) above which a warning says the template does not fit
+#: (the detector's own is ≈ 0.015 px on rendered marks).
+CORNER_SIGMA_WARN_PX = 0.1
+#: A point whose corner residuals' RMS exceeds this many σ_corner contributes its
+#: centre only (a misdetected or partly occluded mark).
+CORNER_OUTLIER_SIGMA = 5.0
+_ROUNDS = 3
+
+
+def _check_inputs(
+    result: FitResult, corners: ArrayLike, groups: ArrayLike | None
+) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.intp]]:
+    """(corners (N, 4, 2), has-corners mask (N,), group labels (N,)) or InvalidInputError."""
+    n = result.n_points
+    try:
+        q = np.asarray(corners, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"corners must be numbers, shape ({n}, 4, 2): {exc}") from None
+    if q.shape != (n, 4, 2):
+        raise InvalidInputError(
+            f"corners must have shape ({n}, 4, 2) (the 4 raw-pixel corners of each of the "
+            f"fit's {n} points, in the detector's order), got {q.shape}"
+        )
+    fin = np.isfinite(q).reshape(n, 8)
+    has = fin.all(axis=1)
+    missing = np.isnan(q).reshape(n, 8).all(axis=1)
+    bad = np.flatnonzero(~has & ~missing)
+    if bad.size:
+        raise InvalidInputError(
+            f"corners of point(s) {bad[:10].tolist()} are partly non-finite: give all 4 "
+            "corners of a point as finite numbers, or a row of NaN for no corners"
+        )
+    if groups is None:
+        g = np.zeros(n, dtype=np.intp)
+    else:
+        ga = np.asarray(groups)
+        if ga.shape != (n,) or not (np.issubdtype(ga.dtype, np.integer)
+                                    or np.issubdtype(ga.dtype, np.bool_)):
+            raise InvalidInputError(
+                f"groups must be integers, shape ({n},) (one label per point: points whose "
+                f"mark has the same orientation share one), got {ga.dtype} {ga.shape}"
+            )
+        g = ga.astype(np.intp)
+    return q, has, g
+
+
+def _unchanged(result: FitResult, why: str) -> FitResult:
+    """A copy of ``result`` with a warning that the shape term was not applied."""
+    return dataclasses.replace(result, warnings=[*result.warnings,
+                                                 f"shape term not applied: {why}"])
+
+
+class _Problem:
+    """The joint least-squares problem (whitened residuals and their Jacobian)."""
+
+    def __init__(self, model: Any, src: FloatArray, dst: FloatArray, sw: FloatArray,
+                 q: FloatArray, g: NDArray[np.intp], n_groups: int) -> None:
+        self.model, self.src, self.dst, self.sw = model, src, dst, sw
+        self.q, self.g, self.ng = q, g, n_groups
+        self.k = model.k
+        self.nc = q.shape[0]
+        self.qf = q.reshape(-1, 2)
+        self.use = np.ones(self.nc, dtype=bool)  # corners not dropped as outliers
+        self.inv_s = 1.0  # 1 / σ_stage
+        self.inv_c = 1.0  # 1 / σ_corner (target units)
+        # ∂(M c_k)_a / ∂M_{g, a', b} = δ(a, a') c_kb: (nc, 4, 2, 4G), constant
+        jm = np.zeros((self.nc, 4, 2, 4 * n_groups))
+        for a in range(2):
+            for b in range(2):
+                jm[np.arange(self.nc), :, a, 4 * g + 2 * a + b] = TEMPLATE[:, b]
+        self.jm = jm
+
+    def split(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        return x[:self.k], x[self.k:].reshape(self.ng, 2, 2)
+
+    def parts(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Unwhitened residuals: centres (n, 2) and centred corners (nc, 4, 2)."""
+        p, m = self.split(x)
+        rc = (self.model.predict(p, self.src) - self.dst) * self.sw[:, None]
+        xq = self.model.predict(p, self.qf).reshape(self.nc, 4, 2)
+        rk = xq - xq.mean(axis=1, keepdims=True) - np.einsum("kb,iab->ika", TEMPLATE,
+                                                            m[self.g])
+        return rc, rk * self.use[:, None, None]
+
+    def residuals(self, x: FloatArray) -> FloatArray:
+        rc, rk = self.parts(x)
+        return np.concatenate([(rc * self.inv_s).ravel(), (rk * self.inv_c).ravel()])
+
+    def jacobian(self, x: FloatArray) -> FloatArray:
+        p, _ = self.split(x)
+        jc = self.model.jacobian(p, self.src) * (self.sw * self.inv_s)[:, None, None]
+        jq = self.model.jacobian(p, self.qf).reshape(self.nc, 4, 2, self.k)
+        jq = jq - jq.mean(axis=1, keepdims=True)
+        jk = np.concatenate([jq, -self.jm], axis=3) * (self.use * self.inv_c)[:, None, None,
+                                                                               None]
+        top = np.concatenate([jc, np.zeros(jc.shape[:2] + (4 * self.ng,))], axis=2)
+        return np.concatenate([top.reshape(-1, self.k + 4 * self.ng),
+                               jk.reshape(-1, self.k + 4 * self.ng)], axis=0)
+
+    def solve(self, x0: FloatArray) -> tuple[FloatArray, int]:
+        from scipy.optimize import least_squares
+
+        bad = 1e3 * (1.0 + float(np.abs(self.dst).max())) * max(self.inv_s, self.inv_c)
+        m = 2 * self.src.shape[0] + 8 * self.nc
+
+        def res(x: FloatArray) -> FloatArray:
+            try:
+                return self.residuals(x)
+            except LensError:  # a trial step where the lens folds: a large residual
+                return np.full(m, bad)
+
+        def jac(x: FloatArray) -> FloatArray:
+            try:
+                return self.jacobian(x)
+            except LensError:
+                return np.zeros((m, x.size))
+
+        out = least_squares(res, x0, jac=jac, method="lm", x_scale="jac")
+        return out.x, int(out.nfev)
+
+
+def _start_m(prob: _Problem, p: FloatArray) -> FloatArray:
+    """Each group's M by linear least squares from the corners mapped with ``p``."""
+    xq = prob.model.predict(p, prob.qf).reshape(prob.nc, 4, 2)
+    xc = xq - xq.mean(axis=1, keepdims=True)
+    # Xc_i ≈ TEMPLATE Mᵀ and TEMPLATEᵀ TEMPLATE = I: Mᵀ = TEMPLATEᵀ mean_i Xc_i
+    per = np.einsum("kb,ika->iab", TEMPLATE, xc)  # (nc, 2, 2) = (TEMPLATEᵀ Xc_i)ᵀ
+    m = np.zeros((prob.ng, 2, 2))
+    np.add.at(m, prob.g, per)
+    cnt = np.bincount(prob.g, minlength=prob.ng).astype(float)
+    return m / cnt[:, None, None]
+
+
+def _leverage_split(j: FloatArray, n_centre_rows: int) -> tuple[float, float, FloatArray]:
+    """(hat-matrix trace on the centre rows, on the corner rows, (JᵀJ)⁻¹)."""
+    from calib.fit.lsq import safe_inv_psd
+
+    inv = safe_inv_psd(j.T @ j)
+    h = np.einsum("ij,jk,ik->i", j, inv, j)
+    return float(h[:n_centre_rows].sum()), float(h[n_centre_rows:].sum()), inv
+
+
+def refine_with_shape(result: FitResult, corners: ArrayLike, *,
+                      groups: ArrayLike | None = None) -> FitResult:
+    """Refine a lens fit jointly with the mark's four corners in every frame.
+
+    Parameters
+    ----------
+    result : FitResult
+        A fit of model ``lens`` or ``lens_similarity`` (:func:`calib.fit.fit`,
+        :func:`calib.fit.compare_models`): its centres ``result._src`` (raw px),
+        targets and ``inliers`` are used. Any other model is returned unchanged (a
+        plane model has no lens for the corners to refine).
+    corners : array_like, shape (N, 4, 2)
+        The raw-pixel corners of each point's mark, in the detector's order
+        (top-left, top-right, bottom-right, bottom-left of the printed mark), the
+        same point order as the fit; a row of NaN: no corners for that point (it
+        then contributes its centre only).
+    groups : array_like of int, shape (N,), optional
+        Points whose mark has the same orientation in the target frame share one
+        label (one mark matrix M per label); default: one group.
+
+    Returns
+    -------
+    FitResult
+        A new result of the same model (same inliers, frame names, loss), with the
+        joint parameters and the covariance of the model's parameters from the joint
+        fit (M marginalised), so ``predict``, ``predict_sigma``, ``lens_parts`` and
+        ``to_dict`` use them; residuals, ``rms`` and ``sigma0`` are those of the
+        centres. ``result.shape`` records the shape term (see below); a warning is
+        added when the corner scatter is far above a detector's
+        (:data:`CORNER_SIGMA_WARN_PX`: mixed orientations in one group, a mark that
+        is not flat or not square to the template), or when points' corners were
+        dropped as outliers. Returned unchanged, with a warning, with fewer than
+        :data:`MIN_CORNER_POINTS` inlier points with corners, for a robust loss, or
+        when the joint solution's lens runs away.
+
+        ``shape`` keys: ``n_points`` (centres used), ``n_corner_points`` (points whose
+        corners were used), ``corner_outliers`` (indices of points whose corners were
+        dropped), ``n_groups``, ``stage_sigma`` (σ of the centre residuals per axis,
+        target units, unit weight), ``corner_sigma`` (target units) and
+        ``corner_sigma_px`` (over the fit's scale), ``mark_matrix`` (each group's M,
+        target units per mark side), ``mark_size`` (``√|det M|`` per group),
+        ``iterations`` (reweighting rounds), ``nfev``.
+
+    Raises
+    ------
+    InvalidInputError
+        ``corners`` not of shape (N, 4, 2), a row partly non-finite, ``groups`` not
+        N integers.
+    """
+    from calib.fit.models.lens import LensModel
+
+    model = result._model
+    if not isinstance(model, LensModel):
+        return result
+    q_all, has, g_all = _check_inputs(result, corners, groups)
+    if result.loss != "linear":
+        return _unchanged(result, f"it supports the linear loss only (the fit used "
+                                  f"{result.loss!r})")
+    inl = np.asarray(result.inliers, dtype=bool)
+    idx = np.flatnonzero(inl)
+    cidx = np.flatnonzero(inl & has)
+    if cidx.size < MIN_CORNER_POINTS:
+        return _unchanged(result, f"{cidx.size} inlier point(s) have corners, it needs at "
+                                  f"least {MIN_CORNER_POINTS}")
+    labels, g = np.unique(g_all[cidx], return_inverse=True)
+    src, dst = result._src[idx], result._dst[idx]
+    w = result._w
+    sw = np.ones(idx.size) if w is None else np.sqrt(np.asarray(w, dtype=float)[idx])
+    prob = _Problem(model, src, dst, sw, q_all[cidx], g.astype(np.intp), labels.size)
+
+    p0 = np.asarray(result._p, dtype=float)
+    try:
+        x = np.concatenate([p0, _start_m(prob, p0).ravel()])
+    except LensError as exc:
+        return _unchanged(result, f"the corners cannot be undistorted with the fitted lens "
+                                  f"({exc})")
+    n_c = 2 * idx.size
+    tiny = 1e-12 * (1.0 + float(np.abs(dst).max()))
+    s_stage = max(result.sigma0, tiny) if np.isfinite(result.sigma0) else tiny
+    _, rk0 = prob.parts(x)
+    s_corner = max(math.sqrt(float(np.sum(rk0**2)) / max(6 * prob.nc - 4 * prob.ng, 1)), tiny)
+    nfev = rounds = 0
+    inv = np.full((x.size, x.size), np.nan)
+    for rounds in range(1, _ROUNDS + 2):
+        prob.inv_s, prob.inv_c = 1.0 / s_stage, 1.0 / s_corner
+        try:
+            x, nf = prob.solve(x)
+        except (LensError, ValueError, np.linalg.LinAlgError) as exc:
+            return _unchanged(result, f"the joint fit failed ({exc})")
+        nfev += nf
+        rc, rk = prob.parts(x)
+        j = prob.jacobian(x)
+        h_c, h_k, inv = _leverage_split(j, n_c)
+        dof_c = max(n_c - h_c, 1.0)
+        dof_k = max(6 * int(prob.use.sum()) - h_k, 1.0)
+        new_s = max(math.sqrt(float(np.sum(rc**2)) / dof_c), tiny)
+        new_c = max(math.sqrt(float(np.sum(rk**2)) / dof_k), tiny)
+        # corners of a point far off the template: that point gives its centre only
+        per = np.sqrt(np.mean(rk**2, axis=(1, 2)) * 8.0 / 6.0)
+        out = prob.use & (per > CORNER_OUTLIER_SIGMA * new_c)
+        converged = (abs(new_s / s_stage - 1.0) < 0.02 and abs(new_c / s_corner - 1.0) < 0.02
+                     and not out.any())
+        s_stage, s_corner = new_s, new_c
+        if out.any() and prob.use.sum() - out.sum() >= MIN_CORNER_POINTS:
+            prob.use &= ~out
+        elif converged or rounds > _ROUNDS:
+            break
+    p, m = prob.split(x)
+    try:
+        model.check_solution(p)
+    except CalibError as exc:
+        return _unchanged(result, f"the joint solution was refused ({exc})")
+    # the covariance at the final σ estimates: (JᵀWJ)⁻¹ of the whitened joint problem
+    prob.inv_s, prob.inv_c = 1.0 / s_stage, 1.0 / s_corner
+    _, _, inv = _leverage_split(prob.jacobian(x), n_c)
+    cov = inv[:model.k, :model.k]
+
+    sol = Solution(p, model, float(np.sum(prob.parts(x)[0] ** 2)))
+    new = build_result(sol, result._src, result._dst, result._w, inl, result.loss,
+                       result._f_scale, result.source, result.target, cov=cov)
+    scale = float(new.params.get("scale", math.nan))
+    used = cidx[prob.use]
+    dropped = cidx[~prob.use]
+    info: dict[str, Any] = {
+        "n_points": int(idx.size),
+        "n_corner_points": int(used.size),
+        "corner_outliers": dropped.tolist(),
+        "n_groups": int(labels.size),
+        "groups": labels.tolist(),
+        "stage_sigma": s_stage,
+        "corner_sigma": s_corner,
+        "corner_sigma_px": s_corner / scale if scale > 0 else math.nan,
+        "mark_matrix": m.tolist(),
+        "mark_size": [math.sqrt(abs(float(np.linalg.det(mg)))) for mg in m],
+        "iterations": rounds,
+        "nfev": nfev,
+    }
+    warns = [wn for wn in result.warnings if wn not in new.warnings]
+    if info["corner_sigma_px"] > CORNER_SIGMA_WARN_PX:
+        warns.append(
+            f"shape term: the mark's corners scatter {info['corner_sigma_px']:.3g} px (1σ "
+            f"per axis) about a rigid square, far above a detector's ~0.015 px: the "
+            "template does not fit (marks of different orientation in one group, a mark "
+            "that is not flat, or corners from a different detector); check groups="
+        )
+    if dropped.size:
+        warns.append(
+            f"shape term: the corners of {dropped.size} point(s) {dropped[:10].tolist()} are "
+            f"more than {CORNER_OUTLIER_SIGMA:g}σ off the mark's square; they contribute "
+            "their centres only"
+        )
+    new.warnings[:0] = warns
+    new.shape = info
+    return new
