@@ -46,7 +46,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from calib.fit import compare_models, fit  # noqa: E402
-from calib.fit.compare import _default_models  # noqa: E402
+from calib.fit.compare import default_models  # noqa: E402
 from calib.fit.models.lens import lens_candidates, lens_model, lens_parts  # noqa: E402
 from calib.fit.shape import TEMPLATE, refine_with_shape  # noqa: E402
 from calib.lens import Lens  # noqa: E402
@@ -128,7 +128,7 @@ def measure(case: Case, seed: int, n: int) -> dict[str, object]:
     today = compare_models(uv, xy, same_units=False, ransac=0.05)
     t_res = today.results[today.recommended]
     # ours: auto with the lens models, then the marks re-measured through the fitted lens
-    models = [*_default_models(len(uv), False, None), *lens_candidates(SIZE)]
+    models = [*default_models(len(uv), False, None), *lens_candidates(SIZE)]
     t0 = time.perf_counter()
     ours = compare_models(uv, xy, models, same_units=False, ransac=0.05)
     t_cmp = time.perf_counter() - t0
@@ -196,7 +196,7 @@ def fit_timing(repeats: int = 30) -> list[float]:
             refine_with_shape(r, corners)
             ts.append(time.perf_counter() - t0)
         out.append(statistics.median(ts))
-    models = [*_default_models(100, False, None), *lens_candidates(SIZE)]
+    models = [*default_models(100, False, None), *lens_candidates(SIZE)]
     ts = []
     for _ in range(max(5, repeats // 5)):
         t0 = time.perf_counter()
