@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import threading
@@ -25,12 +26,15 @@ __all__ = [
     "detect_frames",
     "observations_from_records",
     "observations_from_folder",
+    "FolderDetection",
+    "detect_folder",
     "SKIP_KINDS",
     "skip_kind",
     "unrefined_reason",
     "leaves_folder",
     "duplicate_rows",
     "LensRemeasure",
+    "lazy_remeasure",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -200,6 +204,10 @@ class Observation:
         Mean side length of the detected mark, px.
     kind : str
         ``grid`` or ``theta`` (assigned by :func:`calib.solve.solve` when not known).
+    corners : ndarray, shape (4, 2) or None
+        The mark's corners, raw image pixels, in the detector's order (the same in every
+        frame): the mean over the point's frames (None when not known). Through a lens
+        (:class:`LensRemeasure`) they are the corners of the lens-refined border.
     """
 
     index: int
@@ -211,6 +219,7 @@ class Observation:
     theta: float | None
     side_px: float
     kind: str = ""
+    corners: FloatArray | None = None
 
 
 def observations_from_records(
@@ -223,18 +232,33 @@ def observations_from_records(
         skipped += [_skip(f.image, f.error or "no mark") for f in r.frames if not f.ok]
         if not r.ok:
             continue
-        sides = [f.side_px for f in r.frames if f.ok and f.side_px is not None]
-        cmd = r.commanded
-        obs.append(Observation(
-            r.index, r.images, np.asarray(r.center, dtype=float),
-            None if r.scatter_px is None or None in r.scatter_px
-            else np.asarray(r.scatter_px, dtype=float),
-            np.array([r.readback["x"], r.readback["y"]], dtype=float),
-            np.array([cmd["x"], cmd["y"]], dtype=float),
-            None if r.readback.get("theta") is None else float(r.readback["theta"]),
-            float(np.mean(sides)) if sides else math.nan, r.kind,
-        ))
+        obs.append(_record_observation(r))
     return obs, skipped
+
+
+def _record_observation(r: PointRecord) -> Observation:
+    """The observation of one usable point record (as recorded: no re-measurement)."""
+    ok = [f for f in r.frames if f.ok]
+    sides = [f.side_px for f in ok if f.side_px is not None]
+    corners = [np.asarray(f.corners, dtype=float) for f in ok if f.corners is not None]
+    cmd = r.commanded
+    return Observation(
+        r.index, r.images, np.asarray(r.center, dtype=float),
+        None if r.scatter_px is None or None in r.scatter_px
+        else np.asarray(r.scatter_px, dtype=float),
+        np.array([r.readback["x"], r.readback["y"]], dtype=float),
+        np.array([cmd["x"], cmd["y"]], dtype=float),
+        None if r.readback.get("theta") is None else float(r.readback["theta"]),
+        float(np.mean(sides)) if sides else math.nan, r.kind,
+        _mean_corners(corners),
+    )
+
+
+def _mean_corners(corners: Sequence[FloatArray]) -> FloatArray | None:
+    """Mean (4, 2) of per-frame corners (None without any, or when not all are (4, 2))."""
+    if not corners or any(np.shape(c) != (4, 2) for c in corners):
+        return None
+    return np.mean(np.asarray(corners, dtype=float), axis=0)
 
 
 def observations_from_folder(
@@ -267,7 +291,32 @@ def observations_from_folder(
     ------
     RecordingError
         Missing or malformed ``poses.csv`` (names file, line and column).
+
+    See Also
+    --------
+    detect_folder : the same, with each observation's frames (for :class:`LensRemeasure`).
     """
+    d = detect_folder(folder, settings, workers=workers)
+    return d.observations, d.skipped, d.image_size
+
+
+@dataclass
+class FolderDetection:
+    """What :func:`detect_folder` found (see :func:`observations_from_folder`).
+
+    ``frames[k]`` are the frames of ``observations[k]`` (the detections of its images,
+    usable or not), from which :meth:`LensRemeasure.from_frames` re-measures them.
+    """
+
+    observations: list[Observation]
+    skipped: list[dict[str, str]]
+    image_size: tuple[int, int] | None
+    frames: list[list[FrameObs]]
+
+
+def detect_folder(folder: str | Path, settings: DetectSettings, *,
+                  workers: int | None = None) -> FolderDetection:
+    """:func:`observations_from_folder`, with each observation's frames kept."""
     from calib.detect import load_image
 
     f = Path(folder)
@@ -307,6 +356,7 @@ def observations_from_folder(
         results = list(pool.map(work, keys))
     obs: list[Observation] = []
     skipped: list[dict[str, str]] = []
+    kept: list[list[FrameObs]] = []
     for k, key in enumerate(keys):
         frames, avg = results[k]
         skipped += [_skip(fr.image, fr.error or "no mark") for fr in frames if not fr.ok]
@@ -323,8 +373,11 @@ def observations_from_folder(
             np.array([np.mean([r.x for r in rs]), np.mean([r.y for r in rs])]), None,
             float(np.mean(thetas)) if thetas else None,
             float(np.mean(sides)) if sides else math.nan,
+            corners=_mean_corners([np.asarray(fr.corners, dtype=float) for fr in frames
+                                   if fr.ok and fr.corners is not None]),
         ))
-    return obs, skipped, (size[0] if size else None)
+        kept.append(frames)
+    return FolderDetection(obs, skipped, size[0] if size else None, kept)
 
 
 # =============================================================================== through a lens
@@ -350,25 +403,62 @@ class _Frame:
     corners: FloatArray  # recorded corners, raw image pixels
 
 
+#: Margin (px) of the window kept around a frame's recorded corners.
+_PAD = 16
+
+
+def _window(folder: Path, image: str, corners: FloatArray) -> tuple[NDArray, FloatArray]:
+    """The 8-bit window around ``corners`` of one frame and its offset (reads the file)."""
+    from calib.detect import load_image, to_gray8
+
+    img = to_gray8(load_image(folder / image))
+    h, w = img.shape[:2]
+    x0 = max(int(np.floor(corners[:, 0].min())) - _PAD, 0)
+    y0 = max(int(np.floor(corners[:, 1].min())) - _PAD, 0)
+    x1 = min(int(np.ceil(corners[:, 0].max())) + _PAD + 1, w)
+    y1 = min(int(np.ceil(corners[:, 1].max())) + _PAD + 1, h)
+    return np.ascontiguousarray(img[y0:y1, x0:x1]), np.array([x0, y0], dtype=np.float64)
+
+
 class LensRemeasure:
     """Re-measure a session's recorded frames through a lens, cheaply and repeatedly.
 
     The step "re-detect with the estimated lens" of an iterated lens fit (detect ->
-    fit the lens -> re-measure through it -> refit, to convergence). Built once from
-    the point records: every frame image is read once and only a window around its
-    recorded corners is kept (a few kB each). Calling it with a lens re-runs the edge
-    refinement (:func:`calib.detect.refine_detection`) on those windows through the
-    lens, from the recorded corners: no search, no decoding, no file access; about
-    2-4 ms per frame.
+    fit the lens -> re-measure through it -> refit, to convergence; see
+    :func:`calib.solve.solve`). Built once from the point records (or, offline, from
+    :func:`detect_folder`): every frame image is read once (in threads) and only a
+    window around its recorded corners is kept (a few kB each). Calling it with a lens
+    re-runs the edge refinement (:func:`calib.detect.refine_detection`) on those
+    windows through the lens, from the recorded corners: no search, no decoding, no
+    file access; about 2-4 ms per frame.
 
     Parameters
     ----------
     folder : str or Path
         The session folder (image paths in the records are relative to it).
     records : sequence of PointRecord
-        The recorded points; frames without a usable mark are left out.
+        The recorded points; frames without a usable mark are left out (they are
+        skipped already).
     settings : DetectSettings
         The mark's family and id.
+    workers : int, optional
+        Threads reading the images (default: the number of CPUs, at most 8).
+
+    Attributes
+    ----------
+    points : list of Observation
+        The observations as recorded (the templates of every call's observations).
+    frames : list
+        The frames kept (one window each).
+    lost : list of dict
+        Frames that could not be read again (``{"image", "reason", "kind"}``); every
+        call reports them among its skips.
+
+    Raises
+    ------
+    InvalidInputError
+        With ``camera.intrinsics`` (``settings.intrinsics``): the recorded corners are
+        undistorted pixels, not the raw pixels a lens maps.
 
     Examples
     --------
@@ -377,36 +467,53 @@ class LensRemeasure:
     """
 
     def __init__(self, folder: str | Path, records: Sequence[PointRecord],
-                 settings: DetectSettings) -> None:
-        from calib.detect import load_image, to_gray8
+                 settings: DetectSettings, *, workers: int | None = None) -> None:
+        recs = sorted((r for r in records if r.ok), key=lambda r: r.index)
+        self._build(folder, [_record_observation(r) for r in recs],
+                    [r.frames for r in recs], settings, workers)
+        self.records = recs
 
+    @classmethod
+    def from_frames(cls, folder: str | Path, observations: Sequence[Observation],
+                    frames: Sequence[Sequence[FrameObs]], settings: DetectSettings, *,
+                    workers: int | None = None) -> LensRemeasure:
+        """From observations and their frames (:func:`detect_folder`; ``calib recalibrate``)."""
+        self = cls.__new__(cls)
+        self._build(folder, list(observations), list(frames), settings, workers)
+        self.records = []
+        return self
+
+    def _build(self, folder: str | Path, points: list[Observation],
+               frames: list[Sequence[FrameObs]], settings: DetectSettings,
+               workers: int | None) -> None:
         if settings.intrinsics:
             raise InvalidInputError(
                 "LensRemeasure needs corners in raw image pixels; with camera.intrinsics "
                 f"({settings.intrinsics}) the recorded corners are undistorted pixels"
             )
+        if len(points) != len(frames):
+            raise InvalidInputError(f"LensRemeasure: {len(points)} observations but "
+                                    f"{len(frames)} lists of frames")
         self.folder = Path(folder)
         self.settings = settings
-        self.records = sorted(records, key=lambda r: r.index)
-        self.frames: list[_Frame] = []
-        for k, r in enumerate(self.records):
-            for fr in r.frames:
-                if not fr.ok or fr.corners is None:
-                    continue
-                try:
-                    img = to_gray8(load_image(self.folder / fr.image))
-                except DetectionError:
-                    continue  # the image is gone: this frame is not re-measured
-                c = np.asarray(fr.corners, dtype=np.float64)
-                pad = 16
-                h, w = img.shape[:2]
-                x0 = max(int(np.floor(c[:, 0].min())) - pad, 0)
-                y0 = max(int(np.floor(c[:, 1].min())) - pad, 0)
-                x1 = min(int(np.ceil(c[:, 0].max())) + pad + 1, w)
-                y1 = min(int(np.ceil(c[:, 1].max())) + pad + 1, h)
-                off = np.array([x0, y0], dtype=np.float64)
-                self.frames.append(_Frame(k, fr.image, np.ascontiguousarray(img[y0:y1, x0:x1]),
-                                          off, c))
+        self.points = points
+        todo = [(k, fr) for k, frs in enumerate(frames) for fr in frs
+                if fr.ok and fr.corners is not None and not leaves_folder(fr.image)]
+
+        def read(item: tuple[int, FrameObs]) -> _Frame | dict[str, str]:
+            k, fr = item
+            c = np.asarray(fr.corners, dtype=np.float64)
+            try:
+                win, off = _window(self.folder, fr.image, c)
+            except DetectionError as exc:  # the image is gone since it was detected
+                return _skip(fr.image, f"{type(exc).__name__}: {exc}")
+            return _Frame(k, fr.image, win, off, c)
+
+        n = workers or min(8, os.cpu_count() or 1)
+        with ThreadPoolExecutor(max_workers=n) as pool:
+            got = list(pool.map(read, todo))
+        self.frames = [g for g in got if isinstance(g, _Frame)]
+        self.lost = [g for g in got if isinstance(g, dict)]
 
     def __call__(self, lens: Any = None) -> tuple[list[Observation], list[dict[str, str]]]:
         """Observations with every frame re-measured through ``lens`` (None: without one).
@@ -415,37 +522,61 @@ class LensRemeasure:
         -------
         observations : list of Observation
             As :func:`observations_from_records`, with ``pixel`` the mean of the frames'
-            centres through the lens (raw image pixels) and their scatter.
+            centres through the lens (raw image pixels), their scatter, side and
+            ``corners``. A point none of whose frames could be re-measured is left out.
         skipped : list of dict
-            ``{"image", "reason"}`` for frames whose edges could not be refined again.
+            ``{"image", "reason", "kind"}`` for frames whose edges could not be refined
+            again (kind ``not refined``) and frames that could not be read again
+            (:attr:`lost`).
         """
         from calib.detect import refine_detection
 
         s = self.settings
-        per_point: dict[int, list[tuple[FloatArray, float]]] = {}  # (centre, side) per frame
-        skipped: list[dict[str, str]] = []
+        per_point: dict[int, list[tuple[FloatArray, float, FloatArray]]] = {}
+        skipped: list[dict[str, str]] = list(self.lost)
         for f in self.frames:
             shifted = None if lens is None else _Shifted(lens, f.offset)
             d = refine_detection(f.window, f.corners - f.offset, lens=shifted,
                                  family=s.family, tag_id=int(s.tag_id or 0),
                                  backend=s.backend)
             if not d.refined:
-                skipped.append({"image": f.image, "reason": "the edge refinement failed"})
+                skipped.append(_skip(f.image, (
+                    f"{UNREFINED}: the border edges of the mark in {f.image} could not be "
+                    "refined again through the estimated lens; frame not used")))
                 continue
-            side = float(np.mean(np.linalg.norm(d.corners - np.roll(d.corners, -1, axis=0),
-                                                axis=1)))
-            per_point.setdefault(f.point, []).append((d.center + f.offset, side))
+            corners = np.asarray(d.corners, dtype=float)
+            per_point.setdefault(f.point, []).append(
+                (np.asarray(d.center) + f.offset, _side_px(corners), corners + f.offset))
         obs: list[Observation] = []
         for k, meas in sorted(per_point.items()):
-            r = self.records[k]
             centres = np.array([m[0] for m in meas])
             sc = centres.std(axis=0, ddof=1) if len(meas) > 1 else None
-            cmd = r.commanded
-            obs.append(Observation(
-                r.index, r.images, centres.mean(axis=0), sc,
-                np.array([r.readback["x"], r.readback["y"]], dtype=float),
-                np.array([cmd["x"], cmd["y"]], dtype=float),
-                None if r.readback.get("theta") is None else float(r.readback["theta"]),
-                float(np.mean([m[1] for m in meas])), r.kind,
+            obs.append(dataclasses.replace(
+                self.points[k], pixel=centres.mean(axis=0), scatter_px=sc,
+                side_px=float(np.mean([m[1] for m in meas])),
+                corners=_mean_corners([m[2] for m in meas]),
+                stage=self.points[k].stage.copy(),
+                commanded=None if self.points[k].commanded is None
+                else self.points[k].commanded.copy(),
             ))
         return obs, skipped
+
+
+def lazy_remeasure(build: Any, settings: DetectSettings) -> tuple[Any, str | None]:
+    """A re-measure callable built on its first call (``build()`` -> LensRemeasure).
+
+    For :func:`calib.solve.solve`'s ``remeasure``: reading the frames again is only
+    worth it when a lens model is chosen. Returns ``(callable, None)``, or ``(None,
+    reason)`` when the frames cannot be re-measured (``camera.intrinsics`` is set).
+    """
+    if settings.intrinsics:
+        return None, (f"camera.intrinsics ({settings.intrinsics}) is set: the detected "
+                      "corners are undistorted pixels, not the raw pixels a fitted lens maps")
+    made: list[LensRemeasure] = []
+
+    def remeasure(lens: Any) -> tuple[list[Observation], list[dict[str, str]]]:
+        if not made:
+            made.append(build())
+        return made[0](lens)
+
+    return remeasure, None

@@ -12,10 +12,12 @@ from calib.config import Config, parse_config
 from calib.errors import ConfigError, InsufficientDataError, InvalidInputError
 from calib.observe import (
     DetectSettings,
+    LensRemeasure,
     Observation,
+    detect_folder,
     detect_settings,
     duplicate_rows,
-    observations_from_folder,
+    lazy_remeasure,
     skip_kind,
 )
 from calib.recording import read_poses
@@ -109,14 +111,18 @@ def recalibrate(
     meta.setdefault("camera", {"id": "", "source": "folder", "intrinsics": dset.intrinsics})
     meta.setdefault("cell", {"name": "", "config_sha256": None, "config_file": None})
     meta["source"] = {"kind": "recalibrate", "folder": str(f)}
-    obs, skipped, size = observations_from_folder(f, dset, workers=workers)
+    det = detect_folder(f, dset, workers=workers)
+    obs, skipped, size = det.observations, det.skipped, det.image_size
+    remeasure, why_not = lazy_remeasure(lambda: LensRemeasure.from_frames(
+        f, det.observations, det.frames, dset, workers=workers), dset)
     if cfg is not None and cfg.is_simulated:
         meta["truth_transform"] = truth_transform(cfg)
         # with camera.intrinsics the fit's pixels are undistorted (ideal) already
         meta["truth_lens"] = None if cfg.camera.intrinsics else truth_lens(cfg)
     rows = read_poses(f / "poses.csv")
     try:
-        sol = solve(obs, sset, skipped=skipped, image_size=size, meta=meta)
+        sol = solve(obs, sset, skipped=skipped, image_size=size, meta=meta,
+                    remeasure=remeasure, no_remeasure=why_not)
     except InsufficientDataError as exc:
         why = nothing_usable(skipped, len(rows), f, dset)
         if why is None:
@@ -127,7 +133,8 @@ def recalibrate(
         if sol.data.get("warnings") is not sol.warnings:
             sol.data["warnings"] = [*dup, *sol.data.get("warnings", [])]
         sol.warnings[:0] = dup
-    return RecalibrationResult(f, sol, skipped, obs)
+    return RecalibrationResult(f, sol, list(sol.data.get("skipped", skipped)),
+                               sol.observations)
 
 
 _ADVICE = {

@@ -40,8 +40,10 @@ from calib.errors import CalibError, CalibrationFileError, ConfigError, Recordin
 from calib.live import RunningFit, View
 from calib.observe import (
     DetectSettings,
+    LensRemeasure,
     detect_frames,
     detect_settings,
+    lazy_remeasure,
     observations_from_records,
 )
 from calib.plan import PlannedPoint, plan_points
@@ -218,14 +220,17 @@ def run_session(
         recording, timing = _run_acquisition(cfg, recording, create, pending, dset, und, view,
                                              on_point, pipeline, resumed=resume is not None)
     assert recording is not None
-    obs, skipped = observations_from_records(list(recording.records.values()))
+    records = list(recording.records.values())
+    obs, skipped = observations_from_records(records)
+    remeasure, why_not = lazy_remeasure(lambda: LensRemeasure(folder, records, dset), dset)
     size = _image_size(recording)
     meta = {**cell_meta(cfg), "source": {"kind": "session", "folder": str(folder)}}
     if cfg.is_simulated:
         meta["truth_transform"] = truth_transform(cfg)
         # with camera.intrinsics the fit's pixels are undistorted (ideal) already
         meta["truth_lens"] = None if cfg.camera.intrinsics else truth_lens(cfg)
-    solution = solve(obs, sset, skipped=skipped, image_size=size, meta=meta)
+    solution = solve(obs, sset, skipped=skipped, image_size=size, meta=meta,
+                     remeasure=remeasure, no_remeasure=why_not)
     path = folder / "calibration.json"
     try:
         backup = write_calibration(path, solution.data)

@@ -15,6 +15,7 @@ from calib import mount as _mount
 from calib.calibration import SCHEMA_NAME, SCHEMA_VERSION, Calibration
 from calib.config import Config
 from calib.errors import CalibError, InsufficientDataError
+from calib.iterate import LENS_MODELS, Remeasure, iterate_lens
 from calib.observe import Observation
 from calib.recording import now_iso
 from calib.transform import Transform2D
@@ -86,6 +87,11 @@ class Solution:
     warnings : list of str
     failed : list of str
         Tolerances the result violates (the session exits non-zero).
+    observations : list of Observation
+        The observations of the final fit (re-measured through the lens when the
+        iteration ran, see :mod:`calib.iterate`).
+    iteration : calib.iterate.LensIteration or None
+        What the re-measurement through the lens did (None: it did not run).
     """
 
     data: dict[str, Any]
@@ -94,6 +100,8 @@ class Solution:
     circle: Any
     warnings: list[str] = field(default_factory=list)
     failed: list[str] = field(default_factory=list)
+    observations: list[Observation] = field(default_factory=list)
+    iteration: Any = None
 
     @property
     def calibration(self) -> Calibration:
@@ -172,6 +180,8 @@ def solve(
     skipped: Sequence[dict[str, str]] = (),
     image_size: tuple[int, int] | None = None,
     meta: dict[str, Any] | None = None,
+    remeasure: Remeasure | None = None,
+    no_remeasure: str | None = None,
 ) -> Solution:
     """Fit the calibration from observations and assemble calibration.json.
 
@@ -185,6 +195,17 @@ def solve(
         (width, height), for the σ map and the field corners.
     meta : dict, optional
         ``cell``, ``camera``, ``mark``, ``source`` and ``truth`` entries of the file.
+    remeasure : callable, optional
+        ``remeasure(lens) -> (observations, skipped)`` (a
+        :class:`calib.observe.LensRemeasure` of the same frames). When the chosen model
+        is a lens model, the marks are re-measured through the fitted lens and the
+        model fitted again (model choice included), until the centres stop moving
+        (:func:`calib.iterate.iterate_lens`); the lens block of the file records it
+        (``remeasure``) and the frames a re-measurement skips are among ``skipped``.
+        Without it the fit is made once, on ``obs``.
+    no_remeasure : str, optional
+        Why no ``remeasure`` could be given (e.g. ``camera.intrinsics`` is set): a
+        warning when a lens model is chosen.
 
     Raises
     ------
@@ -194,19 +215,23 @@ def solve(
     meta = dict(meta or {})
     warnings: list[str] = []
     obs = list(obs)
-    tgroup = _assign_kinds(obs)
-    used = _usable_points(obs, settings.model)
-    pix = np.array([obs[i].pixel for i in used])
-    stage = np.array([obs[i].stage for i in used])
-    tgt = _mount.fit_targets(settings.mode, stage, settings.fixed_mark_xy)
-    frame = _mount.target_frame(settings.mode)
-    try:
-        model, result, comparison = _fit_model(pix, tgt, frame, settings, warnings, image_size)
-    except CalibError as exc:  # in the configuration's words, not the library's
-        worded = config_words(str(exc))
-        if worded == str(exc):
-            raise
-        raise type(exc)(worded) from None
+    rnd = _fit_round(obs, settings, image_size)
+    iteration = None
+    if rnd.model in LENS_MODELS and remeasure is not None:
+        iteration = iterate_lens(obs, rnd, lambda o: _fit_round(o, settings, image_size),
+                                 remeasure)
+        obs, rnd = iteration.observations, iteration.fit
+        skipped = [*skipped, *iteration.skipped]
+        if iteration.note:
+            warnings.append(f"lens re-measurement: {iteration.note}")
+    elif rnd.model in LENS_MODELS and no_remeasure:
+        warnings.append(f"model {rnd.model}: the marks were not re-measured through the "
+                        f"fitted lens ({no_remeasure}); their centres keep the bias of "
+                        "straight-edge refinement under distortion")
+    used, pix, tgt, model, result, comparison = (rnd.used, rnd.pix, rnd.tgt, rnd.model,
+                                                  rnd.result, rnd.comparison)
+    warnings += rnd.warnings
+    tgroup, frame = rnd.tgroup, _mount.target_frame(settings.mode)
     circle, rc = _rotation_centre(obs, tgroup, result, settings, warnings)
     scale_check = _scale_check(obs, used, result, settings, warnings)
     points = _points_table(obs, used, tgroup, result, circle)
@@ -222,10 +247,46 @@ def solve(
         warnings=warnings, failed=failed,
     )
     data["misfit"] = misfit
+    if data["lens"] is not None and iteration is not None:
+        data["lens"]["remeasure"] = iteration.to_dict()
     truth = meta.get("truth_transform")
     if truth is not None:
         data["truth"] = compare_to_truth(result, truth, image_size, lens=meta.get("truth_lens"))
-    return Solution(data, result, comparison, circle, warnings, failed)
+    return Solution(data, result, comparison, circle, warnings, failed, obs, iteration)
+
+
+@dataclass
+class _Round:
+    """One fit of a set of observations (model choice included)."""
+
+    used: list[int]
+    pix: FloatArray
+    tgt: FloatArray
+    model: str
+    result: Any
+    comparison: Any
+    tgroup: set[int]
+    warnings: list[str]
+
+
+def _fit_round(obs: list[Observation], settings: SolveSettings,
+               image_size: tuple[int, int] | None) -> _Round:
+    """Kinds, the usable points and the model comparison and fit of ``obs``."""
+    tgroup = _assign_kinds(obs)
+    used = _usable_points(obs, settings.model)
+    pix = np.array([obs[i].pixel for i in used])
+    stage = np.array([obs[i].stage for i in used])
+    tgt = _mount.fit_targets(settings.mode, stage, settings.fixed_mark_xy)
+    frame = _mount.target_frame(settings.mode)
+    warnings: list[str] = []
+    try:
+        model, result, comparison = _fit_model(pix, tgt, frame, settings, warnings, image_size)
+    except CalibError as exc:  # in the configuration's words, not the library's
+        worded = config_words(str(exc))
+        if worded == str(exc):
+            raise
+        raise type(exc)(worded) from None
+    return _Round(used, pix, tgt, model, result, comparison, tgroup, warnings)
 
 
 def _assign_kinds(obs: list[Observation]) -> set[int]:
@@ -287,14 +348,13 @@ def _fit_model(pix: FloatArray, tgt: FloatArray, frame: str, settings: SolveSett
 
     The comparison has the lens models as candidates when the image size is known.
     """
-    from calib.fit import compare_models, fit
-    from calib.fit.compare import _default_models
+    from calib.fit import compare_models, default_models, fit
     from calib.fit.models.lens import lens_candidates
 
     kw: dict[str, Any] = {"mirror": settings.mirror, "ransac": settings.ransac_mm,
                           "source": "pixel", "target": frame, "unit": "mm"}
     comparison = None
-    models = [*_default_models(len(pix), False, settings.scale), *lens_candidates(image_size)]
+    models = [*default_models(len(pix), False, settings.scale), *lens_candidates(image_size)]
     try:
         comparison = compare_models(pix, tgt, models, scale=settings.scale, same_units=False,
                                     **kw)

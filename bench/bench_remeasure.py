@@ -1,0 +1,183 @@
+"""Benchmark: the lens fit with the marks re-measured through it (calib.iterate) against once.
+
+Rendered whole-field sessions (configs/sim.toml without pattern.x/y: the 7×7 grid
+over ~0.9 of the image, the θ points; time_scale small) through a board-camera lens
+(k1 = -0.08, k2 = 0.02, p1 = 4e-4, p2 = -3e-4 at the nominal focal length, 24 px at
+the corners), one per seed. Each recording is solved twice from the same frames:
+"once" fits the straight-edge centres (what the session did before), "iterated"
+re-measures every frame through the fitted lens and refits until the centres stop
+moving (what ``calib session`` and ``calib recalibrate`` do now). Against the hidden
+truth: the map error over the whole image (17×13 grid), the worst field corner in units
+of the fit's own predicted 1σ there, and the parameter errors in σ (x, y, θ, λ of the
+plane map; k1, k2, p1, p2 of the lens). And the time the iteration adds to a solve
+(reading the frames' windows once, then 2-4 re-measurements and refits).
+
+Usage: python bench/bench_remeasure.py [--seeds N] [--frames K] [--repeatability MM]
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from calib.cell import cell_meta, truth_lens, truth_transform
+from calib.config import parse_config
+from calib.fit.models.lens import COEFFS, lens_parts
+from calib.observe import LensRemeasure, detect_settings, observations_from_records
+from calib.recording import Recording
+from calib.session import run_session
+from calib.solve import solve, solve_settings
+
+ROOT = Path(__file__).resolve().parent.parent
+LENS = {"k1": -0.08, "k2": 0.02, "p1": 4e-4, "p2": -3e-4}
+
+
+def set_key(text: str, section: str, key: str, value: str) -> str:
+    """``text`` with ``key = value`` in ``[section]`` (replaced, or added to the section)."""
+    lines = text.splitlines()
+    cur, start = "", None
+    for i, line in enumerate(lines):
+        m = re.match(r"^\[([^\]]+)\]", line)
+        if m:
+            if cur == section:
+                break
+            cur = m.group(1)
+            if cur == section:
+                start = i
+            continue
+        if cur == section and re.match(rf"^{re.escape(key)}\s*=", line):
+            lines[i] = f"{key} = {value}"
+            return "\n".join(lines) + "\n"
+    if start is None:
+        lines += [f"[{section}]", f"{key} = {value}"]
+    else:
+        lines.insert(start + 1, f"{key} = {value}")
+    return "\n".join(lines) + "\n"
+
+
+def config(seed: int, frames: int, repeatability: float | None = None) -> str:
+    text = (ROOT / "configs" / "sim.toml").read_text(encoding="utf-8")
+    for line in ("x = [102.0, 110.8]\n", "y = [101.6, 108.2]\n", "nx = 5\n", "ny = 5\n"):
+        text = text.replace(line, "", 1)
+    edits = {("sim", "time_scale"): "0.01", ("sim", "seed"): str(seed),
+             ("pattern", "frames_per_point"): str(frames)}
+    if repeatability is not None:
+        edits[("sim.faults", "repeatability_mm")] = repr(repeatability)
+    edits |= {("sim.lens", k): repr(v) for k, v in LENS.items()}
+    for (sec, key), val in edits.items():
+        text = set_key(text, sec, key, val)
+    return text
+
+
+def z_scores(sol, lens) -> dict[str, float]:
+    """Parameter errors against the truth in units of the fit's 1σ."""
+    z = {k: v for k, v in sol.data["truth"]["param_error_sigma"].items()
+         if k in ("x", "y", "theta_deg", "scale") and v is not None}
+    parts = lens_parts(sol.result)
+    if parts is not None:
+        fitted = parts[0].to_dict()
+        true = lens.to_dict()
+        for k in COEFFS:
+            z[k] = (fitted[k] - true[k]) / sol.result.sigma[k]
+    return z
+
+
+def run(seed: int, frames: int, tmp: Path, repeatability: float | None = None
+        ) -> dict[str, dict]:
+    text = config(seed, frames, repeatability)
+    cfg_path = tmp / f"cell{seed}.toml"
+    cfg_path.write_text(text)
+    cfg = parse_config(text, path=cfg_path)
+    folder = tmp / f"s{seed}"
+    run_session(cfg, out=folder, quiet=True)
+    rec = Recording.open(folder, lock=False)
+    records = list(rec.records.values())
+    obs, skipped = observations_from_records(records)
+    sset, dset = solve_settings(cfg), detect_settings(cfg)
+    meta = {**cell_meta(cfg), "truth_transform": truth_transform(cfg),
+            "truth_lens": truth_lens(cfg)}
+    size = (cfg.sim.width, cfg.sim.height)
+    out = {}
+    t0 = time.perf_counter()
+    once = solve(obs, sset, skipped=skipped, image_size=size, meta=meta)
+    t_once = time.perf_counter() - t0
+    obs, skipped = observations_from_records(records)
+    t0 = time.perf_counter()
+    build = {}
+
+    def remeasure(lens):
+        if "r" not in build:
+            tb = time.perf_counter()
+            build["r"] = LensRemeasure(folder, records, dset)
+            build["t"] = time.perf_counter() - tb
+        return build["r"](lens)
+
+    it = solve(obs, sset, skipped=skipped, image_size=size, meta=meta, remeasure=remeasure)
+    t_it = time.perf_counter() - t0
+    for name, sol, t in (("once", once, t_once), ("iterated", it, t_it)):
+        tr = sol.data["truth"]
+        ratio = max(e / s for e, s in zip(tr["corner_error_um"], tr["corner_sigma_um"],
+                                          strict=True))
+        out[name] = {"model": sol.data["model"], "rms": tr["map_error_um"]["rms"],
+                     "max": tr["map_error_um"]["max"], "corner_ratio": ratio,
+                     "z": z_scores(sol, truth_lens(cfg)), "time": t,
+                     "lens": sol.data["lens"]}
+    out["iterated"]["build"] = build.get("t", 0.0)
+    out["iterated"]["n_frames"] = len(build["r"].frames) if "r" in build else 0
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--frames", type=int, default=2, help="frames per point")
+    ap.add_argument("--repeatability", type=float, default=None,
+                    help="stage repeatability, mm (default: configs/sim.toml's, 1 µm)")
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in range(args.seeds):
+            rows.append(run(seed, args.frames, Path(tmp), args.repeatability))
+            r = rows[-1]
+            rem = r["iterated"]["lens"]["remeasure"] if r["iterated"]["lens"] else {}
+            print(f"seed {seed}: map rms/max µm once {r['once']['rms']:.3f}/{r['once']['max']:.3f}"
+                  f"  iterated {r['iterated']['rms']:.3f}/{r['iterated']['max']:.3f};"
+                  f" corner err/σ {r['once']['corner_ratio']:.2f} -> "
+                  f"{r['iterated']['corner_ratio']:.2f}; rounds {rem.get('iterations')}, "
+                  f"shift px {[f'{v:.1e}' for v in rem.get('centre_shift_rms_px', [])]}",
+                  flush=True)
+    keys = ["x", "y", "theta_deg", "scale", *COEFFS]
+    rep = "configs/sim.toml's" if args.repeatability is None else f"{args.repeatability:g} mm"
+    print(f"\n{args.seeds} seeds, whole-field 7×7 + θ points, {args.frames} frames/point, "
+          f"stage repeatability {rep}, lens k1 -0.08 k2 0.02 p1 4e-4 p2 -3e-4; "
+          "medians (min..max)")
+
+    def med(vals: list[float]) -> str:
+        return f"{statistics.median(vals):.3f} ({min(vals):.3f}..{max(vals):.3f})"
+
+    print(f"{'':28s} {'once (straight edges)':>28s} {'iterated (calib)':>28s}")
+    for label, get in (("map error rms, µm", lambda r: r["rms"]),
+                       ("map error max, µm", lambda r: r["max"]),
+                       ("worst corner err / own 1σ", lambda r: r["corner_ratio"]),
+                       ("solve time, s", lambda r: r["time"])):
+        print(f"{label:28s} {med([get(r['once']) for r in rows]):>28s} "
+              f"{med([get(r['iterated']) for r in rows]):>28s}")
+    for k in keys:
+        a = [r["once"]["z"].get(k) for r in rows]
+        b = [r["iterated"]["z"].get(k) for r in rows]
+        fa = " ".join(f"{v:+.1f}" if v is not None else "  - " for v in a)
+        fb = " ".join(f"{v:+.1f}" if v is not None else "  - " for v in b)
+        print(f"{'z ' + k + ' per seed':28s} {fa:>28s} {fb:>28s}")
+    extra = [r["iterated"]["time"] - r["once"]["time"] for r in rows]
+    build = [r["iterated"]["build"] for r in rows]
+    n = [r["iterated"]["n_frames"] for r in rows]
+    print(f"\niteration cost: +{med(extra)} s per solve, of which reading the windows "
+          f"{med(build)} s ({statistics.median(n):.0f} frames)")
+
+
+if __name__ == "__main__":
+    main()
