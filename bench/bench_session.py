@@ -10,8 +10,17 @@
    the cost of the denser pattern and of the search ("field s", included in wall).
 2. Offline recalibration of a generated 100-image 1280×1024 recording (images +
    image,x,y poses.csv): detection over 2 threads against 1 thread. Target ≤ 3 s.
+3. Per-frame render time of the simulated camera (configs/sim.toml's camera, the mark
+   at --frames poses over the whole field, each a new window, frames interleaved
+   camera by camera): without a lens, through the lens with the lens-field cache
+   (calib.render.LENS_FIELD_CACHE; "cold" is the first pass after clearing it, when
+   the tiles are computed), and through the lens undistorting every window anew (the
+   obvious alternative, render_marks(lens_cache=False)). Wall and CPU (process)
+   time per frame: median of --runs runs, [min..max] of the run medians. With
+   --frames-only only this table.
 
-Usage: python bench/bench_session.py [--time-scale S] [--images N]
+Usage: python bench/bench_session.py [--time-scale S] [--images N] [--frames N]
+       [--runs N] [--frames-only]
 """
 
 from __future__ import annotations
@@ -94,14 +103,89 @@ def recal_rows(n: int) -> list[tuple[str, float, int]]:
     return rows
 
 
+#: The mild lens of configs/sim.toml, used when the configuration has none.
+MILD_LENS = {"k1": -0.02, "k2": 0.004, "p1": 1e-4, "p2": -1e-4}
+
+
+def frame_rows(n_poses: int, runs: int) -> list[tuple[str, list[float], list[float]]]:
+    """(name, wall medians per run, CPU medians per run), seconds per frame."""
+    from calib.lens import Lens, nominal_focal_px
+    from calib.render import LENS_FIELD_CACHE
+
+    cfg = parse_config((ROOT / "configs" / "sim.toml").read_text(), path="sim.toml")
+    s = cfg.sim
+    lens = s.lens_model()
+    if lens is None:
+        f = nominal_focal_px((s.width, s.height))
+        lens = Lens(f, f, (s.width - 1) / 2, (s.height - 1) / 2, **MILD_LENS)
+    pose = [(0.0, 0.0, None)]
+    opts = {"blur_sigma": s.blur_sigma, "noise_sigma": s.noise_sigma,
+            "supersample": s.supersample}
+
+    def camera(ln, **extra):
+        cam = SimCamera(lambda: pose[0], truth=truth_transform(cfg), mode="fixed_camera",
+                        family=cfg.mark.family, tag_id=cfg.mark.id, size_mm=cfg.mark.size_mm,
+                        size_wh=(s.width, s.height), mark_offset=s.mark_offset_mm,
+                        mark_theta_deg=s.mark_theta_deg, render_options={**opts, **extra},
+                        lens=ln)
+        cam.open()
+        return cam
+
+    # "cold" renders each pose first: it computes the tiles the pose needs, the next one
+    # finds them (as every frame does once the field is covered)
+    cams = {"no lens": camera(None), "lens, cached, cold": camera(lens),
+            "lens, cached (calib)": camera(lens),
+            "lens, undistorted per window": camera(lens, lens_cache=False)}
+    # the mark over 0.8 of the field of view (as in the whole-field plan), a new window per pose
+    rng = np.random.default_rng(0)
+    field = truth_transform(cfg).apply(np.array([[0.1 * s.width, 0.1 * s.height],
+                                                   [0.9 * s.width, 0.9 * s.height]]))
+    lo, hi = np.min(field, axis=0), np.max(field, axis=0)
+    poses = [(float(rng.uniform(lo[0], hi[0]) - s.mark_offset_mm[0]),
+              float(rng.uniform(lo[1], hi[1]) - s.mark_offset_mm[1]),
+              float(rng.uniform(-60.0, 60.0))) for _ in range(n_poses)]
+    wall: dict[str, list[float]] = {k: [] for k in cams}
+    cpu: dict[str, list[float]] = {k: [] for k in cams}
+    for name in cams:  # warm up imports, backgrounds and the lens-field cache
+        pose[0] = poses[0]
+        cams[name].capture(1, tag=0)
+    for _ in range(runs):
+        w_run: dict[str, list[float]] = {k: [] for k in cams}
+        c_run: dict[str, list[float]] = {k: [] for k in cams}
+        for i, p in enumerate(poses):
+            pose[0] = p
+            for name, cam in cams.items():
+                if name == "lens, cached, cold" and i == 0:
+                    LENS_FIELD_CACHE.clear()
+                t0, c0 = time.perf_counter(), time.process_time()
+                cam.capture(1, tag=i)
+                w_run[name].append(time.perf_counter() - t0)
+                c_run[name].append(time.process_time() - c0)
+        for name in cams:
+            wall[name].append(float(np.median(w_run[name])))
+            cpu[name].append(float(np.median(c_run[name])))
+    return [(name, wall[name], cpu[name]) for name in cams]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--time-scale", type=float, default=1.0,
                     help="simulated time scale (1.0 = real time, as in the target)")
     ap.add_argument("--images", type=int, default=100)
+    ap.add_argument("--frames", type=int, default=20, help="poses of the per-frame table")
+    ap.add_argument("--runs", type=int, default=5, help="runs of the per-frame table")
+    ap.add_argument("--frames-only", action="store_true", help="only the per-frame table")
     args = ap.parse_args()
-    print(f"# {os.cpu_count()} CPUs; session on configs/sim.toml at time_scale "
-          f"{args.time_scale}")
+    print(f"# {os.cpu_count()} CPUs; configs/sim.toml")
+    print(f"\n## Simulated camera, time per frame ({args.frames} poses, {args.runs} runs)\n")
+    print("| camera | wall ms/frame | CPU ms/frame |")
+    print("|---|---|---|")
+    for name, w, c in frame_rows(args.frames, args.runs):
+        print(f"| {name} | {1e3 * np.median(w):.1f} [{1e3 * min(w):.1f}..{1e3 * max(w):.1f}] | "
+              f"{1e3 * np.median(c):.1f} [{1e3 * min(c):.1f}..{1e3 * max(c):.1f}] |")
+    if args.frames_only:
+        return
+    print(f"\n# session at time_scale {args.time_scale}")
     print("\n## Session wall time vs what the cell needs (target: ratio ≤ 1.05)\n")
     print("| mode | points | wall s | field s | motion s | settle s | exposure s | "
           "accounted s | ratio | sim render s | corner error µm (max) |")

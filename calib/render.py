@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -53,6 +54,8 @@ __all__ = [
     "camera_model",
     "distort_points",
     "undistort_points_exact",
+    "LensFieldCache",
+    "LENS_FIELD_CACHE",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -269,6 +272,10 @@ def _fibonacci_lattice(n: int = 233, step: int = 144) -> FloatArray:
 
 
 _EDGE_SAMPLES = _fibonacci_lattice()
+#: Bilinear basis (1, tx, ty, tx·ty) of the edge samples, tx, ty in [0, 1] from the top-left corner.
+_EDGE_BASIS = np.stack([np.ones(len(_EDGE_SAMPLES)), _EDGE_SAMPLES[:, 0] + 0.5,
+                        _EDGE_SAMPLES[:, 1] + 0.5,
+                        (_EDGE_SAMPLES[:, 0] + 0.5) * (_EDGE_SAMPLES[:, 1] + 0.5)])
 
 
 def _reflectance(
@@ -308,6 +315,156 @@ def _corner_field(undistort: Callable[[FloatArray], FloatArray], x0: int, y0: in
     return np.asarray(undistort(np.stack(np.meshgrid(xs, ys), axis=-1)), dtype=np.float64)
 
 
+class LensFieldCache:
+    """Ideal positions of the pixel-corner lattice per lens, computed once and kept.
+
+    Through a lens the renderer needs ``lens.undistort`` of every pixel corner of a
+    mark's box, and their bilinear upsampling to the supersampling lattice. Both
+    depend only on the lens and the supersampling, not on the frame, so they are
+    computed once per tile of ``tile`` × ``tile`` pixels and kept in a bounded LRU:
+    a frame only slices the tiles its box touches. Tiles are keyed on the lens's
+    parameters with its principal point reduced modulo whole pixels (``cx -
+    floor(cx)``): a lens shifted by whole pixels (a window cut out of a larger image,
+    as :class:`calib.camera.SimCamera` renders) shares the tiles of the whole image.
+    The positions are those of the uncached path to rounding (~1e-13 px; the
+    rendered images are the same).
+
+    Memory: 16 bytes per pixel corner (float64 x, y) plus 8 bytes per lattice point
+    of each supersampling used (float32 x, y, the precision the renderer samples
+    at): for a 1280 × 1024 image 21 MB + 42 MB at supersample 2 (84 MB at 3, 168
+    MB at 4), for the parts of the image marks have been rendered in. The default
+    bound ``max_bytes`` = 96 MB holds the whole field of configs/sim.toml's camera;
+    the least recently used tiles are dropped first. Only :class:`calib.lens.Lens`
+    is cached (frozen, hashable); other lens objects are undistorted per box.
+
+    Parameters
+    ----------
+    max_bytes : int
+        Upper bound of the memory kept, bytes.
+    tile : int
+        Tile side, pixels.
+    """
+
+    def __init__(self, max_bytes: int = 96 * 2**20, tile: int = 128) -> None:
+        from collections import OrderedDict
+
+        if tile < 1 or max_bytes < 0:
+            raise InvalidInputError(f"LensFieldCache needs tile >= 1 and max_bytes >= 0, got "
+                                    f"tile={tile!r}, max_bytes={max_bytes!r}")
+        self.max_bytes = int(max_bytes)
+        self.tile = int(tile)
+        self._tiles: OrderedDict[tuple[Any, ...], Any] = OrderedDict()
+        self._held = 0
+        self.hits = 0
+        self.misses = 0
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the tiles, bytes."""
+        return self._held
+
+    def clear(self) -> None:
+        """Drop every tile (and reset the hit and miss counts)."""
+        self._tiles.clear()
+        self._held = 0
+        self.hits = self.misses = 0
+
+    @staticmethod
+    def cacheable(lens: Any) -> bool:
+        """True for the lenses this cache handles (:class:`calib.lens.Lens`)."""
+        from calib.lens import Lens
+
+        return type(lens) is Lens
+
+    def _get(self, key: tuple[Any, ...], make: Callable[[], Any]) -> Any:
+        t = self._tiles.get(key)
+        if t is not None:
+            self.hits += 1
+            self._tiles.move_to_end(key)
+            return t
+        self.misses += 1
+        t = make()
+        self._tiles[key] = t
+        self._held += sum(a.nbytes for a in t)
+        while self._held > self.max_bytes and len(self._tiles) > 1:
+            _, old = self._tiles.popitem(last=False)
+            self._held -= sum(a.nbytes for a in old)
+        return t
+
+    def _corners(self, canon: Any, ti: int, tj: int) -> FloatArray:
+        """Corners a = tj·n .. tj·n + n, b = ti·n .. ti·n + n of ``canon`` (n + 1 each way)."""
+        n = self.tile
+
+        def make() -> tuple[FloatArray]:
+            t = _corner_field(partial(canon.undistort, strict=False), tj * n, ti * n, n, n)
+            t.setflags(write=False)
+            return (t,)
+        return self._get((canon, ti, tj), make)[0]
+
+    def _planes(self, canon: Any, ti: int, tj: int, ss: int) -> tuple[NDArray, NDArray]:
+        def make() -> tuple[NDArray, NDArray]:
+            px, py = _upsample32(self._corners(canon, ti, tj), ss)
+            px.setflags(write=False)
+            py.setflags(write=False)
+            return px, py
+        return self._get((canon, ti, tj, ss), make)
+
+    @staticmethod
+    def _assemble(get: Callable[[int, int], NDArray], n: int, b0: int, b1: int, a0: int,
+                  a1: int) -> NDArray:
+        """Rows b0..b1-1, columns a0..a1-1 of a lattice stored as tiles of n × n (+1)."""
+        rows = []
+        for ti in range(b0 // n, (b1 - 1) // n + 1):
+            r0, r1 = max(b0 - ti * n, 0), min(b1 - ti * n, n)
+            cols = []
+            for tj in range(a0 // n, (a1 - 1) // n + 1):
+                c0, c1 = max(a0 - tj * n, 0), min(a1 - tj * n, n)
+                cols.append(get(ti, tj)[r0:r1, c0:c1])
+            rows.append(cols[0] if len(cols) == 1 else np.concatenate(cols, axis=1))
+        return rows[0] if len(rows) == 1 else np.concatenate(rows, axis=0)
+
+    def _canon(self, lens: Any, x0: int, y0: int) -> tuple[Any, int, int, int, int]:
+        from dataclasses import replace
+
+        ix, iy = math.floor(lens.cx), math.floor(lens.cy)
+        canon = replace(lens, cx=lens.cx - ix, cy=lens.cy - iy)
+        # corner (x0 - 0.5 + j) of the lens is corner (a - 0.5), a = x0 - ix + j, of canon
+        return canon, ix, iy, x0 - ix, y0 - iy
+
+    def field(self, lens: Any, x0: int, y0: int, w: int, h: int) -> FloatArray:
+        """Ideal positions (h+1, w+1, 2) of the pixel corners of the box at (x0, y0), w × h px.
+
+        ``lens.undistort`` of the corners ``(x0 - 0.5 + j, y0 - 0.5 + i)``, to rounding.
+        """
+        canon, ix, iy, a0, b0 = self._canon(lens, x0, y0)
+        out = self._assemble(lambda ti, tj: self._corners(canon, ti, tj), self.tile,
+                             b0, b0 + h + 1, a0, a0 + w + 1)
+        if not np.isfinite(out).all():  # the lens is not invertible there: its own error
+            return _corner_field(lens.undistort, x0, y0, w, h)
+        return out + np.array([ix, iy], dtype=np.float64)
+
+    def lattice(self, lens: Any, x0: int, y0: int, w: int, h: int,
+                ss: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """The field of :meth:`field` upsampled ``ss`` times, float32 x and y planes.
+
+        ``_upsample32(field(lens, x0, y0, w, h), ss)``, shapes (h·ss+1, w·ss+1).
+        """
+        canon, ix, iy, a0, b0 = self._canon(lens, x0, y0)
+        n = self.tile * ss
+        q0, p0 = a0 * ss, b0 * ss
+        cut = (p0, p0 + h * ss + 1, q0, q0 + w * ss + 1)
+        px = self._assemble(lambda ti, tj: self._planes(canon, ti, tj, ss)[0], n, *cut)
+        py = self._assemble(lambda ti, tj: self._planes(canon, ti, tj, ss)[1], n, *cut)
+        if not (np.isfinite(px).all() and np.isfinite(py).all()):
+            return _upsample32(self.field(lens, x0, y0, w, h), ss)  # raises as uncached
+        return ((px + np.float64(ix)).astype(np.float32),
+                (py + np.float64(iy)).astype(np.float32))
+
+
+#: The renderer's cache of lens fields (see :class:`LensFieldCache`).
+LENS_FIELD_CACHE = LensFieldCache()
+
+
 def _upsample(g: FloatArray, ss: int) -> FloatArray:
     """Bilinear upsampling of a (h+1, w+1, 2) corner field to (h*ss+1, w*ss+1, 2)."""
     if ss == 1:
@@ -320,13 +477,41 @@ def _upsample(g: FloatArray, ss: int) -> FloatArray:
     return np.concatenate([out.reshape(-1, rows.shape[1], 2), rows[-1:]], axis=0)
 
 
+def _upsample32(g: FloatArray, ss: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """:func:`_upsample` as two contiguous float32 planes (x, y), the same values rounded.
+
+    The same arithmetic element by element (``a (1 - f) + b f`` in float64), written
+    into preallocated planes: 3-4x faster than the broadcast form.
+    """
+    hp, wp = g.shape[0], g.shape[1]
+    big_w, big_h = (wp - 1) * ss + 1, (hp - 1) * ss + 1
+    planes = []
+    for c in range(2):
+        gc = g[..., c]
+        rows = np.empty((hp, big_w), dtype=np.float64)
+        rows[:, -1] = gc[:, -1]
+        a, b = gc[:, :-1], gc[:, 1:]
+        for k in range(ss):
+            f = k / ss
+            rows[:, k:big_w - 1:ss] = a * (1 - f) + b * f
+        out = np.empty((big_h, big_w), dtype=np.float32)
+        out[-1] = rows[-1]
+        a, b = rows[:-1], rows[1:]
+        for k in range(ss):
+            f = k / ss
+            out[k:big_h - 1:ss] = a * (1 - f) + b * f
+        planes.append(out)
+    return planes[0], planes[1]
+
+
 def _render_coverage(
     spec_h: FloatArray,
     bits: NDArray[np.uint8],
     size_mm: float,
     box: tuple[int, int, int, int],
     ss: int,
-    undistort: Callable[[FloatArray], FloatArray] | None,
+    corner_field: Callable[[int, int, int, int], FloatArray] | None,
+    lattice: Callable[..., tuple[NDArray, NDArray]] | None = None,
 ) -> NDArray[np.float32]:
     """Reflectance (0 black .. 1 white) of the pixels in ``box`` = (x0, y0, x1, y1).
 
@@ -337,7 +522,9 @@ def _render_coverage(
     exactly and the points inside a pixel bilinearly between them (the lens is
     smooth: ≤ 5e-5 px from the exact inverse for |k1| = 0.1 at f = 1280 px, far
     below the lattice's 1/466 px), which is 3-5x faster than inverting the lens at
-    every sample.
+    every sample. ``corner_field(x0, y0, w, h)`` gives the undistorted corners (None:
+    no lens), ``lattice(x0, y0, w, h, ss)`` (optional) their upsampling as
+    :func:`_upsample32` does; :data:`LENS_FIELD_CACHE` keeps both across frames.
     """
     import cv2
 
@@ -347,14 +534,17 @@ def _render_coverage(
     n = bits.shape[0]
     padded = np.pad(bits.astype(np.float32), 1, constant_values=1.0)
     args = (hinv, padded, n / size_mm, n / 2.0)
-    field = None if undistort is None else _corner_field(undistort, x0, y0, w, h)
-    if field is None:
+    field = None if corner_field is None else corner_field(x0, y0, w, h)
+    if lattice is not None:
+        ux, uy = lattice(x0, y0, w, h, ss)
+        lat = _reflectance(*args, ux, uy, None)
+    elif field is None:
         xs = x0 - 0.5 + np.arange(w * ss + 1) / ss
         ys = y0 - 0.5 + np.arange(h * ss + 1) / ss
         lat = _reflectance(*args, xs[None, :], ys[:, None], None)  # (h*ss+1, w*ss+1)
     else:
-        ideal = _upsample(field, ss)
-        lat = _reflectance(*args, ideal[..., 0], ideal[..., 1], None)
+        ux, uy = _upsample32(field, ss)
+        lat = _reflectance(*args, ux, uy, None)
     lat8 = (lat > 0.5).astype(np.uint8)
     kernel = np.ones((ss + 1, ss + 1), np.uint8)
     hi = cv2.dilate(lat8, kernel, anchor=(0, 0), borderType=cv2.BORDER_REPLICATE)
@@ -367,13 +557,16 @@ def _render_coverage(
             cy = (mixed[0] + y0)[:, None] + _EDGE_SAMPLES[None, :, 1]
             cx = (mixed[1] + x0)[:, None] + _EDGE_SAMPLES[None, :, 0]
         else:
+            # bilinear between the pixel's corners, g00 + tx·Δx + ty·Δy + tx·ty·Δxy: one
+            # (2M, 4) × (4, 233) product (einsum, not BLAS: OpenBLAS's threads would spin
+            # on the other core after this small product, costing more than it saves)
             i, j = mixed
-            tx = (_EDGE_SAMPLES[:, 0] + 0.5)[None, :, None]
-            ty = (_EDGE_SAMPLES[:, 1] + 0.5)[None, :, None]
-            g00, g01 = field[i, j][:, None], field[i, j + 1][:, None]
-            g10, g11 = field[i + 1, j][:, None], field[i + 1, j + 1][:, None]
-            pts = (1 - ty) * ((1 - tx) * g00 + tx * g01) + ty * ((1 - tx) * g10 + tx * g11)
-            cx, cy = pts[..., 0], pts[..., 1]
+            g00, g01 = field[i, j], field[i, j + 1]
+            g10, g11 = field[i + 1, j], field[i + 1, j + 1]
+            coef = np.stack([g00, g01 - g00, g10 - g00, g11 - g01 - g10 + g00], axis=1)
+            pts = np.einsum("mk,kn->mn", np.ascontiguousarray(coef.transpose(2, 0, 1))
+                            .reshape(-1, 4), _EDGE_BASIS)
+            cx, cy = pts[: i.size], pts[i.size:]
         out[mixed] = _reflectance(*args, cx, cy, None).mean(axis=1)
     return out
 
@@ -415,6 +608,7 @@ def render_marks(
     supersample: int = 4,
     seed: int | np.random.Generator | None = None,
     electrons_per_dn: float = 40.0,
+    lens_cache: bool = True,
 ) -> Rendered:
     """Render marks on white paper with exact truth.
 
@@ -451,6 +645,10 @@ def render_marks(
         Noise seed.
     electrons_per_dn : float
         Conversion gain for the shot noise.
+    lens_cache : bool
+        Take the undistorted pixel corners of a :class:`calib.lens.Lens` from
+        :data:`LENS_FIELD_CACHE` (computed once per lens, see :class:`LensFieldCache`);
+        False undistorts them for every mark (the same image to rounding, slower).
 
     Returns
     -------
@@ -504,6 +702,14 @@ def render_marks(
     else:
         distort, undistort = np.copy, None
         cam_out, dist_out = cam, dist
+    corner_field: Callable[[int, int, int, int], FloatArray] | None = None
+    lattice = None
+    if undistort is not None:
+        if lens_cache and LensFieldCache.cacheable(lens):
+            corner_field = partial(LENS_FIELD_CACHE.field, lens)
+            lattice = partial(LENS_FIELD_CACHE.lattice, lens)
+        else:
+            corner_field = partial(_corner_field, undistort)
 
     refl = np.ones((h, w), dtype=np.float32)
     truths: list[MarkTruth] = []
@@ -539,7 +745,7 @@ def render_marks(
         y1 = min(int(math.ceil(outline[:, 1].max())) + 2, h)
         if x1 <= x0 or y1 <= y0:
             continue  # entirely outside the frame
-        cov = _render_coverage(hmat, bits, s, (x0, y0, x1, y1), ss, undistort)
+        cov = _render_coverage(hmat, bits, s, (x0, y0, x1, y1), ss, corner_field, lattice)
         np.minimum(refl[y0:y1, x0:x1], cov, out=refl[y0:y1, x0:x1])
         dirty.append((x0, y0, x1, y1))
 
