@@ -3,10 +3,13 @@
 Rendered whole-field sessions (configs/sim.toml without pattern.x/y: the 7×7 grid
 over ~0.9 of the image, the θ points; time_scale small) through a board-camera lens
 (k1 = -0.08, k2 = 0.02, p1 = 4e-4, p2 = -3e-4 at the nominal focal length, 24 px at
-the corners), one per seed. Each recording is solved twice from the same frames:
-"once" fits the straight-edge centres (what the session did before), "iterated"
-re-measures every frame through the fitted lens and refits until the centres stop
-moving (what ``calib session`` and ``calib recalibrate`` do now). Against the hidden
+the corners), one per seed (camera noise and stage repeatability seeded). Each
+recording is solved three times from the same frames: "once" fits the straight-edge
+centres (what the session did before), "iterated" re-measures every frame through the
+fitted lens and refits until the centres stop moving, "iterated + shape" then refines
+the lens fit jointly with the re-measured corners of the marks
+(:func:`calib.fit.shape.refine_with_shape`): what ``calib session`` and ``calib
+recalibrate`` do now. Against the hidden
 truth: the map error over the whole image (17×13 grid), the worst field corner in units
 of the fit's own predicted 1σ there, and the parameter errors in σ (x, y, θ, λ of the
 plane map; k1, k2, p1, p2 of the lens). And the time the iteration adds to a solve
@@ -33,6 +36,8 @@ from calib.session import run_session
 from calib.solve import solve, solve_settings
 
 ROOT = Path(__file__).resolve().parent.parent
+#: (column, re-measure through the lens, shape term)
+VARIANTS = (("once", False, False), ("iterated", True, False), ("iterated+shape", True, True))
 LENS = {"k1": -0.08, "k2": 0.02, "p1": 4e-4, "p2": -3e-4}
 
 
@@ -64,6 +69,7 @@ def config(seed: int, frames: int, repeatability: float | None = None) -> str:
     for line in ("x = [102.0, 110.8]\n", "y = [101.6, 108.2]\n", "nx = 5\n", "ny = 5\n"):
         text = text.replace(line, "", 1)
     edits = {("sim", "time_scale"): "0.01", ("sim", "seed"): str(seed),
+             ("sim.faults", "seed"): str(seed),
              ("pattern", "frames_per_point"): str(frames)}
     if repeatability is not None:
         edits[("sim.faults", "repeatability_mm")] = repr(repeatability)
@@ -102,32 +108,30 @@ def run(seed: int, frames: int, tmp: Path, repeatability: float | None = None
             "truth_lens": truth_lens(cfg)}
     size = (cfg.sim.width, cfg.sim.height)
     out = {}
-    t0 = time.perf_counter()
-    once = solve(obs, sset, skipped=skipped, image_size=size, meta=meta)
-    t_once = time.perf_counter() - t0
-    obs, skipped = observations_from_records(records)
-    t0 = time.perf_counter()
-    build = {}
+    for name, iterate, shape in VARIANTS:
+        obs, skipped = observations_from_records(records)
+        build: dict = {}
 
-    def remeasure(lens):
-        if "r" not in build:
-            tb = time.perf_counter()
-            build["r"] = LensRemeasure(folder, records, dset)
-            build["t"] = time.perf_counter() - tb
-        return build["r"](lens)
+        def remeasure(lens, build=build):
+            if "r" not in build:
+                tb = time.perf_counter()
+                build["r"] = LensRemeasure(folder, records, dset)
+                build["t"] = time.perf_counter() - tb
+            return build["r"](lens)
 
-    it = solve(obs, sset, skipped=skipped, image_size=size, meta=meta, remeasure=remeasure)
-    t_it = time.perf_counter() - t0
-    for name, sol, t in (("once", once, t_once), ("iterated", it, t_it)):
+        t0 = time.perf_counter()
+        sol = solve(obs, sset, skipped=skipped, image_size=size, meta=meta,
+                    remeasure=remeasure if iterate else None, shape=shape)
+        t = time.perf_counter() - t0
         tr = sol.data["truth"]
         ratio = max(e / s for e, s in zip(tr["corner_error_um"], tr["corner_sigma_um"],
                                           strict=True))
         out[name] = {"model": sol.data["model"], "rms": tr["map_error_um"]["rms"],
                      "max": tr["map_error_um"]["max"], "corner_ratio": ratio,
+                     "corner_sigma": max(tr["corner_sigma_um"]),
                      "z": z_scores(sol, truth_lens(cfg)), "time": t,
-                     "lens": sol.data["lens"]}
-    out["iterated"]["build"] = build.get("t", 0.0)
-    out["iterated"]["n_frames"] = len(build["r"].frames) if "r" in build else 0
+                     "lens": sol.data["lens"], "build": build.get("t", 0.0),
+                     "n_frames": len(build["r"].frames) if "r" in build else 0}
     return out
 
 
@@ -143,13 +147,12 @@ def main() -> None:
         for seed in range(args.seeds):
             rows.append(run(seed, args.frames, Path(tmp), args.repeatability))
             r = rows[-1]
-            rem = r["iterated"]["lens"]["remeasure"] if r["iterated"]["lens"] else {}
-            print(f"seed {seed}: map rms/max µm once {r['once']['rms']:.3f}/{r['once']['max']:.3f}"
-                  f"  iterated {r['iterated']['rms']:.3f}/{r['iterated']['max']:.3f};"
-                  f" corner err/σ {r['once']['corner_ratio']:.2f} -> "
-                  f"{r['iterated']['corner_ratio']:.2f}; rounds {rem.get('iterations')}, "
-                  f"shift px {[f'{v:.1e}' for v in rem.get('centre_shift_rms_px', [])]}",
-                  flush=True)
+            rem = (r["iterated"]["lens"] or {}).get("remeasure") or {}
+            print(f"seed {seed}: " + "; ".join(
+                f"{n} {r[n]['model']} map rms/max {r[n]['rms']:.3f}/{r[n]['max']:.3f} µm, "
+                f"corner err/σ {r[n]['corner_ratio']:.2f}" for n, _, _ in VARIANTS)
+                + f"; rounds {rem.get('iterations')}, shift px RMS "
+                f"{[f'{v:.1e}' for v in rem.get('centre_shift_rms_px', [])]}", flush=True)
     keys = ["x", "y", "theta_deg", "scale", *COEFFS]
     rep = "configs/sim.toml's" if args.repeatability is None else f"{args.repeatability:g} mm"
     print(f"\n{args.seeds} seeds, whole-field 7×7 + θ points, {args.frames} frames/point, "
@@ -159,25 +162,28 @@ def main() -> None:
     def med(vals: list[float]) -> str:
         return f"{statistics.median(vals):.3f} ({min(vals):.3f}..{max(vals):.3f})"
 
-    print(f"{'':28s} {'once (straight edges)':>28s} {'iterated (calib)':>28s}")
+    names = [n for n, _, _ in VARIANTS]
+    heads = {"once": "once (straight edges)", "iterated": "iterated, centres",
+             "iterated+shape": "iterated + shape (calib)"}
+    print(f"{'':28s} " + " ".join(f"{heads[n]:>30s}" for n in names))
     for label, get in (("map error rms, µm", lambda r: r["rms"]),
                        ("map error max, µm", lambda r: r["max"]),
+                       ("predicted 1σ at corners, µm", lambda r: r["corner_sigma"]),
                        ("worst corner err / own 1σ", lambda r: r["corner_ratio"]),
                        ("solve time, s", lambda r: r["time"])):
-        print(f"{label:28s} {med([get(r['once']) for r in rows]):>28s} "
-              f"{med([get(r['iterated']) for r in rows]):>28s}")
+        print(f"{label:28s} " + " ".join(f"{med([get(r[n]) for r in rows]):>30s}"
+                                          for n in names))
     for k in keys:
-        a = [r["once"]["z"].get(k) for r in rows]
-        b = [r["iterated"]["z"].get(k) for r in rows]
-        fa = " ".join(f"{v:+.1f}" if v is not None else "  - " for v in a)
-        fb = " ".join(f"{v:+.1f}" if v is not None else "  - " for v in b)
-        print(f"{'z ' + k + ' per seed':28s} {fa:>28s} {fb:>28s}")
-    extra = [r["iterated"]["time"] - r["once"]["time"] for r in rows]
+        cells = []
+        for n in names:
+            vals = [r[n]["z"].get(k) for r in rows]
+            cells.append(" ".join(f"{v:+.1f}" if v is not None else "  - " for v in vals))
+        print(f"{'z ' + k + ' per seed':28s} " + " ".join(f"{c:>30s}" for c in cells))
+    extra = [r["iterated+shape"]["time"] - r["once"]["time"] for r in rows]
     build = [r["iterated"]["build"] for r in rows]
     n = [r["iterated"]["n_frames"] for r in rows]
-    print(f"\niteration cost: +{med(extra)} s per solve, of which reading the windows "
-          f"{med(build)} s ({statistics.median(n):.0f} frames)")
-
+    print(f"\niteration cost: +{med(extra)} s per solve (iterated + shape against once), of "
+          f"which reading the windows {med(build)} s ({statistics.median(n):.0f} frames)")
 
 if __name__ == "__main__":
     main()

@@ -173,6 +173,17 @@ def _num(v: float) -> float | None:
     return float(v) if v is not None and math.isfinite(v) else None
 
 
+def _finite_tree(v: Any) -> Any:
+    """``v`` (dicts, lists, numbers) with every non-finite float None (JSON has none)."""
+    if isinstance(v, dict):
+        return {k: _finite_tree(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_finite_tree(x) for x in v]
+    if isinstance(v, float | np.floating):
+        return _num(float(v))
+    return v
+
+
 def solve(
     obs: Sequence[Observation],
     settings: SolveSettings,
@@ -182,6 +193,7 @@ def solve(
     meta: dict[str, Any] | None = None,
     remeasure: Remeasure | None = None,
     no_remeasure: str | None = None,
+    shape: bool = True,
 ) -> Solution:
     """Fit the calibration from observations and assemble calibration.json.
 
@@ -206,6 +218,10 @@ def solve(
     no_remeasure : str, optional
         Why no ``remeasure`` could be given (e.g. ``camera.intrinsics`` is set): a
         warning when a lens model is chosen.
+    shape : bool
+        After a re-measurement, refine the lens fit jointly with the marks' corners
+        (:func:`calib.fit.shape.refine_with_shape`, one mark template: the fit's points
+        are all at θ = 0); the lens block records it (``shape``). False: centres only.
 
     Raises
     ------
@@ -231,6 +247,8 @@ def solve(
     used, pix, tgt, model, result, comparison = (rnd.used, rnd.pix, rnd.tgt, rnd.model,
                                                   rnd.result, rnd.comparison)
     warnings += rnd.warnings
+    if iteration is not None and iteration.kept and shape:
+        result = _with_shape(result, [obs[i] for i in used], warnings)
     tgroup, frame = rnd.tgroup, _mount.target_frame(settings.mode)
     circle, rc = _rotation_centre(obs, tgroup, result, settings, warnings)
     scale_check = _scale_check(obs, used, result, settings, warnings)
@@ -249,10 +267,24 @@ def solve(
     data["misfit"] = misfit
     if data["lens"] is not None and iteration is not None:
         data["lens"]["remeasure"] = iteration.to_dict()
+        data["lens"]["shape"] = _finite_tree(getattr(result, "shape", None))
     truth = meta.get("truth_transform")
     if truth is not None:
         data["truth"] = compare_to_truth(result, truth, image_size, lens=meta.get("truth_lens"))
     return Solution(data, result, comparison, circle, warnings, failed, obs, iteration)
+
+
+def _with_shape(result: Any, used: Sequence[Observation], warnings: list[str]) -> Any:
+    """``result`` refined with the re-measured corners of its points (the shape term)."""
+    from calib.fit import refine_with_shape
+
+    corners = np.full((len(used), 4, 2), np.nan)
+    for k, o in enumerate(used):
+        if o.corners is not None:
+            corners[k] = o.corners
+    new = refine_with_shape(result, corners)
+    warnings += [w for w in new.warnings if w not in result.warnings]
+    return new
 
 
 @dataclass

@@ -43,6 +43,16 @@ def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: 
         disp = lens.get("displacement_px")
         console.print(f"lens (OpenCV, f {lens['fx']:g} px, c ({lens['cx']:g}, {lens['cy']:g})): "
                       f"{co}" + (f"; up to {disp:.1f} px in the image" if disp else ""))
+        rem = lens.get("remeasure")
+        if rem and rem.get("remeasured"):
+            sh = [v for v in rem.get("centre_shift_rms_px", []) if v is not None]
+            moved = f"; centres moved {sh[0]:.3g} px RMS, last {sh[-1]:.1g} px" if sh else ""
+            shape = lens.get("shape")
+            corners = (f"; refined with the corners of {shape['n_corner_points']} marks"
+                       if shape else "")
+            console.print(f"  marks re-measured through the fitted lens: {rem['kept']} "
+                          f"round(s){'' if rem['converged'] else ' (not converged)'}{moved}"
+                          f"{corners}")
     res = d["residuals"]
     loo = res["loo_rms_mm"]
     console.print(f"residuals: rms {res['rms_mm'] * 1000:.2f} µm, max {res['max_mm'] * 1000:.2f} "

@@ -69,14 +69,17 @@ def session(tmp_path_factory: pytest.TempPathFactory):
     return cfg_path, run_session(cfg_path, out=tmp / "s", quiet=True)
 
 
-def _solve_once(cfg_path: Path, folder: Path):
+def _solve_once(cfg_path: Path, folder: Path, **kw):
     """The same recording solved without re-measurement (what the session did before)."""
     cfg = load_config(cfg_path)
     records = list(Recording.open(folder, lock=False).records.values())
     obs, skipped = observations_from_records(records)
     meta = {**cell_meta(cfg), "truth_transform": truth_transform(cfg),
             "truth_lens": truth_lens(cfg)}
-    return solve(obs, solve_settings(cfg), skipped=skipped, image_size=(1280, 1024), meta=meta)
+    if kw.get("remeasure") is True:
+        kw["remeasure"] = LensRemeasure(folder, records, detect_settings(cfg))
+    return solve(obs, solve_settings(cfg), skipped=skipped, image_size=(1280, 1024), meta=meta,
+                 **kw)
 
 
 def _corner_ratio(data: dict) -> float:
@@ -115,8 +118,30 @@ def test_the_iterated_session_is_right_at_the_field_corners_within_its_own_sigma
     # once, on the straight-edge centres, the same frames are ~5σ off at the corners
     once = _solve_once(cfg_path, res.folder)
     assert once.iteration is None and "remeasure" not in once.data["lens"]
+    assert "shape" not in once.data["lens"] and once.result.shape is None
     assert _corner_ratio(once.data) > 3.0
     assert once.data["truth"]["map_error_um"]["rms"] > 5 * data["truth"]["map_error_um"]["rms"]
+
+
+def test_the_converged_fit_is_refined_with_the_marks_corners_and_stays_honest(
+        session) -> None:
+    cfg_path, res = session
+    data = res.solution.data
+    shape = data["lens"]["shape"]
+    n_used = sum(p["used"] for p in data["points"])
+    assert shape["n_corner_points"] == shape["n_points"] == n_used
+    assert shape["corner_outliers"] == [] and shape["n_groups"] == 1
+    assert shape["corner_sigma_px"] < 0.05  # a detector's corner noise: the template fits
+    assert res.solution.result.shape is not None
+    assert not any("shape term" in w for w in data["warnings"])
+    # against the centres-only fit of the same re-measured frames
+    centres = _solve_once(cfg_path, res.folder, remeasure=True, shape=False)
+    assert centres.data["lens"]["shape"] is None and centres.data["lens"]["remeasure"]["kept"]
+    a, b = data["truth"], centres.data["truth"]
+    assert a["map_error_um"]["rms"] <= 1.05 * b["map_error_um"]["rms"], (a["map_error_um"],
+                                                                         b["map_error_um"])
+    assert max(a["corner_sigma_um"]) < max(b["corner_sigma_um"])  # the corners add information
+    assert _corner_ratio(data) < 2.0  # and the tighter 1σ is still honest
 
 
 def test_recalibrating_the_folder_gives_the_session_result(session) -> None:
