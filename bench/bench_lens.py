@@ -26,9 +26,10 @@ cell's. Then, on the same detections:
 Columns: the map error of ``pixel_to_stage`` over the whole image (a 33×27 grid
 to the image edges) against the true map, RMS and max in µm, medians over the
 seeds; ``ratio`` = ours / reference (RMS), median over the seeds (``c.ratio``: the
-same for ``centres``). Then the fit time of the lens model for 100 points (median of
-30), of the shape term, and of the whole comparison, and the session time with
-the denser pattern (``bench/bench_session.py`` measures the session itself).
+same for ``centres``); ``pp``: in how many seeds the shape term fitted the principal
+point (it does when the corners determine it). Then the fit time of the lens model
+for 100 points (median of 30), of the shape term, and of the whole comparison, and
+the session time with the denser pattern (``bench/bench_session.py`` measures the session itself).
 """
 
 from __future__ import annotations
@@ -164,6 +165,7 @@ def measure(case: Case, seed: int, n: int) -> dict[str, object]:
         "ours": err(shaped.predict(whole)), "centres": err(res.predict(whole)),
         "model": ours.recommended, "shape_s": t_shape if shaped.shape else None,
         "corner_px": shaped.shape["corner_sigma_px"] if shaped.shape else None,
+        "pp_fitted": bool(shaped.shape and shaped.shape["principal_point_fitted"]),
         "ref": err(ref.predict(case.lens.undistort(whole))),
         "today": err(t_res.predict(whole)), "today_model": today.recommended,
         "compare_s": t_cmp, "rejected": int(res.n_rejected), "iterations": iterations,
@@ -221,7 +223,7 @@ def main() -> int:
     print("map error of pixel_to_stage over the whole image against the truth, µm")
     head = (f"{'lens':<22}{'mir':>4}{'dist px':>8} | {'ours rms':>9}{'max':>7} {'model':<16}"
             f"| {'centres':>8}{'max':>7} | {'ref rms':>8}{'max':>7} | {'ratio':>5} "
-            f"{'c.ratio':>7} | {'today rms':>9}{'max':>7} {'model':<11}")
+            f"{'c.ratio':>7} {'pp':>4} | {'today rms':>9}{'max':>7} {'model':<11}")
     print(head)
     print("-" * len(head))
     shape_t: list[float] = []
@@ -244,7 +246,8 @@ def main() -> int:
               f"{case.lens.displacement_px(SIZE):>8.1f} | {med('ours', 0):>9.3f}"
               f"{med('ours', 1):>7.2f} {models[0]:<12}{models[1]:>2}/{seeds} "
               f"| {med('centres', 0):>8.3f}{med('centres', 1):>7.2f} "
-              f"| {med('ref', 0):>8.3f}{med('ref', 1):>7.2f} | {ratio:>5.2f} {cratio:>7.2f} | "
+              f"| {med('ref', 0):>8.3f}{med('ref', 1):>7.2f} | {ratio:>5.2f} {cratio:>7.2f} "
+              f"{sum(bool(r['pp_fitted']) for r in rows):>2}/{seeds} | "
               f"{med('today', 0):>9.2f}{med('today', 1):>7.1f} {tmodels[0]:<11}"
               f"  [{min(ours_rms):.3f}-{max(ours_rms):.3f}]")
     t_sim, t_proj, t_sh_sim, t_sh_proj, t_cmp = fit_timing()

@@ -26,6 +26,8 @@ SIZE = (1280, 1024)
 SCALE = 0.01  # mm/px
 # the issue's lens at the nominal focal length (the fitted coefficients' convention)
 LENS = Lens.nominal(SIZE, k1=-0.09, k2=0.025, p1=4e-4, p2=-3e-4)
+# its principal point 15 px off the image centre, where the lens models fix it
+LENS_PP = Lens.nominal(SIZE, k1=-0.09, k2=0.025, p1=4e-4, p2=-3e-4, cx=650.5, cy=500.5)
 STAGE = 0.001  # mm, 1σ per axis
 CORNER = 0.015  # px, 1σ per axis
 
@@ -127,12 +129,40 @@ def test_map_error_within_1_3x_of_the_true_lens_reference(base, tilt, mirrored, 
     assert joint < 0.8 * centres  # the corners are what buys it
 
 
+def test_the_principal_point_is_fitted_with_the_corners():
+    cell = Cell(lens=LENS_PP)
+    r = _ratios(cell, "similarity", range(6), "similarity")
+    joint, centres = np.median(r, axis=0)
+    assert joint <= 1.3 and centres > 1.8, (joint, centres)
+    c, xy, q = cell.sample(np.random.default_rng(21))
+    j = refine_with_shape(fit(c, xy, lens_model(SIZE, base="similarity")), q)
+    sh = j.shape
+    assert sh["principal_point_fitted"] and sh["principal_point_note"] is None
+    z = (np.array(sh["principal_point"]) - (650.5, 500.5)) / sh["principal_point_sigma"]
+    assert np.all(np.abs(z) < 4) and max(sh["principal_point_sigma"]) < 3.0
+    lens, _ = lens_parts(j)
+    assert (lens.cx, lens.cy) == tuple(sh["principal_point"])
+
+
+def test_a_weak_lens_keeps_the_principal_point_fixed():
+    cell = Cell(lens=Lens.nominal(SIZE, k1=-0.004))
+    c, xy, q = cell.sample(np.random.default_rng(4))
+    r = fit(c, xy, lens_model(SIZE, base="similarity"))
+    j = refine_with_shape(r, q)
+    sh = j.shape
+    assert not sh["principal_point_fitted"] and sh["principal_point_sigma"] is None
+    assert "principal point not determined well enough" in sh["principal_point_note"]
+    assert sh["principal_point"] == [639.5, 511.5] and j._model == r._model
+    assert cell.map_error_um(j.predict) < 1.3 * cell.reference(c, xy, "similarity")
+
+
 def test_the_result_is_a_lens_result_of_the_same_model():
     cell = Cell()
     c, xy, q = cell.sample(np.random.default_rng(3))
     r = fit(c, xy, lens_model(SIZE, base="similarity"), source="pixel", target="stage")
     j = refine_with_shape(r, q)
-    assert j is not r and j.model == r.model and j._model == r._model
+    assert j is not r and j.model == r.model and type(j._model) is type(r._model)
+    assert j._model.principal_point == tuple(j.shape["principal_point"])
     assert j.source == "pixel" and j.target == "stage"
     assert np.array_equal(j.inliers, r.inliers)
     np.testing.assert_allclose(j.residuals, xy - j.predict(c))
@@ -152,15 +182,19 @@ def test_the_result_is_a_lens_result_of_the_same_model():
 
 
 # ----------------------------------------------------------------------------- honest 1σ
-@pytest.mark.parametrize("base,tilt", [("similarity", False), ("projective", True)])
-def test_sigma_is_honest_over_seeds(base, tilt):
-    cell = Cell(tilt=tilt)
+@pytest.mark.parametrize("base,tilt,lens", [("similarity", False, LENS),
+                                            ("projective", True, LENS),
+                                            ("similarity", False, LENS_PP)])
+def test_sigma_is_honest_over_seeds(base, tilt, lens):
+    cell = Cell(tilt=tilt, lens=lens)
     z_coef, z_map = [], []
     probe = np.array([[0.0, 0.0], [1279.0, 1023.0], [640.0, 100.0], [300.0, 800.0]])
-    for seed in range(60):
+    for seed in range(100):
         c, xy, q = cell.sample(np.random.default_rng(1000 + seed))
         j = refine_with_shape(fit(c, xy, lens_model(SIZE, base=base)), q)
-        z_coef += [(j.params[k] - getattr(LENS, k)) / j.sigma[k] for k in COEFFS]
+        # p1, p2 are those of the fitted principal point (they absorb its shift): the
+        # radial terms are comparable with the truth's, and the map is
+        z_coef += [(j.params[k] - getattr(lens, k)) / j.sigma[k] for k in ("k1", "k2")]
         err = np.hypot(*(j.predict(probe) - cell.truth(probe)).T)
         z_map += list(err / j.predict_sigma(probe))  # radial: E[z²] = 1
     rms_c = float(np.sqrt(np.mean(np.square(z_coef))))

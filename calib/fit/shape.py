@@ -29,6 +29,14 @@ rounds) and returns a new :class:`FitResult` of the same model whose parameters 
 covariance are the joint ones (the covariance block of the model's parameters, M
 marginalised). Assumptions: a flat, rigid mark whose corners the detector measures
 without bias, and one orientation per group.
+
+The principal point, which the lens models fix (at the image centre) because the
+centres alone cannot separate it from the decentring terms, is fitted too when the
+corners determine it (1σ ≤ :data:`PP_MAX_SIGMA_PX`, a shift ≤ :data:`PP_MAX_SHIFT`
+of the half diagonal; on the benchmark's recordings 1σ ≈ 2 px): the returned model
+then has it as its ``principal_point``, and the covariance carries its uncertainty
+(folded into the parameters it is, to first order, a combination of). Otherwise it
+stays fixed, and ``shape["principal_point_note"]`` says why.
 """
 
 from __future__ import annotations
@@ -41,14 +49,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calib.errors import CalibError, InvalidInputError
-from calib.fit.model import Solution
+from calib.fit.model import Solution, apply_matrix
 from calib.fit.result import FitResult, build_result
-from calib.lens import LensError
+from calib.lens import Lens, LensError
 
 FloatArray = NDArray[np.float64]
 
 __all__ = ["refine_with_shape", "TEMPLATE", "MIN_CORNER_POINTS", "CORNER_SIGMA_WARN_PX",
-           "CORNER_OUTLIER_SIGMA"]
+           "CORNER_OUTLIER_SIGMA", "PP_MAX_SIGMA_PX", "PP_MAX_SHIFT"]
 
 #: The mark's corners in its own unit frame, in the detector's order (top-left,
 #: top-right, bottom-right, bottom-left); centred, so ``TEMPLATEᵀ TEMPLATE = I``.
@@ -61,6 +69,10 @@ CORNER_SIGMA_WARN_PX = 0.1
 #: A point whose corner residuals' RMS exceeds this many σ_corner contributes its
 #: centre only (a misdetected or partly occluded mark).
 CORNER_OUTLIER_SIGMA = 5.0
+#: The principal point is fitted with the corners when its 1σ is at most this (px)...
+PP_MAX_SIGMA_PX = 5.0
+#: ...and it moves by at most this fraction of the half diagonal; else it stays fixed.
+PP_MAX_SHIFT = 0.1
 _ROUNDS = 3
 
 
@@ -108,15 +120,26 @@ def _unchanged(result: FitResult, why: str) -> FitResult:
 
 
 class _Problem:
-    """The joint least-squares problem (whitened residuals and their Jacobian)."""
+    """The joint least-squares problem (whitened residuals and their Jacobian).
+
+    Unknowns ``x = [p (k), M of each group (4G), principal point (2, if free)]``. The
+    centres and the corners are mapped in one pass (one undistortion per evaluation,
+    reused by the Jacobian at the same ``x``).
+    """
 
     def __init__(self, model: Any, src: FloatArray, dst: FloatArray, sw: FloatArray,
-                 q: FloatArray, g: NDArray[np.intp], n_groups: int) -> None:
-        self.model, self.src, self.dst, self.sw = model, src, dst, sw
-        self.q, self.g, self.ng = q, g, n_groups
+                 q: FloatArray, g: NDArray[np.intp], n_groups: int, free_pp: bool) -> None:
+        from calib.fit.models.lens import COEFFS
+
+        self.model, self.dst, self.sw = model, dst, sw
+        self.g, self.ng, self.free_pp = g, n_groups, free_pp
         self.k = model.k
-        self.nc = q.shape[0]
-        self.qf = q.reshape(-1, 2)
+        self.n, self.nc = src.shape[0], q.shape[0]
+        self.nx = self.k + 4 * n_groups + (2 if free_pp else 0)
+        self.pts = np.concatenate([src, q.reshape(-1, 2)])
+        self.params = COEFFS + (("cx", "cy") if free_pp else ())
+        nominal = model.nominal
+        self.f, self.pp0 = nominal.fx, (nominal.cx, nominal.cy)
         self.use = np.ones(self.nc, dtype=bool)  # corners not dropped as outliers
         self.inv_s = 1.0  # 1 / σ_stage
         self.inv_c = 1.0  # 1 / σ_corner (target units)
@@ -126,59 +149,93 @@ class _Problem:
             for b in range(2):
                 jm[np.arange(self.nc), :, a, 4 * g + 2 * a + b] = TEMPLATE[:, b]
         self.jm = jm
+        self._key: bytes | None = None
+        self._ideal = np.zeros(0)
 
-    def split(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
-        return x[:self.k], x[self.k:].reshape(self.ng, 2, 2)
+    def split(self, x: FloatArray) -> tuple[FloatArray, FloatArray, tuple[float, float]]:
+        """(model parameters, M (G, 2, 2), principal point)."""
+        k, km = self.k, self.k + 4 * self.ng
+        pp = (float(x[km]), float(x[km + 1])) if self.free_pp else self.pp0
+        return x[:k], x[k:km].reshape(self.ng, 2, 2), pp
+
+    def lens(self, x: FloatArray) -> Lens:
+        from calib.fit.models.lens import COEFFS
+
+        p, _, (cx, cy) = self.split(x)
+        return Lens(fx=self.f, fy=self.f, cx=cx, cy=cy,
+                    **dict(zip(COEFFS, map(float, p[self.model.kb:]), strict=True)))
+
+    def ideal(self, x: FloatArray) -> FloatArray:
+        key = x.tobytes()
+        if key != self._key:
+            self._ideal = self.lens(x).undistort(self.pts)
+            self._key = key
+        return self._ideal
+
+    def mapped(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Centres (n, 2) and corners (nc, 4, 2) mapped to the target."""
+        out = apply_matrix(self.model.plane_matrix(x[:self.k]), self.ideal(x))
+        return out[:self.n], out[self.n:].reshape(self.nc, 4, 2)
 
     def parts(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Unwhitened residuals: centres (n, 2) and centred corners (nc, 4, 2)."""
-        p, m = self.split(x)
-        rc = (self.model.predict(p, self.src) - self.dst) * self.sw[:, None]
-        xq = self.model.predict(p, self.qf).reshape(self.nc, 4, 2)
-        rk = xq - xq.mean(axis=1, keepdims=True) - np.einsum("kb,iab->ika", TEMPLATE,
-                                                            m[self.g])
+        _, m, _ = self.split(x)
+        xc, xq = self.mapped(x)
+        rc = (xc - self.dst) * self.sw[:, None]
+        rk = xq - xq.mean(axis=1, keepdims=True) - np.einsum("kb,iab->ika", TEMPLATE, m[self.g])
         return rc, rk * self.use[:, None, None]
 
     def residuals(self, x: FloatArray) -> FloatArray:
         rc, rk = self.parts(x)
         return np.concatenate([(rc * self.inv_s).ravel(), (rk * self.inv_c).ravel()])
 
+    def model_jacobian(self, x: FloatArray) -> FloatArray:
+        """∂(mapped point)/∂(p, principal point) at every point, (n + 4nc, 2, k [+2])."""
+        ideal = self.ideal(x)
+        _, jd, jq = self.lens(x).distort_jacobian(ideal, self.params)
+        d_ideal = -np.einsum("nij,njk->nik", np.linalg.inv(jd), jq)
+        jb, jx = self.model._plane_jac(x[:self.k], ideal)
+        return np.concatenate([jb, np.einsum("nij,njk->nik", jx, d_ideal)], axis=2)
+
     def jacobian(self, x: FloatArray) -> FloatArray:
-        p, _ = self.split(x)
-        jc = self.model.jacobian(p, self.src) * (self.sw * self.inv_s)[:, None, None]
-        jq = self.model.jacobian(p, self.qf).reshape(self.nc, 4, 2, self.k)
+        jall = self.model_jacobian(x)
+        kk = jall.shape[2]
+        jc = jall[:self.n] * (self.sw * self.inv_s)[:, None, None]
+        jq = jall[self.n:].reshape(self.nc, 4, 2, kk)
         jq = jq - jq.mean(axis=1, keepdims=True)
-        jk = np.concatenate([jq, -self.jm], axis=3) * (self.use * self.inv_c)[:, None, None,
-                                                                               None]
-        top = np.concatenate([jc, np.zeros(jc.shape[:2] + (4 * self.ng,))], axis=2)
-        return np.concatenate([top.reshape(-1, self.k + 4 * self.ng),
-                               jk.reshape(-1, self.k + 4 * self.ng)], axis=0)
+        k = self.k
+        # columns in the order of x: p, M, principal point
+        jk = np.concatenate([jq[..., :k], -self.jm, jq[..., k:]], axis=3)
+        jk = jk * (self.use * self.inv_c)[:, None, None, None]
+        top = np.concatenate([jc[..., :k], np.zeros((self.n, 2, 4 * self.ng)), jc[..., k:]],
+                             axis=2)
+        return np.concatenate([top.reshape(-1, self.nx), jk.reshape(-1, self.nx)], axis=0)
 
     def solve(self, x0: FloatArray) -> tuple[FloatArray, int]:
         from scipy.optimize import least_squares
 
         bad = 1e3 * (1.0 + float(np.abs(self.dst).max())) * max(self.inv_s, self.inv_c)
-        m = 2 * self.src.shape[0] + 8 * self.nc
+        m = 2 * self.n + 8 * self.nc
 
         def res(x: FloatArray) -> FloatArray:
             try:
                 return self.residuals(x)
-            except LensError:  # a trial step where the lens folds: a large residual
+            except (LensError, InvalidInputError):  # a trial step where the lens folds
                 return np.full(m, bad)
 
         def jac(x: FloatArray) -> FloatArray:
             try:
                 return self.jacobian(x)
-            except LensError:
+            except (LensError, InvalidInputError):
                 return np.zeros((m, x.size))
 
         out = least_squares(res, x0, jac=jac, method="lm", x_scale="jac")
         return out.x, int(out.nfev)
 
 
-def _start_m(prob: _Problem, p: FloatArray) -> FloatArray:
-    """Each group's M by linear least squares from the corners mapped with ``p``."""
-    xq = prob.model.predict(p, prob.qf).reshape(prob.nc, 4, 2)
+def _start_m(prob: _Problem, x: FloatArray) -> FloatArray:
+    """Each group's M by linear least squares from the corners mapped with ``x``."""
+    _, xq = prob.mapped(x)
     xc = xq - xq.mean(axis=1, keepdims=True)
     # Xc_i ≈ TEMPLATE Mᵀ and TEMPLATEᵀ TEMPLATE = I: Mᵀ = TEMPLATEᵀ mean_i Xc_i
     per = np.einsum("kb,ika->iab", TEMPLATE, xc)  # (nc, 2, 2) = (TEMPLATEᵀ Xc_i)ᵀ
@@ -195,6 +252,63 @@ def _leverage_split(j: FloatArray, n_centre_rows: int) -> tuple[float, float, Fl
     inv = safe_inv_psd(j.T @ j)
     h = np.einsum("ij,jk,ik->i", j, inv, j)
     return float(h[:n_centre_rows].sum()), float(h[n_centre_rows:].sum()), inv
+
+
+def _fit_rounds(prob: _Problem, x: FloatArray, s_stage: float, s_corner: float,
+                tiny: float) -> tuple[FloatArray, float, float, FloatArray, int, int]:
+    """Solve, re-estimate σ_stage and σ_corner, drop outlying corners; a few rounds.
+
+    Returns (x, σ_stage, σ_corner, (JᵀJ)⁻¹ at the final σ, rounds, function evaluations).
+    """
+    n_c = 2 * prob.n
+    nfev = rounds = 0
+    for rounds in range(1, _ROUNDS + 2):
+        prob.inv_s, prob.inv_c = 1.0 / s_stage, 1.0 / s_corner
+        x, nf = prob.solve(x)
+        nfev += nf
+        rc, rk = prob.parts(x)
+        h_c, h_k, _ = _leverage_split(prob.jacobian(x), n_c)
+        dof_c = max(n_c - h_c, 1.0)
+        dof_k = max(6 * int(prob.use.sum()) - h_k, 1.0)
+        new_s = max(math.sqrt(float(np.sum(rc**2)) / dof_c), tiny)
+        new_c = max(math.sqrt(float(np.sum(rk**2)) / dof_k), tiny)
+        # corners of a point far off the template: that point gives its centre only
+        per = np.sqrt(np.mean(rk**2, axis=(1, 2)) * 8.0 / 6.0)
+        out = prob.use & (per > CORNER_OUTLIER_SIGMA * new_c)
+        converged = (abs(new_s / s_stage - 1.0) < 0.02 and abs(new_c / s_corner - 1.0) < 0.02
+                     and not out.any())
+        s_stage, s_corner = new_s, new_c
+        if out.any() and prob.use.sum() - out.sum() >= MIN_CORNER_POINTS:
+            prob.use &= ~out
+        elif converged or rounds > _ROUNDS:
+            break
+    prob.inv_s, prob.inv_c = 1.0 / s_stage, 1.0 / s_corner
+    _, _, inv = _leverage_split(prob.jacobian(x), n_c)
+    return x, s_stage, s_corner, inv, rounds, nfev
+
+
+def _pp_covariance(prob: _Problem, x: FloatArray, inv: FloatArray) -> FloatArray:
+    """The model parameters' covariance with the principal point's uncertainty folded in.
+
+    The result maps with the principal point fixed at its fitted value, so its
+    covariance must carry what the principal point's error does to the map. To first
+    order a principal-point shift is a combination ``L`` of the model's own
+    parameters (decentring terms and a translation); ``L`` is the least-squares fit of
+    the principal point's Jacobian columns by the parameters' over the image, and the
+    covariance is that of ``p + L·pp``: ``[I L] Σ [I L]ᵀ``.
+    """
+    k, km = prob.k, prob.k + 4 * prob.ng
+    w, h = prob.model.size
+    u, v = np.meshgrid(np.linspace(0, w - 1, 9), np.linspace(0, h - 1, 9))
+    grid = np.column_stack([u.ravel(), v.ravel()])
+    sub = _Problem(prob.model, grid, np.zeros_like(grid), np.ones(len(grid)),
+                   np.zeros((0, 4, 2)), np.zeros(0, dtype=np.intp), prob.ng, True)
+    jg = sub.model_jacobian(x).reshape(-1, k + 2)
+    lmat, *_ = np.linalg.lstsq(jg[:, :k], jg[:, k:], rcond=None)  # (k, 2)
+    a = np.zeros((k, inv.shape[0]))
+    a[:, :k] = np.eye(k)
+    a[:, km:] = lmat
+    return a @ inv @ a.T
 
 
 def refine_with_shape(result: FitResult, corners: ArrayLike, *,
@@ -220,9 +334,10 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
     Returns
     -------
     FitResult
-        A new result of the same model (same inliers, frame names, loss), with the
-        joint parameters and the covariance of the model's parameters from the joint
-        fit (M marginalised), so ``predict``, ``predict_sigma``, ``lens_parts`` and
+        A new result of the same model (same inliers, frame names, loss; the
+        principal point fitted when the corners determine it), with the joint
+        parameters and the covariance of the model's parameters from the joint fit
+        (M marginalised), so ``predict``, ``predict_sigma``, ``lens_parts`` and
         ``to_dict`` use them; residuals, ``rms`` and ``sigma0`` are those of the
         centres. ``result.shape`` records the shape term (see below); a warning is
         added when the corner scatter is far above a detector's
@@ -238,7 +353,11 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
         target units, unit weight), ``corner_sigma`` (target units) and
         ``corner_sigma_px`` (over the fit's scale), ``mark_matrix`` (each group's M,
         target units per mark side), ``mark_size`` (``√|det M|`` per group),
-        ``iterations`` (reweighting rounds), ``nfev``.
+        ``iterations`` (reweighting rounds), ``nfev``, ``principal_point`` (px, the
+        returned model's), ``principal_point_fitted``, ``principal_point_sigma`` (px,
+        or None when fixed), ``principal_point_note`` (why it stayed fixed, or None).
+        With the principal point fitted, ``p1`` and ``p2`` are the decentring about
+        it (they absorbed its shift before) and their σ include its uncertainty.
 
     Raises
     ------
@@ -265,54 +384,54 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
     src, dst = result._src[idx], result._dst[idx]
     w = result._w
     sw = np.ones(idx.size) if w is None else np.sqrt(np.asarray(w, dtype=float)[idx])
-    prob = _Problem(model, src, dst, sw, q_all[cidx], g.astype(np.intp), labels.size)
-
-    p0 = np.asarray(result._p, dtype=float)
-    try:
-        x = np.concatenate([p0, _start_m(prob, p0).ravel()])
-    except LensError as exc:
-        return _unchanged(result, f"the corners cannot be undistorted with the fitted lens "
-                                  f"({exc})")
-    n_c = 2 * idx.size
     tiny = 1e-12 * (1.0 + float(np.abs(dst).max()))
-    s_stage = max(result.sigma0, tiny) if np.isfinite(result.sigma0) else tiny
-    _, rk0 = prob.parts(x)
-    s_corner = max(math.sqrt(float(np.sum(rk0**2)) / max(6 * prob.nc - 4 * prob.ng, 1)), tiny)
-    nfev = rounds = 0
-    inv = np.full((x.size, x.size), np.nan)
-    for rounds in range(1, _ROUNDS + 2):
-        prob.inv_s, prob.inv_c = 1.0 / s_stage, 1.0 / s_corner
+    s0 = max(result.sigma0, tiny) if np.isfinite(result.sigma0) else tiny
+    p0 = np.asarray(result._p, dtype=float)
+
+    def attempt(free_pp: bool) -> tuple[_Problem, FloatArray, float, float, FloatArray,
+                                        int, int]:
+        prob = _Problem(model, src, dst, sw, q_all[cidx], g.astype(np.intp), labels.size,
+                        free_pp)
+        x = np.concatenate([p0, np.zeros(4 * prob.ng), prob.pp0 if free_pp else []])
+        x[prob.k:prob.k + 4 * prob.ng] = _start_m(prob, x).ravel()
+        _, rk0 = prob.parts(x)
+        s_c = max(math.sqrt(float(np.sum(rk0**2)) / max(6 * prob.nc - 4 * prob.ng, 1)), tiny)
+        return (prob, *_fit_rounds(prob, x, s0, s_c, tiny))
+
+    pp_note = ""
+    try:
+        prob, x, s_stage, s_corner, inv, rounds, nfev = attempt(True)
+        km = prob.k + 4 * prob.ng
+        pp_sig = np.sqrt(np.clip(np.diag(inv)[km:], 0.0, None))
+        shift = math.hypot(x[km] - prob.pp0[0], x[km + 1] - prob.pp0[1])
+        half = 0.5 * math.hypot(*model.size)
+        if not (np.all(np.isfinite(pp_sig)) and pp_sig.max() <= PP_MAX_SIGMA_PX):
+            pp_note = (f"principal point not determined well enough (1σ {pp_sig.max():.3g} px "
+                       f"> {PP_MAX_SIGMA_PX:g} px): kept fixed")
+        elif shift > PP_MAX_SHIFT * half:
+            pp_note = (f"principal point would move {shift:.0f} px (> {PP_MAX_SHIFT:.0%} of "
+                       "the half diagonal): kept fixed")
+        else:
+            fitted = dataclasses.replace(model, principal_point=(float(x[km]),
+                                                                 float(x[km + 1])))
+            fitted.check_solution(x[:prob.k])
+    except (CalibError, ValueError, np.linalg.LinAlgError) as exc:
+        pp_note = f"principal point kept fixed: the fit with it free failed ({exc})"
+    pp_free = not pp_note
+    if pp_free:
+        cov = _pp_covariance(prob, x, inv)
+        model = fitted
+    else:
         try:
-            x, nf = prob.solve(x)
-        except (LensError, ValueError, np.linalg.LinAlgError) as exc:
+            prob, x, s_stage, s_corner, inv, rounds, nfev = attempt(False)
+        except (CalibError, ValueError, np.linalg.LinAlgError) as exc:
             return _unchanged(result, f"the joint fit failed ({exc})")
-        nfev += nf
-        rc, rk = prob.parts(x)
-        j = prob.jacobian(x)
-        h_c, h_k, inv = _leverage_split(j, n_c)
-        dof_c = max(n_c - h_c, 1.0)
-        dof_k = max(6 * int(prob.use.sum()) - h_k, 1.0)
-        new_s = max(math.sqrt(float(np.sum(rc**2)) / dof_c), tiny)
-        new_c = max(math.sqrt(float(np.sum(rk**2)) / dof_k), tiny)
-        # corners of a point far off the template: that point gives its centre only
-        per = np.sqrt(np.mean(rk**2, axis=(1, 2)) * 8.0 / 6.0)
-        out = prob.use & (per > CORNER_OUTLIER_SIGMA * new_c)
-        converged = (abs(new_s / s_stage - 1.0) < 0.02 and abs(new_c / s_corner - 1.0) < 0.02
-                     and not out.any())
-        s_stage, s_corner = new_s, new_c
-        if out.any() and prob.use.sum() - out.sum() >= MIN_CORNER_POINTS:
-            prob.use &= ~out
-        elif converged or rounds > _ROUNDS:
-            break
-    p, m = prob.split(x)
+        cov = inv[:model.k, :model.k]
+    p, m, pp = prob.split(x)
     try:
         model.check_solution(p)
     except CalibError as exc:
         return _unchanged(result, f"the joint solution was refused ({exc})")
-    # the covariance at the final σ estimates: (JᵀWJ)⁻¹ of the whitened joint problem
-    prob.inv_s, prob.inv_c = 1.0 / s_stage, 1.0 / s_corner
-    _, _, inv = _leverage_split(prob.jacobian(x), n_c)
-    cov = inv[:model.k, :model.k]
 
     sol = Solution(p, model, float(np.sum(prob.parts(x)[0] ** 2)))
     new = build_result(sol, result._src, result._dst, result._w, inl, result.loss,
@@ -333,6 +452,11 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
         "mark_size": [math.sqrt(abs(float(np.linalg.det(mg)))) for mg in m],
         "iterations": rounds,
         "nfev": nfev,
+        "principal_point": [float(v) for v in pp],
+        "principal_point_fitted": pp_free,
+        "principal_point_sigma": ([float(v) for v in np.sqrt(np.diag(inv)[-2:])]
+                                  if pp_free else None),
+        "principal_point_note": pp_note or None,
     }
     warns = [wn for wn in result.warnings if wn not in new.warnings]
     if info["corner_sigma_px"] > CORNER_SIGMA_WARN_PX:
