@@ -465,23 +465,12 @@ class LensFieldCache:
 LENS_FIELD_CACHE = LensFieldCache()
 
 
-def _upsample(g: FloatArray, ss: int) -> FloatArray:
-    """Bilinear upsampling of a (h+1, w+1, 2) corner field to (h*ss+1, w*ss+1, 2)."""
-    if ss == 1:
-        return g
-    f = (np.arange(ss) / ss)[None, None, :, None]
-    rows = g[:, :-1, None, :] * (1 - f) + g[:, 1:, None, :] * f  # (h+1, w, ss, 2)
-    rows = np.concatenate([rows.reshape(g.shape[0], -1, 2), g[:, -1:, :]], axis=1)
-    fy = (np.arange(ss) / ss)[None, :, None, None]
-    out = rows[:-1, None, :, :] * (1 - fy) + rows[1:, None, :, :] * fy  # (h, ss, W, 2)
-    return np.concatenate([out.reshape(-1, rows.shape[1], 2), rows[-1:]], axis=0)
-
-
 def _upsample32(g: FloatArray, ss: int) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """:func:`_upsample` as two contiguous float32 planes (x, y), the same values rounded.
+    """Bilinear upsampling of a (h+1, w+1, 2) corner field to (h*ss+1, w*ss+1) x and y planes.
 
-    The same arithmetic element by element (``a (1 - f) + b f`` in float64), written
-    into preallocated planes: 3-4x faster than the broadcast form.
+    Sample k of each pixel side is ``a (1 - k/ss) + b k/ss`` between its corners a, b,
+    in float64 (rows first, then columns), rounded to float32 (the precision the
+    renderer samples at), written into preallocated contiguous planes.
     """
     hp, wp = g.shape[0], g.shape[1]
     big_w, big_h = (wp - 1) * ss + 1, (hp - 1) * ss + 1
