@@ -17,13 +17,15 @@ from calib.cli import main
 from calib.config import parse_config
 from calib.drift import HISTORY_NAME, read_history, resolve_check_config, run_check
 from calib.errors import ConfigError
+from tests.simcfg import ideal_sim_text
 
 REPO = Path(__file__).resolve().parent.parent
 
 
 def fast_config_text(**replace: str) -> str:
-    """configs/sim.toml, 100× faster, a 3×3 grid, 2 frames per point, no θ points."""
-    text = (REPO / "configs" / "sim.toml").read_text(encoding="utf-8")
+    """configs/sim.toml's cell through an ideal lens on the explicit area (tests/simcfg.py),
+    100× faster, a 3×3 grid, 2 frames per point, no θ points."""
+    text = ideal_sim_text()
     text = re.sub(r"(?m)^time_scale = .*$", "time_scale = 0.01", text)
     text = re.sub(r"(?m)^nx = \d+", "nx = 3", text)
     text = re.sub(r"(?m)^ny = \d+", "ny = 3", text)

@@ -15,6 +15,7 @@ from calib.config import (
     reference_table,
 )
 from calib.errors import ConfigError
+from tests.simcfg import ideal_sim_text
 
 ROOT = Path(__file__).resolve().parent.parent
 SIM = ROOT / "configs" / "sim.toml"
@@ -45,6 +46,12 @@ def test_default_config_is_the_simulated_cell() -> None:
     cfg = load_config(default_config_path())
     assert isinstance(cfg, Config)
     assert cfg.is_simulated and cfg.camera.source == "sim" and cfg.sim is not None
+    # a mild lens, and the grid over the whole field of view (enough points for a lens model)
+    lens = cfg.sim.lens_model()
+    assert (lens.k1, lens.k2, lens.p1, lens.p2) == (-0.02, 0.004, 1e-4, -1e-4)
+    assert 4.0 < lens.displacement_px((cfg.sim.width, cfg.sim.height)) < 8.0
+    assert cfg.pattern.x is None and cfg.pattern.y is None and cfg.pattern.start_xy is not None
+    assert (cfg.pattern.nx, cfg.pattern.ny) == (7, 7)
 
 
 def test_packaged_default_config_is_identical_to_configs_sim_toml() -> None:
@@ -196,13 +203,13 @@ def test_every_key_of_the_sim_config_is_documented() -> None:
                 out.append(key)
         return out
 
-    keys = set(re.findall(r"^\| `([a-z_.]+)` \|", reference_table(), flags=re.M))
+    keys = set(re.findall(r"^\| `([a-z0-9_.]+)` \|", reference_table(), flags=re.M))
     used = walk(tomllib.loads(SIM.read_text()))
     assert set(used) <= keys
 
 
 def _sim_with(old: str, new: str) -> str:
-    text = SIM.read_text(encoding="utf-8")
+    text = ideal_sim_text()  # the explicit area, no lens: the lens tests add their own
     assert old in text
     return text.replace(old, new, 1)
 
@@ -344,7 +351,7 @@ def test_sim_lens_block_gives_opencvs_model_with_nominal_defaults() -> None:
                        path="sim.toml")
     lens = cfg.sim.lens_model()
     assert (lens.fx, lens.cx, lens.cy) == (1500.0, 650.0, 500.0)
-    assert parse_config(SIM.read_text(), path="sim.toml").sim.lens_model() is None
+    assert parse_config(ideal_sim_text(), path="sim.toml").sim.lens_model() is None
 
 
 def test_radial_k1_still_works_as_the_one_coefficient_lens() -> None:

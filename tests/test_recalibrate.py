@@ -16,6 +16,7 @@ from calib.recalibrate import recalibrate
 from calib.render import MarkSpec, render_marks
 from calib.session import run_session
 from calib.transform import Transform2D
+from tests.simcfg import ideal_sim_text
 
 ROOT = Path(__file__).resolve().parent.parent
 TRUTH = Transform2D.from_xytheta(100.0, 110.0, 0.7, target="stage", source="pixel",
@@ -162,7 +163,7 @@ def test_out_file_is_written_and_never_overwritten_silently(foreign: Path, tmp_p
 
 
 def test_session_folder_recalibrates_to_the_session_result(tmp_path: Path) -> None:
-    text = (ROOT / "configs" / "sim.toml").read_text()
+    text = ideal_sim_text()
     for old, new in (("time_scale = 1.0", "time_scale = 0.01"), ("nx = 5", "nx = 3"),
                      ("ny = 5", "ny = 3"), ("frames_per_point = 3", "frames_per_point = 2")):
         text = text.replace(old, new, 1)

@@ -19,12 +19,13 @@ import drivers.sim as dsim
 from calib.config import load_config
 from calib.errors import ConfigError
 from calib.session import run_session
+from tests.simcfg import ideal_sim_text
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def rehearsal_config(tmp_path: Path, port: str, **edits: str) -> Path:
-    text = (ROOT / "configs" / "sim.toml").read_text()
+    text = ideal_sim_text()  # the explicit area: a rehearsal has no field search
     edits = {"port": f'"{port}"', "settle_s": "0.0", "nx": "3", "ny": "3",
              "frames_per_point": "1", "theta_deg": "[-40.0, 0.0, 40.0]",
              "exposure_ms": "1.0", "repeatability_mm": "0.0", **edits}

@@ -30,14 +30,16 @@ from calib.report import (
     write_report,
 )
 from calib.transform import Transform2D
+from tests.simcfg import ideal_sim_text
 
 REPO = Path(__file__).resolve().parent.parent
 IMG_RE = re.compile(r'<img [^>]*id="([^"]+)"[^>]*src="data:image/png;base64,([^"]*)"')
 
 
 def fast_config_text() -> str:
-    """configs/sim.toml, 100× faster: a 3×3 grid, 2 frames per point, three θ points."""
-    text = (REPO / "configs" / "sim.toml").read_text(encoding="utf-8")
+    """configs/sim.toml's cell through an ideal lens on the explicit area (tests/simcfg.py),
+    100× faster: a 3×3 grid, 2 frames per point, three θ points."""
+    text = ideal_sim_text()
     text = re.sub(r"(?m)^time_scale = .*$", "time_scale = 0.01", text)
     text = re.sub(r"(?m)^nx = \d+", "nx = 3", text)
     text = re.sub(r"(?m)^ny = \d+", "ny = 3", text)

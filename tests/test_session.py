@@ -28,9 +28,12 @@ from calib.cli import main
 from calib.config import load_config
 from calib.recording import Recording, read_poses
 from calib.session import PointEvent, run_session
+from tests.simcfg import ideal_sim_text
 
 ROOT = Path(__file__).resolve().parent.parent
-SIM = (ROOT / "configs" / "sim.toml").read_text()
+# configs/sim.toml's cell through an ideal lens on the explicit 5×5 area: the session's
+# machinery; the default (lens, whole field) is tested in test_whole_field, test_sim_lens
+SIM = ideal_sim_text()
 # Fast, and deterministic: with the stage's repeatability off, the only noise is the
 # camera's (seeded per frame), so a resumed session must give the very same numbers.
 # The truth-recovery test below turns the default 1 µm repeatability back on.

@@ -19,6 +19,7 @@ from calib.cli import main
 from calib.config import load_config
 from calib.recording import Recording
 from calib.session import PointEvent, expected_session_bytes, free_space_warning, run_session
+from tests.simcfg import ideal_sim_text
 
 ROOT = Path(__file__).resolve().parent.parent
 FAST = {"time_scale": "0.01", "nx": "3", "ny": "3", "frames_per_point": "2",
@@ -26,7 +27,7 @@ FAST = {"time_scale": "0.01", "nx": "3", "ny": "3", "frames_per_point": "2",
 
 
 def fast_config(tmp_path: Path, name: str = "cell.toml") -> Path:
-    text = (ROOT / "configs" / "sim.toml").read_text(encoding="utf-8")
+    text = ideal_sim_text()
     for key, value in FAST.items():
         old = r"\[.*\]" if value.startswith("[") else ".*"  # (not sim.truth.theta_deg)
         text, n = re.subn(rf"(?m)^{key} = {old}$", f"{key} = {value}", text)

@@ -1,4 +1,4 @@
-"""A simulated cell with a mild lens: the session finds it and is right over the whole image."""
+"""The default simulated cell (configs/sim.toml: a mild lens, the grid over the whole field)."""
 
 from __future__ import annotations
 
@@ -11,17 +11,11 @@ from calib.calibration import load
 from calib.cell import truth_lens, truth_transform
 from calib.config import load_config
 from calib.session import run_session
-
-ROOT = Path(__file__).resolve().parent.parent
-
-
-MILD_LENS = "[sim.lens]\nk1 = -0.02\nk2 = 0.004\np1 = 0.0001\np2 = -0.0001\n\n"  # ~6 px
+from tests.simcfg import sim_text
 
 
-def test_a_cell_with_a_mild_lens_is_calibrated_with_it(tmp_path: Path) -> None:
-    text = (ROOT / "configs" / "sim.toml").read_text(encoding="utf-8")
-    text = text.replace("\n[sim.truth]", "\n" + MILD_LENS + "[sim.truth]", 1)
-    text = re.sub(r"(?m)^time_scale = .*$", "time_scale = 0.01", text)
+def test_the_default_cell_has_a_mild_lens_and_is_calibrated_with_it(tmp_path: Path) -> None:
+    text = re.sub(r"(?m)^time_scale = .*$", "time_scale = 0.01", sim_text())
     text = re.sub(r"(?m)^frames_per_point = \d+", "frames_per_point = 2", text)
     cfg_path = tmp_path / "sim.toml"
     cfg_path.write_text(text)
