@@ -1,13 +1,18 @@
 """Benchmark: session wall time against the time the cell itself needs, and offline recalibration.
 
-1. A full simulated session (configs/sim.toml, real time: 5×5 grid + 5 θ points,
-   3 frames each) — pipelined (detection and recording of point i while the stage
-   moves to i+1, the default) against the obvious alternative, everything in turn.
-   "accounted" is the motion time the simulated controller computed + the settle
-   time + the exposure time; the target is wall ≤ 1.05 × accounted.
-   And the whole-field default (no pattern.x/y: the field of view found from the
-   first moves, a 7×7 grid whose marks span 0.9 of the image, + the 5 θ points):
-   the cost of the denser pattern and of the search ("field s", included in wall).
+1. Full simulated sessions, real time, 3 frames per point + 5 θ points. The former
+   default (configs/sim.toml through an ideal lens on the area x 102..110.8, y
+   101.6..108.2 mm, a 5×5 grid) pipelined (detection and recording of point i while
+   the stage moves to i+1, the default) against the obvious alternative, everything
+   in turn. "accounted" is the motion time the simulated controller computed + the
+   settle time + the exposure time; the target is wall ≤ 1.05 × accounted. Then the
+   default, configs/sim.toml as it is (a mild lens, no pattern.x/y: the field of view
+   found from the first moves, a 7×7 grid whose marks span 0.9 of the image), and the
+   same without its lens: the cost of the denser pattern, of the search ("field s",
+   included in wall) and of the lens (rendering, the re-measurement through the
+   fitted lens: "total s" is the whole run_session call, solve and report included).
+   "truth/1σ" is the largest ratio of the map's error at the field corners against
+   the ground truth to its predicted 1σ (≈ 1 or less: an honest uncertainty).
 2. Offline recalibration of a generated 100-image 1280×1024 recording (images +
    image,x,y poses.csv): detection over 2 threads against 1 thread. Target ≤ 3 s.
 3. Per-frame render time of the simulated camera (configs/sim.toml's camera, the mark
@@ -27,9 +32,11 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -43,26 +50,40 @@ from calib.session import run_session
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def session_rows(time_scale: float) -> list[tuple[str, dict[str, float], dict[str, float]]]:
+#: The explicit pattern area of the former default (inside the field of view with the mark).
+AREA = (102.0, 110.8), (101.6, 108.2)
+
+
+def ideal_area_text(text: str) -> str:
+    """configs/sim.toml's cell without its lens, on :data:`AREA`, 5×5 points."""
+    text = re.sub(r"(?ms)^\[sim\.lens\]\n(?:(?!\[)[^\n]*\n)*", "", text)
+    (x0, x1), (y0, y1) = AREA
+    text = text.replace("[pattern]\n", f"[pattern]\nx = [{x0}, {x1}]\ny = [{y0}, {y1}]\n", 1)
+    text = re.sub(r"(?m)^nx = \d+", "nx = 5", text)
+    return re.sub(r"(?m)^ny = \d+", "ny = 5", text)
+
+
+def session_rows(time_scale: float) -> list[tuple[str, dict[str, Any]]]:
+    """(name, timing + total_s, model and truth) per session."""
     text = (ROOT / "configs" / "sim.toml").read_text()
-    if time_scale != 1.0:
-        text = text.replace("time_scale = 1.0", f"time_scale = {time_scale}", 1)
+    text = re.sub(r"(?m)^time_scale = .*$", f"time_scale = {time_scale}", text)
+    runs = [("area 5×5, no lens, pipelined (calib)", ideal_area_text(text), True),
+            ("area 5×5, no lens, sequential", ideal_area_text(text), False),
+            ("default: whole field 7×7, lens", text, True),
+            ("whole field 7×7, no lens", re.sub(
+                r"(?ms)^\[sim\.lens\]\n(?:(?!\[)[^\n]*\n)*", "", text), True)]
     rows = []
-    for name, pipeline in (("pipelined (calib)", True), ("sequential", False)):
+    for name, cfg_text, pipeline in runs:
         with tempfile.TemporaryDirectory() as tmp:
             cfg_path = Path(tmp) / "sim.toml"
-            cfg_path.write_text(text)
-            cfg = parse_config(text, path=cfg_path)
+            cfg_path.write_text(cfg_text)
+            cfg = parse_config(cfg_text, path=cfg_path)
+            t0 = time.perf_counter()
             res = run_session(cfg, out=Path(tmp) / "s", quiet=True, pipeline=pipeline)
-            rows.append((name, res.timing, res.solution.data["truth"]))
-    whole = text.replace("x = [102.0, 110.8]\n", "").replace("y = [101.6, 108.2]\n", "")
-    whole = whole.replace("nx = 5\n", "").replace("ny = 5\n", "")
-    if "start_xy" not in whole:
-        whole = whole.replace("[pattern]\n", "[pattern]\nstart_xy = [106.4, 104.9]\n", 1)
-    with tempfile.TemporaryDirectory() as tmp:
-        cfg = parse_config(whole, path=Path(tmp) / "sim.toml")
-        res = run_session(cfg, out=Path(tmp) / "s", quiet=True)
-        rows.append(("whole field 7×7 (pipelined)", res.timing, res.solution.data["truth"]))
+            total = time.perf_counter() - t0
+            d = res.solution.data
+            rows.append((name, {**res.timing, "total_s": total, "model": d["model"],
+                                "truth": d["truth"]}))
     return rows
 
 
@@ -78,7 +99,7 @@ def make_recording(folder: Path, n: int) -> None:
                                     "supersample": s.supersample})
     cam.open()
     rng = np.random.default_rng(0)
-    xy = np.column_stack([rng.uniform(*cfg.pattern.x, n), rng.uniform(*cfg.pattern.y, n)])
+    xy = np.column_stack([rng.uniform(*AREA[0], n), rng.uniform(*AREA[1], n)])
     lines = ["image,x,y"]
     for i, (x, y) in enumerate(xy):
         pose[0] = (float(x), float(y), None)
@@ -187,14 +208,17 @@ def main() -> None:
         return
     print(f"\n# session at time_scale {args.time_scale}")
     print("\n## Session wall time vs what the cell needs (target: ratio ≤ 1.05)\n")
-    print("| mode | points | wall s | field s | motion s | settle s | exposure s | "
-          "accounted s | ratio | sim render s | corner error µm (max) |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for name, t, truth in session_rows(args.time_scale):
-        print(f"| {name} | {t['points']:.0f} | {t['wall_s']:.2f} | {t.get('field_s', 0.0):.2f} | "
-              f"{t['motion_s']:.2f} | {t['settle_s']:.2f} | "
+    print("| session | points | total s | wall s | field s | motion s | settle s | exposure s | "
+          "accounted s | ratio | sim render s | model | corner error µm (max) | truth/1σ (max) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, t in session_rows(args.time_scale):
+        tr = t["truth"]
+        z = max(np.divide(tr["corner_error_um"], tr["corner_sigma_um"]))
+        print(f"| {name} | {t['points']:.0f} | {t['total_s']:.1f} | {t['wall_s']:.2f} | "
+              f"{t.get('field_s', 0.0):.2f} | {t['motion_s']:.2f} | {t['settle_s']:.2f} | "
               f"{t['exposure_s']:.2f} | {t['accounted_s']:.2f} | {t['ratio']:.3f} | "
-              f"{t['render_s']:.2f} | {max(truth['corner_error_um']):.3f} |")
+              f"{t['render_s']:.2f} | {t['model']} | {max(tr['corner_error_um']):.2f} | "
+              f"{z:.2f} |")
     print(f"\n## Offline recalibration, {args.images} images 1280×1024 (target ≤ 3 s)\n")
     print("| detection | best of 3, s | points |")
     print("|---|---|---|")
