@@ -89,6 +89,10 @@ def z_scores(sol, lens) -> dict[str, float]:
         true = lens.to_dict()
         for k in COEFFS:
             z[k] = (fitted[k] - true[k]) / sol.result.sigma[k]
+        sh = sol.result.shape or {}
+        if sh.get("principal_point_fitted"):  # (then p1, p2 are given that principal point)
+            for k, s in zip(("cx", "cy"), sh["principal_point_sigma"], strict=True):
+                z[k] = (fitted[k] - true[k]) / s
     return z
 
 
@@ -99,7 +103,8 @@ def run(seed: int, frames: int, tmp: Path, repeatability: float | None = None
     cfg_path.write_text(text)
     cfg = parse_config(text, path=cfg_path)
     folder = tmp / f"s{seed}"
-    run_session(cfg, out=folder, quiet=True)
+    ses = run_session(cfg, out=folder, quiet=True).solution.data["lens"] or {}
+    session_s = (ses.get("remeasure") or {}).get("time_s", float("nan"))
     rec = Recording.open(folder, lock=False)
     records = list(rec.records.values())
     obs, skipped = observations_from_records(records)
@@ -131,7 +136,10 @@ def run(seed: int, frames: int, tmp: Path, repeatability: float | None = None
                      "corner_sigma": max(tr["corner_sigma_um"]),
                      "z": z_scores(sol, truth_lens(cfg)), "time": t,
                      "lens": sol.data["lens"], "build": build.get("t", 0.0),
-                     "n_frames": len(build["r"].frames) if "r" in build else 0}
+                     "n_frames": len(build["r"].frames) if "r" in build else 0,
+                     "rounds": ((sol.data["lens"] or {}).get("remeasure") or {}).get(
+                         "iterations", 0)}
+    out["session_s"] = session_s
     return out
 
 
@@ -147,13 +155,13 @@ def main() -> None:
         for seed in range(args.seeds):
             rows.append(run(seed, args.frames, Path(tmp), args.repeatability))
             r = rows[-1]
-            rem = (r["iterated"]["lens"] or {}).get("remeasure") or {}
+            rem = (r["iterated+shape"]["lens"] or {}).get("remeasure") or {}
             print(f"seed {seed}: " + "; ".join(
                 f"{n} {r[n]['model']} map rms/max {r[n]['rms']:.3f}/{r[n]['max']:.3f} µm, "
                 f"corner err/σ {r[n]['corner_ratio']:.2f}" for n, _, _ in VARIANTS)
                 + f"; rounds {rem.get('iterations')}, shift px RMS "
                 f"{[f'{v:.1e}' for v in rem.get('centre_shift_rms_px', [])]}", flush=True)
-    keys = ["x", "y", "theta_deg", "scale", *COEFFS]
+    keys = ["x", "y", "theta_deg", "scale", *COEFFS, "cx", "cy"]
     rep = "configs/sim.toml's" if args.repeatability is None else f"{args.repeatability:g} mm"
     print(f"\n{args.seeds} seeds, whole-field 7×7 + θ points, {args.frames} frames/point, "
           f"stage repeatability {rep}, lens k1 -0.08 k2 0.02 p1 4e-4 p2 -3e-4; "
@@ -170,6 +178,7 @@ def main() -> None:
                        ("map error max, µm", lambda r: r["max"]),
                        ("predicted 1σ at corners, µm", lambda r: r["corner_sigma"]),
                        ("worst corner err / own 1σ", lambda r: r["corner_ratio"]),
+                       ("re-measurement rounds", lambda r: r["rounds"]),
                        ("solve time, s", lambda r: r["time"])):
         print(f"{label:28s} " + " ".join(f"{med([get(r[n]) for r in rows]):>30s}"
                                           for n in names))
@@ -179,11 +188,16 @@ def main() -> None:
             vals = [r[n]["z"].get(k) for r in rows]
             cells.append(" ".join(f"{v:+.1f}" if v is not None else "  - " for v in vals))
         print(f"{'z ' + k + ' per seed':28s} " + " ".join(f"{c:>30s}" for c in cells))
+    print("(with the principal point fitted by the shape term, p1 and p2 are the decentring "
+          "at that point, not at the true one:\n their z against the truth is not a test; "
+          "cx, cy are)")
     extra = [r["iterated+shape"]["time"] - r["once"]["time"] for r in rows]
     build = [r["iterated"]["build"] for r in rows]
     n = [r["iterated"]["n_frames"] for r in rows]
     print(f"\niteration cost: +{med(extra)} s per solve (iterated + shape against once), of "
-          f"which reading the windows {med(build)} s ({statistics.median(n):.0f} frames)")
+          f"which reading the windows {med(build)} s ({statistics.median(n):.0f} frames);\n"
+          f"in the session (windows cut from the frames in memory, nothing read back): "
+          f"{med([r['session_s'] for r in rows])} s (lens.remeasure.time_s)")
 
 if __name__ == "__main__":
     main()

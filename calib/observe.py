@@ -6,7 +6,7 @@ import dataclasses
 import math
 import os
 import threading
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +34,7 @@ __all__ = [
     "leaves_folder",
     "duplicate_rows",
     "LensRemeasure",
+    "frame_window",
     "lazy_remeasure",
 ]
 
@@ -305,13 +306,16 @@ class FolderDetection:
     """What :func:`detect_folder` found (see :func:`observations_from_folder`).
 
     ``frames[k]`` are the frames of ``observations[k]`` (the detections of its images,
-    usable or not), from which :meth:`LensRemeasure.from_frames` re-measures them.
+    usable or not), from which :meth:`LensRemeasure.from_frames` re-measures them;
+    ``windows`` the windows around their marks (:func:`frame_window`; none with
+    ``camera.intrinsics``), cut while the images were in memory.
     """
 
     observations: list[Observation]
     skipped: list[dict[str, str]]
     image_size: tuple[int, int] | None
     frames: list[list[FrameObs]]
+    windows: dict[str, tuple[NDArray, FloatArray]] = dataclasses.field(default_factory=dict)
 
 
 def detect_folder(folder: str | Path, settings: DetectSettings, *,
@@ -329,6 +333,7 @@ def detect_folder(folder: str | Path, settings: DetectSettings, *,
         groups.setdefault(("p", row.point) if row.point is not None else ("r", i), []).append(row)
     size: list[tuple[int, int]] = []
     size_lock = threading.Lock()
+    windows: dict[str, tuple[NDArray, FloatArray]] = {}
 
     def work(key: Any) -> tuple[list[FrameObs], Any]:
         imgs, names, errs = [], [], []
@@ -348,6 +353,11 @@ def detect_folder(folder: str | Path, settings: DetectSettings, *,
             imgs.append(img)
             names.append(row.image)
         frames, avg = detect_frames(imgs, names, settings, und)
+        if und is None:
+            for img, fr in zip(imgs, frames, strict=True):
+                if fr.ok and fr.corners is not None:
+                    with size_lock:
+                        windows[fr.image] = frame_window(img, fr.corners)
         return errs + frames, avg
 
     n = workers or min(8, os.cpu_count() or 1)
@@ -377,7 +387,7 @@ def detect_folder(folder: str | Path, settings: DetectSettings, *,
                                    if fr.ok and fr.corners is not None]),
         ))
         kept.append(frames)
-    return FolderDetection(obs, skipped, size[0] if size else None, kept)
+    return FolderDetection(obs, skipped, size[0] if size else None, kept, windows)
 
 
 # =============================================================================== through a lens
@@ -407,17 +417,29 @@ class _Frame:
 _PAD = 16
 
 
-def _window(folder: Path, image: str, corners: FloatArray) -> tuple[NDArray, FloatArray]:
-    """The 8-bit window around ``corners`` of one frame and its offset (reads the file)."""
-    from calib.detect import load_image, to_gray8
+def frame_window(image: NDArray, corners: Any) -> tuple[NDArray, FloatArray]:
+    """The 8-bit window around a mark's ``corners`` (raw px) in ``image``, and its offset.
 
-    img = to_gray8(load_image(folder / image))
+    What :class:`LensRemeasure` keeps of a frame; the session cuts it from the frame in
+    memory (``windows=``) so that nothing is read back from disk.
+    """
+    from calib.detect import to_gray8
+
+    corners = np.asarray(corners, dtype=np.float64)
+    img = to_gray8(image)
     h, w = img.shape[:2]
     x0 = max(int(np.floor(corners[:, 0].min())) - _PAD, 0)
     y0 = max(int(np.floor(corners[:, 1].min())) - _PAD, 0)
     x1 = min(int(np.ceil(corners[:, 0].max())) + _PAD + 1, w)
     y1 = min(int(np.ceil(corners[:, 1].max())) + _PAD + 1, h)
     return np.ascontiguousarray(img[y0:y1, x0:x1]), np.array([x0, y0], dtype=np.float64)
+
+
+def _window(folder: Path, image: str, corners: FloatArray) -> tuple[NDArray, FloatArray]:
+    """:func:`frame_window` of a frame file (reads it)."""
+    from calib.detect import load_image
+
+    return frame_window(load_image(folder / image), corners)
 
 
 class LensRemeasure:
@@ -443,6 +465,9 @@ class LensRemeasure:
         The mark's family and id.
     workers : int, optional
         Threads reading the images (default: the number of CPUs, at most 8).
+    windows : mapping, optional
+        ``image name -> (window, offset)`` already cut (:func:`frame_window`) from
+        the frames in memory: those frames are not read again.
 
     Attributes
     ----------
@@ -467,25 +492,29 @@ class LensRemeasure:
     """
 
     def __init__(self, folder: str | Path, records: Sequence[PointRecord],
-                 settings: DetectSettings, *, workers: int | None = None) -> None:
+                 settings: DetectSettings, *, workers: int | None = None,
+                 windows: Mapping[str, tuple[NDArray, FloatArray]] | None = None) -> None:
         recs = sorted((r for r in records if r.ok), key=lambda r: r.index)
         self._build(folder, [_record_observation(r) for r in recs],
-                    [r.frames for r in recs], settings, workers)
+                    [r.frames for r in recs], settings, workers, windows)
         self.records = recs
 
     @classmethod
     def from_frames(cls, folder: str | Path, observations: Sequence[Observation],
                     frames: Sequence[Sequence[FrameObs]], settings: DetectSettings, *,
-                    workers: int | None = None) -> LensRemeasure:
+                    workers: int | None = None,
+                    windows: Mapping[str, tuple[NDArray, FloatArray]] | None = None,
+                    ) -> LensRemeasure:
         """From observations and their frames (:func:`detect_folder`; ``calib recalibrate``)."""
         self = cls.__new__(cls)
-        self._build(folder, list(observations), list(frames), settings, workers)
+        self._build(folder, list(observations), list(frames), settings, workers, windows)
         self.records = []
         return self
 
     def _build(self, folder: str | Path, points: list[Observation],
                frames: list[Sequence[FrameObs]], settings: DetectSettings,
-               workers: int | None) -> None:
+               workers: int | None,
+               windows: Mapping[str, tuple[NDArray, FloatArray]] | None = None) -> None:
         if settings.intrinsics:
             raise InvalidInputError(
                 "LensRemeasure needs corners in raw image pixels; with camera.intrinsics "
@@ -503,6 +532,8 @@ class LensRemeasure:
         def read(item: tuple[int, FrameObs]) -> _Frame | dict[str, str]:
             k, fr = item
             c = np.asarray(fr.corners, dtype=np.float64)
+            if windows is not None and fr.image in windows:
+                return _Frame(k, fr.image, *windows[fr.image], c)
             try:
                 win, off = _window(self.folder, fr.image, c)
             except DetectionError as exc:  # the image is gone since it was detected

@@ -114,7 +114,7 @@ def recalibrate(
     det = detect_folder(f, dset, workers=workers)
     obs, skipped, size = det.observations, det.skipped, det.image_size
     remeasure, why_not = lazy_remeasure(lambda: LensRemeasure.from_frames(
-        f, det.observations, det.frames, dset, workers=workers), dset)
+        f, det.observations, det.frames, dset, workers=workers, windows=det.windows), dset)
     if cfg is not None and cfg.is_simulated:
         meta["truth_transform"] = truth_transform(cfg)
         # with camera.intrinsics the fit's pixels are undistorted (ideal) already

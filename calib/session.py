@@ -43,6 +43,7 @@ from calib.observe import (
     LensRemeasure,
     detect_frames,
     detect_settings,
+    frame_window,
     lazy_remeasure,
     observations_from_records,
 )
@@ -212,17 +213,22 @@ def run_session(
     und = dset.undistorter()
     pending = recording.pending() if recording is not None else list(plan)
     timing: dict[str, float] = {}
+    # the frames' windows around the mark, cut in memory for a re-measurement through a
+    # lens (calib.iterate); frames of points recorded before a resume are read back
+    windows: dict[str, tuple[NDArray, Any]] | None = None if dset.intrinsics else {}
     if recording is None or pending or not recording.plan:
         # (a finished folder is only re-fitted: nothing moves)
         space = free_space_warning(folder, cfg, recording, len(pending) or _planned(cfg))
         if space:
             _warn(console if not quiet else None, space)
         recording, timing = _run_acquisition(cfg, recording, create, pending, dset, und, view,
-                                             on_point, pipeline, resumed=resume is not None)
+                                             on_point, pipeline, resumed=resume is not None,
+                                             windows=windows)
     assert recording is not None
     records = list(recording.records.values())
     obs, skipped = observations_from_records(records)
-    remeasure, why_not = lazy_remeasure(lambda: LensRemeasure(folder, records, dset), dset)
+    remeasure, why_not = lazy_remeasure(
+        lambda: LensRemeasure(folder, records, dset, windows=windows), dset)
     size = _image_size(recording)
     meta = {**cell_meta(cfg), "source": {"kind": "session", "folder": str(folder)}}
     if cfg.is_simulated:
@@ -289,7 +295,8 @@ def _run_acquisition(cfg: Config, recording: Recording | None,
                      create: Callable[[], Recording], pending: list[PlannedPoint],
                      dset: DetectSettings, und: Any, view: View,
                      on_point: Callable[[PointEvent], None] | None, pipeline: bool, *,
-                     resumed: bool) -> tuple[Recording, dict[str, float]]:
+                     resumed: bool, windows: dict[str, Any] | None = None,
+                     ) -> tuple[Recording, dict[str, float]]:
     """Open the cell, then (a new session) create the folder, acquire the pending points.
 
     Returns the recording and the timing account. Whatever stops the run (a stage error,
@@ -315,7 +322,8 @@ def _run_acquisition(cfg: Config, recording: Recording | None,
                 view.total = len(recording.plan)
             view.start(len(recording.records), resumed=resumed, folder=recording.folder)
             _warm_imports()
-            _acquire(cfg, cell, recording, pending, dset, und, view, on_point, pipeline)
+            _acquire(cfg, cell, recording, pending, dset, und, view, on_point, pipeline,
+                     windows)
             wall = time.perf_counter() - t0
             acc = cell.accounted_s()
         done = True
@@ -510,7 +518,8 @@ def _image_size(recording: Recording) -> tuple[int, int] | None:
 
 def _acquire(cfg: Config, cell: Cell, recording: Recording, pending: list[PlannedPoint],
              dset: DetectSettings, und: Any, view: View,
-             on_point: Callable[[PointEvent], None] | None, pipeline: bool = True) -> None:
+             on_point: Callable[[PointEvent], None] | None, pipeline: bool = True,
+             windows: dict[str, Any] | None = None) -> None:
     """The pipelined loop: move i+1 while point i is written and detected."""
     k = cfg.pattern.frames_per_point
     feed = cfg.stage.feed_mm_min
@@ -540,7 +549,7 @@ def _acquire(cfg: Config, cell: Cell, recording: Recording, pending: list[Planne
                 images = cell.camera.capture(k, tag=p.index)
                 stamp = now_iso()
                 fut = pool.submit(_process_point, recording, p, images, readback, true, stamp,
-                                  dset, und, running)
+                                  dset, und, running, windows)
                 if not pipeline:
                     f, fut = fut, None
                     finish(f)
@@ -555,9 +564,14 @@ def _acquire(cfg: Config, cell: Cell, recording: Recording, pending: list[Planne
 
 def _process_point(recording: Recording, p: PlannedPoint, images: list[NDArray], readback: Any,
                    true: Any, stamp: str, dset: DetectSettings, und: Any,
-                   running: RunningFit) -> tuple[PointRecord, float | None, float | None]:
+                   running: RunningFit, windows: dict[str, Any] | None = None,
+                   ) -> tuple[PointRecord, float | None, float | None]:
     names = recording.write_images(p.index, images)
     frames, avg = detect_frames(images, names, dset, und)
+    if windows is not None:
+        for img, fr in zip(images, frames, strict=True):
+            if fr.ok and fr.corners is not None:
+                windows[fr.image] = frame_window(img, fr.corners)
     record = PointRecord(
         index=p.index, kind=p.kind, commanded={"x": p.x, "y": p.y, "theta": p.theta},
         readback=pose_dict(readback), frames=frames, true=None if true is None else pose_dict(true),

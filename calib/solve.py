@@ -219,9 +219,11 @@ def solve(
         Why no ``remeasure`` could be given (e.g. ``camera.intrinsics`` is set): a
         warning when a lens model is chosen.
     shape : bool
-        After a re-measurement, refine the lens fit jointly with the marks' corners
-        (:func:`calib.fit.shape.refine_with_shape`, one mark template: the fit's points
-        are all at θ = 0); the lens block records it (``shape``). False: centres only.
+        In every round of the re-measurement, refine the lens fit jointly with the
+        re-measured corners of the marks (:func:`calib.fit.shape.refine_with_shape`, one
+        mark template: the fit's points are all at θ = 0; the next round re-measures
+        through that lens); the lens block records it (``shape``). False: centres only.
+        (The first fit, of the straight-edge corners, never has it: they are biased.)
 
     Raises
     ------
@@ -234,8 +236,8 @@ def solve(
     rnd = _fit_round(obs, settings, image_size)
     iteration = None
     if rnd.model in LENS_MODELS and remeasure is not None:
-        iteration = iterate_lens(obs, rnd, lambda o: _fit_round(o, settings, image_size),
-                                 remeasure)
+        iteration = iterate_lens(
+            obs, rnd, lambda o: _fit_round(o, settings, image_size, shape=shape), remeasure)
         obs, rnd = iteration.observations, iteration.fit
         skipped = [*skipped, *iteration.skipped]
         if iteration.note:
@@ -247,8 +249,6 @@ def solve(
     used, pix, tgt, model, result, comparison = (rnd.used, rnd.pix, rnd.tgt, rnd.model,
                                                   rnd.result, rnd.comparison)
     warnings += rnd.warnings
-    if iteration is not None and iteration.kept and shape:
-        result = _with_shape(result, [obs[i] for i in used], warnings)
     tgroup, frame = rnd.tgroup, _mount.target_frame(settings.mode)
     circle, rc = _rotation_centre(obs, tgroup, result, settings, warnings)
     scale_check = _scale_check(obs, used, result, settings, warnings)
@@ -275,7 +275,7 @@ def solve(
 
 
 def _with_shape(result: Any, used: Sequence[Observation], warnings: list[str]) -> Any:
-    """``result`` refined with the re-measured corners of its points (the shape term)."""
+    """``result`` refined with the corners of its points' marks (the shape term)."""
     from calib.fit import refine_with_shape
 
     corners = np.full((len(used), 4, 2), np.nan)
@@ -302,8 +302,9 @@ class _Round:
 
 
 def _fit_round(obs: list[Observation], settings: SolveSettings,
-               image_size: tuple[int, int] | None) -> _Round:
-    """Kinds, the usable points and the model comparison and fit of ``obs``."""
+               image_size: tuple[int, int] | None, *, shape: bool = False) -> _Round:
+    """Kinds, the usable points and the model comparison and fit of ``obs``; with
+    ``shape`` a lens fit is then refined with the marks' corners."""
     tgroup = _assign_kinds(obs)
     used = _usable_points(obs, settings.model)
     pix = np.array([obs[i].pixel for i in used])
@@ -318,6 +319,8 @@ def _fit_round(obs: list[Observation], settings: SolveSettings,
         if worded == str(exc):
             raise
         raise type(exc)(worded) from None
+    if shape and model in LENS_MODELS:
+        result = _with_shape(result, [obs[i] for i in used], warnings)
     return _Round(used, pix, tgt, model, result, comparison, tgroup, warnings)
 
 
@@ -609,6 +612,11 @@ def _calibration_data(
             "base": "similarity" if result.model == "lens_similarity" else "projective",
             "displacement_px": None if image_size is None else lens.displacement_px(image_size),
         }
+        shape = getattr(result, "shape", None) or {}
+        if shape.get("principal_point_fitted"):  # the corners determined it (fit.shape)
+            lens_block["fitted"] += ["cx", "cy"]
+            pps = shape.get("principal_point_sigma") or (math.nan, math.nan)
+            lens_block["sigma"].update(cx=_num(float(pps[0])), cy=_num(float(pps[1])))
     return {
         "schema": SCHEMA_NAME, "schema_version": SCHEMA_VERSION, "created": now_iso(),
         "calib_version": calib.__version__,

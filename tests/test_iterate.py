@@ -133,6 +133,12 @@ def test_the_converged_fit_is_refined_with_the_marks_corners_and_stays_honest(
     assert shape["corner_outliers"] == [] and shape["n_groups"] == 1
     assert shape["corner_sigma_px"] < 0.05  # a detector's corner noise: the template fits
     assert res.solution.result.shape is not None
+    lens = data["lens"]
+    if shape.get("principal_point_fitted"):  # the corners determined it: said so, with σ
+        assert {"cx", "cy"} <= set(lens["fitted"]) and lens["sigma"]["cx"] > 0
+        true = truth_lens(load_config(cfg_path))
+        assert abs(lens["cx"] - true.cx) < 3 * lens["sigma"]["cx"] + 0.1
+        assert abs(lens["cy"] - true.cy) < 3 * lens["sigma"]["cy"] + 0.1
     assert not any("shape term" in w for w in data["warnings"])
     # against the centres-only fit of the same re-measured frames
     centres = _solve_once(cfg_path, res.folder, remeasure=True, shape=False)
@@ -171,6 +177,7 @@ def test_observations_carry_the_mean_corners_of_their_frames(session) -> None:
         np.testing.assert_allclose(o.corners, np.mean(frames, axis=0), atol=1e-12)
     det = detect_folder(res.folder, detect_settings(load_config(cfg_path)))
     assert [o.index for o in det.observations] == [o.index for o in obs]
+    assert set(det.windows) == {f.image for r in records for f in r.frames if f.ok}
     np.testing.assert_allclose([o.corners for o in det.observations],
                                [o.corners for o in obs], atol=1e-9)
     # through the lens: the corners of the lens-refined border, raw pixels, same order
@@ -328,3 +335,27 @@ def test_an_iteration_that_does_not_settle_stops_after_max_rounds_and_says_so() 
     assert "not converged" in it.note and it.kept == MAX_ROUNDS
     assert it.skipped == [{"image": "a", "reason": "r"}]
     assert all(s > 0.05 for s in it.centre_shift_px[1:])
+
+
+def test_windows_cut_in_memory_are_the_windows_read_back(session, monkeypatch) -> None:
+    import calib.observe as observe
+    from calib.detect import load_image
+
+    cfg_path, res = session
+    records = list(Recording.open(res.folder, lock=False).records.values())
+    dset = detect_settings(load_config(cfg_path))
+    read = LensRemeasure(res.folder, records, dset)
+    windows = {f.image: observe.frame_window(load_image(res.folder / f.image), f.corners)
+               for r in records for f in r.frames if f.ok}
+
+    def no_reading(*a, **k):
+        raise AssertionError("a frame was read back from disk")
+
+    monkeypatch.setattr(observe, "_window", no_reading)
+    cached = LensRemeasure(res.folder, records, dset, windows=windows)
+    assert [f.image for f in cached.frames] == [f.image for f in read.frames]
+    for a, b in zip(cached.frames, read.frames, strict=True):
+        assert np.array_equal(a.window, b.window) and np.array_equal(a.offset, b.offset)
+    lens = truth_lens(load_config(cfg_path))
+    np.testing.assert_array_equal([o.pixel for o in cached(lens)[0]],
+                                  [o.pixel for o in read(lens)[0]])
