@@ -8,7 +8,8 @@
    settle time + the exposure time; the target is wall ≤ 1.05 × accounted. Then the
    default, configs/sim.toml as it is (a mild lens, no pattern.x/y: the field of view
    found from the first moves, a 7×7 grid whose marks span 0.9 of the image), and the
-   same without its lens: the cost of the denser pattern, of the search ("field s",
+   same without its lens, and the area through the lens: the cost of the denser
+   pattern, of the search ("field s",
    included in wall) and of the lens (rendering, the re-measurement through the
    fitted lens: "total s" is the whole run_session call, solve and report included).
    "truth/1σ" is the largest ratio of the map's error at the field corners against
@@ -67,8 +68,12 @@ def session_rows(time_scale: float) -> list[tuple[str, dict[str, Any]]]:
     """(name, timing + total_s, model and truth) per session."""
     text = (ROOT / "configs" / "sim.toml").read_text()
     text = re.sub(r"(?m)^time_scale = .*$", f"time_scale = {time_scale}", text)
+    lens = re.search(r"(?ms)^\[sim\.lens\]\n(?:(?!\[)[^\n]*\n)*", text)
+    area_lens = ideal_area_text(text).replace("\n[sim.truth]\n",
+                                              "\n" + lens.group(0) + "[sim.truth]\n", 1)
     runs = [("area 5×5, no lens, pipelined (calib)", ideal_area_text(text), True),
             ("area 5×5, no lens, sequential", ideal_area_text(text), False),
+            ("area 5×5, lens", area_lens, True),
             ("default: whole field 7×7, lens", text, True),
             ("whole field 7×7, no lens", re.sub(
                 r"(?ms)^\[sim\.lens\]\n(?:(?!\[)[^\n]*\n)*", "", text), True)]
