@@ -34,6 +34,7 @@ Grey levels (``background``, ``foreground``, ``offset``, ``noise_sigma``) are in
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
@@ -354,6 +355,7 @@ class LensFieldCache:
         self.max_bytes = int(max_bytes)
         self.tile = int(tile)
         self._tiles: OrderedDict[tuple[Any, ...], Any] = OrderedDict()
+        self._lock = threading.Lock()  # renders may run in several threads
         self._held = 0
         self.hits = 0
         self.misses = 0
@@ -365,9 +367,10 @@ class LensFieldCache:
 
     def clear(self) -> None:
         """Drop every tile (and reset the hit and miss counts)."""
-        self._tiles.clear()
-        self._held = 0
-        self.hits = self.misses = 0
+        with self._lock:
+            self._tiles.clear()
+            self._held = 0
+            self.hits = self.misses = 0
 
     @staticmethod
     def cacheable(lens: Any) -> bool:
@@ -377,18 +380,21 @@ class LensFieldCache:
         return type(lens) is Lens
 
     def _get(self, key: tuple[Any, ...], make: Callable[[], Any]) -> Any:
-        t = self._tiles.get(key)
-        if t is not None:
-            self.hits += 1
-            self._tiles.move_to_end(key)
-            return t
-        self.misses += 1
-        t = make()
-        self._tiles[key] = t
-        self._held += sum(a.nbytes for a in t)
-        while self._held > self.max_bytes and len(self._tiles) > 1:
-            _, old = self._tiles.popitem(last=False)
-            self._held -= sum(a.nbytes for a in old)
+        with self._lock:
+            t = self._tiles.get(key)
+            if t is not None:
+                self.hits += 1
+                self._tiles.move_to_end(key)
+                return t
+            self.misses += 1
+        t = make()  # outside the lock (make may get other tiles); a race computes it twice
+        with self._lock:
+            if key not in self._tiles:
+                self._tiles[key] = t
+                self._held += sum(a.nbytes for a in t)
+            while self._held > self.max_bytes and len(self._tiles) > 1:
+                _, old = self._tiles.popitem(last=False)
+                self._held -= sum(a.nbytes for a in old)
         return t
 
     def _corners(self, canon: Any, ti: int, tj: int) -> FloatArray:

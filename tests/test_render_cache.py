@@ -134,3 +134,24 @@ def test_other_lens_objects_are_rendered_uncached():
     r = render_marks(SIZE, [_spec((320.0, 256.0))], lens=Shift(), **CLEAN16)
     assert R.LENS_FIELD_CACHE.nbytes == 0
     np.testing.assert_allclose(r.marks[0].center, [320.25, 256.25], atol=1e-9)
+
+
+def test_renders_in_several_threads_share_the_cache_safely():
+    from concurrent.futures import ThreadPoolExecutor
+
+    cache = R.LENS_FIELD_CACHE
+    centres = [(100.0 + 55.0 * k, 90.0 + 41.0 * k) for k in range(8)]
+
+    def render(c, cached=True):
+        return render_marks(SIZE, [_spec(c)], lens=LENS, supersample=2, lens_cache=cached,
+                            **CLEAN16).image
+
+    bound, cache.max_bytes = cache.max_bytes, 3 * 2**20  # evictions while the threads run
+    try:
+        with ThreadPoolExecutor(4) as pool:
+            images = list(pool.map(render, centres * 2))
+    finally:
+        cache.max_bytes = bound
+    for c, img in zip(centres * 2, images, strict=True):
+        np.testing.assert_array_equal(img, render(c, cached=False))
+    assert cache.nbytes <= 3 * 2**20 + 2**20
