@@ -117,6 +117,7 @@ def _ratios(cell: Cell, base: str, seeds: range, ref_model: str, **kw):
     ("similarity", False, False, "similarity", 1.3),
     ("similarity", False, True, "similarity", 1.3),
     ("projective", True, False, "projective", 1.3),
+    ("projective", True, True, "projective", 1.3),
 ])
 def test_map_error_within_1_3x_of_the_true_lens_reference(base, tilt, mirrored, ref_model,
                                                           limit):
@@ -263,6 +264,17 @@ def test_two_orientation_groups():
     assert any("template does not fit" in w for w in one.warnings)
 
 
+def test_uniform_weights_change_nothing():
+    cell = Cell()
+    c, xy, q = cell.sample(np.random.default_rng(13))
+    a = refine_with_shape(fit(c, xy, lens_model(SIZE, base="similarity")), q)
+    b = refine_with_shape(fit(c, xy, lens_model(SIZE, base="similarity"),
+                              weights=np.full(100, 4.0)), q)
+    np.testing.assert_allclose(b._p, a._p, rtol=1e-7, atol=1e-12)
+    np.testing.assert_allclose(b.cov, a.cov, rtol=1e-5, atol=1e-20)
+    assert b.shape["stage_sigma"] == pytest.approx(2.0 * a.shape["stage_sigma"], rel=1e-6)
+
+
 # ----------------------------------------------------------------------------- exact data
 @settings(max_examples=12, deadline=None)
 @given(k1=st.floats(-0.1, 0.1), k2=st.floats(-0.02, 0.02), p1=st.floats(-5e-4, 5e-4),
@@ -275,9 +287,13 @@ def test_exact_corners_recover_the_lens(k1, k2, p1, p2, theta, mirrored, seed):
     j = refine_with_shape(fit(c + np.random.default_rng(seed).normal(0, 0.01, c.shape), xy,
                               lens_model(SIZE, base="similarity")), q)
     got = lens_parts(j)[0]
-    # exact corners fix the lens whatever the stage noise of the centres
-    for k in COEFFS:
-        assert abs(getattr(got, k) - getattr(lens, k)) < 1e-6 * max(1.0, abs(getattr(lens, k)))
+    # exact corners fix the lens whatever the stage noise of the centres: its field, up
+    # to a similarity (the plane map's). Not always its coefficients: with the principal
+    # point free and k2 = 0 a shift of it and p1, p2 give the same field up to one.
+    w = _whole()
+    same = fit(got.undistort(w), lens.undistort(w), "similarity")
+    assert np.abs(same.residuals).max() < 1e-5  # px (noise-free: convergence only)
+    assert same.params["scale"] == pytest.approx(1.0, abs=1e-3)
 
 
 def test_exact_data_recovers_the_map():
