@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from calib.errors import InvalidInputError
 from calib.fit import fit, refine_with_shape
-from calib.fit.models.lens import COEFFS, lens_model, lens_parts
+from calib.fit.models.lens import lens_model, lens_parts
 from calib.fit.shape import TEMPLATE
 from calib.lens import Lens
 
