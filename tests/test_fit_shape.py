@@ -275,6 +275,21 @@ def test_uniform_weights_change_nothing():
     assert b.shape["stage_sigma"] == pytest.approx(2.0 * a.shape["stage_sigma"], rel=1e-6)
 
 
+def test_a_group_whose_corners_are_all_dropped():
+    cell = Cell()
+    rng = np.random.default_rng(3)
+    c, xy, q = cell.sample(rng)
+    groups = np.zeros(100, dtype=int)
+    groups[[5, 50, 95]] = 1
+    q[[5, 50, 95]] += rng.normal(0, 3.0, (3, 4, 2))
+    r = fit(c, xy, lens_model(SIZE, base="similarity"))
+    j = refine_with_shape(r, q, groups=groups)
+    assert j.shape["corner_outliers"] == [5, 50, 95] and j.shape["n_corner_points"] == 97
+    assert np.all(np.isfinite(j.cov)) and np.isnan(j.shape["mark_size"][1])
+    assert json.loads(json.dumps(j.to_dict()))["shape"]["mark_size"][1] is None
+    assert cell.map_error_um(j.predict) < 0.8 * cell.map_error_um(r.predict)
+
+
 # ----------------------------------------------------------------------------- exact data
 @settings(max_examples=12, deadline=None)
 @given(k1=st.floats(-0.1, 0.1), k2=st.floats(-0.02, 0.02), p1=st.floats(-5e-4, 5e-4),

@@ -249,7 +249,12 @@ def _leverage_split(j: FloatArray, n_centre_rows: int) -> tuple[float, float, Fl
     """(hat-matrix trace on the centre rows, on the corner rows, (JᵀJ)⁻¹)."""
     from calib.fit.lsq import safe_inv_psd
 
-    inv = safe_inv_psd(j.T @ j)
+    jtj = j.T @ j
+    # a group whose corners were all dropped has zero columns (its M is not used)
+    idle = np.flatnonzero(np.diag(jtj) == 0.0)
+    jtj[idle, idle] = 1.0
+    inv = safe_inv_psd(jtj)
+    inv[idle, idle] = 0.0
     h = np.einsum("ij,jk,ik->i", j, inv, j)
     return float(h[:n_centre_rows].sum()), float(h[n_centre_rows:].sum()), inv
 
@@ -270,6 +275,8 @@ def _fit_rounds(prob: _Problem, x: FloatArray, s_stage: float, s_corner: float,
         h_c, h_k, _ = _leverage_split(prob.jacobian(x), n_c)
         dof_c = max(n_c - h_c, 1.0)
         dof_k = max(6 * int(prob.use.sum()) - h_k, 1.0)
+        if not (math.isfinite(dof_c) and math.isfinite(dof_k)):
+            raise ValueError("the joint normal matrix is singular")
         new_s = max(math.sqrt(float(np.sum(rc**2)) / dof_c), tiny)
         new_c = max(math.sqrt(float(np.sum(rk**2)) / dof_k), tiny)
         # corners of a point far off the template: that point gives its centre only
@@ -439,6 +446,7 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
     scale = float(new.params.get("scale", math.nan))
     used = cidx[prob.use]
     dropped = cidx[~prob.use]
+    m[np.setdiff1d(np.arange(prob.ng), prob.g[prob.use])] = np.nan  # groups with no corners left
     info: dict[str, Any] = {
         "n_points": int(idx.size),
         "n_corner_points": int(used.size),
@@ -449,7 +457,8 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
         "corner_sigma": s_corner,
         "corner_sigma_px": s_corner / scale if scale > 0 else math.nan,
         "mark_matrix": m.tolist(),
-        "mark_size": [math.sqrt(abs(float(np.linalg.det(mg)))) for mg in m],
+        "mark_size": [math.sqrt(abs(float(np.linalg.det(mg)))) if np.all(np.isfinite(mg))
+                      else math.nan for mg in m],
         "iterations": rounds,
         "nfev": nfev,
         "principal_point": [float(v) for v in pp],
