@@ -66,9 +66,16 @@ def set_key(text: str, section: str, key: str, value: str) -> str:
 
 def config(seed: int, frames: int, repeatability: float | None = None) -> str:
     text = (ROOT / "configs" / "sim.toml").read_text(encoding="utf-8")
-    for line in ("x = [102.0, 110.8]\n", "y = [101.6, 108.2]\n", "nx = 5\n", "ny = 5\n"):
-        text = text.replace(line, "", 1)
-    edits = {("sim", "time_scale"): "0.01", ("sim", "seed"): str(seed),
+    out, section = [], ""
+    for line in text.splitlines():  # the whole field: no x, y in [pattern]
+        m = re.match(r"^\[([^\]]+)\]", line)
+        section = m.group(1) if m else section
+        if not (section == "pattern" and re.match(r"^[xy]\s*=", line)):
+            out.append(line)
+    text = "\n".join(out) + "\n"
+    edits = {("pattern", "nx"): "7", ("pattern", "ny"): "7",
+             ("pattern", "start_xy"): "[106.4, 104.9]",
+             ("sim", "time_scale"): "0.01", ("sim", "seed"): str(seed),
              ("sim.faults", "seed"): str(seed),
              ("pattern", "frames_per_point"): str(frames)}
     if repeatability is not None:
