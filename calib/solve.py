@@ -518,8 +518,18 @@ def _rotation_centre(obs: Sequence[Observation], tgroup: set[int], result: Any,
 
 def _scale_check(obs: Sequence[Observation], used: list[int], result: Any,
                  settings: SolveSettings, warnings: list[str]) -> dict[str, Any] | None:
-    """λ from the mark's physical size against the fitted λ (None without a size)."""
+    """λ from the mark's physical size against the fitted λ (None without a size).
+
+    With a lens model the fitted λ is that of undistorted pixels, so the mark's side is
+    measured there too: its corners undistorted through the fitted lens (in raw pixels a
+    barrel lens shrinks the marks towards the corners, which read as a λ error).
+    """
+    from calib.fit.models.lens import lens_parts
+
     sides = np.array([obs[i].side_px for i in used], dtype=float)
+    parts = lens_parts(result)
+    if parts is not None and any(obs[i].corners is not None for i in used):
+        sides = np.array([_undistorted_side(parts[0], obs[i].corners) for i in used])
     sides = sides[np.isfinite(sides)]
     if not (settings.mark_size_mm and sides.size):
         return None
@@ -538,6 +548,19 @@ def _scale_check(obs: Sequence[Observation], used: list[int], result: Any,
         "mark_side_px": side, "scale_from_mark": from_mark, "scale_fit": fitted,
         "relative_difference": rel, "tolerance": settings.scale_check_rel, "ok": ok,
     }
+
+
+def _undistorted_side(lens: Any, corners: FloatArray | None) -> float:
+    """Mean side (px) of a mark's corners undistorted through ``lens`` (NaN without them)."""
+    if corners is None:
+        return math.nan
+    from calib.errors import CalibError
+
+    try:
+        c = lens.undistort(np.asarray(corners, dtype=float))
+    except CalibError:
+        return math.nan
+    return float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
 
 
 def _points_table(obs: Sequence[Observation], used: list[int], tgroup: set[int], result: Any,

@@ -360,3 +360,22 @@ def test_plane_models_are_returned_unchanged(lens_fit):
     r, q = lens_fit
     plain = fit(r._src, r._dst, "similarity")
     assert refine_with_shape(plain, q) is plain
+
+
+def test_the_decentring_sigma_is_its_own_when_the_principal_point_is_fitted():
+    """p1, p2 trade against the fitted principal point: their quoted σ is the marginal
+    one (honest against the truth), not that of the map-equivalent covariance."""
+    cell = Cell(lens=LENS_PP)
+    z, z_cov = [], []
+    for seed in range(40):
+        c, xy, q = cell.sample(np.random.default_rng(3000 + seed))
+        j = refine_with_shape(fit(c, xy, lens_model(SIZE, base="similarity")), q)
+        assert j.shape["principal_point_fitted"]
+        assert j.sigma == {**j.sigma, **j.shape["coefficient_sigma"]}
+        i = list(j.param_names)
+        for k in ("p1", "p2"):
+            err = j.params[k] - getattr(LENS_PP, k)
+            z.append(err / j.sigma[k])
+            z_cov.append(err / np.sqrt(j.cov[i.index(k), i.index(k)]))
+    assert 0.7 <= float(np.sqrt(np.mean(np.square(z)))) <= 1.4
+    assert float(np.sqrt(np.mean(np.square(z_cov)))) > 4.0  # why cov's σ is not quoted

@@ -359,3 +359,14 @@ def test_windows_cut_in_memory_are_the_windows_read_back(session, monkeypatch) -
     lens = truth_lens(load_config(cfg_path))
     np.testing.assert_array_equal([o.pixel for o in cached(lens)[0]],
                                   [o.pixel for o in read(lens)[0]])
+
+
+def test_the_scale_check_of_a_lens_fit_measures_the_mark_in_undistorted_pixels(
+        session) -> None:
+    """The fitted λ of a lens model is that of undistorted pixels: the mark's side is
+    measured there too (in raw pixels the barrel lens shrinks it, +1.8 % here)."""
+    _, res = session
+    sc = res.solution.data["scale_check"]
+    assert sc["ok"] and abs(sc["relative_difference"]) < 0.003, sc
+    raw = np.median([o.side_px for o in res.solution.observations])
+    assert abs(2.0 / raw / sc["scale_fit"] - 1.0) > 0.01  # what the raw sides would say

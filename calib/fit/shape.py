@@ -362,9 +362,14 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
         target units per mark side), ``mark_size`` (``√|det M|`` per group),
         ``iterations`` (reweighting rounds), ``nfev``, ``principal_point`` (px, the
         returned model's), ``principal_point_fitted``, ``principal_point_sigma`` (px,
-        or None when fixed), ``principal_point_note`` (why it stayed fixed, or None).
+        or None when fixed), ``principal_point_note`` (why it stayed fixed, or None),
+        ``coefficient_sigma`` (each of k1, k2, p1, p2: its own, marginal 1σ).
         With the principal point fitted, ``p1`` and ``p2`` are the decentring about
-        it (they absorbed its shift before) and their σ include its uncertainty.
+        it (they absorbed its shift before). ``sigma`` of the coefficients is then
+        the marginal one (p1, p2 trade against the principal point: z against the
+        truth RMS 1.06 over 60 seeds), while ``cov`` is that of the map-equivalent
+        parameters at the fitted point — what ``predict_sigma`` needs — in which
+        p1, p2 would look ~13x better known than they are.
 
     Raises
     ------
@@ -466,6 +471,13 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
         "principal_point_sigma": ([float(v) for v in np.sqrt(np.diag(inv)[-2:])]
                                   if pp_free else None),
         "principal_point_note": pp_note or None,
+        # each coefficient's own 1σ (marginal over the joint fit); with the principal
+        # point fitted the result's covariance is of the map-equivalent parameters at
+        # the fitted point, whose p1, p2 σ is far smaller than how well p1, p2 are known
+        "coefficient_sigma": dict(zip(
+            model.param_names[model.kb:model.k],
+            (float(v) for v in np.sqrt(np.clip(np.diag(inv)[model.kb:model.k], 0.0, None))),
+            strict=True)),
     }
     warns = [wn for wn in result.warnings if wn not in new.warnings]
     if info["corner_sigma_px"] > CORNER_SIGMA_WARN_PX:
@@ -482,5 +494,9 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
             "their centres only"
         )
     new.warnings[:0] = warns
+    # each coefficient's own 1σ: with the principal point fitted, ``cov`` is that of the
+    # map-equivalent parameters at the fitted point (what predict_sigma needs), in which
+    # p1, p2 look ~10x better known than they are (they trade against the point)
+    new.sigma.update(info["coefficient_sigma"])
     new.shape = info
     return new
