@@ -370,3 +370,17 @@ def test_the_scale_check_of_a_lens_fit_measures_the_mark_in_undistorted_pixels(
     assert sc["ok"] and abs(sc["relative_difference"]) < 0.003, sc
     raw = np.median([o.side_px for o in res.solution.observations])
     assert abs(2.0 / raw / sc["scale_fit"] - 1.0) > 0.01  # what the raw sides would say
+
+
+def test_the_report_says_how_the_lens_was_measured(session, tmp_path) -> None:
+    from calib.report import write_report
+
+    _, res = session
+    html = write_report(res.folder / "calibration.json", out=tmp_path / "r.html").read_text()
+    data = res.solution.data
+    rem, shape = data["lens"]["remeasure"], data["lens"]["shape"]
+    assert f"re-measured through the fitted lens {rem['kept']} time(s)" in html
+    assert f"refined with the corners of {shape['n_corner_points']} marks" in html
+    if "cx" in data["lens"]["fitted"]:
+        assert re.search(r"fitted with the marks(&#x27;|')? corners", html)
+        assert "(fixed)" not in html

@@ -97,9 +97,6 @@ def default_models(n: int, same_units: bool, scale: float | None) -> list[str]:
     return [m for m in names if n >= get_model(m).min_pairs + 1] or ["similarity"]
 
 
-_default_models = default_models  # the former private name
-
-
 def compare_models(
     source_pts: ArrayLike,
     target_pts: ArrayLike,

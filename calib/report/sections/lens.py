@@ -143,6 +143,25 @@ def fig_residuals_before_after(cal: Calibration) -> tuple[str, str, float, float
     return _png(fig), before.model, rb, ra
 
 
+def how_measured(block: dict) -> str:
+    """A sentence on the lens iteration and the shape term of a lens block ('' if neither)."""
+    out = ""
+    rem = block.get("remeasure") or {}
+    if rem.get("remeasured"):
+        sh = [v for v in rem.get("centre_shift_rms_px") or [] if v is not None]
+        moved = (f" (the centres moved {sh[0]:.3g} px RMS, in the last {sh[-1]:.1g} px)"
+                 if sh else "")
+        out += (f" The marks were re-measured through the fitted lens {rem.get('kept', 0)} "
+                f"time(s){moved}" + ("" if rem.get("converged") else ", not converged") + ".")
+    shape = block.get("shape") or {}
+    if shape.get("n_corner_points"):
+        cs = shape.get("corner_sigma_px")
+        out += (f" The fit was refined with the corners of {shape['n_corner_points']} marks"
+                + (f" (corner scatter {cs:.3g} px, 1σ per axis)" if cs is not None else "")
+                + ".")
+    return out
+
+
 def distortion(inp: ReportInput, notes: list[str]) -> str:
     """The fitted lens: coefficients with 1σ and the distortion field plot."""
     cal = inp.cal
@@ -155,11 +174,18 @@ def distortion(inp: ReportInput, notes: list[str]) -> str:
         f"{k} = {getattr(lens, k):.4g}" + (f" ± {sig[k]:.2g}" if sig.get(k) is not None else "")
         for k in ("k1", "k2", "p1", "p2", "k3") if k in (block.get("fitted") or []) or
         getattr(lens, k) != 0.0)
+    fitted = block.get("fitted") or []
+    if "cx" in fitted:
+        pp = (f"principal point ({lens.cx:.2f} ± {sig.get('cx') or float('nan'):.2g}, "
+              f"{lens.cy:.2f} ± {sig.get('cy') or float('nan'):.2g}) px (fitted with the "
+              "marks' corners)")
+    else:
+        pp = f"principal point ({lens.cx:g}, {lens.cy:g}) px (fixed)"
     head = (f"<h2>Lens distortion</h2><p>OpenCV's model: f = {lens.fx:g} px (nominal, a "
-            f"gauge), principal point ({lens.cx:g}, {lens.cy:g}) px (fixed), {esc(coeffs)}; "
+            f"gauge), {esc(pp)}, {esc(coeffs)}; "
             f"plane map {esc(block.get('base', ''))}. Largest distortion in the image "
             f"{lens.displacement_px(cal.image_size) if cal.image_size else float('nan'):.2f} "
-            "px.</p>")
+            f"px.{esc(how_measured(block))}</p>")
     png = fig_distortion(cal)
     if png is None:
         return head + "<p class=muted>No image size: no distortion plot.</p>"
