@@ -586,6 +586,9 @@ def run_check(
     theta = 0.0 if cfg.stage.limits.theta is not None else None
     dset = detect_settings(cfg)
     und = dset.undistorter()
+    # a lens calibration's marks were re-measured through its lens: measure them so here
+    # too (straight-edge centres are biased under distortion, 0.05-0.2 px at the corners)
+    lens = cal.lens if und is None else None
     pix: list[FloatArray] = []
     stage: list[FloatArray] = []
     missing: list[dict[str, Any]] = []
@@ -596,7 +599,7 @@ def run_check(
             rb = cell.stage.move_to(float(x), float(y), theta, feed=cfg.stage.feed_mm_min)
             images = cell.camera.capture(k, tag=100_000 + i)
             names = [f"check{i}_f{j}" for j in range(k)]
-            obs, avg = detect_frames(images, names, dset, und)
+            obs, avg = detect_frames(images, names, dset, und, lens=lens)
             s = np.array([rb.x, rb.y], dtype=float)
             if avg is None:
                 reason = "; ".join(o.error or "no mark" for o in obs)

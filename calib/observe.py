@@ -72,7 +72,7 @@ def _side_px(corners: FloatArray) -> float:
 
 def detect_frames(
     images: Sequence[NDArray], names: Sequence[str], settings: DetectSettings,
-    undistorter: Any = None,
+    undistorter: Any = None, lens: Any = None,
 ) -> tuple[list[FrameObs], Any]:
     """Detect the mark in the frames of one point and average them.
 
@@ -84,6 +84,11 @@ def detect_frames(
         Their file names (recorded; used in messages).
     settings : DetectSettings
     undistorter : calib.detect.Undistorter, optional
+    lens : calib.lens.Lens, optional
+        Measure the mark through this lens (its border as the curved image of a straight
+        square, :func:`calib.detect.detect_one`'s ``lens=``); centres stay raw pixels.
+        What ``calib check`` does with a lens calibration, so that it measures as the
+        calibration's converged re-measurement did.
 
     Returns
     -------
@@ -100,7 +105,7 @@ def detect_frames(
     for img, name in zip(images, names, strict=True):
         try:
             d = detect_one(img, family=settings.family, backend=settings.backend,
-                           tag_id=settings.tag_id, undistorter=undistorter)
+                           tag_id=settings.tag_id, undistorter=undistorter, lens=lens)
         except DetectionError as exc:
             frames.append(FrameObs(name, False, f"{type(exc).__name__}: {exc}"))
             continue

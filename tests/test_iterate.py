@@ -384,3 +384,29 @@ def test_the_report_says_how_the_lens_was_measured(session, tmp_path) -> None:
     if "cx" in data["lens"]["fitted"]:
         assert re.search(r"fitted with the marks(&#x27;|')? corners", html)
         assert "(fixed)" not in html
+
+
+def test_calib_check_measures_a_lens_calibration_through_its_lens(session, monkeypatch) -> None:
+    """The check measures the marks as the converged calibration did (through the fitted
+    lens): straight-edge centres would carry the distortion's edge bias into the drift."""
+    import calib.observe as observe
+    from calib.drift import run_check
+
+    cfg_path, res = session
+    cfg, cal = load_config(cfg_path), load(res.folder)
+    lenses = []
+    real = observe.detect_frames
+
+    def spy(images, names, settings, undistorter=None, lens=None):
+        lenses.append(lens)
+        return real(images, names, settings, undistorter, lens=lens)
+
+    monkeypatch.setattr(observe, "detect_frames", spy)
+    out = run_check(cal, cfg, n_points=5, history=False)
+    assert lenses and all(ln is cal.lens for ln in lenses)
+    through = out.result.norms_mm * 1000
+    monkeypatch.setattr(observe, "detect_frames",
+                        lambda i, n, s, u=None, lens=None: real(i, n, s, u))
+    straight = run_check(cal, cfg, n_points=5, history=False).result.norms_mm * 1000
+    assert out.passed and through.max() < 0.5, through  # no stage noise in this cell
+    assert straight.max() > 2 * through.max(), (straight, through)
