@@ -36,7 +36,7 @@ from calib.recalibrate import recalibrate
 from calib.recording import Recording
 from calib.session import run_session
 from calib.solve import SolveSettings, solve, solve_settings
-from tests.test_session import config_text
+from tests.test_session import config_text, params
 from tests.test_solve_lens import LENS as LENS_OBS_LENS
 from tests.test_solve_lens import PLANE, SIZE, lens_obs
 
@@ -410,3 +410,28 @@ def test_calib_check_measures_a_lens_calibration_through_its_lens(session, monke
     straight = run_check(cal, cfg, n_points=5, history=False).result.norms_mm * 1000
     assert out.passed and through.max() < 0.5, through  # no stage noise in this cell
     assert straight.max() > 2 * through.max(), (straight, through)
+
+
+def test_an_interrupted_lens_session_resumes_with_the_same_result(session, tmp_path) -> None:
+    """Crash and resume stay exact with the lens iteration: the frames of the first run are
+    re-measured from the files on disk, those of the second from memory."""
+
+    class Killed(Exception):
+        pass
+
+    def kill_after_7(ev) -> None:
+        if ev.record.index == 7:
+            raise Killed
+
+    cfg_path, ref = session
+    with pytest.raises(Killed):
+        run_session(cfg_path, out=tmp_path / "s", quiet=True, on_point=kill_after_7)
+    res = run_session(resume=tmp_path / "s", quiet=True)
+    a = json.loads((res.folder / "calibration.json").read_text())
+    b = json.loads((ref.folder / "calibration.json").read_text())
+    assert a["model"] == b["model"] and a["lens"]["remeasure"]["remeasured"]
+    assert a["lens"]["remeasure"]["iterations"] == b["lens"]["remeasure"]["iterations"]
+    np.testing.assert_allclose(params(res.folder / "calibration.json"),
+                               params(ref.folder / "calibration.json"), rtol=1e-12, atol=1e-12)
+    for k in ("k1", "k2", "p1", "p2", "cx", "cy"):
+        assert a["lens"][k] == pytest.approx(b["lens"][k], rel=1e-12, abs=1e-15), k
