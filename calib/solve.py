@@ -554,8 +554,6 @@ def _undistorted_side(lens: Any, corners: FloatArray | None) -> float:
     """Mean side (px) of a mark's corners undistorted through ``lens`` (NaN without them)."""
     if corners is None:
         return math.nan
-    from calib.errors import CalibError
-
     try:
         c = lens.undistort(np.asarray(corners, dtype=float))
     except CalibError:
