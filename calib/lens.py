@@ -420,12 +420,15 @@ class Lens:
         return out.reshape(shape)
 
     def undistort_jacobian(
-        self, raw_px: ArrayLike, params: tuple[str, ...] = ()
+        self, raw_px: ArrayLike, params: tuple[str, ...] = (), *,
+        ideal: ArrayLike | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Ideal pixels and their derivatives at raw pixels (implicit differentiation).
 
         With ``distort(ideal, θ) = raw``: ``d ideal / d raw = J⁻¹`` and
         ``d ideal / dθ = -J⁻¹ ∂distort/∂θ``, ``J = ∂distort/∂ideal`` at the solution.
+        ``ideal``: ``undistort(raw_px)`` already computed by the caller (not inverted
+        again; it must be that, the derivatives are taken there).
 
         Returns
         -------
@@ -438,8 +441,10 @@ class Lens:
         LensError
             As :meth:`undistort`.
         """
-        q, _ = _as_points(raw_px, "raw pixel points")
-        ideal = self.undistort(q)
+        if ideal is None:
+            q, _ = _as_points(raw_px, "raw pixel points")
+            ideal = self.undistort(q)
+        ideal = np.asarray(ideal, dtype=np.float64)
         _, jp, jq = self.distort_jacobian(ideal, params)
         inv = np.linalg.inv(jp)
         return ideal, inv, -np.einsum("nij,njk->nik", inv, jq)

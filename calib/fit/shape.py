@@ -191,9 +191,8 @@ class _Problem:
 
     def model_jacobian(self, x: FloatArray) -> FloatArray:
         """∂(mapped point)/∂(p, principal point) at every point, (n + 4nc, 2, k [+2])."""
-        ideal = self.ideal(x)
-        _, jd, jq = self.lens(x).distort_jacobian(ideal, self.params)
-        d_ideal = -np.einsum("nij,njk->nik", np.linalg.inv(jd), jq)
+        ideal, _, d_ideal = self.lens(x).undistort_jacobian(self.pts, self.params,
+                                                             ideal=self.ideal(x))
         jb, jx = self.model._plane_jac(x[:self.k], ideal)
         return np.concatenate([jb, np.einsum("nij,njk->nik", jx, d_ideal)], axis=2)
 
