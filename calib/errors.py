@@ -7,7 +7,10 @@ is. Messages always name the offending frame, file, line, key or value.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 __all__ = [
+    "reword",
     "CalibError",
     "FrameError",
     "FrameMismatchError",
@@ -104,3 +107,14 @@ class RecordingError(CalibError):
 
 class CalibrationFileError(CalibError, ValueError):
     """A ``calibration.json`` file is invalid or of an unsupported schema version."""
+
+
+def reword(text: str, words: Iterable[tuple[str, str]]) -> str:
+    """A library message in a caller's words: each ``(library's, caller's)`` pair replaced.
+
+    The fitting library speaks of keyword arguments (``mirror='auto'``); ``calib fit``
+    rewords them as its options and the session as configuration keys.
+    """
+    for lib, own in words:
+        text = text.replace(lib, own)
+    return text

@@ -14,7 +14,7 @@ import calib
 from calib import mount as _mount
 from calib.calibration import SCHEMA_NAME, SCHEMA_VERSION, Calibration
 from calib.config import Config
-from calib.errors import CalibError, InsufficientDataError
+from calib.errors import CalibError, InsufficientDataError, reword
 from calib.iterate import LENS_MODELS, Remeasure, iterate_lens
 from calib.observe import Observation
 from calib.recording import now_iso
@@ -371,9 +371,7 @@ _CONFIG_WORDS = (
 
 def config_words(text: str) -> str:
     """A fitting message in the words of the cell configuration (sessions, recalibrate)."""
-    for lib, key in _CONFIG_WORDS:
-        text = text.replace(lib, key)
-    return text
+    return reword(text, _CONFIG_WORDS)
 
 
 def _fit_model(pix: FloatArray, tgt: FloatArray, frame: str, settings: SolveSettings,

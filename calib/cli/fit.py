@@ -110,9 +110,9 @@ _CLI_WORDS = (
 
 def cli_words(text: str) -> str:
     """A library message in the words of ``calib fit``'s options."""
-    for lib, cli in _CLI_WORDS:
-        text = text.replace(lib, cli)
-    return text
+    from calib.errors import reword
+
+    return reword(text, _CLI_WORDS)
 
 
 def run(args: argparse.Namespace) -> int:
