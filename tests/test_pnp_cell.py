@@ -171,3 +171,26 @@ def test_with_lens_distortion_known_the_links_are_recovered_in_ideal_pixels(tmp_
 def test_the_packaged_config_is_the_repository_copy():
     repo = Path(__file__).resolve().parent.parent / "configs" / "pnp_sim.toml"
     assert repo.read_text(encoding="utf-8") == BASE
+
+
+@pytest.mark.parametrize("content,message", [
+    (None, r"no cell calibration here \(run `calib cell`\)"),
+    ("{not json", "not a readable JSON file"),
+    ('{"schema": "calib.calibration", "schema_version": 2}', "not a cell calibration"),
+    ('{"schema": "calib.cell_calibration", "schema_version": 1}', "links"),
+])
+def test_the_cell_report_of_a_bad_calibration_file_names_it(tmp_path, content, message):
+    """The report reads the file as CellCalibration.load does: a missing, unreadable,
+    foreign or link-less file is a CalibrationFileError naming it, and no report is written."""
+    from calib.errors import CalibrationFileError
+    from calib.report.cell import write_cell_report
+
+    f = tmp_path / "cell_calibration.json"
+    if content is not None:
+        f.write_text(content, encoding="utf-8")
+    with pytest.raises(CalibrationFileError, match=message) as info:
+        write_cell_report(tmp_path)
+    assert str(f) in str(info.value)
+    assert not (tmp_path / "cell_report.html").exists()
+    if content is not None:
+        assert f.read_text(encoding="utf-8") == content

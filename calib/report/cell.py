@@ -48,17 +48,14 @@ _LINKS = (
 
 
 def _load(where: str | Path) -> tuple[dict[str, Any], Path]:
+    """(the file's contents, its folder), read and checked by ``CellCalibration.load``."""
+    from calib.pnp.ops import CellCalibration
+
     p = Path(where)
     f = p / "cell_calibration.json" if p.is_dir() else p
-    try:
-        d = json.loads(f.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CalibrationFileError(f"{f}: no cell calibration here (run `calib cell`)") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CalibrationFileError(f"{f}: not a readable cell calibration ({exc})") from None
-    if d.get("schema") != "calib.cell_calibration":
-        raise CalibrationFileError(f"{f}: not a cell calibration (schema {d.get('schema')!r})")
-    return d, f.parent
+    if not f.is_file():
+        raise CalibrationFileError(f"{f}: no cell calibration here (run `calib cell`)")
+    return CellCalibration.load(f).meta, f.parent
 
 
 def _points(folder: Path, kind: str) -> tuple[np.ndarray, np.ndarray]:
