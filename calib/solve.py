@@ -17,7 +17,7 @@ from calib.config import Config
 from calib.errors import CalibError, InsufficientDataError, reword
 from calib.iterate import LENS_MODELS, Remeasure, iterate_lens
 from calib.observe import Observation
-from calib.recording import now_iso
+from calib.recording import finite_json, now_iso
 from calib.transform import Transform2D
 
 __all__ = [
@@ -173,17 +173,6 @@ def _num(v: float) -> float | None:
     return float(v) if v is not None and math.isfinite(v) else None
 
 
-def _finite_tree(v: Any) -> Any:
-    """``v`` (dicts, lists, numbers) with every non-finite float None (JSON has none)."""
-    if isinstance(v, dict):
-        return {k: _finite_tree(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_finite_tree(x) for x in v]
-    if isinstance(v, float | np.floating):
-        return _num(float(v))
-    return v
-
-
 def solve(
     obs: Sequence[Observation],
     settings: SolveSettings,
@@ -267,7 +256,7 @@ def solve(
     data["misfit"] = misfit
     if data["lens"] is not None and iteration is not None:
         data["lens"]["remeasure"] = iteration.to_dict()
-        data["lens"]["shape"] = _finite_tree(getattr(result, "shape", None))
+        data["lens"]["shape"] = finite_json(getattr(result, "shape", None))
     truth = meta.get("truth_transform")
     if truth is not None:
         data["truth"] = compare_to_truth(result, truth, image_size, lens=meta.get("truth_lens"))

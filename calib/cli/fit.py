@@ -67,17 +67,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.set_defaults(func=run)
 
 
-def _clean(v: Any) -> Any:
-    """Make a value strict-JSON safe (non-finite floats become null)."""
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_clean(x) for x in v]
-    return v
-
-
 _SUSPECT_K = 5.0
 
 
@@ -198,7 +187,9 @@ def _run(args: argparse.Namespace) -> int:
         if comparison is not None:
             out["recommendation"] = {"model": comparison.recommended, "reason": comparison.reason}
             out["comparison"] = comparison.rows
-        print(json.dumps(_clean(out), allow_nan=False))
+        from calib.recording import finite_json
+
+        print(json.dumps(finite_json(out), allow_nan=False))
         return 0
 
     print(f"{args.pairs}: {result.n_points} pairs")
