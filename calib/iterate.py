@@ -25,6 +25,7 @@ import numpy as np
 
 from calib.errors import CalibError
 from calib.observe import Observation
+from calib.recording import finite_json
 
 __all__ = ["LensIteration", "iterate_lens", "LENS_MODELS", "MAX_ROUNDS", "TOL_PX", "TOL_SIGMA"]
 
@@ -91,16 +92,12 @@ class LensIteration:
         """The ``remeasure`` entry of the lens block of calibration.json."""
         return {
             "remeasured": self.kept > 0, "iterations": self.iterations, "kept": self.kept,
-            "converged": self.converged, "centre_shift_px": _finite(self.centre_shift_px),
-            "centre_shift_rms_px": _finite(self.centre_shift_rms_px),
-            "coefficient_change_sigma": _finite(self.coefficient_change_sigma),
+            "converged": self.converged, "centre_shift_px": finite_json(self.centre_shift_px),
+            "centre_shift_rms_px": finite_json(self.centre_shift_rms_px),
+            "coefficient_change_sigma": finite_json(self.coefficient_change_sigma),
             "skipped_frames": len(self.skipped), "note": self.note,
             "time_s": self.time_s,
         }
-
-
-def _finite(values: Sequence[float | None]) -> list[float | None]:
-    return [float(v) if v is not None and math.isfinite(v) else None for v in values]
 
 
 def _shift(before: Sequence[Observation], after: Sequence[Observation]) -> tuple[float, float]:
