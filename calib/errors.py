@@ -28,6 +28,7 @@ __all__ = [
     "ConfigError",
     "RecordingError",
     "CalibrationFileError",
+    "Terminated",
 ]
 
 
@@ -107,6 +108,32 @@ class RecordingError(CalibError):
 
 class CalibrationFileError(CalibError, ValueError):
     """A ``calibration.json`` file is invalid or of an unsupported schema version."""
+
+
+class Terminated(KeyboardInterrupt):
+    """The process was asked to stop by a signal (SIGTERM from systemd, ``docker stop`` or
+    a CI cancel; SIGHUP when the terminal closes): handled exactly like Ctrl-C, so the
+    recording is marked ``interrupted`` and the message says how to continue.
+
+    Attributes
+    ----------
+    signum : int
+        The signal received.
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = int(signum)
+
+    @property
+    def name(self) -> str:
+        """The signal's name (``SIGTERM``)."""
+        import signal
+
+        try:
+            return signal.Signals(self.signum).name
+        except ValueError:
+            return f"signal {self.signum}"
 
 
 def reword(text: str, words: Iterable[tuple[str, str]]) -> str:

@@ -86,9 +86,10 @@ class SessionResult:
     backup : Path or None
         Where a previous calibration.json was kept (resumed finished sessions).
     timing : dict
-        ``wall_s`` (the acquisition loop), ``motion_s``, ``settle_s``, ``exposure_s``,
-        ``render_s`` (simulator rendering), ``accounted_s`` and ``ratio`` = wall /
-        accounted, ``points``.
+        The acquisition's account (a finished session resumed, i.e. only re-fitted: the
+        one ``session.json`` recorded when it was acquired): ``wall_s`` (the acquisition
+        loop), ``motion_s``, ``settle_s``, ``exposure_s``, ``render_s`` (simulator
+        rendering), ``accounted_s`` and ``ratio`` = wall / accounted, ``points``.
     """
 
     folder: Path
@@ -225,6 +226,37 @@ def run_session(
                                              on_point, pipeline, resumed=resume is not None,
                                              windows=windows)
     assert recording is not None
+    acquired = bool(timing)
+    if not acquired:  # a finished folder re-fitted: its recorded acquisition timing stays
+        timing = dict(recording.meta.get("timing") or {})
+    path = folder / "calibration.json"
+    try:
+        solution = _solve_recording(cfg, recording, folder, dset, sset, windows)
+        backup = write_calibration(path, solution.data)
+        recording.set_status("complete", timing=timing)
+    except (CalibrationFileError, OSError) as exc:
+        _interrupted_unless_complete(recording)
+        if isinstance(exc, OSError) and isinstance(exc, CalibError):
+            raise
+        raise RecordingError(f"{exc}. {kept_message(recording)}") from None
+    except KeyboardInterrupt as exc:  # Ctrl-C / SIGTERM in the final solve
+        _interrupted_unless_complete(recording)
+        exc.add_note(kept_message(recording))
+        raise
+    except BaseException:  # a fit that cannot be made: not left "running"
+        _interrupted_unless_complete(recording)
+        raise
+    report = write_report_or_warn(folder, console if not quiet else None)
+    if console is not None and not quiet:
+        print_summary(console, solution, path, backup, timing if acquired else None)
+        if report is not None:
+            console.print(f"report: {report}")
+    return SessionResult(folder, solution, path, backup, timing)
+
+
+def _solve_recording(cfg: Config, recording: Recording, folder: Path, dset: DetectSettings,
+                     sset: Any, windows: dict[str, Any] | None) -> Solution:
+    """The final fit of every recorded point (:func:`calib.solve.solve`)."""
     records = list(recording.records.values())
     obs, skipped = observations_from_records(records)
     remeasure, why_not = lazy_remeasure(
@@ -235,22 +267,17 @@ def run_session(
         meta["truth_transform"] = truth_transform(cfg)
         # with camera.intrinsics the fit's pixels are undistorted (ideal) already
         meta["truth_lens"] = None if cfg.camera.intrinsics else truth_lens(cfg)
-    solution = solve(obs, sset, skipped=skipped, image_size=size, meta=meta,
-                     remeasure=remeasure, no_remeasure=why_not)
-    path = folder / "calibration.json"
-    try:
-        backup = write_calibration(path, solution.data)
-        recording.set_status("complete", timing=timing)
-    except (CalibrationFileError, OSError) as exc:
-        if isinstance(exc, OSError) and isinstance(exc, CalibError):
-            raise
-        raise RecordingError(f"{exc}. {kept_message(recording)}") from None
-    report = write_report_or_warn(folder, console if not quiet else None)
-    if console is not None and not quiet:
-        print_summary(console, solution, path, backup, timing)
-        if report is not None:
-            console.print(f"report: {report}")
-    return SessionResult(folder, solution, path, backup, timing)
+    return solve(obs, sset, skipped=skipped, image_size=size, meta=meta,
+                 remeasure=remeasure, no_remeasure=why_not)
+
+
+def _interrupted_unless_complete(recording: Recording) -> None:
+    """Mark a run stopped after its acquisition ``interrupted`` (a finished folder that is
+    only re-fitted stays ``complete``: its calibration.json is untouched)."""
+    if recording.meta.get("status") != "complete":
+        with contextlib.suppress(Exception):
+            recording.set_status("interrupted")
+    recording.close()
 
 
 def write_report_or_warn(folder: Path, console: Any,

@@ -9,9 +9,11 @@ inside ``func`` so that ``calib --help`` stays fast.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 __all__ = ["main", "build_parser"]
 
@@ -61,14 +63,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ModuleNotFoundError:  # pragma: no cover - drivers always ships with calib
         StageError = CalibError  # type: ignore[misc,assignment]  # noqa: N806
 
+    from calib.errors import Terminated
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        with _stop_signals_as_interrupt():
+            return int(args.func(args) or 0)
     except (CalibError, StageError) as exc:
         print(f"calib {args.command}: error: {exc}", file=sys.stderr)
         _print_notes(exc)
         return 2
+    except Terminated as exc:  # SIGTERM / SIGHUP: like Ctrl-C, exit 128 + the signal
+        print(f"calib {args.command}: terminated ({exc.name})", file=sys.stderr)
+        _print_notes(exc)
+        return 128 + exc.signum
     except KeyboardInterrupt as exc:
         print(f"calib {args.command}: interrupted", file=sys.stderr)
         _print_notes(exc)
@@ -83,6 +92,38 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"calib {args.command}: error: {exc}", file=sys.stderr)
         _print_notes(exc)
         return 2
+
+
+@contextlib.contextmanager
+def _stop_signals_as_interrupt() -> Iterator[None]:
+    """SIGTERM (systemd, ``docker stop``, a CI cancel) and SIGHUP (the terminal closed)
+    raise :class:`calib.errors.Terminated`, a KeyboardInterrupt: every command stops
+    the way it stops on Ctrl-C (the stage halted, the recording marked ``interrupted``,
+    the resume command printed). Only the first signal raises; a repeat while the
+    command cleans up is ignored (SIGKILL still ends it). The previous handlers are
+    restored on the way out (``main`` is also called in-process, by tests and scripts).
+    """
+    from calib.errors import Terminated
+
+    sigs = [s for s in (getattr(signal, "SIGTERM", None), getattr(signal, "SIGHUP", None))
+            if s is not None]
+    raised = False
+
+    def handler(signum: int, frame: object) -> None:
+        nonlocal raised
+        if not raised:
+            raised = True
+            raise Terminated(signum)
+
+    try:
+        previous = {s: signal.signal(s, handler) for s in sigs}
+    except ValueError:  # not the main thread: signals cannot be handled here
+        previous = {}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
 
 
 def _print_notes(exc: BaseException) -> None:
