@@ -651,6 +651,14 @@ def _or(types: Any) -> str:
     return " or ".join(names.get(t, t) for t in ts)
 
 
+def _plane_projective(model: str) -> bool:
+    """Whether the model's stored plane map is a general homography (the model says so:
+    ``plane_projective`` of the fit plug-in protocol, :class:`calib.fit.Model`)."""
+    from calib.fit.registry import get_model
+
+    return bool(get_model(model).plane_projective)
+
+
 def _check_numbers(d: dict[str, Any], where: str) -> None:
     """Numeric sanity the schema cannot express (NaN/inf, shapes, agreement with the matrix)."""
 
@@ -672,10 +680,10 @@ def _check_numbers(d: dict[str, Any], where: str) -> None:
     if not abs(det) > 1e-300:
         raise fail(f"transforms.{name}.matrix", "is singular (determinant 0): it maps the "
                    "image onto a line or a point")
-    projective = d["model"] == "projective"
+    projective = _plane_projective(d["model"])
     if not projective and not np.allclose(m[2], [0.0, 0.0, 1.0], rtol=0, atol=1e-12):
         raise fail(f"transforms.{name}.matrix", f"last row must be [0, 0, 1] for model "
-                   f"{d['model']!r}, got {m[2].tolist()}")
+                   f"{d['model']!r} (its plane map is affine), got {m[2].tolist()}")
     if bool(d["mirrored"]) != (det < 0):
         raise fail("mirrored", f"is {str(d['mirrored']).lower()} but the matrix "
                    f"{'flips' if det < 0 else 'keeps'} handedness (determinant {det:.3g})")

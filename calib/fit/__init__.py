@@ -100,7 +100,9 @@ Class attributes (descriptions; all but the first four have defaults):
 "rad", "1"), ``min_pairs`` (fewest pairs, and the minimal RANSAC sample);
 ``handed`` (a ``mirrored`` field and mirror="auto" tries both), ``sample_handed``
 (minimal samples are solved per handedness), ``needs_area`` (non-collinear
-points), ``linear_in_params`` (hat-matrix leave-one-out is exact),
+points), ``plane_projective`` (the matrix a calibration file stores, the plane map,
+is a general homography; False: its last row is [0, 0, 1], which
+:mod:`calib.calibration` then checks), ``linear_in_params`` (hat-matrix leave-one-out is exact),
 ``scale_fixed``, ``summary_scales`` ("one" or "xy"), ``summary_native`` (list the
 native parameters in the summary), ``compare_by_default``, ``needs_same_units``,
 ``comparison_baseline``, ``reason`` (compare_models' text,

@@ -144,6 +144,10 @@ class Model:
     sample_handed: ClassVar[bool] = False
     #: Needs source points that are not all on one line.
     needs_area: ClassVar[bool] = True
+    #: The plane map (``matrix``, or a lens model's map of undistorted pixels, the matrix
+    #: a calibration file stores) is a general homography: its last row is not
+    #: ``[0, 0, 1]``. False: an affine matrix (what :mod:`calib.calibration` checks).
+    plane_projective: ClassVar[bool] = False
     #: The mapped points are linear in ``p`` (the hat matrix is then exact).
     linear_in_params: ClassVar[bool] = False
     #: λ is not estimated (σ of scale, scale_x, scale_y reported as 0).

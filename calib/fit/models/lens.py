@@ -120,6 +120,7 @@ class LensModel(Model):
     quote_gain = True
     reason = "{model}: lens distortion is significant"
     base = "projective"
+    plane_projective = True  # the map of undistorted pixels is a homography
 
     size: tuple[int, int] | None = None
     principal_point: tuple[float, float] | None = None
@@ -348,6 +349,7 @@ class LensSimilarity(LensModel):
     param_units = ("{t}", "{t}", "rad", "{t}/{s}", "1", "1", "1", "1")
     min_pairs = 6  # the RANSAC sample: a lens fit of 6 pairs (12 equations, 8 unknowns)
     base = "similarity"
+    plane_projective = False
     # Not "handed" for the generic code: the handedness is decided once, from the
     # similarity fit of the raw pixels (the wrong one would send the lens coefficients
     # running after a mirror image), and recorded in ``mirrored``.

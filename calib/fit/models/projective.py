@@ -130,6 +130,7 @@ class Projective(Model):
     param_units = ("{t}/{s}", "{t}/{s}", "{t}", "{t}/{s}", "{t}/{s}", "{t}", "1/{s}", "1/{s}")
     min_pairs = 4
     summary_native = True
+    plane_projective = True
     reason = "projective: tilt is significant"
 
     def matrix(self, p: FloatArray) -> FloatArray:
