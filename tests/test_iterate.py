@@ -8,6 +8,7 @@ fitted lens (calib.iterate) the session is within ~1σ there.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import shutil
@@ -435,3 +436,74 @@ def test_an_interrupted_lens_session_resumes_with_the_same_result(session, tmp_p
                                params(ref.folder / "calibration.json"), rtol=1e-12, atol=1e-12)
     for k in ("k1", "k2", "p1", "p2", "cx", "cy"):
         assert a["lens"][k] == pytest.approx(b["lens"][k], rel=1e-12, abs=1e-15), k
+
+
+# ------------------------------------------------------------------ each criterion alone
+class _Rounds:
+    """A scripted iteration: each re-measurement moves the centres by ``moves[i]`` (px,
+    from the round before) and each refit changes k1 by ``dk1_sigma[i]`` of its 1σ."""
+
+    def __init__(self, moves, dk1_sigma):
+        self.obs = lens_obs(LENS_OBS_LENS)
+        self.first = _lens_fit(self.obs)
+        r = self.first.result
+        self.sigma_k1 = r.sigma["k1"]
+        self.i_k1 = list(r._model.param_names).index("k1")
+        self.moves, self.dk1 = list(moves), list(dk1_sigma)
+        self.cur, self.p, self.calls = self.obs, np.asarray(r._p, dtype=float), 0
+
+    def remeasure(self, lens):
+        move = np.asarray(self.moves[min(self.calls, len(self.moves) - 1)], dtype=float)
+        self.cur = _shifted(self.cur, move)
+        return self.cur, []
+
+    def fit_round(self, obs):
+        self.p = self.p.copy()
+        self.p[self.i_k1] += self.dk1[min(self.calls, len(self.dk1) - 1)] * self.sigma_k1
+        self.calls += 1
+        return SimpleNamespace(model="lens_similarity",
+                               result=dataclasses.replace(self.first.result, _p=self.p))
+
+    def run(self):
+        return iterate_lens(self.obs, self.first, self.fit_round, self.remeasure)
+
+
+def test_centres_that_stopped_moving_converge_after_one_round_while_coefficients_still_change():
+    it = _Rounds(moves=[(0.0, 0.0)], dk1_sigma=[5.0]).run()
+    assert it.converged and it.iterations == it.kept == 1 and it.note is None
+    assert it.centre_shift_rms_px == [0.0] and it.coefficient_change_sigma[0] == pytest.approx(5.0)
+
+
+def test_coefficients_that_stopped_changing_converge_after_one_round_while_centres_still_move():
+    it = _Rounds(moves=[(0.03, 0.04)], dk1_sigma=[0.002]).run()
+    assert it.converged and it.iterations == it.kept == 1 and it.note is None
+    assert it.coefficient_change_sigma[0] == pytest.approx(0.002, rel=1e-6)
+
+
+@pytest.mark.parametrize(("move_px", "dk1_sigma", "rounds"), [
+    (0.9e-4, 5.0, 1), (1.1e-4, 5.0, MAX_ROUNDS),  # the centre criterion, on both sides
+    (0.05, 0.009, 1), (0.05, 0.011, MAX_ROUNDS),  # the coefficient criterion
+])
+def test_each_convergence_criterion_is_a_threshold(move_px, dk1_sigma, rounds):
+    it = _Rounds(moves=[(move_px, 0.0)], dk1_sigma=[dk1_sigma]).run()
+    assert it.iterations == rounds and it.converged == (rounds == 1)
+    assert (it.note is None) == (rounds == 1)
+
+
+def test_the_recorded_centre_shift_is_each_rounds_move_from_the_round_before():
+    moves = [(0.3, 0.4), (-0.06, 0.08), (0.0, 0.0)]
+    it = _Rounds(moves=moves, dk1_sigma=[1.0]).run()
+    assert it.iterations == 3 and it.converged
+    want = [0.5, 0.1, 0.0]  # |move| of every centre: max = RMS
+    np.testing.assert_allclose(it.centre_shift_px, want, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(it.centre_shift_rms_px, want, rtol=1e-9, atol=1e-12)
+    assert it.to_dict()["centre_shift_px"] == pytest.approx(want, abs=1e-12)
+
+
+def test_the_centre_shift_is_the_largest_move_and_the_rms_over_the_points():
+    obs = lens_obs(LENS_OBS_LENS)
+    moved = list(obs)
+    moved[5] = dataclasses.replace(obs[5], pixel=obs[5].pixel + [0.6, -0.8])  # one mark, 1 px
+    it = iterate_lens(obs, _lens_fit(obs), _lens_fit, lambda lens: (moved, []), max_rounds=1)
+    assert it.centre_shift_px[0] == pytest.approx(1.0, rel=1e-9)
+    assert it.centre_shift_rms_px[0] == pytest.approx(1.0 / np.sqrt(len(obs)), rel=1e-9)
