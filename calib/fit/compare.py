@@ -111,7 +111,9 @@ def compare_models(
     variance over the ``n = 2·inliers`` residual components:
     ``AIC = n ln(SSE/n) + 2k + c`` and ``BIC = n ln(SSE/n) + k ln n + c``, both with
     the small-sample correction of AICc, ``c = 2K(K+1)/(n-K-1)``, ``K = k + 1``
-    (infinite when ``n ≤ K + 1``; negligible for many pairs). The recommendation is
+    (infinite when ``n ≤ K + 1``; negligible for many pairs; when every model's is
+    infinite the uncorrected BIC decides, among the models the pairs do not determine
+    exactly: zero residuals are no evidence). The recommendation is
     the simplest model whose BIC is within 2 of the lowest: a richer model must
     beat it by at least "positive" evidence (ΔBIC ≥ 2 on Kass & Raftery's scale),
     and the reason quotes the ΔBIC. With ``ransac=`` one inlier set serves every model:
@@ -211,6 +213,7 @@ def compare_models(
                 "aic": ll + 2 * k + corr,
                 "bic": ll + k * math.log(nobs) + corr,
                 "_bic_raw": ll + k * math.log(nobs),
+                "_spare": nobs > k,
             }
         )
     if not rows:
@@ -219,10 +222,18 @@ def compare_models(
         )
     finite = [r for r in rows if math.isfinite(r["bic"])]
     key = "bic" if finite else "_bic_raw"
-    pool = finite or rows  # in order of complexity
+    # without a finite BIC (too few pairs for the correction) the raw one decides, but
+    # never for a model the pairs determine exactly: its zero residuals are no evidence
+    spare = [r for r in rows if r["_spare"]]
+    pool = finite or spare or rows  # in order of complexity
     rec, versus, delta, reason = _choose(pool, key, specs, results)
+    exact = [r["model"] for r in rows if not r["_spare"] and r not in pool]
+    if exact:
+        reason += (f"; {' and '.join(exact)} left out: {kept.size} pairs determine "
+                   f"{'its' if len(exact) == 1 else 'their'} parameters exactly, with no "
+                   "degree of freedom to spare")
     for r in rows:
-        del r["_bic_raw"]
+        del r["_bic_raw"], r["_spare"]
     return ModelComparison(results, rows, rec, reason, skipped, delta_bic=delta, versus=versus)
 
 
