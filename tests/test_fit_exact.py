@@ -220,3 +220,37 @@ def test_the_recommendation_is_the_simplest_model_within_2_of_the_lowest_bic(eps
     assert cmp.rows[rec]["bic"] - low < 2.0
     assert all(r["bic"] - low >= 2.0 for r in cmp.rows[:rec])
     assert "BIC" in cmp.reason
+
+
+# ------------------------------------------------------------------ at the minimum of pairs
+def _few_pairs(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    t = Transform2D.from_xytheta(100.0, 110.0, 0.7, target="stage", source="pixel",
+                                 scale=0.01, mirrored=True)
+    rng = np.random.default_rng(seed)
+    src = rng.uniform([40, 40], [1240, 984], (n, 2))
+    return src, t.apply(src) + rng.normal(0, 0.002, src.shape)
+
+
+@pytest.mark.parametrize("same_units", [True, False])
+@pytest.mark.parametrize("seed", range(5))
+def test_three_pairs_by_default_never_recommend_affine_which_fits_them_exactly(same_units,
+                                                                               seed):
+    src, dst = _few_pairs(3, seed)
+    cmp = compare_models(src, dst, same_units=same_units)
+    assert cmp.recommended != "affine" and "affine" not in cmp.results, cmp.table()
+
+
+@pytest.mark.parametrize(("models", "n", "exact"), [
+    (["similarity", "affine"], 3, "affine"),
+    (["similarity", "anisotropic", "affine"], 3, "affine"),
+    (["similarity", "projective"], 4, "projective"),
+    (["affine", "projective"], 4, "projective"),
+])
+def test_a_model_with_no_spare_degree_of_freedom_is_not_recommended(models, n, exact):
+    # with exactly its minimum of pairs a model reproduces the noise: zero residuals
+    # are no evidence for it, whatever the (corrected) information criteria say
+    for seed in range(5):
+        src, dst = _few_pairs(n, seed)
+        cmp = compare_models(src, dst, models, same_units=False)
+        assert cmp.results[exact].rms < 1e-9  # it does fit them exactly
+        assert cmp.recommended != exact, (seed, cmp.table())
