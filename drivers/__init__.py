@@ -4,12 +4,21 @@
 >>> with open_stage("grbl", "/dev/ttyUSB0", limits={"x": (0, 300), "y": (0, 200)}) as stage:
 ...     stage.home()
 ...     stage.move_to(10.0, 20.0, feed=3000)
+
+With a nozzle Z axis (a head, :mod:`drivers.head`), every move obeys the Safe Z rule
+(:mod:`drivers.safez`), and actuators are G-code templates (:mod:`drivers.actuators`)::
+
+    open_stage("gcode", "/dev/ttyACM0", limits={..., "z": (0, 50)},
+               head={"safe_z": 45, "low_zones": [{"name": "bottom_camera", ...}]},
+               actuators={"vacuum": {"on": "M42 P{pin} S255", "off": "M42 P{pin} S0",
+                                     "pin": 8, "dwell_s": 0.25}})
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+from drivers.actuators import Actuator, Reading, Sense
 from drivers.base import Limits, Position, Stage
 from drivers.errors import (
     CommandError,
@@ -25,6 +34,7 @@ from drivers.errors import (
     StageTimeoutError,
     StageWarning,
 )
+from drivers.head import Head, LowZone, Nozzle
 
 __all__ = [
     "open_stage",
@@ -32,6 +42,12 @@ __all__ = [
     "Stage",
     "Limits",
     "Position",
+    "Head",
+    "Nozzle",
+    "LowZone",
+    "Actuator",
+    "Sense",
+    "Reading",
     "StageError",
     "StageTimeoutError",
     "StageAlarmError",

@@ -1,188 +1,41 @@
-"""The stage interface, its limits and positions.
+"""The stage interface, and what the serial stages share.
 
-Units: mm for x and y, degrees for θ (a person configures and reads them), mm/min for
-feeds. Every move is checked against :class:`Limits` before a single byte is sent.
+Units: mm for x, y and z, degrees for θ (a person configures and reads them), mm/min for
+feeds. Every move is checked against :class:`Limits` (:mod:`drivers.position`) before a
+single byte is sent; with a head, against the Safe Z rule too (:mod:`drivers.headstage`).
 """
 
 from __future__ import annotations
 
 import abc
 import collections
-import math
 import warnings
-from collections.abc import Mapping
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from drivers.errors import LimitError, StageConfigError, StageDisconnectedError, StageWarning
+from drivers.head import Head
+from drivers.headstage import HeadMixin
+from drivers.position import Limits, Position, format_coordinate
 from drivers.transport import LineTransport
 
 __all__ = ["Limits", "Position", "Stage", "SerialStage", "format_coordinate"]
 
 
-def _range(name: str, value: Any) -> tuple[float, float]:
-    try:
-        lo, hi = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise StageConfigError(
-            f"limits.{name} must be a pair (lo, hi) of numbers, got {value!r}"
-        ) from None
-    if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-        raise StageConfigError(
-            f"limits.{name} must be finite with lo < hi, got ({lo!r}, {hi!r})"
-        )
-    return lo, hi
-
-
-@dataclass(frozen=True)
-class Position:
-    """A stage position: x, y in mm, θ in degrees (``None`` without a θ axis)."""
-
-    x: float
-    y: float
-    theta: float | None = None
-
-    def as_tuple(self) -> tuple[float, float, float | None]:
-        """``(x, y, theta)``."""
-        return (self.x, self.y, self.theta)
-
-    def distance_to(self, other: Position) -> float:
-        """Largest per-axis difference (mm or degrees) to ``other``; θ counts when both have it."""
-        d = max(abs(self.x - other.x), abs(self.y - other.y))
-        if self.theta is not None and other.theta is not None:
-            d = max(d, abs(self.theta - other.theta))
-        return d
-
-    def __str__(self) -> str:
-        t = "" if self.theta is None else f", θ={self.theta:.4f}°"
-        return f"(x={self.x:.4f}, y={self.y:.4f}{t})"
-
-
-@dataclass(frozen=True)
-class Limits:
-    """Soft limits and maximum feed of a stage, from configuration.
-
-    Parameters
-    ----------
-    x, y : (float, float)
-        Allowed ranges (mm), inclusive.
-    theta : (float, float) or None
-        Allowed θ range (degrees); ``None`` means the stage has no θ axis (or it must
-        not be moved), and any move asking for θ is refused.
-    max_feed : float
-        Highest feed (mm/min) a move may request.
-    """
-
-    x: tuple[float, float]
-    y: tuple[float, float]
-    theta: tuple[float, float] | None = None
-    max_feed: float = 3000.0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "x", _range("x", self.x))
-        object.__setattr__(self, "y", _range("y", self.y))
-        if self.theta is not None:
-            object.__setattr__(self, "theta", _range("theta", self.theta))
-        try:
-            mf = float(self.max_feed)
-        except (TypeError, ValueError):
-            mf = math.nan
-        if not (math.isfinite(mf) and mf > 0):
-            raise StageConfigError(
-                f"limits.max_feed must be a positive number of mm/min, got {self.max_feed!r}"
-            )
-        object.__setattr__(self, "max_feed", mf)
-
-    @classmethod
-    def from_mapping(cls, m: Mapping[str, Any] | Limits) -> Limits:
-        """Build from a mapping such as a TOML table ``{x = [0, 300], y = [...], ...}``."""
-        if isinstance(m, Limits):
-            return m
-        unknown = set(m) - {"x", "y", "theta", "max_feed"}
-        if unknown:
-            raise StageConfigError(
-                f"limits: unknown key(s) {sorted(unknown)}; expected x, y, theta, max_feed"
-            )
-        for key in ("x", "y"):
-            if key not in m:
-                raise StageConfigError(f"limits: missing key {key!r} (a [lo, hi] range in mm)")
-        return cls(**dict(m))
-
-    def check_move(
-        self, x: float, y: float, theta: float | None = None, feed: float | None = None
-    ) -> None:
-        """Raise :class:`LimitError` naming the axis and limit if the move is not allowed.
-
-        Non-finite values are refused too. Nothing is sent by this check.
-        """
-        for axis, value, rng, unit in (("x", x, self.x, "mm"), ("y", y, self.y, "mm")):
-            _check_axis(axis, value, rng, unit)
-        if theta is not None:
-            if self.theta is None:
-                raise LimitError(
-                    f"theta={theta!r}°: this stage has no θ axis configured (limits.theta unset)"
-                )
-            _check_axis("theta", theta, self.theta, "°")
-        if feed is not None:
-            try:
-                f = float(feed)
-            except (TypeError, ValueError):
-                f = math.nan
-            if not (math.isfinite(f) and 0.0 < f <= self.max_feed):
-                raise LimitError(
-                    f"feed={feed!r} mm/min is outside the limit 0 < feed <= "
-                    f"max_feed={self.max_feed:g} mm/min"
-                )
-
-    def contains(self, x: float, y: float, theta: float | None = None) -> bool:
-        """True when the position lies inside the limits."""
-        try:
-            self.check_move(x, y, theta)
-        except LimitError:
-            return False
-        return True
-
-
-def _check_axis(axis: str, value: Any, rng: tuple[float, float], unit: str) -> None:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise LimitError(f"{axis}={value!r} is not a number") from None
-    lo, hi = rng
-    if not (math.isfinite(v) and lo <= v <= hi):
-        raise LimitError(
-            f"{axis}={v!r} {unit} is outside the limit {axis} in [{lo:g}, {hi:g}] {unit}"
-        )
-
-
-def format_coordinate(value: float, lo: float, hi: float, decimals: int = 4) -> str:
-    """Format ``value`` with ``decimals`` decimals without rounding it outside [lo, hi].
-
-    A value inside the limits can round across a limit that has more decimals than we
-    send (e.g. hi = 100.00005); this nudges the printed value back inside.
-    """
-    step = 10.0**-decimals
-    q = round(value, decimals)
-    if q > hi:
-        q = math.floor(hi / step) * step
-    if q < lo:
-        q = math.ceil(lo / step) * step
-    s = f"{q:.{decimals}f}"
-    return "0." + "0" * decimals if s.startswith("-") and float(s) == 0.0 else s
-
-
 class Stage(abc.ABC):
-    """A motion stage: x, y (mm) and an optional θ axis (degrees).
+    """A motion stage: x, y (mm), an optional θ axis (degrees) and an optional head with
+    nozzle Z axes (mm, :class:`drivers.head.Head`).
 
     Use as a context manager (``with open_stage(...) as stage:``). ``move_to`` refuses a
     move outside :attr:`limits` with :class:`~drivers.errors.LimitError` before anything
     is sent; on Ctrl-C or an error during a move the stage is stopped (feed hold, then
-    reset) and the exception propagates; re-home if the controller asks for it.
+    reset) and the exception propagates; re-home if the controller asks for it. With a
+    head, every move obeys the Safe Z rule (:mod:`drivers.safez`).
     """
 
     limits: Limits
+    head: Head | None = None
 
     @abc.abstractmethod
     def open(self) -> None:
@@ -203,14 +56,20 @@ class Stage(abc.ABC):
         y: float,
         theta: float | None = None,
         *,
+        z: float | None = None,
         feed: float | None = None,
         wait: bool = True,
+        low: bool = False,
     ) -> Position:
-        """Move to (x, y[, θ]) at ``feed`` mm/min.
+        """Move to (x, y[, θ][, z]) at ``feed`` mm/min.
 
         With ``wait=True`` (default) return the position read back after the motion is
         complete and the settle time has passed; with ``wait=False`` return the commanded
-        target at once (call :meth:`wait_until_complete` later).
+        target at once (call :meth:`wait_until_complete` later). ``z`` is the active
+        nozzle's height: ``None`` keeps it for a move that does not go sideways, and ends a
+        sideways move at the travel height (at or above safe Z), never lower: the head goes
+        down only where a caller asks. ``low=True`` declares a move that may go sideways
+        below safe Z inside a low zone (see :mod:`drivers.safez`).
         """
 
     @abc.abstractmethod
@@ -233,7 +92,7 @@ class Stage(abc.ABC):
         self.close()
 
 
-class SerialStage(Stage):
+class SerialStage(HeadMixin, Stage):
     """What :class:`~drivers.grbl.GrblStage` and :class:`~drivers.gcode.GcodeStage` share.
 
     A stage whose controller speaks G-code lines over a :class:`LineTransport`: the default
@@ -281,12 +140,14 @@ class SerialStage(Stage):
     def _warn_outside_limits(self, pos: Position, where: str) -> None:
         """A :class:`StageWarning` (and a message) when ``pos`` lies outside the limits."""
         lim = self.limits
-        if lim.contains(pos.x, pos.y, pos.theta if lim.theta else None):
+        if lim.contains(pos.x, pos.y, pos.theta if lim.theta else None,
+                        pos.z if lim.z else None):
             return
         msg = (f"{self.url}: the controller reports {pos} ({where}), outside the "
                f"configured limits x [{lim.x[0]:g}, {lim.x[1]:g}], y [{lim.y[0]:g}, "
                f"{lim.y[1]:g}]" + (f", theta [{lim.theta[0]:g}, {lim.theta[1]:g}]"
                                    if lim.theta else "")
+               + (f", z [{lim.z[0]:g}, {lim.z[1]:g}]" if lim.z else "")
                + ": check the limits, the coordinates and the work offset before moving")
         self.messages.append(msg)
         warnings.warn(msg, StageWarning, stacklevel=4)
@@ -310,7 +171,12 @@ class SerialStage(Stage):
         return " ".join(parts)
 
     def _deltas(self, start: Position, target: Position) -> np.ndarray:
-        """Per-axis move (x, y[, θ]) from ``start`` to ``target``; θ only with a θ axis."""
+        """Per-axis move from ``start`` to ``target`` over :attr:`axis_letters` (x, y, then
+        the rotation and Z axes in use); without controller axes: x, y[, θ]."""
+        if start.axes and target.axes:
+            a, b = dict(start.axes), dict(target.axes)
+            return np.array([b.get(k, a.get(k, 0.0)) - a.get(k, 0.0)
+                             for k in self.axis_letters])
         d = [target.x - start.x, target.y - start.y]
         if self.limits.theta is not None:
             t0 = start.theta if start.theta is not None else 0.0
@@ -335,15 +201,20 @@ class SerialStage(Stage):
         y: float,
         theta: float | None = None,
         *,
+        z: float | None = None,
         feed: float | None = None,
         wait: bool = True,
+        low: bool = False,
     ) -> Position:
-        """Move to (x, y[, θ]); see :meth:`Stage.move_to`. Refused before sending if outside."""
-        self.limits.check_move(x, y, theta, feed)
+        """Move to (x, y[, θ][, z]); see :meth:`Stage.move_to`. Refused before sending if
+        outside the limits or against the Safe Z rule."""
+        self.limits.check_move(x, y, theta, feed, z=z)
         f = self.feed if feed is None else float(feed)
-        self._require_ready()
         x, y = float(x), float(y)
         th = None if theta is None else float(theta)
+        if self.head is not None or low:
+            return self._move_head(x, y, th, None if z is None else float(z), f, wait, low)
+        self._require_ready()
         line = self.move_line(x, y, th, f)
         try:
             start = self._commanded or self.position()

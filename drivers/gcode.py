@@ -39,6 +39,7 @@ from drivers.errors import (
     StageTimeoutError,
 )
 from drivers.grbl_protocol import MAX_ABS
+from drivers.head import Head
 from drivers.motion import move_profile
 from drivers.transport import LineTransport
 
@@ -72,6 +73,12 @@ class GcodeDialect:
         Finds the position in the query's reply; named groups ``x``, ``y`` and optionally
         ``theta``. ``{theta_axis}`` is replaced by the θ axis letter. The first match wins
         (Marlin's ``Count X:...`` step counts come later on the line).
+    axis_pattern : str
+        Finds any other axis (Z, the rotation axes) on the position line; ``{axis}`` is
+        replaced by its letter, group ``value``. Searched in the part of the line before
+        ``position_end``.
+    position_end : str or None
+        Where the position part of the line ends (Marlin: `` Count `` step counts follow).
     move_command : str
         ``G1`` (``G0`` would ignore the feed).
     stop_commands : tuple of str
@@ -93,6 +100,8 @@ class GcodeDialect:
         rf"X:\s*(?P<x>{_NUM})\s+Y:\s*(?P<y>{_NUM})"
         rf"(?:.*?\b{{theta_axis}}:\s*(?P<theta>{_NUM}))?"
     )
+    axis_pattern: str = rf"(?<![A-Za-z]){{axis}}:\s*(?P<value>{_NUM})"
+    position_end: str | None = r"\sCount\s"
     wait_command: str = "M400"
     home_command: str = "G28"
     move_command: str = "G1"
@@ -103,7 +112,7 @@ class GcodeDialect:
         """The patterns compiled; raises :class:`StageConfigError` naming a bad one."""
         out: dict[str, re.Pattern[str] | None] = {}
         for f in ("banner_pattern", "ok_pattern", "error_pattern", "unknown_command_pattern",
-                  "halt_pattern", "busy_pattern", "position_pattern"):
+                  "halt_pattern", "busy_pattern", "position_pattern", "position_end"):
             text = getattr(self, f)
             if text is None:
                 out[f] = None
@@ -122,6 +131,14 @@ class GcodeDialect:
             raise StageConfigError(
                 f"dialect {self.name!r}: position_pattern needs named groups x and y"
             )
+        try:
+            ap = re.compile(self.axis_pattern.replace("{axis}", "Z"))
+        except re.error as exc:
+            raise StageConfigError(f"dialect {self.name!r}: axis_pattern is not a valid "
+                                   f"regular expression: {exc}") from None
+        if "value" not in ap.groupindex or "{axis}" not in self.axis_pattern:
+            raise StageConfigError(f"dialect {self.name!r}: axis_pattern needs {{axis}} and "
+                                   "a group named value")
         return out
 
     @classmethod
@@ -191,6 +208,9 @@ class GcodeStage(SerialStage):
         (:class:`LimitError`), and no wait lasts longer.
     time_scale : float
         Multiplies predicted move times (for a simulator running faster than real time).
+    head, actuators :
+        As for :class:`drivers.grbl.GrblStage`: nozzles with their Z and rotation axes
+        (read back from the position query), Safe Z, the low zones; valves and sensors.
     """
 
     def __init__(
@@ -213,6 +233,8 @@ class GcodeStage(SerialStage):
         move_timeout_margin_s: float = 1.0,
         time_scale: float = 1.0,
         max_move_s: float = 120.0,
+        head: Head | Mapping[str, Any] | None = None,
+        actuators: Mapping[str, Any] | None = None,
     ) -> None:
         self.limits = Limits.from_mapping(limits)
         self.url = url
@@ -222,6 +244,9 @@ class GcodeStage(SerialStage):
                                    f"got {theta_axis!r}")
         self.theta_axis = theta_axis.upper()
         self._re = self.dialect.compiled(self.theta_axis)
+        self._setup_head(head, actuators)
+        self._axis_re = {a: re.compile(self.dialect.axis_pattern.replace("{axis}", re.escape(a)))
+                         for a in self.axis_letters[2:]}
         for name, v in (("settle_s", settle_s), ("banner_timeout_s", banner_timeout_s),
                         ("move_timeout_margin_s", move_timeout_margin_s)):
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
@@ -337,22 +362,30 @@ class GcodeStage(SerialStage):
     def _parse_position(self, lines: Sequence[str], query: str) -> Position:
         pat = self._re["position_pattern"]
         assert pat is not None
+        end = self._re["position_end"]
         for text in lines:
             m = pat.search(text)
-            if m is not None:
-                th = m.groupdict().get("theta")
-                theta = float(th) if th is not None and self.limits.theta is not None else None
-                if self.limits.theta is not None and theta is None:
+            if m is None:
+                continue
+            part = text
+            if end is not None and (e := end.search(text, m.start())) is not None:
+                part = text[:e.start()]
+            axes = {"X": float(m.group("x")), "Y": float(m.group("y"))}
+            for letter, rx in self._axis_re.items():
+                found = rx.search(part)
+                if found is None:
+                    why = ("the head's nozzles use it" if self.head is not None
+                           and letter in self.head.z_axes else
+                           f"limits.theta is set (θ on {letter})")
                     raise StageConfigError(
-                        f"{self.url}: no {self.theta_axis} axis in the reply to {query!r} "
-                        f"({text!r}) but limits.theta is set"
-                    )
-                pos = Position(float(m.group("x")), float(m.group("y")), theta)
-                values = [pos.x, pos.y] + ([theta] if theta is not None else [])
-                if not all(abs(v) < MAX_ABS for v in values):  # (inf is not < MAX_ABS)
-                    raise ProtocolError(f"{self.url}: implausible position in the reply to "
-                                        f"{query!r}: {text!r}")
-                return pos
+                        f"{self.url}: no {letter} axis in the reply to {query!r} ({text!r}) "
+                        f"but {why}; check the firmware's axes or the dialect's "
+                        "position_query")
+                axes[letter] = float(found.group("value"))
+            if not all(abs(v) < MAX_ABS for v in axes.values()):  # (inf is not < MAX_ABS)
+                raise ProtocolError(f"{self.url}: implausible position in the reply to "
+                                    f"{query!r}: {text!r}")
+            return self._axes_to_position(axes)
         raise ProtocolError(
             f"{self.url}: no position matching the dialect's position_pattern in the reply to "
             f"{query!r}: {list(lines)!r}"

@@ -53,6 +53,7 @@ from drivers.grbl_protocol import (
     alarm_text,
     classify,
 )
+from drivers.head import Head
 from drivers.motion import move_profile
 from drivers.transport import LineTransport
 
@@ -157,6 +158,13 @@ class GrblStage(SerialStage):
         homing or unlocking and after every reset, then checked with ``$G``: a controller's
         own ``$N0``/``$N1`` startup blocks run after each reset and could leave ``G91`` or
         ``G20`` active. The position is read again afterwards.
+    head : Head or mapping, optional
+        The nozzles and their Z (and rotation) axes, Safe Z and the low zones
+        (:class:`drivers.head.Head`); needs ``limits.z``. Every move then obeys the Safe Z
+        rule (:mod:`drivers.safez`) and positions carry z.
+    actuators : mapping name -> Actuator or table, optional
+        Valves, pumps, blow-off, sensors (:mod:`drivers.actuators`), for
+        :meth:`~drivers.headstage.HeadMixin.actuate` and ``read_sensor``.
     """
 
     def __init__(
@@ -190,6 +198,8 @@ class GrblStage(SerialStage):
         read_settings: bool = True,
         time_scale: float = 1.0,
         startup_commands: Sequence[str] = ("G21", "G90"),
+        head: Head | Mapping[str, Any] | None = None,
+        actuators: Mapping[str, Any] | None = None,
     ) -> None:
         self.limits = Limits.from_mapping(limits)
         self.url = url
@@ -202,6 +212,11 @@ class GrblStage(SerialStage):
                 f"GrblStage option theta_axis must be one of Z, A, B, C, got {theta_axis!r}"
             )
         self.theta_axis = theta_axis.upper()
+        self._setup_head(head, actuators)
+        bad = [a for a in self.axis_letters if a not in AXIS_ORDER]
+        if bad:
+            raise StageConfigError(f"GrblStage: axis {', '.join(bad)} is not a GRBL axis "
+                                   f"(GRBL and grblHAL report {', '.join(AXIS_ORDER)})")
         if coordinates not in ("work", "machine"):
             raise StageConfigError(
                 f"GrblStage option coordinates must be 'work' or 'machine', got {coordinates!r}"
@@ -235,7 +250,7 @@ class GrblStage(SerialStage):
         self._accel_override = _override("accel_mm_s2", accel_mm_s2)
         self.transport = LineTransport(url, baudrate=baudrate)
 
-        self._axes = ["X", "Y"] + ([self.theta_axis] if self.limits.theta is not None else [])
+        self._axes = list(self.axis_letters)  # X, Y, rotation and Z axes in use
         self._idx = [AXIS_ORDER.index(a) for a in self._axes]
         self.settings: dict[int, float] = {}
         self.messages: collections.deque[str] = collections.deque(maxlen=50)
@@ -287,7 +302,9 @@ class GrblStage(SerialStage):
         if max(self._idx) >= len(pos):
             raise StageConfigError(
                 f"{self.url}: the controller reports {len(pos)} axes but the stage needs "
-                f"{', '.join(self._axes)} (theta_axis={self.theta_axis!r}); check limits.theta"
+                f"{', '.join(self._axes)} (theta_axis={self.theta_axis!r}"
+                + (f", head axes {', '.join(self.head.z_axes)}" if self.head else "")
+                + "); check limits.theta and the head's axes"
             )
         self._warn_outside_limits(self._to_position(st), f"{self.coordinates} coordinates")
         if self.home_on_open:
@@ -540,8 +557,8 @@ class GrblStage(SerialStage):
         c = self._coords(st)
         if self.settings.get(13) == 1:  # $13=1: the controller reports inches
             c = tuple(v * 25.4 for v in c)
-        theta = c[self._idx[2]] if len(self._idx) > 2 else None
-        return Position(c[self._idx[0]], c[self._idx[1]], theta)
+        return self._axes_to_position({a: c[i] for a, i in zip(self._axes, self._idx,
+                                                               strict=True)})
 
     def position(self) -> Position:
         """Read the position (in ``coordinates``) from a status report."""

@@ -315,6 +315,8 @@ def test_bad_options_raise_config_errors_naming_the_option() -> None:
     with pytest.raises(StageConfigError, match="limits.x must be finite with lo < hi"):
         GrblStage("sim://x", limits={"x": (5, 1), "y": (0, 1)})
     with pytest.raises(StageConfigError, match="unknown key"):
+        GrblStage("sim://x", limits={"x": (0, 1), "y": (0, 1), "w": (0, 1)})
+    with pytest.raises(StageConfigError, match="limits.z is set but there is no head"):
         GrblStage("sim://x", limits={"x": (0, 1), "y": (0, 1), "z": (0, 1)})
     with pytest.raises(StageConfigError, match="option settle_s must be a number >= 0"):
         GrblStage("sim://x", limits=LIMITS, settle_s=-1)
