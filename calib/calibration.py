@@ -75,10 +75,8 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
 from dataclasses import dataclass
-from datetime import UTC, datetime
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -799,11 +797,15 @@ def load(path: str | Path, *, allow_failed: bool = False) -> Calibration:
     return cal
 
 
-def write_calibration(path: str | Path, data: dict[str, Any]) -> Path | None:
+def write_calibration(path: str | Path, data: dict[str, Any], *,
+                      reads: Any = (), recordings: Any = ()) -> Path | None:
     """Write ``calibration.json`` atomically, never overwriting one silently.
 
-    An existing file is first renamed ``calibration.<its created time>.json`` (or
-    its modification time), and that name is returned so the caller can say so.
+    The rule of every output (:mod:`calib.output`): an existing file is first kept as
+    ``calibration.<its created time>.json`` (or its modification time), and that name is
+    returned so the caller can say so; ``-`` or ``/dev/stdout`` writes to standard
+    output; a device, named pipe or folder is refused, as are ``reads`` (files the caller
+    reads) and the own files of ``recordings``.
 
     Returns
     -------
@@ -813,61 +815,25 @@ def write_calibration(path: str | Path, data: dict[str, Any]) -> Path | None:
     Raises
     ------
     CalibrationFileError
-        ``path`` is a folder, its folder does not exist, or the file cannot be written.
+        ``path`` is a folder, a device or a pipe, an input or a recording's own file, its
+        folder does not exist, or the file cannot be written.
     """
+    from calib.output import check_output, write_output
+    from calib.recording import json_text
+
     validate_file(data, str(path))  # validate before writing anything
     Calibration(data, path=path)
-    p = Path(path)
-    if p.is_dir():
-        raise CalibrationFileError(f"{p}: is a folder; expected the calibration file's name "
-                                   f"(e.g. {p / 'calibration.json'})")
-    if not p.parent.is_dir():
-        raise CalibrationFileError(f"{p}: folder {p.parent} does not exist")
+    out = check_output(path, option="the calibration", reads=reads,
+                       recordings=recordings, example="calibration.json",
+                       error=CalibrationFileError)
+    return write_output(out, json_text(data), stamp=_created_stamp,
+                        error=CalibrationFileError)
+
+
+def _created_stamp(p: Path) -> str | None:
+    """A calibration's backup is named for the time it was created (None: unknown)."""
     try:
-        return _write_keeping_previous(p, data)
-    except OSError as exc:
-        raise CalibrationFileError(f"{p}: cannot write: {exc.strerror or exc}") from None
-
-
-def _keep(p: Path, base: str) -> Path:
-    """Keep ``p`` under the first free name ``base[-n].suffix``; never replaces a file.
-
-    A hard link where the file system allows it, else an exclusive-create copy: a
-    backup that appeared meanwhile (another writer) is never overwritten.
-    """
-    n = 0
-    while True:
-        backup = p.with_name(f"{base}{f'-{n}' if n else ''}{p.suffix}")
-        n += 1
-        if backup.exists():
-            continue
-        try:
-            os.link(p, backup)
-            return backup
-        except FileExistsError:
-            continue
-        except OSError:
-            pass
-        try:
-            with open(backup, "xb") as dst, open(p, "rb") as src:
-                shutil.copyfileobj(src, dst)
-        except FileExistsError:
-            continue
-        shutil.copystat(p, backup)
-        return backup
-
-
-def _write_keeping_previous(p: Path, data: dict[str, Any]) -> Path | None:
-    from calib.recording import atomic_write_json
-
-    backup = None
-    if p.exists():
-        try:
-            stamp = str(json.loads(p.read_text(encoding="utf-8")).get("created", ""))
-            t = datetime.fromisoformat(stamp)
-        except (ValueError, OSError, AttributeError, json.JSONDecodeError):
-            t = datetime.fromtimestamp(p.stat().st_mtime, UTC)
-        base = f"{p.stem}.{t.strftime('%Y%m%dT%H%M%S')}"
-        backup = _keep(p, base)
-    atomic_write_json(p, data)
-    return backup
+        stamp = str(json.loads(p.read_text(encoding="utf-8")).get("created", ""))
+        return datetime.fromisoformat(stamp).strftime("%Y%m%dT%H%M%S")
+    except (ValueError, OSError, AttributeError, json.JSONDecodeError, UnicodeDecodeError):
+        return None

@@ -28,6 +28,7 @@ __all__ = [
     "ConfigError",
     "RecordingError",
     "CalibrationFileError",
+    "OutputError",
     "Terminated",
 ]
 
@@ -108,6 +109,11 @@ class RecordingError(CalibError):
 
 class CalibrationFileError(CalibError, ValueError):
     """A ``calibration.json`` file is invalid or of an unsupported schema version."""
+
+
+class OutputError(CalibError):
+    """An output that may not be written there: a device, a named pipe, a folder, a file
+    the command reads or one of a recording's own files (see :mod:`calib.output`)."""
 
 
 class Terminated(KeyboardInterrupt):

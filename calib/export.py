@@ -38,7 +38,7 @@ import numpy as np
 
 from calib.calibration import Calibration, load
 from calib.errors import CalibrationFileError, InvalidInputError
-from calib.recording import atomic_write_text, finite_json
+from calib.recording import finite_json
 
 __all__ = ["FORMATS", "export_text", "export_file", "write_export", "summary_dict",
            "to_toml"]
@@ -281,7 +281,7 @@ def export_text(source: str | Path | Calibration, fmt: str, *,
 
 
 def export_file(source: str | Path, fmt: str, out: str | Path | None = None, *,
-                allow_failed: bool = False) -> Path:
+                allow_failed: bool = False) -> Path | None:
     """Write an export next to the calibration (or to ``out``), atomically.
 
     An existing, different file at the output path is kept first (see
@@ -289,22 +289,24 @@ def export_file(source: str | Path, fmt: str, out: str | Path | None = None, *,
 
     Returns
     -------
-    Path
+    Path or None
         The file written (default ``calibration.<ext>`` beside the source; the
         JSON export defaults to ``calibration.normalised.json`` so it never
-        replaces the original).
+        replaces the original); None when ``out`` is ``-`` (standard output).
     """
     return write_export(source, fmt, out, allow_failed=allow_failed)[0]
 
 
 def write_export(source: str | Path, fmt: str, out: str | Path | None = None, *,
-                 allow_failed: bool = False) -> tuple[Path, Path | None]:
+                 allow_failed: bool = False) -> tuple[Path | None, Path | None]:
     """:func:`export_file`, also returning where a replaced file was kept.
 
-    Like :func:`calib.calibration.write_calibration`, an existing file with other
-    content is never lost: it is first kept as ``<name>.<its mtime>.<ext>`` (a
-    hard link, or a copy), then the new export replaces it atomically. A file
-    with the same content is left as it is.
+    The rule of every output (:mod:`calib.output`): an existing file with other content
+    is never lost: it is first kept as ``<name>.<its mtime>.<ext>`` (a hard link, or a
+    copy), then the new export replaces it atomically; a file with the same content is
+    left as it is. ``-`` or ``/dev/stdout`` writes to standard output (``written`` is
+    then None); a device, a named pipe, a folder or the source calibration is refused,
+    never replaced nor read.
 
     Returns
     -------
@@ -314,50 +316,19 @@ def write_export(source: str | Path, fmt: str, out: str | Path | None = None, *,
     Raises
     ------
     CalibrationFileError
-        The output is the source calibration itself, is a folder, or cannot be
-        written (names it); the calibration was not accepted (see :func:`export_text`).
+        The output is the source calibration itself (or one of its recording's own
+        files), is a folder, a device or a pipe, or cannot be written (names it); the
+        calibration was not accepted (see :func:`export_text`).
     """
-    import os
-    import shutil
-    from datetime import UTC, datetime
+    from calib.output import check_output, write_output
 
-    text = export_text(source, fmt, allow_failed=allow_failed)
     src = Path(source)
     if src.is_dir():
         src = src / "calibration.json"
     if out is None:
         out = src.with_name(src.stem + (".normalised.json" if fmt == "json" else SUFFIX[fmt]))
-    p = Path(out)
-    if p.resolve() == src.resolve():
-        raise CalibrationFileError(f"{p}: refusing to overwrite the source calibration")
-    if p.is_dir():
-        raise CalibrationFileError(f"{p}: is a folder; --out needs a file name")
-    backup = None
-    if p.exists():
-        data = text.encode("utf-8")
-        try:
-            same = p.read_bytes() == data
-        except OSError:
-            same = False
-        if same:
-            return p, None
-        t = datetime.fromtimestamp(p.stat().st_mtime, UTC).strftime("%Y%m%dT%H%M%S")
-        backup = p.with_name(f"{p.stem}.{t}{p.suffix}")
-        n = 1
-        while backup.exists():
-            backup = p.with_name(f"{p.stem}.{t}-{n}{p.suffix}")
-            n += 1
-        try:  # keep the old file under its new name first, then replace: never no file
-            os.link(p, backup)
-        except OSError:
-            try:
-                shutil.copy2(p, backup)
-            except OSError as exc:
-                raise CalibrationFileError(f"{p}: exists and cannot be kept as {backup}: "
-                                           f"{exc}") from None
-    try:
-        atomic_write_text(p, text)
-    except OSError as exc:
-        raise CalibrationFileError(f"{p}: cannot write the export: {exc.strerror or exc}"
-                                   ) from None
-    return p, backup
+    target = check_output(out, reads=[src], recordings=[src.parent], example=f"calibration"
+                          f"{SUFFIX[fmt]}", error=CalibrationFileError)
+    text = export_text(source, fmt, allow_failed=allow_failed)
+    backup = write_output(target, text, error=CalibrationFileError)
+    return target.path, backup

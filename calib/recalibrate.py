@@ -23,7 +23,7 @@ from calib.observe import (
 from calib.recording import read_poses
 from calib.solve import Solution, SolveSettings, solve, solve_settings
 
-__all__ = ["RecalibrationResult", "recalibrate"]
+__all__ = ["RecalibrationResult", "recalibrate", "recording_inputs"]
 
 
 @dataclass
@@ -135,6 +135,20 @@ def recalibrate(
         sol.warnings[:0] = dup
     return RecalibrationResult(f, sol, list(sol.data.get("skipped", skipped)),
                                sol.observations)
+
+
+def recording_inputs(folder: str | Path, config: str | Path | None = None) -> list[Path]:
+    """The files :func:`recalibrate` reads: poses.csv, the images it names, the folder's
+    config.toml and the given configuration (for the output rule, :mod:`calib.output`)."""
+    from calib.errors import RecordingError
+
+    f = Path(folder)
+    files = [f / "poses.csv", f / "config.toml", *([Path(config)] if config else [])]
+    try:
+        files += [f / r.image for r in read_poses(f / "poses.csv")]
+    except RecordingError:
+        pass  # (recalibrate says what is wrong with it)
+    return files
 
 
 _ADVICE = {

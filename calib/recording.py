@@ -54,14 +54,18 @@ __all__ = [
     "SESSION_SCHEMA",
     "SESSION_VERSION",
     "POSES_COLUMNS",
+    "RECORDING_FILES",
+    "RECORDING_DIRS",
     "FrameObs",
     "PointRecord",
     "PoseRow",
     "Recording",
     "FolderLock",
     "atomic_write_bytes",
+    "describe_path",
     "atomic_write_text",
     "atomic_write_json",
+    "json_text",
     "finite_json",
     "read_poses",
     "write_image",
@@ -73,6 +77,11 @@ SESSION_SCHEMA = "calib.session"
 SESSION_VERSION = 1
 POINT_SCHEMA = "calib.point"
 POSES_COLUMNS = ("image", "x", "y", "theta", "point", "frame", "cmd_x", "cmd_y", "cmd_theta")
+#: A recording's own files and folders (a session's, a cell run's): no output is ever
+#: written over them (:mod:`calib.output`); its results (calibration.json, reports) are not.
+RECORDING_FILES = frozenset({"session.json", "config.toml", "poses.csv", ".lock",
+                             "sim_world.json", "failed_points.json"})
+RECORDING_DIRS = frozenset({"images", "points"})
 
 
 def now_iso() -> str:
@@ -97,6 +106,18 @@ def _open_temporary(p: Path) -> tuple[int, Path]:
         except FileExistsError:
             continue
     raise FileExistsError(f"{p.parent}: cannot create a temporary file for {p.name}")
+
+
+def describe_path(mode: int) -> str:
+    """What a file of this ``st_mode`` is, for a message ("a named pipe (FIFO)")."""
+    import stat
+
+    for test, what in ((stat.S_ISDIR, "a folder"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a named pipe (FIFO)"),
+                       (stat.S_ISSOCK, "a socket"), (stat.S_ISREG, "a regular file")):
+        if test(mode):
+            return what
+    return "not a regular file"
 
 
 def atomic_write_bytes(path: str | Path, data: bytes, *, fsync: bool = False) -> None:
@@ -155,10 +176,14 @@ def finite_json(o: Any) -> Any:
     return o
 
 
+def json_text(obj: Any) -> str:
+    """The JSON text every file of ours is written with (NaN as null, numpy converted)."""
+    return json.dumps(finite_json(obj), indent=1, default=_json_default, allow_nan=False) + "\n"
+
+
 def atomic_write_json(path: str | Path, obj: Any, **kw: Any) -> None:
     """Write JSON atomically (NaN written as null, numpy converted)."""
-    text = json.dumps(finite_json(obj), indent=1, default=_json_default, allow_nan=False)
-    atomic_write_text(path, text + "\n", **kw)
+    atomic_write_text(path, json_text(obj), **kw)
 
 
 def write_image(path: str | Path, image: np.ndarray) -> None:
@@ -449,10 +474,14 @@ class Recording:
             It is a file, or a folder that is not empty (a session is never overwritten).
         """
         f = Path(folder)
+        if os.fspath(folder) in ("-", "/dev/stdout"):
+            raise RecordingError(f"{f}: a session is recorded into a new (or empty) folder, "
+                                 "not onto standard output: choose a folder for --out")
         if f.exists() and not f.is_dir():
+            what = describe_path(f.stat().st_mode)
             raise RecordingError(
-                f"{f}: is a file, not a folder; a session is recorded into a new (or empty) "
-                "folder: choose another --out"
+                f"{f}: is {'a file' if what == 'a regular file' else what}, not a folder; a "
+                "session is recorded into a new (or empty) folder: choose another --out"
             )
         if f.exists() and any(f.iterdir()):
             raise RecordingError(

@@ -37,13 +37,20 @@ def write_target(
     tag_id: int = 0,
     size_mm: float = 10.0,
     dpi: int = 600,
-) -> Path:
+    format: str | None = None,  # noqa: A002 - the word of savefig and of --format
+) -> Path | None:
     """Write a printable target.
+
+    The rule of every output (:mod:`calib.output`): written atomically, an existing file
+    with other content kept as ``NAME.<time>.EXT`` first; ``-`` or ``/dev/stdout`` is
+    standard output; a device, a named pipe or a folder is refused, never replaced.
 
     Parameters
     ----------
     path : str or path-like
-        Output file; the format follows the suffix (.png, .pdf or .svg).
+        Output file; the format follows the suffix (.png, .pdf or .svg) unless ``format``.
+    format : {"png", "pdf", "svg"}, optional
+        The format (needed for standard output, which has no suffix).
     family : str
         Any accepted family spelling (must be known to OpenCV, which supplies the bits).
     tag_id : int
@@ -54,26 +61,34 @@ def write_target(
 
     Returns
     -------
-    Path
-        The file written.
+    Path or None
+        The file written (None: standard output).
 
     Raises
     ------
     InvalidInputError
         Unknown family or id, unsupported suffix, size outside (0, 1000] mm, DPI
-        outside 72..9600, a PNG of more than 200 Mpx, or a file that cannot be written.
+        outside 72..9600, a PNG of more than 200 Mpx, or a file that cannot be written
+        (a device, a pipe, a folder, no permission).
     """
+    import io
+
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
+    from calib.output import STDOUT_NAMES, check_output, write_output
+
     out = Path(path)
-    if out.suffix.lower() not in FORMATS:
+    to_stdout = os.fspath(path) in STDOUT_NAMES
+    suffix = f".{format.lower().lstrip('.')}" if format else out.suffix.lower()
+    if suffix not in FORMATS:
+        how = ("give the format (--format png, pdf or svg): standard output has no suffix"
+               if to_stdout and not format else f"expected one of {', '.join(FORMATS)}")
         raise InvalidInputError(
-            f"target file {str(out)!r}: unsupported format {out.suffix!r}; "
-            f"expected one of {', '.join(FORMATS)}"
+            f"target file {str(out)!r}: unsupported format {suffix or '(none)'!r}; {how}"
         )
     if not (isinstance(size_mm, int | float | np.number) and 0 < size_mm <= MAX_SIZE_MM):
         raise InvalidInputError(
@@ -91,12 +106,21 @@ def write_target(
     page_w = 2 * quiet + size_mm + text_w + 4.0
     page_h = max(2 * quiet + size_mm, label_h + 6.0)
     n_px = (page_w / _MM_PER_INCH * dpi) * (page_h / _MM_PER_INCH * dpi)
-    if out.suffix.lower() == ".png" and n_px > MAX_PNG_PIXELS:
+    if suffix == ".png" and n_px > MAX_PNG_PIXELS:
         raise InvalidInputError(
             f"target file {str(out)!r}: a {size_mm:g} mm mark at {int(dpi)} dpi would be a "
             f"{n_px / 1e6:.0f} Mpx PNG (at most {MAX_PNG_PIXELS / 1e6:.0f}); lower --dpi or "
             "write a .pdf or .svg, which are exact at any printer resolution"
         )
+    try:  # where it goes, before drawing (a missing folder is made, as for any new file)
+        if not to_stdout:
+            Path(os.path.realpath(out)).parent.mkdir(parents=True, exist_ok=True)
+        target = check_output(path, error=InvalidInputError)
+    except OSError as exc:
+        raise InvalidInputError(
+            f"cannot write target file {str(out)!r}: {exc.strerror or exc}") from None
+    except InvalidInputError as exc:
+        raise InvalidInputError(f"cannot write target file {str(out)!r}: {exc}") from None
     fig = plt.figure(figsize=(page_w / _MM_PER_INCH, page_h / _MM_PER_INCH), dpi=dpi)
     ax = fig.add_axes((0, 0, 1, 1))
     ax.set_xlim(0, page_w)
@@ -118,13 +142,13 @@ def write_target(
     ax.text(tx, ty, label, va="top", ha="left", fontsize=7, family="monospace")
     ax.add_patch(Rectangle((tx, ty + label_h), size_mm, 0.6, facecolor="black",
                            edgecolor="none"))
+    buf = io.BytesIO()
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(out, dpi=int(dpi), facecolor="white")
-    except OSError as exc:
-        raise InvalidInputError(
-            f"cannot write target file {str(out)!r}: {exc.strerror or exc}"
-        ) from exc
+        fig.savefig(buf, format=suffix[1:], dpi=int(dpi), facecolor="white")
     finally:
         plt.close(fig)
-    return out
+    try:
+        write_output(target, buf.getvalue(), error=InvalidInputError)
+    except InvalidInputError as exc:
+        raise InvalidInputError(f"cannot write target file {str(out)!r}: {exc}") from None
+    return None if to_stdout else out

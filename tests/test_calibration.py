@@ -269,8 +269,11 @@ def test_existing_calibration_is_kept_under_its_time(tmp_path: Path, solution) -
     assert backup is not None and backup.name == f"calibration.{stamp}.json"
     assert backup.read_text() == first
     assert json.loads(p.read_text())["created"] == "2030-01-01T00:00:00+00:00"
-    again = write_calibration(p, newer)
-    assert again is not None and again != backup and again.exists()
+    assert write_calibration(p, newer) is None  # the same content: left as it is, no backup
+    again = write_calibration(p, {**newer, "created": "2031-01-01T00:00:00+00:00"})
+    assert again is not None and again != backup
+    assert again.name == "calibration.20300101T000000.json"
+    assert json.loads(again.read_text())["created"].startswith("2030")
 
 
 def test_invalid_calibration_files_are_named(tmp_path: Path, solution) -> None:
@@ -379,7 +382,8 @@ def test_theta_mapping_follows_the_rotation_centre_when_the_stage_has_moved() ->
 def test_writing_a_calibration_to_a_folder_or_a_missing_folder_is_a_typed_error(
     tmp_path: Path, solution
 ) -> None:
-    with pytest.raises(CalibrationFileError, match="is a folder; expected the calibration file"):
+    with pytest.raises(CalibrationFileError,
+                       match="is a folder; the calibration needs a file name"):
         write_calibration(tmp_path, solution.data)
     with pytest.raises(CalibrationFileError, match=r"folder .*nodir does not exist"):
         write_calibration(tmp_path / "nodir" / "calibration.json", solution.data)
@@ -388,12 +392,12 @@ def test_writing_a_calibration_to_a_folder_or_a_missing_folder_is_a_typed_error(
 
 def test_a_backup_that_appears_meanwhile_is_never_overwritten(tmp_path: Path, solution,
                                                                monkeypatch) -> None:
-    import calib.calibration as cc
+    import calib.output as co
 
     p = tmp_path / "calibration.json"
     write_calibration(p, solution.data)
     first = p.read_bytes()
-    real_link = cc.os.link
+    real_link = co.os.link
     stolen: list[Path] = []
 
     def racing_link(src, dst):  # another writer takes the name between check and link
@@ -402,7 +406,7 @@ def test_a_backup_that_appears_meanwhile_is_never_overwritten(tmp_path: Path, so
             stolen.append(Path(dst))
         return real_link(src, dst)
 
-    monkeypatch.setattr(cc.os, "link", racing_link)
+    monkeypatch.setattr(co.os, "link", racing_link)
     backup = write_calibration(p, {**solution.data, "created": "2030-01-01T00:00:00+00:00"})
     assert stolen[0].read_text() == "the other writer's backup"
     assert backup is not None and backup != stolen[0] and backup.read_bytes() == first
@@ -410,7 +414,7 @@ def test_a_backup_that_appears_meanwhile_is_never_overwritten(tmp_path: Path, so
 
 def test_without_hard_links_the_previous_calibration_is_copied(tmp_path: Path, solution,
                                                                monkeypatch) -> None:
-    import calib.calibration as cc
+    import calib.output as co
 
     p = tmp_path / "calibration.json"
     write_calibration(p, solution.data)
@@ -419,7 +423,7 @@ def test_without_hard_links_the_previous_calibration_is_copied(tmp_path: Path, s
     def no_link(src, dst):
         raise PermissionError(1, "Operation not permitted")
 
-    monkeypatch.setattr(cc.os, "link", no_link)
+    monkeypatch.setattr(co.os, "link", no_link)
     backup = write_calibration(p, {**solution.data, "created": "2030-01-01T00:00:00+00:00"})
     assert backup is not None and backup.read_bytes() == first
     assert json.loads(p.read_text())["created"].startswith("2030")

@@ -162,7 +162,8 @@ def test_exported_json_validates_against_the_shipped_schema(cal_path):
 def test_default_output_is_beside_the_calibration_and_never_replaces_it(cal_path):
     assert export_file(cal_path, "toml") == cal_path.with_name("calibration.toml")
     assert export_file(cal_path, "json") == cal_path.with_name("calibration.normalised.json")
-    with pytest.raises(CalibrationFileError, match="refusing to overwrite"):
+    with pytest.raises(CalibrationFileError,
+                       match="is one of this command.s inputs; an input is never written over"):
         export_file(cal_path, "json", cal_path)
 
 

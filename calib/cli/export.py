@@ -13,8 +13,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
         description=(
             "Export calibration.json: json (normalised: sorted keys, NaN as null), yaml-opencv "
             "(cv2.FileStorage: the 3×3 matrix and its inverse as CV_64F matrices, parameters "
-            "as scalars) or toml (tomllib-readable). Written to --out, or stdout without it; an "
-            "existing, different --out file is kept as NAME.<its time>.EXT first. A "
+            "as scalars) or toml (tomllib-readable). Written to --out, or stdout without it (or "
+            "with --out -); an existing, different --out file is kept as NAME.<its time>.EXT "
+            "first; a device, a named pipe or a folder is refused, never replaced. A "
             "calibration that was NOT ACCEPTED (failed its acceptance checks) is refused "
             "unless --allow-failed, which marks the output."
         ),
@@ -23,7 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--format", required=True, choices=("json", "yaml-opencv", "toml"),
                    help="output format")
     p.add_argument("--out", metavar="PATH",
-                   help="output file (default: stdout); an existing one is kept as a backup")
+                   help="output file (default, or -: stdout); an existing one is kept as a backup")
     p.add_argument("--allow-failed", action="store_true",
                    help="also export a calibration that was NOT ACCEPTED (failed its "
                         "acceptance checks); the output is marked so")
@@ -50,9 +51,10 @@ def run(args: argparse.Namespace) -> int:
               "marked so", file=sys.stderr)
     if args.out:
         path, backup = write_export(args.file, args.format, args.out, allow_failed=True)
-        if backup is not None:
+        if backup is not None and path is not None:
             print(f"calib export: kept the previous {path.name} as {backup}", file=sys.stderr)
-        print(f"calib export: wrote {path}", file=sys.stderr)
+        if path is not None:
+            print(f"calib export: wrote {path}", file=sys.stderr)
     else:
         sys.stdout.write(export_text(cal, args.format, allow_failed=True))
     return 0

@@ -27,8 +27,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
                    help="auto, rigid, rigid_scale, similarity, anisotropic, affine or "
                         "projective")
     p.add_argument("--out", metavar="FILE",
-                   help="also write the calibration there (an existing file is kept as "
-                        "FILE-stem.<time>.json)")
+                   help="also write the calibration there (- for stdout, the summary then "
+                        "on stderr; an existing file is kept as FILE-stem.<time>.json; "
+                        "never over the recording's own files)")
     p.add_argument("--workers", type=int, metavar="N", help="detection threads")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object on stdout (the keys of calib fit --json plus "
@@ -46,21 +47,34 @@ def run(args: argparse.Namespace) -> int:
 
     from calib.calibration import write_calibration
     from calib.config import load_config
-    from calib.recalibrate import recalibrate
+    from calib.errors import CalibrationFileError, ConfigError
+    from calib.output import check_output
+    from calib.recalibrate import recalibrate, recording_inputs
     from calib.recording import finite_json
     from calib.summary import print_summary
 
+    to_stdout = False
+    reads: list = []
+    if args.out:  # checked before anything is detected: never over an input
+        reads = recording_inputs(args.folder, args.config)
+        to_stdout = check_output(args.out, reads=reads, recordings=[args.folder],
+                                 example="calibration.json",
+                                 error=CalibrationFileError).is_stdout
+        if to_stdout and args.json:
+            raise ConfigError("--json and --out - both write to standard output: give --out "
+                              "a file name, or drop one of them")
     cfg = load_config(args.config) if args.config else None
     res = recalibrate(args.folder, cfg, family=args.family, tag_id=args.tag_id,
                       model=args.model, workers=args.workers)
     backup = None
     if args.out:
-        backup = write_calibration(args.out, res.solution.data)
+        backup = write_calibration(args.out, res.solution.data, reads=reads,
+                                   recordings=[args.folder])
     status = 1 if res.solution.failed else 0  # 1: outside the configured tolerances
     if args.json or args.quiet:
         if args.json:
             print(json.dumps(finite_json(res.to_json()), allow_nan=False))
-        elif args.out:
+        elif args.out and not to_stdout:
             print(args.out)
         if backup is not None:
             print(f"calib recalibrate: previous {args.out} kept as {backup}", file=sys.stderr)
@@ -70,6 +84,6 @@ def run(args: argparse.Namespace) -> int:
         return status
     from calib.cli.console import make_console
 
-    console = make_console()
-    print_summary(console, res.solution, args.out, backup)
+    console = make_console(stderr=to_stdout)  # the calibration itself is on stdout
+    print_summary(console, res.solution, "standard output" if to_stdout else args.out, backup)
     return status

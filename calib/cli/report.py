@@ -19,7 +19,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     )
     p.add_argument("source", metavar="DIR", help="session folder, or a calibration.json")
     p.add_argument("--out", metavar="FILE",
-                   help="output file (default: report.html beside the calibration)")
+                   help="output file (default: report.html beside the calibration; - for "
+                        "stdout); an existing one is kept as FILE-stem.<time>.html, never "
+                        "over the calibration or the recording's own files")
     p.set_defaults(func=run)
 
 
@@ -36,5 +38,6 @@ def run(args: argparse.Namespace) -> int:
         path = write_cell_report(src, args.out)
     else:
         path = write_report(args.source, args.out)
-    print(path)
+    if path is not None:  # (None: the report itself went to standard output)
+        print(path)
     return 0

@@ -17,14 +17,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--size-mm", type=float, default=10.0,
                    help="side of the black square in mm (default 10)")
     p.add_argument("--dpi", type=int, default=600, help="PNG resolution (default 600)")
-    p.add_argument("--out", required=True, help="output file: .png, .pdf or .svg")
+    p.add_argument("--out", required=True,
+                   help="output file: .png, .pdf or .svg (- for stdout, with --format); an "
+                        "existing one is kept as NAME.<time>.EXT")
+    p.add_argument("--format", choices=("png", "pdf", "svg"),
+                   help="file format (default: from the --out suffix)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    import sys
+
     from calib.target import write_target
 
     path = write_target(args.out, family=args.family, tag_id=args.tag_id,
-                        size_mm=args.size_mm, dpi=args.dpi)
-    print(f"wrote {path} ({args.family} id {args.tag_id}, {args.size_mm:g} mm, {args.dpi} dpi)")
+                        size_mm=args.size_mm, dpi=args.dpi, format=args.format)
+    what = f"({args.family} id {args.tag_id}, {args.size_mm:g} mm, {args.dpi} dpi)"
+    if path is None:  # the target itself is on standard output
+        print(f"calib target: wrote standard output {what}", file=sys.stderr)
+    else:
+        print(f"wrote {path} {what}")
     return 0

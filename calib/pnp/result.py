@@ -20,7 +20,7 @@ import numpy as np
 
 from calib.pnp.geometry import LINK_NAMES
 from calib.pnp.ops import CELL_SCHEMA, CELL_VERSION
-from calib.recording import Recording, atomic_write_json, finite_json, now_iso
+from calib.recording import Recording, finite_json, now_iso
 
 __all__ = ["solve_recording", "write_result", "print_summary", "RESULT_NAME"]
 
@@ -94,12 +94,15 @@ def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]
 
 
 def write_result(folder: Path, data: dict[str, Any]) -> Path:
-    """Write ``cell_calibration.json`` (atomically; an earlier one is kept, renamed)."""
+    """Write ``cell_calibration.json`` by the rule of every output (:mod:`calib.output`):
+    atomically, an earlier one kept as ``cell_calibration.<its time>.json`` first."""
+    from calib.errors import RecordingError
+    from calib.output import check_output, write_output
+    from calib.recording import json_text
+
     path = Path(folder) / RESULT_NAME
-    if path.exists():
-        stamp = now_iso().replace(":", "")
-        path.replace(path.with_name(f"cell_calibration.{stamp}.json"))
-    atomic_write_json(path, finite_json(data))
+    write_output(check_output(path, stdout=False, error=RecordingError),
+                 json_text(finite_json(data)), error=RecordingError)
     return path
 
 

@@ -218,22 +218,24 @@ def build_cell_report(d: dict[str, Any], folder: Path) -> str:
     return "".join(parts)
 
 
-def write_cell_report(where: str | Path, out: str | Path | None = None) -> Path:
+def write_cell_report(where: str | Path, out: str | Path | None = None) -> Path | None:
     """Write ``cell_report.html`` for a ``calib cell`` folder (or its calibration file).
+
+    The rule of every output (:mod:`calib.output`, see :func:`calib.report.write_report`);
+    None is returned for standard output (``-``).
 
     Raises
     ------
     CalibrationFileError
         No readable cell calibration there.
     RecordingError
-        The report cannot be written.
+        The report cannot be written there.
     """
-    from calib.recording import atomic_write_text
+    from calib.output import check_output, write_output
 
     d, folder = _load(where)
-    p = Path(out) if out is not None else folder / REPORT_NAME
-    try:
-        atomic_write_text(p, build_cell_report(d, folder))
-    except OSError as exc:
-        raise RecordingError(f"{p}: cannot write the report: {exc.strerror or exc}") from None
-    return p
+    src = Path(where) / "cell_calibration.json" if Path(where).is_dir() else Path(where)
+    target = check_output(out if out is not None else folder / REPORT_NAME, reads=[src],
+                          recordings=[folder], example=REPORT_NAME, error=RecordingError)
+    write_output(target, build_cell_report(d, folder), error=RecordingError)
+    return target.path

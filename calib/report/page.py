@@ -56,7 +56,7 @@ def _schema_name() -> str:
     return f"calib/schemas/{schema_path().name}"
 
 
-def write_report(session_dir: str | Path, out: str | Path | None = None) -> Path:
+def write_report(session_dir: str | Path, out: str | Path | None = None) -> Path | None:
     """Write the HTML report of a session folder (or of a calibration.json).
 
     Parameters
@@ -64,25 +64,34 @@ def write_report(session_dir: str | Path, out: str | Path | None = None) -> Path
     session_dir : path
         A session folder with ``calibration.json``, or the file itself.
     out : path, optional
-        Output file (default ``report.html`` beside the calibration).
+        Output file (default ``report.html`` beside the calibration); ``-`` or
+        ``/dev/stdout``: standard output. The rule of every output
+        (:mod:`calib.output`): an existing report is kept as ``report.<time>.html``;
+        a device, a pipe, a folder, the calibration and the recording's own files are
+        refused, never written over.
 
     Returns
     -------
-    Path
-        The report written (atomically).
+    Path or None
+        The report written (atomically); None on standard output.
 
     Raises
     ------
     CalibrationFileError
         No readable calibration at ``session_dir``.
     RecordingError
-        The output cannot be written (a folder, a missing folder, no permission).
+        The output cannot be written (a folder, a device, a missing folder, an input, no
+        permission).
     """
+    from calib.drift import history_path
     from calib.errors import CalibrationFileError, RecordingError
-    from calib.recording import atomic_write_text
+    from calib.output import check_output, write_output
 
     inp = gather(session_dir)
     where = inp.cal.path
+    target = check_output(out if out is not None else inp.folder / "report.html",
+                          reads=[where, history_path(where)], recordings=[inp.folder],
+                          example="report.html", error=RecordingError)
     try:
         text = build_report(inp)
     except CalibrationFileError:
@@ -95,11 +104,5 @@ def write_report(session_dir: str | Path, out: str | Path | None = None) -> Path
         raise CalibrationFileError(
             f"{where}: cannot make a report: {type(exc).__name__} {exc} (a field missing or "
             f"of the wrong type; the layout is in {_schema_name()})") from None
-    p = Path(out) if out is not None else inp.folder / "report.html"
-    if p.is_dir():
-        raise RecordingError(f"{p}: is a folder; --out needs a file name (e.g. {p}/report.html)")
-    try:
-        atomic_write_text(p, text)
-    except OSError as exc:
-        raise RecordingError(f"{p}: cannot write the report: {exc.strerror or exc}") from None
-    return p
+    write_output(target, text, error=RecordingError)
+    return target.path
