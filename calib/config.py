@@ -233,8 +233,9 @@ class TolerancesConfig:
     # lens/misfit (issue 12): the noise the residuals are compared with
     repeatability_mm: float | None = _f(
         "stage positioning repeatability (1σ per axis); a fit whose residuals are far above "
-        "it and the frames' scatter is not accepted; absent = sim.faults.repeatability_mm on a "
-        "simulated cell, else only the residuals' spatial structure is checked", None,
+        "it and the frames' detection noise is not accepted; absent = sim.faults.repeatability_mm "
+        "on a simulated cell, else a healthy stage's 0.0025 is assumed (the misfit check says "
+        "so)", None,
         unit="mm", lo=0.0)
 
 

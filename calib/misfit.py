@@ -3,11 +3,17 @@
 Two questions about the inlier residuals of a fitted map, asked after every solve:
 
 1. **Size.** Each point's expected residual scatter is known independently of the
-   fit: the stage's positioning repeatability (σ per axis, configured) and the
-   scatter of the k frames averaged at that point (``scatter_px / √k`` times λ).
-   ``s0 = √(Σ |rᵢ|²/σᵢ² / dof)`` is ~1 when the model is right; a value far above 1
-   (and significant for the χ² distribution) means the model does not describe
-   the cell.
+   fit: the stage's positioning repeatability (σ per axis) and the detection noise of
+   the k frames averaged at that point (``scatter_px / √k`` times λ), plus the
+   detector's static floor. ``s0 = √(Σ |rᵢ|²/σᵢ² / dof)`` is ~1 when the model is
+   right; a value far above 1 (and significant for the χ² distribution) means the
+   model does not describe the cell. :func:`expected_noise` builds the σᵢ from what
+   the recording holds and says which assumption it made (:class:`NoiseModel`): the
+   frames' scatter where a point has several frames, else the detection precision the
+   marks' corners show; and the stage's repeatability as configured, or, when none is
+   (a recorded folder, a real stage without ``tolerances.repeatability_mm``), that of a
+   healthy stage (:data:`ASSUMED_REPEATABILITY_MM`). The stage part cannot come from
+   the frames: the stage does not move between the frames of a point.
 2. **Shape.** The residuals (in the image's axes) are regressed on smooth fields
    a model *beyond* the fitted one would add — radial and decentring distortion
    (what model ``lens`` adds), projective tilt (``projective``), aspect ratio and
@@ -23,13 +29,15 @@ finding into a failed acceptance check.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["Structure", "MisfitReport", "check_misfit", "point_sigma", "GROUPS",
-           "DETECTOR_FLOOR_PX"]
+__all__ = ["Structure", "MisfitReport", "NoiseModel", "check_misfit", "point_sigma",
+           "expected_noise", "corner_frame_sigma_px", "GROUPS", "DETECTOR_FLOOR_PX",
+           "ASSUMED_REPEATABILITY_MM"]
 
 FloatArray = NDArray[np.float64]
 
@@ -86,6 +94,9 @@ class MisfitReport:
         Probability of a χ² this large under the noise model.
     structures : list of Structure
         Significant patterns, the most significant first.
+    noise : NoiseModel or None
+        What the expected residual is made of (which assumption the size test used);
+        None when the caller passed bare σ.
     """
 
     ratio: float | None
@@ -94,6 +105,7 @@ class MisfitReport:
     dof: int
     rms_mm: float
     structures: list[Structure] = field(default_factory=list)
+    noise: NoiseModel | None = None
 
     @property
     def too_large(self) -> bool:
@@ -114,10 +126,11 @@ class MisfitReport:
             return ""
         parts = []
         if self.too_large:
+            basis = (self.noise.describe() if self.noise is not None
+                     else "the stage repeatability and the scatter of the frames")
             parts.append(
                 f"misfit: residual RMS {self.rms_mm * 1000:.2f} µm is {self.ratio:.1f}x what "
-                f"the noise explains ({self.expected_rms_mm * 1000:.2f} µm from the stage "
-                "repeatability and the scatter of the frames)"
+                f"the noise explains ({self.expected_rms_mm * 1000:.2f} µm from {basis})"
             )
         else:
             parts.append(f"misfit: the residuals (RMS {self.rms_mm * 1000:.2f} µm) have a "
@@ -125,8 +138,12 @@ class MisfitReport:
         if self.structures:
             parts.append(self.structures[0].describe())
         elif self.too_large:
-            parts.append("no simple spatial pattern: check the stage repeatability setting, "
-                         "mark detection and the stage (lost steps, backlash)")
+            setting = ("set tolerances.repeatability_mm to the stage's measured "
+                       "repeatability if it is a larger one" if self.noise is not None
+                       and self.noise.repeatability_source == "assumed"
+                       else "check the stage repeatability setting")
+            parts.append(f"no simple spatial pattern: {setting}; check mark detection and the "
+                         "stage (lost steps, backlash)")
         return ": ".join(parts[:1]) + ("; " + "; ".join(parts[1:]) if parts[1:] else "")
 
     def to_dict(self) -> dict[str, object]:
@@ -138,6 +155,7 @@ class MisfitReport:
                  "f_stat": s.f_stat, "p_value": s.p_value, "explained": s.explained,
                  "rms_mm": s.rms_mm} for s in self.structures
             ],
+            "noise": None if self.noise is None else self.noise.to_dict(),
             "message": self.message(),
         }
 
@@ -146,6 +164,206 @@ class MisfitReport:
 #: not remove (sub-pixel phase, the mark's pose): 0.016 px measured on the simulated
 #: camera with a perfect stage (camera_on_stage session: 0.22 µm rms at 10 µm/px).
 DETECTOR_FLOOR_PX = 0.02
+
+
+#: The stage repeatability (1σ per axis, mm) the size test assumes when none is configured:
+#: a healthy stage's (1-2 µm) with a margin. The residuals are refused above ~2x the noise
+#: (:data:`RATIO_LIMIT`), so a stage of up to ~4 µm passes and one whose points are off by
+#: more than ~5 µm RMS per axis (10 µm of backlash in shuffled order; 30 µm give 15 µm) does
+#: not; a stage known to be worse says so in ``tolerances.repeatability_mm``.
+ASSUMED_REPEATABILITY_MM = 0.0025
+
+#: One frame's centre 1σ over the 1σ per coordinate of its corners about their best affine
+#: square (2 degrees of freedom per mark): 0.47-0.53 measured on rendered marks (60-200 px,
+#: read noise 2-8 DN), 0.61-0.75 on very noisy or blurred ones; the larger side is taken.
+CENTRE_PER_CORNER = 0.6
+
+#: One frame's centre 1σ (px) assumed when neither several frames nor corners are known.
+DEFAULT_FRAME_PX = 0.01
+
+#: Where the size test's stage repeatability came from (``NoiseModel.repeatability_source``)
+#: -> how the message says it.
+_REP_SOURCES = {
+    "tolerances.repeatability_mm": "(tolerances.repeatability_mm)",
+    "sim.faults.repeatability_mm": "(the simulator's, sim.faults.repeatability_mm)",
+    "--repeatability-mm": "(--repeatability-mm)",
+    "assumed": "assumed (a healthy stage's; none configured in tolerances.repeatability_mm)",
+}
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """What the size test's expected residual is made of: the assumptions it used.
+
+    Attributes
+    ----------
+    repeatability_mm : float
+        Stage positioning repeatability, 1σ per axis.
+    repeatability_source : str
+        Where it came from: ``tolerances.repeatability_mm``, ``sim.faults.repeatability_mm``,
+        ``--repeatability-mm`` or ``assumed`` (:data:`ASSUMED_REPEATABILITY_MM`).
+    frame_px : float
+        One frame's detection 1σ (px per axis), used at points without their own scatter.
+    frame_source : str
+        ``frame scatter`` (pooled over the points with several frames), ``mark corners``
+        (:func:`corner_frame_sigma_px`) or ``default`` (:data:`DEFAULT_FRAME_PX`).
+    floor_px : float
+        The detector's static floor (:data:`DETECTOR_FLOOR_PX`).
+    n_scatter, n_other : int
+        Points with their own frame scatter (≥ 2 frames); the others.
+    detection_rms_mm : float
+        RMS over the points of the detection part alone (per axis, mm).
+    """
+
+    repeatability_mm: float
+    repeatability_source: str
+    frame_px: float
+    frame_source: str
+    floor_px: float
+    n_scatter: int
+    n_other: int
+    detection_rms_mm: float
+
+    @property
+    def assumed(self) -> bool:
+        """The stage's repeatability was assumed (none configured)."""
+        return self.repeatability_source == "assumed"
+
+    def describe(self) -> str:
+        """The assumption in words (for the misfit message, the summary and the report)."""
+        rep = _REP_SOURCES.get(self.repeatability_source, self.repeatability_source)
+        det = []
+        if self.n_scatter:
+            det.append(f"the frames' own scatter at {self.n_scatter} point(s)")
+        if self.n_other:
+            how = {"frame scatter": "the frames' scatter, pooled",
+                   "mark corners": "from the marks' corners"}.get(self.frame_source, "assumed")
+            det.append(f"{self.frame_px:.2g} px per frame ({how}) at {self.n_other} point(s)")
+        return (f"stage repeatability {self.repeatability_mm * 1000:.3g} µm {rep}, detection "
+                f"{self.detection_rms_mm * 1000:.2g} µm: {'; '.join(det)}; plus the detector's "
+                f"{self.floor_px:g} px floor")
+
+    def to_dict(self) -> dict[str, object]:
+        return {"repeatability_mm": self.repeatability_mm,
+                "repeatability_source": self.repeatability_source, "assumed": self.assumed,
+                "frame_px": self.frame_px, "frame_source": self.frame_source,
+                "floor_px": self.floor_px, "n_scatter": self.n_scatter,
+                "n_other": self.n_other, "detection_rms_mm": self.detection_rms_mm,
+                "text": self.describe()}
+
+
+def corner_frame_sigma_px(corners: ArrayLike, n_frames: ArrayLike,
+                          undistort: Callable[[FloatArray], FloatArray] | None = None,
+                          ) -> float | None:
+    """One frame's centre 1σ (px per axis) from how square the marks' corners are.
+
+    Each point's corners (the mean over its k frames) are fitted with the best affine
+    image of a square; the residual (2 degrees of freedom per mark, pooled and scaled by
+    k) is the corners' own noise, and :data:`CENTRE_PER_CORNER` of it that of the centre.
+    Through a lens (``undistort``: raw px -> undistorted px) the corners are straightened
+    first, so the lens's curvature over a mark is not taken for noise.
+
+    Parameters
+    ----------
+    corners : array_like, shape (N, 4, 2)
+        Corners in the detector's (cyclic) order, px; rows with NaN are left out.
+    n_frames : array_like, shape (N,)
+        Frames averaged into each row.
+    undistort : callable, optional
+
+    Returns
+    -------
+    float or None
+        None when no row has four finite corners.
+    """
+    c = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
+    k = np.maximum(np.asarray(n_frames, dtype=float).reshape(-1), 1.0)
+    ok = np.all(np.isfinite(c), axis=(1, 2))
+    if not np.any(ok):
+        return None
+    c, k = c[ok], k[ok]
+    if undistort is not None:
+        c = np.asarray(undistort(c.reshape(-1, 2)), dtype=float).reshape(-1, 4, 2)
+    sq = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
+    a = np.column_stack([sq, np.ones(4)])
+    resid = np.eye(4) - a @ np.linalg.solve(a.T @ a, a.T)  # (I - hat), rank 1
+    r = np.einsum("ij,njk->nik", resid, c)
+    ssr = np.sum(r * r, axis=(1, 2))  # 2 degrees of freedom (8 coordinates, 6 parameters)
+    corner_var = float(np.sum(k * ssr) / (2.0 * len(ssr)))
+    return CENTRE_PER_CORNER * math.sqrt(corner_var)
+
+
+def expected_noise(
+    scatter_px: ArrayLike | None,
+    n_frames: ArrayLike,
+    scale_mm_per_px: float,
+    repeatability_mm: float | None,
+    *,
+    repeatability_source: str = "tolerances.repeatability_mm",
+    corners: ArrayLike | None = None,
+    undistort: Callable[[FloatArray], FloatArray] | None = None,
+    floor_px: float = DETECTOR_FLOOR_PX,
+) -> tuple[FloatArray, NoiseModel]:
+    """Expected 1σ residual per axis of each point (mm), from what the recording holds.
+
+    ``σᵢ² = R² + λ² (detᵢ² + floor_px²)``. The detection part ``detᵢ`` is the point's own
+    frame scatter over √kᵢ where it has several frames; elsewhere one frame's noise
+    (over √kᵢ): the scatter pooled over the points that have several frames, else the
+    marks' corners (:func:`corner_frame_sigma_px`), else :data:`DEFAULT_FRAME_PX`. The
+    stage part ``R`` is ``repeatability_mm``; None (not configured) assumes a healthy
+    stage, :data:`ASSUMED_REPEATABILITY_MM`: frame scatter does not contain the stage's
+    repeatability (the stage did not move between the frames), and a test of the
+    detection noise alone would refuse every real stage.
+
+    Parameters
+    ----------
+    scatter_px : array_like, shape (N, 2), optional
+        Per-axis frame-to-frame scatter of each point (NaN: unknown).
+    n_frames : array_like, shape (N,)
+    scale_mm_per_px : float
+    repeatability_mm : float or None
+    repeatability_source : str
+        Where ``repeatability_mm`` came from (see :class:`NoiseModel`).
+    corners : array_like, shape (N, 4, 2), optional
+        Each point's mark corners (mean over its frames), raw px.
+    undistort : callable, optional
+        Raw px -> undistorted px (a lens fit's), applied to the corners.
+    floor_px : float
+
+    Returns
+    -------
+    sigma_mm : ndarray, shape (N,)
+    noise : NoiseModel
+    """
+    k = np.maximum(np.asarray(n_frames, dtype=float).reshape(-1), 1.0)
+    n = k.size
+    if scatter_px is None:
+        var = np.full(n, np.nan)
+    else:
+        s = np.asarray(scatter_px, dtype=float).reshape(n, -1)
+        var = np.mean(s * s, axis=1)
+    own = (k > 1) & np.isfinite(var)
+    frame_px, frame_source = None, "default"
+    if np.any(own):
+        frame_px = math.sqrt(float(np.sum((k[own] - 1) * var[own]) / np.sum(k[own] - 1)))
+        frame_source = "frame scatter"
+    elif corners is not None:
+        frame_px = corner_frame_sigma_px(corners, k, undistort)
+        frame_source = "mark corners" if frame_px is not None else "default"
+    if frame_px is None:
+        frame_px = DEFAULT_FRAME_PX
+    det = np.where(own, np.nan_to_num(var), frame_px**2) / k
+    if repeatability_mm is None:
+        rep, source = ASSUMED_REPEATABILITY_MM, "assumed"
+    else:
+        rep, source = float(repeatability_mm), repeatability_source
+    lam2 = float(scale_mm_per_px) ** 2
+    sigma = np.sqrt(rep**2 + lam2 * (det + floor_px**2))
+    noise = NoiseModel(rep, source, float(frame_px), frame_source, float(floor_px),
+                       int(np.sum(own)), int(n - np.sum(own)),
+                       float(math.sqrt(lam2 * float(np.mean(det + floor_px**2))))
+                       if n else math.nan)
+    return sigma, noise
 
 
 def point_sigma(
@@ -207,6 +425,7 @@ def check_misfit(
     n_params: int,
     sigma_mm: ArrayLike | None = None,
     image_size: tuple[int, int] | None = None,
+    noise: NoiseModel | None = None,
 ) -> MisfitReport:
     """Test the inlier residuals of a fit for size and spatial structure.
 
@@ -223,10 +442,13 @@ def check_misfit(
     n_params : int
         Its number of parameters (for the degrees of freedom).
     sigma_mm : array_like, shape (N,), optional
-        Expected 1σ per axis of each residual (:func:`point_sigma`); None: the size
-        test is skipped.
+        Expected 1σ per axis of each residual (:func:`expected_noise`,
+        :func:`point_sigma`); None: the size test is skipped.
     image_size : (int, int), optional
         For the centre of the radial fields (default: the points' bounding box).
+    noise : NoiseModel, optional
+        What ``sigma_mm`` is made of (:func:`expected_noise`): kept in the report and
+        said in its message.
     """
     from scipy.special import fdtrc, gammaincc
 
@@ -281,4 +503,5 @@ def check_misfit(
                     float(math.sqrt(max(rss0 - rss1, 0.0) / n)) * lam,
                 ))
     structures.sort(key=lambda s: (s.p_value, -s.explained))
-    return MisfitReport(ratio, expected, p_chi, dof, rms, structures)
+    return MisfitReport(ratio, expected, p_chi, dof, rms, structures,
+                        noise if sigma_mm is not None else None)

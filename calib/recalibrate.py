@@ -36,12 +36,18 @@ class RecalibrationResult:
     observations: list[Observation]
 
     def to_json(self) -> dict[str, Any]:
-        """The ``calib fit --json`` keys plus ``skipped`` (``image``, ``kind``, ``reason``)
-        and ``warnings``."""
+        """The ``calib fit --json`` keys plus ``skipped`` (``image``, ``kind``, ``reason``),
+        ``warnings``, ``misfit`` (the misfit check: size against the expected noise,
+        ``noise`` saying what that assumed, structures; see :mod:`calib.misfit`),
+        ``accepted`` and ``failed_checks``."""
+        d = self.solution.data
         return {**self.solution.result.to_dict(),
                 "skipped": [{"image": s["image"], "kind": s.get("kind") or skip_kind(
                     s["reason"]), "reason": s["reason"]} for s in self.skipped],
-                "warnings": list(self.solution.data.get("warnings") or [])}
+                "warnings": list(d.get("warnings") or []),
+                "misfit": d.get("misfit"),
+                "accepted": not self.solution.failed,
+                "failed_checks": list(self.solution.failed)}
 
 
 def recalibrate(
@@ -52,6 +58,7 @@ def recalibrate(
     tag_id: int | None = None,
     model: str | None = None,
     workers: int | None = None,
+    repeatability_mm: float | None = None,
 ) -> RecalibrationResult:
     """Re-detect and re-fit a recorded folder.
 
@@ -66,6 +73,11 @@ def recalibrate(
     family, tag_id, model : optional overrides.
     workers : int, optional
         Detection threads.
+    repeatability_mm : float, optional
+        The stage's repeatability (1σ per axis, mm) the misfit check compares the residuals
+        with (``--repeatability-mm``); default ``tolerances.repeatability_mm``, else a
+        healthy stage's is assumed (:data:`calib.misfit.ASSUMED_REPEATABILITY_MM`, said in
+        the result).
 
     Raises
     ------
@@ -106,6 +118,15 @@ def recalibrate(
             raise ConfigError(f"--model: expected auto or one of {', '.join(MODELS)}, got "
                               f"{model!r}")
         sset = dataclasses.replace(sset, model=model)
+    if repeatability_mm is not None:
+        import math
+
+        if (isinstance(repeatability_mm, bool) or not isinstance(repeatability_mm, int | float)
+                or not math.isfinite(repeatability_mm) or repeatability_mm < 0):
+            raise InvalidInputError("--repeatability-mm: expected a stage repeatability ≥ 0 mm "
+                                    f"(1σ per axis), got {repeatability_mm!r}")
+        sset = dataclasses.replace(sset, repeatability_mm=float(repeatability_mm),
+                                   repeatability_source="--repeatability-mm")
     meta.setdefault("mark", {"family": dset.family, "id": dset.tag_id,
                              "size_mm": sset.mark_size_mm})
     meta.setdefault("camera", {"id": "", "source": "folder", "intrinsics": dset.intrinsics})

@@ -47,20 +47,26 @@ class SolveSettings:
     max_rms_mm: float | None = None
     max_rejected_fraction: float | None = None
     #: Stage positioning repeatability (1σ per axis, mm) the residuals are compared with
-    #: (None: unknown, only their spatial structure is checked).
+    #: (None: not configured; the misfit check assumes a healthy stage's and says so,
+    #: :func:`calib.misfit.expected_noise`).
     repeatability_mm: float | None = None
+    #: Where it came from (``tolerances.repeatability_mm``, ``sim.faults.repeatability_mm``,
+    #: ``--repeatability-mm``), said in the misfit check's result.
+    repeatability_source: str = "tolerances.repeatability_mm"
 
 
-def _repeatability(cfg: Config) -> float | None:
-    """``tolerances.repeatability_mm``, or on a simulated cell the simulator's own."""
+def _repeatability(cfg: Config) -> tuple[float | None, str]:
+    """``tolerances.repeatability_mm``, or on a simulated cell the simulator's own; and
+    which of them it is."""
     rep = getattr(cfg.tolerances, "repeatability_mm", None)
     if rep is None and cfg.is_simulated and cfg.sim is not None:
-        rep = float(cfg.sim.faults.get("repeatability_mm", 0.0))
-    return rep
+        return float(cfg.sim.faults.get("repeatability_mm", 0.0)), "sim.faults.repeatability_mm"
+    return rep, "tolerances.repeatability_mm"
 
 
 def solve_settings(cfg: Config) -> SolveSettings:
     """Fit settings of a configuration."""
+    rep, rep_source = _repeatability(cfg)
     return SolveSettings(
         model=cfg.fit.model, mirror=cfg.fit.mirror, ransac_mm=cfg.fit.ransac_mm,
         scale=cfg.fit.scale, mode=cfg.mount.mode,
@@ -68,7 +74,7 @@ def solve_settings(cfg: Config) -> SolveSettings:
         mark_size_mm=cfg.mark.size_mm, scale_check_rel=cfg.tolerances.scale_check_rel,
         max_rms_mm=cfg.tolerances.max_rms_mm,
         max_rejected_fraction=cfg.tolerances.max_rejected_fraction,
-        repeatability_mm=_repeatability(cfg),
+        repeatability_mm=rep, repeatability_source=rep_source,
     )
 
 
@@ -409,7 +415,8 @@ def _misfit(obs: Sequence[Observation], used: list[int], result: Any, settings: 
             image_size: tuple[int, int] | None, comparison: Any, pix: FloatArray,
             tgt: FloatArray, frame: str) -> dict[str, Any] | None:
     """Residuals against the noise and their spatial structure (:mod:`calib.misfit`)."""
-    from calib.misfit import check_misfit, point_sigma
+    from calib.fit.models.lens import lens_parts
+    from calib.misfit import check_misfit, expected_noise
 
     inl = np.asarray(result.inliers, dtype=bool)
     if inl.sum() < 3:
@@ -418,12 +425,18 @@ def _misfit(obs: Sequence[Observation], used: list[int], result: Any, settings: 
     scatter = np.array([np.full(2, np.nan) if obs[i].scatter_px is None
                         else np.asarray(obs[i].scatter_px, dtype=float) for i in idx])
     frames = np.array([max(len(obs[i].images), 1) for i in idx])
-    sigma = point_sigma(scatter, frames, float(result.params["scale"]), settings.repeatability_mm)
+    corners = np.array([np.full((4, 2), np.nan) if obs[i].corners is None
+                        else np.asarray(obs[i].corners, dtype=float) for i in idx])
+    parts = lens_parts(result)
+    sigma, noise = expected_noise(
+        scatter, frames, float(result.params["scale"]), settings.repeatability_mm,
+        repeatability_source=settings.repeatability_source, corners=corners,
+        undistort=None if parts is None else parts[0].undistort)
     report = check_misfit(pix[inl], result.residuals[inl], _linear_part(result),
                           model=result.model, n_params=len(result.param_names), sigma_mm=sigma,
-                          image_size=image_size)
+                          image_size=image_size, noise=noise)
     out = report.to_dict()
-    out["repeatability_mm"] = settings.repeatability_mm
+    out["repeatability_mm"] = noise.repeatability_mm
     if report.ok:
         return out
     better = report.suggested_model

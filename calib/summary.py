@@ -8,7 +8,7 @@ from typing import Any
 
 from calib.solve import Solution
 
-__all__ = ["print_summary", "print_skipped"]
+__all__ = ["print_summary", "print_skipped", "misfit_line"]
 
 
 def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: Path | None,
@@ -64,6 +64,9 @@ def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: 
         console.print(f"  [yellow]rejected[/] point {p['index']} at stage "
                       f"({p['stage'][0]:.3f}, {p['stage'][1]:.3f}): "
                       f"{p['residual_norm_mm'] * 1000:.1f} µm off")
+    mf = d.get("misfit")
+    if mf:
+        console.print(misfit_line(mf))
     if sol.comparison is not None:
         console.print(f"model comparison: {d['model_comparison']['reason']}")
     rc = d["rotation_centre"]
@@ -102,6 +105,26 @@ def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: 
     verdict = "[bold red]FAILED[/]" if sol.failed else "[bold green]OK[/]"
     where = f"wrote [cyan]{path}[/]" if path is not None else "not written (use --out FILE)"
     console.print(f"{verdict}: {where}")
+
+
+def misfit_line(mf: dict[str, Any]) -> str:
+    """The misfit check in one line: the residuals' size against the expected noise (and
+    what that noise assumed), and the verdict."""
+    from rich.markup import escape
+
+    noise = mf.get("noise") or {}
+    if mf.get("ratio") is None:
+        size = "size not tested"
+    else:
+        size = (f"residuals {mf['ratio']:.2f}x the noise (expected "
+                f"{mf['expected_rms_mm'] * 1000:.2f} µm RMS from {noise.get('text', '?')})")
+    if mf.get("ok"):
+        verdict = "[green]ok[/]"
+    else:
+        shapes = mf.get("structures") or []
+        verdict = "[bold red]" + ("too large" if not shapes else f"structure: {shapes[0]['group']}"
+                                  ) + "[/]"
+    return f"misfit check: {escape(size)}: {verdict}"
 
 
 def _timing_line(timing: dict[str, float]) -> str:

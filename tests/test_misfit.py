@@ -7,7 +7,15 @@ import pytest
 
 from calib import fit
 from calib.lens import Lens
-from calib.misfit import check_misfit, point_sigma
+from calib.misfit import (
+    ASSUMED_REPEATABILITY_MM,
+    CENTRE_PER_CORNER,
+    DETECTOR_FLOOR_PX,
+    check_misfit,
+    corner_frame_sigma_px,
+    expected_noise,
+    point_sigma,
+)
 from calib.transform import Transform2D
 
 SIZE = (1280, 1024)
@@ -64,7 +72,7 @@ def test_residuals_far_above_the_noise_fail_even_without_a_shape():
     assert "no simple spatial pattern" in rep.message()
 
 
-def test_the_size_test_is_skipped_without_a_repeatability():
+def test_check_misfit_skips_the_size_test_when_given_no_sigma():
     uv, xy = _pairs(3, stage_sigma=0.005)
     r = fit(uv, xy, "similarity")
     rep = check_misfit(uv, r.residuals, r.transform.matrix[:2, :2], model="similarity",
@@ -162,3 +170,154 @@ def test_stage_noise_1_5x_the_configured_value_is_accepted_2_5x_is_not():
         assert rep.ok and not rep.too_large and rep.message() == ""
         rep = _check(*_pairs(seed, stage_sigma=0.0025))
         assert 2.1 < rep.ratio < 2.7 and rep.too_large and not rep.ok
+
+
+# ------------------------------------------------------------------ the size test's noise
+# A recording whose stage repeatability is not configured (a recorded folder, a real stage
+# without tolerances.repeatability_mm): the size test assumes a healthy stage's and says so.
+
+def _approach_signs(stage):
+    """Per axis, the direction of the last move along that axis (backlash's sign)."""
+    d = np.sign(np.diff(stage, axis=0, prepend=stage[:1] - 1.0))
+    for i in range(1, len(d)):
+        d[i] = np.where(d[i] == 0, d[i - 1], d[i])
+    return d
+
+
+def _recorded(seed, *, repeatability=0.0, backlash=0.0, px_sigma=0.008):
+    """A shuffled 9×9 recording: pixels of where the mark truly was, and the stage
+    positions a stage with that repeatability and backlash (1σ, total play; mm)
+    reported."""
+    rng = np.random.default_rng(seed)
+    uv = _grid()[rng.permutation(81)]
+    true = TRUTH.apply(uv)
+    recorded = (true + rng.normal(0, repeatability, true.shape)
+                + backlash / 2 * _approach_signs(true))
+    return uv + rng.normal(0, px_sigma, uv.shape), recorded
+
+
+def _unconfigured(uv, xy, corners=None):
+    """The misfit check as a recorded folder gets it: one frame a point, no repeatability."""
+    r = fit(uv, xy, "similarity")
+    sigma, noise = expected_noise(None, np.ones(len(uv)), 0.01, None, corners=corners)
+    return check_misfit(uv, r.residuals, r.transform.matrix[:2, :2], model="similarity",
+                        n_params=4, sigma_mm=sigma, image_size=SIZE, noise=noise)
+
+
+def test_without_a_configured_repeatability_a_healthy_stage_is_assumed_and_said():
+    rep = _unconfigured(*_recorded(0, repeatability=0.001))
+    assert rep.ratio is not None and rep.ok
+    assert rep.noise.assumed and rep.noise.repeatability_mm == ASSUMED_REPEATABILITY_MM
+    d = rep.to_dict()
+    assert d["noise"]["assumed"] and d["noise"]["repeatability_source"] == "assumed"
+    assert "2.5 µm assumed (a healthy stage's" in d["noise"]["text"]
+    assert d["expected_rms_mm"] == pytest.approx(np.sqrt(2) * 0.0025, rel=0.01)
+
+
+@pytest.mark.parametrize("repeatability", [0.001, 0.002])
+def test_a_healthy_stage_passes_the_size_test_without_a_configured_repeatability(
+        repeatability):
+    reps = [_unconfigured(*_recorded(seed, repeatability=repeatability)) for seed in range(30)]
+    assert all(r.ok for r in reps), [round(r.ratio, 2) for r in reps]
+
+
+def test_thirty_microns_of_backlash_in_shuffled_order_fail_the_size_test():
+    uv, xy = _recorded(1, backlash=0.030)
+    ok = _unconfigured(uv, TRUTH.apply(uv))  # the same marks without backlash: 0.1 µm
+    assert ok.ok and ok.rms_mm < 0.0002
+    rep = _unconfigured(uv, xy)
+    assert rep.rms_mm > 0.015 and rep.too_large and rep.ratio > 4 and not rep.structures
+    msg = rep.message()
+    assert "x what the noise explains" in msg and "2.5 µm assumed" in msg
+    assert "set tolerances.repeatability_mm" in msg and "backlash" in msg
+
+
+@pytest.mark.parametrize(("repeatability", "backlash", "accepted"), [
+    # backlash either side of ~12 µm (the fit absorbs a third of it: in shuffled order the
+    # approach direction still correlates with the position), a stage either side of 5 µm
+    (0.001, 0.008, True), (0.001, 0.016, False), (0.004, 0.0, True), (0.0065, 0.0, False),
+])
+def test_the_assumed_stage_is_refused_above_twice_its_repeatability(repeatability, backlash,
+                                                                    accepted):
+    reps = [_unconfigured(*_recorded(seed, repeatability=repeatability, backlash=backlash))
+            for seed in range(10)]
+    assert all(r.ok == accepted for r in reps), [round(r.ratio, 2) for r in reps]
+    assert all((1.3 < r.ratio < 1.7) if accepted else (2.3 < r.ratio < 2.9) for r in reps)
+
+
+def _squares(n, rng, side=(60.0, 200.0)):
+    """n affine images of a square (detector corner order), shape (n, 4, 2), px."""
+    sq = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) / 2
+    out = []
+    for _ in range(n):
+        a = rng.uniform(*side) * np.array([[1.0, rng.uniform(-0.1, 0.1)],
+                                           [rng.uniform(-0.1, 0.1), rng.uniform(0.9, 1.1)]])
+        th = rng.uniform(-np.pi, np.pi)
+        r = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+        out.append(sq @ (r @ a).T + rng.uniform([100, 100], [1180, 924]))
+    return np.array(out)
+
+
+def test_the_corners_measure_the_detection_noise_of_single_frames():
+    rng = np.random.default_rng(4)
+    c = _squares(600, rng)
+    noisy = c + rng.normal(0, 0.02, c.shape)
+    got = corner_frame_sigma_px(noisy, np.ones(600))
+    assert got == pytest.approx(CENTRE_PER_CORNER * 0.02, rel=0.05)
+    # the mean corners of 4 frames are 2x less noisy: per frame the same
+    mean4 = c + rng.normal(0, 0.01, c.shape)
+    assert corner_frame_sigma_px(mean4, np.full(600, 4)) == pytest.approx(got, rel=0.08)
+    assert corner_frame_sigma_px(np.full((3, 4, 2), np.nan), np.ones(3)) is None
+
+
+def test_a_lens_curving_the_marks_is_not_taken_for_detection_noise():
+    lens = Lens.nominal(SIZE, k1=-0.15)
+    rng = np.random.default_rng(5)
+    ideal = _squares(200, rng)
+    raw = np.asarray(lens.distort(ideal.reshape(-1, 2))).reshape(ideal.shape)
+    raw = raw + rng.normal(0, 0.01, raw.shape)
+    bent = corner_frame_sigma_px(raw, np.ones(200))
+    straight = corner_frame_sigma_px(raw, np.ones(200), undistort=lens.undistort)
+    assert straight == pytest.approx(CENTRE_PER_CORNER * 0.01, rel=0.1)
+    assert bent > 2 * straight
+
+
+def test_single_frame_points_take_the_pooled_frame_scatter_of_the_others():
+    scatter = np.array([[0.05, 0.05], [0.03, 0.07], [np.nan, np.nan], [np.nan, np.nan]])
+    sigma, noise = expected_noise(scatter, [3, 3, 1, 2], 0.01, 0.001)
+    assert noise.frame_source == "frame scatter" and (noise.n_scatter, noise.n_other) == (2, 2)
+    assert noise.frame_px == pytest.approx(0.05 * np.sqrt(np.mean([1, 1, 0.36, 1.96])))
+    frame2 = noise.frame_px ** 2
+    want = [np.hypot(0.001, 0.01 * np.sqrt(0.05**2 / 3 + DETECTOR_FLOOR_PX**2)),
+            np.hypot(0.001, 0.01 * np.sqrt((0.03**2 + 0.07**2) / 2 / 3 + DETECTOR_FLOOR_PX**2)),
+            np.hypot(0.001, 0.01 * np.sqrt(frame2 + DETECTOR_FLOOR_PX**2)),
+            np.hypot(0.001, 0.01 * np.sqrt(frame2 / 2 + DETECTOR_FLOOR_PX**2))]
+    np.testing.assert_allclose(sigma, want, rtol=1e-12)
+    assert not noise.assumed and "(tolerances.repeatability_mm)" in noise.describe()
+    # without scatter anywhere, the corners; without corners, the documented default
+    _, by_corners = expected_noise(None, [1, 1], 0.01, 0.001,
+                                   corners=_squares(2, np.random.default_rng(6)))
+    assert by_corners.frame_source == "mark corners" and by_corners.frame_px < 1e-9
+    _, nothing = expected_noise(None, [1, 1], 0.01, 0.001)
+    assert nothing.frame_source == "default" and nothing.frame_px == 0.01
+
+
+def test_the_settings_say_where_the_repeatability_came_from():
+    from calib.config import parse_config
+    from calib.solve import solve_settings
+    from tests.simcfg import ideal_sim_text
+
+    sim = solve_settings(parse_config(ideal_sim_text()))
+    assert (sim.repeatability_mm, sim.repeatability_source) == (0.001,
+                                                                "sim.faults.repeatability_mm")
+    real = ('[stage]\nport = "/dev/ttyUSB0"\n[stage.limits]\nx = [0, 300]\ny = [0, 200]\n'
+            '[camera]\nsource = "opencv"\n[mark]\nsize_mm = 5.0\n[pattern]\nx = [10, 20]\n'
+            'y = [10, 20]\n')
+    unknown = solve_settings(parse_config(real))
+    assert unknown.repeatability_mm is None  # the misfit check assumes one and says so
+    configured = solve_settings(parse_config(real + "[tolerances]\nrepeatability_mm = 0.004\n"))
+    assert (configured.repeatability_mm, configured.repeatability_source) == (
+        0.004, "tolerances.repeatability_mm")
+    _, noise = expected_noise(None, [1], 0.01, configured.repeatability_mm,
+                              repeatability_source=configured.repeatability_source)
+    assert not noise.assumed and "4 µm (tolerances.repeatability_mm)" in noise.describe()

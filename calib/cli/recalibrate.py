@@ -7,6 +7,8 @@ import argparse
 
 def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add the ``recalibrate`` subcommand."""
+    from calib.misfit import ASSUMED_REPEATABILITY_MM
+
     p = subparsers.add_parser(
         "recalibrate",
         help="re-detect and re-fit a recorded folder (images + poses.csv)",
@@ -31,9 +33,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
                         "on stderr; an existing file is kept as FILE-stem.<time>.json; "
                         "never over the recording's own files)")
     p.add_argument("--workers", type=int, metavar="N", help="detection threads")
+    p.add_argument("--repeatability-mm", type=float, metavar="MM",
+                   help="the stage's positioning repeatability (1σ per axis, mm) the misfit "
+                        "check compares the residuals with (default: tolerances."
+                        "repeatability_mm, else a healthy stage's "
+                        f"{ASSUMED_REPEATABILITY_MM:g} mm is assumed)")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object on stdout (the keys of calib fit --json plus "
-                        "skipped)")
+                        "skipped, warnings, misfit, accepted, failed_checks)")
     p.add_argument("-q", "--quiet", action="store_true",
                    help="no summary: print only the calibration file written (with --out); "
                         "a result that is not accepted is still said on stderr")
@@ -65,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
                               "a file name, or drop one of them")
     cfg = load_config(args.config) if args.config else None
     res = recalibrate(args.folder, cfg, family=args.family, tag_id=args.tag_id,
-                      model=args.model, workers=args.workers)
+                      model=args.model, workers=args.workers,
+                      repeatability_mm=args.repeatability_mm)
     backup = None
     if args.out:
         backup = write_calibration(args.out, res.solution.data, reads=reads,

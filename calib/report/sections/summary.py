@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from calib.calibration import Calibration
 from calib.report.inputs import ReportInput
 from calib.report.markup import esc, fmt
@@ -12,6 +14,18 @@ __all__ = ["summary"]
 def summary(inp: ReportInput, notes: list[str]) -> str:
     """The summary table."""
     return "<h2>Summary</h2>" + _table(inp.cal)
+
+
+def _misfit(mf: dict[str, Any] | None) -> str:
+    """The misfit check: the residuals' size against the noise and what it assumed."""
+    if not mf:
+        return "not run"
+    noise = mf.get("noise") or {}
+    size = ("size not tested" if mf.get("ratio") is None else
+            f"residuals {fmt(mf.get('ratio'), 1, 3)}x the noise (expected "
+            f"{fmt(mf.get('expected_rms_mm'), 1000, 3)} µm RMS from "
+            f"{noise.get('text', 'the configured noise')})")
+    return f"{size}: " + ("ok" if mf.get("ok") else (mf.get("message") or "FAILED"))
 
 
 def _table(cal: Calibration) -> str:
@@ -41,6 +55,7 @@ def _table(cal: Calibration) -> str:
          f"{res.get('n_rejected', 0)} rejected of {res.get('n_points', '?')}"),
         ("leave-one-out", f"RMS {fmt(res.get('loo_rms_mm'), 1000, 3)} µm, max "
          f"{fmt(res.get('loo_max_mm'), 1000, 3)} µm"),
+        ("misfit check", _misfit(d.get("misfit"))),
         ("config", f"{cell.get('config_file') or '—'} (sha256 "
          f"{str(cell.get('config_sha256') or '—')[:12]}…)"),
         ("calibration file", str(cal.path.resolve()) if cal.path else "—"),
