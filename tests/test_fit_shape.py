@@ -379,3 +379,21 @@ def test_the_decentring_sigma_is_its_own_when_the_principal_point_is_fitted():
             z_cov.append(err / np.sqrt(j.cov[i.index(k), i.index(k)]))
     assert 0.7 <= float(np.sqrt(np.mean(np.square(z)))) <= 1.4
     assert float(np.sqrt(np.mean(np.square(z_cov)))) > 4.0  # why cov's σ is not quoted
+
+
+def test_the_corner_and_stage_sigma_are_right_on_average_over_seeds():
+    # a 10 % error in either σ fails: over 12 seeds the mean ratio has a 1σ of ~0.9 %
+    # (corners) and ~1.7 % (stage). The corner noise is added in raw pixels; the σ is
+    # quoted in the undistorted pixels of the fit, where the barrel lens stretches it
+    # (by ~2 % on average over these corners)
+    cell = Cell()
+    corner, stage = [], []
+    for seed in range(12):
+        c, xy, q = cell.sample(np.random.default_rng(2000 + seed))
+        j = refine_with_shape(fit(c, xy, lens_model(SIZE, base="similarity")), q)
+        _, jac, _ = LENS.undistort_jacobian(q.reshape(-1, 2))
+        stretch = math.sqrt(float(np.mean(np.einsum("nij,nij->n", jac, jac))) / 2.0)
+        corner.append(j.shape["corner_sigma_px"] / (CORNER * stretch))
+        stage.append(j.shape["stage_sigma"] / STAGE)
+    assert float(np.mean(corner)) == pytest.approx(1.0, abs=0.035), corner
+    assert float(np.mean(stage)) == pytest.approx(1.0, abs=0.06), stage
