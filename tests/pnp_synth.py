@@ -27,8 +27,12 @@ def truth_links(*, runout=(0.03, -0.02), nozzle=(30.2, -5.1)) -> CellLinks:
 
 
 def observe(links: CellLinks, *, seed=0, stage_sigma=0.001, px_sigma=0.01,
-            mark=(40.0, 30.0), pick_theta=0.0, place_theta=90.0, slip=(0.0, 0.0)):
-    """Observations of every step; returns (obs, truth dict)."""
+            mark=(40.0, 30.0), pick_theta=0.0, place_theta=90.0, slip=(0.0, 0.0),
+            theta_gain=1.0):
+    """Observations of every step; returns (obs, truth dict).
+
+    ``theta_gain``: the θ axis turns that many degrees per commanded degree.
+    """
     rng = np.random.default_rng(seed)
     d, u = links.head_T_downpixel, links.stage_T_uppixel
     a, r = links.nozzle_xy, links.runout_xy
@@ -52,18 +56,18 @@ def observe(links: CellLinks, *, seed=0, stage_sigma=0.001, px_sigma=0.01,
     up_uv = u.inverse().apply(up_s + eps(len(grid)) + a + q) + px(len(grid))
     th = np.array([-150.0, -90.0, -30.0, 30.0, 90.0, 150.0])
     theta_s = np.tile(c_up, (len(th), 1))
-    world = theta_s + eps(len(th)) + a + (rot_all(th) @ q)
+    world = theta_s + eps(len(th)) + a + (rot_all(th * theta_gain) @ q)
     theta_uv = u.inverse().apply(world) + px(len(th))
     q2 = q + np.asarray(slip, float)
     slip_s = up_s[0]
     slip_uv = u.inverse().apply(slip_s + eps(1)[0] + a + q2) + px(1)[0]
     place_s = pick_s.copy()
-    w = place_s + eps(1)[0] + a + rot(math.radians(place_theta)) @ q2
+    w = place_s + eps(1)[0] + a + rot(math.radians(place_theta * theta_gain)) @ q2
     look_s = w + np.array([[0, 0], [1.5, 0], [-1.5, 0], [0, 1.2], [0, -1.2]])
     look_uv = d.inverse().apply(w - (look_s + eps(5))) + px(5)
     tth = np.arange(0.0, 360.0, 45.0)
     tip_s = np.tile(c_up, (len(tth), 1))
-    tip_world = tip_s + eps(len(tth)) + a + rot_all(tth) @ r
+    tip_world = tip_s + eps(len(tth)) + a + rot_all(tth * theta_gain) @ r
     tip_uv = u.inverse().apply(tip_world) + px(len(tth))
     obs = CellObservations(
         DOWN_SIZE, UP_SIZE, down_uv, down_s, pick_s, pick_theta, up_uv, up_s, theta_uv,

@@ -121,3 +121,19 @@ def test_angle_from_corners_reads_the_printed_x_axis():
     assert angle_from_corners(c) == pytest.approx(0.0)
     r = rot(math.radians(30))
     assert angle_from_corners(c @ r.T) == pytest.approx(30.0)
+
+
+@pytest.mark.parametrize(("gain", "warned"), [(1.03, True), (0.97, True), (1.012, True),
+                                              (1.008, False), (0.992, False)])
+def test_a_theta_axis_that_turns_more_or_less_than_commanded_is_warned_about(gain, warned):
+    # the θ axis turning 3 % more (less) than commanded: wrong steps/degree; the warning
+    # is given beyond 1 % (the gain is measured to ~1e-4 here)
+    obs, _ = observe(truth_links(), seed=4, theta_gain=gain)
+    sol = solve_cell(obs)
+    assert sol.theta_gain == pytest.approx(gain, abs=0.001)
+    said = [w for w in sol.warnings if w.startswith("step 'theta'")]
+    if warned:
+        assert said == [f"step 'theta': the mark turned {sol.theta_gain:.4f}° per commanded "
+                        "degree (expected 1): check the θ axis steps/degree and its direction"]
+    else:
+        assert said == []
