@@ -121,3 +121,49 @@ def test_field_round_trips_through_json():
     assert d["side_px"] == pytest.approx(200.0, rel=1e-6)
     assert d["mm_per_px"] == pytest.approx(0.01, rel=1e-9)
     assert len(d["corner_xy"]) == 4 and d["probes"][0]["kind"] == "start"
+
+
+@pytest.mark.parametrize("limits", [
+    ((12.3456, 300.0), (0.0, 200.0)),  # the field's left side below x min
+    ((0.0, 300.0), (108.7654, 200.0)),  # its lower side below y min
+    ((0.0, 17.6543), (0.0, 200.0)),  # its right side beyond x max
+    ((0.0, 300.0), (0.0, 113.2109)),  # its upper side beyond y max
+])
+def test_the_search_and_the_plan_never_pass_a_limit_not_even_by_a_rounding(limits):
+    # limits that are no multiple of the plan's 1 µm resolution: a point clipped to
+    # 12.3456 and rounded to 12.345 would be planned 0.6 µm past it
+    cam = Camera(x=7.0, y=116.0)
+    field = _probe(cam, start=cam.truth.apply(np.array([640.0, 512.0])), limits=limits)
+    notes: list[str] = []
+    plan = plan_field_points(Pattern, field, limits=limits, notes=notes)
+    (x0, x1), (y0, y1) = limits
+    xy = np.array([(p.x, p.y) for p in plan])
+    moves = np.array(cam.moves)
+    for pts in (moves, xy):
+        assert np.all((pts[:, 0] >= x0) & (pts[:, 0] <= x1)), pts[:, 0].min()
+        assert np.all((pts[:, 1] >= y0) & (pts[:, 1] <= y1)), pts[:, 1].min()
+    assert any("clipped to the stage limits" in n for n in field.notes + notes)
+    # on the controller's 1 µm grid (what GRBL reports back), clipped ones included ...
+    np.testing.assert_allclose(xy * 1000.0, np.round(xy * 1000.0), rtol=0, atol=1e-6)
+    # ... and onto the limit: within the resolution of it, on the inside
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    edge = {0: lo[0] - x0, 1: x1 - hi[0], 2: lo[1] - y0, 3: y1 - hi[1]}
+    assert min(edge.values()) < 0.001, edge
+
+
+def test_the_whole_field_is_visited_row_by_row_of_the_image_in_serpentine_order():
+    # a camera turned 30° (image rows are no stage rows) with a barrel lens: each move
+    # goes to the next mark along an image row, or one row down at its end
+    lens = Lens.nominal((W, H), k1=-0.1, k2=0.01, p1=-6e-4, p2=5e-4)
+    cam = Camera(30.0, False, lens)
+    field = _probe(cam, start=cam.truth.apply(np.array([600.0, 480.0])))
+    plan = plan_field_points(Pattern, field, limits=LIMITS)
+    uv = cam.truth.inverse().apply(np.array([(p.x, p.y) for p in plan]))
+    rows = uv.reshape(Pattern.ny, Pattern.nx, 2)
+    du = np.diff(rows[..., 0], axis=1)  # along each row
+    assert np.all(du[0::2] > 0) and np.all(du[1::2] < 0), du  # left to right, then back
+    assert np.all(np.diff(rows[:, :, 1].mean(axis=1)) > 0)  # top row first, then down
+    assert np.ptp(rows[..., 1], axis=1).max() < 0.1 * H  # a row is a row of the image
+    step = np.linalg.norm(np.diff(uv, axis=0), axis=1)
+    assert step.max() < 1.1 * max(np.abs(du).max(), np.diff(rows[:, 0, 1]).max())
+    assert np.linalg.norm(uv[0] - field.corner_uv[0]) < 30  # from the first corner
