@@ -186,3 +186,18 @@ def test_identity_lens_and_shapes():
         ISSUE_LENS.distort(np.zeros((3, 3)))
     with pytest.raises(InvalidInputError, match="NaN"):
         ISSUE_LENS.undistort([[np.nan, 0.0]])
+
+
+def test_a_raw_point_newton_solves_on_the_folded_branch_is_refused():
+    # a strong barrel lens (150 px at the corners) that is one-to-one over the image; a
+    # raw point 160 px beyond its corner lies past what the lens's one-to-one branch
+    # reaches, but Newton converges there on the branch that has folded back (ideal
+    # (4419, -1919) px: distort() gives the raw point exactly). No ideal point: refused
+    lens = Lens.nominal(SIZE, k1=-0.24, k2=0.011, p1=0.004, p2=0.009)
+    assert lens.fold_margin(SIZE) > 0.4
+    raw = [[-160.0, 1180.0]]
+    with pytest.raises(LensError, match="one-to-one"):
+        lens.undistort(raw)
+    assert np.isnan(lens.undistort(raw, strict=False)).all()
+    inside = _grid(n=9)  # the image itself still undistorts, exactly
+    np.testing.assert_allclose(lens.distort(lens.undistort(inside)), inside, atol=1e-8)
