@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -518,3 +519,50 @@ def test_every_command_reading_a_hand_edited_calibration_exits_2_naming_the_fiel
     out = capsys.readouterr()
     assert f"calib {command}: error: {good}: params.scale: expected a number" in out.err
     assert "Traceback" not in out.err and out.out == ""
+
+
+@functools.cache
+def _turned(theta: float) -> tuple[Transform2D, str]:
+    """(truth, calibration.json text) of a camera turned ``theta`` degrees (noise-free)."""
+    truth = Transform2D.from_xytheta(100.0, 110.0, theta, target="stage", source="pixel",
+                                     scale=0.01, mirrored=True)
+    sol = solve(grid_obs(truth, noise_px=0.0), SolveSettings(mark_size_mm=2.0),
+                image_size=SIZE)
+    return truth, json.dumps(sol.data, default=float)
+
+
+@pytest.mark.parametrize("theta", [179.9996, -179.9996, 180.0, -180.0004])
+def test_a_camera_turned_half_a_turn_writes_a_calibration_that_loads(tmp_path: Path,
+                                                                     theta) -> None:
+    truth, text = _turned(theta)
+    p = tmp_path / "calibration.json"
+    write_calibration(p, json.loads(text))
+    cal = load(p)
+    uv = np.array([[0.0, 0.0], [1279.0, 1023.0]])
+    np.testing.assert_allclose(cal.pixel_to_stage(uv), truth.apply(uv), atol=0.002)
+
+
+@pytest.mark.parametrize(("matrix_deg", "stored_deg", "ok"), [
+    (179.9996, -180.0004, True),  # the same angle across the ±180° seam
+    (-179.9996, 180.0004, True),
+    (179.9996, -180.0004 - 1e-5, True),  # ... and 1e-5° apart (either way): within the
+    (-179.9996, 180.0004 + 1e-5, True),  # tolerance
+    (179.9996, -180.0004 + 1e-5, True),
+    (-179.9996, 180.0004 - 1e-5, True),
+    (179.9996, 179.9996 - 360.0 + 0.01, False),  # 0.01° apart across the seam
+    (-179.9996, -179.9996 + 360.0 - 0.01, False),
+])
+def test_the_stored_camera_angle_is_checked_against_the_matrix_across_the_seam(
+        tmp_path: Path, matrix_deg, stored_deg, ok) -> None:
+    good = tmp_path / "calibration.json"
+    write_calibration(good, json.loads(_turned(matrix_deg)[1]))
+    data = json.loads(good.read_text())
+    assert data["params"]["theta_deg"] == pytest.approx(matrix_deg, abs=1e-7)
+    p = tmp_path / "edited.json"
+    p.write_text(json.dumps(_set(data, ("params", "theta_deg"), stored_deg)))
+    if ok:
+        assert load(p).params["theta_deg"].value == stored_deg
+    else:
+        with pytest.raises(CalibrationFileError,
+                           match=r"edited\.json: params\.theta_deg: .* disagrees with the matrix"):
+            load(p)
