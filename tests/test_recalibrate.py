@@ -359,3 +359,45 @@ def test_a_duplicate_image_row_with_another_pose_is_a_warning(foreign: Path, tmp
     same = _copy(foreign, tmp_path / "same", ["img000.png,102.000,101.600"])
     assert not [w for w in recalibrate(same, tag_id=3).solution.data["warnings"]
                 if "both name" in w]
+
+
+#: File names in poses.csv that leave the folder, in every form (the POSIX ones escape on
+#: Linux; the Windows ones would on Windows, where a recording may be moved: on POSIX
+#: they are ordinary names of good images put in the folder, which must not be read)
+_LEAVING = ["images/../../outside/x.png", "../outside/x.png", "..\\x.png", "C:\\x.png",
+            "C:x.png", "\\x.png", "<absolute>"]
+
+
+@pytest.fixture(scope="module")
+def leaving(foreign: Path, tmp_path_factory: pytest.TempPathFactory):
+    """(recalibration of a folder naming every form, the images it read, absolute name)."""
+    import calib.detect
+
+    tmp = tmp_path_factory.mktemp("leaving")
+    good = (foreign / "img000.png").read_bytes()
+    (tmp / "outside").mkdir()
+    (tmp / "outside" / "x.png").write_bytes(good)
+    absolute = str(tmp / "outside" / "x.png")
+    names = [absolute if n == "<absolute>" else n for n in _LEAVING]
+    rec = _copy(foreign, tmp / "rec", [f"{n},104,104" for n in names])
+    (rec / "images").mkdir()  # images/../../outside/x.png: out through a folder that exists
+    for n in ("..\\x.png", "C:\\x.png", "C:x.png", "\\x.png"):
+        (rec / n).write_bytes(good)
+    read: list[str] = []
+    real = calib.detect.load_image
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(calib.detect, "load_image", lambda p: read.append(str(p)) or real(p))
+        res = recalibrate(rec, tag_id=3)
+    return res, read, absolute
+
+
+@pytest.mark.parametrize("name", _LEAVING)
+def test_every_form_of_a_name_that_leaves_the_folder_is_refused_never_read(leaving,
+                                                                           name) -> None:
+    res, read, absolute = leaving
+    name = absolute if name == "<absolute>" else name
+    kinds = {s["image"]: s for s in res.skipped}
+    assert kinds[name]["kind"] == "outside the folder", kinds.get(name)
+    assert "names a file outside" in kinds[name]["reason"]
+    assert not [p for p in read if p.endswith(name)], read
+    assert res.solution.result.n_points == 12  # the folder's own images, all of them
