@@ -16,17 +16,24 @@ from calib.transform import Points
 
 
 def test_every_link_is_recovered_within_its_predicted_sigma():
+    # 400 synthetic cells (~0.05 s each). Normalised errors have unit spread, a little
+    # more where σ is estimated from few residuals (t-distributed: the tip circle's 8
+    # points, ~1.09): every link within 0.85-1.2 (1σ of a spread over 400 draws: 3.5 %);
+    # the nozzle offset's x and y pooled (1σ 2.5 %) within 0.94-1.10: a 10 % error in
+    # its σ fails
     truth = truth_links()
     z = []
-    for seed in range(12):
+    for seed in range(400):
         obs, _ = observe(truth, seed=seed)
         sol = solve_cell(obs)
         z.append((sol.links.values - truth.values) / np.sqrt(np.diag(sol.links.cov)))
     z = np.array(z)
-    assert np.all(np.abs(z) < 5), dict(zip(LINK_NAMES, np.abs(z).max(0), strict=True))
-    # the covariance is calibrated: normalised errors have unit spread (loosely, 12 draws)
+    assert np.all(np.abs(z) < 5.5), dict(zip(LINK_NAMES, np.abs(z).max(0), strict=True))
     spread = np.sqrt((z**2).mean(0))
-    assert np.all((spread > 0.4) & (spread < 1.8)), dict(zip(LINK_NAMES, spread, strict=True))
+    assert np.all((spread > 0.85) & (spread < 1.2)), dict(zip(LINK_NAMES, spread, strict=True))
+    nozzle = float(np.sqrt(np.mean(z[:, [LINK_NAMES.index("nozzle.x"),
+                                          LINK_NAMES.index("nozzle.y")]] ** 2)))
+    assert 0.94 < nozzle < 1.10, nozzle
 
 
 def test_noise_free_observations_give_the_exact_links_and_closed_loops():
