@@ -35,6 +35,23 @@ def pytest_addoption(parser: pytest.Parser) -> None:
         "machine coordinates <= 0: e.g. -30,-30)",
     )
     parser.addoption(
+        "--stage-z",
+        default=None,
+        type=_corner,
+        metavar="Z0,Z1",
+        help="with --stage-port: the nozzle Z range (work coordinates, mm) the Z tests may "
+        "move in, above everything on the bed over the --stage-workspace square; Z1 is "
+        "their safe Z (without it the Z tests are skipped on a real port)",
+    )
+    parser.addoption(
+        "--stage-theta",
+        default=None,
+        type=_corner,
+        metavar="A0,A1",
+        help="with --stage-port: the range (degrees) the 4th axis (A) may turn in the "
+        "4th-axis tests (without it they are skipped on a real port)",
+    )
+    parser.addoption(
         "--stage-home",
         default="auto",
         choices=("auto", "yes", "no"),
@@ -47,7 +64,8 @@ def _corner(text: str) -> tuple[float, float]:
     try:
         x, y = (float(v) for v in text.split(","))
     except ValueError:
-        raise pytest.UsageError(f"--stage-workspace: expected X0,Y0 in mm, got {text!r}") from None
+        raise pytest.UsageError(f"expected two numbers A,B (X0,Y0 / Z0,Z1 / A0,A1), got "
+                                f"{text!r}") from None
     return x, y
 
 

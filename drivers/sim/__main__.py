@@ -1,5 +1,8 @@
 """``python -m drivers.sim --pty``: serve a simulated GRBL controller on a pseudo-terminal.
 
+``--profile NAME`` serves the dialect of a controller profile instead (grblHAL, LumenPnP
+Marlin, Smoothieware: :mod:`drivers.profiles`).
+
 ``--tcp PORT`` serves it on TCP instead (``socket://localhost:PORT``). Prints the device
 path (or URL) on the first line of stdout, then serves until interrupted
 (Ctrl-C or SIGTERM). Faults can be switched on with ``--fault name=value``.
@@ -51,7 +54,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                        help="serve on TCP (0: any free port) and print its socket:// URL")
     p.add_argument("--time-scale", type=float, default=1.0,
                    help="wall seconds per simulated second (default 1: real time)")
-    p.add_argument("--axes", default="XYZA", help="axis letters (default XYZA)")
+    p.add_argument("--axes", default=None, help="axis letters (default XYZA, or the profile's)")
+    p.add_argument("--profile", default=None, metavar="NAME",
+                   help="speak a controller profile's dialect (drivers.profiles: "
+                        "grblhal-xyza, lumenpnp, marlin-valve, smoothieware-a)")
     p.add_argument("--no-homing", action="store_true", help="$22=0: power up unlocked")
     p.add_argument("--baud", type=int, default=None, metavar="N",
                    help="--pty: pace the controller's output like a UART at N baud (8N1)")
@@ -61,9 +67,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                    metavar="NAME=VALUE", help="switch a fault on (repeatable)")
     args = p.parse_args(argv)
     faults = Faults(**dict(args.fault))
-    ctrl = SimController(axes=args.axes, homing=not args.no_homing,
-                         time_scale=args.time_scale, faults=faults,
-                         startup_blocks=args.startup_block)
+    kw: dict[str, object] = {"homing": not args.no_homing, "time_scale": args.time_scale,
+                             "faults": faults}
+    if args.axes:
+        kw["axes"] = args.axes
+    if args.profile:
+        from drivers.profiles import get_profile
+
+        ctrl = get_profile(args.profile).simulator(**kw)
+    else:
+        ctrl = SimController(startup_blocks=args.startup_block, **kw)  # type: ignore[arg-type]
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     from drivers.sim.pty import PtyServer

@@ -37,6 +37,7 @@ from drivers.errors import StageConfigError
 from drivers.motion import Profile, move_profile, trapezoid
 from drivers.sim.faults import Faults
 from drivers.sim.interpreter import LineInterpreter
+from drivers.sim.io import SimIO, true_axes
 from drivers.sim.segments import Block, Segment, first_exit
 
 __all__ = ["SimController", "SimDisconnected"]
@@ -101,6 +102,10 @@ class SimController(LineInterpreter):
         grblHAL at its default compatibility level: after an ``error:N`` every following
         G-code line is answered with the same error, without being executed, until an empty
         line, a successful ``$`` command or a reset.
+    firmware : {"grbl", "grblhal"}
+        ``"grblhal"``: the ``GrblHAL`` banner, ``$I`` with ``[AXS:..]``, digital outputs
+        ``M62``-``M65 P<n>``, inputs through ``M66`` and ``$#=5399``, ``|In:`` in the status
+        report (:mod:`drivers.sim.io`).
     """
 
     _startup_after_homing = True  # GRBL: startup blocks run after $H too
@@ -123,19 +128,23 @@ class SimController(LineInterpreter):
         wco: Mapping[str, float] | None = None,
         time_scale: float = 1.0,
         faults: Faults | None = None,
-        version: str = "1.1h",
+        version: str | None = None,
         planner_blocks: int = 15,
         clock: Callable[[], float] = time.monotonic,
         steps_per_mm: Mapping[str, float] | None = None,
         quantise_steps: bool = False,
         startup_blocks: Sequence[str] = (),
         sticky_errors: bool = False,
+        firmware: str = "grbl",
     ) -> None:
         axes = axes.upper()
         if not axes or any(a not in _DEFAULTS for a in axes) or len(set(axes)) != len(axes):
             raise StageConfigError(f"sim axes must be distinct letters of XYZABC, got {axes!r}")
         if not (isinstance(time_scale, int | float) and time_scale > 0):
             raise StageConfigError(f"sim time_scale must be > 0, got {time_scale!r}")
+        if firmware not in ("grbl", "grblhal"):
+            raise StageConfigError(f"sim firmware must be 'grbl' or 'grblhal', got {firmware!r}")
+        self.firmware = firmware
         self.axes = axes
         n = len(axes)
         self._n = n
@@ -187,7 +196,7 @@ class SimController(LineInterpreter):
         self.status_mask = int(status_mask)
         self.report_inches = False  # $13
         self.time_scale = float(time_scale)
-        self.version = version
+        self.version = version or ("1.1f" if firmware == "grblhal" else "1.1h")
         self.planner_blocks = int(planner_blocks)
         self._clock = clock
         self._faults = faults if faults is not None else Faults()
@@ -229,6 +238,12 @@ class SimController(LineInterpreter):
         self.received_lines: list[str] = []
         #: The most recent lines it sent, before fault corruption.
         self.sent_lines: deque[str] = deque(maxlen=2000)
+        #: Outputs (valves, pumps) and inputs (sensors) of the board (drivers.sim.io).
+        self.io = SimIO()
+        #: grblHAL's parameter 5399: the last M66 result (None: no M66 yet).
+        self.var5399: float | None = None
+        #: Called with (true start axes, true end axes) when a move starts (drivers.sim.world).
+        self.motion_listeners: list[Callable[[dict[str, float], dict[str, float]], None]] = []
         if self.homing_enabled:
             self._state = "Alarm"
             self._alarm_code = None
@@ -259,6 +274,13 @@ class SimController(LineInterpreter):
             self._advance()
             p = self._true(self._now())
             return self._xyt(p)
+
+    @property
+    def true_axes(self) -> dict[str, float]:
+        """Where every axis really is now, by letter (machine coordinates)."""
+        with self._cond:
+            self._advance()
+            return true_axes(self, self._now())
 
     @property
     def reported_position(self) -> tuple[float, float, float | None]:
@@ -413,7 +435,10 @@ class SimController(LineInterpreter):
 
     def _emit_banner(self) -> None:
         self._emit("")
-        self._emit(f"Grbl {self.version} ['$' for help]")
+        if self.firmware == "grblhal":
+            self._emit(f"GrblHAL {self.version} ['$' or '$HELP' for help]")
+        else:
+            self._emit(f"Grbl {self.version} ['$' for help]")
         if self._state == "Alarm":
             self._emit("[MSG:'$H'|'$X' to unlock]")
 
@@ -546,6 +571,11 @@ class SimController(LineInterpreter):
         if self._seg is not None and self._seg.kind != "dwell":
             speed = self._seg.profile.speed_at(t - self._seg.t_start) * 60.0
         parts = [self._state_text(), f"{key}:{fmt}", f"FS:{speed:.0f},0"]
+        acc = ("F" if self.io.get("flood") else "") + ("M" if self.io.get("mist") else "")
+        if acc:
+            parts.append(f"A:{acc}")
+        if self.firmware == "grblhal" and self.var5399 is not None:
+            parts.append(f"In:{int(self.var5399)}")
         if self._wco_dirty or self._reports % 10 == 0:
             parts.append("WCO:" + ",".join(f"{v * k:.{nd}f}" for v in self._wco))
             self._wco_dirty = False
@@ -702,6 +732,11 @@ class SimController(LineInterpreter):
         self._at(seg.t_end, lambda te, sid=seg.id: self._end_segment(te, sid))
         if seg.kind == "move" and prof.duration > 0:
             self._schedule_move_faults(seg)
+        if seg.kind == "move" and self.motion_listeners:
+            a, b = seg.start + self._offset, seg.start + seg.delta + self._offset + seg.loss
+            for fn in list(self.motion_listeners):
+                fn(dict(zip(self.axes, a.tolist(), strict=True)),
+                   dict(zip(self.axes, b.tolist(), strict=True)))
 
     def _schedule_move_faults(self, seg: Segment) -> None:
         f = self._faults

@@ -12,6 +12,7 @@ import re
 
 import numpy as np
 
+from drivers.sim.io import GRBLHAL_IO_MCODES, grbl_io
 from drivers.sim.segments import Block
 
 __all__ = ["LineInterpreter"]
@@ -60,6 +61,11 @@ class LineInterpreter:
             self._emit("[TLO:0.000]")
             self._emit("[PRB:" + ",".join("0.000" for _ in range(self._n)) + ":0]")
             return self._ok(t)
+        m = re.fullmatch(r"\$#=(\d+)", line)
+        if m and self.firmware == "grblhal":  # an NGC parameter (5399: the M66 result)
+            v = self.var5399 if int(m.group(1)) == 5399 and self.var5399 is not None else -2
+            self._emit(f"[PARAM:{m.group(1)}={v:g}]")
+            return self._ok(t)
         if line == "$G":
             mode = "G1" if self._motion == 1 else "G0"
             dist = "G90" if self._absolute else "G91"
@@ -78,6 +84,9 @@ class LineInterpreter:
         if line == "$I":
             self._emit(f"[VER:{self.version}.20190825:]")
             self._emit("[OPT:V,15,128]")
+            if self.firmware == "grblhal":
+                self._emit(f"[AXS:{len(self.axes)}:{self.axes}]")
+                self._emit("[FIRMWARE:grblHAL]")
             return self._ok(t)
         if line == "$X":
             if self._state == "Alarm":
@@ -142,10 +151,11 @@ class LineInterpreter:
                     return self._error(25)
                 words[letter] = v
         allowed_axes = set(self.axes)
+        hal = self.firmware == "grblhal"
         for k in words:
             if k in "XYZABC" and k not in allowed_axes:
                 return self._error(20)
-            if k not in "XYZABCFNPLS" + "T":
+            if k not in "XYZABCFNPLS" + "T" + ("EQ" if hal else ""):
                 return self._error(20)
         motion = None
         g53 = dwell = False
@@ -176,11 +186,14 @@ class LineInterpreter:
             else:
                 return self._error(20)
         for mm in ms:
-            if mm not in (0, 1, 2, 3, 4, 5, 7, 8, 9, 30):
+            if mm not in (0, 1, 2, 3, 4, 5, 7, 8, 9, 30) + (GRBLHAL_IO_MCODES if hal else ()):
                 return self._error(20)
-        for mm in ms:  # e.g. drivers.sim.world: M8/M9 switch the nozzle's vacuum
+        for mm in ms:
             for fn in list(self.mcode_listeners):
                 fn(int(mm), self._xyt(self._true(t)))
+        code = grbl_io(self, t, ms, words)  # outputs and inputs (drivers.sim.io)
+        if code is not None:
+            return self._error(code)
         if "F" in words:
             if words["F"] < 0:
                 return self._error(4)

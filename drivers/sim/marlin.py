@@ -4,7 +4,10 @@ Same motion model and faults as :class:`~drivers.sim.controller.SimController`; 
 differs: ``start`` banner, ``M400`` answered when motion has finished, ``M114`` position
 reports (planned position, 2 decimals, then ``Count`` step counts), ``G28`` homing,
 ``M410`` quickstop (no deceleration), ``M112`` kill, soft endstops that clamp silently,
-``echo:Unknown command`` + ``ok`` for unsupported commands, no realtime bytes.
+``echo:Unknown command`` + ``ok`` for unsupported commands, no realtime bytes; the I/O
+commands of a LumenPnP-style machine (``M42`` pins, ``M106``/``M107`` fans, ``M3426`` ADC
+reads, :mod:`drivers.sim.io`); extra axes (``axes="XYZAB"``) in ``M114`` as Marlin names
+them with ``AXIS4_NAME`` ...
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from drivers.sim.controller import SimController
+from drivers.sim.io import marlin_io
 
 __all__ = ["MarlinSim"]
 
@@ -119,4 +123,6 @@ class MarlinSim(SimController):
         if word == "M115":
             self._emit("FIRMWARE_NAME:Marlin 2.1.2.1 (simulated) EXTRUDER_COUNT:0")
             return self._ok(t)
+        if marlin_io(self, t, word, line):  # M42, M106/M107, M3426 (drivers.sim.io)
+            return None
         self._gcode(t, line.replace(" ", ""))

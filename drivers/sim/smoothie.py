@@ -1,0 +1,180 @@
+"""A Smoothieware-flavoured variant of the simulated controller, for the generic G-code driver.
+
+Same motion model and faults as :class:`~drivers.sim.controller.SimController`; the dialect
+is Smoothieware's (``src/modules/robot/Robot.cpp``, ``communication/GcodeDispatch.cpp``,
+``tools/switch/Switch.cpp``, ``utils/simpleshell/SimpleShell.cpp``):
+
+* ``Smoothie Running @120MHz`` at boot; one ``ok`` per line;
+* ``M114``: ``ok C: X:%1.4f Y:%1.4f Z:%1.4f`` in work coordinates — **no A axis**;
+  ``M114.2``: ``ok MCS: X:.. Y:.. Z:.. A:..`` (machine coordinates, with the A/B/C axes of
+  a firmware built with more than three axes); ``M400`` answered when motion has ended;
+* an error (``Error: ...``, then ``Entering Alarm/Halt state``) halts the machine: every
+  later command gets ``!!`` until ``M999`` (or ``$X``); ``M112`` halts it too; unknown
+  M-codes are ignored with ``ok``;
+* switch modules: ``switches={"vacuum": ("M800", "M801")}`` is ``switch.vacuum.input_on_command
+  M800`` / ``input_off_command M801`` (an ``S`` word sets a PWM value); ``$S vacuum``
+  prints ``switch vacuum is 1`` **without** ``ok`` (an input switch reads its pin: an input
+  of :attr:`io`, e.g. the vacuum sensor of :class:`drivers.sim.world.World`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from drivers.sim.controller import SimController
+from drivers.sim.io import true_axes
+
+__all__ = ["SmoothieSim"]
+
+
+class SmoothieSim(SimController):
+    """Smoothieware-style controller emulation (see the module docstring).
+
+    Parameters
+    ----------
+    switches : mapping name -> (on M-code, off M-code), optional
+        The switch modules whose outputs the commands set (``io`` output ``name``).
+    **kw
+        As for :class:`~drivers.sim.controller.SimController`.
+    """
+
+    _startup_after_homing = False
+
+    def __init__(self, *, switches: Mapping[str, tuple[str, str]] | None = None,
+                 **kw: Any) -> None:
+        kw.setdefault("homing", False)
+        super().__init__(**kw)
+        self._state = "Idle"
+        self.switches = {str(n): (on.upper(), off.upper())
+                         for n, (on, off) in (switches or {}).items()}
+        self.halted = False
+
+    def _realtime(self, b: int, now: float) -> bool:
+        return False  # (the host's ? ! ~ are ordinary characters here)
+
+    def _emit_banner(self) -> None:
+        self._emit("Smoothie Running @120MHz")
+
+    def _halt(self, t: float, message: str | None = None) -> None:
+        self._freeze(t)
+        self._clear_events()
+        self.halted = True
+        if message:
+            self._emit(message)
+
+    def _alarm(self, t: float, code: int) -> None:  # (a hard limit, a fault injection)
+        self._halt(t, "!!")
+
+    def _soft_limit(self, t: float, target: np.ndarray) -> np.ndarray | None:
+        self._emit("Error: Soft Endstop was exceeded - reset or $X or M999 required")
+        self._halt(t)
+        return None
+
+    def _soft_reset(self, t: float) -> None:
+        super()._soft_reset(t)
+        self._state = "Idle"
+        self.halted = False
+
+    def _run_startup_blocks(self, t: float) -> None:
+        pass
+
+    def _error(self, code: int) -> None:
+        if self._capture is not None:
+            self._capture.append(code)
+            return
+        if code == 20:  # an unsupported code: Smoothieware ignores it
+            self._emit("ok", "reply")
+            return
+        from drivers.grbl_protocol import error_text
+
+        self._emit(f"Error: {error_text(code)}", "reply")
+        self._emit("Entering Alarm/Halt state")
+        self._halt(self._now())
+
+    def _process_pending(self, t: float) -> None:
+        while self._pending:
+            if self._state == "Home":
+                return
+            head = self._pending[0].strip().upper()
+            if head.startswith("M400") and (self._seg is not None or self._planner):
+                return  # M400 is answered when the queue is empty and motion has stopped
+            if len(self._planner) >= self.planner_blocks:
+                return
+            self._exec_line(t, self._pending.popleft())
+
+    def _position_text(self, t: float, subcode: int) -> str:
+        if subcode == 2:  # realtime, machine coordinates, with the A/B/C actuators
+            p = self._reported(t)
+            xyz = ("MCS", p[:3])
+        else:
+            p = self._plan_pos - self._wco
+            xyz = ("C", p[:3])
+        vals = dict(zip(self.axes, p, strict=True))
+        text = f"{xyz[0]}: " + " ".join(f"{a}:{vals.get(a, 0.0):.4f}" for a in "XYZ")
+        if subcode == 2:
+            text += "".join(f" {a}:{vals[a]:.4f}" for a in self.axes if a not in "XYZ")
+        return text
+
+    def _exec_line(self, t: float, raw: str, *, startup: bool = False) -> None:
+        if not startup:
+            self.received_lines.append(raw)
+        text = raw.split(";", 1)[0].strip()
+        if not text:
+            return self._ok(t)
+        if text.startswith("$"):
+            return self._dollar(t, text)
+        line = text.upper()
+        word = line.split(" ", 1)[0]
+        code, _, sub = word[1:].partition(".")
+        if self.halted:
+            if word == "M999":
+                self.halted = False
+                self._emit("WARNING: After HALT you should HOME as position is currently unknown")
+                return self._ok(t)
+            self._emit("!!", "reply")
+            return None
+        if word == "M400":
+            return self._ok(t)
+        if word.startswith("M114"):
+            self._emit(f"ok {self._position_text(t, int(sub or 0))}", "reply")
+            return None
+        if word == "G28":
+            return self._start_homing(t)
+        if word == "M112":
+            self._halt(t)
+            self._emit("ok Emergency Stop Requested - reset or M999 required to exit HALT state",
+                       "reply")
+            return None
+        if word == "M115":
+            self._emit("FIRMWARE_NAME:Smoothieware, FIRMWARE_URL:http%3A//smoothieware.org, "
+                       f"FIRMWARE_VERSION:edge-sim, X-AXES:{len(self.axes)}, X-GRBL_MODE:0")
+            return self._ok(t)
+        for name, (on, off) in self.switches.items():
+            if word in (on, off):
+                value = 0.0
+                if word == on:
+                    s = [w for w in line.split()[1:] if w.startswith("S")]
+                    value = float(s[0][1:]) if s else 1.0
+                self.io.set(name, value, true_axes(self, t))
+                return self._ok(t)
+        if word.startswith("M") and code.isdigit() and int(code) not in (0, 1, 2, 30):
+            return self._ok(t)  # other M-codes: handled by some module or ignored, ok
+        self._gcode(t, line.replace(" ", ""))
+
+    def _dollar(self, t: float, text: str) -> None:
+        if text.startswith("$S"):
+            for name in text.split()[1:]:
+                if name in self.switches or name in self.io.inputs or name in self.io.outputs:
+                    self._emit(f"switch {name} is {int(self.io.read(name) > 0)}")
+            return None  # (Smoothieware's $S prints no ok)
+        if text.upper() == "$X":
+            if self.halted:  # (Smoothieware prints nothing when it was not halted)
+                self.halted = False
+                self._emit("[Caution: Unlocked]")
+                return self._ok(t)
+            return None
+        self._emit("error:Invalid statement", "reply")
+        return None
