@@ -371,7 +371,11 @@ class GcodeStage(SerialStage):
             if end is not None and (e := end.search(text, m.start())) is not None:
                 part = text[:e.start()]
             axes = {"X": float(m.group("x")), "Y": float(m.group("y"))}
+            if m.groupdict().get("theta") is not None and self.theta_axis in self._axis_re:
+                axes[self.theta_axis] = float(m.group("theta"))  # (a dialect's own θ group)
             for letter, rx in self._axis_re.items():
+                if letter in axes:
+                    continue
                 found = rx.search(part)
                 if found is None:
                     why = ("the head's nozzles use it" if self.head is not None
