@@ -16,7 +16,13 @@ from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 from drivers.actuators import Actuator, Reading, actuators_from_mapping
-from drivers.errors import LimitError, ProtocolError, StageConfigError, StageTimeoutError
+from drivers.errors import (
+    LimitError,
+    ProtocolError,
+    StageAlarmError,
+    StageConfigError,
+    StageTimeoutError,
+)
 from drivers.head import Head, Nozzle
 from drivers.position import Limits, Position, format_coordinate
 from drivers.safez import Leg, below_safe_z, check_plan_is_safe, is_sideways, plan_move
@@ -209,12 +215,23 @@ class HeadMixin:
         pos = self._commanded or self.position()
         return self.move_to(pos.x, pos.y, z=z, feed=feed, wait=wait)
 
-    def rise_to_safe_z(self, *, wait: bool = True) -> Position:
+    def rise_to_safe_z(self, *, wait: bool = True, force: bool = False) -> Position:
         """Raise every nozzle below safe Z to safe Z, without moving sideways (nothing is
-        sent when all are at or above it). The way out of any step that went down."""
+        sent when all are at or above it). The way out of any step that went down.
+
+        ``force=True`` rises even when the stage asks to be homed first (after a stop: the
+        position may be off by lost steps, but a move of Z alone, up, from where the
+        controller says it is, is what an operator would jog); a controller in alarm still
+        refuses it (:class:`~drivers.errors.StageAlarmError`)."""
         if self.head is None:
             raise StageConfigError(f"{self.url}: no head configured (no Safe Z)")
-        self._require_ready()
+        if force:
+            self._require_open()
+            if getattr(self, "_alarm", None) is not None:
+                raise StageAlarmError(f"{self.url}: the controller is in alarm; it refuses "
+                                      "to move Z until homed or unlocked")
+        else:
+            self._require_ready()
         try:
             start = self._axes_of(self._commanded or self.position())
         except BaseException as exc:

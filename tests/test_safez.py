@@ -254,3 +254,20 @@ def test_two_nozzles_on_a_shared_z_are_configuration() -> None:
             assert lines[-3].startswith("G1 Z25") and "B90.0000" in lines[-2]
     finally:
         dsim.unregister("safez-two")
+
+
+def test_after_a_stop_the_nozzle_can_still_be_raised_but_not_moved_sideways(
+    rig: tuple[Any, Any],
+) -> None:
+    stage, sim = rig
+    stage.move_to(30.0, 30.0, z=5.0)
+    stage.stop()
+    if not stage._needs_home:  # GRBL kept its position through hold and reset: still usable
+        assert stage.rise_to_safe_z().z == pytest.approx(45.0)
+        return
+    with pytest.raises(Exception, match="home"):
+        stage.move_to(60.0, 30.0)
+    before = len(_motion_lines(sim))
+    pos = stage.rise_to_safe_z(force=True)
+    assert pos.z == pytest.approx(45.0) and sim.true_position[:2] == pytest.approx((30, 30))
+    assert [ln.split()[1][0] for ln in _motion_lines(sim)[before:]] == ["Z"]
