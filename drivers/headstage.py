@@ -176,17 +176,31 @@ class HeadMixin:
                 raise LimitError(f"{letter}={target[letter]:.4f} is outside the range "
                                  f"[{lo:g}, {hi:g}] of axis {letter}{who}: nothing was sent")
 
+    def _start_axes(self) -> dict[str, float]:
+        """Where a move starts: the last target sent, else read back (stop on failure)."""
+        try:
+            return self._axes_of(self._commanded or self.position())
+        except BaseException as exc:
+            self._abort(exc)
+            raise
+
+    def _safe_heights(self, axes: Mapping[str, float]) -> dict[str, float]:
+        """``axes`` with every Z axis at its nearest value that keeps its nozzles at or
+        above safe Z."""
+        assert self.head is not None
+        out = dict(axes)
+        for a in self.head.z_axes:
+            lo, hi = self.head.safe_range(a)
+            out[a] = min(max(axes[a], lo), hi)
+        return out
+
     def _move_head(self, x: float, y: float, theta: float | None, z: float | None,
                    feed: float, wait: bool, low: bool) -> Position:
         if self.head is None:
             raise LimitError(f"{self.url}: a low move needs a head with low zones (no head "
                              "configured): nothing was sent")
         self._require_ready()
-        try:
-            start = self._axes_of(self._commanded or self.position())
-        except BaseException as exc:
-            self._abort(exc)
-            raise
+        start = self._start_axes()
         nz = self.head.nozzle(self._nozzle)
         target = dict(start)
         target["X"], target["Y"] = x, y
@@ -198,9 +212,8 @@ class HeadMixin:
         if not low and not is_sideways(start, target):
             target["X"], target["Y"] = start["X"], start["Y"]  # no sideways motion at all
         elif not low and z is None:  # sideways without a height: end at the travel height
-            for a in self.head.z_axes:
-                lo, hi = self.head.safe_range(a)
-                target[a] = min(max(start[a], lo), hi)
+            target.update({a: v for a, v in self._safe_heights(start).items()
+                           if a in self.head.z_axes})
         self._check_axes(start, target)
         tol = self._z_tolerance()
         legs = plan_move(self.head, start, target, low=low, tolerance=tol)
@@ -232,15 +245,8 @@ class HeadMixin:
                                       "to move Z until homed or unlocked")
         else:
             self._require_ready()
-        try:
-            start = self._axes_of(self._commanded or self.position())
-        except BaseException as exc:
-            self._abort(exc)
-            raise
-        target = dict(start)
-        for a in self.head.z_axes:
-            lo, hi = self.head.safe_range(a)
-            target[a] = min(max(start[a], lo), hi)
+        start = self._start_axes()
+        target = self._safe_heights(start)
         tol = self._z_tolerance()
         legs = [Leg("rise", target)] if any(abs(target[a] - start[a]) > tol
                                              for a in self.head.z_axes) else []

@@ -26,6 +26,7 @@ import numpy as np
 
 from drivers.sim.controller import SimController
 from drivers.sim.io import true_axes
+from drivers.sim.marlin import MarlinSim
 
 __all__ = ["SmoothieSim"]
 
@@ -94,16 +95,8 @@ class SmoothieSim(SimController):
         self._emit("Entering Alarm/Halt state")
         self._halt(self._now())
 
-    def _process_pending(self, t: float) -> None:
-        while self._pending:
-            if self._state == "Home":
-                return
-            head = self._pending[0].strip().upper()
-            if head.startswith("M400") and (self._seg is not None or self._planner):
-                return  # M400 is answered when the queue is empty and motion has stopped
-            if len(self._planner) >= self.planner_blocks:
-                return
-            self._exec_line(t, self._pending.popleft())
+    #: M400 waits for the end of motion, as in Marlin.
+    _process_pending = MarlinSim._process_pending
 
     def _position_text(self, t: float, subcode: int) -> str:
         if subcode == 2:  # realtime, machine coordinates, with the A/B/C actuators
