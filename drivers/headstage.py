@@ -300,6 +300,7 @@ class HeadMixin:
         plan = []
         prev = dict(start)
         for leg in legs:
+            self._check_axes(prev, leg.axes)  # (a rise to safe Z too stays inside the limits)
             moves_z = any(leg.axes[a] != prev[a] for a in self.head.z_axes)
             f = z_feed if leg.z_only or (leg.kind == "move" and moves_z) else feed
             line = self._leg_line(prev, leg.axes, f)
