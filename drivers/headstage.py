@@ -194,13 +194,11 @@ class HeadMixin:
             out[a] = min(max(axes[a], lo), hi)
         return out
 
-    def _move_head(self, x: float, y: float, theta: float | None, z: float | None,
-                   feed: float, wait: bool, low: bool) -> Position:
-        if self.head is None:
-            raise LimitError(f"{self.url}: a low move needs a head with low zones (no head "
-                             "configured): nothing was sent")
-        self._require_ready()
-        start = self._start_axes()
+    def _head_legs(self, start: Mapping[str, float], x: float, y: float,
+                   theta: float | None, z: float | None, low: bool) -> list[Leg]:
+        """The legs of a move of the active nozzle from controller coordinates ``start``
+        (limits and the Safe Z rule checked; nothing sent)."""
+        assert self.head is not None
         nz = self.head.nozzle(self._nozzle)
         target = dict(start)
         target["X"], target["Y"] = x, y
@@ -218,7 +216,68 @@ class HeadMixin:
         tol = self._z_tolerance()
         legs = plan_move(self.head, start, target, low=low, tolerance=tol)
         check_plan_is_safe(self.head, start, legs, tol)
-        return self._run_legs(start, legs, feed, wait)
+        return legs
+
+    def _move_head(self, x: float, y: float, theta: float | None, z: float | None,
+                   feed: float, wait: bool, low: bool) -> Position:
+        if self.head is None:
+            raise LimitError(f"{self.url}: a low move needs a head with low zones (no head "
+                             "configured): nothing was sent")
+        self._require_ready()
+        start = self._start_axes()
+        return self._run_legs(start, self._head_legs(start, x, y, theta, z, low), feed, wait)
+
+    def plan_lines(self, start: Mapping[str, float], x: float, y: float,
+                   theta: float | None = None, *, z: float | None = None,
+                   feed: float | None = None, low: bool = False,
+                   ) -> list[tuple[str, str, dict[str, float]]]:
+        """The lines :meth:`move_to` would send from controller coordinates ``start``:
+        ``[(leg kind, line, target axes), ...]``. Checks the limits, the durations and the
+        Safe Z rule exactly as :meth:`move_to` does (raising :class:`LimitError`), sends
+        nothing and needs no open port: ``calib cell --dry-run``. Chain the calls with the
+        last target (see :meth:`axes_at` for a start)."""
+        self.limits.check_move(x, y, theta, feed, z=z)
+        f = self.feed if feed is None else float(feed)
+        start = {k: float(v) for k, v in start.items()}
+        missing = [a for a in self.axis_letters if a not in start]
+        if missing:
+            raise StageConfigError(f"plan_lines: start has no axis {', '.join(missing)} "
+                                   f"(the stage uses {', '.join(self.axis_letters)})")
+        if self.head is None:
+            if low:
+                raise LimitError(f"{self.url}: a low move needs a head with low zones")
+            target = {**start, "X": float(x), "Y": float(y)}
+            rot = self._rotation_letter(None)
+            if theta is not None and rot is not None:
+                target[rot] = float(theta)
+            line = self.move_line(float(x), float(y), None if theta is None else float(theta),
+                                  f)
+            self._check_duration(line, self._axes_to_position(start),
+                                 self._axes_to_position(target), f)
+            return [("move", line, target)]
+        legs = self._head_legs(start, float(x), float(y),
+                               None if theta is None else float(theta),
+                               None if z is None else float(z), low)
+        return [(leg.kind, line, dict(leg.axes))
+                for leg, (line, *_rest) in zip(legs, self._prepare_legs(start, legs, f),
+                                               strict=True)]
+
+    def axes_at(self, x: float, y: float, theta: float | None = None,
+                z: float | None = None) -> dict[str, float]:
+        """Controller coordinates with the active nozzle at (x, y, θ, z); another nozzle on
+        its own Z axis at safe Z; θ of the other rotation axes 0 (a start for
+        :meth:`plan_lines`)."""
+        axes = dict.fromkeys(self.axis_letters, 0.0)
+        axes["X"], axes["Y"] = float(x), float(y)
+        if self.head is not None:
+            axes = self._safe_heights(axes)
+            nz = self.head.nozzle(self._nozzle)
+            if z is not None:
+                axes[nz.z_axis] = nz.axis_of(float(z))
+        rot = self._rotation_letter(self.nozzle)
+        if theta is not None and rot is not None:
+            axes[rot] = float(theta)
+        return axes
 
     def move_z(self, z: float, *, feed: float | None = None, wait: bool = True) -> Position:
         """Move the active nozzle to height ``z`` (mm) without moving sideways."""
@@ -289,12 +348,10 @@ class HeadMixin:
         finally:
             self.settle_s = saved
 
-    def _run_legs(self, start: Mapping[str, float], legs: list[Leg], feed: float,
-                  wait: bool) -> Position:
-        """Send the legs of a plan in order, each waited for (read back at its target) but
-        the last when ``wait=False``; everything is checked before the first byte."""
-        if not legs:
-            return self._wait_complete(None) if wait else self._axes_to_position(start)
+    def _prepare_legs(self, start: Mapping[str, float], legs: list[Leg], feed: float,
+                      ) -> list[tuple[str, Position, Position, float, float]]:
+        """Each leg's line, start, target, feed and settle time, checked (limits,
+        duration) before anything is sent."""
         assert self.head is not None
         z_feed = self.head.z_feed or self.feed
         plan = []
@@ -311,6 +368,15 @@ class HeadMixin:
                       else self.settle_s)
             plan.append((line, s_pos, t_pos, f, settle))
             prev = dict(leg.axes)
+        return plan
+
+    def _run_legs(self, start: Mapping[str, float], legs: list[Leg], feed: float,
+                  wait: bool) -> Position:
+        """Send the legs of a plan in order, each waited for (read back at its target) but
+        the last when ``wait=False``; everything is checked before the first byte."""
+        if not legs:
+            return self._wait_complete(None) if wait else self._axes_to_position(start)
+        plan = self._prepare_legs(start, legs, feed)
         pos = self._axes_to_position(start)
         try:
             for i, (line, s_pos, t_pos, f, settle) in enumerate(plan):

@@ -271,3 +271,29 @@ def test_after_a_stop_the_nozzle_can_still_be_raised_but_not_moved_sideways(
     pos = stage.rise_to_safe_z(force=True)
     assert pos.z == pytest.approx(45.0) and sim.true_position[:2] == pytest.approx((30, 30))
     assert [ln.split()[1][0] for ln in _motion_lines(sim)[before:]] == ["Z"]
+
+
+def test_plan_lines_gives_the_lines_move_to_sends_without_a_port() -> None:
+    # a constructed, never opened stage: what `calib cell --dry-run` prints and checks
+    stage = _marlin("sim://never-opened", limits=LIMITS, head=HEAD)
+    start = stage.axes_at(10.0, 10.0, 0.0, z=5.0)
+    plan = stage.plan_lines(start, 150.0, 20.0, 90.0, z=8.0)
+    assert [(kind, line) for kind, line, _ in plan] == [
+        ("rise", "G1 Z45.0000 F1500.000"),
+        ("travel", "G1 X150.0000 Y20.0000 A90.0000 F6000.000"),
+        ("lower", "G1 Z8.0000 F1500.000")]
+    assert plan[-1][2] == {"X": 150.0, "Y": 20.0, "A": 90.0, "Z": 8.0}
+    with pytest.raises(LimitError, match="outside every low zone"):
+        stage.plan_lines(plan[-1][2], 10.0, 10.0, low=True)
+    with pytest.raises(LimitError, match=r"x=250\.0 mm is outside"):
+        stage.plan_lines(start, 250.0, 10.0)
+    assert not stage.is_open
+
+
+def test_a_move_sends_the_lines_plan_lines_gives(rig: tuple[Any, Any]) -> None:
+    stage, sim = rig
+    pos = stage.move_to(10.0, 10.0, 0.0, z=5.0)
+    plan = stage.plan_lines(dict(pos.axes), 150.0, 20.0, 90.0, z=8.0)
+    before = len(_motion_lines(sim))
+    stage.move_to(150.0, 20.0, 90.0, z=8.0)
+    assert _motion_lines(sim)[before:] == [line for _, line, _ in plan]

@@ -148,3 +148,26 @@ def test_carrying_the_slide_below_an_obstacle_s_top_is_a_collision_the_sim_repor
     _go(sim, clock, "M9")  # put down at (40, 45)
     _go(sim, clock, "G0 X55")  # sideways out of it at the slide's height: the nozzle hits it
     assert [c.obstacle for c in w.collisions] == ["feeder", "slide"]
+
+
+def test_a_grbl_reset_stops_the_coolant_and_drops_the_slide_grblhal_keeps_aux() -> None:
+    clock = ManualClock()
+    sim = started(SimController(clock=clock, homing=False, axes="XYZA", firmware="grblhal",
+                                home={"Z": 50.0}))
+    w = _world_on(sim)
+    _go(sim, clock, "G0 X40 Y30")
+    _go(sim, clock, "G0 Z9.8")
+    _go(sim, clock, "M8")
+    _go(sim, clock, "M64 P3")
+    assert w.carrying()
+    sim.host_write(b"\x18")  # soft reset (the driver's stop())
+    assert not w.carrying() and sim.io.get("flood") == 0.0 and sim.io.get("aux3") == 1.0
+
+
+def test_a_smoothieware_halt_switches_its_switches_off() -> None:
+    sim = started(SmoothieSim(clock=ManualClock(), axes="XYZA",
+                              switches={"vacuum": ("M800", "M801")}))
+    talk(sim, "M800")
+    assert sim.io.get("vacuum") == 1.0
+    talk(sim, "M112")
+    assert sim.io.get("vacuum") == 0.0 and talk(sim, "M800") == ["!!"]

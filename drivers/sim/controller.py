@@ -632,6 +632,7 @@ class SimController(LineInterpreter):
         self._modal_reset()
         self._settle = None
         self._sticky = None
+        self._outputs_off(t, self._reset_clears)  # GRBL's reset stops coolant (M9)
         if self._state != "Alarm":
             self._state = "Idle"
         self._emit_banner()
@@ -653,8 +654,19 @@ class SimController(LineInterpreter):
         self._state = "Alarm" if self.homing_enabled else "Idle"
         self._alarm_code = None
         self._sticky = None
+        self._outputs_off(t, None)  # (power lost: every output)
         self._emit_banner()
         self._run_startup_blocks(t)
+
+    #: The outputs a reset switches off (``None``: all). GRBL and grblHAL stop the coolant
+    #: (flood, mist); grblHAL's aux outputs keep their state.
+    _reset_clears: tuple[str, ...] | None = ("flood", "mist")
+
+    def _outputs_off(self, t: float, names: tuple[str, ...] | None) -> None:
+        axes = true_axes(self, t)
+        for name in list(self.io.outputs) if names is None else names:
+            if self.io.get(name):
+                self.io.set(name, 0.0, axes)
 
     def _link_down(self, t: float) -> None:
         self._freeze(t)

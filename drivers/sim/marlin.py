@@ -28,6 +28,7 @@ class MarlinSim(SimController):
     ``startup_blocks`` play Marlin's ``STARTUP_COMMANDS``: run silently after each reset."""
 
     _startup_after_homing = False
+    _reset_clears = None  # a reset is a reboot: every output (fans, pins) off
 
     def __init__(self, **kw: Any) -> None:
         kw.setdefault("homing", True)

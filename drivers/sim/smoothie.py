@@ -59,10 +59,13 @@ class SmoothieSim(SimController):
     def _emit_banner(self) -> None:
         self._emit("Smoothie Running @120MHz")
 
+    _reset_clears = None  # a reset is a reboot: every switch off
+
     def _halt(self, t: float, message: str | None = None) -> None:
         self._freeze(t)
         self._clear_events()
         self.halted = True
+        self._outputs_off(t, tuple(self.switches))  # switches go to failsafe_set_to (0)
         if message:
             self._emit(message)
 

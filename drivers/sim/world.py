@@ -217,7 +217,10 @@ class World:
     # ------------------------------------------------------------------ vacuum
     def pick(self, head: Sequence[float | None], z: float | None = None) -> str | None:
         """Vacuum on: grip the object whose grip point is nearest the tip (within reach and,
-        when heights are modelled, with the tip ``z`` at its top surface)."""
+        when heights are modelled, with the tip ``z`` at its top surface). ``head`` is the
+        true head pose ``(x, y, θ)`` or ``(x, y, θ, z)`` (tip height)."""
+        if z is None and len(head) > 3 and head[3] is not None:
+            z = float(head[3])  # type: ignore[arg-type]
         self.vacuum = True
         tip = self.tip(head)
         best, dist = None, self.grip_radius_mm
