@@ -278,6 +278,11 @@ class Calibration:
         return self.data.get("accepted") is not False
 
     @property
+    def rehearsal(self) -> bool:
+        """True for a rehearsal (a real stage, the simulated camera): of no camera."""
+        return self.data.get("rehearsal") is True
+
+    @property
     def failed_checks(self) -> list[str]:
         """Why the result was not accepted (empty when it was)."""
         return list(self.data.get("failed_checks") or [])
@@ -749,7 +754,14 @@ def _check_numbers(d: dict[str, Any], where: str) -> None:
         raise fail("created", f"expected an ISO 8601 time, got {d['created']!r}") from None
 
 
-def load(path: str | Path, *, allow_failed: bool = False) -> Calibration:
+#: What a rehearsal calibration is, in the words every refusal of one uses.
+REHEARSAL_WORDS = ("this is a REHEARSAL calibration (the real stage with the simulated camera: "
+                   "its numbers come from rendered images, not from the machine's camera); "
+                   "calibrate with the real camera (camera.source) for use")
+
+
+def load(path: str | Path, *, allow_failed: bool = False,
+         allow_rehearsal: bool = False) -> Calibration:
     """Load a ``calibration.json``.
 
     Parameters
@@ -759,6 +771,9 @@ def load(path: str | Path, *, allow_failed: bool = False) -> Calibration:
     allow_failed : bool
         Also load a calibration that failed its acceptance checks (for reports and
         diagnosis; never for production use).
+    allow_rehearsal : bool
+        Also load a rehearsal (a real stage with the simulated camera: ``rehearsal`` in
+        the file), whose numbers come from rendered images, not from any camera.
 
     Raises
     ------
@@ -767,7 +782,8 @@ def load(path: str | Path, *, allow_failed: bool = False) -> Calibration:
         field that breaks the JSON Schema or numeric sanity (NaN, a singular matrix,
         ``params`` or ``mirrored`` disagreeing with the matrix, a ``cov`` of the wrong
         shape; the message names the field), or a calibration that failed its
-        acceptance checks (unless ``allow_failed``).
+        acceptance checks (unless ``allow_failed``), or a rehearsal (unless
+        ``allow_rehearsal``).
     """
     p = Path(path)
     if p.is_dir():
@@ -788,6 +804,9 @@ def load(path: str | Path, *, allow_failed: bool = False) -> Calibration:
                                    "read") from None
     validate_file(data, str(p))
     cal = Calibration(data, path=p)
+    if not allow_rehearsal and cal.rehearsal:
+        raise CalibrationFileError(f"{p}: {REHEARSAL_WORDS}; pass allow_rehearsal=True to "
+                                   "inspect it anyway")
     if not allow_failed and data.get("accepted") is False:
         reasons = "; ".join(data.get("failed_checks") or ["no reason recorded"])
         raise CalibrationFileError(

@@ -15,7 +15,7 @@ from calib.config import Config
 from calib.errors import CameraError, ConfigError
 from calib.transform import Transform2D
 
-__all__ = ["Cell", "open_cell", "truth_transform", "truth_lens", "cell_meta"]
+__all__ = ["Cell", "open_cell", "truth_transform", "truth_lens", "cell_meta", "is_rehearsal"]
 
 
 @dataclass
@@ -262,10 +262,17 @@ def truth_lens(cfg: Config) -> Any:
     return cfg.sim.lens_model()
 
 
+def is_rehearsal(cfg: Config) -> bool:
+    """A rehearsal: a real stage (not ``sim://``) with the simulated camera, which renders
+    the mark where the stage says it is. Its calibration is of no camera."""
+    return cfg.camera.source == "sim" and not cfg.is_simulated
+
+
 def cell_meta(cfg: Config) -> dict[str, Any]:
     """The ``cell``, ``camera``, ``mark`` and ``mount`` entries a configuration gives to
-    ``session.json`` and ``calibration.json``."""
+    ``session.json`` and ``calibration.json``, and ``rehearsal`` (:func:`is_rehearsal`)."""
     return {
+        "rehearsal": is_rehearsal(cfg),
         "cell": {"name": cfg.cell.name, "config_sha256": cfg.sha256,
                  "config_file": str(cfg.path) if cfg.path else None},
         "camera": {"id": cfg.camera_id(), "source": cfg.camera.source,

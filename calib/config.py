@@ -80,6 +80,9 @@ def _f(
     return field(default=default, metadata=meta)
 
 
+#: Highest feed a configuration may give: 5 m/s, beyond the fastest pick-and-place gantry.
+MAX_FEED_MM_MIN = 300_000.0
+
 # Range = a [lo, hi] pair of numbers with lo < hi; Pair = any two numbers.
 Range = tuple[float, float]
 
@@ -104,7 +107,7 @@ class LimitsConfig:
     y: Range = _f("travel range of y", unit="mm")
     theta: Range | None = _f("travel range of θ; absent = no θ axis", None, unit="deg")
     max_feed_mm_min: float = _f("highest feed the driver may command", 6000.0, unit="mm/min",
-                                lo=0.0, lo_open=True)
+                                lo=0.0, lo_open=True, hi=MAX_FEED_MM_MIN)
 
 
 @dataclass(frozen=True)
@@ -117,7 +120,7 @@ class StageConfig:
     driver: str = _f("protocol of the controller", "grbl", choices=("grbl", "gcode"))
     baud: int = _f("serial baud rate", 115200, unit="baud", lo=300, hi=4_000_000)
     feed_mm_min: float = _f("feed of the moves between points", 3000.0, unit="mm/min",
-                            lo=0.0, lo_open=True)
+                            lo=0.0, lo_open=True, hi=MAX_FEED_MM_MIN)
     settle_s: float = _f("wait after each move completes, before exposing", 0.05, unit="s",
                          lo=0.0, hi=60.0)
     timeout_s: float = _f("longest wait for the controller's reply to a command (moves time "
@@ -393,6 +396,9 @@ class Config:
         return "sim"
 
 
+#: Tables only a ``calib cell`` configuration has (calib.pnp.config).
+_CELL_TABLES = ("slide", "nozzle", "steps", "head_camera", "bottom_camera")
+
 # Sections that default to all-defaults when absent.
 _OPTIONAL_SECTIONS = ("cell", "camera", "mount", "fit", "tolerances", "output")
 _INTERNAL = ("path", "text", "sha256")
@@ -425,11 +431,22 @@ def _describe(tp: Any) -> str:
     )
 
 
+def _show(v: Any, limit: int = 60) -> str:
+    """``repr(v)``, shortened when long (a 200,000-value array is not echoed whole)."""
+    r = repr(v)
+    if len(r) <= limit + 20:
+        return r
+    if isinstance(v, list | tuple | dict):
+        return f"{r[:max(r.rfind(', ', 0, limit), 1)]}, … ({len(v)} values)"
+    return f"{r[:limit]}… ({len(r)} characters)"
+
+
 class _Ctx:
     def __init__(self, file: str) -> None:
         self.file = file
 
     def fail(self, key: str, msg: str) -> ConfigError:
+        msg = msg if len(msg) < 500 else f"{msg[:460]} … ({len(msg)} characters)"
         return ConfigError(f"{self.file}: `{key}`: {msg}")
 
 
@@ -460,59 +477,77 @@ def _check_value(ctx: _Ctx, key: str, tp: Any, v: Any, meta: dict[str, Any]) -> 
             raise specific[0]
         choices = meta.get("choices")
         what = _choices_text(choices) if choices else _describe(tp)
-        raise ctx.fail(key, f"expected {what}, got {v!r} ({_type_name(v)})")
+        raise ctx.fail(key, f"expected {what}, got {_show(v)} ({_type_name(v)})")
     if dataclasses.is_dataclass(tp):
         if not isinstance(v, dict):
-            raise ctx.fail(key, f"expected a table [{key}], got {v!r} ({_type_name(v)})")
+            raise ctx.fail(key, f"expected a table [{key}], got {_show(v)} ({_type_name(v)})")
         return _build(ctx, tp, v, key)
     if tp == Range or tp is Pair:
         if not (isinstance(v, list) and len(v) == 2 and all(_is_number(e) for e in v)):
-            raise ctx.fail(key, f"expected {_describe(tp)}, got {v!r}")
+            raise ctx.fail(key, f"expected {_describe(tp)}, got {_show(v)}")
         a, b = (float(e) for e in v)
         if not (math.isfinite(a) and math.isfinite(b)):
-            raise ctx.fail(key, f"expected finite numbers, got {v!r}")
+            raise ctx.fail(key, f"expected finite numbers, got {_show(v)}")
+        _plausible(ctx, key, v, meta, a, b)
         if tp == Range and not a < b:
-            raise ctx.fail(key, f"expected [lo, hi] with lo < hi, got {v!r}")
+            raise ctx.fail(key, f"expected [lo, hi] with lo < hi, got {_show(v)}")
         return (a, b)
     if origin is list:
         if not isinstance(v, list) or not all(_is_number(e) for e in v):
-            raise ctx.fail(key, f"expected an array of numbers, got {v!r}")
+            raise ctx.fail(key, f"expected an array of numbers, got {_show(v)}")
+        _plausible(ctx, key, v, meta, *(float(e) for e in v))
         return [float(e) for e in v]
     if origin is dict:
         if not isinstance(v, dict):
-            raise ctx.fail(key, f"expected a table, got {v!r} ({_type_name(v)})")
+            raise ctx.fail(key, f"expected a table, got {_show(v)} ({_type_name(v)})")
         return dict(v)
     choices = meta.get("choices")
     if tp is bool:
         if not isinstance(v, bool):
-            raise ctx.fail(key, f"expected a boolean (true/false), got {v!r} ({_type_name(v)})")
+            raise ctx.fail(key, f"expected a boolean (true/false), got {_show(v)} "
+                           f"({_type_name(v)})")
     elif tp is int:
         if not isinstance(v, int) or isinstance(v, bool):
-            raise ctx.fail(key, f"expected an integer, got {v!r} ({_type_name(v)})")
+            raise ctx.fail(key, f"expected an integer, got {_show(v)} ({_type_name(v)})")
     elif tp is float:
         if not _is_number(v):
-            raise ctx.fail(key, f"expected a number, got {v!r} ({_type_name(v)})")
+            raise ctx.fail(key, f"expected a number, got {_show(v)} ({_type_name(v)})")
         v = float(v)
         if not math.isfinite(v):
-            raise ctx.fail(key, f"expected a finite number, got {v!r}")
+            raise ctx.fail(key, f"expected a finite number, got {_show(v)}")
+        if meta.get("hi") is None:
+            _plausible(ctx, key, v, meta, v)
     elif tp is str:
         if not isinstance(v, str):
-            raise ctx.fail(key, f"expected a string, got {v!r} ({_type_name(v)})")
+            raise ctx.fail(key, f"expected a string, got {_show(v)} ({_type_name(v)})")
     if choices is not None:
         matching = [c for c in choices if type(c) is type(v) and c == v]
         if not matching:
             if any(type(c) is type(v) for c in choices) or tp in (str, bool):
-                raise ctx.fail(key, f"expected {_choices_text(choices)}, got {v!r}")
-            raise ctx.fail(key, f"expected {_describe(tp)}, got {v!r} ({_type_name(v)})")
+                raise ctx.fail(key, f"expected {_choices_text(choices)}, got {_show(v)}")
+            raise ctx.fail(key, f"expected {_describe(tp)}, got {_show(v)} ({_type_name(v)})")
     lo, hi = meta.get("lo"), meta.get("hi")
     if _is_number(v):
         unit = f" {meta['unit']}" if meta.get("unit") else ""
         if lo is not None and (v < lo or (meta.get("lo_open") and v == lo)):
             rel = ">" if meta.get("lo_open") else "≥"
-            raise ctx.fail(key, f"expected a value {rel} {lo:g}{unit}, got {v!r}")
+            raise ctx.fail(key, f"expected a value {rel} {lo:g}{unit}, got {_show(v)}")
         if hi is not None and v > hi:
-            raise ctx.fail(key, f"expected a value ≤ {hi:g}{unit}, got {v!r}")
+            raise ctx.fail(key, f"expected a value ≤ {hi:g}{unit}, got {_show(v)}")
     return v
+
+
+#: Largest magnitude of a number without a range of its own (1 km in mm, 1e6 degrees,
+#: mm/px, s): beyond it a value is no measurement (1e308 passes as finite, then overflows).
+MAX_MAGNITUDE = 1e6
+
+
+def _plausible(ctx: _Ctx, key: str, v: Any, meta: dict[str, Any], *xs: float) -> None:
+    if any(abs(x) > MAX_MAGNITUDE for x in xs):
+        u = f" {meta['unit']}" if meta.get("unit") else ""
+        what = "values" if isinstance(v, list | tuple) else "a value"
+        raise ctx.fail(key, f"expected {what} within ±{MAX_MAGNITUDE:g}{u} (a physically "
+                       f"meaningful size), got {_show(v)}")
 
 
 def _build(ctx: _Ctx, cls: type, table: dict[str, Any], prefix: str) -> Any:
@@ -715,7 +750,7 @@ def parse_toml(text: str, file: str) -> dict[str, Any]:
         A TOML syntax error, or arrays/tables nested too deeply to read.
     """
     try:
-        return tomllib.loads(text)
+        return tomllib.loads(text.removeprefix("\ufeff"))  # (a UTF-8 BOM: not TOML, harmless)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{file}: TOML syntax error: {exc}") from None
     except RecursionError:
@@ -735,7 +770,7 @@ def read_config_text(path: Path) -> str:
         The file does not exist, cannot be read, or is not UTF-8.
     """
     try:
-        return path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8-sig")  # (a BOM, as some editors save, is no text)
     except FileNotFoundError:
         raise ConfigError(f"{path}: configuration file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
@@ -760,6 +795,10 @@ def parse_config(text: str, *, path: str | Path | None = None) -> Config:
     file = str(path) if path is not None else "<config>"
     ctx = _Ctx(file)
     table = parse_toml(text, file)
+    cell = [k for k in _CELL_TABLES if k in table]
+    if cell:  # (the pick-and-place cell's procedure has its own command and format)
+        raise ConfigError(f"{file}: this is a cell configuration (it has [{cell[0]}]): use "
+                          f"`calib cell --config {file}`")
     cfg = _build(ctx, Config, table, "")
     cfg = dataclasses.replace(
         cfg,

@@ -562,7 +562,7 @@ def run_check(
         The stage fails (nothing is appended then).
     """
     from calib.cell import open_cell
-    from calib.observe import detect_frames, detect_settings
+    from calib.observe import detect_frames, detect_settings, reason_text
     from calib.recording import now_iso
 
     cal = calibration
@@ -602,7 +602,7 @@ def run_check(
             obs, avg = detect_frames(images, names, dset, und, lens=lens)
             s = np.array([rb.x, rb.y], dtype=float)
             if avg is None:
-                reason = "; ".join(o.error or "no mark" for o in obs)
+                reason = "; ".join(reason_text(o.error or "no mark") for o in obs)
                 missing.append({"stage": s.tolist(), "reason": reason})
                 if on_point is not None:
                     on_point({"index": i, "stage": s, "pixel": None, "reason": reason})

@@ -7,10 +7,12 @@ is. Messages always name the offending frame, file, line, key or value.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import contextlib
+from collections.abc import Iterable, Iterator
 
 __all__ = [
     "reword",
+    "in_words",
     "CalibError",
     "FrameError",
     "FrameMismatchError",
@@ -151,3 +153,16 @@ def reword(text: str, words: Iterable[tuple[str, str]]) -> str:
     for lib, own in words:
         text = text.replace(lib, own)
     return text
+
+
+@contextlib.contextmanager
+def in_words(words: Iterable[tuple[str, str]]) -> Iterator[None]:
+    """Re-raise a :class:`CalibError` from the block in a caller's words (:func:`reword`):
+    a command says ``--scale`` where the library said ``scale``."""
+    try:
+        yield
+    except CalibError as exc:
+        worded = reword(str(exc), words)
+        if worded == str(exc):
+            raise
+        raise type(exc)(worded) from None

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from calib.calibration import Calibration, load
+from calib.calibration import REHEARSAL_WORDS, Calibration, load
 from calib.errors import CalibrationFileError, InvalidInputError
 from calib.recording import finite_json
 
@@ -64,7 +64,7 @@ def summary_dict(cal: Calibration) -> dict[str, Any]:
     -------
     dict
         ``schema``, ``schema_version``, ``created``, ``accepted``, ``failed_checks``
-        (why it was not accepted; empty when it was), ``cell``, ``camera_id``,
+        (why it was not accepted; empty when it was), ``rehearsal``, ``cell``, ``camera_id``,
         ``image_size``, ``mount_mode``, ``fixed_mark_xy``, ``model``, ``mirrored``,
         ``transform`` (``name``, ``target``, ``source``, ``matrix``, ``inverse``),
         ``params``, ``sigma``, ``residuals``, ``rotation_centre`` (or None) and ``lens``
@@ -90,6 +90,7 @@ def summary_dict(cal: Calibration) -> dict[str, Any]:
         "schema": d["schema"], "schema_version": int(d["schema_version"]),
         "created": str(d["created"]),
         "accepted": cal.accepted, "failed_checks": [str(w) for w in cal.failed_checks],
+        "rehearsal": cal.rehearsal,
         "cell": str((d.get("cell") or {}).get("name") or ""),
         "camera_id": str(cam.get("id") or ""),
         "image_size": list(cal.image_size) if cal.image_size else None,
@@ -128,6 +129,8 @@ def to_opencv_yaml(cal: Calibration) -> str:
     tr = s["transform"]
     name = tr["name"]
     inv = f"{tr['source']}_T_{tr['target']}"
+    if s["rehearsal"]:
+        fs.writeComment("REHEARSAL: the real stage with the simulated camera; not for use")
     if not s["accepted"]:
         fs.writeComment("NOT ACCEPTED: " + "; ".join(s["failed_checks"]
                                                       or ["no reason recorded"]))
@@ -135,6 +138,7 @@ def to_opencv_yaml(cal: Calibration) -> str:
     fs.write("schema_version", s["schema_version"])
     fs.write("created", s["created"])
     fs.write("accepted", int(s["accepted"]))  # 0: failed its acceptance checks, see below
+    fs.write("rehearsal", int(s["rehearsal"]))  # 1: a rehearsal, of no camera
     if s["failed_checks"]:
         fs.write("failed_checks", s["failed_checks"])
     fs.write("cell", s["cell"])
@@ -237,6 +241,8 @@ def to_toml_text(cal: Calibration) -> str:
     if lens:
         head += ("\nlens: undistort raw pixels with [lens] camera_matrix and "
                  "distortion_coefficients (OpenCV's model) first")
+    if s["rehearsal"]:
+        head += "\nREHEARSAL: the real stage with the simulated camera; not for use"
     if not s["accepted"]:
         head += "\nNOT ACCEPTED: " + "; ".join(s["failed_checks"] or ["no reason recorded"])
     return to_toml(body, header=head)
@@ -244,7 +250,7 @@ def to_toml_text(cal: Calibration) -> str:
 
 # ------------------------------------------------------------------ entry points
 def export_text(source: str | Path | Calibration, fmt: str, *,
-                allow_failed: bool = False) -> str:
+                allow_failed: bool = False, allow_rehearsal: bool = False) -> str:
     """Export a calibration as text.
 
     Parameters
@@ -256,18 +262,27 @@ def export_text(source: str | Path | Calibration, fmt: str, *,
         Also export a calibration that failed its acceptance checks; the output then
         says so (``accepted`` 0 / false, ``failed_checks``, a ``NOT ACCEPTED`` comment
         in YAML and TOML).
+    allow_rehearsal : bool
+        Also export a rehearsal (a real stage, the simulated camera); the output says so
+        (``rehearsal`` true / 1, a ``REHEARSAL`` comment in YAML and TOML).
 
     Raises
     ------
     CalibrationFileError
-        Missing or invalid file (names the file and the field), or a calibration that
-        failed its acceptance checks without ``allow_failed``.
+        Missing or invalid file (names the file and the field), a calibration that
+        failed its acceptance checks without ``allow_failed``, or a rehearsal without
+        ``allow_rehearsal``.
     InvalidInputError
         Unknown format.
     """
     if fmt not in FORMATS:
         raise InvalidInputError(f"--format: expected one of {', '.join(FORMATS)}, got {fmt!r}")
-    cal = source if isinstance(source, Calibration) else load(source, allow_failed=True)
+    cal = source if isinstance(source, Calibration) else load(source, allow_failed=True,
+                                                                allow_rehearsal=True)
+    if cal.rehearsal and not allow_rehearsal:
+        raise CalibrationFileError(f"{cal.path or 'calibration'}: {REHEARSAL_WORDS}; it is not "
+                                   "exported unless asked with allow_rehearsal=True, which "
+                                   "marks the output")
     if not cal.accepted and not allow_failed:
         why = "; ".join(cal.failed_checks) or "no reason recorded"
         raise CalibrationFileError(
@@ -281,7 +296,7 @@ def export_text(source: str | Path | Calibration, fmt: str, *,
 
 
 def export_file(source: str | Path, fmt: str, out: str | Path | None = None, *,
-                allow_failed: bool = False) -> Path | None:
+                allow_failed: bool = False, allow_rehearsal: bool = False) -> Path | None:
     """Write an export next to the calibration (or to ``out``), atomically.
 
     An existing, different file at the output path is kept first (see
@@ -294,11 +309,13 @@ def export_file(source: str | Path, fmt: str, out: str | Path | None = None, *,
         JSON export defaults to ``calibration.normalised.json`` so it never
         replaces the original); None when ``out`` is ``-`` (standard output).
     """
-    return write_export(source, fmt, out, allow_failed=allow_failed)[0]
+    return write_export(source, fmt, out, allow_failed=allow_failed,
+                        allow_rehearsal=allow_rehearsal)[0]
 
 
 def write_export(source: str | Path, fmt: str, out: str | Path | None = None, *,
-                 allow_failed: bool = False) -> tuple[Path | None, Path | None]:
+                 allow_failed: bool = False, allow_rehearsal: bool = False,
+                 ) -> tuple[Path | None, Path | None]:
     """:func:`export_file`, also returning where a replaced file was kept.
 
     The rule of every output (:mod:`calib.output`): an existing file with other content
@@ -329,6 +346,6 @@ def write_export(source: str | Path, fmt: str, out: str | Path | None = None, *,
         out = src.with_name(src.stem + (".normalised.json" if fmt == "json" else SUFFIX[fmt]))
     target = check_output(out, reads=[src], recordings=[src.parent], example=f"calibration"
                           f"{SUFFIX[fmt]}", error=CalibrationFileError)
-    text = export_text(source, fmt, allow_failed=allow_failed)
+    text = export_text(source, fmt, allow_failed=allow_failed, allow_rehearsal=allow_rehearsal)
     backup = write_output(target, text, error=CalibrationFileError)
     return target.path, backup

@@ -100,7 +100,9 @@ class View:
         info = "" if self.rms is None else f"running rms {self.rms * 1000:.2f} µm"
         self.progress.update(self.task, completed=done, info=info)
         if not r.ok:
-            errs = "; ".join(f.error or "" for f in r.frames if not f.ok)[:160]
+            from calib.observe import reason_text
+
+            errs = "; ".join(reason_text(f.error or "") for f in r.frames if not f.ok)[:160]
             self.progress.console.print(f"[yellow]warning:[/] point {r.index}: no mark ({errs})")
         elif outlier is not None:
             self.progress.console.print(

@@ -30,9 +30,12 @@ __all__ = [
     "detect_folder",
     "SKIP_KINDS",
     "skip_kind",
+    "reason_text",
     "unrefined_reason",
     "leaves_folder",
     "duplicate_rows",
+    "distinct_rows",
+    "group_rows",
     "LensRemeasure",
     "frame_window",
     "lazy_remeasure",
@@ -126,8 +129,11 @@ def _num(v: float) -> float | None:
 
 # =============================================================================== skips
 #: Why a frame was skipped, as :func:`skip_kind` names it (``kind`` in ``skipped``).
-SKIP_KINDS = ("outside the folder", "file not found", "unreadable", "no mark", "wrong id",
-              "ambiguous", "not refined", "other")
+SKIP_KINDS = ("outside the folder", "file not found", "unreadable", "image size", "no mark",
+              "wrong id", "ambiguous", "not refined", "other")
+
+#: Head of the reason of a frame whose image size differs from the recording's.
+ODD_SIZE = "OtherImageSize"
 
 #: Head of the reason of a frame whose mark was found but whose border edges could not be
 #: refined (its centre is the decoder's quad, 1-3 px off: never used as a measurement).
@@ -145,6 +151,8 @@ def skip_kind(reason: str) -> str:
     head, _, text = reason.partition(": ")
     if head == "OutsideFolder":
         return "outside the folder"
+    if head == ODD_SIZE:
+        return "image size"
     if head == "ImageReadError":
         return "file not found" if "does not exist" in text else "unreadable"
     kinds = {"NoMarkError": "no mark", "WrongIdError": "wrong id",
@@ -152,8 +160,18 @@ def skip_kind(reason: str) -> str:
     return kinds.get(head, "no mark" if reason == "no mark" else "other")
 
 
+def reason_text(reason: str) -> str:
+    """A recorded skip reason in a person's words: without the machine-readable head the
+    records keep for :func:`skip_kind` (``"ImageReadError: x.png does not exist"`` ->
+    ``"x.png does not exist"``)."""
+    head, sep, text = reason.partition(": ")
+    known = (head.endswith("Error") and head.isidentifier()) or head in (
+        "OutsideFolder", UNREFINED, ODD_SIZE)
+    return text if sep and known else reason
+
+
 def _skip(image: str, reason: str) -> dict[str, str]:
-    return {"image": image, "reason": reason, "kind": skip_kind(reason)}
+    return {"image": image, "reason": reason_text(reason), "kind": skip_kind(reason)}
 
 
 def leaves_folder(name: str) -> bool:
@@ -186,6 +204,70 @@ def duplicate_rows(rows: Sequence[Any]) -> list[str]:
                        f"({r.x:g}, {r.y:g}{th(r.theta)}) mm: the same image cannot have "
                        "been taken at both; both rows are used")
     return out
+
+
+#: Rows sharing a ``point`` id are frames of one point when their poses agree this well
+#: (mm, degrees); farther apart they are different points (ids reused, files joined).
+POINT_POSE_TOL = (0.05, 0.05)
+
+
+def distinct_rows(rows: Sequence[Any]) -> tuple[list[Any], list[str]]:
+    """The rows of ``poses.csv`` without exact repeats (the same image at the same pose,
+    e.g. a row pasted twice: one frame counted twice would make its point's scatter and
+    the fit's 1σ too small), and a warning naming the repeated lines."""
+    seen: dict[tuple[Any, ...], Any] = {}
+    kept, rep = [], []
+    for r in rows:
+        key = (r.image, r.x, r.y, r.theta, r.point)
+        if key in seen:
+            rep.append(f"{r.line} (= {seen[key].line})")
+            continue
+        seen[key] = r
+        kept.append(r)
+    if not rep:
+        return kept, []
+    more = " ..." if len(rep) > 10 else ""
+    return kept, [f"poses.csv line(s) {', '.join(rep[:10])}{more} repeat an earlier row "
+                  "exactly (the same image at the same pose): each used once"]
+
+
+def group_rows(rows: Sequence[Any]) -> tuple[dict[Any, list[Any]], list[str]]:
+    """Rows grouped into points: by ``point`` id (each row its own point without one), a
+    group whose poses lie farther apart than :data:`POINT_POSE_TOL` split into one point
+    per pose (a new id each, past the largest), with a warning for each such id."""
+    groups: dict[Any, list[Any]] = {}
+    for i, row in enumerate(rows):
+        groups.setdefault(("p", row.point) if row.point is not None else ("r", i), []).append(row)
+    ids = [r.point for r in rows if r.point is not None]
+    next_id = max(ids, default=-1) + 1
+    out: dict[Any, list[Any]] = {}
+    warnings: list[str] = []
+    tol_xy, tol_th = POINT_POSE_TOL
+    for key, rs in groups.items():
+        poses: list[list[Any]] = []
+        for r in rs:
+            for c in poses:
+                c0 = c[0]
+                if (math.hypot(r.x - c0.x, r.y - c0.y) <= tol_xy
+                        and abs((r.theta or 0.0) - (c0.theta or 0.0)) <= tol_th):
+                    c.append(r)
+                    break
+            else:
+                poses.append([r])
+        out[key] = poses[0]
+        if len(poses) == 1:
+            continue
+        new = list(range(next_id, next_id + len(poses) - 1))
+        next_id += len(poses) - 1
+        for pid, c in zip(new, poses[1:], strict=True):
+            out[("p", pid)] = [dataclasses.replace(r, point=pid) for r in c]
+        far = max(math.hypot(r.x - rs[0].x, r.y - rs[0].y) for r in rs)
+        where = "; ".join(f"lines {', '.join(str(r.line) for r in c)}" for c in poses)
+        warnings.append(
+            f"poses.csv: the rows of point {key[1]} are at {len(poses)} poses up to {far:.3f} "
+            f"mm apart ({where}): not frames of one point, so not averaged; fitted as points "
+            f"{', '.join(map(str, [key[1], *new]))}")
+    return out, warnings
 
 
 # =============================================================================== observations
@@ -291,7 +373,8 @@ def observations_from_folder(
         ``{"image", "reason", "kind"}`` for every frame without a usable mark (``kind``
         one of :data:`SKIP_KINDS`; a name that leaves the folder is refused, never read).
     image_size : (int, int) or None
-        (width, height) of the first readable image.
+        (width, height) most of the readable images have (frames of another size are
+        skipped with that reason).
 
     Raises
     ------
@@ -321,47 +404,57 @@ class FolderDetection:
     image_size: tuple[int, int] | None
     frames: list[list[FrameObs]]
     windows: dict[str, tuple[NDArray, FloatArray]] = dataclasses.field(default_factory=dict)
+    warnings: list[str] = dataclasses.field(default_factory=list)
 
 
 def detect_folder(folder: str | Path, settings: DetectSettings, *,
                   workers: int | None = None) -> FolderDetection:
-    """:func:`observations_from_folder`, with each observation's frames kept."""
+    """:func:`observations_from_folder`, with each observation's frames kept.
+
+    Rows that repeat an earlier one exactly are used once, and rows sharing a ``point``
+    id at poses far apart are separate points (:func:`distinct_rows`,
+    :func:`group_rows`); frames whose size differs from the recording's (the size most
+    of its images have) are skipped with that reason. ``warnings`` says each.
+    """
+    from collections import Counter
+
     from calib.detect import load_image
 
     f = Path(folder)
     if not f.is_dir():
         raise RecordingError(f"{f}: not a folder")
-    rows = read_poses(f / "poses.csv")
+    rows, warnings = distinct_rows(read_poses(f / "poses.csv"))
+    groups, split = group_rows(rows)
+    warnings += split
     und = settings.undistorter()
-    groups: dict[Any, list[Any]] = {}
-    for i, row in enumerate(rows):
-        groups.setdefault(("p", row.point) if row.point is not None else ("r", i), []).append(row)
-    size: list[tuple[int, int]] = []
-    size_lock = threading.Lock()
+    sizes: dict[str, tuple[int, int]] = {}
+    lock = threading.Lock()
     windows: dict[str, tuple[NDArray, FloatArray]] = {}
 
-    def work(key: Any) -> tuple[list[FrameObs], Any]:
+    def work(key: Any, odd: Mapping[str, str] | None = None) -> tuple[list[FrameObs], Any]:
         imgs, names, errs = [], [], []
         for row in groups[key]:
             if leaves_folder(row.image):  # a recording's images are inside it
                 errs.append(FrameObs(row.image, False, f"OutsideFolder: poses.csv line "
                                      f"{row.line} names a file outside {f}; refused"))
                 continue
+            if odd and row.image in odd:
+                errs.append(FrameObs(row.image, False, odd[row.image]))
+                continue
             try:
                 img = load_image(f / row.image)
             except DetectionError as exc:
                 errs.append(FrameObs(row.image, False, f"{type(exc).__name__}: {exc}"))
                 continue
-            with size_lock:
-                if not size:
-                    size.append((int(img.shape[1]), int(img.shape[0])))
+            with lock:
+                sizes[row.image] = (int(img.shape[1]), int(img.shape[0]))
             imgs.append(img)
             names.append(row.image)
         frames, avg = detect_frames(imgs, names, settings, und)
         if und is None:
             for img, fr in zip(imgs, frames, strict=True):
                 if fr.ok and fr.corners is not None:
-                    with size_lock:
+                    with lock:
                         windows[fr.image] = frame_window(img, fr.corners)
         return errs + frames, avg
 
@@ -369,6 +462,16 @@ def detect_folder(folder: str | Path, settings: DetectSettings, *,
     keys = list(groups)
     with ThreadPoolExecutor(max_workers=n) as pool:
         results = list(pool.map(work, keys))
+    size = Counter(sizes.values()).most_common(1)[0][0] if sizes else None
+    odd = {name: f"{ODD_SIZE}: {name} is {w}×{h} px, the recording's images are "
+                 f"{size[0]}×{size[1]} px (another camera or resolution?); frame not used"
+           for name, (w, h) in sizes.items() if size is not None and (w, h) != size}
+    if odd:  # the points with such a frame, measured again without it
+        for name in odd:
+            windows.pop(name, None)
+        for k, key in enumerate(keys):
+            if any(r.image in odd for r in groups[key]):
+                results[k] = work(key, odd)
     obs: list[Observation] = []
     skipped: list[dict[str, str]] = []
     kept: list[list[FrameObs]] = []
@@ -377,7 +480,7 @@ def detect_folder(folder: str | Path, settings: DetectSettings, *,
         skipped += [_skip(fr.image, fr.error or "no mark") for fr in frames if not fr.ok]
         if avg is None:
             continue
-        rs = groups[key]
+        rs = [r for r in groups[key] if r.image not in odd]
         thetas = [r.theta for r in rs if r.theta is not None]
         sides = [fr.side_px for fr in frames if fr.ok and fr.side_px is not None]
         sc = avg.scatter_xy_px
@@ -392,7 +495,7 @@ def detect_folder(folder: str | Path, settings: DetectSettings, *,
                                    if fr.ok and fr.corners is not None]),
         ))
         kept.append(frames)
-    return FolderDetection(obs, skipped, size[0] if size else None, kept, windows)
+    return FolderDetection(obs, skipped, size, kept, windows, warnings)
 
 
 # =============================================================================== through a lens

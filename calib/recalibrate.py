@@ -9,7 +9,7 @@ from typing import Any
 
 from calib.cell import cell_meta, truth_lens, truth_transform
 from calib.config import Config, parse_config
-from calib.errors import ConfigError, InsufficientDataError, InvalidInputError
+from calib.errors import CalibError, ConfigError, InsufficientDataError, InvalidInputError
 from calib.observe import (
     DetectSettings,
     LensRemeasure,
@@ -23,7 +23,7 @@ from calib.observe import (
 from calib.recording import read_poses
 from calib.solve import Solution, SolveSettings, solve, solve_settings
 
-__all__ = ["RecalibrationResult", "recalibrate", "recording_inputs"]
+__all__ = ["RecalibrationResult", "recalibrate", "recording_inputs", "unfinished_session"]
 
 
 @dataclass
@@ -39,15 +39,20 @@ class RecalibrationResult:
         """The ``calib fit --json`` keys plus ``skipped`` (``image``, ``kind``, ``reason``),
         ``warnings``, ``misfit`` (the misfit check: size against the expected noise,
         ``noise`` saying what that assumed, structures; see :mod:`calib.misfit`),
-        ``accepted`` and ``failed_checks``."""
+        ``accepted`` and ``failed_checks`` (always there) and, for a session that was not
+        finished, ``recording`` (see :func:`unfinished_session`)."""
         d = self.solution.data
-        return {**self.solution.result.to_dict(),
-                "skipped": [{"image": s["image"], "kind": s.get("kind") or skip_kind(
-                    s["reason"]), "reason": s["reason"]} for s in self.skipped],
-                "warnings": list(d.get("warnings") or []),
-                "misfit": d.get("misfit"),
-                "accepted": not self.solution.failed,
-                "failed_checks": list(self.solution.failed)}
+        out = {**self.solution.result.to_dict(),
+               "skipped": [{"image": s["image"], "kind": s.get("kind") or skip_kind(
+                   s["reason"]), "reason": s["reason"]} for s in self.skipped],
+               "warnings": list(d.get("warnings") or []),
+               "misfit": d.get("misfit"),
+               "accepted": not self.solution.failed,
+               "failed_checks": list(self.solution.failed)}
+        rec = (d.get("source") or {}).get("recording")
+        if rec is not None:
+            out["recording"] = rec
+        return out
 
 
 def recalibrate(
@@ -107,6 +112,8 @@ def recalibrate(
     else:
         dset, sset = DetectSettings(), SolveSettings(max_rms_mm=None, max_rejected_fraction=None)
         meta = {}
+    if _session_meta(f).get("rehearsal") is True:  # (rendered images stay a rehearsal's)
+        meta["rehearsal"] = True
     if family is not None or tag_id is not None:
         dset = DetectSettings(family or dset.family, tag_id if tag_id is not None else dset.tag_id,
                               dset.backend, dset.intrinsics)
@@ -149,13 +156,97 @@ def recalibrate(
         if why is None:
             raise
         raise InsufficientDataError(f"{exc}: {why}") from None
-    dup = duplicate_rows(rows)
+    unfinished = unfinished_session(f, rows)
+    if unfinished is not None:
+        meta["source"]["recording"] = unfinished
+    dup = [*([unfinished["message"]] if unfinished else []), *det.warnings,
+           *duplicate_rows(rows)]
     if dup:
         if sol.data.get("warnings") is not sol.warnings:
             sol.data["warnings"] = [*dup, *sol.data.get("warnings", [])]
         sol.warnings[:0] = dup
     return RecalibrationResult(f, sol, list(sol.data.get("skipped", skipped)),
                                sol.observations)
+
+
+def _session_meta(folder: Path) -> dict[str, Any]:
+    """A session folder's ``session.json`` (empty: none, or not readable)."""
+    import json
+
+    try:
+        meta = json.loads((folder / "session.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
+def unfinished_session(folder: Path, rows: list[Any]) -> dict[str, Any] | None:
+    """What a session folder whose plan was not finished lacks, or None (finished, or not a
+    session folder). Read-only: a session still being recorded is not disturbed.
+
+    Returns
+    -------
+    dict or None
+        ``status`` (session.json's), ``held_by`` (the pid of the run recording it now, or
+        None), ``planned`` / ``recorded`` points, ``missing_grid`` / ``missing_theta``
+        (planned points without a frame in poses.csv), ``grid_area_fraction`` (the recorded
+        grid's convex hull over the planned one's), and ``message``, which says it all.
+    """
+    from calib.plan import plan_from_list
+    from calib.recording import FolderLock
+
+    meta = _session_meta(folder)
+    try:
+        plan = plan_from_list(meta.get("plan") or [], where=str(folder / "session.json"))
+    except (CalibError, AttributeError, TypeError):
+        return None
+    if not meta:
+        return None
+    status, held = meta.get("status"), FolderLock.holder(folder)
+    recorded = {r.point for r in rows if r.point is not None}
+    missing = [p for p in plan if p.index not in recorded]
+    if status == "complete" and not missing and held is None:
+        return None
+    grid = [p for p in plan if p.kind == "grid"]
+    theta = [p for p in plan if p.kind == "theta"]
+    miss_g = [p for p in missing if p.kind == "grid"]
+    miss_t = [p for p in missing if p.kind == "theta"]
+    frac = _area_fraction([p for p in grid if p not in miss_g], grid)
+    what = ("still being recorded by another run (pid " + held + ")" if held is not None else
+            f"marked {status!r} in session.json" if status != "complete" else "complete")
+    lacks = []
+    if miss_g:
+        lacks.append(f"{len(miss_g)} of {len(grid)} grid points (the recorded ones span "
+                     f"{frac * 100:.0f} % of the planned area: the calibration holds only "
+                     "there)")
+    if miss_t:
+        got = len(theta) - len(miss_t)
+        lacks.append(f"{len(miss_t)} of {len(theta)} θ points (" + (
+            "no rotation centre" if got < 3 else f"the rotation centre from {got} angles")
+            + ")")
+    if not plan:
+        lacks.append("its whole plan (no point was planned yet)")
+    msg = (f"the session {folder} is not finished: {what}, {len(plan) - len(missing)} of "
+           f"{len(plan)} planned points recorded; the fit lacks "
+           f"{' and '.join(lacks) or 'nothing of the plan'}")
+    return {"status": status, "held_by": held, "planned": len(plan),
+            "recorded": len(plan) - len(missing), "missing_grid": len(miss_g),
+            "missing_theta": len(miss_t), "grid_area_fraction": frac, "message": msg}
+
+
+def _area_fraction(done: list[Any], planned: list[Any]) -> float:
+    """The area the recorded points' convex hull covers over the planned points' (1 when
+    the plan has no area)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    def area(ps: list[Any]) -> float:
+        try:
+            return float(ConvexHull([(p.x, p.y) for p in ps]).volume) if len(ps) >= 3 else 0.0
+        except QhullError:  # (collinear)
+            return 0.0
+
+    full = area(planned)
+    return area(done) / full if full > 0 else 1.0
 
 
 def recording_inputs(folder: str | Path, config: str | Path | None = None) -> list[Path]:
@@ -176,6 +267,7 @@ _ADVICE = {
     "outside the folder": "poses.csv names files outside the folder, which are never read",
     "file not found": "check the image column of poses.csv (names relative to {folder})",
     "unreadable": "the files are not images OpenCV can read (truncated, empty?)",
+    "image size": "the images are of different sizes: a recording is one camera's",
     "no mark": "check the mark family ({family}) and that the mark is in view",
     "wrong id": "other ids are in view: the expected id is {tag_id} (--tag-id, mark.id)",
     "ambiguous": "more than one candidate mark per image: cover the others, or pass --tag-id",
@@ -194,6 +286,7 @@ def nothing_usable(skipped: list[dict[str, str]], total: int, folder: Path,
     kind, n = kinds.most_common(1)[0]
     noun = {"file not found": "files not found", "unreadable": "files unreadable",
             "outside the folder": "files outside the folder (refused)",
+            "image size": "frames of another size",
             "no mark": "frames without a mark", "wrong id": "frames with other ids only",
             "ambiguous": "frames with more than one candidate mark"}.get(kind,
                                                                          "frames skipped")

@@ -379,6 +379,26 @@ class FolderLock:
         f.flush()
         self._file = f
 
+    @classmethod
+    def holder(cls, folder: str | Path) -> str | None:
+        """The pid of the run that holds ``folder`` now (``"unknown"`` when it wrote none),
+        or None when no run holds it. Only looks: takes nothing, writes nothing."""
+        try:
+            import fcntl
+        except ImportError:  # (Windows: no advisory locks here)
+            return None
+        try:
+            f = open(Path(folder) / cls.NAME, encoding="ascii")  # noqa: SIM115
+        except OSError:
+            return None
+        with f:
+            try:
+                fcntl.flock(f.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except OSError:
+                return f.read().strip() or "unknown"
+            fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+            return None
+
     def release(self) -> None:
         """Give the folder up (idempotent)."""
         f, self._file = self._file, None

@@ -673,6 +673,7 @@ def _calibration_data(
         "accepted": not failed,
         "failed_checks": list(failed),
         "source": meta.get("source", {"kind": "recalibrate", "folder": None}),
+        "rehearsal": bool(meta.get("rehearsal", False)),
     }
 
 

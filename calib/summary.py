@@ -103,6 +103,13 @@ def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: 
     if backup is not None:
         console.print(f"previous calibration kept as [cyan]{backup}[/]")
     verdict = "[bold red]FAILED[/]" if sol.failed else "[bold green]OK[/]"
+    if d.get("rehearsal"):
+        console.print("[bold yellow]REHEARSAL:[/] the real stage with the simulated camera: "
+                      "not a calibration of any camera (calib.load, export and check refuse "
+                      "it unless asked)")
+        verdict = "[bold yellow]REHEARSAL[/] " + verdict
+    if (d.get("source") or {}).get("recording"):  # (calib.recalibrate.unfinished_session)
+        verdict += " [yellow](from a session that is not finished: see the warning)[/]"
     where = f"wrote [cyan]{path}[/]" if path is not None else "not written (use --out FILE)"
     console.print(f"{verdict}: {where}")
 
@@ -149,15 +156,14 @@ def print_skipped(console: Any, skipped: list[dict[str, Any]], *, limit: int = 1
 
     from rich.markup import escape
 
-    from calib.observe import skip_kind
+    from calib.observe import reason_text, skip_kind
 
     kinds = [s.get("kind") or skip_kind(str(s.get("reason", ""))) for s in skipped]
     counts = ", ".join(f"{n} {k}" for k, n in Counter(kinds).most_common())
     console.print(f"[yellow]{len(skipped)} frame(s) skipped[/]: {escape(counts)}")
     for s, kind in list(zip(skipped, kinds, strict=True))[:limit]:
-        reason = str(s.get("reason", ""))
-        detail = reason.partition(": ")[2] if kind in ("wrong id", "ambiguous", "unreadable",
-                                                       "other") else ""
+        reason = reason_text(str(s.get("reason", "")))  # (older files: a class name first)
+        detail = reason if kind in ("wrong id", "ambiguous", "unreadable", "other") else ""
         console.print(f"  {escape(str(s['image']))}: {kind}"
                       + (f" ({escape(detail[:160])})" if detail else ""))
     if len(skipped) > limit:

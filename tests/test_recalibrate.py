@@ -95,10 +95,12 @@ def test_frames_without_a_usable_mark_are_skipped_and_listed(foreign: Path) -> N
     res = recalibrate(foreign, tag_id=3)
     reasons = {s["image"]: s["reason"] for s in res.skipped}
     assert set(reasons) == {"blank.png", "two.png", "other_id.png", "missing.png"}
-    assert reasons["blank.png"].startswith("NoMarkError")
-    assert reasons["two.png"].startswith("AmbiguousMarkError")
-    assert reasons["other_id.png"].startswith("WrongIdError")
-    assert reasons["missing.png"].startswith("ImageReadError")
+    kinds = {s["image"]: s["kind"] for s in res.skipped}
+    assert (kinds["blank.png"], kinds["two.png"], kinds["other_id.png"]) == (
+        "no mark", "ambiguous", "wrong id")
+    assert not any(r.startswith(("NoMarkError", "AmbiguousMarkError", "WrongIdError"))
+                   for r in reasons.values())  # the reasons in words, no class names
+    assert kinds["missing.png"] == "file not found" and "missing.png" in reasons["missing.png"]
 
 
 def test_json_output_has_the_fit_keys_and_the_skipped_images(foreign: Path, capsys) -> None:

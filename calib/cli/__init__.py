@@ -68,7 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        with _stop_signals_as_interrupt():
+        with _stop_signals_as_interrupt(), _library_warnings_quiet():
             return int(args.func(args) or 0)
     except (CalibError, StageError) as exc:
         print(f"calib {args.command}: error: {exc}", file=sys.stderr)
@@ -92,6 +92,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"calib {args.command}: error: {exc}", file=sys.stderr)
         _print_notes(exc)
         return 2
+
+
+@contextlib.contextmanager
+def _library_warnings_quiet() -> Iterator[None]:
+    """numpy's RuntimeWarnings (an overflow deep inside a fit, with a source path) are not
+    for the terminal: what a user can act on is said in the command's own words. Python's
+    ``-W`` options (or PYTHONWARNINGS) still show them to whoever asks."""
+    import warnings
+
+    if sys.warnoptions:
+        yield
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        yield
 
 
 @contextlib.contextmanager

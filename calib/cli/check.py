@@ -33,6 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--no-history", action="store_true",
                    help="do not append the result to the history file")
     p.add_argument("--json", action="store_true", help="print the history entry as JSON")
+    p.add_argument("--allow-rehearsal", action="store_true",
+                   help="also check a REHEARSAL calibration (a real stage with the simulated "
+                        "camera), as a rehearsal of the check")
     p.set_defaults(func=run)
 
 
@@ -43,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from rich.markup import escape
     from rich.table import Table
 
-    from calib.calibration import load
+    from calib.calibration import REHEARSAL_WORDS, load
     from calib.cli.console import make_console
     from calib.drift import HISTORY_SCHEMA, HISTORY_VERSION, resolve_check_config, run_check
     from calib.errors import CalibrationFileError, InvalidInputError, RecordingError
@@ -54,7 +57,11 @@ def run(args: argparse.Namespace) -> int:
         raise InvalidInputError(f"--frames: expected at least 1, got {args.frames}")
     if args.tolerance_um is not None and not args.tolerance_um > 0:
         raise InvalidInputError(f"--tolerance-um: expected a value > 0, got {args.tolerance_um}")
-    cal = load(args.calibration, allow_failed=True)
+    cal = load(args.calibration, allow_failed=True, allow_rehearsal=True)
+    if cal.rehearsal and not args.allow_rehearsal:
+        raise CalibrationFileError(f"{cal.path}: {REHEARSAL_WORDS}; there is no camera "
+                                   "calibration to check: pass --allow-rehearsal to rehearse "
+                                   "the check")
     if not cal.accepted:
         why = "; ".join(cal.failed_checks) or "no reason recorded"
         raise CalibrationFileError(

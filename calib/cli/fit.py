@@ -88,12 +88,32 @@ def _suspects(result: Any) -> tuple[Any, float]:
     return bad, 3.0 * sigma * math.sqrt(2.0)
 
 
+def _without_repeats(uv: Any, xy: Any, lines: Any) -> tuple[Any, Any, Any, list[str]]:
+    """The pairs with rows that repeat an earlier row exactly (u, v, x, y all equal: a file
+    pasted twice) dropped, and the warning that says so: a pair counted twice would
+    weigh double and make the fit's 1σ √2 too small."""
+    import numpy as np
+
+    _, first = np.unique(np.column_stack([uv, xy]), axis=0, return_index=True)
+    keep = np.sort(first)
+    if keep.size == len(lines):
+        return uv, xy, lines, []
+    rep = np.setdiff1d(np.arange(len(lines)), keep)
+    shown = ", ".join(map(str, lines[rep][:10].tolist())) + (" ..." if rep.size > 10 else "")
+    return uv[keep], xy[keep], lines[keep], [
+        f"{rep.size} row(s) repeat an earlier row exactly (CSV line(s) {shown}): each pair is "
+        "used once (counted twice it would make the 1σ √2 too small)"]
+
+
 #: The library's words for an option, and the command line's.
 _CLI_WORDS = (
     ("pass mirror=True or False", "pass --mirror yes or --mirror no"),
     ("pass mirror explicitly", "pass --mirror yes or --mirror no"),
     ("mirror='auto'", "--mirror auto"),
     ("ransac=", "--ransac "),
+    ("ransac threshold must", "--ransac must"),
+    ("scale must be a positive finite", "--scale must be a positive finite"),
+    ("image size must", "--image-size must"),
 )
 
 
@@ -106,22 +126,21 @@ def cli_words(text: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``calib fit``; returns the exit code."""
-    from calib.errors import CalibError
+    from calib.errors import in_words
 
-    try:
+    with in_words(_CLI_WORDS):
         return _run(args)
-    except CalibError as exc:
-        worded = cli_words(str(exc))
-        if worded == str(exc):
-            raise
-        raise type(exc)(worded) from None
 
 
 def _run(args: argparse.Namespace) -> int:
     from calib.errors import CalibError, InvalidInputError
     from calib.fit import compare_models, fit, read_pairs_csv
+    from calib.fit.api import check_magnitudes
 
     uv, xy, lines = read_pairs_csv(args.pairs, return_lines=True)
+    for side, pts in (("source", uv), ("target", xy)):
+        check_magnitudes(pts, side, [f"{args.pairs} line {ln}" for ln in lines])
+    uv, xy, lines, warnings = _without_repeats(uv, xy, lines)
     mirror = {"auto": "auto", "yes": True, "no": False}[args.mirror]
     model = args.model
     if args.scale is not None:
@@ -184,6 +203,7 @@ def _run(args: argparse.Namespace) -> int:
         if parts is not None:  # raw pixel -> lens.undistort -> matrix (of undistorted pixels)
             out["matrix"] = parts[1].tolist()
             out["lens"] = parts[0].to_dict()
+        out["warnings"] = warnings
         if comparison is not None:
             out["recommendation"] = {"model": comparison.recommended, "reason": comparison.reason}
             out["comparison"] = comparison.rows
@@ -193,6 +213,8 @@ def _run(args: argparse.Namespace) -> int:
         return 0
 
     print(f"{args.pairs}: {result.n_points} pairs")
+    for w in warnings:
+        print(f"  warning: {w}")
     print(cli_words(result.summary(target_unit="mm", source_unit="px")))
     if result.n_rejected:
         print(f"  rejected pairs are on CSV line(s) {lines[result.rejected].tolist()}")

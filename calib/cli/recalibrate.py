@@ -47,8 +47,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.set_defaults(func=run)
 
 
+#: The library's words for an argument, and the command line's.
+_CLI_WORDS = (("workers: expected", "--workers: expected"),)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the subcommand; returns the exit status."""
+    from calib.errors import in_words
+
+    with in_words(_CLI_WORDS):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     import json
     import sys
 

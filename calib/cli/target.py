@@ -25,13 +25,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+#: The library's words for an argument, and the command line's.
+_CLI_WORDS = (("size_mm must", "--size-mm must"), ("dpi must", "--dpi must"))
+
+
 def run(args: argparse.Namespace) -> int:
     import sys
 
+    from calib.errors import in_words
     from calib.target import write_target
 
-    path = write_target(args.out, family=args.family, tag_id=args.tag_id,
-                        size_mm=args.size_mm, dpi=args.dpi, format=args.format)
+    with in_words(_CLI_WORDS):
+        path = write_target(args.out, family=args.family, tag_id=args.tag_id,
+                            size_mm=args.size_mm, dpi=args.dpi, format=args.format)
     what = f"({args.family} id {args.tag_id}, {args.size_mm:g} mm, {args.dpi} dpi)"
     if path is None:  # the target itself is on standard output
         print(f"calib target: wrote standard output {what}", file=sys.stderr)

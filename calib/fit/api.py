@@ -23,6 +23,51 @@ MirrorOption = Literal["auto"] | bool
 __all__ = ["fit"]
 
 
+#: Largest coordinate the fit takes: its squares and products stay far from overflow.
+MAX_COORDINATE = 1e100
+#: A point farther from the others' median than this many times their typical distance
+#: from it is no measurement of the same field (a mistyped or overflowed value).
+FAR_RATIO = 1e6
+
+
+def far_points(pts: FloatArray) -> NDArray[np.intp]:
+    """Indices of points ``FAR_RATIO`` times farther from the median than the typical
+    point is (median distance), or of points beyond ±``MAX_COORDINATE``; shape (N, 2)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        huge = np.any(np.abs(pts) > MAX_COORDINATE, axis=1)
+        if pts.shape[0] < 3:
+            return np.flatnonzero(huge)
+        dev = pts - np.median(pts, axis=0)
+        d = np.hypot(dev[:, 0], dev[:, 1])  # (no overflow in the squares)
+        typical = float(np.median(d))
+        far = d > FAR_RATIO * typical if typical > 0 else np.zeros(len(d), dtype=bool)
+    return np.flatnonzero(huge | far)
+
+
+def check_magnitudes(pts: FloatArray, side: str, names: ArrayLike | None = None) -> None:
+    """Raise InvalidInputError naming the points :func:`far_points` finds.
+
+    ``names`` labels the points in the message (default their 0-based indices; the
+    command line passes CSV line numbers as ``"line 7"``...).
+    """
+    bad = far_points(pts)
+    if not bad.size:
+        return
+    label = (np.asarray(names, dtype=object)[bad] if names is not None
+             else [f"{side} point {i} (0-based)" for i in bad])
+    i = int(bad[0])
+    at = f"{', '.join(map(str, label[:5]))}{' ...' if bad.size > 5 else ''}: ({pts[i, 0]:.6g}, " \
+         f"{pts[i, 1]:.6g})"
+    if np.any(np.abs(pts[bad]) > MAX_COORDINATE):
+        why = f"beyond ±{MAX_COORDINATE:g}, where double precision cannot fit their squares"
+    else:
+        dev = pts - np.median(pts, axis=0)
+        d = np.hypot(dev[:, 0], dev[:, 1])
+        why = (f"{d[i] / np.median(d):.2g} times farther from the {side} points' median than "
+               f"they typically are ({np.median(d):.3g}): not a point of the same field")
+    raise InvalidInputError(f"{at} lies {why} (a mistyped or overflowed value?)")
+
+
 def _validate(
     source_pts: ArrayLike,
     target_pts: ArrayLike,
@@ -62,6 +107,8 @@ def _validate(
             )
         if not np.any(w > 0):
             raise InvalidInputError("weights are all zero")
+    for side, pts in (("source", src), ("target", dst)):
+        check_magnitudes(pts, side)
     n = src.shape[0]
     need = spec.min_pairs
     name = spec.name

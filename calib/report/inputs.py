@@ -49,7 +49,7 @@ def gather(source: str | Path) -> ReportInput:
     """
     from calib.drift import history_path, read_history
 
-    cal = load(source, allow_failed=True)
+    cal = load(source, allow_failed=True, allow_rehearsal=True)  # (the page says which)
     assert cal.path is not None
     folder = cal.path.parent
     records: dict[int, dict[str, Any]] = {}

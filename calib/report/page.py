@@ -23,6 +23,8 @@ def build_report(inp: ReportInput) -> str:
              f"{d.get('created', '')}")
     if not cal.accepted:
         title = "NOT ACCEPTED — " + title
+    if cal.rehearsal:
+        title = "REHEARSAL — " + title
     parts = [f"<!DOCTYPE html><html lang=en><head><meta charset='utf-8'><title>{esc(title)}"
              f"</title><meta name=viewport content='width=device-width,initial-scale=1'>"
              f"<style>{CSS}</style></head><body>"]
@@ -38,6 +40,13 @@ def build_report(inp: ReportInput) -> str:
                      "<code>calib check</code> will not check against it; fix the cause and "
                      "run the session again."
                      "</div>")
+    if cal.rehearsal:
+        parts.append("<div class=failed id=rehearsal><b>REHEARSAL: not a calibration of any "
+                     "camera.</b> The real stage moved; the simulated camera rendered the "
+                     "mark where the stage said it was. Scripts (<code>calib.load</code>), "
+                     "<code>calib export</code> and <code>calib check</code> refuse it unless "
+                     "asked (<code>allow_rehearsal=True</code>, <code>--allow-rehearsal</code>)"
+                     "; calibrate with the real camera for use.</div>")
     notes = list(inp.notes)
     body = [section(inp, notes) for section in SECTIONS]  # sections may add notes
     failed = set(cal.failed_checks)
