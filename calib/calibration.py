@@ -28,9 +28,10 @@ have no ``lens``, still load; the JSON Schema ships as
     (``head_T_undistorted``): the matrix maps *undistorted* pixels (frame
     ``undistorted``: the lens removed, same camera matrix) to the stage.
 ``lens``
-    null, or OpenCV's camera model of the raw image (model ``lens``): ``fx, fy, cx, cy``
-    (px) and ``k1, k2, p1, p2, k3``, plus ``fitted`` (the coefficients estimated),
-    ``sigma`` (their 1σ), ``base`` (the plane map's model), ``displacement_px`` (largest
+    null, or OpenCV's camera model of the raw image (the lens models): ``fx, fy, cx, cy``
+    (px) and ``k1, k2, p1, p2, k3`` (and ``k4, k5, k6`` for a rational lens; absent:
+    0), plus ``fitted`` (the coefficients estimated: the model's order), ``sigma``
+    (their 1σ), ``base`` (the plane map's model), ``displacement_px`` (largest
     distortion over the image). ``pixel_to_stage`` undistorts first (iteratively, to
     1e-10 px), ``stage_to_pixel`` distorts last (closed form): exact inverses.
 ``params``, ``sigma``, ``param_names``, ``cov``
@@ -57,8 +58,11 @@ have no ``lens``, still load; the JSON Schema ships as
     λ from the mark's physical size against the fitted λ: ``mark_side_px``,
     ``scale_from_mark``, ``scale_fit``, ``relative_difference``, ``ok``.
 ``sigma_map``
-    ``u`` (list), ``v`` (list), ``sigma_mm`` (len(v) × len(u)): the fit's predicted
-    1σ position error over the field of view.
+    ``u``, ``v``, ``sigma_mm`` (len(v) × len(u)): the predicted 1σ position error over
+    the field of view, beyond the marks' reach with the model's uncertainty; and
+    ``data_sigma_mm``, ``model_sigma_mm`` (its two parts) and
+    ``reach_px`` (the marks' convex hull; older files have only ``sigma_mm``): see
+    :mod:`calib.sigmamap`.
 ``skipped``
     ``[{"image", "reason"}]``: frames where no usable mark was found.
 ``truth``
@@ -92,12 +96,14 @@ from calib.errors import (
 )
 from calib.frames import FrameGraph
 from calib.lens import Lens
+from calib.sigmamap import Located, SigmaMap
 from calib.transform import Points, Transform2D, as_xy
 
 __all__ = [
     "SCHEMA_NAME",
     "SCHEMA_VERSION",
     "Calibration",
+    "Located",
     "Param",
     "RotationCentre",
     "load",
@@ -207,7 +213,7 @@ class Calibration:
             )
         self.frames = FrameGraph()
         self.frames.add(self.transform, provenance=f"calibration {data.get('created', '')}")
-        self._sigma_interp = _sigma_interpolator(data.get("sigma_map"))
+        self._sigma = SigmaMap(data.get("sigma_map"), data.get("points"))
 
     # ------------------------------------------------------------- properties
     @property
@@ -340,7 +346,8 @@ class Calibration:
         *,
         theta_deg: float | None = None,
         stage_xy: ArrayLike | None = None,
-    ) -> NDArray[np.float64] | Points:
+        with_sigma: bool = False,
+    ) -> NDArray[np.float64] | Points | Located:
         """Map pixel positions to stage positions (mm), vectorised.
 
         Parameters
@@ -356,10 +363,15 @@ class Calibration:
             camera_on_stage (required): where the stage was when the image was
             taken. fixed_camera with ``theta_deg``: the stage x, y at that time
             (default: where the θ points were measured).
+        with_sigma : bool
+            Also return each point's predicted 1σ and whether it is extrapolated
+            (beyond the marks' reach, where the σ includes the model's uncertainty):
+            a :class:`Located` ``(xy, sigma_mm, extrapolated)``.
 
         Returns
         -------
-        ndarray, same shape as ``uv``, or Points in frame ``stage``
+        ndarray, same shape as ``uv``, or Points in frame ``stage``; with
+        ``with_sigma`` a :class:`Located` of it, the σ (mm) and the flags
 
         Raises
         ------
@@ -369,15 +381,19 @@ class Calibration:
             Bad shapes, or ``theta_deg``/``stage_xy`` not applicable here.
         """
         xy, single, is_points = _take(uv, "pixel")
+        uv_in = xy
         if self.lens is not None:
             xy = self.lens.undistort(xy)
         if theta_deg is not None:
             out = self._derotate(xy, float(theta_deg), stage_xy)
         else:
             out = _mount.pixel_to_stage(self.mount_mode, self.transform, xy, stage_xy)
-        if is_points:
-            return Points(out, "stage")
-        return out[0] if single else out
+        res: NDArray[np.float64] | Points = (Points(out, "stage") if is_points else
+                                             out[0] if single else out)
+        if not with_sigma:
+            return res
+        sig, ext = self.predict_sigma(uv_in), self.extrapolated(uv_in)
+        return Located(res, sig[0] if single else sig, ext[0] if single else ext)
 
     def stage_to_pixel(
         self, xy: ArrayLike | Points, *, stage_xy: ArrayLike | None = None
@@ -464,7 +480,9 @@ class Calibration:
     def predict_sigma(self, uv: ArrayLike) -> NDArray[np.float64]:
         """Predicted 1σ position error (mm) of the map at pixel positions.
 
-        Interpolated from the fit's covariance map stored in ``sigma_map``.
+        Interpolated from ``sigma_map`` (:mod:`calib.sigmamap`): the fit's covariance,
+        and beyond the marks' reach (:meth:`extrapolated`) the model's uncertainty there
+        (how much models that fit the marks equally well disagree, e.g. lens orders).
 
         Parameters
         ----------
@@ -475,9 +493,13 @@ class Calibration:
         ndarray, shape (N,)
         """
         pts, _ = as_xy(uv, "pixel positions")
-        if self._sigma_interp is None:
-            raise CalibrationFileError("this calibration has no sigma_map")
-        return self._sigma_interp(pts[:, ::-1])
+        return self._sigma.sigma(pts)
+
+    def extrapolated(self, uv: ArrayLike) -> NDArray[np.bool_]:
+        """True for pixel positions beyond the marks' reach (outside the convex hull of
+        the fit's inlier points): the map is extrapolated there, shape (N,)."""
+        pts, _ = as_xy(uv, "pixel positions")
+        return self._sigma.extrapolated(pts)
 
     # ------------------------------------------------------------- output
     def to_dict(self) -> dict[str, Any]:
@@ -527,20 +549,9 @@ def _read_lens(d: Any, where: str) -> Lens | None:
     if missing:
         raise CalibrationFileError(f"{where}: lens lacks key(s) {', '.join(missing)}")
     try:
-        return Lens(**{k: d[k] for k in keys})
+        return Lens(**{k: d[k] for k in (*keys, "k4", "k5", "k6") if k in d})
     except InvalidInputError as exc:
         raise CalibrationFileError(f"{where}: lens: {exc}") from None
-
-
-def _sigma_interpolator(sm: dict[str, Any] | None) -> Any:
-    if not sm:
-        return None
-    from scipy.interpolate import RegularGridInterpolator
-
-    u = np.asarray(sm["u"], dtype=float)
-    v = np.asarray(sm["v"], dtype=float)
-    s = np.asarray(sm["sigma_mm"], dtype=float)
-    return RegularGridInterpolator((v, u), s, bounds_error=False, fill_value=None)
 
 
 def _validate(d: Any, where: str) -> None:

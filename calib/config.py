@@ -56,7 +56,7 @@ __all__ = [
 
 #: Models the estimator offers (calib.fit.MODELS), plus "auto" in the configuration.
 FIT_MODELS = ("rigid", "rigid_scale", "similarity", "anisotropic", "affine", "projective",
-              "lens_similarity", "lens")
+              "lens_similarity", "lens", "lens_similarity_k3", "lens_k3")
 
 _REQUIRED = dataclasses.MISSING
 

@@ -14,7 +14,8 @@
     0) with ``failed_checks`` (a sequence of strings, only when not accepted): an
     export of a calibration that failed its acceptance checks says so. With a lens
     model also ``camera_matrix`` (3×3) and ``distortion_coefficients`` (1×5, k1 k2 p1
-    p2 k3: OpenCV's names and layout, as ``cv2.calibrateCamera`` writes them), and the
+    p2 k3, or 1×8 with k4 k5 k6 for a rational lens: OpenCV's names and layout, as
+    ``cv2.calibrateCamera`` writes them), and the
     plane matrix is ``<frame>_T_undistorted``: ``cv2.undistortPoints(uv, K, D, P=K,
     criteria=(COUNT + EPS, 50, 1e-12))`` followed by that matrix is ``pixel_to_stage``
     (OpenCV's default criteria stop after 5 iterations, ~0.01 px short at the corners of
@@ -68,7 +69,8 @@ def summary_dict(cal: Calibration) -> dict[str, Any]:
         ``image_size``, ``mount_mode``, ``fixed_mark_xy``, ``model``, ``mirrored``,
         ``transform`` (``name``, ``target``, ``source``, ``matrix``, ``inverse``),
         ``params``, ``sigma``, ``residuals``, ``rotation_centre`` (or None) and ``lens``
-        (None, or ``camera_matrix`` 3×3 and ``distortion_coefficients`` [k1, k2, p1, p2, k3]).
+        (None, or ``camera_matrix`` 3×3 and ``distortion_coefficients`` [k1, k2, p1, p2, k3],
+        and k4, k5, k6 for a rational lens).
     """
     d = cal.data
     t = cal.transform
@@ -158,7 +160,7 @@ def to_opencv_yaml(cal: Calibration) -> str:
         )
         fs.write("camera_matrix", np.asarray(s["lens"]["camera_matrix"], dtype=np.float64))
         fs.write("distortion_coefficients",
-                 np.asarray(s["lens"]["distortion_coefficients"], np.float64).reshape(1, 5))
+                 np.asarray(s["lens"]["distortion_coefficients"], np.float64).reshape(1, -1))
     fs.write("transform_name", name)
     fs.write(name, np.asarray(tr["matrix"], dtype=np.float64))
     fs.write(inv, np.asarray(tr["inverse"], dtype=np.float64))

@@ -24,13 +24,14 @@ from typing import Any
 import numpy as np
 
 from calib.errors import CalibError
+from calib.fit.models.lens import LENS_NAMES
 from calib.observe import Observation
 from calib.recording import finite_json
 
 __all__ = ["LensIteration", "iterate_lens", "LENS_MODELS", "MAX_ROUNDS", "TOL_PX", "TOL_SIGMA"]
 
 #: The models with a lens (their fits are re-measured through it).
-LENS_MODELS = ("lens", "lens_similarity")
+LENS_MODELS = LENS_NAMES
 #: Re-measurements at most.
 MAX_ROUNDS = 6
 #: Converged when the centres moved less than this (RMS over the points, px) between
@@ -111,15 +112,18 @@ def _shift(before: Sequence[Observation], after: Sequence[Observation]) -> tuple
 
 
 def _coefficients(result: Any) -> tuple[np.ndarray, np.ndarray] | None:
-    """(values, 1σ) of the distortion coefficients of a lens fit (None: not a lens fit)."""
-    from calib.fit.models.lens import COEFFS, lens_parts
+    """(values of every coefficient of OpenCV's model, 1σ of the fitted ones (NaN for
+    the others)) of a lens fit (None: not a lens fit)."""
+    from calib.fit.models.lens import lens_parts
+    from calib.lens import COEFFS
 
     parts = lens_parts(result)
     if parts is None:
         return None
-    d = parts[0].to_dict()
-    vals = np.array([float(d[k]) for k in COEFFS])
-    sig = np.array([float(result.sigma.get(k, math.nan)) for k in COEFFS])
+    vals = np.array([float(getattr(parts[0], k)) for k in COEFFS])
+    fitted = result._model.coeffs
+    sig = np.array([float(result.sigma.get(k, math.nan)) if k in fitted else math.nan
+                    for k in COEFFS])
     return vals, sig
 
 
@@ -189,8 +193,14 @@ def iterate_lens(
             break
         a, b = _coefficients(cur_fit.result), _coefficients(new_fit.result)
         dz = None
-        if a is not None and b is not None and np.all(b[1] > 0):
-            dz = float(np.max(np.abs(b[0] - a[0]) / b[1]))
+        fitted = None if b is None else np.isfinite(b[1])
+        if a is not None and b is not None and np.all(b[1][fitted] > 0):
+            # the coefficients the new round fits (one it stopped fitting counts too: it
+            # moved to 0, which a finite change in σ of a fitted one cannot say)
+            if np.any(a[0][~fitted] != b[0][~fitted]):
+                dz = math.inf
+            else:
+                dz = float(np.max(np.abs(b[0] - a[0])[fitted] / b[1][fitted]))
         out.coefficient_change_sigma.append(dz)
         cur_obs, cur_fit = new_obs, new_fit
         out.observations, out.skipped, out.fit, out.kept = cur_obs, list(skipped), cur_fit, \

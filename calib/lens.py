@@ -1,11 +1,13 @@
 """Lens distortion in OpenCV's convention: pure, vectorised maths on pixel points.
 
 A :class:`Lens` is OpenCV's pinhole camera matrix plus the five "plumb bob"
-coefficients ``(k1, k2, p1, p2, k3)``. With normalised coordinates
-``x = (u - cx) / fx``, ``y = (v - cy) / fy`` and ``r² = x² + y²``::
+coefficients ``(k1, k2, p1, p2, k3)`` and the three of its rational model ``(k4, k5,
+k6)`` (``cv2.CALIB_RATIONAL_MODEL``; zero for the plumb bob). With normalised
+coordinates ``x = (u - cx) / fx``, ``y = (v - cy) / fy`` and ``r² = x² + y²``::
 
-    x_d = x (1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2 x²)
-    y_d = y (1 + k1 r² + k2 r⁴ + k3 r⁶) + p1 (r² + 2 y²) + 2 p2 x y
+    R   = (1 + k1 r² + k2 r⁴ + k3 r⁶) / (1 + k4 r² + k5 r⁴ + k6 r⁶)
+    x_d = x R + 2 p1 x y + p2 (r² + 2 x²)
+    y_d = y R + p1 (r² + 2 y²) + 2 p2 x y
     u_raw = cx + fx x_d,  v_raw = cy + fy y_d
 
 :meth:`Lens.distort` maps *ideal* pixels (those of a distortion-free camera with
@@ -17,7 +19,7 @@ raises :class:`LensError` rather than return a point it did not converge on.
 Pixels follow OpenCV's convention (centre of the top-left pixel = (0, 0)).
 
 On a single plane the focal length is a gauge, not a measurement: scaling ``f`` by
-``s`` while scaling ``k1`` by ``s²``, ``k2`` by ``s⁴``, ``k3`` by ``s⁶`` and
+``s`` while scaling ``k1, k4`` by ``s²``, ``k2, k5`` by ``s⁴``, ``k3, k6`` by ``s⁶`` and
 ``p1, p2`` by ``s`` leaves every ideal pixel unchanged. A fit therefore fixes ``f``
 to :func:`nominal_focal_px` of the image size and fits the coefficients.
 """
@@ -37,16 +39,20 @@ __all__ = [
     "Lens",
     "LensError",
     "COEFFS",
+    "RATIONAL",
     "PARAMS",
     "nominal_focal_px",
 ]
 
 FloatArray = NDArray[np.float64]
 
-#: Distortion coefficients in OpenCV's order (``dist_coeffs`` of length 5).
-COEFFS: tuple[str, ...] = ("k1", "k2", "p1", "p2", "k3")
+#: Distortion coefficients in OpenCV's order (``dist_coeffs`` of length 5, or 8 with the
+#: rational model's k4, k5, k6).
+COEFFS: tuple[str, ...] = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+#: The rational model's coefficients (the denominator of the radial factor).
+RATIONAL: tuple[str, ...] = ("k4", "k5", "k6")
 #: Every parameter :meth:`Lens.distort_jacobian` can differentiate by.
-PARAMS: tuple[str, ...] = ("k1", "k2", "p1", "p2", "k3", "cx", "cy", "fx", "fy", "f")
+PARAMS: tuple[str, ...] = COEFFS + ("cx", "cy", "fx", "fy", "f")
 
 
 class LensError(CalibError, ValueError):
@@ -89,7 +95,7 @@ def _as_points(pts: ArrayLike, what: str) -> tuple[FloatArray, tuple[int, ...]]:
 
 @dataclass(frozen=True)
 class Lens:
-    """OpenCV's camera matrix and 5 distortion coefficients, in pixels.
+    """OpenCV's camera matrix and its distortion coefficients (5, or 8: rational), in pixels.
 
     Parameters
     ----------
@@ -98,9 +104,12 @@ class Lens:
     cx, cy : float
         Principal point (px, OpenCV's pixel convention).
     k1, k2, k3 : float
-        Radial coefficients.
+        Radial coefficients (the numerator of the radial factor).
     p1, p2 : float
         Tangential (decentring) coefficients.
+    k4, k5, k6 : float
+        The rational model's radial coefficients (its denominator); 0: OpenCV's
+        5-coefficient model.
 
     Examples
     --------
@@ -119,6 +128,9 @@ class Lens:
     p1: float = 0.0
     p2: float = 0.0
     k3: float = 0.0
+    k4: float = 0.0
+    k5: float = 0.0
+    k6: float = 0.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -145,7 +157,7 @@ class Lens:
         """A lens with square pixels, focal length ``f`` (default :func:`nominal_focal_px`)
         and principal point (default the image centre ``((W-1)/2, (H-1)/2)``).
 
-        ``coeffs`` are any of ``k1, k2, p1, p2, k3``.
+        ``coeffs`` are any of ``k1, k2, p1, p2, k3, k4, k5, k6``.
         """
         w, h = size_wh
         f = nominal_focal_px(size_wh) if f is None else float(f)
@@ -169,7 +181,7 @@ class Lens:
         ------
         InvalidInputError
             Wrong shapes, non-finite values, a skewed camera matrix, or non-zero
-            coefficients beyond ``k3`` (rational, thin-prism, tilted models are not
+            coefficients beyond ``k6`` (the thin-prism and tilted models are not
             supported); the message names the offending entry.
         """
         k = np.asarray(camera_matrix, dtype=np.float64)
@@ -187,13 +199,13 @@ class Lens:
             raise InvalidInputError(
                 f"dist_coeffs must have 4, 5, 8, 12 or 14 finite values, got {d.size}"
             )
-        if d.size > 5 and np.any(d[5:] != 0.0):
+        if d.size > 8 and np.any(d[8:] != 0.0):
             raise InvalidInputError(
-                "dist_coeffs beyond (k1, k2, p1, p2, k3) are not supported "
-                f"(rational/thin-prism/tilt terms), got {d[5:].tolist()}"
+                "dist_coeffs beyond (k1, k2, p1, p2, k3, k4, k5, k6) are not supported "
+                f"(thin-prism/tilt terms s1..s4, tx, ty), got {d[8:].tolist()}"
             )
-        c = np.zeros(5)
-        c[: min(5, d.size)] = d[:5]
+        c = np.zeros(8)
+        c[: min(8, d.size)] = d[:8]
         return cls(fx=k[0, 0], fy=k[1, 1], cx=k[0, 2], cy=k[1, 2],
                    **dict(zip(COEFFS, c.tolist(), strict=True)))
 
@@ -218,17 +230,26 @@ class Lens:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     @property
+    def is_rational(self) -> bool:
+        """True when a rational coefficient (k4, k5, k6) is non-zero."""
+        return bool(self.k4 or self.k5 or self.k6)
+
+    @property
     def dist_coeffs(self) -> FloatArray:
-        """OpenCV's distortion coefficients ``(k1, k2, p1, p2, k3)``, shape (5,)."""
-        return np.array([self.k1, self.k2, self.p1, self.p2, self.k3])
+        """OpenCV's distortion coefficients ``(k1, k2, p1, p2, k3)``, shape (5,); with the
+        rational model ``(k1, k2, p1, p2, k3, k4, k5, k6)``, shape (8,)."""
+        n = 8 if self.is_rational else 5
+        return np.array([getattr(self, k) for k in COEFFS[:n]])
 
     def to_opencv(self) -> tuple[FloatArray, FloatArray]:
         """``(camera_matrix, dist_coeffs)`` for ``cv2.undistortPoints`` and friends."""
         return self.camera_matrix, self.dist_coeffs
 
     def to_dict(self) -> dict[str, float]:
-        """JSON-friendly ``{fx, fy, cx, cy, k1, k2, p1, p2, k3}``."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        """JSON-friendly ``{fx, fy, cx, cy, k1, k2, p1, p2, k3}``, and ``k4, k5, k6`` when
+        the lens is rational (:attr:`is_rational`)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if self.is_rational or f.name not in RATIONAL}
 
     def with_coeffs(self, **changes: float) -> Lens:
         """A copy with some fields changed (``dataclasses.replace``)."""
@@ -243,9 +264,27 @@ class Lens:
     def _normalise(self, px: FloatArray) -> tuple[FloatArray, FloatArray]:
         return (px[:, 0] - self.cx) / self.fx, (px[:, 1] - self.cy) / self.fy
 
+    def _radial(self, r2: FloatArray) -> FloatArray:
+        """The radial factor R at r²."""
+        num = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
+        if not self.is_rational:
+            return num
+        return num / (1.0 + r2 * (self.k4 + r2 * (self.k5 + r2 * self.k6)))
+
+    def _radial_d(self, r2: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(R, dR/dr², 1/D) at r² (D the rational denominator; 1 without one)."""
+        num = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
+        dnum = self.k1 + r2 * (2.0 * self.k2 + 3.0 * r2 * self.k3)
+        if not self.is_rational:
+            return num, dnum, np.ones_like(r2)
+        inv = 1.0 / (1.0 + r2 * (self.k4 + r2 * (self.k5 + r2 * self.k6)))
+        dden = self.k4 + r2 * (2.0 * self.k5 + 3.0 * r2 * self.k6)
+        rad = num * inv
+        return rad, (dnum - rad * dden) * inv, inv
+
     def _distort_norm(self, x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
         r2 = x * x + y * y
-        radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
+        radial = self._radial(r2)
         xy2 = 2.0 * x * y
         xd = x * radial + self.p1 * xy2 + self.p2 * (r2 + 2.0 * x * x)
         yd = y * radial + self.p1 * (r2 + 2.0 * y * y) + self.p2 * xy2
@@ -256,8 +295,7 @@ class Lens:
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """d(xd, yd)/d(x, y) in normalised coordinates: (a, b, c, d) = [[a, b], [c, d]]."""
         r2 = x * x + y * y
-        radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
-        dr = self.k1 + r2 * (2.0 * self.k2 + 3.0 * r2 * self.k3)  # d radial / d r2
+        radial, dr, _ = self._radial_d(r2)  # dr: d radial / d r2
         a = radial + 2.0 * dr * x * x + 2.0 * self.p1 * y + 6.0 * self.p2 * x
         b = 2.0 * dr * x * y + 2.0 * self.p1 * x + 2.0 * self.p2 * y
         c = 2.0 * dr * x * y + 2.0 * self.p1 * x + 2.0 * self.p2 * y
@@ -311,10 +349,14 @@ class Lens:
         jp[:, 0, 0], jp[:, 0, 1] = a, b * fx / fy
         jp[:, 1, 0], jp[:, 1, 1] = c * fy / fx, d
         r2 = x * x + y * y
+        radial, _, inv_den = self._radial_d(r2)
         cols = []
         for q in params:
-            if q in ("k1", "k2", "k3"):
-                rn = r2 ** {"k1": 1, "k2": 2, "k3": 3}[q]
+            if q in ("k1", "k2", "k3"):  # the numerator: d R / d k = r^2n / D
+                rn = r2 ** {"k1": 1, "k2": 2, "k3": 3}[q] * inv_den
+                cols.append((fx * x * rn, fy * y * rn))
+            elif q in RATIONAL:  # the denominator: d R / d k = -R r^2n / D
+                rn = -radial * r2 ** {"k4": 1, "k5": 2, "k6": 3}[q] * inv_den
                 cols.append((fx * x * rn, fy * y * rn))
             elif q == "p1":
                 cols.append((fx * 2.0 * x * y, fy * (r2 + 2.0 * y * y)))
@@ -375,7 +417,7 @@ class Lens:
         xr, yr = self._normalise(q)
         # first-order start: divide by the radial factor at the raw radius
         r2 = xr * xr + yr * yr
-        s = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
+        s = self._radial(r2)
         s = np.where(s > 0.2, s, 1.0)
         x, y = xr / s, yr / s
         tol_x, tol_y = tol_px / fx, tol_px / fy

@@ -37,19 +37,41 @@ from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["Structure", "MisfitReport", "NoiseModel", "check_misfit", "point_sigma",
            "expected_noise", "corner_frame_sigma_px", "GROUPS", "DETECTOR_FLOOR_PX",
-           "ASSUMED_REPEATABILITY_MM"]
+           "ASSUMED_REPEATABILITY_MM", "suggestion"]
 
 FloatArray = NDArray[np.float64]
 
+_LENS = ("lens_similarity", "lens", "lens_similarity_k3", "lens_k3")
+_LENS_K3 = ("lens_similarity_k3", "lens_k3")
+_LENS_TILT = ("lens", "lens_k3")
 #: Structure groups: name -> (what it suggests, the model that contains it, models that
-#: already contain it (its test is skipped for them)).
+#: already contain it (its test is skipped for them)). For a lens fit the suggestion is
+#: the lens model that adds it (:func:`suggestion`).
 GROUPS: dict[str, tuple[str, str, tuple[str, ...]]] = {
-    "radial": ("residuals grow with radius: lens distortion", "lens", ("lens",)),
+    "radial": ("residuals grow with radius: lens distortion", "lens", _LENS),
+    "radial_k3": ("residuals grow with the sixth power of the radius: a lens beyond k1, k2 "
+                  "(k3)", "lens_k3", _LENS_K3),
     "projective": ("residuals grow linearly across the image: a tilted camera",
-                   "projective", ("projective", "lens")),
+                   "projective", ("projective", *_LENS_TILT)),
     "affine": ("residuals are linear in position: unequal pixel scales or shear",
-               "affine", ("anisotropic", "affine", "projective", "lens")),
+               "affine", ("anisotropic", "affine", "projective", *_LENS_TILT)),
 }
+
+
+def suggestion(better: str, fitted: str) -> str:
+    """The model to suggest for a structure whose model is ``better`` in a fit of model
+    ``fitted``: ``better`` itself, or for a lens fit the lens model that adds it (a plane
+    model would lose the lens): tilt or shear -> the projective-base lens of the same
+    order, ``k3`` -> the ``k3`` order on the same base."""
+    if fitted not in _LENS or better not in ("projective", "affine", "lens_k3"):
+        return better
+    from calib.fit import get_model
+    from calib.fit.models.lens import with_order
+
+    model = get_model(fitted)
+    if better == "lens_k3":
+        return with_order(model, "k3").name  # type: ignore[arg-type]
+    return with_order(get_model("lens"), model.order).name  # type: ignore[arg-type,attr-defined]
 
 #: Significance of the χ² (size) and F (shape) tests, and the smallest share of the
 #: residual sum of squares left by the reference fields (translation, rotation, scale
@@ -401,6 +423,8 @@ def _fields(uv: FloatArray, centre: FloatArray, half: float, group: str) -> Floa
     if group == "radial":
         cols = [(x * r2, y * r2), (x * r2 * r2, y * r2 * r2),
                 (2 * x * y, r2 + 2 * y * y), (r2 + 2 * x * x, 2 * x * y)]
+    elif group == "radial_k3":
+        cols = [(x * r2**3, y * r2**3)]
     elif group == "projective":
         cols = [(x * x, x * y), (x * y, y * y)]
     elif group == "affine":
@@ -478,10 +502,12 @@ def check_misfit(
         base = _fields(uv, centre, half, "base")
         aff = np.column_stack([base, _fields(uv, centre, half, "affine")])
         total = float(rv @ rv)
-        for group, (suggestion, better, contained) in GROUPS.items():
+        radial = np.column_stack([aff, _fields(uv, centre, half, "radial")])
+        for group, (words, better, contained) in GROUPS.items():
             if model in contained:
                 continue
-            ref = base if group == "affine" else aff
+            # the fields of the models below it: the k3 term on top of k1, k2, p1, p2
+            ref = base if group == "affine" else radial if group == "radial_k3" else aff
             g = _fields(uv, centre, half, group)
             full = np.column_stack([ref, g])
             m = g.shape[1]
@@ -499,7 +525,7 @@ def check_misfit(
             if p < P_LIMIT and (rss0 - rss1) >= MIN_EXPLAINED * rss0:
                 lam = math.sqrt(abs(np.linalg.det(a)))
                 structures.append(Structure(
-                    group, suggestion, better, float(f_stat), p, float(explained),
+                    group, words, suggestion(better, model), float(f_stat), p, float(explained),
                     float(math.sqrt(max(rss0 - rss1, 0.0) / n)) * lam,
                 ))
     structures.sort(key=lambda s: (s.p_value, -s.explained))

@@ -18,6 +18,7 @@ from calib.errors import CalibError, InsufficientDataError, reword
 from calib.iterate import LENS_MODELS, Remeasure, iterate_lens
 from calib.observe import Observation
 from calib.recording import finite_json, now_iso
+from calib.sigmamap import sigma_map
 from calib.transform import Transform2D
 
 __all__ = [
@@ -153,16 +154,6 @@ def _is_rotated(o: Observation) -> bool:
     return o.theta is not None and abs(o.theta) > THETA_ZERO_TOL_DEG
 
 
-def _grid_sigma(result: Any, size: tuple[int, int] | None, n: int = 9) -> dict[str, Any] | None:
-    if size is None:
-        return None
-    u = np.linspace(0.0, size[0] - 1.0, n)
-    v = np.linspace(0.0, size[1] - 1.0, n)
-    uu, vv = np.meshgrid(u, v)
-    s = result.predict_sigma(np.column_stack([uu.ravel(), vv.ravel()])).reshape(n, n)
-    return {"u": u.tolist(), "v": v.tolist(), "sigma_mm": s.tolist()}
-
-
 def _map(result: Any, p: FloatArray) -> FloatArray:
     """The fitted map at one pixel (2,) (any model, the lens model included)."""
     return np.asarray(result.predict(np.asarray(p, dtype=float).reshape(1, 2)))[0]
@@ -217,7 +208,10 @@ def solve(
         In every round of the re-measurement, refine the lens fit jointly with the
         re-measured corners of the marks (:func:`calib.fit.shape.refine_with_shape`, one
         mark template: the fit's points are all at θ = 0; the next round re-measures
-        through that lens); the lens block records it (``shape``). False: centres only.
+        through that lens); with model ``auto`` in the lens order (k2, k3) the joint
+        fit's BIC picks, the other order its rival beyond the marks' reach
+        (:mod:`calib.fit.extrapolate`); the lens block records it (``shape``, its
+        ``orders``). False: centres only.
         (The first fit, of the straight-edge corners, never has it: they are biased.)
 
     Raises
@@ -269,15 +263,17 @@ def solve(
     return Solution(data, result, comparison, circle, warnings, failed, obs, iteration)
 
 
-def _with_shape(result: Any, used: Sequence[Observation], warnings: list[str]) -> Any:
-    """``result`` refined with the corners of its points' marks (the shape term)."""
+def _with_shape(result: Any, used: Sequence[Observation], warnings: list[str],
+                orders: tuple[str, ...] | None = None) -> Any:
+    """``result`` refined with the corners of its points' marks (the shape term); with
+    ``orders``, in the lens order the joint fit's BIC picks among them."""
     from calib.fit import refine_with_shape
 
     corners = np.full((len(used), 4, 2), np.nan)
     for k, o in enumerate(used):
         if o.corners is not None:
             corners[k] = o.corners
-    new = refine_with_shape(result, corners)
+    new = refine_with_shape(result, corners, orders=orders)
     warnings += [w for w in new.warnings if w not in result.warnings]
     return new
 
@@ -315,7 +311,12 @@ def _fit_round(obs: list[Observation], settings: SolveSettings,
             raise
         raise type(exc)(worded) from None
     if shape and model in LENS_MODELS:
-        result = _with_shape(result, [obs[i] for i in used], warnings)
+        from calib.fit.models.lens import AUTO_ORDERS
+
+        # auto: the corners choose the lens order (the centres rarely see a k3)
+        orders = AUTO_ORDERS if settings.model == "auto" else None
+        result = _with_shape(result, [obs[i] for i in used], warnings, orders)
+        model = result.model
     return _Round(used, pix, tgt, model, result, comparison, tgroup, warnings)
 
 
@@ -344,16 +345,18 @@ def _usable_points(obs: Sequence[Observation], model_req: str) -> list[int]:
 
 def _model_spec(name: str, image_size: tuple[int, int] | None) -> Any:
     """The model to fit for a configured name (a lens model configured for the image)."""
-    from calib.fit.models.lens import lens_model
+    from calib.fit import get_model
+    from calib.fit.models.lens import LensModel, lens_model
 
-    if name not in ("lens", "lens_similarity"):
+    spec = get_model(name)
+    if not isinstance(spec, LensModel):
         return name
     if image_size is None:
         raise InsufficientDataError(
             f"model {name!r} needs the image size (it fixes the nominal focal length and "
             "the principal point), and none is known for these observations"
         )
-    return lens_model(image_size, base="projective" if name == "lens" else "similarity")
+    return lens_model(image_size, base=spec.base, order=spec.order)
 
 
 #: The fitting library's words for an option, and the configuration key that sets it.
@@ -440,7 +443,7 @@ def _misfit(obs: Sequence[Observation], used: list[int], result: Any, settings: 
     if report.ok:
         return out
     better = report.suggested_model
-    names = ("lens_similarity", "lens") if better == "lens" else (better,)
+    names = _lens_variants(better) if better in LENS_MODELS else (better,)
     skipped = [] if comparison is None else [m for m in names if m in comparison.skipped]
     if better is not None and skipped and len(skipped) == len(names):
         out["message"] += f" (model {skipped[0]} could not be fitted here: " \
@@ -457,6 +460,16 @@ def _misfit(obs: Sequence[Observation], used: list[int], result: Any, settings: 
     return out
 
 
+def _lens_variants(name: str) -> tuple[str, str]:
+    """The lens model of that order on both bases: (similarity, projective)."""
+    from calib.fit import get_model
+    from calib.fit.models.lens import with_order
+
+    order = get_model(name).order  # type: ignore[attr-defined]
+    return tuple(with_order(get_model(n), order).name  # type: ignore[return-value,arg-type]
+                 for n in ("lens_similarity", "lens"))
+
+
 def _not_outliers(result: Any, better: str, settings: SolveSettings,
                   image_size: tuple[int, int] | None, pix: FloatArray, tgt: FloatArray,
                   frame: str, used: list[int], obs: Sequence[Observation]) -> dict[str, Any]:
@@ -464,8 +477,9 @@ def _not_outliers(result: Any, better: str, settings: SolveSettings,
     from calib.fit import fit
 
     try:
-        spec = _model_spec("lens_similarity" if better == "lens" and result.model in (
-            "rigid", "rigid_scale", "similarity") else better, image_size)
+        simple = result.model in ("rigid", "rigid_scale", "similarity")
+        spec = _model_spec(_lens_variants(better)[0] if better in LENS_MODELS and simple
+                           else better, image_size)
         alt = fit(pix, tgt, spec, mirror=settings.mirror, ransac=settings.ransac_mm,
                   source="pixel", target=frame, unit="mm")
     except CalibError:
@@ -613,7 +627,7 @@ def _calibration_data(
     image_size: tuple[int, int] | None, warnings: list[str], failed: list[str],
 ) -> dict[str, Any]:
     """The calibration.json content (``truth`` still None)."""
-    from calib.fit.models.lens import COEFFS, lens_parts
+    from calib.fit.models.lens import lens_parts
 
     loo = np.asarray(result.loo_errors, dtype=float)
     in_loo = loo[np.isfinite(loo)]
@@ -627,10 +641,11 @@ def _calibration_data(
         transforms = {f"{frame}_T_undistorted":
                       Transform2D(plane, target=frame, source="undistorted").to_dict()}
         fd["matrix"] = np.asarray(plane, dtype=float).tolist()  # of undistorted pixels
+        coeffs = result._model.coeffs
         lens_block = {
-            **lens.to_dict(), "fitted": list(COEFFS),
-            "sigma": {k: _num(result.sigma.get(k, math.nan)) for k in COEFFS},
-            "base": "similarity" if result.model == "lens_similarity" else "projective",
+            **lens.to_dict(), "fitted": list(coeffs),
+            "sigma": {k: _num(result.sigma.get(k, math.nan)) for k in coeffs},
+            "base": result._model.base,
             "displacement_px": None if image_size is None else lens.displacement_px(image_size),
         }
         shape = getattr(result, "shape", None) or {}
@@ -666,7 +681,7 @@ def _calibration_data(
         },
         "rotation_centre": rc,
         "scale_check": scale_check,
-        "sigma_map": _grid_sigma(result, image_size),
+        "sigma_map": sigma_map(result, image_size),
         "skipped": list(skipped),
         "truth": None,
         "warnings": warnings,
@@ -690,15 +705,18 @@ def compare_to_truth(result: Any, truth: Transform2D,
         ``params`` (true values), ``param_error`` (fit - truth), ``param_error_sigma``
         (in units of the fit's own 1σ), and at the field corners (when the image
         size is known) ``corners_px``, ``corner_error_um`` and ``corner_sigma_um``
-        (the fit's predicted 1σ there), and ``map_error_um`` (``rms``, ``max`` over a
-        17×13 grid of the whole image).
+        (the fit's predicted 1σ there), ``corner_data_sigma_um`` (its covariance part)
+        and ``corner_extrapolated`` (beyond the marks' reach), and ``map_error_um``
+        (``rms``, ``max`` over a 17×13 grid of the whole image).
     """
     tp = truth.params()
     out: dict[str, Any] = {"params": {k: v for k, v in tp.items() if k != "mirrored"},
                            "mirrored": bool(tp["mirrored"]), "param_error": {},
                            "param_error_sigma": {}}
     keys = ["x", "y", "theta_deg", "scale"]
-    if result.model in ("anisotropic", "affine", "projective", "lens"):
+    from calib.fit import get_model
+
+    if result.model in ("anisotropic", "affine") or get_model(result.model).plane_projective:
         keys += ["scale_x", "scale_y"]
     for k in keys:
         err = float(result.params[k]) - float(tp[k])
@@ -719,8 +737,12 @@ def compare_to_truth(result: Any, truth: Transform2D,
         e = np.linalg.norm(result.predict(g) - true_map(g), axis=1)
         out["map_error_um"] = {"rms": float(np.sqrt(np.mean(e * e))) * 1000,
                                "max": float(e.max()) * 1000}
+        data, model, ext = result.predict_sigma_parts(c)
         out["corners_px"] = c.tolist()
         out["corner_error_um"] = (err * 1000).tolist()
-        out["corner_sigma_um"] = (result.predict_sigma(c) * 1000).tolist()
+        out["corner_sigma_um"] = (np.sqrt(data**2 + np.where(ext, model**2, 0.0)) * 1000
+                                  ).tolist()
+        out["corner_data_sigma_um"] = (data * 1000).tolist()
+        out["corner_extrapolated"] = [bool(x) for x in ext]
     return out
 

@@ -92,7 +92,10 @@ def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: 
         if "corner_error_um" in tr:
             errs = ", ".join(f"{e:.2f}" for e in tr["corner_error_um"])
             sig = ", ".join(f"{s:.2f}" for s in tr["corner_sigma_um"])
-            console.print(f"  error at the field corners: {errs} µm (predicted 1σ {sig} µm)")
+            ext = " extrapolated: beyond the marks" if all(tr.get("corner_extrapolated") or
+                                                            [False]) else ""
+            console.print(f"  error at the field corners: {errs} µm (predicted 1σ {sig} µm"
+                          f"{';' + ext if ext else ''})")
         z = ", ".join(f"{k} {v:+.2f}σ" for k, v in tr["param_error_sigma"].items()
                       if v is not None)
         console.print(f"  parameter errors: {z}")

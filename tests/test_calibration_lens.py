@@ -135,7 +135,12 @@ def test_invalid_lens_blocks_are_named():
         Calibration(d)
 
 
-def test_opencv_yaml_export_reproduces_pixel_to_stage_to_1e_6_mm(tmp_path):
+RATIONAL = Lens.nominal(SIZE, k1=-0.2, k2=0.01, k3=-0.003, k4=0.1, k5=-0.02, k6=0.004,
+                        p1=3e-4, p2=-2e-4, cx=648.0, cy=505.0)
+
+
+@pytest.mark.parametrize("lens", [LENS, RATIONAL], ids=["plumb-bob", "rational"])
+def test_opencv_yaml_export_reproduces_pixel_to_stage_to_1e_6_mm(tmp_path, lens):
     import tomllib
 
     import cv2
@@ -143,14 +148,15 @@ def test_opencv_yaml_export_reproduces_pixel_to_stage_to_1e_6_mm(tmp_path):
     from calib.export import export_file, export_text
 
     p = tmp_path / "calibration.json"
-    p.write_text(json.dumps(lens_data()))
+    p.write_text(json.dumps(lens_data(lens)))
+    assert load(p).lens == lens  # k4, k5, k6 read back (absent: 0)
     out = export_file(p, "yaml-opencv", tmp_path / "cal.yml")
     fs = cv2.FileStorage(str(out), cv2.FILE_STORAGE_READ)
     k = fs.getNode("camera_matrix").mat()
     d = fs.getNode("distortion_coefficients").mat()
     plane = fs.getNode("stage_T_undistorted").mat()
     fs.release()
-    assert d.shape == (1, 5)
+    assert d.shape == ((1, 8) if lens.is_rational else (1, 5))
     uv = whole_image()
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
     ideal = cv2.undistortPoints(uv.reshape(-1, 1, 2), k, d, None, None, k, crit)
@@ -160,8 +166,8 @@ def test_opencv_yaml_export_reproduces_pixel_to_stage_to_1e_6_mm(tmp_path):
     from calib.detect import Undistorter
 
     u = Undistorter.from_file(out)
-    np.testing.assert_allclose(u.camera_matrix, LENS.camera_matrix)
-    np.testing.assert_allclose(u.dist_coeffs, LENS.dist_coeffs)
+    np.testing.assert_allclose(u.camera_matrix, lens.camera_matrix)
+    np.testing.assert_allclose(u.dist_coeffs, lens.dist_coeffs)
     t = tomllib.loads(export_text(p, "toml"))
-    np.testing.assert_allclose(t["lens"]["distortion_coefficients"], LENS.dist_coeffs)
+    np.testing.assert_allclose(t["lens"]["distortion_coefficients"], lens.dist_coeffs)
     assert t["transform"]["name"] == "stage_T_undistorted"

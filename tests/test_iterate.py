@@ -116,11 +116,16 @@ def test_the_iterated_session_is_right_at_the_field_corners_within_its_own_sigma
     assert data["truth"]["map_error_um"]["max"] < 1.5
     z = data["truth"]["param_error_sigma"]
     assert all(abs(z[k]) < 3.0 for k in ("x", "y", "theta_deg", "scale")), z
-    # once, on the straight-edge centres, the same frames are ~5σ off at the corners
+    # once, on the straight-edge centres, the same frames are ~5σ of the covariance off at
+    # the corners (their bias); the σ there, with the model term of the extrapolated
+    # corners, says that it does not know them
     once = _solve_once(cfg_path, res.folder)
     assert once.iteration is None and "remeasure" not in once.data["lens"]
     assert "shape" not in once.data["lens"] and once.result.shape is None
-    assert _corner_ratio(once.data) > 3.0
+    tr = once.data["truth"]
+    assert max(e / s for e, s in zip(tr["corner_error_um"], tr["corner_data_sigma_um"],
+                                     strict=True)) > 3.0
+    assert all(tr["corner_extrapolated"]) and _corner_ratio(once.data) < 1.0
     assert once.data["truth"]["map_error_um"]["rms"] > 5 * data["truth"]["map_error_um"]["rms"]
 
 

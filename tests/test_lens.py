@@ -42,6 +42,8 @@ LENSES = [
     Lens.nominal(SIZE, k1=0.1, k2=-0.03, p1=-5e-4, p2=6e-4),              # pincushion
     Lens.nominal(SIZE, k1=-0.1, k2=0.0, k3=0.01, cx=655.0, cy=498.0),      # barrel, off-centre
     Lens(fx=1300.0, fy=1290.0, cx=630.0, cy=520.0, k1=0.05, p1=1e-3),      # non-square pixels
+    Lens.nominal(SIZE, k1=-0.2, k2=0.01, k3=-0.003, k4=0.1, k5=-0.02, k6=0.004,  # rational
+                 p1=3e-4, p2=-2e-4, cx=648.0, cy=505.0),
 ]
 
 
@@ -73,6 +75,9 @@ def lenses(draw):
         k1=draw(st.floats(-0.12, 0.12)), k2=draw(st.floats(-0.03, 0.03)),
         p1=draw(st.floats(-1e-3, 1e-3)), p2=draw(st.floats(-1e-3, 1e-3)),
         k3=draw(st.floats(-0.005, 0.005)),
+        # OpenCV's rational model (half the lenses): the denominator's k4, k5, k6
+        **(dict(k4=draw(st.floats(-0.1, 0.1)), k5=draw(st.floats(-0.02, 0.02)),
+                k6=draw(st.floats(-0.003, 0.003))) if draw(st.booleans()) else {}),
     )
 
 
@@ -141,12 +146,22 @@ def test_opencv_round_trip_of_the_parameters():
     assert Lens.from_opencv(k, d[:4]).k3 == 0.0
     assert Lens.from_opencv(k, np.r_[d, np.zeros(3)]) == ISSUE_LENS
     assert Lens.from_dict(ISSUE_LENS.to_dict()) == ISSUE_LENS
+    assert "k4" not in ISSUE_LENS.to_dict()  # a plumb-bob lens is written as before
+
+
+def test_a_rational_lens_round_trips_through_opencv_and_its_dict():
+    rational = LENSES[-1]
+    k, d = rational.to_opencv()
+    assert d.shape == (8,) and d[5:].tolist() == [0.1, -0.02, 0.004] and rational.is_rational
+    assert Lens.from_opencv(k, d) == rational
+    assert Lens.from_opencv(k, np.r_[d, np.zeros(4)]) == rational  # 12 with zero prism terms
+    assert Lens.from_dict(rational.to_dict()) == rational and "k6" in rational.to_dict()
 
 
 def test_unsupported_opencv_models_are_refused_by_name():
     k, d = ISSUE_LENS.to_opencv()
-    with pytest.raises(InvalidInputError, match="rational"):
-        Lens.from_opencv(k, np.r_[d, 0.1, 0.0, 0.0])
+    with pytest.raises(InvalidInputError, match="thin-prism"):
+        Lens.from_opencv(k, np.r_[d, 0.1, 0.0, 0.0, 1e-3, 0.0, 0.0, 0.0])
     skew = k.copy()
     skew[0, 1] = 0.5
     with pytest.raises(InvalidInputError, match="skew"):
@@ -157,8 +172,8 @@ def test_unsupported_opencv_models_are_refused_by_name():
         Lens(fx=0.0, fy=1.0, cx=0.0, cy=0.0)
     with pytest.raises(InvalidInputError, match="k1"):
         Lens(fx=1.0, fy=1.0, cx=0.0, cy=0.0, k1=float("nan"))
-    with pytest.raises(InvalidInputError, match="k4"):
-        Lens.nominal(SIZE, k4=0.1)
+    with pytest.raises(InvalidInputError, match="s1"):
+        Lens.nominal(SIZE, s1=0.1)
 
 
 def test_a_folding_lens_raises_a_typed_error_instead_of_garbage():

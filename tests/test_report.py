@@ -161,7 +161,9 @@ def test_sigma_map_refit_reproduces_the_stored_covariance(session):
     sm = cal.data["sigma_map"]
     uu, vv = np.meshgrid(sm["u"], sm["v"])
     got = res.predict_sigma(np.column_stack([uu.ravel(), vv.ravel()])).reshape(uu.shape)
-    np.testing.assert_allclose(got, np.array(sm["sigma_mm"]), rtol=1e-6)
+    # the covariance part (the model term beyond the reach needs the compared models)
+    np.testing.assert_allclose(got, np.array(sm.get("data_sigma_mm", sm["sigma_mm"])),
+                               rtol=1e-6)
     u, v, s, how = sigma_grid(cal)
     assert how == "refit" and s.shape == (len(v), len(u))
     # smallest near the measured points' centroid, largest in a corner

@@ -8,7 +8,7 @@ import math
 from typing import Any
 
 _MODELS = ("rigid", "rigid_scale", "similarity", "anisotropic", "affine", "projective",
-           "lens_similarity", "lens", "auto")
+           "lens_similarity", "lens", "lens_similarity_k3", "lens_k3", "auto")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -157,17 +157,19 @@ def _run(args: argparse.Namespace) -> int:
     if pp is not None and size is None:
         raise InvalidInputError("--principal-point needs --image-size W H as well")
     lens_spec = None
-    if model in ("lens", "lens_similarity"):
+    if model.startswith("lens"):
         if size is None:
             raise InvalidInputError(
                 f"--model {model} needs --image-size W H (the camera's image size: it fixes "
                 "the nominal focal length and the principal point; --principal-point CX CY "
                 "overrides the centre)"
             )
+        from calib.fit import get_model
         from calib.fit.models.lens import lens_model
 
+        named = get_model(model)
         lens_spec = lens_model(size, principal_point=pp,  # type: ignore[arg-type]
-                               base="projective" if model == "lens" else "similarity")
+                               base=named.base, order=named.order)  # type: ignore[attr-defined]
 
     comparison = None
     comparison_error = None

@@ -67,8 +67,10 @@ Package layout
 ``msac``      sampler, MSAC scorer, adaptive termination, the RANSAC warnings
 ``loo``       leave-one-out errors
 ``result``    :class:`FitResult` and its assembly (covariance, delta method)
-``compare``   :func:`compare_models`
-``shape``     :func:`refine_with_shape` (a lens fit refined with the marks' corners)
+``compare``   :func:`compare_models` (each result's rivals: the models that fit as well)
+``shape``     :func:`refine_with_shape` (a lens fit refined with the marks' corners; the
+              lens order chosen by the joint fit)
+``extrapolate``  σ beyond the marks' reach: the reach, the rivals' model term
 ``csvio``     :func:`read_pairs_csv`
 
 Writing a model (the protocol)

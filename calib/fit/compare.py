@@ -13,6 +13,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from calib.errors import DegenerateGeometryError, InsufficientDataError
 from calib.fit.api import fit
+from calib.fit.extrapolate import rivals_from_bic
 from calib.fit.model import Model
 from calib.fit.msac import SECOND_SET, warn_beyond_threshold
 from calib.fit.registry import complexity, get_model, model_names
@@ -116,7 +117,10 @@ def compare_models(
     exactly: zero residuals are no evidence). The recommendation is
     the simplest model whose BIC is within 2 of the lowest: a richer model must
     beat it by at least "positive" evidence (ΔBIC ≥ 2 on Kass & Raftery's scale),
-    and the reason quotes the ΔBIC. With ``ransac=`` one inlier set serves every model:
+    and the reason quotes the ΔBIC. Each result's ``rivals`` are the others whose BIC
+    is at most :data:`calib.fit.extrapolate.RIVAL_EVIDENCE` above its own (its
+    ``predict_sigma`` beyond the marks includes how they disagree). With ``ransac=``
+    one inlier set serves every model:
     the largest consensus any model of the list finds (the simplest model's on a
     tie), and every model is fitted to it.
 
@@ -232,6 +236,9 @@ def compare_models(
         reason += (f"; {' and '.join(exact)} left out: {kept.size} pairs determine "
                    f"{'its' if len(exact) == 1 else 'their'} parameters exactly, with no "
                    "degree of freedom to spare")
+    bic = {r["model"]: r[key] for r in pool}
+    for name, res in results.items():  # the models that fit about as well (extrapolate)
+        res.rivals = rivals_from_bic(results, bic, name)
     for r in rows:
         del r["_bic_raw"], r["_spare"]
     return ModelComparison(results, rows, rec, reason, skipped, delta_bic=delta, versus=versus)

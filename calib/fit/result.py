@@ -85,6 +85,12 @@ class FitResult:
         What :func:`calib.fit.shape.refine_with_shape` did (the mark's corners fitted
         jointly with a lens model: points and corner points used, σ of the stage
         and of the corners, the mark's matrix, rounds); None for a plain fit.
+    rivals : tuple of (FitResult, float)
+        Other models fitted to the same pairs that fit them about as well (BIC at most
+        :data:`calib.fit.extrapolate.RIVAL_EVIDENCE` above this one's), with their ΔBIC:
+        set by :func:`calib.fit.compare_models` and by ``refine_with_shape(orders=)``;
+        empty for a plain fit. Beyond the marks' reach :meth:`predict_sigma` includes
+        how much they disagree (:mod:`calib.fit.extrapolate`).
     """
 
     transform: Transform2D | None
@@ -109,6 +115,7 @@ class FitResult:
     source: str = "pixel"
     target: str = "stage"
     shape: dict[str, Any] | None = None
+    rivals: tuple[tuple[Any, float], ...] = field(default=(), repr=False)
     _p: FloatArray = field(default_factory=lambda: np.zeros(0), repr=False)
     _model: Model | None = field(default=None, repr=False)
     _src: FloatArray = field(default_factory=lambda: np.zeros((0, 2)), repr=False)
@@ -144,7 +151,9 @@ class FitResult:
 
         The radial value ``sqrt(σx² + σy²)`` of the mapped point, in target units,
         from the parameter covariance (it is smallest near the centroid of the
-        pairs and grows outwards: the error map over a field of view).
+        pairs and grows outwards: the error map over a field of view); at points
+        beyond the marks' reach (:meth:`extrapolated`) also the model's uncertainty
+        there, from the :attr:`rivals` (:func:`calib.fit.extrapolate.model_variance`).
 
         Parameters
         ----------
@@ -154,8 +163,44 @@ class FitResult:
         -------
         ndarray, shape (M,)
         """
-        c = self.predict_cov(source_pts)
-        return np.sqrt(c[:, 0, 0] + c[:, 1, 1])
+        data, model, out = self.predict_sigma_parts(source_pts)
+        return np.sqrt(data**2 + np.where(out, model**2, 0.0))
+
+    def predict_sigma_parts(self, source_pts: ArrayLike
+                            ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_]]:
+        """The parts of :meth:`predict_sigma` at source points, each shape (M,).
+
+        Returns
+        -------
+        data : ndarray
+            The covariance's 1σ (radial).
+        model : ndarray
+            The model term's 1σ, wherever the point is (it counts only beyond the reach);
+            0 without rivals.
+        extrapolated : ndarray of bool
+            The point is outside the marks' reach.
+        """
+        from calib.fit.extrapolate import model_variance
+
+        pts, _ = as_xy(source_pts, "source points")
+        c = self.predict_cov(pts)
+        data = np.sqrt(c[:, 0, 0] + c[:, 1, 1])
+        return data, np.sqrt(model_variance(self, pts)), self.extrapolated(pts)
+
+    @cached_property
+    def reach(self) -> FloatArray | None:
+        """The marks' reach: the convex hull of the inliers' source points (vertices in
+        order, (M, 2)); None when they span no area."""
+        from calib.fit.extrapolate import hull_of
+
+        return hull_of(self._src[np.asarray(self.inliers, dtype=bool)])
+
+    def extrapolated(self, source_pts: ArrayLike) -> NDArray[np.bool_]:
+        """True for source points outside the marks' reach (:attr:`reach`), shape (M,)."""
+        from calib.fit.extrapolate import outside_hull
+
+        pts, _ = as_xy(source_pts, "source points")
+        return outside_hull(self.reach, pts)
 
     # ------------------------------------------------------------------ leave-one-out
     @cached_property

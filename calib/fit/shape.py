@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -129,15 +130,13 @@ class _Problem:
 
     def __init__(self, model: Any, src: FloatArray, dst: FloatArray, sw: FloatArray,
                  q: FloatArray, g: NDArray[np.intp], n_groups: int, free_pp: bool) -> None:
-        from calib.fit.models.lens import COEFFS
-
         self.model, self.dst, self.sw = model, dst, sw
         self.g, self.ng, self.free_pp = g, n_groups, free_pp
         self.k = model.k
         self.n, self.nc = src.shape[0], q.shape[0]
         self.nx = self.k + 4 * n_groups + (2 if free_pp else 0)
         self.pts = np.concatenate([src, q.reshape(-1, 2)])
-        self.params = COEFFS + (("cx", "cy") if free_pp else ())
+        self.params = model.coeffs + (("cx", "cy") if free_pp else ())
         nominal = model.nominal
         self.f, self.pp0 = nominal.fx, (nominal.cx, nominal.cy)
         self.use = np.ones(self.nc, dtype=bool)  # corners not dropped as outliers
@@ -159,11 +158,9 @@ class _Problem:
         return x[:k], x[k:km].reshape(self.ng, 2, 2), pp
 
     def lens(self, x: FloatArray) -> Lens:
-        from calib.fit.models.lens import COEFFS
-
         p, _, (cx, cy) = self.split(x)
         return Lens(fx=self.f, fy=self.f, cx=cx, cy=cy,
-                    **dict(zip(COEFFS, map(float, p[self.model.kb:]), strict=True)))
+                    **dict(zip(self.model.coeffs, map(float, p[self.model.kb:]), strict=True)))
 
     def ideal(self, x: FloatArray) -> FloatArray:
         key = x.tobytes()
@@ -318,7 +315,8 @@ def _pp_covariance(prob: _Problem, x: FloatArray, inv: FloatArray) -> FloatArray
 
 
 def refine_with_shape(result: FitResult, corners: ArrayLike, *,
-                      groups: ArrayLike | None = None) -> FitResult:
+                      groups: ArrayLike | None = None,
+                      orders: Sequence[str] | None = None) -> FitResult:
     """Refine a lens fit jointly with the mark's four corners in every frame.
 
     Parameters
@@ -382,15 +380,84 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
     if not isinstance(model, LensModel):
         return result
     q_all, has, g_all = _check_inputs(result, corners, groups)
+    if orders is None:
+        return _refine(result, q_all, has, g_all)[0]
+    return _refine_orders(result, q_all, has, g_all, tuple(orders))
+
+
+def _refine_orders(result: FitResult, q_all: FloatArray, has: NDArray[np.bool_],
+                   g_all: NDArray[np.intp], orders: tuple[str, ...]) -> FitResult:
+    """The shape term in every lens order of ``orders``; the one the joint BIC picks."""
+    from calib.fit.compare import POSITIVE_EVIDENCE
+    from calib.fit.extrapolate import RIVAL_EVIDENCE
+    from calib.fit.models.lens import ORDERS, in_order
+
+    bad = [o for o in orders if o not in ORDERS]
+    if bad:
+        raise InvalidInputError(f"unknown lens order(s) {bad}; expected some of {list(ORDERS)}")
+    model = result._model
+    todo = [o for o in ORDERS if o in orders]  # simplest first
+    fits: dict[str, tuple[FitResult, _Problem, FloatArray]] = {}
+    bic: dict[str, float] = {}
+    chosen = None
+    for i, o in enumerate(todo):
+        new, prob, x = _refine(result if o == model.order else in_order(result, o),
+                               q_all, has, g_all)
+        if prob is None or x is None:
+            continue
+        fits[o] = (new, prob, x)
+        union = np.logical_or.reduce([pr.use for _, pr, _ in fits.values()])
+        bic = {k: _joint_bic(pr, xx, union) for k, (_, pr, xx) in fits.items()}
+        low = min(bic.values())
+        chosen = next(k for k in fits if bic[k] - low < POSITIVE_EVIDENCE)
+        # the order above the chosen one is fitted too (its rival beyond the marks);
+        # a richer order is fitted only when the last one was chosen over the others
+        if i >= 1 and chosen != o:
+            break
+    if chosen is None:
+        return _refine(result, q_all, has, g_all)[0]
+    best = fits[chosen][0]
+    if len(fits) < 2:
+        return best
+    best.shape["orders"] = [
+        {"model": f.model, "order": o, "k": int(prob.nx), "bic": bic[o],
+         "delta_bic": bic[o] - bic[chosen]} for o, (f, prob, _) in fits.items()]
+    best.shape["order"] = chosen
+    best.rivals = tuple((f, bic[o] - bic[chosen]) for o, (f, _, _) in fits.items()
+                        if o != chosen and bic[o] - bic[chosen] <= RIVAL_EVIDENCE)
+    return best
+
+
+def _joint_bic(prob: _Problem, x: FloatArray, use: NDArray[np.bool_]) -> float:
+    """BIC of a joint fit on the corners of ``use``: the centre and the centred corner
+    residuals, each Gaussian with its own unknown variance (6 independent components a
+    point's corners: 8 less the mean)."""
+    saved, prob.use = prob.use, use
+    try:
+        rc, rk = prob.parts(x)
+    finally:
+        prob.use = saved
+    n_c, n_k = rc.size, 6 * int(use.sum())
+    sse_c = max(float(np.sum(rc * rc)), 1e-300)
+    sse_k = max(float(np.sum(rk * rk)), 1e-300)
+    ll = n_c * math.log(sse_c / n_c) + (n_k * math.log(sse_k / n_k) if n_k else 0.0)
+    return ll + prob.nx * math.log(n_c + n_k)
+
+
+def _refine(result: FitResult, q_all: FloatArray, has: NDArray[np.bool_],
+            g_all: NDArray[np.intp]) -> tuple[FitResult, _Problem | None, FloatArray | None]:
+    """The shape term in the result's own model: (new result, its problem, its solution);
+    (the result unchanged with a warning, None, None) when it cannot be applied."""
+    model = result._model
     if result.loss != "linear":
         return _unchanged(result, f"it supports the linear loss only (the fit used "
-                                  f"{result.loss!r})")
+                                  f"{result.loss!r})"), None, None
     inl = np.asarray(result.inliers, dtype=bool)
     idx = np.flatnonzero(inl)
     cidx = np.flatnonzero(inl & has)
     if cidx.size < MIN_CORNER_POINTS:
         return _unchanged(result, f"{cidx.size} inlier point(s) have corners, it needs at "
-                                  f"least {MIN_CORNER_POINTS}")
+                                  f"least {MIN_CORNER_POINTS}"), None, None
     labels, g = np.unique(g_all[cidx], return_inverse=True)
     src, dst = result._src[idx], result._dst[idx]
     w = result._w
@@ -436,13 +503,13 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
         try:
             prob, x, s_stage, s_corner, inv, rounds, nfev = attempt(False)
         except (CalibError, ValueError, np.linalg.LinAlgError) as exc:
-            return _unchanged(result, f"the joint fit failed ({exc})")
+            return _unchanged(result, f"the joint fit failed ({exc})"), None, None
         cov = inv[:model.k, :model.k]
     p, m, pp = prob.split(x)
     try:
         model.check_solution(p)
     except CalibError as exc:
-        return _unchanged(result, f"the joint solution was refused ({exc})")
+        return _unchanged(result, f"the joint solution was refused ({exc})"), None, None
 
     sol = Solution(p, model, float(np.sum(prob.parts(x)[0] ** 2)))
     new = build_result(sol, result._src, result._dst, result._w, inl, result.loss,
@@ -498,4 +565,4 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
     # p1, p2 look ~10x better known than they are (they trade against the point)
     new.sigma.update(info["coefficient_sigma"])
     new.shape = info
-    return new
+    return new, prob, x

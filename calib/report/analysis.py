@@ -87,7 +87,16 @@ def sigma_grid(cal: Calibration, nu: int = 65, nv: int | None = None
     grid = np.column_stack([uu.ravel(), vv.ravel()])
     res = refit(cal)
     if res is not None:
-        return u, v, res.predict_sigma(grid).reshape(nv, nu), "refit"
+        # the refit knows the covariance exactly; the model term beyond the marks' reach
+        # (from the models compared in the solve) only the stored map has
+        from calib.sigmamap import SigmaMap
+
+        data = res.predict_sigma_parts(grid)[0]
+        stored = SigmaMap(cal.data.get("sigma_map"), cal.points)
+        if stored.split:
+            _, model, out = stored.parts(grid)
+            data = np.sqrt(data**2 + np.where(out, model**2, 0.0))
+        return u, v, data.reshape(nv, nu), "refit"
     try:
         return u, v, cal.predict_sigma(grid).reshape(nv, nu), "stored"
     except CalibError:
@@ -107,14 +116,16 @@ def refit(cal: Calibration) -> Any:
     tgt = _mount.fit_targets(cal.mount_mode, stage, cal.fixed_mark_xy)
     model: Any = cal.model
     if cal.lens is not None:  # the lens model, configured as it was fitted
+        from calib.fit import get_model
         from calib.fit.models.lens import lens_model
 
         if cal.image_size is None:
             return None
         lens = cal.lens
+        named = get_model(cal.model)
         model = lens_model(cal.image_size, principal_point=(lens.cx, lens.cy),
-                           focal_px=lens.fx,
-                           base="similarity" if cal.model == "lens_similarity" else "projective")
+                           focal_px=lens.fx, base=named.base,  # type: ignore[attr-defined]
+                           order=named.order)  # type: ignore[attr-defined]
     scale = cal.params["scale"].value if model == "rigid_scale" else None
     mirror: Any = cal.mirrored if model in ("rigid", "rigid_scale", "similarity",
                                             "anisotropic") else "auto"

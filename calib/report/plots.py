@@ -155,6 +155,7 @@ def fig_sigma(cal: Calibration) -> tuple[str, str] | None:
         cs = ax.contour(u, v, s_um, levels=6, colors="white", linewidths=0.7)
         ax.clabel(cs, fmt=lambda x: f"{x:.3g}", fontsize=7)
     fig.colorbar(im, ax=ax, label="predicted 1σ position error [µm]", shrink=0.85)
+    _extrapolated_zone(ax, cal, u, v)
     used = [p for p in cal.points if p.get("used")]
     if used:
         a = np.array([p["pixel"] for p in used], dtype=float)
@@ -168,6 +169,32 @@ def fig_sigma(cal: Calibration) -> tuple[str, str] | None:
     ax.set_title("predicted 1σ error of the map over the field of view", loc="left",
                  fontsize=10)
     return _png(fig), how
+
+
+def _extrapolated_zone(ax: Any, cal: Calibration, u: Any, v: Any) -> None:
+    """Hatch the image beyond the marks' reach (their convex hull): extrapolated."""
+    from matplotlib.patches import PathPatch
+    from matplotlib.path import Path
+
+    from calib.sigmamap import SigmaMap
+
+    reach = SigmaMap(cal.data.get("sigma_map"), cal.points).reach
+    x0, x1, y0, y1 = u[0], u[-1], v[0], v[-1]
+    outer = [(x0, y0), (x1, y0), (x1, y1), (x0, y1), (x0, y0)]
+    inner = [] if reach is None else [tuple(p) for p in np.asarray(reach)[::-1]]
+    if inner:  # the hull as a hole, wound the other way round
+        area = sum(a[0] * b[1] - b[0] * a[1] for a, b in zip(inner, inner[1:] + inner[:1],
+                                                             strict=True))
+        if area > 0:
+            inner = inner[::-1]
+        inner.append(inner[0])
+    codes = ([Path.MOVETO] + [Path.LINETO] * 3 + [Path.CLOSEPOLY]
+             + ([Path.MOVETO] + [Path.LINETO] * (len(inner) - 2) + [Path.CLOSEPOLY]
+                if inner else []))
+    ax.add_patch(PathPatch(Path(outer + inner, codes), facecolor="none", edgecolor="white",
+                           hatch="///", lw=0.0, alpha=0.6,
+                           label="extrapolated: beyond the marks (σ with the model's "
+                                 "uncertainty)"))
 
 
 def fig_history(entries: Sequence[dict[str, Any]],

@@ -9,7 +9,7 @@ from __future__ import annotations
 from calib.fit.model import Model
 from calib.fit.models.affine import Affine
 from calib.fit.models.anisotropic import Anisotropic
-from calib.fit.models.lens import LensModel, LensSimilarity
+from calib.fit.models.lens import LENS_CLASSES, LensModel, LensSimilarity
 from calib.fit.models.projective import Projective
 from calib.fit.models.rigid import Rigid
 from calib.fit.models.rigid_scale import RigidScale
@@ -25,10 +25,7 @@ BUILTIN: tuple[Model, ...] = (
 )
 #: Models of a camera that need its image size (fit(model=lens_model(size))); registered by
 #: name like the built-ins, but not in calib.fit.MODELS (they cannot fit bare pairs).
-CAMERA: tuple[Model, ...] = (
-    LensSimilarity(),
-    LensModel(),
-)
+CAMERA: tuple[Model, ...] = tuple(cls() for cls in LENS_CLASSES)
 
 __all__ = ["BUILTIN", "Rigid", "RigidScale", "Similarity", "Anisotropic", "Affine",
            "Projective", "CAMERA", "LensModel", "LensSimilarity"]

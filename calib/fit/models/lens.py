@@ -1,11 +1,32 @@
-"""``lens`` and ``lens_similarity``: raw pixel -> undistort (OpenCV's lens) -> plane map -> target.
+"""The lens models: raw pixel -> undistort (OpenCV's lens) -> plane map -> target.
 
 The map of a real camera: the raw pixel ``q`` is undistorted with OpenCV's model
-(radial ``k1, k2`` and decentring ``p1, p2`` about a principal point, see
-:mod:`calib.lens`), and the ideal pixel goes through a plane map — a homography
-(``lens``, 8 + 4 parameters: a tilted camera) or a similarity (``lens_similarity``,
-4 + 4: a camera square to the stage) — to the stage. Fitted jointly by least
-squares from the same point pairs, with the covariance of every parameter.
+(see :mod:`calib.lens`), and the ideal pixel goes through a plane map — a homography
+(``lens``: a tilted camera) or a similarity (``lens_similarity``: a camera square to
+the stage) — to the stage. Fitted jointly by least squares from the same point pairs,
+with the covariance of every parameter. The lens has an *order* (:data:`ORDERS`), the
+distortion coefficients fitted about a principal point:
+
+=========  ===================================  ==================================
+order      coefficients                         models (projective, similarity base)
+=========  ===================================  ==================================
+``k2``     radial k1, k2, decentring p1, p2     ``lens``, ``lens_similarity``
+``k3``     + k3 (OpenCV's 5-coefficient model)  ``lens_k3``, ``lens_similarity_k3``
+=========  ===================================  ==================================
+
+OpenCV's rational model (k4, k5, k6 in the denominator, for wide-angle lenses) is not
+fitted: within :data:`MAX_DISPLACEMENT` (15 % of the half diagonal; a wide-angle lens
+moves its corners by more and is refused) the ``k2`` order describes a rational lens to
+~1 µm (k4 up to 0.08 at the nominal focal length, 10×10 marks with their corners), and
+from one plane ``k4`` trades against ``k1``: a fit of the centres runs along that valley
+to a pole inside the image. :class:`calib.lens.Lens` maps it exactly (an imported
+OpenCV calibration).
+
+Which order a camera needs is model selection's to decide (the BIC rule of
+:func:`calib.fit.compare_models`, on the centres; with the marks' corners, on the
+joint fit: :func:`calib.fit.shape.refine_with_shape` with ``orders=``): a lens whose
+``k3`` the centres cannot see inside the marks' reach still bends the image corners
+by micrometres, and the corners of the marks see it.
 
 What one plane can and cannot separate, and how it is fixed:
 
@@ -18,15 +39,18 @@ What one plane can and cannot separate, and how it is fixed:
   ``p1, p2`` absorb a decentred lens. The second-order remainder (∝ ``k2 δ``) is
   what remains of a principal point far from the centre (0.3 µm rms for 20 px at
   10 µm/px with the benchmark's k2 = 0.02);
-* ``k3`` (r⁶) is not fitted: over the field of a board camera it is nearly a
-  multiple of ``k2`` (the pair is singular to the noise level);
+* ``k3`` (r⁶) and ``k4`` are strongly correlated with ``k2`` over the field of a
+  board camera: from the centres alone (stage noise ~0.1 px) ``k3`` is rarely
+  significant, from the corners (~0.015 px) it is when it bends the corners by a few
+  tenths of a pixel;
 * the tilt of a homography and the decentring terms are correlated but separable
   (their quadratic fields differ); ``lens_similarity`` drops the tilt where the
   model comparison finds none.
 
 Starting point: the projective (or similarity) fit of the raw pixels, with zero
 distortion. RANSAC's hypotheses are lens fits of samples of ``min_pairs`` pairs
-(from the base model's fit of the sample), so the consensus follows the lens out to
+(from the base model's fit of the sample; in the ``k2`` order whatever the model's: a
+sample that small does not determine more), so the consensus follows the lens out to
 the distorted corners instead of rejecting them.
 
 Refused, with the reason: fewer than :data:`MIN_POINTS` points, points covering
@@ -40,7 +64,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -52,11 +76,24 @@ from calib.lens import Lens, LensError
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["LensModel", "LensSimilarity", "LensDataError", "lens_model", "lens_candidates",
-           "lens_parts", "COEFFS", "MIN_POINTS", "MIN_COVERAGE", "MAX_DISPLACEMENT"]
+__all__ = ["LensModel", "LensSimilarity", "LensK3", "LensSimilarityK3", "LensDataError",
+           "ORDERS", "AUTO_ORDERS", "LENS_CLASSES", "LENS_NAMES", "with_order", "in_order",
+           "lens_model", "lens_candidates", "lens_parts", "COEFFS", "MIN_POINTS",
+           "MIN_COVERAGE", "MAX_DISPLACEMENT"]
 
-#: The fitted distortion coefficients (OpenCV's names).
-COEFFS: tuple[str, ...] = ("k1", "k2", "p1", "p2")
+#: The distortion coefficients a lens model fits, by its order (OpenCV's names): ``k2``
+#: (models ``lens``, ``lens_similarity``), ``k3`` (``lens_k3``, ``lens_similarity_k3``:
+#: OpenCV's 5-coefficient model).
+ORDERS: dict[str, tuple[str, ...]] = {
+    "k2": ("k1", "k2", "p1", "p2"),
+    "k3": ("k1", "k2", "p1", "p2", "k3"),
+}
+#: The coefficients of the ``k2`` order (models ``lens`` and ``lens_similarity``).
+COEFFS: tuple[str, ...] = ORDERS["k2"]
+_H = ("h11", "h12", "h13", "h21", "h22", "h23", "h31", "h32")
+_H_UNITS = ("{t}/{s}", "{t}/{s}", "{t}", "{t}/{s}", "{t}/{s}", "{t}", "1/{s}", "1/{s}")
+_SIM = ("x", "y", "theta", "scale")
+_SIM_UNITS = ("{t}", "{t}", "rad", "{t}/{s}")
 #: Fewest points for a lens fit (per base); below it the coefficients are not determined.
 MIN_POINTS = {"projective": 16, "similarity": 12}
 #: Smallest reach of the points, as a fraction of the image's half diagonal from the
@@ -111,9 +148,11 @@ class LensModel(Model):
     """
 
     name = "lens"
-    param_names = ("h11", "h12", "h13", "h21", "h22", "h23", "h31", "h32") + COEFFS
-    param_units = ("{t}/{s}", "{t}/{s}", "{t}", "{t}/{s}", "{t}/{s}", "{t}", "1/{s}",
-                   "1/{s}", "1", "1", "1", "1")
+    #: The lens order and the distortion coefficients it fits (:data:`ORDERS`).
+    order: ClassVar[str] = "k2"
+    coeffs: ClassVar[tuple[str, ...]] = ORDERS["k2"]
+    param_names = _H + ORDERS["k2"]
+    param_units = _H_UNITS + ("1",) * 4
     min_pairs = 8  # also the RANSAC sample: a lens fit of 8 pairs (16 equations, 12 unknowns)
     summary_native = True
     compare_by_default = False  # needs the image size: callers add lens_candidates(size)
@@ -145,11 +184,11 @@ class LensModel(Model):
     @property
     def kb(self) -> int:
         """Number of plane-map parameters."""
-        return self.k - len(COEFFS)
+        return self.k - len(self.coeffs)
 
     def lens_of(self, p: FloatArray) -> Lens:
         """The fitted lens of parameter vector ``p``."""
-        return self.nominal.with_coeffs(**dict(zip(COEFFS, map(float, p[self.kb:]),
+        return self.nominal.with_coeffs(**dict(zip(self.coeffs, map(float, p[self.kb:]),
                                                    strict=True)))
 
     def plane_matrix(self, p: FloatArray) -> FloatArray:
@@ -167,7 +206,7 @@ class LensModel(Model):
         return apply_matrix(self.plane_matrix(p), self.lens_of(p).undistort(src))
 
     def jacobian(self, p: FloatArray, src: FloatArray) -> FloatArray:
-        ideal, _, d_ideal = self.lens_of(p).undistort_jacobian(src, COEFFS)
+        ideal, _, d_ideal = self.lens_of(p).undistort_jacobian(src, self.coeffs)
         jb, jx = self._plane_jac(p, ideal)
         return np.concatenate([jb, np.einsum("nij,njk->nik", jx, d_ideal)], axis=2)
 
@@ -220,7 +259,7 @@ class LensModel(Model):
         lens = self.lens_of(p)
         size = tuple(self.size)  # type: ignore[arg-type]
         half = 0.5 * math.hypot(*size)
-        coeffs = ", ".join(f"{k}={getattr(lens, k):.4g}" for k in COEFFS)
+        coeffs = ", ".join(f"{k}={getattr(lens, k):.4g}" for k in self.coeffs)
         margin = lens.fold_margin(size)
         if margin < MIN_FOLD_MARGIN:
             raise DegenerateGeometryError(
@@ -314,7 +353,7 @@ class LensModel(Model):
     def _begin(self, src: FloatArray, dst: FloatArray,
                w: FloatArray | None) -> tuple[LensModel, FloatArray]:
         """(model, p0): the base model's fit of the raw pixels and zero distortion."""
-        return self, np.concatenate([self._start(src, dst, w), np.zeros(len(COEFFS))])
+        return self, np.concatenate([self._start(src, dst, w), np.zeros(len(self.coeffs))])
 
     def minimal(self, src: FloatArray, dst: FloatArray) -> Hypothesis | None:
         """A lens fit of the sample itself (a few Levenberg–Marquardt steps from the base
@@ -322,6 +361,8 @@ class LensModel(Model):
         the distorted corners. None when the sample does not determine one."""
         from calib.errors import CalibError
 
+        if self.order != "k2":  # a minimal sample does not determine a higher order
+            return with_order(self, "k2").minimal(src, dst)
         try:
             model, p0 = self._begin(src, dst, None)
             p = model._lsq(p0, src, dst, None, max_nfev=30)
@@ -345,8 +386,8 @@ class LensSimilarity(LensModel):
     """Raw pixel -> undistort -> similarity -> target (``lens_similarity``)."""
 
     name = "lens_similarity"
-    param_names = ("x", "y", "theta", "scale") + COEFFS
-    param_units = ("{t}", "{t}", "rad", "{t}/{s}", "1", "1", "1", "1")
+    param_names = _SIM + ORDERS["k2"]
+    param_units = _SIM_UNITS + ("1",) * 4
     min_pairs = 6  # the RANSAC sample: a lens fit of 6 pairs (12 equations, 8 unknowns)
     base = "similarity"
     plane_projective = False
@@ -374,7 +415,8 @@ class LensSimilarity(LensModel):
         if self.mirrored is None:
             hand = fit(src, dst, "similarity", mirror="auto", weights=w).mirrored
             model = dataclasses.replace(self, mirrored=bool(hand))
-        return model, np.concatenate([model._start(src, dst, w), np.zeros(len(COEFFS))])
+        return model, np.concatenate([model._start(src, dst, w),
+                                      np.zeros(len(model.coeffs))])
 
     def plane_matrix(self, p: FloatArray) -> FloatArray:
         return self._sim().matrix(p[:4])  # type: ignore[return-value]
@@ -391,15 +433,50 @@ class LensSimilarity(LensModel):
         return np.asarray(r._p, dtype=float)[:4]
 
 
+@dataclass(frozen=True)
+class LensK3(LensModel):
+    """``lens`` with ``k3`` (OpenCV's 5-coefficient model): ``lens_k3``."""
+
+    name = "lens_k3"
+    order = "k3"
+    coeffs = ORDERS["k3"]
+    param_names = _H + ORDERS["k3"]
+    param_units = _H_UNITS + ("1",) * 5
+
+
+@dataclass(frozen=True)
+class LensSimilarityK3(LensSimilarity):
+    """``lens_similarity`` with ``k3``: ``lens_similarity_k3``."""
+
+    name = "lens_similarity_k3"
+    order = "k3"
+    coeffs = ORDERS["k3"]
+    param_names = _SIM + ORDERS["k3"]
+    param_units = _SIM_UNITS + ("1",) * 5
+
+
+#: The lens model classes by (base, order).
+_CLASSES: dict[tuple[str, str], type[LensModel]] = {
+    ("projective", "k2"): LensModel, ("similarity", "k2"): LensSimilarity,
+    ("projective", "k3"): LensK3, ("similarity", "k3"): LensSimilarityK3,
+}
+#: Every lens model, simplest first (the registry's camera models).
+LENS_CLASSES: tuple[type[LensModel], ...] = (LensSimilarity, LensModel, LensSimilarityK3,
+                                             LensK3)
+#: Their names.
+LENS_NAMES: tuple[str, ...] = tuple(c.name for c in LENS_CLASSES)
+
 
 def lens_model(size: tuple[int, int], *, principal_point: tuple[float, float] | None = None,
-               focal_px: float | None = None, base: str = "projective") -> LensModel:
-    """A lens model configured for an image size (``base``: "projective" or "similarity").
+               focal_px: float | None = None, base: str = "projective",
+               order: str = "k2") -> LensModel:
+    """A lens model configured for an image size (``base``: "projective" or "similarity";
+    ``order``: a key of :data:`ORDERS`).
 
     Raises
     ------
     InvalidInputError
-        A non-positive size, a principal point outside the image, an unknown base.
+        A non-positive size, a principal point outside the image, an unknown base or order.
     """
     try:
         w, h = (int(v) for v in size)
@@ -414,17 +491,49 @@ def lens_model(size: tuple[int, int], *, principal_point: tuple[float, float] | 
                 f"principal point ({cx:g}, {cy:g}) is outside the {w}x{h} image"
             )
         principal_point = (cx, cy)
-    cls = {"projective": LensModel, "similarity": LensSimilarity}.get(base)
-    if cls is None:
+    if base not in ("projective", "similarity"):
         raise InvalidInputError(f"lens base must be 'projective' or 'similarity', got {base!r}")
+    cls = _CLASSES.get((base, order))
+    if cls is None:
+        raise InvalidInputError(f"lens order must be one of {', '.join(ORDERS)}, got {order!r}")
     return cls(size=(w, h), principal_point=principal_point, focal_px=focal_px)
 
 
-def lens_candidates(size: tuple[int, int] | None, **kw: Any) -> list[Model]:
-    """The lens models to add to a model comparison for this image size ([] without one)."""
+def with_order(model: LensModel, order: str) -> LensModel:
+    """The same lens model (base, image size, principal point, handedness) in another order."""
+    cls = _CLASSES.get((model.base, order))
+    if cls is None:
+        raise InvalidInputError(f"lens order must be one of {', '.join(ORDERS)}, got {order!r}")
+    return cls(**{f.name: getattr(model, f.name) for f in dataclasses.fields(model)})
+
+
+def in_order(result: Any, order: str) -> Any:
+    """A lens fit's result re-expressed as the start of a fit in another order: the same
+    plane map and lens, the coefficients the order adds at 0 (those it lacks dropped);
+    its covariance unknown (NaN) until it is fitted."""
+    model = result._model
+    new = with_order(model, order)
+    p = np.asarray(result._p, dtype=float)
+    lens = model.lens_of(p)
+    q = np.concatenate([p[:model.kb], [getattr(lens, c) for c in new.coeffs]])
+    return dataclasses.replace(result, _model=new, _p=q, model=new.name,
+                               param_names=list(new.param_names),
+                               cov=np.full((new.k, new.k), np.nan), rivals=(), shape=None)
+
+
+#: The lens orders model selection chooses among (``auto``: :func:`lens_candidates` adds
+#: them to a model comparison, the solve step lets the marks' corners choose among them).
+AUTO_ORDERS: tuple[str, ...] = ("k2", "k3")
+
+
+def lens_candidates(size: tuple[int, int] | None, *,
+                    orders: tuple[str, ...] = AUTO_ORDERS, **kw: Any) -> list[Model]:
+    """The lens models to add to a model comparison for this image size ([] without one):
+    both bases in every order of ``orders``."""
     if size is None:
         return []
-    return [lens_model(size, base="similarity", **kw), lens_model(size, base="projective", **kw)]
+    return [lens_model(size, base=b, order=o, **kw) for o in orders
+            for b in ("similarity", "projective")]
 
 
 def lens_parts(result: Any) -> tuple[Lens, FloatArray] | None:

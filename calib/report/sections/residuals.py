@@ -43,7 +43,10 @@ def sigma_map(inp: ReportInput, notes: list[str]) -> str:
     return (head + "<figure>" + img(sg[0], "predicted 1 sigma error map", "fig-sigma")
             + f"<figcaption>1σ uncertainty of the mapped {mapped} of a pixel, "
             "from the fit's parameter covariance (" + esc(how) + "), with the "
-            "measured points. It grows away from them: keep the work inside."
+            "measured points. It grows away from them: keep the work inside. Hatched: "
+            "beyond the marks' reach (their convex hull), where the map is extrapolated; "
+            "there the σ also includes how much the models that fit the marks about as "
+            "well (other lens orders, other plane models) disagree."
             "</figcaption></figure>")
 
 
