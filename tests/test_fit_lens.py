@@ -85,10 +85,11 @@ def test_noisy_fit_is_near_the_truth_and_its_sigma_is_honest(lens):
     assert 1.4 < float(np.mean(z)) < 2.8
 
 
+@pytest.mark.parametrize("order", ["k2", "k3"])
 @pytest.mark.parametrize("base", ["similarity", "projective"])
-def test_jacobian_matches_finite_differences(base):
+def test_jacobian_matches_finite_differences(base, order):
     uv, xy, _ = _pairs(PINCUSHION, 3)
-    r = fit(uv, xy, lens_model(SIZE, base=base))
+    r = fit(uv, xy, lens_model(SIZE, base=base, order=order))
     model, p = r._model, r._p
     j = model.jacobian(p, uv[:7])
     for k in range(p.size):

@@ -1,4 +1,4 @@
-"""The lens orders (k2, k3, rational): exact fits, model selection of the order by the
+"""The lens orders (k2, k3): exact fits, model selection of the order by the
 marks' corners, and the σ beyond the marks' reach (calib.fit.extrapolate).
 
 Against a ground truth the fits cannot see: pairs and corners from a known OpenCV lens
@@ -99,20 +99,6 @@ def test_every_order_fits_exact_pairs_of_its_own_lens_exactly(cls):
     for k in cls.coeffs:
         assert getattr(fitted, k) == pytest.approx(getattr(lens, k), abs=1e-7), k
         assert k in r.params and k in r.sigma
-
-
-@pytest.mark.parametrize("cls", LENS_CLASSES, ids=lambda c: c.name)
-def test_the_jacobian_of_every_order_matches_finite_differences(cls):
-    raw, xy, _, _ = _sample(_order_lens(cls), 1)
-    r = fit(raw, xy, lens_model(SIZE, base=cls.base, order=cls.order))
-    model, p = r._model, r._p
-    j = model.jacobian(p, raw[:7])
-    for k in range(p.size):
-        step = 1e-5 * max(abs(p[k]), 1e-3)
-        e = np.zeros(p.size)
-        e[k] = step
-        fd = (model.predict(p + e, raw[:7]) - model.predict(p - e, raw[:7])) / (2 * step)
-        np.testing.assert_allclose(j[:, :, k], fd, rtol=1e-4, atol=1e-9)
 
 
 def test_the_comparison_has_the_k3_models_and_rarely_a_k3_on_the_centres_alone():

@@ -14,31 +14,22 @@ from calib.fit.shape import TEMPLATE
 from calib.lens import Lens
 from calib.observe import Observation
 from calib.solve import SolveSettings, solve
-from calib.transform import Transform2D
+from tests.test_solve_lens import PLANE, SIZE, lens_obs
 
-SIZE = (1280, 1024)
-PLANE = Transform2D.from_xytheta(100.0, 110.0, 0.7, target="stage", source="pixel",
-                                 scale=0.01, mirrored=True)
 K3_LENS = Lens.nominal(SIZE, k1=-0.12, k2=0.03, k3=0.05, p1=2e-4, p2=-1e-4, cx=659.5,
                        cy=501.5)
 
 
 def _obs(lens: Lens, *, n: int = 10, fill: float = 0.85, seed: int = 0,
          stage_sigma: float = 0.001, px_sigma: float = 0.01) -> list[Observation]:
-    """A grid of marks seen through a lens: raw centres and corners, stage positions."""
-    rng = np.random.default_rng(seed)
-    w, h = SIZE
-    u, v = np.meshgrid(np.linspace((w - 1) / 2 - fill * w / 2, (w - 1) / 2 + fill * w / 2, n),
-                       np.linspace((h - 1) / 2 - fill * h / 2, (h - 1) / 2 + fill * h / 2, n))
-    ideal = np.column_stack([u.ravel(), v.ravel()])
-    stage = PLANE.apply(ideal) + rng.normal(0, stage_sigma, ideal.shape)
-    raw = lens.distort(ideal) + rng.normal(0, px_sigma, ideal.shape)
-    q = lens.distort((ideal[:, None, :] + 100.0 * TEMPLATE[None]).reshape(-1, 2))
-    q = q.reshape(-1, 4, 2) + rng.normal(0, 0.015, (len(ideal), 4, 2))
-    scatter = np.full(2, px_sigma * np.sqrt(3))
-    return [Observation(i, [f"images/p{i:04d}_f{k}.png" for k in range(3)], raw[i], scatter,
-                        stage[i], stage[i].copy(), None, 100.0, corners=q[i])
-            for i in range(len(raw))]
+    """test_solve_lens's grid of marks through a lens, with the marks' raw corners."""
+    rng = np.random.default_rng(seed + 1000)
+    obs = lens_obs(lens, n=n, fill=fill, seed=seed, stage_sigma=stage_sigma,
+                   px_sigma=px_sigma)
+    for o in obs:
+        ideal = lens.undistort(o.pixel)
+        o.corners = lens.distort(ideal + 100.0 * TEMPLATE) + rng.normal(0, 0.015, (4, 2))
+    return obs
 
 
 def _solve(obs, *, remeasure: bool = True, **kw):
