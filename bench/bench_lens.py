@@ -63,6 +63,7 @@ from calib.fit import compare_models, fit  # noqa: E402
 from calib.fit.compare import default_models  # noqa: E402
 from calib.fit.models.lens import (  # noqa: E402
     AUTO_ORDERS,
+    COMPARED_ORDERS,
     lens_candidates,
     lens_model,
     lens_parts,
@@ -125,7 +126,7 @@ def render(case: Case, ideal_centre: np.ndarray, seed: int) -> np.ndarray:
 def pipeline(images: list[np.ndarray], dets: list, xy: np.ndarray,
              orders: tuple[str, ...] = AUTO_ORDERS) -> tuple[object, object, object, float]:
     """The session's fit of a recording: the model comparison (the lens models of
-    ``orders`` among the candidates), then while a lens model is chosen the marks
+    ``orders`` that it compares among the candidates), then while a lens model is chosen the marks
     re-measured through the fitted lens (twice) and fitted again, the shape term in every
     re-measurement round (in the order the joint BIC picks among ``orders``).
 
@@ -135,7 +136,8 @@ def pipeline(images: list[np.ndarray], dets: list, xy: np.ndarray,
     from calib.detect import refine_detection
 
     uv = np.array([d.center for d in dets])
-    models = [*default_models(len(uv), False, None), *lens_candidates(SIZE, orders=orders)]
+    compared = tuple(o for o in orders if o in COMPARED_ORDERS)
+    models = [*default_models(len(uv), False, None), *lens_candidates(SIZE, orders=compared)]
     t0 = time.perf_counter()
     cmp = compare_models(uv, xy, models, same_units=False, ransac=0.05)
     t_cmp = time.perf_counter() - t0
@@ -338,7 +340,7 @@ def fit_timing(repeats: int = 30) -> list[float]:
             ts.append(time.perf_counter() - t0)
         out.append(statistics.median(ts))
     cmp_t = []
-    for orders in (AUTO_ORDERS, ("k2",)):
+    for orders in (COMPARED_ORDERS, ("k2",)):
         models = [*default_models(100, False, None), *lens_candidates(SIZE, orders=orders)]
         ts = []
         for _ in range(max(5, repeats // 5)):

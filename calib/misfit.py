@@ -41,9 +41,10 @@ __all__ = ["Structure", "MisfitReport", "NoiseModel", "check_misfit", "point_sig
 
 FloatArray = NDArray[np.float64]
 
-_LENS = ("lens_similarity", "lens", "lens_similarity_k3", "lens_k3")
-_LENS_K3 = ("lens_similarity_k3", "lens_k3")
-_LENS_TILT = ("lens", "lens_k3")
+_LENS = ("lens_similarity", "lens", "lens_similarity_k3", "lens_k3",
+         "lens_similarity_rational", "lens_rational")
+_LENS_K3 = ("lens_similarity_k3", "lens_k3", "lens_similarity_rational", "lens_rational")
+_LENS_TILT = ("lens", "lens_k3", "lens_rational")
 #: Structure groups: name -> (what it suggests, the model that contains it, models that
 #: already contain it (its test is skipped for them)). For a lens fit the suggestion is
 #: the lens model that adds it (:func:`suggestion`).

@@ -1,4 +1,4 @@
-"""The lens orders (k2, k3): exact fits, model selection of the order by the
+"""The lens orders (k2, k3, rational): exact fits, model selection of the order by the
 marks' corners, and the σ beyond the marks' reach (calib.fit.extrapolate).
 
 Against a ground truth the fits cannot see: pairs and corners from a known OpenCV lens
@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 
+from calib.errors import DegenerateGeometryError
 from calib.fit import compare_models, fit, refine_with_shape
 from calib.fit.compare import default_models
 from calib.fit.extrapolate import outside_hull
@@ -81,7 +82,8 @@ def _truth(lens: Lens, h: np.ndarray, raw: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- the models
 def _order_lens(cls) -> Lens:
     """A lens of the order of a lens model class, off-centre."""
-    return _lens(0.03 if "k3" in cls.coeffs else 0.0, cx=651.5, cy=500.5)
+    return _lens(0.03 if "k3" in cls.coeffs else 0.0, cx=651.5, cy=500.5,
+                 k4=0.05 if "k4" in cls.coeffs else 0.0)
 
 
 @pytest.mark.parametrize("cls", LENS_CLASSES, ids=lambda c: c.name)
@@ -99,6 +101,22 @@ def test_every_order_fits_exact_pairs_of_its_own_lens_exactly(cls):
     for k in cls.coeffs:
         assert getattr(fitted, k) == pytest.approx(getattr(lens, k), abs=1e-7), k
         assert k in r.params and k in r.sigma
+    # and its Jacobian is the map's derivative (the covariance and predict_sigma use it)
+    model, p = r._model, r._p
+    j = model.jacobian(p, raw[:5])
+    for k in range(p.size):
+        step = 1e-5 * max(abs(p[k]), 1e-3)
+        e = np.zeros(p.size)
+        e[k] = step
+        fd = (model.predict(p + e, raw[:5]) - model.predict(p - e, raw[:5])) / (2 * step)
+        np.testing.assert_allclose(j[:, :, k], fd, rtol=1e-4, atol=1e-9)
+
+
+def test_a_rational_fit_with_a_pole_in_the_image_is_refused():
+    # from the centres of a k3 lens, k4 runs along its valley with k1 to a pole near r = 0.55
+    raw, xy, _, _ = _sample(_lens(0.03), 1)
+    with pytest.raises(DegenerateGeometryError, match="pole"):
+        fit(raw, xy, lens_model(SIZE, base="similarity", order="rational"))
 
 
 def test_the_comparison_has_the_k3_models_and_rarely_a_k3_on_the_centres_alone():
@@ -107,6 +125,7 @@ def test_the_comparison_has_the_k3_models_and_rarely_a_k3_on_the_centres_alone()
     c = compare_models(raw, xy, models, same_units=False, ransac=0.05)
     names = [r["model"] for r in c.rows]
     assert {"lens_similarity", "lens", "lens_similarity_k3", "lens_k3"} <= set(names)
+    assert not any("rational" in n for n in names)  # the corners' order only
     assert c.recommended.startswith("lens_similarity")
 
 
@@ -133,14 +152,27 @@ def test_without_k3_the_corners_keep_the_simpler_order_and_it_is_the_rival():
     lens = _lens(0.0)
     raw, xy, q, _ = _sample(lens, 4)
     r = fit(raw, xy, lens_model(SIZE, base="similarity"))
-    chosen = refine_with_shape(r, q, orders=("k2", "k3"))
+    chosen = refine_with_shape(r, q, orders=AUTO_ORDERS)
     assert chosen.model == "lens_similarity"
+    # the order above a rejected one is not fitted: no rational without a k3
     assert [o["order"] for o in chosen.shape["orders"]] == ["k2", "k3"]
     assert [rv.model for rv, _ in chosen.rivals] == ["lens_similarity_k3"]
     assert all(0.0 < d <= 10.0 for _, d in chosen.rivals)
 
 
 # ----------------------------------------------------------------------------- σ beyond
+def test_once_k3_is_chosen_the_rational_order_is_fitted_as_its_rival():
+    lens = _lens(0.05)
+    raw, xy, q, _ = _sample(lens, 7)
+    r = fit(raw, xy, lens_model(SIZE, base="similarity"))
+    chosen = refine_with_shape(r, q, orders=AUTO_ORDERS)
+    assert [o["order"] for o in chosen.shape["orders"]] == ["k2", "k3", "rational"]
+    assert chosen.model == "lens_similarity_k3"
+    assert [rv.model for rv, _ in chosen.rivals] == ["lens_similarity_rational"]
+    data, model, out = chosen.predict_sigma_parts(W)
+    assert np.all(chosen.predict_sigma(W)[FAR] >= data[FAR]) and model[FAR].max() > 0
+
+
 def test_outside_hull_of_a_convex_polygon_either_winding():
     sq = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
     pts = np.array([[5.0, 5.0], [0.0, 5.0], [10.0, 10.0], [-0.1, 5.0], [5.0, 10.2], [20, 20]])

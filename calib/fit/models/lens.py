@@ -7,20 +7,22 @@ the stage) — to the stage. Fitted jointly by least squares from the same point
 with the covariance of every parameter. The lens has an *order* (:data:`ORDERS`), the
 distortion coefficients fitted about a principal point:
 
-=========  ===================================  ==================================
-order      coefficients                         models (projective, similarity base)
-=========  ===================================  ==================================
-``k2``     radial k1, k2, decentring p1, p2     ``lens``, ``lens_similarity``
-``k3``     + k3 (OpenCV's 5-coefficient model)  ``lens_k3``, ``lens_similarity_k3``
-=========  ===================================  ==================================
+============  ===================================  =======================================
+order         coefficients                         models (projective, similarity base)
+============  ===================================  =======================================
+``k2``        radial k1, k2, decentring p1, p2     ``lens``, ``lens_similarity``
+``k3``        + k3 (OpenCV's 5-coefficient model)  ``lens_k3``, ``lens_similarity_k3``
+``rational``  + k4 (OpenCV's rational model with   ``lens_rational``,
+              k5 = k6 = 0)                         ``lens_similarity_rational``
+============  ===================================  =======================================
 
-OpenCV's rational model (k4, k5, k6 in the denominator, for wide-angle lenses) is not
-fitted: within :data:`MAX_DISPLACEMENT` (15 % of the half diagonal; a wide-angle lens
-moves its corners by more and is refused) the ``k2`` order describes a rational lens to
-~1 µm (k4 up to 0.08 at the nominal focal length, 10×10 marks with their corners), and
-from one plane ``k4`` trades against ``k1``: a fit of the centres runs along that valley
-to a pole inside the image. :class:`calib.lens.Lens` maps it exactly (an imported
-OpenCV calibration).
+The rational order is fitted with the marks' corners only (the shape term; not a
+candidate of the centres' comparison, nor a configurable model): from one plane ``k4``
+trades against ``k1``, and a fit of the centres runs along that valley to a pole inside
+the image (refused: :data:`MIN_DENOMINATOR`). In ``auto`` it is the order above ``k3``:
+fitted when the corners chose ``k3``, kept when they prefer it, else the ``k3`` fit's
+rival beyond the marks' reach (:mod:`calib.fit.extrapolate`). Wide-angle lenses, whose
+corners move by more than :data:`MAX_DISPLACEMENT`, stay refused.
 
 Which order a camera needs is model selection's to decide (the BIC rule of
 :func:`calib.fit.compare_models`, on the centres; with the marks' corners, on the
@@ -76,8 +78,10 @@ from calib.lens import Lens, LensError
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["LensModel", "LensSimilarity", "LensK3", "LensSimilarityK3", "LensDataError",
-           "ORDERS", "AUTO_ORDERS", "LENS_CLASSES", "LENS_NAMES", "with_order", "in_order",
+__all__ = ["LensModel", "LensSimilarity", "LensK3", "LensSimilarityK3", "LensRational",
+           "LensSimilarityRational", "LensDataError", "MIN_DENOMINATOR",
+           "ORDERS", "AUTO_ORDERS", "COMPARED_ORDERS", "LENS_CLASSES", "LENS_NAMES",
+           "with_order", "in_order",
            "lens_model", "lens_candidates", "lens_parts", "COEFFS", "MIN_POINTS",
            "MIN_COVERAGE", "MAX_DISPLACEMENT"]
 
@@ -87,6 +91,7 @@ __all__ = ["LensModel", "LensSimilarity", "LensK3", "LensSimilarityK3", "LensDat
 ORDERS: dict[str, tuple[str, ...]] = {
     "k2": ("k1", "k2", "p1", "p2"),
     "k3": ("k1", "k2", "p1", "p2", "k3"),
+    "rational": ("k1", "k2", "p1", "p2", "k3", "k4"),
 }
 #: The coefficients of the ``k2`` order (models ``lens`` and ``lens_similarity``).
 COEFFS: tuple[str, ...] = ORDERS["k2"]
@@ -105,6 +110,8 @@ WARN_COVERAGE = 0.75
 MAX_DISPLACEMENT = 0.15
 #: Smallest Jacobian determinant of the distortion over the image (a fold is 0).
 MIN_FOLD_MARGIN = 0.3
+#: Smallest value of the rational model's denominator over the image (a pole is 0).
+MIN_DENOMINATOR = 0.5
 
 
 class LensDataError(InsufficientDataError, DegenerateGeometryError):
@@ -260,6 +267,19 @@ class LensModel(Model):
         size = tuple(self.size)  # type: ignore[arg-type]
         half = 0.5 * math.hypot(*size)
         coeffs = ", ".join(f"{k}={getattr(lens, k):.4g}" for k in self.coeffs)
+        if lens.is_rational:
+            w, h = size
+            r2 = max((x - lens.cx) ** 2 + (y - lens.cy) ** 2 for x in (-0.5, w - 0.5)
+                     for y in (-0.5, h - 0.5)) / (lens.fx * lens.fy)
+            t = np.linspace(0.0, 1.5 * r2, 400)  # the raw corners' radius, and beyond
+            den = float(np.min(1.0 + t * (lens.k4 + t * (lens.k5 + t * lens.k6))))
+            if den < MIN_DENOMINATOR:
+                raise DegenerateGeometryError(
+                    f"model {self.name!r}: the fitted rational distortion ({coeffs}) has its "
+                    f"denominator down to {den:.2f} (< {MIN_DENOMINATOR}) in the image, a "
+                    "pole: from one plane k4 trades against k1 (fit it with the marks' "
+                    "corners, or use a lens model without k4)"
+                )
         margin = lens.fold_margin(size)
         if margin < MIN_FOLD_MARGIN:
             raise DegenerateGeometryError(
@@ -455,14 +475,37 @@ class LensSimilarityK3(LensSimilarity):
     param_units = _SIM_UNITS + ("1",) * 5
 
 
+@dataclass(frozen=True)
+class LensRational(LensModel):
+    """``lens`` with ``k3`` and OpenCV's rational ``k4``: ``lens_rational``."""
+
+    name = "lens_rational"
+    order = "rational"
+    coeffs = ORDERS["rational"]
+    param_names = _H + ORDERS["rational"]
+    param_units = _H_UNITS + ("1",) * 6
+
+
+@dataclass(frozen=True)
+class LensSimilarityRational(LensSimilarity):
+    """``lens_similarity`` with ``k3`` and ``k4``: ``lens_similarity_rational``."""
+
+    name = "lens_similarity_rational"
+    order = "rational"
+    coeffs = ORDERS["rational"]
+    param_names = _SIM + ORDERS["rational"]
+    param_units = _SIM_UNITS + ("1",) * 6
+
+
 #: The lens model classes by (base, order).
 _CLASSES: dict[tuple[str, str], type[LensModel]] = {
     ("projective", "k2"): LensModel, ("similarity", "k2"): LensSimilarity,
     ("projective", "k3"): LensK3, ("similarity", "k3"): LensSimilarityK3,
+    ("projective", "rational"): LensRational, ("similarity", "rational"): LensSimilarityRational,
 }
 #: Every lens model, simplest first (the registry's camera models).
 LENS_CLASSES: tuple[type[LensModel], ...] = (LensSimilarity, LensModel, LensSimilarityK3,
-                                             LensK3)
+                                             LensK3, LensSimilarityRational, LensRational)
 #: Their names.
 LENS_NAMES: tuple[str, ...] = tuple(c.name for c in LENS_CLASSES)
 
@@ -521,13 +564,15 @@ def in_order(result: Any, order: str) -> Any:
                                cov=np.full((new.k, new.k), np.nan), rivals=(), shape=None)
 
 
-#: The lens orders model selection chooses among (``auto``: :func:`lens_candidates` adds
-#: them to a model comparison, the solve step lets the marks' corners choose among them).
-AUTO_ORDERS: tuple[str, ...] = ("k2", "k3")
+#: The lens orders :func:`lens_candidates` adds to a model comparison of the centres.
+COMPARED_ORDERS: tuple[str, ...] = ("k2", "k3")
+#: The lens orders the marks' corners choose among in ``auto`` (the solve step:
+#: :func:`calib.fit.shape.refine_with_shape` with ``orders=``).
+AUTO_ORDERS: tuple[str, ...] = ("k2", "k3", "rational")
 
 
 def lens_candidates(size: tuple[int, int] | None, *,
-                    orders: tuple[str, ...] = AUTO_ORDERS, **kw: Any) -> list[Model]:
+                    orders: tuple[str, ...] = COMPARED_ORDERS, **kw: Any) -> list[Model]:
     """The lens models to add to a model comparison for this image size ([] without one):
     both bases in every order of ``orders``."""
     if size is None:
