@@ -284,8 +284,8 @@ def k3_table(seeds: int) -> None:
     print("lenses with k3 and off-centre principal points: medians over "
           f"{seeds} seeds [spread: min-max of ours' RMS]; corner = beyond 90 % of the half "
           "diagonal; σ/err = RMS predicted 1σ / RMS true error there (pooled over the seeds)")
-    head = (f"{'lens':<26}{'mir':>4}{'marks':>9}{'disp px':>8} | {'ours rms':>8}{'corner':>8} "
-            f"{'σ/err':>6} {'model':<19}| {'k2 rms':>7}{'corner':>8}{'σ/err':>6} | "
+    head = (f"{'lens':<26}{'mir':>4}{'marks':>10}{'disp px':>8} | {'ours rms':>8}{'corner':>8} "
+            f"{'σ/err':>6} {'model':<23}| {'k2 rms':>7}{'corner':>8}{'σ/err':>6} | "
             f"{'ref rms':>8}{'corner':>8}")
     print(head)
     print("-" * len(head))
@@ -302,10 +302,10 @@ def k3_table(seeds: int) -> None:
         models = Counter(str(r["model"]) for r in rows).most_common(1)[0]
         rms = [r["ours"]["rms"] for r in rows]
         print(f"{case.name:<26}{'y' if case.mirrored else 'n':>4}"
-              f"{f'{case.n}x{case.n}/{case.fill:.0%}':>9}"
+              f"{f'{case.n}x{case.n}/{case.fill:.0%}':>10}"
               f"{case.lens.displacement_px(SIZE):>8.1f} | {med('ours', 'rms'):>8.2f}"
               f"{med('ours', 'corner_max'):>8.2f} {ratio('ours'):>6.2f} "
-              f"{models[0]:<16}{models[1]:>2}/{seeds}| {med('k2', 'rms'):>7.2f}"
+              f"{models[0]:<19}{models[1]:>2}/{seeds} | {med('k2', 'rms'):>7.2f}"
               f"{med('k2', 'corner_max'):>8.2f}{ratio('k2'):>6.2f} | {med('ref', 'rms'):>8.2f}"
               f"{med('ref', 'corner_max'):>8.2f}  [{min(rms):.2f}-{max(rms):.2f}]"
               + ("" if all(r["extrapolated"] for r in rows) else "  (corners not all "

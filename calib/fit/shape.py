@@ -334,6 +334,16 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
     groups : array_like of int, shape (N,), optional
         Points whose mark has the same orientation in the target frame share one
         label (one mark matrix M per label); default: one group.
+    orders : sequence of str, optional
+        Lens orders (keys of :data:`calib.fit.models.lens.ORDERS`) to refine in, simplest
+        first, on the result's base: the one the joint fit's BIC picks (centre and
+        centred-corner residuals each with its own variance, on the same corners; the
+        simplest within ``POSITIVE_EVIDENCE`` of the lowest) is returned. An order is
+        fitted only while the one below it was chosen, so the order above the chosen
+        one is always fitted: those within
+        :data:`calib.fit.extrapolate.RIVAL_EVIDENCE` become the result's ``rivals``
+        (its σ beyond the marks' reach), and ``shape["orders"]`` (model, order, k, bic,
+        delta_bic) and ``shape["order"]`` record the choice. None: the result's own order.
 
     Returns
     -------
@@ -360,7 +370,7 @@ def refine_with_shape(result: FitResult, corners: ArrayLike, *,
         ``iterations`` (reweighting rounds), ``nfev``, ``principal_point`` (px, the
         returned model's), ``principal_point_fitted``, ``principal_point_sigma`` (px,
         or None when fixed), ``principal_point_note`` (why it stayed fixed, or None),
-        ``coefficient_sigma`` (each of k1, k2, p1, p2: its own, marginal 1σ).
+        ``coefficient_sigma`` (each fitted coefficient: its own, marginal 1σ).
         With the principal point fitted, ``p1`` and ``p2`` are the decentring about
         it (they absorbed its shift before). ``sigma`` of the coefficients is then
         the marginal one (p1, p2 trade against the principal point: z against the
