@@ -208,8 +208,9 @@ def solve(
         In every round of the re-measurement, refine the lens fit jointly with the
         re-measured corners of the marks (:func:`calib.fit.shape.refine_with_shape`, one
         mark template: the fit's points are all at θ = 0; the next round re-measures
-        through that lens); with model ``auto`` in the lens order (k2, k3) the joint
-        fit's BIC picks, the other order its rival beyond the marks' reach
+        through that lens); with model ``auto`` in the lens order the joint fit's BIC
+        picks (k2, k3, and rational once k3 is chosen: ``AUTO_ORDERS``), the orders it
+        was compared with its rivals beyond the marks' reach
         (:mod:`calib.fit.extrapolate`); the lens block records it (``shape``, its
         ``orders``). False: centres only.
         (The first fit, of the straight-edge corners, never has it: they are biased.)
