@@ -31,6 +31,7 @@ __all__ = [
     "RecordingError",
     "CalibrationFileError",
     "OutputError",
+    "MachineFileError",
     "Terminated",
 ]
 
@@ -111,6 +112,11 @@ class RecordingError(CalibError):
 
 class CalibrationFileError(CalibError, ValueError):
     """A ``calibration.json`` file is invalid or of an unsupported schema version."""
+
+
+class MachineFileError(CalibError, ValueError):
+    """An OpenPnP ``machine.xml`` that cannot be read, patched or imported as asked; the
+    message names the file, the element (and its line) and what was expected."""
 
 
 class OutputError(CalibError):
