@@ -308,3 +308,17 @@ def test_patch_errors_name_the_option_and_never_guess(cell, machine):
         patch_machine(mx, cal, ExportOptions(head_camera="NOPE"))
     with pytest.raises(MachineFileError, match="looks Up, this export needs one looking Down"):
         patch_machine(mx, cal, ExportOptions(head_camera="CAM_BOT"))
+
+
+def test_a_rational_lens_is_refused_with_what_dropping_k4_would_cost(tmp_path, machine):
+    from calib.lens import Lens
+
+    lens = Lens.nominal((640, 480), k1=-0.05, k4=0.02)
+    cell = write_cell(tmp_path / "run", links(), head_lens=lens)
+    with pytest.raises(MachineFileError, match=r"beyond k1 k2 p1 p2 k3.* up to \d+\.\d\d µm"):
+        patch_machine(read_machine(machine), read_calibration(cell))
+    tiny = write_cell(tmp_path / "tiny", links(), head_lens=Lens.nominal((640, 480), k4=1e-9))
+    res = patch_machine(read_machine(machine), read_calibration(tiny))
+    km = next(c for c in ET.fromstring(res.data).iter("camera")).find("calibration")
+    assert km.get("enabled") == "true"
+    assert km.find("distortion-coefficients").get("length") == "5"
