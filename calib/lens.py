@@ -302,6 +302,28 @@ class Lens:
         d = radial + 2.0 * dr * y * y + 6.0 * self.p1 * y + 2.0 * self.p2 * x
         return a, b, c, d
 
+    def _rises_to(self, r2: FloatArray) -> NDArray[np.bool_]:
+        """True where the radial profile ``r (1 + k1 r² + k2 r⁴ + k3 r⁶)`` rises all the
+        way from the centre out to ``r2`` (= r², normalised).
+
+        Past the radius where a barrel lens folds back, a k2 (or k3) that turns the
+        profile up again makes the lens one-to-one once more (Jacobian > 0): a point
+        Newton converges to there lies on that outer branch, far from the image, and is
+        no inverse of the lens. The profile's slope is a cubic in s = r²,
+        ``1 + 3 k1 s + 5 k2 s² + 7 k3 s³``: its least value over [0, r²] is at an end or
+        at a root of its derivative.
+        """
+        k1, k2, k3 = self.k1, self.k2, self.k3
+
+        def slope(s: FloatArray | float) -> FloatArray | float:
+            return 1.0 + s * (3.0 * k1 + s * (5.0 * k2 + s * 7.0 * k3))
+
+        low = np.minimum(slope(r2), 1.0)
+        for s in np.roots([21.0 * k3, 10.0 * k2, 3.0 * k1]):  # leading zeros dropped
+            if abs(s.imag) < 1e-12 and s.real > 0.0:
+                low = np.where(r2 > s.real, np.minimum(low, slope(float(s.real))), low)
+        return np.asarray(low > 0.0)
+
     def distort(self, ideal_px: ArrayLike) -> FloatArray:
         """Ideal pixels -> raw (distorted) pixels, as ``cv2.projectPoints``.
 
@@ -446,7 +468,7 @@ class Lens:
             xd, yd = self._distort_norm(x, y)
             ok = (np.abs(xd - xr) <= tol_x) & (np.abs(yd - yr) <= tol_y)
         a, b, c, d = self._norm_jacobian(x, y)
-        ok &= (a * d - b * c) > 0.0
+        ok &= ((a * d - b * c) > 0.0) & self._rises_to(x * x + y * y)
         out = np.stack([self.cx + fx * x, self.cy + fy * y], axis=-1)
         if not ok.all():
             if strict:
