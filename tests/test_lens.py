@@ -216,3 +216,17 @@ def test_a_raw_point_newton_solves_on_the_folded_branch_is_refused():
     assert np.isnan(lens.undistort(raw, strict=False)).all()
     inside = _grid(n=9)  # the image itself still undistorts, exactly
     np.testing.assert_allclose(lens.distort(lens.undistort(inside)), inside, atol=1e-8)
+
+
+def test_a_raw_point_beyond_the_lens_reach_is_refused_not_sent_to_its_outer_branch():
+    # past its fold this barrel lens turns up again (k2 > 0) and is one-to-one once more,
+    # far out: raw (1260, -400) px, 400 px above the image's top-right corner, has no
+    # ideal point on the lens's own branch (it reaches no closer than 42 px), yet Newton
+    # converged at (-1195, 3928) px, beyond the image's opposite corner
+    lens = Lens.nominal(SIZE, k1=-0.24, k2=0.011, p1=0.004, p2=0.009)
+    raw = [[1260.0, -400.0], [-160.0, -400.0]]
+    with pytest.raises(LensError, match="one-to-one"):
+        lens.undistort(raw)
+    assert np.isnan(lens.undistort(raw, strict=False)).all()
+    near = np.array([[1400.0, 1200.0], [-200.0, 512.0]])  # beyond the image, in its reach
+    np.testing.assert_allclose(lens.distort(lens.undistort(near)), near, atol=1e-8)
