@@ -19,6 +19,7 @@ from drivers.grbl import GrblStage
 from drivers.head import Head, Nozzle
 from drivers.safez import below_safe_z, check_plan_is_safe, is_sideways, plan_move
 from drivers.sim.marlin import MarlinSim
+from drivers.sim.smoothie import SmoothieSim
 
 TIME_SCALE = 0.02
 LIMITS = {"x": (0.0, 200.0), "y": (0.0, 200.0), "theta": (-180.0, 180.0),
@@ -120,17 +121,22 @@ def _marlin(url: str, **kw: Any) -> GcodeStage:
                       home_timeout_s=2.0, **kw)
 
 
-@pytest.fixture(params=["grbl", "marlin"])
+@pytest.fixture(params=["grbl", "marlin", "smoothieware"])
 def rig(request: pytest.FixtureRequest) -> Iterator[tuple[Any, Any]]:
     """A homed stage with a head (nozzle on Z, θ on A) and its simulator (Z homes up)."""
     kind = request.param
-    sim_cls = MarlinSim if kind == "marlin" else dsim.SimController
+    sim_cls = {"grbl": dsim.SimController, "marlin": MarlinSim,
+               "smoothieware": SmoothieSim}[kind]
     sim = sim_cls(time_scale=TIME_SCALE, axes="XYZA", home={"Z": 50.0},
                   travel={"X": (0, 200), "Y": (0, 200)})
     name = f"safez{next(_names)}"
     dsim.register(name, sim)
-    make = _marlin if kind == "marlin" else _grbl
-    stage = make(f"sim://{name}", limits=LIMITS, head=HEAD)
+    if kind == "grbl":
+        stage: Any = _grbl(f"sim://{name}", limits=LIMITS, head=HEAD)
+    else:
+        dialect = ({"base": "smoothieware", "position_query": "M114.2"}
+                   if kind == "smoothieware" else "marlin")
+        stage = _marlin(f"sim://{name}", limits=LIMITS, head=HEAD, dialect=dialect)
     try:
         stage.open()
         stage.home()
