@@ -402,10 +402,9 @@ class HeadMixin:
         return act
 
     def _settle_motion(self) -> None:
-        """Wait for a move sent with ``wait=False`` before switching or reading."""
-        if getattr(self, "_motion", None) is not None or \
-                getattr(self, "_pending", None) is not None:
-            self.wait_until_complete()
+        """Wait for a move sent with ``wait=False`` before switching or reading (Marlin's M42
+        is not synchronised with motion); without one it reads the position once."""
+        self.wait_until_complete()
 
     def actuate(self, name: str, state: str | bool = True) -> None:
         """Switch actuator ``name`` to ``state`` (``True``/``False``: ``"on"``/``"off"``):
