@@ -270,6 +270,8 @@ _LUMENPNP = Profile(
                                              "Z travels 0..63 (Z_MAX_POS 63); the nozzle "
                                              "Z lowers is down at 0 while the other is up"),
         "theta": _d([-360.0, 360.0], "A and B rotate (degrees): one turn each way"),
+        "max_feed": _d(12000.0, "OpenPnP's LumenPnP machine.xml drives X and Y at 200 mm/s "
+                                "(feedrate-per-second 200)"),
     },
     head={
         "nozzles": _d([{"name": "N1", "z_axis": "Z", "z_sign": -1,
