@@ -190,7 +190,10 @@ def _start_simulator(cfg: Config) -> tuple[Any, str, float, Callable[[], None]]:
     }
     opts.update(sim.controller)
     try:
-        faults = dsim.Faults(**sim.faults)
+        # one seed for the whole simulated run: the stage's repeatability and faults follow
+        # sim.seed unless sim.faults sets its own (runs meant to differ drew the same stage
+        # errors, and the spread of their results said nothing about the stage's share)
+        faults = dsim.Faults(**{"seed": sim.seed, **sim.faults})
     except TypeError as exc:
         raise ConfigError(f"{cfg.path}: `sim.faults`: {exc}") from None
     except StageConfigError as exc:

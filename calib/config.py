@@ -297,7 +297,8 @@ class SimConfig:
     time_scale: float = _f("simulated time runs this many times slower than real time (0.01 "
                            "= 100x faster); scales motion, settle and exposure", 1.0,
                            lo=0.0, lo_open=True, hi=100.0)
-    seed: int = _f("seed of the image noise (per point and frame)", 0, lo=0)
+    seed: int = _f("seed of the image noise (per point and frame) and of the stage's "
+                   "repeatability and faults (unless sim.faults.seed is given)", 0, lo=0)
     width: int = _f("image width", 1280, unit="px", lo=16, hi=20_000)
     height: int = _f("image height", 1024, unit="px", lo=16, hi=20_000)
     exposure_ms: float = _f("exposure time per frame", 10.0, unit="ms", lo=0.0, hi=10_000.0)

@@ -28,12 +28,19 @@ def truth_links(*, runout=(0.03, -0.02), nozzle=(30.2, -5.1)) -> CellLinks:
 
 def observe(links: CellLinks, *, seed=0, stage_sigma=0.001, px_sigma=0.01,
             mark=(40.0, 30.0), pick_theta=0.0, place_theta=90.0, slip=(0.0, 0.0),
-            theta_gain=1.0):
+            theta_gain=1.0, rng=None, pick_offset=None,
+            theta_deg=(-150.0, -90.0, -30.0, 30.0, 90.0, 150.0),
+            tip_deg=tuple(range(0, 360, 45))):
     """Observations of every step; returns (obs, truth dict).
 
     ``theta_gain``: the θ axis turns that many degrees per commanded degree.
+    ``rng`` (default ``np.random.default_rng(seed)``) draws every noise term through
+    ``rng.normal(0, scale, shape)`` (see :class:`Replay`); ``pick_offset`` (default: a draw
+    of 0.3 mm 1σ, before the noise) is where the nozzle grips the slide off its nominal
+    place (not noise: the plan's own error). ``theta_deg``, ``tip_deg``: the angles of the
+    steps ``theta`` and ``tip``.
     """
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng(seed) if rng is None else rng
     d, u = links.head_T_downpixel, links.stage_T_uppixel
     a, r = links.nozzle_xy, links.runout_xy
     m = np.asarray(mark, float)
@@ -49,12 +56,13 @@ def observe(links: CellLinks, *, seed=0, stage_sigma=0.001, px_sigma=0.01,
     down_s = m + grid
     down_uv = d.inverse().apply(m - (down_s + eps(len(grid)))) + px(len(grid))
     grip = np.array([-3.0, 0.5])
-    pick_s = m + grip - a + rng.normal(0, 0.3, 2)
+    off = rng.normal(0, 0.3, 2) if pick_offset is None else np.asarray(pick_offset, float)
+    pick_s = m + grip - a + off
     q = rot(-math.radians(pick_theta)) @ (m - (pick_s + eps(1)[0]) - a)
     c_up = np.array([150.0, 40.0]) - a
     up_s = c_up - q + grid * 0.8
     up_uv = u.inverse().apply(up_s + eps(len(grid)) + a + q) + px(len(grid))
-    th = np.array([-150.0, -90.0, -30.0, 30.0, 90.0, 150.0])
+    th = np.asarray(theta_deg, float)
     theta_s = np.tile(c_up, (len(th), 1))
     world = theta_s + eps(len(th)) + a + (rot_all(th * theta_gain) @ q)
     theta_uv = u.inverse().apply(world) + px(len(th))
@@ -65,7 +73,7 @@ def observe(links: CellLinks, *, seed=0, stage_sigma=0.001, px_sigma=0.01,
     w = place_s + eps(1)[0] + a + rot(math.radians(place_theta * theta_gain)) @ q2
     look_s = w + np.array([[0, 0], [1.5, 0], [-1.5, 0], [0, 1.2], [0, -1.2]])
     look_uv = d.inverse().apply(w - (look_s + eps(5))) + px(5)
-    tth = np.arange(0.0, 360.0, 45.0)
+    tth = np.asarray(tip_deg, float)
     tip_s = np.tile(c_up, (len(tth), 1))
     tip_world = tip_s + eps(len(tth)) + a + rot_all(tth * theta_gain) @ r
     tip_uv = u.inverse().apply(tip_world) + px(len(tth))
@@ -84,3 +92,25 @@ def rot_all(theta_deg):
             c, s = np.cos(t), np.sin(t)
             return np.column_stack([c * vec[0] - s * vec[1], s * vec[0] + c * vec[1]])
     return _R()
+
+
+class Replay:
+    """An ``rng`` for :func:`observe` whose draws are given: ``normal(loc, scale, size)``
+    returns ``loc + scale * z[i:i+n]`` from a vector ``z`` of standard normals, in order.
+
+    With it the observations are a function of ``z``: the estimator's exact sensitivity to
+    every noise term (finite differences in ``z``) gives the true covariance of its errors.
+    """
+
+    def __init__(self, z):
+        self.z = np.asarray(z, float)
+        self.used = 0
+
+    def normal(self, loc=0.0, scale=1.0, size=None):
+        n = int(np.prod(size)) if size is not None else 1
+        v = self.z[self.used:self.used + n]
+        if v.size != n:
+            raise IndexError(f"Replay: {n} more draws asked, {v.size} left")
+        self.used += n
+        out = loc + scale * v
+        return out.reshape(size) if size is not None else float(out[0])

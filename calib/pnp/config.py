@@ -167,7 +167,8 @@ class PnpSimConfig:
     transport: str = _f("inprocess or pty", "inprocess", choices=("inprocess", "pty"))
     time_scale: float = _f("wall seconds per simulated second", 1.0, lo=0.0, lo_open=True,
                            hi=100.0)
-    seed: int = _f("image noise seed", 0, lo=0)
+    seed: int = _f("seed of the image noise and of the stage's repeatability and faults "
+                   "(unless sim.faults.seed is given)", 0, lo=0)
     exposure_ms: float = _f("exposure per frame", 5.0, unit="ms", lo=0.0, hi=10_000.0)
     blur_sigma: float = _f("optical blur σ", 1.0, unit="px", lo=0.0, hi=50.0)
     noise_sigma: float = _f("read noise σ", 2.0, unit="DN", lo=0.0, hi=1000.0)
