@@ -131,18 +131,20 @@ def test_every_link_of_the_rendered_cell_has_an_honest_sigma_over_60_cells(tmp_p
     repeatability; the slide placed anew): error / 1σ RMS within 0.75-1.33 for every link.
     60 cells, not 20: over 24 the RMS of an honest σ scatters by ±0.15, and seeds 0-23 of
     the stage's generator happen to turn the head camera by 1.4σ RMS."""
-    import calib.pnp.acquire as acquire
-    from calib.pnp.config import parse_pnp_config
+    import json
 
-    monkeypatch.setattr(acquire, "_write_report", lambda folder, console: None)  # not tested here
+    import calib.report.cell
+    from calib.cli import main
+
+    # the report is not what this test is about, and a third of each run's time
+    monkeypatch.setattr(calib.report.cell, "write_cell_report", lambda *a, **k: None)
     z = []
     for seed in range(60):
-        text = _cfg_text(seed)
         path = tmp_path / f"cell{seed}.toml"
-        path.write_text(text, encoding="utf-8")
-        res = acquire.run_cell(parse_pnp_config(text, path=path), out=tmp_path / f"run{seed}",
-                               quiet=True)
-        zs = res.data["truth"]["error_sigma"]
+        path.write_text(_cfg_text(seed), encoding="utf-8")
+        run = tmp_path / f"run{seed}"
+        assert main(["cell", "--config", str(path), "--out", str(run), "--quiet"]) == 0
+        zs = json.loads((run / "cell_calibration.json").read_text())["truth"]["error_sigma"]
         z.append([zs[n] for n in LINK_NAMES])
     rms = _rms_table(np.array(z))
     assert all(0.75 <= v <= 1.33 for v in rms.values()), rms
