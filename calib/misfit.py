@@ -192,8 +192,9 @@ DETECTOR_FLOOR_PX = 0.02
 #: The stage repeatability (1σ per axis, mm) the size test assumes when none is configured:
 #: a healthy stage's (1-2 µm) with a margin. The residuals are refused above ~2x the noise
 #: (:data:`RATIO_LIMIT`), so a stage of up to ~4 µm passes and one whose points are off by
-#: more than ~5 µm RMS per axis (10 µm of backlash in shuffled order; 30 µm give 15 µm) does
-#: not; a stage known to be worse says so in ``tolerances.repeatability_mm``.
+#: more than ~5 µm RMS per axis does not (~12 µm of backlash in shuffled order: the fit
+#: absorbs a third of it; 30 µm give ~15 µm RMS); a stage known to be worse says so in
+#: ``tolerances.repeatability_mm``.
 ASSUMED_REPEATABILITY_MM = 0.0025
 
 #: One frame's centre 1σ over the 1σ per coordinate of its corners about their best affine
