@@ -128,7 +128,8 @@ def test_alarm_lock_refuses_gcode_until_unlocked(clock: ManualClock) -> None:
 
 
 def test_homing_ok_arrives_when_the_cycle_is_done(clock: ManualClock) -> None:
-    sim = SimController(clock=clock, homing_rate_mm_min=600.0, homing_overhead_s=0.5)
+    sim = SimController(clock=clock, homing_rate_mm_min=600.0, homing_pulloff_mm=0.0,
+                        homing_debounce_ms=0.0, homing_overhead_s=0.5)
     sim.connect()
     talk(sim, b"")
     assert talk(sim, b"$H\n") == []

@@ -75,8 +75,14 @@ class SimController(LineInterpreter):
         Machine position after homing (default 0 on every axis).
     homing, soft_limits, hard_limits : bool
         ``$22``, ``$20``, ``$21``. With homing enabled the controller powers up in alarm.
-    homing_rate_mm_min, homing_overhead_s : float
-        Seek rate of the homing cycle and the extra time of its locate/pull-off phases.
+    homing_rate_mm_min, homing_feed_mm_min, homing_pulloff_mm, homing_debounce_ms : float
+        ``$25`` (seek rate), ``$24`` (locate feed), ``$27`` (pull-off) and ``$26``
+        (debounce) of the homing cycle, timed as GRBL runs it (one cycle for every axis):
+        seek to the switches, pull off, locate them again at the feed rate, pull off,
+        each phase followed by the debounce delay. GRBL's own defaults are slow
+        (``$25=500``, ``$24=25``, ``$26=250``: several seconds a homing); these are quick.
+    homing_overhead_s : float
+        Extra time of the homing cycle (simulated s) on top of those phases.
     status_mask : int
         ``$10``: 1 reports MPos, 0 reports WPos (WCO is sent every 10th report either way).
     wco : mapping axis -> float, optional
@@ -123,7 +129,10 @@ class SimController(LineInterpreter):
         hard_limits: bool = True,
         hard_limit_margin_mm: float = 2.0,
         homing_rate_mm_min: float = 3000.0,
-        homing_overhead_s: float = 0.25,
+        homing_feed_mm_min: float = 250.0,
+        homing_pulloff_mm: float = 1.0,
+        homing_debounce_ms: float = 25.0,
+        homing_overhead_s: float = 0.0,
         status_mask: int = 1,
         wco: Mapping[str, float] | None = None,
         time_scale: float = 1.0,
@@ -192,7 +201,15 @@ class SimController(LineInterpreter):
         self.hard_limits = bool(hard_limits)
         self.hard_limit_margin_mm = float(hard_limit_margin_mm)
         self.homing_rate_mm_min = float(homing_rate_mm_min)
+        self.homing_feed_mm_min = float(homing_feed_mm_min)
+        self.homing_pulloff_mm = float(homing_pulloff_mm)
+        self.homing_debounce_ms = float(homing_debounce_ms)
         self.homing_overhead_s = float(homing_overhead_s)
+        if not (self.homing_rate_mm_min > 0 and self.homing_feed_mm_min > 0
+                and self.homing_pulloff_mm >= 0 and self.homing_debounce_ms >= 0
+                and self.homing_overhead_s >= 0):
+            raise StageConfigError("sim homing rates must be > 0, pull-off, debounce and "
+                                   "overhead >= 0")
         self.status_mask = int(status_mask)
         self.report_inches = False  # $13
         self.time_scale = float(time_scale)
@@ -221,6 +238,7 @@ class SimController(LineInterpreter):
         self._planner: deque[Block] = deque()
         self._state = "Idle"
         self._hold: int | None = None
+        self._syncing = False  # a G4 waits for the motion before it: the parser is blocked
         self._resume_after_hold = False
         self._alarm_code: int | None = None
         self._need_reset = False
@@ -342,8 +360,10 @@ class SimController(LineInterpreter):
         s: dict[int, float] = {
             0: 10, 1: 25, 2: 0, 3: 0, 4: 0, 5: 0, 6: 0, 10: self.status_mask, 11: 0.010,
             12: 0.002, 13: int(self.report_inches), 20: int(self.soft_limits),
-            21: int(self.hard_limits), 22: int(self.homing_enabled), 23: 0, 24: 25.0,
-            25: self.homing_rate_mm_min, 26: 250, 27: 1.0, 30: 1000, 31: 0, 32: 0,
+            21: int(self.hard_limits), 22: int(self.homing_enabled), 23: 0,
+            24: self.homing_feed_mm_min, 25: self.homing_rate_mm_min,
+            26: round(self.homing_debounce_ms), 27: self.homing_pulloff_mm, 30: 1000, 31: 0,
+            32: 0,
         }
         for i, a in enumerate(self.axes):
             k = "XYZABC".index(a)
@@ -602,6 +622,7 @@ class SimController(LineInterpreter):
         self._planner.clear()
         self._hold = None
         self._resume_after_hold = False
+        self._syncing = False  # (a pending G4 is aborted: no ok)
         self._plan_pos = self._pos.copy()
 
     def _clear_events(self) -> None:
@@ -808,14 +829,17 @@ class SimController(LineInterpreter):
             return
         if seg.kind == "move" and seg.profile.length > 0:
             self._settle = (t, seg.delta / seg.profile.length)
+        if seg.kind == "dwell" and self._syncing:
+            self._syncing = False
+            self._ok(t)  # G4: the ok comes after the motion before it and the dwell
         self._state = "Idle"
         self._start_next(t)
         self._process_pending(t)
 
     def _process_pending(self, t: float) -> None:
         while self._pending:
-            if self._state == "Home":
-                return  # $H blocks the parser until homing completes
+            if self._state == "Home" or self._syncing:
+                return  # $H and G4 block the parser until homing / motion and dwell end
             if len(self._planner) >= self.planner_blocks:
                 return  # the ok waits for a free planner block
             line = self._pending.popleft()
@@ -825,7 +849,13 @@ class SimController(LineInterpreter):
     def _start_homing(self, t: float) -> None:
         true = self._true(t)
         dist = float(np.max(np.abs(true - self._home))) if self._n else 0.0
-        dur = dist / (self.homing_rate_mm_min / 60.0) + self.homing_overhead_s
+        seek, feed = self.homing_rate_mm_min / 60.0, self.homing_feed_mm_min / 60.0
+        pulloff = self.homing_pulloff_mm
+        # seek, pull-off, locate at the feed rate, pull-off; a debounce delay after each
+        dur = ((dist + 2.0 * pulloff) / seek + pulloff / feed
+               + 4.0 * self.homing_debounce_ms / 1000.0 + self.homing_overhead_s)
+        if self._faults.homing_stalls:
+            dur = math.inf  # the firmware hangs in the cycle: no ok, no alarm
         prof = Profile(0.0, 0.0, 0.0, 1.0, 0.0, dur, 0.0)
         self._freeze(t)
         seg = Segment(next(self._seg_ids), "home", t, self._pos.copy(),
@@ -835,4 +865,5 @@ class SimController(LineInterpreter):
         self._seg = seg
         self._state = "Home"
         self._settle = None
-        self._at(seg.t_end, lambda te, sid=seg.id: self._end_segment(te, sid))
+        if math.isfinite(seg.t_end):
+            self._at(seg.t_end, lambda te, sid=seg.id: self._end_segment(te, sid))

@@ -57,6 +57,9 @@ class Faults:
         During a G0/G1 move, status reports show its target while the state is still
         ``Run`` (firmware reporting the planned position): only the state tells that the
         move is not complete.
+    homing_stalls : bool
+        A homing cycle (``$H``) never ends: no ``ok``, no alarm, the state stays ``Home``
+        (firmware hung in the cycle); only a reset ends it (``ALARM:6``).
     """
 
     seed: int = 0
@@ -76,6 +79,7 @@ class Faults:
     settle_frequency_hz: float = 8.0
     settle_reported: bool = True
     report_target_early: bool = False
+    homing_stalls: bool = False
 
     def __post_init__(self) -> None:
         self.validate()

@@ -118,6 +118,12 @@ class LineInterpreter:
             self.hard_limits = bool(value)
         elif key == 22:
             self.homing_enabled = bool(value)
+        elif key in (24, 25, 26, 27):  # homing feed, seek, debounce, pull-off
+            if value < 0 or (key in (24, 25) and value == 0):
+                return self._error(4)  # (a rate of 0 would never home)
+            name = {24: "homing_feed_mm_min", 25: "homing_rate_mm_min",
+                    26: "homing_debounce_ms", 27: "homing_pulloff_mm"}[key]
+            setattr(self, name, value)
         elif key in (110, 111, 112, 113, 114, 115, 120, 121, 122, 123, 124, 125):
             letter = "XYZABC"[key % 10]
             if letter not in self.axes or value <= 0:
@@ -206,9 +212,12 @@ class LineInterpreter:
                 return self._error(28)
             if p < 0:
                 return self._error(4)
+            # GRBL's G4 waits for the motion before it (protocol_buffer_synchronize), then
+            # dwells; its ok comes at the end and the parser waits meanwhile
             self._planner.append(Block("dwell", self._plan_pos.copy(), 0.0, line, dwell_s=p))
+            self._syncing = True
             self._start_next(t)
-            return self._ok(t)
+            return None
         if g10 or g92:
             if g10:
                 lval = words.get("L")
