@@ -9,8 +9,11 @@ paths, ``loop://``, ``socket://host:port``, ``rfc2217://`` and ``spy://`` work a
 from __future__ import annotations
 
 import collections
+import contextlib
 import errno
+import fcntl
 import os
+import termios
 import time
 from collections.abc import Callable
 
@@ -57,6 +60,23 @@ def _holders(url: str) -> str:
         me = " (this process)" if int(pid) == os.getpid() else ""
         found.append(f"pid {pid}{me}: {cmd[:120]}")
     return f" (held by {'; '.join(found)})" if found else ""
+
+
+def _set_tty_exclusive(port: serial.SerialBase) -> int | None:
+    """Mark the port's terminal exclusive (Linux ``TIOCEXCL``): any further ``open()`` of
+    it fails with EBUSY, also by programs that do not lock (a terminal, a G-code sender),
+    which pyserial's ``flock`` alone does not stop. Root (CAP_SYS_ADMIN) is not held back.
+    Returns the fd marked, or ``None`` where there is none (network, simulator, no tty)."""
+    fd = getattr(port, "fd", None)
+    if not isinstance(fd, int) or not hasattr(termios, "TIOCEXCL"):
+        return None
+    try:
+        if not os.isatty(fd):
+            return None
+        fcntl.ioctl(fd, termios.TIOCEXCL)
+    except OSError:
+        return None
+    return fd
 
 
 #: Characters a command line must not carry, and why.
@@ -136,6 +156,7 @@ class LineTransport:
             maxlen=history
         )
         self._port: serial.SerialBase | None = None
+        self._excl_fd: int | None = None  # the tty fd marked TIOCEXCL
         self._buf = bytearray()
 
     # -- lifecycle ----------------------------------------------------------------
@@ -170,11 +191,16 @@ class LineTransport:
                     "stage has one owner (is another calib session or check running?)"
                 ) from exc
             raise StageDisconnectedError(f"cannot open port {self.url!r}: {exc}") from exc
+        self._excl_fd = _set_tty_exclusive(self._port)
         self._buf.clear()
 
     def close(self) -> None:
         """Close the port (idempotent, never raises)."""
         port, self._port = self._port, None
+        fd, self._excl_fd = self._excl_fd, None
+        if fd is not None:  # (a pty's tty outlives its opener: clear the flag for the next)
+            with contextlib.suppress(OSError):
+                fcntl.ioctl(fd, termios.TIOCNXCL)
         if port is not None:
             try:
                 port.close()
