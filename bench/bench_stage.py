@@ -1,20 +1,27 @@
-"""Stage driver benchmark: time per point (move + wait-for-complete + read back).
+"""Stage driver benchmark: time per point (move + wait-for-complete + read back) and link use.
 
 Runs a 5x5 calibration grid (2 mm pitch, feed 3000 mm/min, settle 0) on the simulated
 GRBL controller in real time (time_scale=1), in-process (sim://), over a pty, and over a
 pty whose output is paced like a 115200-baud UART (a status report takes ~3.9 ms on the
 wire), and compares the wall time per point with the pure motion time the simulator
-computed. Side by side: our GrblStage (sleeps, listening, until the predicted end of the
-move, then polls ``?``, paced to the link: the pause after a report is at least the
-report's own time on the wire) against the obvious alternative, a loop that polls ``?`` at
-a fixed interval until the controller says Idle at the target; GrblStage with a wrong
-guess of the acceleration (the simulator's prediction model is the driver's own, so the
-first rows are its best case); and on the UART, GrblStage waking far too early (3x the
-acceleration, no learning) with paced polls against unpaced 2 ms polls.
+computed. Side by side, in the same run:
+
+* GrblStage as it is: ``G4 P0`` after each move (GRBL answers it when the motion before it
+  is complete: the arrival costs no poll), status queries at most 5 Hz (GRBL's advice);
+* GrblStage detecting the arrival by polls alone (``sync_command=None``) at 5 and 10 Hz;
+* GrblStage as it was before issue 18: polls every 2 ms past the predicted end, paced to
+  the link (``sync_command=None, poll_rate_hz=500``);
+* the obvious alternative: a loop that polls ``?`` at a fixed interval until Idle at the
+  target;
+* on the UART, GrblStage waking far too early (3x the acceleration, no learning), where the
+  polling phase dominates.
 
 Each row is the median of RUNS runs of the 25 points (the spread is the range of the
-runs' mean overheads). "link %" is the share of the wire's time taken by status reports
-at 115200 baud (polls x report length x 10 bits / wall time).
+runs' mean overheads). "polls/pt" counts status queries per point (the last one reads the
+position back), "Hz" the queries per second over the run, "max Hz" the highest rate
+within one wait (1 / the shortest gap between two queries of the same point; "-" with one
+query a point), "link %" the share of the wire's time taken by status reports at 115200
+baud (polls x report length x 10 bits / wall time).
 
     python bench/bench_stage.py
 """
@@ -92,18 +99,23 @@ def fixed_poll(interval: float) -> Callable[[GrblStage, float, float], None]:
 
 
 def measure_once(kind: str, fn: Callable[[GrblStage, float, float], None],
-                 **options: float) -> dict:
+                 **options: object) -> dict:
     sim = SimController(time_scale=1.0, homing=False, axes="XYZ", home={"X": 98.0, "Y": 98.0})
     with serve(kind, sim) as url:
         stage = GrblStage(url, limits=LIMITS, banner_timeout_s=0.5, baudrate=BAUD, **options)
         with stage:
             stage.move_to(98.0, 98.0, feed=FEED)
             polls0 = stage.stats["status_polls"]
-            walls, motions = [], []
+            sent: list[float] = []
+            stage.transport.listeners.append(
+                lambda b: sent.append(time.perf_counter()) if b == b"?" else None)
+            walls, motions, gaps = [], [], []
             for x, y in grid():
                 m0, t0 = sim.motion_time_s, time.perf_counter()
+                n0 = len(sent)
                 fn(stage, float(x), float(y))  # both end with a read-back status report
                 walls.append(time.perf_counter() - t0)
+                gaps += np.diff(sent[n0:]).tolist()  # between the queries of one wait
                 motions.append(sim.motion_time_s - m0)
                 rx, ry, _ = sim.reported_position
                 assert abs(rx - x) < 0.005 and abs(ry - y) < 0.005
@@ -117,12 +129,14 @@ def measure_once(kind: str, fn: Callable[[GrblStage, float, float], None],
         "over_ms": 1e3 * float(np.mean(over)),
         "over_p95_ms": 1e3 * float(np.percentile(over, 95)),
         "polls": polls,
+        "max_hz": 1.0 / min(gaps) if gaps else 0.0,
+        "avg_hz": polls / wall,
         "link": polls * report_bytes * 10 / BAUD / wall,
     }
 
 
 def measure(kind: str, name: str, fn: Callable[[GrblStage, float, float], None],
-            **options: float) -> dict:
+            **options: object) -> dict:
     runs = [measure_once(kind, fn, **options) for _ in range(RUNS)]
     med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
     overs = [r["over_ms"] for r in runs]
@@ -130,34 +144,39 @@ def measure(kind: str, name: str, fn: Callable[[GrblStage, float, float], None],
             "over_lo": min(overs), "over_hi": max(overs)}
 
 
+#: The driver's variants, side by side.
+DEFAULT: dict[str, object] = {}
+POLLS_5HZ = dict(sync_command=None, poll_rate_hz=5.0)
+POLLS_10HZ = dict(sync_command=None, poll_rate_hz=10.0)
+BEFORE = dict(sync_command=None, poll_rate_hz=500.0)  # 2 ms polls, paced: before issue 18
+
+
 def main() -> None:
     rows = []
-    # a wrong acceleration estimate (the controller really does 1000 mm/s²): predicting
-    # too early costs polls, predicting too late costs the lateness
-    rows.append(measure("sim://", "GrblStage, accel guessed 1300", ours, accel_mm_s2=1300.0))
-    rows.append(measure("sim://", "GrblStage, accel guessed 700", ours, accel_mm_s2=700.0))
-    for kind in ("sim://", "pty"):
-        rows.append(measure(kind, "GrblStage (adaptive, paced polls)", ours))
+    for kind in ("sim://", "pty", "uart"):
+        rows.append(measure(kind, "GrblStage: G4 P0 sync, polls <= 5 Hz", ours, **DEFAULT))
+        rows.append(measure(kind, "GrblStage: polls only, 5 Hz", ours, **POLLS_5HZ))
+        rows.append(measure(kind, "GrblStage: polls only, 10 Hz", ours, **POLLS_10HZ))
+        rows.append(measure(kind, "before: 2 ms polls, paced", ours, **BEFORE))
         rows.append(measure(kind, "fixed 10 ms poll", fixed_poll(0.010)))
-        rows.append(measure(kind, "fixed 50 ms poll", fixed_poll(0.050)))
-    rows.append(measure("uart", "GrblStage (adaptive, paced polls)", ours))
     # waking far too early (accel guessed 3x, no learning): the polling phase dominates
     early = dict(accel_mm_s2=3000.0, adapt_prediction=False)
-    rows.append(measure("uart", "GrblStage, wakes early, paced polls", ours, **early))
-    rows.append(measure("uart", "GrblStage, wakes early, 2 ms polls", ours, **early,
-                        poll_pacing=False))
-    rows.append(measure("uart", "fixed 10 ms poll", fixed_poll(0.010)))
+    rows.append(measure("uart", "wakes early: G4 P0 sync, <= 5 Hz", ours, **early))
+    rows.append(measure("uart", "wakes early: polls only, 5 Hz", ours, **early, **POLLS_5HZ))
+    rows.append(measure("uart", "wakes early, before: 2 ms paced", ours, **early, **BEFORE))
     hdr = (f"{'transport':<9} {'driver':<36} {'wall/pt ms':>10} {'motion ms':>9} "
-           f"{'overhead ms [range]':>21} {'p95 ms':>7} {'polls/pt':>8} {'link %':>6}")
+           f"{'overhead ms [range]':>21} {'p95 ms':>7} {'polls/pt':>8} {'Hz':>5} "
+           f"{'max Hz':>6} {'link %':>6}")
     print(f"5x5 grid, 2 mm pitch, F{FEED:.0f}, accel 1000 mm/s², settle 0, time_scale 1; "
           f"median of {RUNS} runs; uart = pty paced at {BAUD} baud")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         rng = f"{r['over_ms']:.2f} [{r['over_lo']:.2f}-{r['over_hi']:.2f}]"
+        max_hz = f"{r['max_hz']:.0f}" if r["max_hz"] else "-"
         print(f"{r['transport']:<9} {r['driver']:<36} {r['wall_ms']:>10.1f} "
               f"{r['motion_ms']:>9.1f} {rng:>21} {r['over_p95_ms']:>7.2f} {r['polls']:>8.1f} "
-              f"{100 * r['link']:>6.1f}")
+              f"{r['avg_hz']:>5.1f} {max_hz:>6} {100 * r['link']:>6.1f}")
 
 
 if __name__ == "__main__":

@@ -10,14 +10,19 @@ This module holds the little logic in between:
 * one command at a time, each answered by ``ok`` or ``error:N`` (a :class:`CommandError`
   with GRBL's message); ``ALARM:N`` and a new banner are recognised whenever a line is
   read and raise :class:`StageAlarmError` / :class:`StageResetError`;
-* ``ok`` only means queued. A move is complete when a status report says ``Idle`` and the
-  reported position equals the commanded one within ``tolerance_mm``; then ``settle_s``
-  passes and the position is read back. The driver sleeps (listening) until the predicted
-  end of the move (trapezoidal profile from the controller's ``$11x``/``$12x``), then polls
-  ``?`` every ``poll_interval_s``;
-* any error or Ctrl-C during a move: feed hold (``!``), wait for the hold to complete,
-  soft reset (0x18). A hold completed before the reset keeps the position; otherwise GRBL
-  alarms and :meth:`GrblStage.home` makes the stage usable again.
+* ``ok`` only means queued. To wait for a move the driver sends ``G4 P0``
+  (``sync_command``): GRBL parses it only when the motion before it is complete, so its
+  ``ok`` says so, without a poll. Then a status report must say ``Idle`` at the commanded
+  position within ``tolerance_mm``; ``settle_s`` passes and the position is read back.
+  Status queries during the wait (a heartbeat on long moves, then past the predicted end
+  of the move) come at most ``poll_rate_hz`` a second: GRBL's interface documentation
+  asks for about 5 Hz, 10 Hz at most. Without a sync command the polls detect arrival;
+* any error or Ctrl-C during a move: feed hold (``!``), wait for the hold to complete
+  (``Hold:0``; bounded by the deceleration from the reported speed at the slowest
+  ``$12x``), soft reset (0x18). A hold completed before the reset keeps the position;
+  otherwise GRBL alarms (ALARM:3) and :meth:`GrblStage.home` makes the stage usable again;
+* homing waits as long as the controller's ``$24``/``$25``/``$27``/``$13x`` say the cycle
+  can take (:func:`drivers.grbl_timing.homing_bound`).
 """
 
 from __future__ import annotations
@@ -53,9 +58,11 @@ from drivers.grbl_protocol import (
     alarm_text,
     classify,
 )
+from drivers.grbl_timing import homing_bound
+from drivers.grbl_wait import GrblWaits
 from drivers.head import Head
 from drivers.motion import move_profile
-from drivers.transport import LineTransport
+from drivers.transport import LineTransport, _bad_character
 
 __all__ = ["GrblStage"]
 
@@ -74,6 +81,11 @@ _AXIS_SETTINGS = ((100, "steps per unit", "steps/mm"), (110, "max rate", "mm/min
                   (120, "acceleration", "mm/s²"))
 
 
+#: The homing timeout: this many times the longest the cycle can take, or this (s) when
+#: the controller reports no homing settings.
+_HOME_FACTOR, _HOME_FALLBACK_S = 1.5, 60.0
+
+
 def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
     try:
         v = float(value)
@@ -85,7 +97,7 @@ def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
     return v
 
 
-class GrblStage(SerialStage):
+class GrblStage(GrblWaits, SerialStage):
     """A stage driven by a GRBL 1.1 controller over a serial port (or any pyserial URL).
 
     Parameters
@@ -118,18 +130,26 @@ class GrblStage(SerialStage):
     banner_timeout_s : float
         How long :meth:`open` waits for the startup banner (an Arduino resets on open and
         needs about 2 s); without one it sends ``?`` and, if unanswered, a soft reset.
-    command_timeout_s, status_timeout_s, home_timeout_s, reset_timeout_s : float
-        Wall-clock limits for an ``ok``, a status report, the homing cycle, and the banner
-        after a soft reset. Every timeout raises :class:`StageTimeoutError` naming the command.
+    command_timeout_s, status_timeout_s, reset_timeout_s : float
+        Wall-clock limits for an ``ok``, a status report and the banner after a soft reset.
+        Every timeout raises :class:`StageTimeoutError` naming the command.
+    home_timeout_s : float, optional
+        Wall-clock limit of the homing cycle. By default (``None``) it is derived from the
+        controller's ``$$`` (:meth:`home_timeout`): 1.5 x the longest the cycle can take
+        at ``$25``/``$24`` over ``$13x`` with the pull-off ``$27`` (x ``time_scale``), plus
+        ``command_timeout_s``; 60 s when the controller does not report them.
     move_timeout_factor, move_timeout_margin_s : float
         A move times out after ``factor * predicted + margin`` seconds.
-    poll_interval_s : float
-        Pause between status polls once the predicted end of a move has passed.
-    poll_pacing : bool
-        Pace the polls to the link: the pause after a status report is at least the time
-        the report took on the wire at ``baudrate`` (so status traffic fills at most half
-        of a serial line; at 115200 baud a 45-character report takes 3.9 ms). Not on
-        ``sim://`` and ``loop://``, which have no wire.
+    sync_command : str or None
+        Sent after a move to learn when it is complete: GRBL and grblHAL answer ``G4 P0``
+        only when the motion before it has finished (the arrival costs no status poll).
+        ``None``: status polls past the predicted end detect the arrival instead.
+    poll_rate_hz : float
+        Most status queries (``?``) a second while waiting for a move or a feed hold.
+        GRBL's interface documentation recommends about 5 Hz, 10 Hz at most (an 8-bit
+        controller spends its CPU on every report). On a serial line the pause after a
+        report is also at least the report's own time on the wire at ``baudrate`` (status
+        traffic fills at most half the line).
     max_move_s : float
         Longest wall time a single move may take. A move whose predicted duration (from the
         controller's ``$11x``/``$12x``) exceeds it is refused before anything is sent
@@ -139,7 +159,8 @@ class GrblStage(SerialStage):
         Consecutive ``Idle``-at-target reports needed for a move to count as complete
         (1 for steppers; 2 or more for servo controllers whose reported position rings).
     heartbeat_s : float
-        During long moves, poll the status this often before the predicted end.
+        During long moves, poll the status this often before the predicted end (at most
+        ``poll_rate_hz``).
     adapt_prediction : bool
         Learn how the real move times compare with the prediction: a move found complete
         at the first poll shortens the next sleep by 3 %; a move that needed polling sets
@@ -183,12 +204,12 @@ class GrblStage(SerialStage):
         banner_timeout_s: float = 2.5,
         command_timeout_s: float = 2.0,
         status_timeout_s: float = 0.5,
-        home_timeout_s: float = 60.0,
+        home_timeout_s: float | None = None,
         reset_timeout_s: float = 2.0,
         move_timeout_factor: float = 2.0,
         move_timeout_margin_s: float = 1.0,
-        poll_interval_s: float = 0.002,
-        poll_pacing: bool = True,
+        sync_command: str | None = "G4 P0",
+        poll_rate_hz: float = 5.0,
         max_move_s: float = 120.0,
         stable_polls: int = 1,
         heartbeat_s: float = 0.25,
@@ -227,13 +248,22 @@ class GrblStage(SerialStage):
         self.banner_timeout_s = _positive("banner_timeout_s", banner_timeout_s, allow_zero=True)
         self.command_timeout_s = _positive("command_timeout_s", command_timeout_s)
         self.status_timeout_s = _positive("status_timeout_s", status_timeout_s)
-        self.home_timeout_s = _positive("home_timeout_s", home_timeout_s)
+        self.home_timeout_s = (None if home_timeout_s is None
+                               else _positive("home_timeout_s", home_timeout_s))
         self.reset_timeout_s = _positive("reset_timeout_s", reset_timeout_s)
         self.move_timeout_factor = _positive("move_timeout_factor", move_timeout_factor)
         self.move_timeout_margin_s = _positive("move_timeout_margin_s", move_timeout_margin_s,
                                                allow_zero=True)
-        self.poll_interval_s = _positive("poll_interval_s", poll_interval_s, allow_zero=True)
-        self.poll_pacing = bool(poll_pacing)
+        if sync_command is not None and (not isinstance(sync_command, str)
+                                         or not sync_command.strip()
+                                         or _bad_character(sync_command)):
+            why = _bad_character(sync_command) if isinstance(sync_command, str) else None
+            raise StageConfigError(
+                f"GrblStage option sync_command must be a G-code line or None, got "
+                f"{sync_command!r}" + (f": {why}" if why else "")
+            )
+        self.sync_command = sync_command
+        self.poll_rate_hz = _positive("poll_rate_hz", poll_rate_hz)
         self.max_move_s = _positive("max_move_s", max_move_s)
         self.heartbeat_s = _positive("heartbeat_s", heartbeat_s)
         if not (isinstance(stable_polls, int) and stable_polls >= 1):
@@ -265,6 +295,9 @@ class GrblStage(SerialStage):
         self._commanded: Position | None = None
         self._motion: tuple[str, float, float, Position] | None = None
         self._unanswered: str | None = None  # a line sent whose ok/error has not come yet
+        self._sync_pending = False  # the sync command's ok/error has not come yet
+        self._last_poll_t = -math.inf  # when the last status query was sent
+        self._sync_reply: Reply | None = None
         #: Sum of the predicted durations of the moves sent (wall seconds).
         self.motion_predicted_s = 0.0
         self.arrival_tolerance_mm = self.tolerance_mm
@@ -273,6 +306,7 @@ class GrblStage(SerialStage):
     def close(self) -> None:
         """Close the port (motion already queued in the controller continues)."""
         self._motion = None
+        self._sync_pending = False
         self.transport.close()
 
     def _startup(self) -> None:
@@ -280,6 +314,7 @@ class GrblStage(SerialStage):
         self._wco = None
         self._alarm = None
         self._commanded = None
+        self._sync_pending = False  # (a reply that the port's closing lost)
         if not self._await_banner(self.banner_timeout_s):
             try:
                 self._status()
@@ -363,6 +398,12 @@ class GrblStage(SerialStage):
     # -------------------------------------------------------------- line handling
     def _handle(self, line: str, expect: Iterable[str] = ()) -> Reply:
         r = classify(line)
+        if r.kind in ("ok", "error") and self._sync_pending:
+            # the reply to the sync command (``G4 P0``): its own kind, so that no other
+            # wait takes it for its reply
+            self._sync_pending = False
+            self._sync_reply = r
+            return Reply("sync", r.line, code=r.code, text=r.text)
         if r.kind == "status" and r.status is not None:
             st = r.status
             self.last_status = st
@@ -420,17 +461,21 @@ class GrblStage(SerialStage):
                 return True
         return False
 
-    def _command(self, line: str, timeout: float | None = None) -> list[Reply]:
-        """Send one line and wait for its ``ok``; return the lines that came before it."""
+    def _send(self, line: str) -> None:
+        """Send one line after hearing what came before it (its reply is what follows)."""
         self._drain()
         if self.transport.partial:  # a line still arriving (a reset banner?): hear it first
             if self._read(self.transport.line_time_s) is not None:
                 self._drain()
         self.transport.discard_partial()  # junk (a line without its end) is not our reply
-        limit = self.command_timeout_s if timeout is None else timeout
         self.transport.write_line(line)
-        self._unanswered = line
         self.stats["commands"] += 1
+
+    def _command(self, line: str, timeout: float | None = None) -> list[Reply]:
+        """Send one line and wait for its ``ok``; return the lines that came before it."""
+        limit = self.command_timeout_s if timeout is None else timeout
+        self._send(line)
+        self._unanswered = line
         deadline = time.monotonic() + limit
         got: list[Reply] = []
         while True:
@@ -505,6 +550,7 @@ class GrblStage(SerialStage):
         give_up = time.monotonic() + 3 * self.status_timeout_s
         while time.monotonic() < give_up:
             self.transport.write_realtime(REALTIME_STATUS)
+            self._last_poll_t = time.monotonic()
             self.stats["status_polls"] += 1
             deadline = min(give_up, time.monotonic() + self.status_timeout_s)
             while (remaining := deadline - time.monotonic()) > 0:
@@ -584,9 +630,16 @@ class GrblStage(SerialStage):
         if self._needs_home and self._status(expect=("alarm", "banner")).state in held:
             self.stop()  # a stop was cut short: clear the held motion first ($H needs Idle)
         self._motion = ("$H", time.monotonic(), 0.0, Position(0.0, 0.0))
+        timeout, why = self._home_timeout()
         try:
             self._drain()
-            self._command("$H", timeout=self.home_timeout_s)
+            try:
+                self._command("$H", timeout=timeout)
+            except StageTimeoutError as exc:
+                raise StageTimeoutError(
+                    f"{exc} ({why}): the homing cycle hangs or the settings are wrong; the "
+                    "controller is reset"
+                ) from None
             self._motion = None
             return self._ready_after_unlock()
         except CommandError:
@@ -596,6 +649,23 @@ class GrblStage(SerialStage):
             raise
         finally:
             self._motion = None
+
+    def home_timeout(self) -> float:
+        """Wall seconds :meth:`home` waits for ``$H`` (see ``home_timeout_s``)."""
+        return self._home_timeout()[0]
+
+    def _home_timeout(self) -> tuple[float, str]:
+        """The homing timeout and where it comes from (for the timeout's message)."""
+        if self.home_timeout_s is not None:
+            return self.home_timeout_s, "home_timeout_s"
+        bound = homing_bound(self.settings)
+        if bound is None:
+            return _HOME_FALLBACK_S, (f"{_HOME_FALLBACK_S:g} s: the controller reported no "
+                                      "$24, $25 and $13x to derive it from")
+        t = _HOME_FACTOR * bound.seconds * self.time_scale + self.command_timeout_s
+        scale = f" x time_scale {self.time_scale:g}" if self.time_scale != 1 else ""
+        return t, (f"{_HOME_FACTOR:g} x the {bound.seconds:.1f} s the cycle can take{scale}"
+                   f" + {self.command_timeout_s:g} s; {bound.explanation}")
 
     def unlock(self) -> Position:
         """Clear the alarm lock (``$X``) without homing; the position may be wrong."""
@@ -671,100 +741,6 @@ class GrblStage(SerialStage):
         self._motion = (line, t_start, predicted, target)
         self.motion_predicted_s += predicted * self.time_scale
 
-    def _arrived(self, st: StatusReport, pos: Position, target: Position) -> bool:
-        return st.state == "Idle" and pos.distance_to(target) <= self.arrival_tolerance_mm
-
-    def _poll_gap(self) -> float:
-        """Pause between two status polls: ``poll_interval_s``, and with ``poll_pacing`` at
-        least the time the last report took on the wire (so polls fill at most half the
-        link)."""
-        gap = self.poll_interval_s
-        if self.poll_pacing and self.last_status is not None and self.transport.has_wire:
-            n = len(self._last_status_line) + 2  # (CR LF)
-            gap = max(gap, n * 10.0 / self.transport.baudrate)
-        return gap
-
-    def _wait_complete(self, timeout: float | None) -> Position:
-        if self._motion is None:
-            return self.position()
-        line, t0, predicted, target = self._motion
-        predicted_wall = predicted * self.time_scale
-        limit = (
-            timeout
-            if timeout is not None
-            else min(predicted_wall * self.move_timeout_factor + self.move_timeout_margin_s,
-                     self.max_move_s + self.move_timeout_margin_s)
-        )
-        deadline = t0 + limit
-        # sleep (listening) until the predicted end, corrected by what past moves taught
-        t_end = min(deadline, t0 + predicted_wall * (self._ratio if self.adapt_prediction else 1.0))
-        # until the predicted end: listen (ALARM, reset), with a heartbeat poll on long
-        # moves that also sees a move finished early (the prediction comes from controller
-        # settings, which may be wrong)
-        last_poll = time.monotonic()
-        while (now := time.monotonic()) < t_end:
-            if now - last_poll >= self.heartbeat_s and t_end - now > self.heartbeat_s / 2:
-                st = self._status()
-                last_poll = time.monotonic()
-                if st.state == "Alarm":
-                    raise StageAlarmError(f"{self.url}: controller in alarm during {line!r}")
-                if self._arrived(st, self._to_position(st), target):
-                    break
-                continue
-            self._read(min(t_end - now, self.heartbeat_s - (now - last_poll)))
-        stable = 0
-        polls = 0
-        while True:
-            st = self._status()
-            polls += 1
-            pos = self._to_position(st)
-            if st.state == "Alarm":
-                raise StageAlarmError(f"{self.url}: controller in alarm during {line!r}")
-            if self._arrived(st, pos, target):
-                stable += 1
-                if stable >= self.stable_polls or time.monotonic() > deadline:
-                    break  # (a move that has arrived never times out)
-            else:
-                stable = 0
-            if time.monotonic() > deadline:
-                raise StageTimeoutError(
-                    f"{self.url}: move {line!r} not complete after {limit:.2f} s "
-                    f"(predicted {predicted_wall:.3f} s); last status {st.state} at {pos}, "
-                    f"target {target}"
-                )
-            if (gap := self._poll_gap()) > 0:
-                self._read(gap)
-        if self.adapt_prediction and predicted_wall > 0.01:
-            if polls == self.stable_polls:  # done at the first look: perhaps we slept too long
-                self._ratio = max(0.5, self._ratio * 0.9)
-            else:  # we looked too early and saw it finish: aim a little before that next time
-                measured = (time.monotonic() - t0) / predicted_wall
-                self._ratio = min(2.0, max(0.5, 0.9 * measured))
-        if self.settle_s > 0:
-            settle_end = time.monotonic() + self.settle_s
-            while (remaining := settle_end - time.monotonic()) > 0:
-                self._read(remaining)
-            st = self._status()
-            pos = self._to_position(st)
-            self._check_readback(st, pos, target, line)
-        self._motion = None
-        return pos
-
-    def _check_readback(self, st: StatusReport, pos: Position, target: Position,
-                        line: str) -> None:
-        """The position read after ``settle_s`` must still be Idle, finite, at the target."""
-        if st.state == "Alarm":
-            raise StageAlarmError(f"{self.url}: controller in alarm after {line!r} settled")
-        values = [pos.x, pos.y] + ([pos.theta] if pos.theta is not None else [])
-        if st.state != "Idle" or not all(math.isfinite(v) for v in values) \
-                or pos.distance_to(target) > self.arrival_tolerance_mm:
-            raise ProtocolError(
-                f"{self.url}: after {line!r} had arrived and settled the controller reports "
-                f"{st.state} at {pos}, not Idle at the target {target} (within "
-                f"{self.arrival_tolerance_mm:g} mm): the stage moved after arriving, or the "
-                "report is wrong"
-            )
-
     def feed_hold(self) -> None:
         """Pause motion (realtime ``!``): the stage decelerates and holds; see :meth:`resume`."""
         self._require_open()
@@ -781,8 +757,12 @@ class GrblStage(SerialStage):
     def stop(self) -> None:
         """Feed hold, wait for the hold to complete, then soft reset.
 
-        A hold that completed before the reset keeps the machine position; a reset in
-        motion makes GRBL alarm (ALARM:3), and :meth:`home` is needed before moving again.
+        The wait ends when a status report says the machine stands (``Hold:0``, ``Idle``,
+        ``Alarm``, ``Door:0``/``Door:1``); however slow the machine, it lasts as long as
+        the deceleration takes: at most 1.5 x the reported speed over the slowest ``$12x``
+        (x ``time_scale``) + 0.5 s. A hold that completed before the reset keeps the
+        machine position; a reset in motion makes GRBL alarm (ALARM:3), and :meth:`home`
+        is needed before moving again.
         """
         self._require_open()
         self._motion = None
@@ -792,16 +772,12 @@ class GrblStage(SerialStage):
         except (StageTimeoutError, ProtocolError, StageResetError, StageAlarmError):
             pass
         self.transport.write_realtime(REALTIME_HOLD)
-        deadline = time.monotonic() + self.reset_timeout_s
         try:  # (a banner before our own reset is a real one: it marks the stage for homing)
-            while time.monotonic() < deadline:
-                st = self._status(expect=("alarm",))
-                if st.state in ("Idle", "Alarm") or (st.state == "Hold" and st.substate == 0):
-                    break
-                self._read(self._poll_gap(), expect=("alarm",))
+            self._await_hold(time.monotonic())
         except (StageTimeoutError, ProtocolError, StageResetError):
             pass  # reset anyway
         self.transport.write_realtime(REALTIME_RESET)
+        self._sync_pending = False  # (the reset ends a pending sync command: no reply)
         if not self._await_banner(self.reset_timeout_s):
             raise StageTimeoutError(
                 f"{self.url}: no banner within {self.reset_timeout_s:.2f} s after soft reset"

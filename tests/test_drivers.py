@@ -512,11 +512,13 @@ def test_inch_reports_are_converted_to_mm(sim_rig: Rig) -> None:
 
 
 def test_prediction_ratio_adapts_when_the_acceleration_guess_is_too_low() -> None:
-    # the driver believes 100 mm/s² (predicts long moves); the controller does 1000
+    # the driver believes 100 mm/s² (predicts long moves); the controller does 1000; the
+    # prediction matters when status polls (no sync command) detect the arrival
     sim = SimController(time_scale=0.2, homing=False)  # 0.25 s moves: host lag is small
     with contextlib.ExitStack() as stack:
         rig = attach("inproc", sim, stack)
-        stage = stack.enter_context(rig.stage(accel_mm_s2=100.0))
+        stage = stack.enter_context(rig.stage(accel_mm_s2=100.0, sync_command=None,
+                                              poll_rate_hz=500.0))
         for x in (20.0, 0.0, 20.0, 0.0):
             stage.move_to(x, 0.0, feed=1000)
         guessed = stage.predict_move_s(Position(0, 0, 0), Position(20, 0, 0), 1000)

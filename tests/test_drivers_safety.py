@@ -356,14 +356,16 @@ def test_the_simulated_uart_takes_a_report_s_time_on_the_wire() -> None:
 
 
 def test_status_polls_are_paced_to_the_link() -> None:
-    # the prediction says 'already there' (huge rate and acceleration), so the driver polls
-    # through the whole 0.5 s move; at 9600 baud a report takes ~50 ms on the wire and a
-    # paced poll waits as long again: at most one poll per two report times
+    # the prediction says 'already there' (huge rate and acceleration), so the driver (no
+    # sync command, a poll rate far above the link's) polls through the whole 0.5 s move;
+    # at 9600 baud a report takes ~50 ms on the wire and a paced poll waits as long again:
+    # at most one poll per two report times
     sim = SimController(time_scale=1.0, homing=False)
     with dsim.PtyServer(sim, baudrate=9600) as server:
         with GrblStage(server.path, limits=LIMITS, baudrate=9600, banner_timeout_s=1.0,
                        max_rate_mm_min=1e9, accel_mm_s2=1e9, adapt_prediction=False,
-                       status_timeout_s=0.5) as stage:
+                       status_timeout_s=0.5, sync_command=None,
+                       poll_rate_hz=1000.0) as stage:
             stage.move_to(5.0, 0.0, feed=600, wait=False)
             polls = stage.stats["status_polls"]
             t0 = time.monotonic()
