@@ -14,9 +14,10 @@ This module holds the little logic in between:
   (``sync_command``): GRBL parses it only when the motion before it is complete, so its
   ``ok`` says so, without a poll. Then a status report must say ``Idle`` at the commanded
   position within ``tolerance_mm``; ``settle_s`` passes and the position is read back.
-  Status queries during the wait (a heartbeat on long moves, then past the predicted end
-  of the move) come at most ``poll_rate_hz`` a second: GRBL's interface documentation
-  asks for about 5 Hz, 10 Hz at most. Without a sync command the polls detect arrival;
+  Until the predicted end of the move the driver only listens; past it, watchdog status
+  queries come at most ``poll_rate_hz`` a second: GRBL's interface documentation asks for
+  about 5 Hz, 10 Hz at most. Without a sync command status polls detect the arrival
+  (with a heartbeat on long moves);
 * any error or Ctrl-C during a move: feed hold (``!``), wait for the hold to complete
   (``Hold:0``; bounded by the deceleration from the reported speed at the slowest
   ``$12x``), soft reset (0x18). A hold completed before the reset keeps the position;
@@ -159,8 +160,8 @@ class GrblStage(GrblWaits, SerialStage):
         Consecutive ``Idle``-at-target reports needed for a move to count as complete
         (1 for steppers; 2 or more for servo controllers whose reported position rings).
     heartbeat_s : float
-        During long moves, poll the status this often before the predicted end (at most
-        ``poll_rate_hz``).
+        Without a sync command: during long moves, poll the status this often before the
+        predicted end (at most ``poll_rate_hz``).
     adapt_prediction : bool
         Learn how the real move times compare with the prediction: a move found complete
         at the first poll shortens the next sleep by 3 %; a move that needed polling sets

@@ -63,14 +63,14 @@ class GrblWaits:
         self._listen(self._last_poll_t + self._poll_gap(), expect)
         return self._status(expect)
 
-    def _next_poll(self, t0: float, t_end: float) -> float:
+    def _next_poll(self, t0: float, t_end: float, *, heartbeat: bool = True) -> float:
         """When to poll next while waiting for a move started at ``t0`` and predicted to
-        end at ``t_end``: a heartbeat every ``heartbeat_s`` (at most the poll rate) that
-        stops a poll gap before ``t_end`` (so a query at the end is not held up), then
-        every poll gap."""
+        end at ``t_end``: with ``heartbeat``, every ``heartbeat_s`` (at most the poll
+        rate) until a poll gap before ``t_end`` (so a query at the end is not held up);
+        past ``t_end`` every poll gap."""
         gap = self._poll_gap()
         last, hb = max(self._last_poll_t, t0), max(self.heartbeat_s, gap)
-        if last + hb <= t_end - gap:
+        if heartbeat and last + hb <= t_end - gap:
             return last + hb
         return max(t_end, last) + gap
 
@@ -155,9 +155,9 @@ class GrblWaits:
     def _await_sync(self, line: str, t0: float, predicted_wall: float, limit: float,
                     target: Position) -> None:
         """Send the sync command (``G4 P0``) and wait for its reply, which the controller
-        sends when the motion before it is complete; status polls meanwhile come at most
-        at the poll rate (a heartbeat on long moves, then past the predicted end
-        ``t_end``), to see an alarm state and for the timeout's message."""
+        sends when the motion before it is complete. Until the predicted end it only
+        listens (ALARM and reset lines are heard); past it a watchdog query comes every
+        poll gap (an alarm state, a door, the timeout's message)."""
         sync = self.sync_command
         assert sync is not None
         t_end, deadline = t0 + predicted_wall, t0 + limit
@@ -166,7 +166,7 @@ class GrblWaits:
         self._sync_pending = True
         self.stats["syncs"] += 1
         st = None
-        next_poll = self._next_poll(t0, t_end)
+        next_poll = self._next_poll(t0, t_end, heartbeat=False)
         while self._sync_pending:
             now = time.monotonic()
             if now >= deadline:
@@ -179,7 +179,7 @@ class GrblWaits:
                 )
             if now >= next_poll:
                 st = self._status()
-                next_poll = self._next_poll(t0, t_end)
+                next_poll = self._next_poll(t0, t_end, heartbeat=False)
                 if st.state == "Alarm":
                     raise StageAlarmError(f"{self.url}: controller in alarm during {line!r}")
                 continue

@@ -223,6 +223,17 @@ def test_arrival_is_the_sync_reply_not_a_poll(inproc: Rig) -> None:
         assert stage.stats["syncs"] == 1
 
 
+def test_a_long_move_with_sync_is_not_polled_before_its_predicted_end() -> None:
+    # 60 mm on the slow machine: ~5 s (simulated); before, a heartbeat every 0.25 s
+    with slow_rig("inproc", time_scale=0.25) as rig, rig.stage() as stage:
+        times = poll_times(stage)
+        t0 = time.monotonic()
+        predicted = stage.predict_move_s(stage.position(), Position(60.0, 0.0), 4000)
+        times.clear()
+        assert stage.move_to(60.0, 0.0, feed=4000).x == pytest.approx(60.0, abs=0.005)
+        assert len(times) == 1 and times[0] >= t0 + predicted * stage.time_scale * 0.99
+
+
 @pytest.fixture
 def inproc() -> Iterator[Rig]:
     with contextlib.ExitStack() as stack:
