@@ -229,8 +229,9 @@ class GrblWaits:
                 self.stats["hold_timeouts"] += 1
                 self.messages.append(
                     f"the feed hold did not complete within {deadline - t_hold:.2f} s "
-                    f"({st.state}{sub} at F{speed:g}, slowest $12x "
-                    f"{self._slowest_accel():g} mm/s²): reset in motion, position lost"
+                    f"(last {st.state}{sub} at F{speed:g}, slowest $12x "
+                    f"{self._slowest_accel():g} mm/s²): resetting anyway; a reset before "
+                    "Hold:0 makes GRBL alarm (ALARM:3), home() or unlock() before moving"
                 )
                 return
 

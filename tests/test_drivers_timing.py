@@ -105,7 +105,7 @@ def test_a_hold_that_never_completes_is_given_up_after_its_deceleration_bound() 
             assert sim.state == "Alarm"  # a reset mid-hold: ALARM:3, as on GRBL
             bound = 1.5 * hold_bound_s(600.0, 10.0) * 0.02 + 0.5 + stage._poll_gap()
             assert any(re.search(rf"feed hold did not complete within {bound:.2f} s "
-                                 r"\(Hold:1 at F600", m) for m in stage.messages)
+                                 r"\(last Hold:1 at F600", m) for m in stage.messages)
             with pytest.raises(StageAlarmError, match="ALARM:3"):
                 stage.move_to(1.0, 1.0)
 
