@@ -29,9 +29,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from calib.pnp.acquire import run_cell
 from calib.pnp.config import parse_pnp_config
 from calib.pnp.ops import CellCalibration
+from calib.pnp.procedure import run_cell
 from calib.pnp.simplace import NOMINAL_LINKS, nominal_calibration, run_placements
 
 ROOT = Path(__file__).resolve().parent.parent

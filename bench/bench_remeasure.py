@@ -27,11 +27,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from calib.cell import cell_meta, truth_lens, truth_transform
 from calib.config import parse_config
 from calib.fit.models.lens import COEFFS, lens_parts
 from calib.observe import LensRemeasure, detect_settings, observations_from_records
 from calib.recording import Recording
+from calib.rig import cell_meta, truth_lens, truth_transform
 from calib.session import run_session
 from calib.solve import solve, solve_settings
 

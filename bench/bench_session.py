@@ -43,9 +43,9 @@ import cv2
 import numpy as np
 
 from calib.camera import SimCamera
-from calib.cell import truth_transform
 from calib.config import parse_config
 from calib.recalibrate import recalibrate
+from calib.rig import truth_transform
 from calib.session import run_session
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -538,7 +538,7 @@ def run_check(
     """Visit check positions on the cell, measure, compare with the calibration.
 
     Uses the session's own cell, capture and detection code
-    (:func:`calib.cell.open_cell`, :func:`calib.observe.detect_frames`).
+    (:func:`calib.rig.open_rig`, :func:`calib.observe.detect_frames`).
 
     Parameters
     ----------
@@ -561,9 +561,9 @@ def run_check(
     drivers.errors.StageError
         The stage fails (nothing is appended then).
     """
-    from calib.cell import open_cell
     from calib.observe import detect_frames, detect_settings, reason_text
     from calib.recording import now_iso
+    from calib.rig import open_rig
 
     cal = calibration
     if history and cal.path is not None:
@@ -592,7 +592,7 @@ def run_check(
     pix: list[FloatArray] = []
     stage: list[FloatArray] = []
     missing: list[dict[str, Any]] = []
-    with open_cell(cfg) as cell:
+    with open_rig(cfg) as cell:
         if cfg.stage.home:
             cell.stage.home()
         for i, (x, y) in enumerate(positions):

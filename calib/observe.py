@@ -39,6 +39,8 @@ __all__ = [
     "LensRemeasure",
     "frame_window",
     "lazy_remeasure",
+    "mirrored_lens",
+    "flip_detection",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -75,7 +77,7 @@ def _side_px(corners: FloatArray) -> float:
 
 def detect_frames(
     images: Sequence[NDArray], names: Sequence[str], settings: DetectSettings,
-    undistorter: Any = None, lens: Any = None,
+    undistorter: Any = None, lens: Any = None, *, flip: bool = False,
 ) -> tuple[list[FrameObs], Any]:
     """Detect the mark in the frames of one point and average them.
 
@@ -86,12 +88,19 @@ def detect_frames(
     names : sequence of str
         Their file names (recorded; used in messages).
     settings : DetectSettings
-    undistorter : calib.detect.Undistorter, optional
+    undistorter : calib.detect.Undistorter or calib.lens.Lens, optional
+        Detections in ideal (undistorted) pixels.
     lens : calib.lens.Lens, optional
         Measure the mark through this lens (its border as the curved image of a straight
         square, :func:`calib.detect.detect_one`'s ``lens=``); centres stay raw pixels.
         What ``calib check`` does with a lens calibration, so that it measures as the
         calibration's converged re-measurement did.
+    flip : bool
+        The frames are mirrored views of the printed mark (a camera looking up at it):
+        AprilTag/ArUco decoders read only the printed side, so each frame is flipped
+        left-right before detection (a lens with it, :func:`mirrored_lens`) and the
+        detection flipped back (:func:`flip_detection`): results are always in the
+        camera's own pixels.
 
     Returns
     -------
@@ -106,21 +115,57 @@ def detect_frames(
     frames: list[FrameObs] = []
     dets = []
     for img, name in zip(images, names, strict=True):
+        width = int(img.shape[1])
+        src, und, through = img, undistorter, lens
+        if flip:
+            src = np.ascontiguousarray(img[:, ::-1])
+            und = None if und is None else mirrored_lens(und, width)
+            through = None if through is None else mirrored_lens(through, width)
         try:
-            d = detect_one(img, family=settings.family, backend=settings.backend,
-                           tag_id=settings.tag_id, undistorter=undistorter, lens=lens)
+            d = detect_one(src, family=settings.family, backend=settings.backend,
+                           tag_id=settings.tag_id, undistorter=und, lens=through)
         except DetectionError as exc:
             frames.append(FrameObs(name, False, f"{type(exc).__name__}: {exc}"))
             continue
         if not d.refined:
             frames.append(FrameObs(name, False, unrefined_reason(name)))
             continue
+        side = _side_px(d.corners)  # (a mirror keeps it)
+        if flip:
+            d = flip_detection(d, width)
         dets.append(d)
         frames.append(FrameObs(
             name, True, None, [float(v) for v in d.center], np.asarray(d.corners).tolist(),
-            _side_px(d.corners), _num(d.decision_margin), _num(d.sharpness),
+            side, _num(d.decision_margin), _num(d.sharpness),
         ))
     return frames, (average_detections(dets) if dets else None)
+
+
+def mirrored_lens(lens: Any, width: int) -> Any:
+    """The lens of the left-right flipped image (principal point mirrored, p2 negated).
+
+    Raises
+    ------
+    InvalidInputError
+        Not a :class:`calib.lens.Lens` (an intrinsics file's undistorter cannot be
+        mirrored here).
+    """
+    from calib.lens import Lens
+
+    if not isinstance(lens, Lens):
+        raise InvalidInputError(f"a flipped camera needs its lens as calib.lens.Lens, got "
+                                f"{type(lens).__name__}")
+    return dataclasses.replace(lens, cx=(width - 1) - lens.cx, p2=-lens.p2)
+
+
+def flip_detection(d: Any, width: int) -> Any:
+    """A detection made on a left-right flipped image, in the original image's pixels
+    (``u -> width - 1 - u``)."""
+    w1 = float(width - 1)
+    c = np.asarray(d.corners, dtype=float)
+    corners = np.column_stack([w1 - c[:, 0], c[:, 1]])
+    center = np.array([w1 - float(d.center[0]), float(d.center[1])])
+    return dataclasses.replace(d, corners=corners, center=center)
 
 
 def _num(v: float) -> float | None:

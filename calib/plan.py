@@ -17,8 +17,8 @@ import numpy as np
 
 from calib.errors import RecordingError
 
-__all__ = ["Pattern", "PlannedPoint", "plan_points", "plan_field_points", "plan_to_list",
-           "plan_from_list"]
+__all__ = ["Pattern", "PlannedPoint", "grid_xy", "plan_points", "plan_field_points",
+           "plan_to_list", "plan_from_list"]
 
 
 class Pattern(Protocol):
@@ -66,13 +66,19 @@ class PlannedPoint:
     theta: float | None = None
 
 
-def _grid(p: Pattern) -> np.ndarray:
-    """Grid positions (nx*ny, 2) in serpentine order (rows alternate direction)."""
-    xs = np.linspace(p.x[0], p.x[1], p.nx)
-    ys = np.linspace(p.y[0], p.y[1], p.ny)
+def grid_xy(x: Sequence[float], y: Sequence[float], nx: int, ny: int) -> np.ndarray:
+    """Grid positions (nx*ny, 2) over ``x`` = (min, max) and ``y`` in serpentine order
+    (rows alternate direction): the plan step of every grid, the session's and the cell's."""
+    xs = np.linspace(x[0], x[1], nx)
+    ys = np.linspace(y[0], y[1], ny)
     gx, gy = np.meshgrid(xs, ys)  # (ny, nx)
     gx[1::2] = gx[1::2, ::-1]
     return np.column_stack([gx.ravel(), gy.ravel()])
+
+
+def _grid(p: Pattern) -> np.ndarray:
+    """Grid positions (nx*ny, 2) of a pattern's area in serpentine order."""
+    return grid_xy(p.x, p.y, p.nx, p.ny)
 
 
 def plan_points(pattern: Pattern, *, has_theta: bool = False) -> list[PlannedPoint]:

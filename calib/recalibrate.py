@@ -7,7 +7,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from calib.cell import cell_meta, truth_lens, truth_transform
 from calib.config import Config, parse_config
 from calib.errors import CalibError, ConfigError, InsufficientDataError, InvalidInputError
 from calib.observe import (
@@ -21,6 +20,7 @@ from calib.observe import (
     skip_kind,
 )
 from calib.recording import read_poses
+from calib.rig import cell_meta, truth_lens, truth_transform
 from calib.solve import Solution, SolveSettings, solve, solve_settings
 
 __all__ = ["RecalibrationResult", "recalibrate", "recording_inputs", "unfinished_session"]

@@ -1,30 +1,27 @@
-"""The acquisition loop: plan -> move -> capture k frames -> detect -> record -> solve.
+"""``calib session``: plan -> move -> capture k frames -> detect -> record -> solve.
 
-:func:`run_session` drives a cell from its configuration. For each planned point
-it moves the stage (waiting for completion and the settle time), captures k
-frames, and hands them to a worker thread that writes them, detects the mark,
-commits the point's record and updates the running fit — while the main thread
-already moves the stage to the next point. Before capturing point i+1 the main
-thread waits for point i to be committed, so at most one point is ever in
-flight: killing the process loses at most the point in progress, and
-``--resume`` continues from the next one.
+:func:`run_session` drives a rig (:mod:`calib.rig`: the stage and its one camera) from
+its configuration through the acquisition engine (:mod:`calib.acquire`): the session's
+procedure has two steps, ``grid`` and ``theta`` points, both measured with the camera and
+the mark detector, pipelined (the stage moves to point i+1 while point i is written and
+detected; at most one point is ever in flight, so killing the process loses at most the
+point in progress, and ``--resume`` continues from the next one). Without
+``pattern.x/y`` the procedure's ``prepare`` finds the field of view from the first moves
+(:mod:`calib.field`) and plans the grid over it.
 
 At the end :func:`calib.solve.solve` fits the observations and the result is written
 to ``calibration.json`` (see :mod:`calib.calibration`). The steps live in their own
-modules: :mod:`calib.cell` (stage, camera, simulator), :mod:`calib.observe` (frames ->
-observations), :mod:`calib.solve`, :mod:`calib.live` (the progress view) and
-:mod:`calib.summary`; :mod:`calib.recalibrate` does the same offline from a folder.
+modules: :mod:`calib.rig` (stage, camera, simulator), :mod:`calib.acquire` (the engine),
+:mod:`calib.observe` (frames -> observations), :mod:`calib.solve`, :mod:`calib.live` (the
+progress view) and :mod:`calib.summary`; :mod:`calib.recalibrate` does the same offline
+from a folder.
 """
 
 from __future__ import annotations
 
 import contextlib
-import math
-import re
-import shlex
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -33,45 +30,34 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.acquire import (
+    MarkDetector,
+    Measure,
+    PointEvent,
+    Procedure,
+    acquire,
+    kept_message,
+    move_xy,
+)
 from calib.calibration import write_calibration
-from calib.cell import Cell, cell_meta, open_cell, truth_lens, truth_transform
 from calib.config import Config, load_config, parse_config
 from calib.errors import CalibError, CalibrationFileError, ConfigError, RecordingError
 from calib.live import RunningFit, View
 from calib.observe import (
     DetectSettings,
     LensRemeasure,
-    detect_frames,
     detect_settings,
-    frame_window,
     lazy_remeasure,
     observations_from_records,
 )
-from calib.plan import PlannedPoint, plan_points
-from calib.recording import PointRecord, Recording, now_iso, pose_dict
+from calib.plan import plan_points
+from calib.recording import Recording
+from calib.rig import cell_meta, open_rig, truth_lens, truth_transform
 from calib.solve import Solution, solve, solve_settings
 from calib.summary import print_summary
 
 __all__ = ["PointEvent", "SessionResult", "run_session", "new_session_folder",
-           "write_report_or_warn"]
-
-
-@dataclass
-class PointEvent:
-    """What the progress display (and test hooks) see after each committed point.
-
-    Because of the pipelining, the event for point i arrives when the stage has
-    already moved to point i+1 (and before that point is captured): a change made
-    by a hook (e.g. a simulated fault) takes effect from the move to point i+2.
-    """
-
-    record: PointRecord
-    done: int
-    total: int
-    running_rms_mm: float | None
-    outlier_mm: float | None
-    cell: Cell
-    recording: Recording
+           "write_report_or_warn", "session_procedure"]
 
 
 @dataclass
@@ -222,9 +208,10 @@ def run_session(
         space = free_space_warning(folder, cfg, recording, len(pending) or _planned(cfg))
         if space:
             _warn(console if not quiet else None, space)
-        recording, timing = _run_acquisition(cfg, recording, create, pending, dset, und, view,
-                                             on_point, pipeline, resumed=resume is not None,
-                                             windows=windows)
+        procedure = session_procedure(cfg, dset, und, windows=windows, view=view)
+        recording, timing = acquire(procedure, lambda: open_rig(new_cfg), recording, create,
+                                    view, on_point, resumed=resume is not None,
+                                    pipeline=pipeline)
     assert recording is not None
     acquired = bool(timing)
     if not acquired:  # a finished folder re-fitted: its recorded acquisition timing stays
@@ -310,72 +297,37 @@ def write_report_or_warn(folder: Path, console: Any,
         return None
 
 
-def _warm_imports() -> None:
-    """Import now what the detection worker will need, so that no first-time import
-    (hundreds of ms, holding the GIL) stalls the stage loop in the middle of a move."""
-    import scipy.special  # noqa: F401  (calib.fit's handedness test)
+def session_procedure(cfg: Config, dset: DetectSettings, und: Any, *,
+                      windows: dict[str, Any] | None = None, view: View | None = None,
+                      ) -> Procedure:
+    """The session's procedure on the engine: grid and θ points, each measured with the
+    camera and the mark, the x, y (θ) move; the whole field planned first when
+    ``pattern.x/y`` are not given.
 
-    import calib.detect  # noqa: F401
-
-
-def _run_acquisition(cfg: Config, recording: Recording | None,
-                     create: Callable[[], Recording], pending: list[PlannedPoint],
-                     dset: DetectSettings, und: Any, view: View,
-                     on_point: Callable[[PointEvent], None] | None, pipeline: bool, *,
-                     resumed: bool, windows: dict[str, Any] | None = None,
-                     ) -> tuple[Recording, dict[str, float]]:
-    """Open the cell, then (a new session) create the folder, acquire the pending points.
-
-    Returns the recording and the timing account. Whatever stops the run (a stage error,
-    Ctrl-C, a full disk) leaves the folder marked ``interrupted`` and the exception
-    carries a note with the points kept and the ``--resume`` command; a write that fails
-    (disk full, file size limit, permissions) becomes a :class:`RecordingError`.
+    Parameters
+    ----------
+    windows : dict, optional
+        Filled with the windows around each frame's mark (for the lens re-measurement).
+    view : calib.live.View, optional
+        Where the whole-field search reports the field it found.
     """
-    from drivers.errors import StageError
+    measure = Measure("camera", MarkDetector(dset, und, windows=windows),
+                      cfg.pattern.frames_per_point)
 
-    done = False
-    try:
-        with open_cell(cfg) as cell:
-            if cfg.stage.home:
-                cell.stage.home()
-            if recording is None:
-                recording = create()
-            t0 = time.perf_counter()
-            field_s = 0.0
-            if not recording.plan:  # the whole field: find it, plan, store the plan
-                _plan_whole_field(cfg, cell, recording, dset, view)
-                field_s = time.perf_counter() - t0
-                pending = recording.pending()
-                view.total = len(recording.plan)
-            view.start(len(recording.records), resumed=resumed, folder=recording.folder)
-            _warm_imports()
-            _acquire(cfg, cell, recording, pending, dset, und, view, on_point, pipeline,
-                     windows)
-            wall = time.perf_counter() - t0
-            acc = cell.accounted_s()
-        done = True
-    except OSError as exc:
-        if isinstance(exc, CalibError | StageError) or recording is None:
-            raise
-        raise RecordingError(_write_failure(exc, recording)) from None
-    except BaseException as exc:
-        if recording is not None:
-            exc.add_note(kept_message(recording))
-        raise
-    finally:
-        view.stop()
-        if not done and recording is not None:
-            with contextlib.suppress(Exception):
-                recording.set_status("interrupted")
-    total = acc["motion_s"] + acc["settle_s"] + acc["exposure_s"]
-    return recording, {"wall_s": wall, **acc, "accounted_s": total,
-                       "ratio": wall / total if total > 0 else math.nan,
-                       "render_s": float(getattr(cell.camera, "render_s", 0.0)),
-                       "points": float(len(pending)), "field_s": field_s}
+    def prepare(rig: Any, recording: Recording) -> dict[str, float]:
+        if recording.plan:
+            return {"field_s": 0.0}
+        t0 = time.perf_counter()  # the whole field: find it, plan, store the plan
+        _plan_whole_field(cfg, rig, recording, dset, view)
+        return {"field_s": time.perf_counter() - t0}
+
+    return Procedure("calib session", {"grid": measure, "theta": measure},
+                     move_xy(cfg.stage.feed_mm_min), home=cfg.stage.home,
+                     running=RunningFit(cfg), prepare=prepare)
 
 
-def _plan_whole_field(cfg: Config, cell: Cell, recording: Recording, dset: DetectSettings,
-                      view: View) -> None:
+def _plan_whole_field(cfg: Config, rig: Any, recording: Recording, dset: DetectSettings,
+                      view: View | None) -> None:
     """Find the field of view from the first moves (:mod:`calib.field`), plan the grid
     over it and store the plan (and the field) in ``session.json``."""
     from calib.detect import detect_one
@@ -388,11 +340,11 @@ def _plan_whole_field(cfg: Config, cell: Cell, recording: Recording, dset: Detec
     feed = cfg.stage.feed_mm_min
 
     def move(x: float, y: float) -> None:
-        cell.stage.move_to(x, y, th0, feed=feed)
-        cell.moves += 1
+        rig.stage.move_to(x, y, th0, feed=feed)
+        rig.moves += 1
 
     def look() -> tuple[Any, Any] | None:
-        img = cell.camera.capture(1)[0]
+        img = rig.camera.capture(1)[0]
         try:  # raw pixels: the search is about where the mark is in the image
             d = detect_one(img, family=dset.family, tag_id=dset.tag_id, backend=dset.backend)
         except DetectionError:
@@ -409,10 +361,10 @@ def _plan_whole_field(cfg: Config, cell: Cell, recording: Recording, dset: Detec
     if cfg.pattern.start_xy is not None:
         start = cfg.pattern.start_xy
     else:
-        pos = cell.stage.position()
+        pos = rig.stage.position()
         start = (pos.x, pos.y)
     move(float(start[0]), float(start[1]))
-    frame = cell.camera.capture(1)[0]
+    frame = rig.camera.capture(1)[0]
     size = (int(frame.shape[1]), int(frame.shape[0]))
     try:
         field = probe_field(move, look, start_xy=start, size_wh=size,
@@ -424,7 +376,7 @@ def _plan_whole_field(cfg: Config, cell: Cell, recording: Recording, dset: Detec
     plan = plan_field_points(cfg.pattern, field, has_theta=lim.theta is not None,
                              limits=(lim.x, lim.y), notes=notes)
     recording.set_plan(plan, field={**field.to_dict(), "notes": notes})
-    if view.console is not None:
+    if view is not None and view.console is not None:
         u0, u1, v0, v1 = field.rect
         view.console.print(
             f"field of view: {len(field.probes)} probe moves, {field.mm_per_px * 1000:.3f} µm/px; "
@@ -437,40 +389,6 @@ def _plan_whole_field(cfg: Config, cell: Cell, recording: Recording, dset: Detec
 def _planned(cfg: Config) -> int:
     """Points a whole-field session will plan once it has found the field."""
     return cfg.pattern.nx * cfg.pattern.ny + len(cfg.pattern.theta_deg)
-
-
-def kept_message(recording: Recording, *, hint: str = "") -> str:
-    """What a stopped run kept, and the command that continues it (after ``hint``)."""
-    n, total = len(recording.records), len(recording.plan)
-    cmd = f"calib session --resume {shlex.quote(str(recording.folder))}"
-    kept = (f"no point was recorded yet in {recording.folder}" if n == 0 else
-            f"{n} of {total} points are kept in {recording.folder}")
-    return f"{kept}; {hint}continue with: {cmd}"
-
-
-def _write_failure(exc: OSError, recording: Recording) -> str:
-    """The message for a write that failed mid-session (disk full, file too large, ...)."""
-    import errno
-
-    name = ""
-    if exc.filename:
-        f = Path(exc.filename)
-        m = re.fullmatch(r"\.(.+)\.[0-9a-f]{16}\.tmp", f.name)  # an atomic write's temporary
-        f = f.with_name(m.group(1)) if m else f
-        try:
-            name = str(f.relative_to(recording.folder))
-        except ValueError:
-            name = str(f)
-    why = {errno.ENOSPC: "the disk is full", errno.EFBIG: "the file is larger than the file "
-           "size limit (ulimit -f)", getattr(errno, "EDQUOT", -1): "the disk quota is exceeded",
-           errno.EROFS: "the file system is read-only", errno.EACCES: "permission denied"
-           }.get(exc.errno or 0, exc.strerror or str(exc))
-    what = f" {name}" if name else ""
-    hint = {errno.ENOSPC: "free some space, then ", getattr(errno, "EDQUOT", -1):
-            "free some space, then ", errno.EFBIG: "raise the limit, then "
-            }.get(exc.errno or 0, "fix that, then ")
-    return (f"{recording.folder}: cannot write{what}: {why} ({exc.strerror or exc}); "
-            f"nothing recorded is lost: {kept_message(recording, hint=hint)}")
 
 
 #: Bytes per pixel of a recorded PNG frame, for the free-space estimate: the simulated
@@ -543,70 +461,3 @@ def _image_size(recording: Recording) -> tuple[int, int] | None:
     return None
 
 
-def _acquire(cfg: Config, cell: Cell, recording: Recording, pending: list[PlannedPoint],
-             dset: DetectSettings, und: Any, view: View,
-             on_point: Callable[[PointEvent], None] | None, pipeline: bool = True,
-             windows: dict[str, Any] | None = None) -> None:
-    """The pipelined loop: move i+1 while point i is written and detected."""
-    k = cfg.pattern.frames_per_point
-    feed = cfg.stage.feed_mm_min
-    running = RunningFit(cfg)
-    for r in recording.records.values():
-        running.add(r)
-    fut: Future | None = None
-    total = len(recording.plan)
-
-    def finish(f: Future) -> None:
-        record, rms, outlier = f.result()
-        view.point_done(record, rms, outlier, len(recording.records))
-        if on_point is not None:
-            on_point(PointEvent(record, len(recording.records), total, rms, outlier, cell,
-                                recording))
-
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="calib-detect") as pool:
-        try:
-            for p in pending:
-                view.moving(p)
-                readback = cell.stage.move_to(p.x, p.y, p.theta, feed=feed)
-                cell.moves += 1
-                true = cell.true_position()
-                if fut is not None:
-                    f, fut = fut, None
-                    finish(f)
-                images = cell.camera.capture(k, tag=p.index)
-                stamp = now_iso()
-                fut = pool.submit(_process_point, recording, p, images, readback, true, stamp,
-                                  dset, und, running, windows)
-                if not pipeline:
-                    f, fut = fut, None
-                    finish(f)
-            if fut is not None:
-                f, fut = fut, None
-                finish(f)
-        finally:
-            if fut is not None:  # commit the point already captured, whatever happened
-                with contextlib.suppress(Exception):
-                    fut.result()
-
-
-def _process_point(recording: Recording, p: PlannedPoint, images: list[NDArray], readback: Any,
-                   true: Any, stamp: str, dset: DetectSettings, und: Any,
-                   running: RunningFit, windows: dict[str, Any] | None = None,
-                   ) -> tuple[PointRecord, float | None, float | None]:
-    names = recording.write_images(p.index, images)
-    frames, avg = detect_frames(images, names, dset, und)
-    if windows is not None:
-        for img, fr in zip(images, frames, strict=True):
-            if fr.ok and fr.corners is not None:
-                windows[fr.image] = frame_window(img, fr.corners)
-    record = PointRecord(
-        index=p.index, kind=p.kind, commanded={"x": p.x, "y": p.y, "theta": p.theta},
-        readback=pose_dict(readback), frames=frames, true=None if true is None else pose_dict(true),
-        center=None if avg is None else [float(v) for v in avg.center],
-        scatter_px=None if avg is None or not np.all(np.isfinite(avg.scatter_xy_px))
-        else [float(v) for v in avg.scatter_xy_px],
-        n_ok=0 if avg is None else int(avg.n), time=stamp,
-    )
-    recording.commit_point(record)
-    rms, outlier = running.add(record)
-    return record, rms, outlier

@@ -322,12 +322,12 @@ def test_check_json_is_the_history_line_with_its_schema(session, capsys):
 
 
 def _nothing_may_move(monkeypatch):
-    import calib.cell
+    import calib.rig
 
-    def refuse(cfg):
+    def refuse(cfg, *args, **kw):
         raise AssertionError("the stage was opened")
 
-    monkeypatch.setattr(calib.cell, "open_cell", refuse)
+    monkeypatch.setattr(calib.rig, "open_rig", refuse)
 
 
 def test_an_unwritable_history_is_refused_before_anything_moves(session, tmp_path, capsys,

@@ -19,7 +19,6 @@ import numpy as np
 import pytest
 
 from calib.calibration import load
-from calib.cell import cell_meta, truth_lens, truth_transform
 from calib.config import load_config
 from calib.errors import InsufficientDataError
 from calib.fit import fit
@@ -35,6 +34,7 @@ from calib.observe import (
 )
 from calib.recalibrate import recalibrate
 from calib.recording import Recording
+from calib.rig import cell_meta, truth_lens, truth_transform
 from calib.session import run_session
 from calib.solve import SolveSettings, solve, solve_settings
 from tests.test_session import config_text, params

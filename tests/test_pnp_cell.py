@@ -10,10 +10,10 @@ import pytest
 
 from calib.cli import main
 from calib.errors import ConfigError
-from calib.pnp.acquire import CellStepError, run_cell
 from calib.pnp.config import default_pnp_config_path, parse_pnp_config
 from calib.pnp.ops import CellCalibration
 from calib.pnp.plan import plan_cell
+from calib.pnp.procedure import CellStepError, run_cell
 
 BASE = default_pnp_config_path().read_text(encoding="utf-8")
 

@@ -6,9 +6,9 @@ import math
 
 import pytest
 
-from calib.pnp.acquire import run_cell
 from calib.pnp.config import default_pnp_config_path, parse_pnp_config
 from calib.pnp.ops import CellCalibration
+from calib.pnp.procedure import run_cell
 from calib.pnp.simplace import nominal_calibration, run_placements
 
 

@@ -75,7 +75,7 @@ def test_world_state_round_trips():
 
 def test_the_mirrored_lens_distorts_the_flipped_image_as_the_lens_does_the_image():
     from calib.lens import Lens
-    from calib.pnp.observe import mirrored_lens
+    from calib.observe import mirrored_lens
 
     lens = Lens.nominal((640, 480), cx=300.0, cy=250.0, k1=-0.05, k2=0.01, p1=0.0004,
                         p2=-0.0006)

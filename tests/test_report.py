@@ -56,10 +56,10 @@ def session(tmp_path_factory) -> Path:
     """A simulated session, re-solved with one point's stage read-back 0.1 mm off (an
     outlier the fit must reject), and two drift checks in its history."""
     from calib.calibration import write_calibration
-    from calib.cell import truth_transform
     from calib.config import parse_config
     from calib.observe import observations_from_records
     from calib.recording import Recording
+    from calib.rig import truth_transform
     from calib.session import run_session
     from calib.solve import solve, solve_settings
 

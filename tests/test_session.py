@@ -258,10 +258,10 @@ def test_resuming_a_finished_session_refits_without_the_cell_and_keeps_the_old_f
 
     import calib.session
 
-    def no_cell(cfg: object) -> None:
+    def no_cell(cfg: object, *args: object, **kw: object) -> None:
         raise AssertionError("a finished session must not open the cell")
 
-    monkeypatch.setattr(calib.session, "open_cell", no_cell)
+    monkeypatch.setattr(calib.session, "open_rig", no_cell)
     folder = tmp_path / "done"
     shutil.copytree(reference.folder, folder)
     res = run_session(resume=folder, quiet=True)

@@ -199,11 +199,11 @@ def test_ctrl_c_says_how_many_points_are_kept_and_how_to_continue(tmp_path, caps
 
 # ------------------------------------------------------------------ the CLI's language
 def test_a_stage_that_wants_homing_is_told_in_the_configuration_s_words(tmp_path):
-    from calib.cell import open_cell
+    from calib.rig import open_rig
     from drivers.errors import StageAlarmError
 
     cfg = load_config(fast_config(tmp_path))
-    with pytest.raises(StageAlarmError) as info, open_cell(cfg) as cell:
+    with pytest.raises(StageAlarmError) as info, open_rig(cfg) as cell:
         cell.controller.faults.set(alarm_mid_move=1)
         with pytest.raises(StageAlarmError):
             cell.stage.move_to(105.0, 104.0)

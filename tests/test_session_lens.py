@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from calib.calibration import load
-from calib.cell import truth_lens, truth_transform
 from calib.config import load_config
+from calib.rig import truth_lens, truth_transform
 from calib.session import run_session
 from tests.simcfg import sim_text
 

@@ -41,7 +41,7 @@ def _true_raw_centre(cfg, lens, truth, r) -> np.ndarray:
 
 
 def test_truth_of_a_lens_cell_is_the_ideal_map_through_the_lens(lens_session) -> None:
-    from calib.cell import truth_lens, truth_transform
+    from calib.rig import truth_lens, truth_transform
 
     cfg_path, res = lens_session
     data = res.solution.data
@@ -63,9 +63,9 @@ def test_truth_of_a_lens_cell_is_the_ideal_map_through_the_lens(lens_session) ->
 
 def test_recorded_frames_remeasured_through_the_true_lens_lose_the_bent_edge_bias(
         lens_session) -> None:
-    from calib.cell import truth_lens, truth_transform
     from calib.observe import LensRemeasure, detect_settings, observations_from_records
     from calib.recording import Recording
+    from calib.rig import truth_lens, truth_transform
 
     cfg_path, res = lens_session
     cfg = load_config(cfg_path)

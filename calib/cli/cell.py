@@ -31,8 +31,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
 def run(args: argparse.Namespace) -> int:
     """Run the subcommand; returns the exit status."""
     from calib.errors import ConfigError
-    from calib.pnp.acquire import run_cell
     from calib.pnp.config import load_pnp_config
+    from calib.pnp.procedure import run_cell
 
     if args.resume and args.out:
         raise ConfigError("--resume DIR continues that folder; do not pass --out with it")

@@ -4,7 +4,7 @@ Modules: :mod:`calib.pnp.geometry` (frames, the link vector), :mod:`calib.pnp.so
 (observations -> links with covariance and loop closures), :mod:`calib.pnp.ops` (the
 operations: nozzle over a point, part on the nozzle, placement), :mod:`calib.pnp.config`
 (``configs/pnp_sim.toml``), :mod:`calib.pnp.simcell` (the simulated cell's cameras),
-:mod:`calib.pnp.acquire` (``calib cell``: the steps, recorded).
+:mod:`calib.pnp.procedure` (``calib cell``: its steps on the acquisition engine, recorded).
 """
 
 from __future__ import annotations

@@ -1,9 +1,8 @@
-"""Frames of one cell-calibration point -> its detection (the slide's mark or the nozzle tip).
+"""The cell's detect steps: frames of one point -> the slide's mark or the nozzle tip.
 
-A camera that looks up sees the printed mark mirrored; AprilTag/ArUco decoders read
-only the printed side, so its frames are flipped left-right before detection and the
-detected centre and corners are flipped back (``u -> W - 1 - u``): results are always
-in the camera's own pixels. The nozzle tip is a dark disc on a lit background: its
+The mark goes through :func:`calib.observe.detect_frames` (the session's frame loop; a
+camera that looks up sees the printed mark mirrored: ``flip``), the point's centre the
+mean of the frames' centres. The nozzle tip is a dark disc on a lit background: its
 centre is the intensity-weighted centroid of the darkening in a disc-sized window
 (unbiased for any symmetric blur), started from the largest dark blob.
 """
@@ -18,22 +17,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from calib.errors import DetectionError, NoMarkError
-from calib.observe import DetectSettings, unrefined_reason
+from calib.observe import DetectSettings
 from calib.recording import FrameObs
 
-__all__ = ["detect_mark_frames", "detect_disc", "detect_tip_frames", "flip_obs"]
+__all__ = ["detect_mark_frames", "detect_disc", "detect_tip_frames", "settings_for",
+           "MarkFrames", "TipFrames"]
 
 FloatArray = NDArray[np.float64]
-
-
-def flip_obs(f: FrameObs, width: int) -> FrameObs:
-    """A detection made on a left-right flipped image, in the original image's pixels."""
-    if not f.ok or f.center is None:
-        return f
-    w1 = float(width - 1)
-    c = [w1 - f.center[0], f.center[1]]
-    corners = None if f.corners is None else [[w1 - u, v] for u, v in f.corners]
-    return FrameObs(f.image, True, None, c, corners, f.side_px, f.decision_margin, f.sharpness)
 
 
 def _mean(frames: Sequence[FrameObs]) -> tuple[list[float] | None, list[float] | None]:
@@ -43,31 +33,6 @@ def _mean(frames: Sequence[FrameObs]) -> tuple[list[float] | None, list[float] |
     c = np.array([f.center for f in ok], dtype=float)
     scatter = c.std(axis=0, ddof=1) if len(c) > 1 else np.full(2, math.nan)
     return c.mean(axis=0).tolist(), scatter.tolist()
-
-
-def _detect_refined(img: NDArray, settings: DetectSettings, lens: Any = None) -> Any:
-    """``detect_one`` (which retries at full resolution when the edge fit from the
-    half-resolution quad fails). With a lens the edges are measured through it and the
-    results are ideal pixels."""
-    from calib.detect import detect_one
-
-    return detect_one(img, family=settings.family, backend=settings.backend,
-                      tag_id=settings.tag_id, undistorter=lens)
-
-
-def mirrored_lens(lens: Any, width: int) -> Any:
-    """The lens of the left-right flipped image (principal point mirrored, p2 negated)."""
-    import dataclasses
-
-    return dataclasses.replace(lens, cx=(width - 1) - lens.cx, p2=-lens.p2)
-
-
-def _frame(name: str, d: Any) -> FrameObs:
-    c = np.asarray(d.corners, dtype=float)
-    side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
-    num = [float(v) if v is not None and math.isfinite(v) else None
-           for v in (d.decision_margin, d.sharpness)]
-    return FrameObs(name, True, None, [float(v) for v in d.center], c.tolist(), side, *num)
 
 
 def detect_mark_frames(images: Sequence[NDArray], names: Sequence[str],
@@ -81,20 +46,9 @@ def detect_mark_frames(images: Sequence[NDArray], names: Sequence[str],
     center, scatter_px : list or None
         Mean centre and per-axis scatter over the frames where the mark was found.
     """
-    frames = []
-    for img, name in zip(images, names, strict=True):
-        src = np.ascontiguousarray(img[:, ::-1]) if flip else img
-        use = mirrored_lens(lens, img.shape[1]) if flip and lens is not None else lens
-        try:
-            d = _detect_refined(src, settings, use)
-        except DetectionError as exc:
-            frames.append(FrameObs(name, False, f"{type(exc).__name__}: {exc}"))
-            continue
-        if not d.refined:  # the decoder's quad, 1-3 px off: not a measurement
-            frames.append(FrameObs(name, False, unrefined_reason(name)))
-            continue
-        f = _frame(name, d)
-        frames.append(flip_obs(f, img.shape[1]) if flip else f)
+    from calib.observe import detect_frames
+
+    frames, _ = detect_frames(images, names, settings, lens, flip=flip)
     c, s = _mean(frames)
     return frames, c, s
 
@@ -167,3 +121,30 @@ def settings_for(cfg: Any) -> DetectSettings:
     """Detection settings of the slide's mark."""
     s = cfg.slide
     return DetectSettings(s.family, s.id, s.backend, None)
+
+
+class MarkFrames:
+    """The detect step of a cell point that sees the slide's mark (:func:`detect_mark_frames`)."""
+
+    def __init__(self, settings: DetectSettings, *, flip: bool = False, lens: Any = None) -> None:
+        self.settings, self.flip, self.lens = settings, flip, lens
+
+    def __call__(self, images: Sequence[NDArray], names: Sequence[str]) -> Any:
+        from calib.acquire import Detected
+
+        frames, c, s = detect_mark_frames(images, names, self.settings, flip=self.flip,
+                                          lens=self.lens)
+        return Detected(frames, c, s, sum(1 for f in frames if f.ok))
+
+
+class TipFrames:
+    """The detect step of a cell point that sees the bare nozzle tip (:func:`detect_tip_frames`)."""
+
+    def __init__(self, diameter_px: float, lens: Any = None) -> None:
+        self.diameter_px, self.lens = diameter_px, lens
+
+    def __call__(self, images: Sequence[NDArray], names: Sequence[str]) -> Any:
+        from calib.acquire import Detected
+
+        frames, c, s = detect_tip_frames(images, names, self.diameter_px, self.lens)
+        return Detected(frames, c, s, sum(1 for f in frames if f.ok))

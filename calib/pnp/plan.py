@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from calib.plan import PlannedPoint
+from calib.plan import PlannedPoint, grid_xy
 
 __all__ = ["STEPS", "plan_cell", "nominal_arm"]
 
@@ -31,11 +31,8 @@ def _rot(deg: float) -> np.ndarray:
 
 
 def _grid(n: int, span: Any) -> np.ndarray:
-    xs = np.linspace(-span[0] / 2, span[0] / 2, n)
-    ys = np.linspace(-span[1] / 2, span[1] / 2, n)
-    gx, gy = np.meshgrid(xs, ys)
-    gx[1::2] = gx[1::2, ::-1]  # serpentine
-    return np.column_stack([gx.ravel(), gy.ravel()])
+    """An n × n serpentine grid of extent ``span`` centred on 0 (:func:`calib.plan.grid_xy`)."""
+    return grid_xy((-span[0] / 2, span[0] / 2), (-span[1] / 2, span[1] / 2), n, n)
 
 
 def nominal_arm(cfg: Any) -> np.ndarray:

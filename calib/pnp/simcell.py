@@ -18,8 +18,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -30,7 +29,7 @@ from calib.pnp.geometry import CellLinks, link_values
 from calib.pnp.solve import image_centre
 from calib.transform import Transform2D
 
-__all__ = ["SceneCamera", "PnpCell", "open_pnp_cell", "truth_links", "true_to_cal",
+__all__ = ["SceneCamera", "scene_cameras", "open_sim_cell", "truth_links", "true_to_cal",
            "make_world", "head_offset"]
 
 FloatArray = NDArray[np.float64]
@@ -266,63 +265,12 @@ class SceneCamera(Camera):
         return out
 
 
-@dataclass
-class PnpCell:
-    """An open pick-and-place cell: stage, both cameras, and the simulator's world."""
-
-    stage: Any
-    head_camera: Camera
-    bottom_camera: Camera
-    controller: Any = None
-    world: Any = None
-    time_scale: float = 1.0
-    moves: int = 0
-    _closers: list[Callable[[], None]] = field(default_factory=list)
-
-    def camera(self, which: str) -> Camera:
-        return self.head_camera if which == "head" else self.bottom_camera
-
-    def true_position(self) -> tuple[float, float, float | None] | None:
-        return None if self.controller is None else tuple(self.controller.true_position)
-
-    def vacuum(self, on: bool) -> None:
-        """Switch the nozzle's vacuum (``M8`` on, ``M9`` off), after the move has ended."""
-        line = "M8" if on else "M9"
-        send = getattr(self.stage, "command", None) or self.stage._command
-        send(line)
-
-    def close(self) -> None:
-        for fn in reversed(self._closers):
-            with contextlib.suppress(Exception):
-                fn()
-        self._closers.clear()
-
-
-@contextlib.contextmanager
-def open_pnp_cell(cfg: Any, *, world: Any = None) -> Iterator[PnpCell]:
-    """Open the stage and both cameras of a (simulated) pick-and-place cell.
-
-    Parameters
-    ----------
-    cfg : calib.pnp.config.PnpConfig
-    world : drivers.sim.world.World, optional
-        The world to simulate (default :func:`make_world`; a resumed run passes the
-        recorded one).
-    """
-    from calib.cell import _limits, _start_simulator
+def scene_cameras(cfg: Any, world: Any) -> Callable[[Any, Any, Any, float], dict[str, Camera]]:
+    """The cameras of the simulated cell, for :func:`calib.rig.open_rig`: the head and
+    bottom cameras rendering ``world`` where the simulator really has the head."""
     from calib.pnp.config import lens_model
-    from drivers import open_stage
 
-    closers: list[Callable[[], None]] = []
-    try:
-        controller, url, time_scale, stop = _start_simulator(cfg)
-        closers.append(stop)
-        world = world if world is not None else make_world(cfg)
-        world.attach(controller)
-        stage = open_stage(cfg.stage.driver, url, limits=_limits(cfg), baudrate=cfg.stage.baud,
-                           settle_s=cfg.stage.settle_s * time_scale, feed=cfg.stage.feed_mm_min,
-                           command_timeout_s=cfg.stage.timeout_s, time_scale=time_scale)
-        closers.append(stage.close)
+    def make(cfg: Any, controller: Any, stage: Any, time_scale: float) -> dict[str, Camera]:
         s = cfg.sim
         common = {"seed": s.seed, "exposure_s": s.exposure_ms / 1000.0 * time_scale}
         ro = {"blur_sigma": s.blur_sigma, "noise_sigma": s.noise_sigma,
@@ -336,13 +284,22 @@ def open_pnp_cell(cfg: Any, *, world: Any = None) -> Iterator[PnpCell]:
                              true_stage_T_uppixel(cfg), size_wh=(bc.width, bc.height),
                              tip_diameter_mm=cfg.steps.tip_diameter_mm, render_options=ro,
                              lens=lens_model(bc.lens, (bc.width, bc.height)), **common)
-        cell = PnpCell(stage, head, bottom, controller, world, time_scale, 0, closers)
-    except BaseException:
-        for fn in reversed(closers):
-            with contextlib.suppress(Exception):
-                fn()
-        raise
-    try:
-        yield cell
-    finally:
-        cell.close()
+        return {"head": head, "bottom": bottom}
+
+    return make
+
+
+def open_sim_cell(cfg: Any, *, world: Any = None) -> contextlib.AbstractContextManager[Any]:
+    """Open the simulated pick-and-place cell: a :class:`calib.rig.Rig` with the simulated
+    stage, the head and bottom cameras and ``world`` (default :func:`make_world`; a
+    resumed run passes the recorded one), which listens to the vacuum M-codes.
+
+    Parameters
+    ----------
+    cfg : calib.pnp.config.PnpConfig
+    world : drivers.sim.world.World, optional
+    """
+    from calib.rig import open_rig
+
+    world = world if world is not None else make_world(cfg)
+    return open_rig(cfg, scene_cameras(cfg, world), world=world)

@@ -141,7 +141,7 @@ def _detect(cell: Any, which: str, tag_id: int, tag: int, flip: bool, cfg: Any) 
     from calib.pnp.config import camera_lens
     from calib.pnp.observe import detect_mark_frames
 
-    images = cell.camera(which).capture(1, tag=tag)
+    images = cell.cameras[which].capture(1, tag=tag)
     frames, c, _ = detect_mark_frames(images, ["frame"], DetectSettings("tag36h11", tag_id),
                                       flip=flip, lens=camera_lens(cfg, which))
     if c is None:
@@ -153,7 +153,8 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                    pick_error_mm: float = 0.3, pick_error_deg: float = 5.0,
                    uv_sigma_px: float = 0.02) -> PlacementResult:
     """Place ``n_parts`` parts on the simulated cell of ``cfg`` with ``cal``; errors vs truth."""
-    from calib.pnp.simcell import head_offset, make_world, open_pnp_cell
+    from calib.pnp.head import set_vacuum
+    from calib.pnp.simcell import head_offset, make_world, open_sim_cell
 
     rng = np.random.default_rng(seed)
     world = make_world(cfg)
@@ -163,7 +164,7 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
     d0 = head_offset(cfg)
     errors, predicted, failed, picks = [], [], [], []
     bottom_uv = image_centre((cfg.sim.bottom_camera.width, cfg.sim.bottom_camera.height))
-    with open_pnp_cell(cfg, world=world) as cell:
+    with open_sim_cell(cfg, world=world) as cell:
         st = cell.stage
         for k, part in enumerate(parts):
             try:
@@ -185,10 +186,10 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                 st.move_to(float(sp[0]), float(sp[1]), float(th_pick))
                 want = np.array([part.x, part.y]) + (sp - mv.xy)  # true part + deliberate
                 picks.append(world.tip(cell.true_position()) - want)
-                cell.vacuum(True)
+                set_vacuum(cell, True)
                 if not part.carried:
                     failed.append(f"part {k}: not picked")
-                    cell.vacuum(False)
+                    set_vacuum(cell, False)
                     continue
                 # 3. measure it on the nozzle with the bottom camera
                 s_m = cal.links.stage_T_uppixel.apply(bottom_uv) - cal.links.nozzle_xy
@@ -205,11 +206,11 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                 tgt = targets[k]
                 place = cal.place(on, target_xy=tgt[:2], target_deg=float(tgt[2]))
                 st.move_to(float(place.xy[0]), float(place.xy[1]), float(place.theta_deg))
-                cell.vacuum(False)
+                set_vacuum(cell, False)
             except CalibError as exc:
                 failed.append(f"part {k}: {exc}")
                 if part.carried:
-                    cell.vacuum(False)
+                    set_vacuum(cell, False)
                 continue
             got = np.array([part.x, part.y]) - d0
             da = (part.phi_deg - tgt[2] + 180.0) % 360.0 - 180.0

@@ -1,5 +1,12 @@
 """``calib cell``: every step of a cell calibration in one crash-safe, resumable recording.
 
+The procedure runs on the acquisition engine (:mod:`calib.acquire`), like ``calib
+session``: :func:`cell_procedure` says which step each kind of point of the plan takes —
+``down`` and ``look`` measure the slide's mark with the head camera, ``up``, ``theta``
+and ``slip`` with the bottom camera (its image flipped), ``tip`` the bare nozzle tip with
+the bottom camera; ``pick`` and ``place`` are actions (the vacuum) — and every step is
+gated: a point is committed and checked before the head moves on.
+
 The folder is a :mod:`calib.recording` session folder (``session.json`` with
 ``procedure = "calib cell"`` and the plan of :func:`calib.pnp.plan.plan_cell`,
 ``config.toml``, ``images/``, ``points/``, ``poses.csv``); every point is committed as
@@ -15,7 +22,6 @@ simulation continues from the same physical state, as a real cell would.
 
 from __future__ import annotations
 
-import contextlib
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -25,13 +31,14 @@ from typing import Any
 
 import numpy as np
 
+from calib.acquire import Action, Measure, PointEvent, Procedure, acquire, move_xy
 from calib.errors import CalibError, ConfigError, RecordingError
-from calib.plan import PlannedPoint
 from calib.pnp.plan import STEPS, plan_cell
 from calib.pnp.records import CellStepError, observations_from
-from calib.recording import PointRecord, Recording, atomic_write_json, now_iso, pose_dict
+from calib.recording import PointRecord, Recording, atomic_write_json
 
-__all__ = ["CellStepError", "CellRunResult", "PointDone", "run_cell", "observations_from"]
+__all__ = ["CellStepError", "CellRunResult", "PointDone", "run_cell", "observations_from",
+           "cell_procedure"]
 
 #: Steps whose every point must see its mark (a miss stops the run).
 _MUST_SEE = ("theta", "slip", "look", "tip")
@@ -54,15 +61,8 @@ _HINTS = {
 }
 
 
-@dataclass
-class PointDone:
-    """What a hook sees after each committed point (tests inject faults here)."""
-
-    record: PointRecord
-    done: int
-    total: int
-    cell: Any
-    recording: Recording
+#: What a hook sees after each committed point (tests inject faults here).
+PointDone = PointEvent
 
 
 @dataclass
@@ -168,36 +168,34 @@ def _slip_check(recording: Recording, r: PointRecord, cfg: Any) -> float | None:
     return float(np.linalg.norm(d))
 
 
-def _process(cfg: Any, cell: Any, recording: Recording, p: PlannedPoint, readback: Any,
-             true: Any) -> PointRecord:
-    from calib.pnp.config import camera_lens
-    from calib.pnp.observe import detect_mark_frames, detect_tip_frames, settings_for
+def _vacuum(on: bool) -> Action:
+    """The action of ``pick`` (on) and ``place`` (off)."""
+    from calib.pnp.head import set_vacuum
 
-    which = STEPS.get(p.kind)
-    stamp = now_iso()
-    if which is None:  # an action: pick or place
-        cell.vacuum(p.kind == "pick")
-        rec = PointRecord(p.index, p.kind, {"x": p.x, "y": p.y, "theta": p.theta},
-                          pose_dict(readback), [], None if true is None else pose_dict(true),
-                          None, None, 0, stamp)
-        recording.commit_point(rec)
-        return rec
-    cam_cfg = cfg.head_camera if which == "head" else cfg.bottom_camera
-    images = cell.camera(which).capture(cam_cfg.frames_per_point, tag=p.index)
-    names = recording.write_images(p.index, images)
-    lens = camera_lens(cfg, which)
-    if p.kind == "tip":
-        scale = _nominal_scale(cfg, "bottom")
-        frames, c, s = detect_tip_frames(images, names, cfg.steps.tip_diameter_mm / scale,
-                                         lens)
-    else:
-        frames, c, s = detect_mark_frames(images, names, settings_for(cfg),
-                                          flip=which == "bottom" and cam_cfg.flip, lens=lens)
-    rec = PointRecord(p.index, p.kind, {"x": p.x, "y": p.y, "theta": p.theta}, pose_dict(readback),
-                      frames, None if true is None else pose_dict(true), c, s,
-                      sum(1 for f in frames if f.ok), stamp)
-    recording.commit_point(rec)
-    return rec
+    return Action(lambda rig, p: set_vacuum(rig, on))
+
+
+def cell_procedure(cfg: Any, recording: Recording) -> Procedure:
+    """The steps of ``calib cell`` on the acquisition engine (see the module)."""
+    from calib.pnp.config import camera_lens
+    from calib.pnp.observe import MarkFrames, TipFrames, settings_for
+
+    hk, bk = cfg.head_camera.frames_per_point, cfg.bottom_camera.frames_per_point
+    head = Measure("head", MarkFrames(settings_for(cfg), lens=camera_lens(cfg, "head")), hk,
+                   gate=True)
+    bottom = Measure("bottom", MarkFrames(settings_for(cfg), flip=cfg.bottom_camera.flip,
+                                          lens=camera_lens(cfg, "bottom")), bk, gate=True)
+    tip = Measure("bottom", TipFrames(cfg.steps.tip_diameter_mm / _nominal_scale(cfg, "bottom"),
+                                      camera_lens(cfg, "bottom")), bk, gate=True)
+    steps: dict[str, Measure | Action] = {
+        "down": head, "pick": _vacuum(True), "up": bottom, "theta": bottom,
+        "slip": bottom, "place": _vacuum(False), "look": head, "tip": tip}
+    assert set(steps) == set(STEPS)
+    running = _Running()
+    for r in sorted(recording.records.values(), key=lambda r: r.index):
+        running.add(r)
+    return Procedure("calib cell", steps, move_xy(cfg.stage.feed_mm_min), home=cfg.stage.home,
+                     running=running, check=lambda r: _check_point(cfg, recording, r))
 
 
 def _nominal_scale(cfg: Any, which: str) -> float:
@@ -274,7 +272,7 @@ def run_cell(cfg: Any = None, *, out: str | Path | None = None,
         cfg = load_pnp_config(cfg)
     if resume is not None:
         folder = Path(resume)
-        recording = Recording.open(folder)
+        recording = Recording.open(folder, lock=True)  # (held for the run)
         if recording.meta.get("procedure") != "calib cell":
             raise RecordingError(f"{folder}: not a `calib cell` recording")
         cfg = _load_cfg(folder, cfg)
@@ -290,9 +288,8 @@ def run_cell(cfg: Any = None, *, out: str | Path | None = None,
 
         console = Console(stderr=True)
     view = View(console if not quiet else None, len(recording.plan), title="calib cell")
-    pending = recording.pending()
-    if pending:
-        _acquire(cfg, recording, pending, view, on_point, resumed=resume is not None)
+    if recording.pending():
+        _acquire(cfg, recording, view, on_point, resumed=resume is not None)
     from calib.pnp.result import solve_recording, write_result
 
     solution, data = solve_recording(cfg, recording)
@@ -316,39 +313,21 @@ def _write_report(folder: Path, console: Any) -> Path | None:
     return write_report_or_warn(folder, console, write_cell_report)
 
 
-def _acquire(cfg: Any, recording: Recording, pending: list[PlannedPoint], view: Any,
-             on_point: Callable[[PointDone], None] | None, *, resumed: bool) -> None:
-    from calib.pnp.simcell import make_world, open_pnp_cell
+def _acquire(cfg: Any, recording: Recording, view: Any,
+             on_point: Callable[[PointEvent], None] | None, *, resumed: bool) -> None:
+    from calib.pnp.simcell import open_sim_cell
+
+    world = _world(cfg, recording.folder / "sim_world.json")
+    acquire(cell_procedure(cfg, recording), lambda: open_sim_cell(cfg, world=world),
+            recording, lambda: recording, view, on_point, resumed=resumed)
+
+
+def _world(cfg: Any, state: Path) -> Any:
+    """The simulated world, as the recording left it; every pick or place persisted."""
+    from calib.pnp.simcell import make_world
 
     world = make_world(cfg)
-    state = recording.folder / "sim_world.json"
     if state.exists():
         world.load_state(json.loads(state.read_text(encoding="utf-8")))
     world.listeners.append(lambda w: atomic_write_json(state, w.to_dict()))
-    running = _Running()
-    for r in sorted(recording.records.values(), key=lambda r: r.index):
-        running.add(r)
-    done_ok = False
-    try:
-        with open_pnp_cell(cfg, world=world) as cell:
-            if cfg.stage.home:
-                cell.stage.home()
-            view.start(len(recording.records), resumed=resumed, folder=recording.folder)
-            for p in pending:
-                view.moving(p)
-                readback = cell.stage.move_to(p.x, p.y, p.theta, feed=cfg.stage.feed_mm_min)
-                cell.moves += 1
-                rec = _process(cfg, cell, recording, p, readback, cell.true_position())
-                rms, outlier = running.add(rec)
-                if STEPS.get(p.kind) is not None:
-                    view.point_done(rec, rms, outlier, len(recording.records))
-                _check_point(cfg, recording, rec)
-                if on_point is not None:
-                    on_point(PointDone(rec, len(recording.records), len(recording.plan), cell,
-                                       recording))
-        done_ok = True
-    finally:
-        view.stop()
-        if not done_ok:
-            with contextlib.suppress(Exception):
-                recording.set_status("interrupted")
+    return world

@@ -1,11 +1,23 @@
-"""The cell: its stage, camera and limits, the simulator of a simulated cell, its ground truth."""
+"""The rig a procedure drives: its stage, its cameras and, when simulated, the simulator.
+
+Both procedures open their hardware here: ``calib session`` one camera
+(:func:`session_cameras`), ``calib cell`` the head and bottom cameras of the
+pick-and-place cell (:func:`calib.pnp.simcell.scene_cameras`). :func:`open_rig` starts the
+simulator of a simulated configuration (``stage.port = "sim://..."``), opens the stage
+with the configuration's limits, feed, settle and timeout (a driver's message that asks
+for a method call comes out in the configuration's words), opens the cameras (a camera
+that does not open is named with the key to check) and closes everything, in reverse
+order, whatever happens. The session's simulated camera's ground truth
+(:func:`truth_transform`, :func:`truth_lens`) and the metadata a configuration gives to
+``session.json`` (:func:`cell_meta`) live here too.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import math
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,31 +27,50 @@ from calib.config import Config
 from calib.errors import CameraError, ConfigError
 from calib.transform import Transform2D
 
-__all__ = ["Cell", "open_cell", "truth_transform", "truth_lens", "cell_meta", "is_rehearsal"]
+__all__ = ["Rig", "open_rig", "open_stage_for", "start_simulator", "stage_limits",
+           "session_cameras", "truth_transform", "truth_lens", "cell_meta", "is_rehearsal"]
+
+#: ``cameras(cfg, controller, stage, time_scale) -> {name: Camera}``: the cameras of a rig,
+#: made once the stage is open (a simulated camera renders where the stage is).
+CameraFactory = Callable[[Any, Any, Any, float], Mapping[str, Camera]]
 
 
 @dataclass
-class Cell:
-    """An open cell: stage and camera, and the simulator when simulated.
+class Rig:
+    """An open rig: the stage and the cameras (by name), and the simulator when simulated.
 
     Attributes
     ----------
     stage : drivers.base.Stage
-    camera : Camera
+    cameras : dict of str to Camera
+        ``{"camera": ...}`` for a session; ``{"head": ..., "bottom": ...}`` for a cell.
     controller : drivers.sim.SimController or None
+    world : drivers.sim.world.World or None
+        A simulated pick-and-place cell's bed and nozzle.
     settle_wall_s : float
         Settle time per move, wall seconds.
     time_scale : float
         Wall seconds per simulated second (1 for a real cell).
+    moves : int
+        Moves made so far (the settle time's account).
     """
 
     stage: Any
-    camera: Camera
+    cameras: dict[str, Camera]
     controller: Any = None
     settle_wall_s: float = 0.0
     time_scale: float = 1.0
     moves: int = 0
+    world: Any = None
     _closers: list[Callable[[], None]] = field(default_factory=list)
+
+    @property
+    def camera(self) -> Camera:
+        """The camera of a one-camera rig (a session's)."""
+        if len(self.cameras) != 1:
+            raise AttributeError(f"this rig has {len(self.cameras)} cameras "
+                                 f"({', '.join(self.cameras)}): name one (rig.cameras[...])")
+        return next(iter(self.cameras.values()))
 
     def true_position(self) -> tuple[float, float, float | None] | None:
         """Simulated cells: where the stage really is."""
@@ -56,9 +87,13 @@ class Cell:
         else:
             motion = float(getattr(self.stage, "motion_predicted_s", math.nan))
             predicted = 1.0
+        exposure = sum(float(c.exposure_accounted_s) for c in self.cameras.values())
         return {"motion_s": motion, "settle_s": self.moves * self.settle_wall_s,
-                "exposure_s": float(self.camera.exposure_accounted_s),
-                "motion_predicted": predicted}
+                "exposure_s": exposure, "motion_predicted": predicted}
+
+    def render_s(self) -> float:
+        """Wall seconds the simulated cameras spent rendering (0 for real ones)."""
+        return sum(float(getattr(c, "render_s", 0.0)) for c in self.cameras.values())
 
     def close(self) -> None:
         for fn in reversed(self._closers):
@@ -67,20 +102,66 @@ class Cell:
         self._closers.clear()
 
 
-def _limits(cfg: Config) -> Any:
+def stage_limits(cfg: Any) -> Any:
+    """The configuration's ``[stage.limits]`` as :class:`drivers.base.Limits`."""
     from drivers.base import Limits
 
     lim = cfg.stage.limits
     return Limits(x=lim.x, y=lim.y, theta=lim.theta, max_feed=lim.max_feed_mm_min)
 
 
+def open_stage_for(cfg: Any, url: str, time_scale: float) -> Any:
+    """Open the configuration's stage at ``url`` (the simulator's, or ``stage.port``).
+
+    A driver's message that asks for a method call is reworded in the configuration's
+    words; a real port that does not open is noted with ``stage.port`` and how to list
+    the serial ports.
+    """
+    from drivers import open_stage
+    from drivers.errors import StageError
+
+    opts: dict[str, Any] = {"limits": stage_limits(cfg), "baudrate": cfg.stage.baud,
+                            "settle_s": cfg.stage.settle_s * time_scale,
+                            "feed": cfg.stage.feed_mm_min,
+                            "command_timeout_s": cfg.stage.timeout_s}
+    if cfg.is_simulated:
+        opts["time_scale"] = time_scale
+    try:
+        return open_stage(cfg.stage.driver, url, **opts)
+    except StageError as exc:
+        new = _reworded(exc, cfg)
+        if not cfg.is_simulated:
+            (new or exc).add_note(f"`stage.port` = {cfg.stage.port!r} in {cfg.path}; the "
+                                  "serial ports of this computer: python -m "
+                                  "serial.tools.list_ports")
+        if new is not None:
+            raise new from None
+        raise
+
+
+def session_cameras(cfg: Config, controller: Any, stage: Any, time_scale: float,
+                    ) -> dict[str, Camera]:
+    """The one camera of a ``calib session`` configuration (``[camera]``)."""
+    return {"camera": _make_camera(cfg, controller, time_scale, stage)}
+
+
 @contextlib.contextmanager
-def open_cell(cfg: Config) -> Iterator[Cell]:
-    """Open the stage and camera of a configuration (the simulator too, when simulated).
+def open_rig(cfg: Any, cameras: CameraFactory | None = None, *,
+             world: Any = None) -> Iterator[Rig]:
+    """Open the stage and cameras of a configuration (the simulator too, when simulated).
 
     ``camera.source = "sim"`` with a real stage is a rehearsal: the mark is rendered where
     the stage reports it is, so a session's motion can be tried on the machine before a
     camera is fitted.
+
+    Parameters
+    ----------
+    cfg : calib.config.Config or calib.pnp.config.PnpConfig
+    cameras : callable, optional
+        Makes the cameras once the stage is open (default :func:`session_cameras`).
+    world : drivers.sim.world.World, optional
+        A simulated pick-and-place cell's world: attached to the simulator (it listens
+        to the vacuum commands) and kept as :attr:`Rig.world`.
 
     Raises
     ------
@@ -88,10 +169,12 @@ def open_cell(cfg: Config) -> Iterator[Cell]:
         Simulator options the controller rejects.
     drivers.errors.StageError
         The stage cannot be opened.
+    CameraError
+        A camera does not open (noted with the configuration key to check).
     """
-    from drivers import open_stage
     from drivers.errors import StageError
 
+    make = cameras if cameras is not None else session_cameras
     time_scale = 1.0
     controller = None
     closers: list[Callable[[], None]] = []
@@ -99,48 +182,36 @@ def open_cell(cfg: Config) -> Iterator[Cell]:
     try:
         if cfg.is_simulated:
             assert cfg.sim is not None
-            controller, url, time_scale, sim_closer = _start_simulator(cfg)
+            controller, url, time_scale, sim_closer = start_simulator(cfg)
             closers.append(sim_closer)
-        settle = cfg.stage.settle_s * time_scale
-        opts: dict[str, Any] = {"limits": _limits(cfg), "baudrate": cfg.stage.baud,
-                                "settle_s": settle, "feed": cfg.stage.feed_mm_min,
-                                "command_timeout_s": cfg.stage.timeout_s}
-        if cfg.is_simulated:
-            opts["time_scale"] = time_scale
-        try:
-            stage = open_stage(cfg.stage.driver, url, **opts)  # opened
-        except StageError as exc:
-            new = _reworded(exc, cfg)
-            if not cfg.is_simulated:
-                (new or exc).add_note(f"`stage.port` = {cfg.stage.port!r} in {cfg.path}; the "
-                                      "serial ports of this computer: python -m "
-                                      "serial.tools.list_ports")
-            if new is not None:
-                raise new from None
-            raise
+            if world is not None:
+                world.attach(controller)
+        stage = open_stage_for(cfg, url, time_scale)  # opened
         closers.append(stage.close)
-        camera = _make_camera(cfg, controller, time_scale, stage)
-        try:
-            camera.open()
-        except CameraError as exc:
-            exc.add_note(_camera_hint(cfg))
-            raise
-        closers.append(camera.close)
-        cell = Cell(stage, camera, controller, settle, time_scale, 0, closers)
+        cams = dict(make(cfg, controller, stage, time_scale))
+        for name, camera in cams.items():
+            try:
+                camera.open()
+            except CameraError as exc:
+                exc.add_note(_camera_hint(cfg, name))
+                raise
+            closers.append(camera.close)
+        rig = Rig(stage, cams, controller, cfg.stage.settle_s * time_scale, time_scale, 0,
+                  world, closers)
     except BaseException:
         for fn in reversed(closers):
             with contextlib.suppress(Exception):
                 fn()
         raise
     try:
-        yield cell
+        yield rig
     except StageError as exc:
         new = _reworded(exc, cfg)
         if new is None:
             raise
         raise new from None
     finally:
-        cell.close()
+        rig.close()
 
 
 def _reworded(exc: Exception, cfg: Config) -> Exception | None:
@@ -167,15 +238,22 @@ def _config_words(message: str, cfg: Config) -> str:
     return message
 
 
-def _camera_hint(cfg: Config) -> str:
-    c = cfg.camera
+def _camera_hint(cfg: Any, name: str) -> str:
+    key = "camera" if name == "camera" else f"{name}_camera"
+    c = getattr(cfg, key)
     if c.source == "folder":
-        return f"`camera.folder` = {c.folder!r} in {cfg.path}"
-    return (f"`camera.device` = {c.device!r} in {cfg.path} (an index or a stream URL); the "
+        return f"`{key}.folder` = {c.folder!r} in {cfg.path}"
+    return (f"`{key}.device` = {getattr(c, 'device', None)!r} in {cfg.path} (an index or a "
+            "stream URL); the "
             "cameras of this computer: v4l2-ctl --list-devices, or ls /dev/video* (Linux)")
 
 
-def _start_simulator(cfg: Config) -> tuple[Any, str, float, Callable[[], None]]:
+def start_simulator(cfg: Any) -> tuple[Any, str, float, Callable[[], None]]:
+    """Start the simulated controller of a simulated configuration.
+
+    Returns the controller, the URL to open it by (``sim://...`` or a pty), the time
+    scale and the function that stops it.
+    """
     import drivers.sim as dsim
     from drivers.errors import StageConfigError
 
