@@ -46,7 +46,7 @@ from calib.errors import CalibError, RecordingError
 from calib.plan import PlannedPoint
 from calib.recording import FrameObs, PointRecord, Recording, now_iso, pose_dict
 
-__all__ = ["Detected", "Detector", "Measure", "Action", "Procedure", "PointEvent",
+__all__ = ["Detected", "Detector", "Measure", "Action", "ActionDone", "Procedure", "PointEvent",
            "MarkDetector", "acquire", "run_points", "move_xy", "make_record",
            "kept_message", "write_failure"]
 
@@ -103,11 +103,31 @@ class Measure:
 
 
 @dataclass(frozen=True)
-class Action:
-    """A machine action at a point (after the move): ``do(rig, point)``; recorded as a point
-    without frames. Always gated: the next move waits for it."""
+class ActionDone:
+    """What an action reports for its point's record (each field optional).
 
-    do: Callable[[Any, PlannedPoint], None]
+    Attributes
+    ----------
+    commanded : PlannedPoint or None
+        Where the action really worked (a pick that searched for the slide: the attempt
+        that held it), replacing the planned point in the record.
+    readback : position or None
+        The position read back where the action worked (a pick: at the bottom, z too).
+    extra : dict or None
+        Stored as the record's ``extra`` (attempts, a vacuum reading, ...).
+    """
+
+    commanded: PlannedPoint | None = None
+    readback: Any = None
+    extra: dict[str, Any] | None = None
+
+
+@dataclass(frozen=True)
+class Action:
+    """A machine action at a point (after the move): ``do(rig, point) -> ActionDone or
+    None``; recorded as a point without frames. Always gated: the next move waits for it."""
+
+    do: Callable[[Any, PlannedPoint], ActionDone | None]
 
 
 class _Running(Protocol):
@@ -143,6 +163,13 @@ class Procedure:
     way_out : callable, optional
         ``way_out(rig, exc) -> note or None`` when anything stops the run, the rig still
         open: make the machine safe and say in what state it is.
+    target : callable, optional
+        ``target(point) -> point``: where a planned point really goes, from what the run
+        has measured so far (the cell's pick and place from the slide it located); the
+        record has the returned point as ``commanded``.
+    finish : callable, optional
+        ``finish(rig)`` after the last point, the rig still open (the cell: nozzle up,
+        vacuum off).
     """
 
     name: str
@@ -153,6 +180,8 @@ class Procedure:
     check: Callable[[PointRecord], None] | None = None
     prepare: Callable[[Any, Recording], dict[str, float]] | None = None
     way_out: Callable[[Any, BaseException], str | None] | None = None
+    target: Callable[[PlannedPoint], PlannedPoint] | None = None
+    finish: Callable[[Any], None] | None = None
 
     def step(self, kind: str) -> Measure | Action:
         try:
@@ -199,9 +228,13 @@ def move_xy(feed: float | None) -> Callable[[Any, PlannedPoint], Any]:
 
 def make_record(p: PlannedPoint, readback: Any, true: Any, det: Detected | None,
                 stamp: str) -> PointRecord:
-    """The record step's content: a point as commanded, read back and detected."""
+    """The record step's content: a point as commanded, read back and detected (``z`` in
+    ``commanded`` only for a point that has one)."""
+    commanded = {"x": p.x, "y": p.y, "theta": p.theta}
+    if p.z is not None:
+        commanded["z"] = p.z
     return PointRecord(
-        index=p.index, kind=p.kind, commanded={"x": p.x, "y": p.y, "theta": p.theta},
+        index=p.index, kind=p.kind, commanded=commanded,
         readback=pose_dict(readback), frames=[] if det is None else det.frames,
         true=None if true is None else pose_dict(true),
         center=None if det is None else det.center,
@@ -280,7 +313,8 @@ def run_points(rig: Any, recording: Recording, pending: Sequence[PlannedPoint],
 
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="calib-detect") as pool:
         try:
-            for p in pending:
+            for planned in pending:
+                p = procedure.target(planned) if procedure.target is not None else planned
                 step = procedure.step(p.kind)
                 view.moving(p)
                 readback = procedure.move(rig, p)
@@ -291,8 +325,11 @@ def run_points(rig: Any, recording: Recording, pending: Sequence[PlannedPoint],
                     finish(f)
                 if isinstance(step, Action):
                     stamp = now_iso()
-                    step.do(rig, p)
-                    record = make_record(p, readback, true, None, stamp)
+                    got = step.do(rig, p) or ActionDone()
+                    true = rig.true_position()  # (where the action left the head)
+                    record = make_record(got.commanded or p, readback if got.readback is None
+                                         else got.readback, true, None, stamp)
+                    record.extra = got.extra
                     recording.commit_point(record)
                     done: Future = Future()
                     done.set_result((record, None, None))
@@ -376,6 +413,8 @@ def acquire(procedure: Procedure, open_rig: Callable[[], AbstractContextManager[
                 _warm_imports()
                 run_points(rig, recording, pending, procedure, view, on_point,
                            pipeline=pipeline)
+                if procedure.finish is not None:
+                    procedure.finish(rig)
                 wall = time.perf_counter() - t0
                 acc = rig.accounted_s()
                 render = rig.render_s()
@@ -392,9 +431,15 @@ def acquire(procedure: Procedure, open_rig: Callable[[], AbstractContextManager[
                 raise
         done = True
     except OSError as exc:
-        if isinstance(exc, CalibError | StageError) or recording is None:
+        if recording is None:
             raise
-        raise RecordingError(write_failure(exc, recording, procedure.name)) from None
+        if isinstance(exc, CalibError | StageError):  # (a camera's or the port's: not a write)
+            exc.add_note(kept_message(recording, procedure.name))
+            raise
+        new = RecordingError(write_failure(exc, recording, procedure.name))
+        for note in getattr(exc, "__notes__", ()):  # (the way out's: the machine's state)
+            new.add_note(note)
+        raise new from None
     except BaseException as exc:
         if recording is not None:
             exc.add_note(kept_message(recording, procedure.name))

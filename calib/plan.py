@@ -57,6 +57,9 @@ class PlannedPoint:
         Commanded stage position, mm.
     theta : float or None
         Commanded θ in degrees (None when the stage has no θ axis).
+    z : float or None
+        The nozzle height the point's step works at, mm (a pick-and-place cell; None: no
+        Z axis, or the travel height).
     """
 
     index: int
@@ -64,6 +67,7 @@ class PlannedPoint:
     x: float
     y: float
     theta: float | None = None
+    z: float | None = None
 
 
 def grid_xy(x: Sequence[float], y: Sequence[float], nx: int, ny: int) -> np.ndarray:
@@ -174,8 +178,8 @@ def _with_order(xy: np.ndarray, pattern: Pattern, has_theta: bool,
 
 
 def plan_to_list(plan: list[PlannedPoint]) -> list[dict[str, Any]]:
-    """JSON-friendly form of a plan."""
-    return [asdict(p) for p in plan]
+    """JSON-friendly form of a plan (``z`` only where a point has one)."""
+    return [{k: v for k, v in asdict(p).items() if k != "z" or v is not None} for p in plan]
 
 
 def plan_from_list(items: list[dict[str, Any]], *, where: str = "plan") -> list[PlannedPoint]:
@@ -192,6 +196,7 @@ def plan_from_list(items: list[dict[str, Any]], *, where: str = "plan") -> list[
             p = PlannedPoint(
                 int(d["index"]), str(d["kind"]), float(d["x"]), float(d["y"]),
                 None if d.get("theta") is None else float(d["theta"]),
+                None if d.get("z") is None else float(d["z"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise RecordingError(f"{where}: point {i} is malformed ({exc!r})") from None

@@ -253,6 +253,9 @@ class PointRecord:
         Frames where the mark was found.
     time : str
         ISO 8601 UTC time of the capture.
+    extra : dict or None
+        What an action step recorded besides its position (a pick's attempts and the nozzle
+        offset it found, a vacuum reading); absent from the file when None.
     """
 
     index: int
@@ -265,6 +268,7 @@ class PointRecord:
     scatter_px: list[float] | None = None
     n_ok: int = 0
     time: str = ""
+    extra: dict[str, Any] | None = None
 
     @property
     def images(self) -> list[str]:
@@ -279,6 +283,8 @@ class PointRecord:
     def to_dict(self) -> dict[str, Any]:
         """JSON form, with the schema tag."""
         d = asdict(self)
+        if d["extra"] is None:
+            del d["extra"]
         return {"schema": POINT_SCHEMA, "schema_version": 1, **d}
 
     @classmethod
@@ -299,6 +305,7 @@ class PointRecord:
                 readback=dict(d["readback"]), frames=frames, true=d.get("true"),
                 center=d.get("center"), scatter_px=d.get("scatter_px"),
                 n_ok=int(d.get("n_ok", 0)), time=str(d.get("time", "")),
+                extra=None if d.get("extra") is None else dict(d["extra"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise RecordingError(f"{where}: malformed point record ({exc!r})") from None
@@ -309,18 +316,22 @@ def _fmt(v: float | None) -> str:
 
 
 def pose_dict(p: Any) -> dict[str, float | None]:
-    """A stage pose as a point record stores it: ``{"x", "y", "theta"}`` (mm, mm, deg).
+    """A stage pose as a point record stores it: ``{"x", "y", "theta"}`` (mm, mm, deg), and
+    ``"z"`` (mm, the nozzle's height) when the pose has one.
 
-    ``p`` is a position object with ``x``, ``y`` (and optionally ``theta``), an
-    ``(x, y[, theta])`` sequence, or None (every field None).
+    ``p`` is a position object with ``x``, ``y`` (and optionally ``theta``, ``z``), an
+    ``(x, y[, theta[, z]])`` sequence, or None (every field None).
     """
     if p is None:
         return {"x": None, "y": None, "theta": None}
     if isinstance(p, tuple | list):
-        x, y, th = (list(p) + [None])[:3]
+        x, y, th, z = (list(p) + [None, None])[:4]
     else:
-        x, y, th = p.x, p.y, getattr(p, "theta", None)
-    return {"x": float(x), "y": float(y), "theta": None if th is None else float(th)}
+        x, y, th, z = p.x, p.y, getattr(p, "theta", None), getattr(p, "z", None)
+    out = {"x": float(x), "y": float(y), "theta": None if th is None else float(th)}
+    if z is not None:
+        out["z"] = float(z)
+    return out
 
 
 def poses_csv_text(records: Sequence[PointRecord]) -> str:

@@ -107,7 +107,9 @@ def stage_limits(cfg: Any) -> Any:
     from drivers.base import Limits
 
     lim = cfg.stage.limits
-    return Limits(x=lim.x, y=lim.y, theta=lim.theta, max_feed=lim.max_feed_mm_min)
+    z = getattr(lim, "z", None)
+    return Limits(x=lim.x, y=lim.y, theta=lim.theta, max_feed=lim.max_feed_mm_min,
+                  **({"z": z} if z is not None else {}))
 
 
 def open_stage_for(cfg: Any, url: str, time_scale: float) -> Any:
@@ -126,6 +128,9 @@ def open_stage_for(cfg: Any, url: str, time_scale: float) -> Any:
                             "command_timeout_s": cfg.stage.timeout_s}
     if cfg.is_simulated:
         opts["time_scale"] = time_scale
+    more = getattr(cfg, "driver_options", None)  # a cell: its head, axis letters, actuators
+    if more is not None:
+        opts.update(more(time_scale))
     try:
         return open_stage(cfg.stage.driver, url, **opts)
     except StageError as exc:
@@ -262,7 +267,10 @@ def start_simulator(cfg: Any) -> tuple[Any, str, float, Callable[[], None]]:
     sim = cfg.sim
     opts: dict[str, Any] = {
         "axes": "XYZA" if lim.theta is not None else "XYZ",
-        "travel": {"X": lim.x, "Y": lim.y, **({"A": lim.theta} if lim.theta else {})},
+        "travel": {"X": lim.x, "Y": lim.y,
+                   **({getattr(cfg.stage, "theta_axis", "A"): lim.theta} if lim.theta else {}),
+                   **({getattr(cfg.stage, "z_axis", "Z"): lim.z}
+                      if getattr(lim, "z", None) is not None else {})},
         "homing": cfg.stage.home, "time_scale": sim.time_scale,
         "max_rate_mm_min": {"X": lim.max_feed_mm_min, "Y": lim.max_feed_mm_min},
     }
