@@ -24,6 +24,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
                    "<output.folder>/<cell>-<UTC timestamp>")
     p.add_argument("--resume", metavar="DIR", help="continue an interrupted run at the "
                    "failed point (uses the recorded configuration)")
+    p.add_argument("--dry-run", action="store_true", help="print every move and actuator "
+                   "command the run would send, in order, each checked against the limits "
+                   "and the Safe Z rule, without opening the port; exit 2 naming the first "
+                   "violation")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress display")
     p.set_defaults(func=run)
 
@@ -37,6 +41,14 @@ def run(args: argparse.Namespace) -> int:
     if args.resume and args.out:
         raise ConfigError("--resume DIR continues that folder; do not pass --out with it")
     cfg = load_pnp_config(args.config) if args.config else None
+    if args.dry_run:
+        from calib.pnp.config import default_pnp_config_path
+        from calib.pnp.dryrun import dry_run, print_dry_run
+
+        if args.resume:
+            raise ConfigError("--dry-run walks a new run; it does not take --resume")
+        print_dry_run(dry_run(cfg or load_pnp_config(default_pnp_config_path())))
+        return 0
     result = run_cell(cfg, out=args.out, resume=args.resume, quiet=args.quiet)
     if args.quiet:
         print(result.calibration_path)

@@ -19,8 +19,10 @@ from typing import Any
 from calib.config import (
     CellConfig,
     Config,
+    LimitsConfig,
     OutputConfig,
     Pair,
+    Range,
     SimLensConfig,
     StageConfig,
     _build,
@@ -33,7 +35,64 @@ from calib.config import (
 from calib.errors import ConfigError
 
 __all__ = ["PnpConfig", "load_pnp_config", "parse_pnp_config", "default_pnp_config_path",
-           "pnp_reference_table"]
+           "pnp_reference_table", "actuators", "actuator_tables"]
+
+
+@dataclass(frozen=True)
+class PnpLimitsConfig(LimitsConfig):
+    """``[stage.limits]`` of a cell: the session's, and the nozzle's height range."""
+
+    z: Range | None = _f("the nozzle's height range (larger is higher, as in OpenPnP); "
+                         "absent = no Z axis (the nozzle never goes down)", None, unit="mm")
+
+
+@dataclass(frozen=True)
+class PnpStageConfig(StageConfig):
+    """``[stage]`` of a cell: the session's, with the head's axis letters."""
+
+    limits: PnpLimitsConfig = _f("soft limits")
+    theta_axis: str = _f("controller letter of the nozzle's rotation axis", "A",
+                         choices=("A", "B", "C", "Z", "U", "V", "W"))
+    z_axis: str = _f("controller letter of the axis that lifts the nozzle (with "
+                     "stage.limits.z)", "Z", choices=("Z", "A", "B", "C", "U", "V", "W"))
+    dialect: str = _f("gcode driver: the firmware's dialect", "marlin",
+                      choices=("marlin", "smoothieware"))
+    nozzles: list[dict[str, Any]] = _f("every nozzle of the head (name, z_axis, z_sign, "
+                                       "z_offset, rotation_axis; drivers.head): two nozzles on "
+                                       "one Z are configuration; empty = one nozzle N1 on "
+                                       "stage.z_axis and stage.theta_axis", [])
+
+
+@dataclass(frozen=True)
+class HeightsConfig:
+    """``[heights]``: the nozzle heights the steps go to (mm, larger is higher, inside
+    ``stage.limits.z``). The nozzle moves sideways only at ``safe_z`` or above, except
+    over the bottom camera inside ``bottom_camera.low_zone``."""
+
+    safe_z: float = _f("the nozzle moves sideways only at or above this height (OpenPnP's "
+                       "Safe Z): above everything on the bed", unit="mm")
+    pick_z: float = _f("the nozzle tip touches the slide lying on the bed: the vacuum picks "
+                       "it here", unit="mm")
+    bottom_focus_z: float = _f("the slide on the nozzle is in focus over the bottom camera",
+                               unit="mm")
+    place_z: float | None = _f("where the slide is put back on the bed; absent = pick_z",
+                               None, unit="mm")
+    tip_focus_z: float | None = _f("the bare nozzle tip is in focus over the bottom camera; "
+                                   "absent = bottom_focus_z", None, unit="mm")
+    z_feed_mm_min: float | None = _f("feed of the Z moves; absent = stage.feed_mm_min", None,
+                                     unit="mm/min", lo=0.0, lo_open=True)
+    z_settle_s: float = _f("wait after a move that ends with Z (instead of stage.settle_s)",
+                           0.0, unit="s", lo=0.0, hi=60.0)
+
+
+@dataclass(frozen=True)
+class LowZoneConfig:
+    """``[bottom_camera.low_zone]``: where the nozzle may move sideways below safe Z (the
+    bottom camera's view, where nothing stands): the head positions of the bottom camera's
+    steps."""
+
+    x: Range = _f("head x range", unit="mm")
+    y: Range = _f("head y range", unit="mm")
 
 
 @dataclass(frozen=True)
@@ -47,6 +106,9 @@ class SlideConfig:
                        "its image centre (nominal, within a few mm)", unit="mm")
     grip_mm: Pair = _f("where the nozzle grips the slide, relative to the mark (stage axes "
                        "as the slide lies)", unit="mm")
+    grip_radius_mm: float = _f("the nozzle holds the slide when its tip lands within this "
+                               "distance of the grip point (the clear, flat grip area)", 1.0,
+                               unit="mm", lo=0.0, lo_open=True, hi=20.0)
     family: str = _f("marker family", "tag36h11")
     backend: str = _f("detector backend", "opencv")
 
@@ -63,6 +125,12 @@ class NozzleConfig:
     place_theta_deg: float = _f("θ at which it is put back (another angle makes the loop "
                                 "closure sensitive to the θ axis)", 90.0, unit="deg",
                                 lo=-360.0, hi=360.0)
+    name: str = _f("the nozzle calibrated (one of stage.nozzles)", "N1")
+    offset_search_mm: float = _f("when the slide is not held at the nominal offset, pick "
+                                 "again at offsets up to this far from it (a spiral, steps of "
+                                 "slide.grip_radius_mm) until it is: the typed offset need "
+                                 "only be good to this; 0 = no search", 3.0, unit="mm",
+                                 lo=0.0, hi=20.0)
 
 
 @dataclass(frozen=True)
@@ -78,6 +146,9 @@ class PnpCameraConfig:
     lens: SimLensConfig | None = _f("the camera's lens as calibrated (OpenCV's model, like "
                                     "[sim.lens]): detections are corrected to ideal pixels; "
                                     "absent = none", None)
+    low_zone: LowZoneConfig | None = _f("bottom camera: where the nozzle may move sideways "
+                                        "below safe Z while measuring there; absent = it "
+                                        "rises to safe Z between the points", None)
 
 
 @dataclass(frozen=True)
@@ -181,7 +252,7 @@ class PnpSimConfig:
 class PnpConfig:
     """A whole, validated pick-and-place cell configuration."""
 
-    stage: StageConfig = _f("the motion controller")
+    stage: PnpStageConfig = _f("the motion controller")
     slide: SlideConfig = _f("the calibration slide")
     nozzle: NozzleConfig = _f("the nozzle")
     head_camera: PnpCameraConfig = _f("the head camera")
@@ -191,6 +262,10 @@ class PnpConfig:
     fit: PnpFitConfig = _f("estimator", None)
     tolerances: PnpTolerancesConfig = _f("acceptance", None)
     output: OutputConfig = _f("output", None)
+    heights: HeightsConfig | None = _f("the nozzle heights (needs stage.limits.z)", None)
+    actuators: dict[str, Any] = _f("the head's actuators: vacuum (on/off templates, dwell, "
+                                   "optional sense), optional blow_off (drivers.actuators)",
+                                   {})
     sim: PnpSimConfig | None = _f("the simulated cell", None)
     path: Path | None = field(default=None, compare=False, repr=False)
     text: str = field(default="", compare=False, repr=False)
@@ -199,6 +274,26 @@ class PnpConfig:
     # the core Config's, which use only ``stage`` and ``path``
     is_simulated = Config.is_simulated
     resolve = Config.resolve
+
+    def driver_options(self, time_scale: float = 1.0) -> dict[str, Any]:
+        """The stage driver's options beyond the session's: the rotation axis letter, the
+        head (Safe Z, the nozzle's Z axis, the low zone) and the actuators."""
+        opts: dict[str, Any] = {"theta_axis": self.stage.theta_axis,
+                                "actuators": actuator_tables(self)}
+        if self.stage.driver == "gcode":
+            opts["dialect"] = self.stage.dialect
+        h = self.heights
+        if h is not None and self.stage.limits.z is not None:
+            zone = self.bottom_camera.low_zone
+            opts["head"] = {
+                "safe_z": h.safe_z, "z_settle_s": h.z_settle_s * time_scale,
+                **({"z_feed": h.z_feed_mm_min} if h.z_feed_mm_min is not None else {}),
+                "nozzles": [dict(n) for n in self.stage.nozzles] or [
+                    {"name": "N1", "z_axis": self.stage.z_axis,
+                     "rotation_axis": self.stage.theta_axis}],
+                "low_zones": [] if zone is None else [
+                    {"name": "bottom_camera", "x": list(zone.x), "y": list(zone.y)}]}
+        return opts
 
 
 def _cross_check(ctx: _Ctx, cfg: PnpConfig) -> None:
@@ -222,23 +317,135 @@ def _cross_check(ctx: _Ctx, cfg: PnpConfig) -> None:
                        "position that puts the nozzle's θ axis over the bottom camera)")
     if cfg.stage.limits.theta is None:
         raise ctx.fail("stage.limits.theta", "the nozzle's θ axis is required (a range)")
+    _check_heights(ctx, cfg)
+    _check_head(ctx, cfg)
+    actuators(cfg, ctx)  # (templates and sense checked now, named by key)
     if cfg.is_simulated:
         if cfg.sim is None:
             raise ctx.fail("sim", "a sim:// stage needs the [sim] table")
         _check_sim_options(ctx, cfg.sim)  # type: ignore[arg-type]
-    elif cfg.head_camera.source == "sim" or cfg.bottom_camera.source == "sim":
-        raise ctx.fail("head_camera.source", "simulated cameras need the simulated stage "
-                       "(stage.port = sim://...); real cameras are not supported yet")
-    from calib.pnp.plan import plan_cell
+    elif cfg.sim is None:  # a rehearsal: a real controller, the cameras rendered
+        raise ctx.fail("sim", "simulated cameras with a real controller (a rehearsal) need the "
+                       "[sim] table: what they render (real cameras are not supported yet)")
+    from calib.pnp.plan import BOTTOM_STEPS, plan_cell
 
     lim = cfg.stage.limits
-    for p in plan_cell(cfg):
+    zone = cfg.bottom_camera.low_zone
+    plan = plan_cell(cfg)
+    if zone is not None:
+        for axis, rng, lrng in (("x", zone.x, lim.x), ("y", zone.y, lim.y)):
+            if rng[0] < lrng[0] or rng[1] > lrng[1]:
+                raise ctx.fail(f"bottom_camera.low_zone.{axis}", f"{list(rng)} must lie inside "
+                               f"`stage.limits.{axis}` = {list(lrng)}")
+        for p in plan:
+            if p.kind in BOTTOM_STEPS and not (zone.x[0] <= p.x <= zone.x[1]
+                                               and zone.y[0] <= p.y <= zone.y[1]):
+                raise ctx.fail("bottom_camera.low_zone", f"step {p.kind!r} (point {p.index}) "
+                               f"measures at head ({p.x:.3f}, {p.y:.3f}), outside the low zone "
+                               f"x {list(zone.x)}, y {list(zone.y)}: the zone must hold every "
+                               "head position over the bottom camera (check "
+                               "bottom_camera.head_xy and [steps])")
+    for p in plan:
         for axis, v, rng in (("x", p.x, lim.x), ("y", p.y, lim.y), ("theta", p.theta, lim.theta)):
             if v is not None and not rng[0] <= v <= rng[1]:
                 raise ctx.fail(f"stage.limits.{axis}", f"step {p.kind!r} (point {p.index}) "
                                f"needs {axis} = {v:.3f}, outside [{rng[0]:g}, {rng[1]:g}]: "
                                "check slide.park_xy, bottom_camera.head_xy, "
                                "nozzle.nominal_offset_mm and [steps]")
+
+
+def _check_heights(ctx: _Ctx, cfg: "PnpConfig") -> None:
+    """The heights against the Z limits and Safe Z (each error names its key)."""
+    zlim, h = cfg.stage.limits.z, cfg.heights
+    if zlim is None:
+        if h is not None:
+            raise ctx.fail("stage.limits.z", "missing: [heights] needs the nozzle's height "
+                           "range (expected [lo, hi] in mm)")
+        if cfg.bottom_camera.low_zone is not None:
+            raise ctx.fail("bottom_camera.low_zone", "a low zone needs a Z axis "
+                           "(stage.limits.z and [heights])")
+        return
+    if h is None:
+        raise ctx.fail("heights", "missing required table [heights]: a stage with a Z axis "
+                       "(stage.limits.z) needs safe_z, pick_z and bottom_focus_z")
+    lo, hi = zlim
+    for key in ("safe_z", "pick_z", "place_z", "bottom_focus_z", "tip_focus_z"):
+        v = getattr(h, key)
+        if v is None:
+            continue
+        if v < lo:
+            raise ctx.fail(f"heights.{key}", f"{v:g} mm is below the Z limit (stage.limits.z "
+                           f"= [{lo:g}, {hi:g}]): the nozzle cannot go that low")
+        if v > hi:
+            raise ctx.fail(f"heights.{key}", f"{v:g} mm is above the Z limit (stage.limits.z "
+                           f"= [{lo:g}, {hi:g}])")
+    for key in ("pick_z", "place_z"):
+        v = getattr(h, key)
+        if v is not None and h.safe_z < v:
+            raise ctx.fail("heights.safe_z", f"{h.safe_z:g} mm is below heights.{key} = {v:g} "
+                           "mm: Safe Z must clear the slide the nozzle works on (it moves "
+                           "sideways only at or above it)")
+
+
+def _check_head(ctx: _Ctx, cfg: "PnpConfig") -> None:
+    """The head as the driver will take it (drivers.head: nozzles, Safe Z, the low zone)."""
+    from drivers.errors import StageConfigError
+    from drivers.head import Head
+
+    opts = cfg.driver_options()
+    names = [str(n.get("name", f"N{i + 1}")) for i, n in enumerate(cfg.stage.nozzles)] or ["N1"]
+    if cfg.nozzle.name not in names:
+        raise ctx.fail("nozzle.name", f"{cfg.nozzle.name!r} is not a nozzle of the head "
+                       f"(stage.nozzles: {', '.join(names)})")
+    if "head" not in opts:
+        if cfg.stage.nozzles:
+            raise ctx.fail("stage.nozzles", "nozzles need a Z axis (stage.limits.z and "
+                           "[heights])")
+        return
+    try:
+        Head.from_mapping(opts["head"])
+    except StageConfigError as exc:
+        key = "stage.nozzles" if "nozzle" in str(exc) else "heights.safe_z"
+        raise ctx.fail(key, str(exc)) from None
+
+
+#: The actuators of a cell without a profile: the vacuum valve on GRBL's flood-coolant
+#: output (``M8`` / ``M9``), what the simulated world listens to.
+DEFAULT_ACTUATORS: dict[str, dict[str, Any]] = {"vacuum": {"on": "M8", "off": "M9"}}
+
+
+def actuator_tables(cfg: "PnpConfig") -> dict[str, dict[str, Any]]:
+    """The actuator tables: the defaults, each overridden key by key by ``[actuators]``."""
+    out = {k: dict(v) for k, v in DEFAULT_ACTUATORS.items()}
+    for name, table in cfg.actuators.items():
+        if not isinstance(table, dict):
+            out[name] = table  # (refused with its key by actuators())
+            continue
+        out[name] = {**out.get(name, {}), **table}
+    return out
+
+
+def actuators(cfg: "PnpConfig", ctx: "_Ctx | None" = None) -> dict[str, Any]:
+    """The cell's actuators (:class:`drivers.actuators.Actuator` by name), checked.
+
+    Raises
+    ------
+    ConfigError
+        A template without its value, a bad sense, no ``vacuum`` (the key named).
+    """
+    from drivers.actuators import actuators_from_mapping
+    from drivers.errors import StageConfigError
+
+    ctx = ctx or _Ctx(str(cfg.path) if cfg.path else "<config>")
+    try:
+        acts = actuators_from_mapping(actuator_tables(cfg), where="actuators")
+    except StageConfigError as exc:
+        key, _, msg = str(exc).partition(": ")
+        raise ctx.fail(key if key.startswith("actuators") else "actuators",
+                       msg if key.startswith("actuators") else str(exc)) from None
+    if "vacuum" not in acts:
+        raise ctx.fail("actuators.vacuum", "missing: the nozzle's vacuum (on = ..., off = ...)")
+    return acts
 
 
 def lens_model(lens: SimLensConfig | None, size_wh: tuple[int, int]) -> Any:
@@ -302,11 +509,16 @@ def pnp_reference_table() -> str:
     from calib.config import _rows
 
     rows = []
-    for name, cls in (("slide", SlideConfig), ("nozzle", NozzleConfig),
+    for name, cls in (("stage", PnpStageConfig), ("heights", HeightsConfig),
+                      ("slide", SlideConfig), ("nozzle", NozzleConfig),
                       ("head_camera", PnpCameraConfig), ("bottom_camera", PnpCameraConfig),
                       ("steps", StepsConfig), ("tolerances", PnpTolerancesConfig),
                       ("fit", PnpFitConfig), ("sim", PnpSimConfig)):
         rows.extend(_rows(cls, name))
+    rows.append(("`actuators.NAME`", "table", "", str(DEFAULT_ACTUATORS),
+                 "an actuator: on/off (or states) G-code templates, their values, dwell_s, "
+                 "optional sense (read, pattern, holding_below/above); vacuum required, "
+                 "blow_off optional (drivers.actuators)"))
     out = ["| key | type | unit | default | meaning |", "|---|---|---|---|---|"]
     out += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(out)

@@ -16,13 +16,38 @@ import numpy as np
 
 from calib.plan import PlannedPoint, grid_xy
 
-__all__ = ["STEPS", "plan_cell", "nominal_arm"]
+__all__ = ["STEPS", "BOTTOM_STEPS", "plan_cell", "nominal_arm", "step_height", "heights"]
 
 #: The steps in the order they run, and the camera each uses (None: an action).
 STEPS: dict[str, str | None] = {
     "down": "head", "pick": None, "up": "bottom", "theta": "bottom", "slip": "bottom",
     "place": None, "look": "head", "tip": "bottom",
 }
+
+#: The steps that measure over the bottom camera (below safe Z, inside its low zone).
+BOTTOM_STEPS = ("up", "theta", "slip", "tip")
+
+#: The height each step works at (a key of :func:`heights`); steps not
+#: named here work at the travel height (safe Z): the head camera's.
+_STEP_Z = {"pick": "pick_z", "up": "bottom_focus_z", "theta": "bottom_focus_z",
+           "slip": "bottom_focus_z", "place": "place_z", "tip": "tip_focus_z"}
+
+
+def heights(cfg: Any) -> dict[str, float]:
+    """Every working height of the steps (defaults filled in), or {} without a Z axis."""
+    h = cfg.heights
+    if h is None:
+        return {}
+    return {"safe_z": h.safe_z, "pick_z": h.pick_z,
+            "place_z": h.pick_z if h.place_z is None else h.place_z,
+            "bottom_focus_z": h.bottom_focus_z,
+            "tip_focus_z": h.bottom_focus_z if h.tip_focus_z is None else h.tip_focus_z}
+
+
+def step_height(cfg: Any, kind: str) -> float | None:
+    """The nozzle height step ``kind`` works at (None: the travel height, or no Z axis)."""
+    key = _STEP_Z.get(kind)
+    return None if key is None else heights(cfg).get(key)
 
 
 def _rot(deg: float) -> np.ndarray:
@@ -55,8 +80,11 @@ def plan_cell(cfg: Any) -> list[PlannedPoint]:
     th_k, th_p = float(cfg.nozzle.pick_theta_deg), float(cfg.nozzle.place_theta_deg)
     out: list[PlannedPoint] = []
 
+    zs = {k: step_height(cfg, k) for k in STEPS}
+
     def add(kind: str, xy: Any, theta: float = 0.0) -> None:
-        out.append(PlannedPoint(len(out), kind, float(xy[0]), float(xy[1]), float(theta)))
+        out.append(PlannedPoint(len(out), kind, float(xy[0]), float(xy[1]), float(theta),
+                                zs[kind]))
 
     for g in _grid(st.down_n, st.down_span_mm):
         add("down", park + g)

@@ -31,8 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from calib.acquire import Action, Measure, PointEvent, Procedure, acquire, move_xy
+from calib.acquire import Action, Measure, PointEvent, Procedure, acquire
 from calib.errors import CalibError, ConfigError, RecordingError
+from calib.plan import PlannedPoint
 from calib.pnp.plan import STEPS, plan_cell
 from calib.pnp.records import CellStepError, observations_from
 from calib.recording import PointRecord, Recording, atomic_write_json
@@ -168,14 +169,79 @@ def _slip_check(recording: Recording, r: PointRecord, cfg: Any) -> float | None:
     return float(np.linalg.norm(d))
 
 
-def _vacuum(on: bool) -> Action:
-    """The action of ``pick`` (on) and ``place`` (off)."""
-    from calib.pnp.head import set_vacuum
+class _CellRun:
+    """The state a cell run keeps while its rig is open: the head (made once the stage is
+    open), where the steps go, and whether the next bottom-camera point must prove the
+    slide is on the nozzle."""
 
-    return Action(lambda rig, p: set_vacuum(rig, on))
+    def __init__(self, cfg: Any, recording: Recording, head_measure: Measure,
+                 view: Any = None) -> None:
+        from calib.pnp.targets import CellTargets
+
+        self.cfg, self.recording, self.view = cfg, recording, view
+        self.targets = CellTargets(cfg, recording)
+        self.head_measure = head_measure
+        self.head: Any = None
+        self.rig: Any = None
+        self.proof_due = False
+
+    def prepare(self, rig: Any, recording: Recording) -> dict[str, float]:
+        from calib.pnp.head import STATE_NAME, CellHead
+
+        self.rig = rig
+        world = rig.world if rig.controller is None else None  # a rehearsal's world
+        self.head = CellHead(self.cfg, rig.stage, state_path=recording.folder / STATE_NAME,
+                             world=world, slide_seen=self.slide_seen)
+        done = self.head.recover()
+        self.proof_due = self.head.state.where == "nozzle"
+        if done and self.view is not None and self.view.console is not None:
+            self.view.console.print(f"[yellow]resume:[/] {done}")
+        return {}
+
+    def slide_seen(self, head_xy: Any) -> bool:
+        """The head camera, over ``head_xy``, sees the slide's mark."""
+        last = self.head.last
+        theta = 0.0 if last is None or last.theta is None else last.theta
+        self.head.move(PlannedPoint(-1, "look", float(head_xy[0]), float(head_xy[1]), theta))
+        m = self.head_measure
+        images = self.rig.cameras[m.camera].capture(1, tag=None)
+        return m.detect(images, ["(pick check)"]).center is not None
+
+    def move(self, rig: Any, p: PlannedPoint) -> Any:
+        return self.head.move(p)
+
+    def pick(self, rig: Any, p: PlannedPoint) -> Any:
+        got = self.head.pick(p, nominal_offset=self.targets.nominal_offset(),
+                             mark_xy=self.targets.mark())
+        self.proof_due = True
+        return got
+
+    def place(self, rig: Any, p: PlannedPoint) -> Any:
+        return self.head.place(p)
+
+    def check(self, r: PointRecord) -> None:
+        from calib.pnp.head import PickError
+
+        if self.proof_due and r.kind in ("up", "theta", "slip"):
+            self.proof_due = False
+            if not r.ok:
+                _flag_failed(self.recording, r.index)
+                raise PickError(
+                    f"step {r.kind!r} (point {r.index}): the bottom camera does not see the "
+                    "slide on the nozzle: it was not picked, or fell during the carry (the "
+                    "vacuum is on). If it is on the nozzle, check the bottom camera's light "
+                    "and bottom_camera.head_xy, then continue with --resume; if it is not, "
+                    "put it back at slide.park_xy and start a new run")
+        _check_point(self.cfg, self.recording, r)
+
+    def way_out(self, rig: Any, exc: BaseException) -> str | None:
+        return None if self.head is None else self.head.way_out(exc)
+
+    def finish(self, rig: Any) -> None:
+        self.head.finish()
 
 
-def cell_procedure(cfg: Any, recording: Recording) -> Procedure:
+def cell_procedure(cfg: Any, recording: Recording, view: Any = None) -> Procedure:
     """The steps of ``calib cell`` on the acquisition engine (see the module)."""
     from calib.pnp.config import camera_lens
     from calib.pnp.observe import MarkFrames, TipFrames, settings_for
@@ -187,15 +253,17 @@ def cell_procedure(cfg: Any, recording: Recording) -> Procedure:
                                           lens=camera_lens(cfg, "bottom")), bk, gate=True)
     tip = Measure("bottom", TipFrames(cfg.steps.tip_diameter_mm / _nominal_scale(cfg, "bottom"),
                                       camera_lens(cfg, "bottom")), bk, gate=True)
+    run = _CellRun(cfg, recording, head, view)
     steps: dict[str, Measure | Action] = {
-        "down": head, "pick": _vacuum(True), "up": bottom, "theta": bottom,
-        "slip": bottom, "place": _vacuum(False), "look": head, "tip": tip}
+        "down": head, "pick": Action(run.pick), "up": bottom, "theta": bottom,
+        "slip": bottom, "place": Action(run.place), "look": head, "tip": tip}
     assert set(steps) == set(STEPS)
     running = _Running()
     for r in sorted(recording.records.values(), key=lambda r: r.index):
         running.add(r)
-    return Procedure("calib cell", steps, move_xy(cfg.stage.feed_mm_min), home=cfg.stage.home,
-                     running=running, check=lambda r: _check_point(cfg, recording, r))
+    return Procedure("calib cell", steps, run.move, home=cfg.stage.home, running=running,
+                     check=run.check, prepare=run.prepare, way_out=run.way_out,
+                     target=run.targets, finish=run.finish)
 
 
 def _nominal_scale(cfg: Any, which: str) -> float:
@@ -318,7 +386,7 @@ def _acquire(cfg: Any, recording: Recording, view: Any,
     from calib.pnp.simcell import open_sim_cell
 
     world = _world(cfg, recording.folder / "sim_world.json")
-    acquire(cell_procedure(cfg, recording), lambda: open_sim_cell(cfg, world=world),
+    acquire(cell_procedure(cfg, recording, view), lambda: open_sim_cell(cfg, world=world),
             recording, lambda: recording, view, on_point, resumed=resumed)
 
 

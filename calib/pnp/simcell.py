@@ -267,20 +267,28 @@ class SceneCamera(Camera):
 
 def scene_cameras(cfg: Any, world: Any) -> Callable[[Any, Any, Any, float], dict[str, Camera]]:
     """The cameras of the simulated cell, for :func:`calib.rig.open_rig`: the head and
-    bottom cameras rendering ``world`` where the simulator really has the head."""
+    bottom cameras rendering ``world`` where the simulator really has the head — or, with
+    a real controller (a rehearsal), where the controller reports it."""
     from calib.pnp.config import lens_model
 
     def make(cfg: Any, controller: Any, stage: Any, time_scale: float) -> dict[str, Camera]:
         s = cfg.sim
+        if controller is not None:
+            def pose() -> Any:
+                return controller.true_position
+        else:
+            def pose() -> Any:
+                return stage.position().as_tuple()
+
         common = {"seed": s.seed, "exposure_s": s.exposure_ms / 1000.0 * time_scale}
         ro = {"blur_sigma": s.blur_sigma, "noise_sigma": s.noise_sigma,
               "supersample": s.supersample}
         hc, bc = s.head_camera, s.bottom_camera
-        head = SceneCamera("head", lambda: controller.true_position, world,
+        head = SceneCamera("head", pose, world,
                            true_head_T_downpixel(cfg), size_wh=(hc.width, hc.height),
                            render_options=ro, lens=lens_model(hc.lens, (hc.width, hc.height)),
                            **common)
-        bottom = SceneCamera("bottom", lambda: controller.true_position, world,
+        bottom = SceneCamera("bottom", pose, world,
                              true_stage_T_uppixel(cfg), size_wh=(bc.width, bc.height),
                              tip_diameter_mm=cfg.steps.tip_diameter_mm, render_options=ro,
                              lens=lens_model(bc.lens, (bc.width, bc.height)), **common)
@@ -290,9 +298,13 @@ def scene_cameras(cfg: Any, world: Any) -> Callable[[Any, Any, Any, float], dict
 
 
 def open_sim_cell(cfg: Any, *, world: Any = None) -> contextlib.AbstractContextManager[Any]:
-    """Open the simulated pick-and-place cell: a :class:`calib.rig.Rig` with the simulated
-    stage, the head and bottom cameras and ``world`` (default :func:`make_world`; a
-    resumed run passes the recorded one), which listens to the vacuum M-codes.
+    """Open the simulated pick-and-place cell: a :class:`calib.rig.Rig` with the stage, the
+    head and bottom cameras and ``world`` (default :func:`make_world`; a resumed run passes
+    the recorded one). With the simulated stage the world listens to the vacuum commands
+    the simulator receives; with a real one (a rehearsal: ``stage.port`` a real port, the
+    cameras simulated) it stays on the host, told of the vacuum by
+    :class:`calib.pnp.head.CellHead`, and the cameras render where the controller reports
+    the head.
 
     Parameters
     ----------

@@ -153,7 +153,8 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                    pick_error_mm: float = 0.3, pick_error_deg: float = 5.0,
                    uv_sigma_px: float = 0.02) -> PlacementResult:
     """Place ``n_parts`` parts on the simulated cell of ``cfg`` with ``cal``; errors vs truth."""
-    from calib.pnp.head import set_vacuum
+    from calib.pnp.head import CellHead
+    from calib.pnp.plan import heights
     from calib.pnp.simcell import head_offset, make_world, open_sim_cell
 
     rng = np.random.default_rng(seed)
@@ -164,8 +165,23 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
     d0 = head_offset(cfg)
     errors, predicted, failed, picks = [], [], [], []
     bottom_uv = image_centre((cfg.sim.bottom_camera.width, cfg.sim.bottom_camera.height))
+    z = heights(cfg)
     with open_sim_cell(cfg, world=world) as cell:
         st = cell.stage
+        head = CellHead(cfg, st)
+
+        def pick_here() -> None:  # the nozzle down onto the part, vacuum, up
+            if z:
+                head.down(z["pick_z"])
+            head.vacuum(True)
+            head.up()
+
+        def place_here() -> None:
+            if z:
+                head.down(z["place_z"])
+            head.vacuum(False)
+            head.up()
+
         for k, part in enumerate(parts):
             try:
                 # 1. locate with the head camera (from a rough feeder position)
@@ -186,14 +202,15 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                 st.move_to(float(sp[0]), float(sp[1]), float(th_pick))
                 want = np.array([part.x, part.y]) + (sp - mv.xy)  # true part + deliberate
                 picks.append(world.tip(cell.true_position()) - want)
-                set_vacuum(cell, True)
+                pick_here()
                 if not part.carried:
                     failed.append(f"part {k}: not picked")
-                    set_vacuum(cell, False)
+                    place_here()
                     continue
                 # 3. measure it on the nozzle with the bottom camera
                 s_m = cal.links.stage_T_uppixel.apply(bottom_uv) - cal.links.nozzle_xy
-                rb = st.move_to(float(s_m[0]), float(s_m[1]), 0.0)
+                rb = st.move_to(float(s_m[0]), float(s_m[1]), 0.0,
+                                **({"z": z["bottom_focus_z"]} if z else {}))
                 uv_b, corners_b = _detect(cell, "bottom", part.tag_id, 10 * k + 1,
                                           cfg.bottom_camera.flip, cfg)
                 on = cal.part_on_nozzle(Points(uv_b, "uppixel"), head_xy=(rb.x, rb.y),
@@ -206,11 +223,11 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                 tgt = targets[k]
                 place = cal.place(on, target_xy=tgt[:2], target_deg=float(tgt[2]))
                 st.move_to(float(place.xy[0]), float(place.xy[1]), float(place.theta_deg))
-                set_vacuum(cell, False)
+                place_here()
             except CalibError as exc:
                 failed.append(f"part {k}: {exc}")
                 if part.carried:
-                    set_vacuum(cell, False)
+                    place_here()
                 continue
             got = np.array([part.x, part.y]) - d0
             da = (part.phi_deg - tgt[2] + 180.0) % 360.0 - 180.0

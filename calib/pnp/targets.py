@@ -1,0 +1,112 @@
+"""Where the cell's pick, place and look really go, from what the run has measured so far.
+
+The plan (:func:`calib.pnp.plan.plan_cell`) is made from nominal values before anything
+moves; three of its steps are moved to where the measurements say they belong:
+
+``pick``
+    at the grip point of the slide where the head camera found it (step ``down``: the mark
+    at ``M = −D_raw(c)``, :mod:`calib.pnp.solve`), not where ``slide.park_xy`` says, minus
+    the nominal nozzle offset;
+``place``
+    where the pick held the slide (after an offset search, not the planned pick);
+``look``
+    where the placed slide will be: shifted by the pick's move and by the nozzle offset the
+    pick found, against the plan's.
+
+Everything is read from the recording, so a resumed run goes to the same places. Pure
+functions of the records and the configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from calib.errors import CalibError
+from calib.plan import PlannedPoint
+from calib.recording import PointRecord, Recording
+
+__all__ = ["CellTargets", "mark_xy"]
+
+
+def mark_xy(cfg: Any, recording: Recording) -> np.ndarray | None:
+    """Where the slide's mark lies (head frame: the head position that centres it in the
+    head camera), from the ``down`` points recorded; None with fewer than 3 of them."""
+    from calib.fit import fit
+    from calib.pnp.solve import image_centre
+
+    down = [r for r in sorted(recording.records.values(), key=lambda r: r.index)
+            if r.kind == "down" and r.ok]
+    if len(down) < 3:
+        return None
+    uv = np.array([r.center for r in down], float)
+    s = np.array([[r.readback["x"], r.readback["y"]] for r in down], float)
+    try:
+        res = fit(uv, -s, "similarity", ransac=cfg.fit.ransac_mm)
+    except CalibError:
+        return None
+    hc = cfg.sim.head_camera if cfg.sim is not None else None
+    size = (hc.width, hc.height) if hc is not None else _image_size(recording, down[0])
+    return -np.asarray(res.transform.apply(image_centre(size)), float).reshape(2)
+
+
+def _image_size(recording: Recording, r: PointRecord) -> tuple[int, int]:
+    import cv2
+
+    img = cv2.imread(str(recording.folder / r.frames[0].image), cv2.IMREAD_UNCHANGED)
+    return int(img.shape[1]), int(img.shape[0])
+
+
+class CellTargets:
+    """``target(point) -> point`` for :class:`calib.acquire.Procedure` (see the module)."""
+
+    def __init__(self, cfg: Any, recording: Recording) -> None:
+        self.cfg = cfg
+        self.recording = recording
+        plan = recording.plan
+        self.plan_pick = next((p for p in plan if p.kind == "pick"), None)
+        self._mark: np.ndarray | None = None
+
+    def mark(self) -> np.ndarray | None:
+        """The measured mark position (cached once every ``down`` point is recorded)."""
+        if self._mark is None:
+            m = mark_xy(self.cfg, self.recording)
+            done = all(p.index in self.recording.records for p in self.recording.plan
+                       if p.kind == "down")
+            if m is not None and done:
+                self._mark = m
+            return m
+        return self._mark
+
+    def nominal_offset(self) -> np.ndarray:
+        return np.asarray(self.cfg.nozzle.nominal_offset_mm, float)
+
+    def _pick(self) -> PointRecord | None:
+        return next((r for r in self.recording.records.values() if r.kind == "pick"), None)
+
+    def __call__(self, p: PlannedPoint) -> PlannedPoint:
+        pp = self.plan_pick
+        if pp is None:
+            return p
+        if p.kind == "pick":
+            m = self.mark()
+            if m is None:
+                return p
+            park = np.asarray(self.cfg.slide.park_xy, float)
+            return _shifted(p, m - park)
+        rec = self._pick()
+        if rec is None or p.kind not in ("place", "look"):
+            return p
+        moved = np.array([rec.commanded["x"] - pp.x, rec.commanded["y"] - pp.y])
+        if p.kind == "place":
+            return _shifted(p, moved)
+        found = (rec.extra or {}).get("offset_mm")
+        da = (np.zeros(2) if found is None
+              else np.asarray(found, float) - self.nominal_offset())
+        return _shifted(p, moved + da)
+
+
+def _shifted(p: PlannedPoint, d: np.ndarray) -> PlannedPoint:
+    return dataclasses.replace(p, x=float(p.x + d[0]), y=float(p.y + d[1]))
