@@ -265,16 +265,17 @@ def start_simulator(cfg: Any) -> tuple[Any, str, float, Callable[[], None]]:
     assert cfg.sim is not None
     lim = cfg.stage.limits
     sim = cfg.sim
+    axes_of = getattr(cfg, "sim_axes", None)  # a cell: its head's axis letters and ranges
+    axes, travel = axes_of() if axes_of is not None else (
+        "XYZA" if lim.theta is not None else "XYZ",
+        {"X": lim.x, "Y": lim.y, **({"A": lim.theta} if lim.theta else {})})
     opts: dict[str, Any] = {
-        "axes": "XYZA" if lim.theta is not None else "XYZ",
-        "travel": {"X": lim.x, "Y": lim.y,
-                   **({getattr(cfg.stage, "theta_axis", "A"): lim.theta} if lim.theta else {}),
-                   **({getattr(cfg.stage, "z_axis", "Z"): lim.z}
-                      if getattr(lim, "z", None) is not None else {})},
+        "axes": axes, "travel": travel,
         "homing": cfg.stage.home, "time_scale": sim.time_scale,
         "max_rate_mm_min": {"X": lim.max_feed_mm_min, "Y": lim.max_feed_mm_min},
     }
     opts.update(sim.controller)
+    profile = getattr(cfg, "profile_obj", lambda: None)()  # its simulator speaks its dialect
     try:
         # one seed for the whole simulated run: the stage's repeatability and faults follow
         # sim.seed unless sim.faults sets its own (runs meant to differ drew the same stage
@@ -285,7 +286,8 @@ def start_simulator(cfg: Any) -> tuple[Any, str, float, Callable[[], None]]:
     except StageConfigError as exc:
         raise ConfigError(f"{cfg.path}: `sim.{exc}`") from None
     try:
-        controller = dsim.SimController(faults=faults, **opts)
+        make = profile.simulator if profile is not None else dsim.SimController
+        controller = make(faults=faults, **opts)
     except TypeError as exc:
         raise ConfigError(f"{cfg.path}: `sim.controller`: {exc}") from None
     except StageConfigError as exc:

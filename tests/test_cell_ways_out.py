@@ -175,3 +175,31 @@ def test_a_slide_the_pick_did_not_hold_stops_the_run_before_it_is_carried(tmp_pa
     assert lines[-1] != "M8" and "M9" in lines  # the vacuum off again where it was tried
     up = _kind_index(cfg, "up")
     assert not (tmp_path / "run" / "points" / f"p{up:04d}.json").exists()  # never carried
+
+
+@pytest.mark.slow
+def test_an_alarm_mid_carry_is_told_as_it_is_and_a_dropped_slide_stops_the_resumed_run(
+        tmp_path):
+    # the controller alarms in the middle of a move over the bottom camera: the driver's
+    # stop resets it, GRBL's reset switches the coolant (the vacuum) off and the slide falls;
+    # the controller refuses even a Z move until homed: the message says all of that
+    from drivers.errors import StageAlarmError
+
+    cfg = cell_config(tmp_path, **FAST)
+    up = _kind_index(cfg, "up", 1)
+
+    def alarm(ev):
+        if ev.record.index == up:
+            ev.rig.controller.faults.set(alarm_mid_move=1)
+
+    folder = tmp_path / "run"
+    with pytest.raises(StageAlarmError) as info:
+        run_cell(cfg, out=folder, quiet=True, on_point=alarm)
+    notes = "\n".join(info.value.__notes__)
+    assert "stopped the controller in the middle of a move" in notes
+    assert "could not be raised to safe Z" in notes and "raise it by hand (Z only)" in notes
+    world = json.loads((folder / "sim_world.json").read_text())
+    assert not world["vacuum"]  # (the simulator: the reset switched the coolant off)
+    with pytest.raises(PickError, match=r"the bottom camera does not see the slide on the "
+                                        r"nozzle.*start a new run"):
+        run_cell(resume=folder, quiet=True)

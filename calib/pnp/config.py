@@ -46,21 +46,40 @@ class PnpLimitsConfig(LimitsConfig):
                          "absent = no Z axis (the nozzle never goes down)", None, unit="mm")
 
 
+def _profile_names() -> tuple[str, ...]:
+    from drivers.profiles import PROFILES
+
+    return ("", *sorted(PROFILES))
+
+
 @dataclass(frozen=True)
 class PnpStageConfig(StageConfig):
-    """``[stage]`` of a cell: the session's, with the head's axis letters."""
+    """``[stage]`` of a cell: the session's, with a controller profile and the head's axes.
+
+    A profile (:mod:`drivers.profiles`) brings the firmware's defaults: the driver and its
+    dialect, the rotation axis, the nozzles with their axis letters, Z's feed and settle,
+    and the actuator templates; every key here, ``[heights]`` and ``[actuators.NAME]``
+    (key by key) override them."""
 
     limits: PnpLimitsConfig = _f("soft limits")
-    theta_axis: str = _f("controller letter of the nozzle's rotation axis", "A",
-                         choices=("A", "B", "C", "Z", "U", "V", "W"))
-    z_axis: str = _f("controller letter of the axis that lifts the nozzle (with "
-                     "stage.limits.z)", "Z", choices=("Z", "A", "B", "C", "U", "V", "W"))
-    dialect: str = _f("gcode driver: the firmware's dialect", "marlin",
-                      choices=("marlin", "smoothieware"))
+    driver: str = _f("protocol of the controller; empty = the profile's (else grbl)", "",
+                     choices=("", "grbl", "gcode"))
+    profile: str = _f("controller profile (drivers.profiles): the firmware's driver, "
+                      "dialect, axes, nozzles and actuator lines as defaults; empty = none "
+                      "(GRBL, the vacuum on M8/M9)", "", choices=_profile_names())
+    theta_axis: str = _f("controller letter of the nozzle's rotation axis; empty = the "
+                         "profile's (else A)", "", choices=("", "A", "B", "C", "Z", "U", "V",
+                                                            "W"))
+    z_axis: str = _f("controller letter of the axis that lifts the nozzle (without "
+                     "stage.nozzles or a profile)", "Z",
+                     choices=("Z", "A", "B", "C", "U", "V", "W"))
+    dialect: str = _f("gcode driver: the firmware's dialect; empty = the profile's (else "
+                      "marlin)", "", choices=("", "marlin", "smoothieware"))
     nozzles: list[dict[str, Any]] = _f("every nozzle of the head (name, z_axis, z_sign, "
                                        "z_offset, rotation_axis; drivers.head): two nozzles on "
-                                       "one Z are configuration; empty = one nozzle N1 on "
-                                       "stage.z_axis and stage.theta_axis", [])
+                                       "one Z are configuration; empty = the profile's, else "
+                                       "one nozzle N1 on stage.z_axis and stage.theta_axis",
+                                       [])
 
 
 @dataclass(frozen=True)
@@ -225,6 +244,9 @@ class SimSlideTruth:
 
     xy: Pair = _f("true position of the slide's mark on the bed", unit="mm")
     theta_deg: float = _f("true rotation of the slide", 0.0, unit="deg", lo=-180.0, hi=180.0)
+    top_z: float | None = _f("height of the slide's top surface: the nozzle picks it only with "
+                             "the tip at it (within 1 mm below, 0.3 mm above); absent = at any "
+                             "height", None, unit="mm")
 
 
 @dataclass(frozen=True)
@@ -275,24 +297,80 @@ class PnpConfig:
     is_simulated = Config.is_simulated
     resolve = Config.resolve
 
+    def profile_obj(self) -> Any:
+        """The controller profile (:class:`drivers.profiles.Profile`), or None."""
+        if not self.stage.profile:
+            return None
+        from drivers.profiles import get_profile
+
+        return get_profile(self.stage.profile)
+
+    def sim_axes(self) -> tuple[str, dict[str, Any]]:
+        """The simulated controller's axis letters and travel: X, Y, every nozzle's Z and
+        rotation axis (the profile's simulator's own, then these ranges on top)."""
+        lim = self.stage.limits
+        opts = self.driver_options()
+        travel: dict[str, Any] = {"X": lim.x, "Y": lim.y}
+        nozzles = opts.get("head", {}).get("nozzles", [])
+        rots = {n.get("rotation_axis") or opts.get("theta_axis", "A") for n in nozzles} or \
+            {opts.get("theta_axis", "A")}
+        if lim.theta is not None:
+            travel.update(dict.fromkeys(sorted(rots), lim.theta))
+        if lim.z is not None:
+            for n in nozzles:
+                sign, off = int(n.get("z_sign", 1)), float(n.get("z_offset", 0.0))
+                a, b = sorted(((lim.z[0] - off) * sign, (lim.z[1] - off) * sign))
+                lo, hi = travel.get(n["z_axis"], (a, b))
+                travel[n["z_axis"]] = (max(lo, a), min(hi, b))
+        order = "XYZABCUVW"
+        prof = self.profile_obj()
+        letters = set(travel) | {"Z"} | (set(prof.axes) if prof is not None else set())
+        if prof is not None:
+            travel = {**dict(prof.sim.get("travel", {})), **travel}
+        return "".join(a for a in order if a in letters), travel
+
     def driver_options(self, time_scale: float = 1.0) -> dict[str, Any]:
-        """The stage driver's options beyond the session's: the rotation axis letter, the
-        head (Safe Z, the nozzle's Z axis, the low zone) and the actuators."""
-        opts: dict[str, Any] = {"theta_axis": self.stage.theta_axis,
-                                "actuators": actuator_tables(self)}
-        if self.stage.driver == "gcode":
-            opts["dialect"] = self.stage.dialect
+        """The stage driver's options beyond the session's: the profile's defaults, the
+        rotation axis letter, the dialect, the head (Safe Z, the nozzles' axes, the low
+        zone) and the actuators (the profile's, overridden key by key)."""
+        head: dict[str, Any] | None = None
         h = self.heights
         if h is not None and self.stage.limits.z is not None:
             zone = self.bottom_camera.low_zone
-            opts["head"] = {
-                "safe_z": h.safe_z, "z_settle_s": h.z_settle_s * time_scale,
-                **({"z_feed": h.z_feed_mm_min} if h.z_feed_mm_min is not None else {}),
-                "nozzles": [dict(n) for n in self.stage.nozzles] or [
-                    {"name": "N1", "z_axis": self.stage.z_axis,
-                     "rotation_axis": self.stage.theta_axis}],
-                "low_zones": [] if zone is None else [
-                    {"name": "bottom_camera", "x": list(zone.x), "y": list(zone.y)}]}
+            head = {"safe_z": h.safe_z, "z_settle_s": h.z_settle_s * time_scale,
+                    "low_zones": [] if zone is None else [
+                        {"name": "bottom_camera", "x": list(zone.x), "y": list(zone.y)}]}
+            if h.z_feed_mm_min is not None:
+                head["z_feed"] = h.z_feed_mm_min
+            if self.stage.nozzles:
+                head["nozzles"] = [dict(n) for n in self.stage.nozzles]
+        more: dict[str, Any] = {}
+        if self.stage.theta_axis:
+            more["theta_axis"] = self.stage.theta_axis
+        if self.stage.driver == "gcode" and self.stage.dialect:
+            more["dialect"] = self.stage.dialect
+        prof = self.profile_obj()
+        if prof is None:
+            opts = {"theta_axis": "A", **more, "actuators": actuator_tables(self)}
+            if head is not None:
+                head.setdefault("z_settle_s", 0.0)
+                head.setdefault("nozzles", [{"name": "N1", "z_axis": self.stage.z_axis,
+                                             "rotation_axis": opts["theta_axis"]}])
+                opts["head"] = head
+            if self.stage.driver == "gcode":
+                opts.setdefault("dialect", "marlin")
+            return opts
+        lim = self.stage.limits
+        limits = {"x": list(lim.x), "y": list(lim.y), "max_feed": lim.max_feed_mm_min,
+                  **({"theta": list(lim.theta)} if lim.theta is not None else {}),
+                  **({"z": list(lim.z)} if lim.z is not None else {})}
+        opts = prof.stage_options(limits=limits, head=head, actuators=self.actuators, **more)
+        if head is None:
+            opts.pop("head", None)
+        elif "z_settle_s" in prof.head and h is not None and not h.z_settle_s:
+            opts["head"]["z_settle_s"] = prof.head["z_settle_s"].value * time_scale
+        for key in ("baudrate", "settle_s", "feed", "command_timeout_s"):
+            opts.pop(key, None)  # (the configuration's own, set by calib.rig)
         return opts
 
 
@@ -415,7 +493,15 @@ DEFAULT_ACTUATORS: dict[str, dict[str, Any]] = {"vacuum": {"on": "M8", "off": "M
 
 
 def actuator_tables(cfg: "PnpConfig") -> dict[str, dict[str, Any]]:
-    """The actuator tables: the defaults, each overridden key by key by ``[actuators]``."""
+    """The actuator tables: the profile's (else :data:`DEFAULT_ACTUATORS`), each
+    overridden key by key by ``[actuators]`` (a profile's ``sense`` table too)."""
+    prof = cfg.profile_obj()
+    if prof is not None:
+        lim = cfg.stage.limits
+        safe = {"safe_z": cfg.heights.safe_z if cfg.heights is not None else 0.0}
+        return dict(prof.stage_options(limits={"x": list(lim.x), "y": list(lim.y)},
+                                       head=safe, actuators=cfg.actuators)
+                    .get("actuators", {}))
     out = {k: dict(v) for k, v in DEFAULT_ACTUATORS.items()}
     for name, table in cfg.actuators.items():
         if not isinstance(table, dict):
@@ -446,6 +532,20 @@ def actuators(cfg: "PnpConfig", ctx: "_Ctx | None" = None) -> dict[str, Any]:
     if "vacuum" not in acts:
         raise ctx.fail("actuators.vacuum", "missing: the nozzle's vacuum (on = ..., off = ...)")
     return acts
+
+
+def _resolved_stage(ctx: _Ctx, st: PnpStageConfig) -> PnpStageConfig:
+    """``stage`` with the driver taken from the profile (or GRBL) when not given."""
+    if not st.profile:
+        return dataclasses.replace(st, driver=st.driver or "grbl")
+    from drivers.profiles import get_profile
+
+    prof = get_profile(st.profile)
+    if st.driver and st.driver != prof.driver:
+        raise ctx.fail("stage.driver", f"{st.driver!r}, but profile {st.profile!r} speaks "
+                       f"{prof.driver!r}: leave stage.driver out (the profile's) or choose "
+                       "another profile")
+    return dataclasses.replace(st, driver=prof.driver)
 
 
 def lens_model(lens: SimLensConfig | None, size_wh: tuple[int, int]) -> Any:
@@ -480,6 +580,7 @@ def parse_pnp_config(text: str, *, path: str | Path | None = None) -> PnpConfig:
     ctx = _Ctx(file)
     table = parse_toml(text, file)
     cfg = _build(ctx, PnpConfig, table, "")
+    cfg = dataclasses.replace(cfg, stage=_resolved_stage(ctx, cfg.stage))
     cfg = dataclasses.replace(
         cfg, steps=cfg.steps if cfg.steps is not None else StepsConfig(),
         path=Path(path).resolve() if path is not None else None, text=text,

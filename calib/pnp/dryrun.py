@@ -1,14 +1,15 @@
 """``calib cell --dry-run``: every command the run would send, in order, checked, sent nowhere.
 
 The run's own code walks the plan (:class:`calib.pnp.head.CellHead`: the moves of every
-step, the picks and places, the way the nozzle goes down and up) over the configured
-driver (:func:`drivers.open_stage`'s class, constructed with the configuration's limits,
-head and actuators but never opened): its :meth:`move_to`, ``move_z``, ``rise_to_safe_z``
-and ``actuate`` plan and check each line exactly as in a run — the limits, the Safe Z rule
-(:mod:`drivers.safez`), the low zone, each move's predicted duration — and the lines they
-would write to the port are collected instead (:func:`_recording`). The cameras' captures
-are listed where they happen. The first line a check refuses ends the dry run
-(:class:`DryRunViolation`, exit status 2, naming the point, its step and the rule).
+step, the picks and places, the way the nozzle goes down and up) over a :class:`DryStage`:
+the configured driver (:func:`drivers.open_stage`'s class, constructed with the
+configuration's limits, head and actuators but never opened) plans each move with its own
+``plan_lines`` — the lines ``move_to`` would send, checked exactly as ``move_to`` checks
+them: the limits, the Safe Z rule (:mod:`drivers.safez`), the low zone, each move's
+predicted duration — and renders each actuator's templates; the lines are collected, and
+the cameras' captures listed where they happen. The first line a check refuses ends the
+dry run (:class:`DryRunViolation`, exit status 2, naming the point, its step and the
+rule). The driver's waits and queries (``M400``, ``M114``, status polls) are not listed.
 
 Positions are the plan's: a run moves the pick, place and look to where it measured the
 slide and the nozzle offset (:mod:`calib.pnp.targets`), by at most a few mm; a pick that
@@ -72,25 +73,61 @@ def _driver(cfg: Any) -> Any:
     return cls(cfg.stage.port, **opts)
 
 
-def _recording(driver: Any, start: Any, log: Callable[[str], None]) -> Any:
-    """``driver`` with its port replaced by ``log``: every line it would send is logged,
-    every wait returns the target (the driver's planning and checks run unchanged)."""
-    driver._commanded = start
-    driver._require_ready = lambda: None
-    driver._require_open = lambda: None
-    driver._queue_move = lambda line, s, t, f: None
-    driver._abort = lambda exc: None
+class DryStage:
+    """A stage that plans and logs: every move through the driver's ``plan_lines`` (the
+    lines ``move_to`` would send, checked as it checks them), every actuator through its
+    templates; nothing is sent. What :class:`calib.pnp.head.CellHead` needs of a stage."""
 
-    def command(line: str, timeout: float | None = None) -> list[Any]:
-        log(line)
-        return []
+    def __init__(self, driver: Any, start: dict[str, float], log: Callable[[str], None]) -> None:
+        self.driver, self.axes, self.log = driver, dict(start), log
+        self.head, self.limits = driver.head, driver.limits
+        self.actuators = driver.actuators
 
-    driver._command = command
-    driver._wait_complete = lambda timeout=None: driver._commanded
-    driver.position = lambda: driver._commanded
-    driver.wait_until_complete = lambda timeout=None: driver._commanded
-    driver.time_scale = 0.0  # (no dwell waits)
-    return driver
+    @property
+    def nozzle(self) -> Any:
+        return self.driver.nozzle
+
+    def select_nozzle(self, name: str) -> Any:
+        return self.driver.select_nozzle(name)
+
+    def position(self) -> Any:
+        from drivers.position import Position
+
+        a, nz = self.axes, self.driver.nozzle
+        rot = (nz.rotation_axis if nz is not None and nz.rotation_axis
+               else self.driver.theta_axis) if self.limits.theta is not None else None
+        return Position(a["X"], a["Y"], a.get(rot) if rot else None,
+                        None if nz is None else nz.z_of(a[nz.z_axis]),
+                        tuple(sorted(a.items())))
+
+    def move_to(self, x: float, y: float, theta: float | None = None, *,
+                z: float | None = None, feed: float | None = None, low: bool = False,
+                wait: bool = True) -> Any:
+        for _kind, line, target in self.driver.plan_lines(self.axes, x, y, theta, z=z,
+                                                          feed=feed, low=low):
+            self.log(line)
+            self.axes = dict(target)
+        return self.position()
+
+    def move_z(self, z: float) -> Any:
+        return self.move_to(self.axes["X"], self.axes["Y"], z=z)
+
+    def rise_to_safe_z(self, *, force: bool = False) -> Any:
+        here = self.position()
+        if here.z is not None and here.z < self.head.safe_z:
+            return self.move_z(self.head.safe_z)
+        return here
+
+    def actuate(self, name: str, state: Any = True) -> None:
+        for line in self.actuators[name].lines(state):
+            self.log(line)
+
+    def read_sensor(self, name: str) -> Any:
+        from drivers.actuators import Reading
+
+        for line in self.actuators[name].sense.read:
+            self.log(line)
+        return Reading(float("nan"), True, "(dry run: taken as holding)")
 
 
 def dry_run(cfg: Any) -> DryRun:
@@ -117,24 +154,15 @@ def dry_run(cfg: Any) -> DryRun:
         raise DryRunViolation(f"dry run: the stage driver refuses the configuration: {exc}") \
             from None
     lim = cfg.stage.limits
-    axes: dict[str, float] = {"X": lim.x[0], "Y": lim.y[0]}
-    for letter in driver.axis_letters[2:]:
-        on = driver.head.on_axis(letter) if driver.head is not None else ()
-        axes[letter] = on[0].axis_of(lim.z[0]) if on else 0.0
-    start = driver._axes_to_position(axes)
+    if driver.head is not None and driver.nozzle.name != cfg.nozzle.name:
+        driver.select_nozzle(cfg.nozzle.name)
+    low_z = None if lim.z is None else lim.z[0]
+    stage = DryStage(driver, driver.axes_at(lim.x[0], lim.y[0], 0.0 if lim.theta else None,
+                                            low_z), log)
+    start = stage.position()
     out.start = (f"assumed start: x {start.x:g}, y {start.y:g}"
                  + ("" if start.z is None else f", the nozzle at its lowest (z {start.z:g})")
                  + ": the run reads where the stage is and plans the same rise from there")
-    stage = _recording(driver, start, log)
-
-    def read_sensor(name: str) -> Any:
-        from drivers.actuators import Reading
-
-        for line in stage.actuators[name].sense.read:
-            log(line)
-        return Reading(float("nan"), True, "(dry run: taken as holding)")
-
-    stage.read_sensor = read_sensor
     nominal = np.asarray(cfg.nozzle.nominal_offset_mm, float)
 
     def seen(xy: Any) -> bool:

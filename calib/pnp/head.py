@@ -161,6 +161,7 @@ class CellHead:
         self.world = world
         self.slide_seen = slide_seen
         self.last: PlannedPoint | None = None  # the last point moved to (for low moves)
+        self._aborts = self._abort_count()  # (the driver's stops after an error so far)
 
     # ------------------------------------------------------------------ state
     def _set(self, where: str, vacuum: bool, at: Any = None, point: int | None = None) -> None:
@@ -196,6 +197,14 @@ class CellHead:
         """The nozzle back up to safe Z, without moving sideways."""
         return self.stage.rise_to_safe_z() if self.has_z else None
 
+    def _rise_forced(self) -> Any:
+        """Up to safe Z even when the stage asks to be homed after a stop (Z alone, from
+        the controller's read-back): the way out."""
+        try:
+            return self.stage.rise_to_safe_z(force=True)
+        except TypeError:  # (a stage without the option)
+            return self.stage.rise_to_safe_z()
+
     _down, _up = down, up
 
     def _pose(self) -> Any:
@@ -207,7 +216,15 @@ class CellHead:
         self._vacuum(on)
 
     def _vacuum(self, on: bool) -> None:
+        """The vacuum on (the pump first, where there is one, then the valve) or off (the
+        valve, then the pump)."""
+        acts = getattr(self.stage, "actuators", {}) or {}
+        pump = "pump" in acts
+        if on and pump:
+            self.stage.actuate("pump", True)
         self.stage.actuate("vacuum", bool(on))
+        if not on and pump:
+            self.stage.actuate("pump", False)
         if self.world is not None:  # a rehearsal: the simulated slide follows the vacuum
             pose = self._pose()
             if on:
@@ -346,12 +363,22 @@ class CellHead:
         return None
 
     def _vacuum_on_again(self) -> None:
-        self.stage.actuate("vacuum", True)  # (a controller reset switches outputs off)
+        """The vacuum on again without a pick (a controller reset switches outputs off)."""
+        acts = getattr(self.stage, "actuators", {}) or {}
+        if "pump" in acts:
+            self.stage.actuate("pump", True)
+        self.stage.actuate("vacuum", True)
 
     def finish(self) -> None:
         """The normal end: the nozzle up to safe Z, the vacuum off."""
         self._up()
+        acts = getattr(self.stage, "actuators", {}) or {}
         self.stage.actuate("vacuum", False)
+        if "pump" in acts:
+            self.stage.actuate("pump", False)
+
+    def _abort_count(self) -> int:
+        return int((getattr(self.stage, "stats", None) or {}).get("aborts", 0))
 
     def way_out(self, exc: BaseException) -> str:
         """When anything stops the run: keep the vacuum on if the slide may be held, raise
@@ -359,6 +386,11 @@ class CellHead:
         are."""
         notes = []
         st = self.state
+        stopped = self._abort_count() > self._aborts
+        if stopped and st.vacuum:
+            notes.append("the driver stopped the controller in the middle of a move (feed "
+                         "hold, then a reset): a reset switches GRBL's coolant outputs off, so "
+                         "the vacuum may have been off for a moment")
         if st.vacuum and st.where in ("nozzle", "picking", "placing"):
             try:
                 self._vacuum_on_again()
@@ -367,7 +399,7 @@ class CellHead:
                              "that the slide is still on the nozzle")
         if self.has_z:
             try:
-                pos = self._up() or self.stage.position()
+                pos = self._rise_forced() or self.stage.position()
                 notes.append(f"the nozzle rose to safe Z: z = {pos.z:.3f} at head "
                              f"({pos.x:.3f}, {pos.y:.3f}), nothing moved sideways")
             except Exception as err:  # noqa: BLE001
@@ -378,6 +410,17 @@ class CellHead:
                 notes.append(f"the nozzle could not be raised to safe Z ({type(err).__name__}: "
                              f"{err}){where}: it may be below safe Z; raise it by hand (Z "
                              "only) before moving the head")
+        if st.where == "nozzle":
+            held = None
+            with contextlib.suppress(Exception):
+                held, _ = self._holding()
+            if held is False:  # a reset switched the vacuum off: the slide fell
+                notes.append("the vacuum sense (or the simulated slide) says the nozzle no "
+                             "longer holds the slide: a stop that reset the controller "
+                             "switched its vacuum output off for a moment, and the slide fell "
+                             "near the head's position; put it back at slide.park_xy and start "
+                             "a new run")
+                return "; ".join(notes)
         notes.append(st.words())
         resume = {"nozzle": "--resume continues with the slide on the nozzle (keep the "
                             "vacuum on)",

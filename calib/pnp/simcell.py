@@ -84,12 +84,30 @@ def make_world(cfg: Any) -> Any:
     from drivers.sim.world import World, WorldObject
 
     n = cfg.sim.nozzle
-    w = World(axis=n.offset_mm, runout=n.runout_mm, grip_radius_mm=n.grip_radius_mm)
+    w = World(axis=n.offset_mm, runout=n.runout_mm, grip_radius_mm=n.grip_radius_mm,
+              **world_wiring(cfg))
     s = cfg.slide
     w.add(WorldObject("slide", s.family, s.id, s.size_mm, float(cfg.sim.slide.xy[0]),
                       float(cfg.sim.slide.xy[1]), float(cfg.sim.slide.theta_deg),
-                      grip=(float(s.grip_mm[0]), float(s.grip_mm[1]))))
+                      grip=(float(s.grip_mm[0]), float(s.grip_mm[1])),
+                      top_z=cfg.sim.slide.top_z))
     return w
+
+
+def world_wiring(cfg: Any) -> dict[str, Any]:
+    """How the simulated world hears the vacuum and knows the nozzle's height: the
+    profile's outputs and sensor input, the calibrated nozzle's Z and rotation axes."""
+    prof = cfg.profile_obj()
+    out: dict[str, Any] = prof.world_options() if prof is not None else {}
+    head = cfg.driver_options().get("head")
+    if head is not None:
+        n = next((x for x in head["nozzles"] if x.get("name", "N1") == cfg.nozzle.name),
+                 head["nozzles"][0])
+        out.update(z_axis=n["z_axis"], z_sign=int(n.get("z_sign", 1)),
+                   z_offset=float(n.get("z_offset", 0.0)),
+                   rotation_axis=n.get("rotation_axis")
+                   or cfg.driver_options().get("theta_axis", "A"))
+    return out
 
 
 def _disc_coverage(shape: tuple[int, int], center: FloatArray, radius: float,
