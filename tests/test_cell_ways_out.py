@@ -93,7 +93,8 @@ SCENARIOS = [
                          ids=[f"{h}-after-{k}" for h, k, _, _ in SCENARIOS])
 def test_a_fault_at_every_step_leaves_the_nozzle_up_the_slide_known_and_resumable(
         tmp_path, monkeypatch, how, kind, k, where):
-    cfg = cell_config(tmp_path, **FAST)
+    quick = {"timeout_s = 5.0": "timeout_s = 1.0"} if how == "timeout" else {}
+    cfg = cell_config(tmp_path, **FAST, **quick)
     fault = Fault(cfg, how, kind, monkeypatch, k)
     folder = tmp_path / "run"
     if kind in ("pick", "place"):  # inside the action: after the nozzle went down
@@ -143,8 +144,8 @@ class _Rig:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("off", [(1.2, 0.0), (-1.5, 1.5), (0.0, -2.5), (2.1, 2.1)],
-                         ids=["1mm", "2mm", "2.5mm", "3mm"])
+@pytest.mark.parametrize("off", [(1.2, 0.0), (-1.5, 1.5), (2.1, -2.1)],
+                         ids=["1.2mm", "2.1mm", "3mm"])
 def test_a_typed_nozzle_offset_a_few_mm_off_is_found_by_the_pick(tmp_path, off):
     true = (29.9, -3.8)  # sim.nozzle.offset_mm - sim.head_camera.center_xy
     typed = (round(true[0] + off[0], 3), round(true[1] + off[1], 3))

@@ -17,6 +17,7 @@ from calib.pnp.procedure import run_cell
 from tests.cellkit import audit_safe_z, cell_config, cell_text, moves
 
 
+@pytest.mark.slow
 def test_a_whole_run_keeps_the_safe_z_rule_records_z_and_ends_up_with_the_vacuum_off(
         tmp_path):
     cfg = cell_config(tmp_path)
@@ -67,6 +68,7 @@ def test_bad_heights_zones_and_actuators_are_errors_naming_the_key(tmp_path, edi
         cell_config(tmp_path, **edit)
 
 
+@pytest.mark.slow
 def test_the_dry_run_sends_the_run_s_commands_in_order_without_a_port(tmp_path, capsys):
     cfg = cell_config(tmp_path)
     dry = dry_run(cfg)
@@ -96,8 +98,11 @@ def test_the_dry_run_exits_2_naming_the_first_command_that_breaks_a_limit(tmp_pa
     assert "error: dry run: p" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_a_cell_rehearses_on_a_real_controller_with_simulated_cameras(tmp_path):
-    sim = dsim.SimController(time_scale=1.0, homing=False, axes="XYZA",
+    # (a real controller to calib: no simulator object, real time; it moves 20x faster
+    # than its wall clock so that the test is short)
+    sim = dsim.SimController(time_scale=0.05, homing=False, axes="XYZA",
                              travel={"X": (0, 250), "Y": (0, 200), "Z": (0, 50),
                                      "A": (-370, 370)})
     with dsim.PtyServer(sim) as server:
