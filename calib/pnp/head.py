@@ -205,7 +205,6 @@ class CellHead:
         except TypeError:  # (a stage without the option)
             return self.stage.rise_to_safe_z()
 
-    _down, _up = down, up
 
     def _pose(self) -> Any:
         pos = self.stage.position()
@@ -274,11 +273,11 @@ class CellHead:
             if k > 0:
                 self.move(at)  # (sideways: at the travel height)
             self._set("picking", True, (at.x, at.y, at.theta or 0.0), p.index)
-            bottom = self._down(self.h["pick_z"]) if self.has_z else self.stage.position()
+            bottom = self.down(self.h["pick_z"]) if self.has_z else self.stage.position()
             self._vacuum(True)
-            self._up()
+            self.up()
             held, reading = self._holding()
-            how = "vacuum sense"
+            how = reading["how"] if reading else "vacuum sense"
             if held is None:
                 how = "head camera"
                 held = self._gone(mark_xy)
@@ -316,9 +315,9 @@ class CellHead:
         if self.last is None or abs(self.last.x - at.x) > 1e-9 or abs(self.last.y - at.y) > 1e-9:
             self.move(at)
         if self.has_z:
-            self._down(self.h["pick_z"])
+            self.down(self.h["pick_z"])
         self._vacuum(False)
-        self._up()
+        self.up()
         self._set("bed", False, None, None)
 
     def place(self, p: PlannedPoint) -> ActionDone:
@@ -326,10 +325,10 @@ class CellHead:
         up."""
         at = (p.x, p.y, p.theta or 0.0)
         self._set("placing", True, at, p.index)
-        bottom = self._down(self.h["place_z"]) if self.has_z else self.stage.position()
+        bottom = self.down(self.h["place_z"]) if self.has_z else self.stage.position()
         self._vacuum(False)
         self._blow_off()
-        self._up()
+        self.up()
         self._set("bed", False, at, p.index)
         return ActionDone(readback=bottom)
 
@@ -353,9 +352,9 @@ class CellHead:
                               self.h.get("pick_z" if st.where == "picking" else "place_z"))
             self.move(at)
             if self.has_z:
-                self._down(self.h["pick_z" if st.where == "picking" else "place_z"])
+                self.down(self.h["pick_z" if st.where == "picking" else "place_z"])
             self._vacuum(False)
-            self._up()
+            self.up()
             what = st.where
             self._set("bed", False, None if what == "picking" else st.at, None)
             return (f"the {'pick' if what == 'picking' else 'place'} cut short at head "
@@ -371,7 +370,7 @@ class CellHead:
 
     def finish(self) -> None:
         """The normal end: the nozzle up to safe Z, the vacuum off."""
-        self._up()
+        self.up()
         acts = getattr(self.stage, "actuators", {}) or {}
         self.stage.actuate("vacuum", False)
         if "pump" in acts:
