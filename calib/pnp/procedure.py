@@ -4,8 +4,11 @@ The procedure runs on the acquisition engine (:mod:`calib.acquire`), like ``cali
 session``: :func:`cell_procedure` says which step each kind of point of the plan takes —
 ``down`` and ``look`` measure the slide's mark with the head camera, ``up``, ``theta``
 and ``slip`` with the bottom camera (its image flipped), ``tip`` the bare nozzle tip with
-the bottom camera; ``pick`` and ``place`` are actions (the vacuum) — and every step is
-gated: a point is committed and checked before the head moves on.
+the bottom camera; ``pick`` and ``place`` are actions — and every step is gated: a point
+is committed and checked before the head moves on. Where the nozzle goes and how high is
+the head's (:mod:`calib.pnp.head`: the Safe Z rule, the pick with its offset search and its
+proof, the slide's state for every way out and for ``--resume``); where the pick, place
+and look really go, from what was measured, is :mod:`calib.pnp.targets`'.
 
 The folder is a :mod:`calib.recording` session folder (``session.json`` with
 ``procedure = "calib cell"`` and the plan of :func:`calib.pnp.plan.plan_cell`,
