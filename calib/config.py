@@ -421,8 +421,6 @@ def _describe(tp: Any) -> str:
         return "[a, b] (two numbers)"
     if origin in (typing.Union, types.UnionType):
         return " or ".join(_describe(a) for a in typing.get_args(tp) if a is not type(None))
-    if origin is list and typing.get_origin((typing.get_args(tp) or (float,))[0]) is dict:
-        return "array of tables"
     if origin is list:
         return "array of numbers"
     if origin is dict:
@@ -495,10 +493,6 @@ def _check_value(ctx: _Ctx, key: str, tp: Any, v: Any, meta: dict[str, Any]) -> 
         if tp == Range and not a < b:
             raise ctx.fail(key, f"expected [lo, hi] with lo < hi, got {_show(v)}")
         return (a, b)
-    if origin is list and typing.get_origin((typing.get_args(tp) or (float,))[0]) is dict:
-        if not isinstance(v, list) or not all(isinstance(e, dict) for e in v):
-            raise ctx.fail(key, f"expected an array of tables, got {v!r}")
-        return [dict(e) for e in v]
     if origin is list:
         if not isinstance(v, list) or not all(_is_number(e) for e in v):
             raise ctx.fail(key, f"expected an array of numbers, got {_show(v)}")

@@ -59,6 +59,8 @@ def test_a_whole_run_keeps_the_safe_z_rule_records_z_and_ends_up_with_the_vacuum
      r"`stage.limits.z`: missing: \[heights\] needs"),
     ({"x = [112.0, 124.0]": "x = [116.0, 124.0]"},
      r"`bottom_camera.low_zone`: step 'up' \(point \d+\) measures at head \(114\.500"),
+    ({"[nozzle]\n": "[nozzle]\nname = 'N2'\n"},
+     r"`nozzle.name`: 'N2' is not a nozzle of the head \(stage.nozzles: N1\)"),
     ({"[bottom_camera]\n": "[actuators.vacuum]\non = 'M42 P{pin} S255'\noff = 'M42 P{pin} S0'"
                           "\n\n[bottom_camera]\n"},
      r"`actuators.vacuum.on`: the template 'M42 P\{pin\} S255' needs the value 'pin'"),
@@ -124,5 +126,13 @@ def test_a_cell_rehearses_on_a_real_controller_with_simulated_cameras(tmp_path):
     assert res.data["accepted"], res.data["failed_checks"]
     assert audit_safe_z(lines, 40.0, cfg.bottom_camera.low_zone) == []
     assert "M8" in lines and lines[-1] == "M9"
+    # marked: its links come from rendered images; refused for use unless asked
+    from calib.errors import CalibrationFileError
+    from calib.pnp.ops import CellCalibration
+
+    assert res.data["rehearsal"] is True
+    with pytest.raises(CalibrationFileError, match="REHEARSAL cell calibration"):
+        CellCalibration.load(res.calibration_path)
+    assert CellCalibration.load(res.calibration_path, allow_rehearsal=True).links
     n = len(plan_cell(cfg))
     assert len(list((tmp_path / "run" / "points").glob("p*.json"))) == n

@@ -75,11 +75,11 @@ class PnpStageConfig(StageConfig):
                      choices=("Z", "A", "B", "C", "U", "V", "W"))
     dialect: str = _f("gcode driver: the firmware's dialect; empty = the profile's (else "
                       "marlin)", "", choices=("", "marlin", "smoothieware"))
-    nozzles: list[dict[str, Any]] = _f("every nozzle of the head (name, z_axis, z_sign, "
-                                       "z_offset, rotation_axis; drivers.head): two nozzles on "
-                                       "one Z are configuration; empty = the profile's, else "
-                                       "one nozzle N1 on stage.z_axis and stage.theta_axis",
-                                       [])
+    nozzles: dict[str, Any] = _f("every nozzle of the head, a table by name ([stage.nozzles"
+                                 ".N1] z_axis, z_sign, z_offset, rotation_axis; drivers.head), "
+                                 "the first one active: two nozzles on one Z are "
+                                 "configuration; empty = the profile's, else one nozzle N1 on "
+                                 "stage.z_axis and stage.theta_axis", {})
 
 
 @dataclass(frozen=True)
@@ -343,7 +343,7 @@ class PnpConfig:
             if h.z_feed_mm_min is not None:
                 head["z_feed"] = h.z_feed_mm_min
             if self.stage.nozzles:
-                head["nozzles"] = [dict(n) for n in self.stage.nozzles]
+                head["nozzles"] = nozzle_list(self.stage.nozzles)
         more: dict[str, Any] = {}
         if self.stage.theta_axis:
             more["theta_axis"] = self.stage.theta_axis
@@ -465,13 +465,21 @@ def _check_heights(ctx: _Ctx, cfg: "PnpConfig") -> None:
                            "sideways only at or above it)")
 
 
+def nozzle_list(table: dict[str, Any]) -> list[dict[str, Any]]:
+    """``[stage.nozzles]`` (a table per nozzle, by name) as drivers.head's list."""
+    return [{"name": str(k), **(v if isinstance(v, dict) else {})} for k, v in table.items()]
+
+
 def _check_head(ctx: _Ctx, cfg: "PnpConfig") -> None:
     """The head as the driver will take it (drivers.head: nozzles, Safe Z, the low zone)."""
     from drivers.errors import StageConfigError
     from drivers.head import Head
 
     opts = cfg.driver_options()
-    names = [str(n.get("name", f"N{i + 1}")) for i, n in enumerate(cfg.stage.nozzles)] or ["N1"]
+    if any(not isinstance(n, dict) for n in cfg.stage.nozzles.values()):
+        raise ctx.fail("stage.nozzles", "expected a table per nozzle ([stage.nozzles.N1] "
+                       "z_axis = ..., rotation_axis = ...)")
+    names = [n["name"] for n in opts.get("head", {}).get("nozzles", [])] or ["N1"]
     if cfg.nozzle.name not in names:
         raise ctx.fail("nozzle.name", f"{cfg.nozzle.name!r} is not a nozzle of the head "
                        f"(stage.nozzles: {', '.join(names)})")

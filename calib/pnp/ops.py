@@ -163,13 +163,20 @@ class CellCalibration:
 
     # ------------------------------------------------------------------ file
     @classmethod
-    def load(cls, path: str | Path) -> CellCalibration:
+    def load(cls, path: str | Path, *, allow_rehearsal: bool = False) -> CellCalibration:
         """Read a ``cell_calibration.json`` written by ``calib cell``.
+
+        Parameters
+        ----------
+        allow_rehearsal : bool
+            Also read a rehearsal's (a real controller with simulated cameras:
+            ``rehearsal`` in the file), whose links come from rendered images.
 
         Raises
         ------
         CalibrationFileError
-            Missing, not JSON, another schema, or malformed links (names the file).
+            Missing, not JSON, another schema, or malformed links (names the file); a
+            rehearsal unless ``allow_rehearsal``.
         """
         p = Path(path)
         try:
@@ -178,7 +185,14 @@ class CellCalibration:
             raise CalibrationFileError(f"{p}: no such calibration file") from None
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise CalibrationFileError(f"{p}: not a readable JSON file ({exc})") from None
-        return cls.from_dict(d, where=str(p))
+        cal = cls.from_dict(d, where=str(p))
+        if d.get("rehearsal") is True and not allow_rehearsal:
+            raise CalibrationFileError(
+                f"{p}: this is a REHEARSAL cell calibration (a real controller with the "
+                "simulated cameras: its links come from rendered images, not from the "
+                "machine's cameras); calibrate with the real cameras for use, or pass "
+                "allow_rehearsal=True to inspect it anyway")
+        return cal
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], *, where: str = "calibration") -> CellCalibration:

@@ -66,6 +66,7 @@ def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]
     data: dict[str, Any] = {
         "schema": CELL_SCHEMA, "schema_version": CELL_VERSION, "created": stamp,
         "procedure": "calib cell",
+        "rehearsal": not cfg.is_simulated,  # (a real controller, the cameras rendered)
         "cell": {"name": cfg.cell.name, "config_sha256": cfg.sha256},
         "folder": str(recording.folder),
         **sol.to_dict(),
@@ -152,6 +153,9 @@ def print_summary(console: Any, data: dict[str, Any], path: Path | None = None) 
                       f"{st['rejected']} rejected")
     for w in data.get("warnings", []):
         console.print(f"[yellow]warning:[/] {w}")
+    if data.get("rehearsal"):
+        console.print("[bold yellow]REHEARSAL[/]: a real controller with simulated cameras: "
+                      "the motion was tried, the links come from rendered images")
     if data["accepted"]:
         console.print(f"[bold green]OK[/]: wrote {path}")
     else:

@@ -55,7 +55,7 @@ def _load(where: str | Path) -> tuple[dict[str, Any], Path]:
     f = p / "cell_calibration.json" if p.is_dir() else p
     if not f.is_file():
         raise CalibrationFileError(f"{f}: no cell calibration here (run `calib cell`)")
-    return CellCalibration.load(f).meta, f.parent
+    return CellCalibration.load(f, allow_rehearsal=True).meta, f.parent
 
 
 def _points(folder: Path, kind: str) -> tuple[np.ndarray, np.ndarray]:
