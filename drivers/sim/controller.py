@@ -389,7 +389,7 @@ class SimController(LineInterpreter):
                     continue  # the LF of a CR LF pair
                 if b in (0x0A, 0x0D):
                     # an empty line is answered by ok, as GRBL does ("for syncing")
-                    self._pending.append(self._rx.decode("ascii", errors="replace"))
+                    self._line_received(now, self._rx.decode("ascii", errors="replace"))
                     self._rx.clear()
                 elif len(self._rx) < 255:
                     self._rx.append(b)
@@ -439,6 +439,26 @@ class SimController(LineInterpreter):
             return self._wall_until_next_event()
 
     # ------------------------------------------------------------------- internals
+    def _line_received(self, t: float, text: str) -> None:
+        """A complete line from the host (after the input faults): queue it for parsing."""
+        text = self._corrupt_input(text)
+        if text is not None:
+            self._pending.append(text)
+
+    def _corrupt_input(self, text: str) -> str | None:
+        """The line as it arrives under ``faults.input_drop_rate`` / ``input_garble_rate``
+        (``None``: lost on the way)."""
+        f = self._faults
+        if f.input_drop_rate and self._rng.random() < f.input_drop_rate:
+            return None
+        if text and f.input_garble_rate and self._rng.random() < f.input_garble_rate:
+            i = int(self._rng.integers(0, len(text)))
+            c = chr(int(self._rng.integers(0x21, 0x7E)))
+            if c >= text[i]:  # another printable character, never the same one
+                c = chr(ord(c) + 1)
+            text = text[:i] + c + text[i + 1:]
+        return text
+
     def _realtime(self, b: int, now: float) -> bool:
         """Handle a realtime byte; False if ``b`` is an ordinary character."""
         if b == 0x3F:  # ?
@@ -637,7 +657,8 @@ class SimController(LineInterpreter):
             self._need_reset = True
             self._emit("[MSG:Reset to continue]")
 
-    def _soft_reset(self, t: float) -> None:
+    def _reset_motion(self, t: float) -> None:
+        """What a soft reset does to motion: GRBL alarms when it cuts a move short."""
         moving = self._seg is not None and (
             self._state in ("Run", "Home") or (self._state == "Hold" and self._hold == 1)
         )
@@ -646,6 +667,9 @@ class SimController(LineInterpreter):
             self._alarm(t, 6 if was_home else 3)
         else:
             self._freeze(t)
+
+    def _soft_reset(self, t: float) -> None:
+        self._reset_motion(t)
         self._clear_events()
         self._need_reset = False
         self._rx.clear()

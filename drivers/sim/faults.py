@@ -27,6 +27,11 @@ class Faults:
     corrupt : str
         Which output the two rates above apply to: ``"all"``, ``"status"`` (status
         reports only) or ``"replies"`` (``ok`` / ``error:N`` only).
+    input_drop_rate, input_garble_rate : float
+        Probability that a line from the host is lost on its way to the controller (it never
+        arrives) / arrives with one character replaced by another printable one (line noise,
+        a flaky USB cable): the controller acts on what it received, as firmware without
+        checksums would.
     ok_delay_s : float
         Extra delay before every ``ok``.
     missing_ok_rate : float
@@ -66,6 +71,8 @@ class Faults:
     drop_byte_rate: float = 0.0
     garble_byte_rate: float = 0.0
     corrupt: str = "all"
+    input_drop_rate: float = 0.0
+    input_garble_rate: float = 0.0
     ok_delay_s: float = 0.0
     missing_ok_rate: float = 0.0
     mid_move_fraction: float = 0.5
@@ -87,7 +94,7 @@ class Faults:
     def validate(self) -> None:
         """Raise :class:`StageConfigError` naming the first invalid field."""
         for name in ("drop_byte_rate", "garble_byte_rate", "missing_ok_rate",
-                     "mid_move_fraction"):
+                     "mid_move_fraction", "input_drop_rate", "input_garble_rate"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= v <= 1.0):
                 raise StageConfigError(f"faults.{name} must be in [0, 1], got {v!r}")
