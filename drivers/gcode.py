@@ -6,13 +6,25 @@ on a preset), not new code::
 
     GcodeStage(url, limits=..., dialect={"base": "marlin", "position_pattern": r"..."})
 
+The link (:mod:`drivers.gcode_link`): every line goes out numbered and checksummed
+(``N<n> ... *<cs>``, with ``line_numbers``) and every reply is given to the line it answers,
+so a late or lost ``ok`` is never taken for another command's, and a line the firmware
+refuses or never got is sent again. At open the driver asks the firmware what it is
+(``M115``: name, axes, ``Cap:`` lines; ``M211``: soft endstops; :mod:`drivers.firmware`),
+says whether a stop acts at once (Marlin's ``EMERGENCY_PARSER``) and warns when the
+configured limits reach beyond the firmware's soft endstops.
+
 Motion completion: ``G1 ...`` (``ok`` = queued), then the wait command (``M400``: its
 ``ok`` comes when the planner is empty and motion has stopped; its timeout scales with
 the predicted move time), then the position query (``M114``) whose reply must equal the
 target within ``tolerance_mm`` (a controller that clamps a move to its own endstops is
-caught here), then ``settle_s`` and a final read-back. There are no realtime bytes: the
-stop commands (``M410`` quickstop for Marlin) lose the position, so :meth:`home` is needed
-after a stop.
+caught here), then ``settle_s`` and a final read-back. A move the firmware refuses in
+words (Marlin's ``NO_MOTION_BEFORE_HOMING``: ``echo:Home XYZ First``) is a
+:class:`~drivers.errors.CommandError` quoting them. There are no realtime bytes: the
+stop commands (``M410`` quickstop for Marlin) go out without a line number (Marlin acts on
+them when it reads them only then), the driver waits for their own reply (Marlin's
+``quick_stop()`` blocks for a second before it answers) and a stop that is not confirmed
+raises; the position is lost, so :meth:`home` is needed after a stop.
 """
 
 from __future__ import annotations
@@ -22,6 +34,7 @@ import dataclasses
 import math
 import re
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -37,7 +50,10 @@ from drivers.errors import (
     StageError,
     StageResetError,
     StageTimeoutError,
+    StageWarning,
 )
+from drivers.firmware import FirmwareInfo, parse_m115, parse_m211
+from drivers.gcode_link import GcodeLink
 from drivers.grbl_protocol import MAX_ABS
 from drivers.head import Head
 from drivers.motion import move_profile
@@ -85,6 +101,26 @@ class GcodeDialect:
         Sent by :meth:`GcodeStage.stop`; replies are not required.
     startup_commands : tuple of str
         Sent after open and after homing.
+    line_numbers : bool
+        Send ``N<n> <command>*<checksum>`` lines (``N0 M110 N0`` first); stop commands go
+        without a number.
+    resend_pattern : str or None
+        The firmware asks for a line again (group ``line``): Marlin ``Resend: 12``,
+        Smoothieware ``rs N12``.
+    line_error_pattern : str or None
+        The error line that comes before a resend request (group ``line``: the last line
+        taken); not a rejection of the command.
+    ok_after_resend : bool
+        Whether an ``ok`` follows the resend request (Marlin: yes; Smoothieware: no).
+    quickstop_s : float
+        How long the firmware may take to answer each stop it runs (Marlin's
+        ``quick_stop()`` blocks the planner for 1 s; without the emergency parser it runs
+        twice when the stop comes during a wait).
+    refusal_pattern : str or None
+        A command refused in words, then ``ok`` (group ``message``): Marlin's
+        ``echo:Home XYZ First`` (``NO_MOTION_BEFORE_HOMING``), ``Printer stopped ...``.
+    info_command, soft_endstops_query : str or None
+        Asked at open: ``M115`` (firmware name and capabilities), ``M211`` (soft endstops).
     """
 
     name: str
@@ -107,12 +143,26 @@ class GcodeDialect:
     move_command: str = "G1"
     stop_commands: tuple[str, ...] = ("M410",)
     startup_commands: tuple[str, ...] = ("G21", "G90")
+    line_numbers: bool = True
+    resend_pattern: str | None = r"^(?:Resend:|rs)\s*N?\s*(?P<line>\d+)"
+    line_error_pattern: str | None = (
+        r"^Error:\s*(?:checksum mismatch|Line Number is not Last Line Number\+1|"
+        r"No Checksum with line number), Last Line: (?P<line>-?\d+)"
+    )
+    ok_after_resend: bool = True
+    quickstop_s: float = 1.0
+    refusal_pattern: str | None = (
+        r"^(?:echo:\s*)?(?P<message>Home [A-Z]+ First|Printer stopped due to errors.*)$"
+    )
+    info_command: str | None = "M115"
+    soft_endstops_query: str | None = "M211"
 
     def compiled(self, theta_axis: str) -> dict[str, re.Pattern[str] | None]:
         """The patterns compiled; raises :class:`StageConfigError` naming a bad one."""
         out: dict[str, re.Pattern[str] | None] = {}
         for f in ("banner_pattern", "ok_pattern", "error_pattern", "unknown_command_pattern",
-                  "halt_pattern", "busy_pattern", "position_pattern", "position_end"):
+                  "halt_pattern", "busy_pattern", "position_pattern", "position_end",
+                  "resend_pattern", "line_error_pattern", "refusal_pattern"):
             text = getattr(self, f)
             if text is None:
                 out[f] = None
@@ -139,6 +189,14 @@ class GcodeDialect:
         if "value" not in ap.groupindex or "{axis}" not in self.axis_pattern:
             raise StageConfigError(f"dialect {self.name!r}: axis_pattern needs {{axis}} and "
                                    "a group named value")
+        for f in ("resend_pattern", "line_error_pattern"):
+            pat = out[f]
+            if pat is not None and "line" not in pat.groupindex:
+                raise StageConfigError(f"dialect {self.name!r}: {f} needs a named group line")
+        if not (isinstance(self.quickstop_s, int | float) and math.isfinite(self.quickstop_s)
+                and self.quickstop_s >= 0):
+            raise StageConfigError(
+                f"dialect {self.name!r}: quickstop_s must be >= 0, got {self.quickstop_s!r}")
         return out
 
     @classmethod
@@ -180,6 +238,11 @@ DIALECTS: dict[str, GcodeDialect] = {
         halt_pattern=r"^!!|^ALARM",
         busy_pattern=None,
         stop_commands=("M112", "M999"),
+        ok_after_resend=False,  # GcodeDispatch.cpp: "rs N<n>", no ok
+        line_error_pattern=None,
+        quickstop_s=0.0,
+        refusal_pattern=None,
+        soft_endstops_query=None,
     ),
 }
 
@@ -207,10 +270,22 @@ class GcodeStage(SerialStage):
         Longest wall time a move may take: one predicted longer is refused before sending
         (:class:`LimitError`), and no wait lasts longer.
     time_scale : float
-        Multiplies predicted move times (for a simulator running faster than real time).
+        Multiplies predicted move times and the firmware's own delays (``quickstop_s``),
+        for a simulator running faster than real time.
     head, actuators :
         As for :class:`drivers.grbl.GrblStage`: nozzles with their Z and rotation axes
         (read back from the position query), Safe Z, the low zones; valves and sensors.
+
+    Attributes
+    ----------
+    firmware : FirmwareInfo
+        What the firmware said at open (``M115``, ``M211``).
+    emergency_stop : str
+        ``"immediate"`` (Marlin with ``EMERGENCY_PARSER``), ``"when read"`` (Marlin
+        without: it acts on ``M410`` when it reads the line, which it does at once while it
+        waits on a move, not while its command buffer is full) or ``"unknown"``.
+    link : GcodeLink
+        The line protocol (``link.stats``: lines, resends, probes, late replies, lost oks).
     """
 
     def __init__(
@@ -276,12 +351,25 @@ class GcodeStage(SerialStage):
         self._commanded: Position | None = None
         self._needs_home: str | None = None
         self._pending: tuple[str, float, Position] | None = None
+        self._move_notes: list[str] = []  # what the controller said about the pending move
         #: Sum of the predicted durations of the moves sent (wall seconds).
         self.motion_predicted_s = 0.0
+        self.firmware = FirmwareInfo()
+        self.emergency_stop = "unknown"
+        pp = self._re["position_pattern"]
+        assert pp is not None
+        self.link = GcodeLink(
+            self.transport, self._re, url=url, line_numbers=self.dialect.line_numbers,
+            ok_after_error=self.dialect.ok_after_error,
+            ok_after_resend=self.dialect.ok_after_resend,
+            probe=(self.dialect.position_query, pp), probe_timeout_s=self.command_timeout_s,
+            on_reset=self._on_reset, messages=self.messages,
+        )
 
     # ------------------------------------------------------------------ lifecycle
     def _startup(self) -> None:
-        """Wait for the banner (if the dialect has one), send the startup commands."""
+        """Wait for the banner (if the dialect has one), ask the firmware what it is, send
+        the startup commands."""
         banner = self._re["banner_pattern"]
         if banner is not None:
             deadline = time.monotonic() + self.banner_timeout_s
@@ -290,11 +378,77 @@ class GcodeStage(SerialStage):
                 if line is not None and banner.search(line):
                     break
         self.transport.pending_lines()  # configuration echo after the banner
+        self.link.restart()
+        self.firmware = self._ask_firmware()
         for c in self.dialect.startup_commands:
             self._command(c)
         self._needs_home = None
         self._commanded = self.position()
         self._warn_outside_limits(self._commanded, f"in reply to {self.dialect.position_query}")
+
+    def _ask_firmware(self) -> FirmwareInfo:
+        """``M115`` and ``M211`` (as the dialect says); what they tell, said once."""
+        fields: dict[str, str] = {}
+        caps: dict[str, bool] = {}
+        if self.dialect.info_command:
+            try:
+                fields, caps = parse_m115(self._command(self.dialect.info_command))
+            except CommandError as exc:
+                self.messages.append(f"{exc} (the firmware does not say what it is)")
+        soft = None
+        query = self.dialect.soft_endstops_query
+        if query and fields.get("FIRMWARE_NAME", "").startswith("Marlin"):
+            try:
+                soft = parse_m211(self._command(query))
+            except CommandError:
+                soft = None  # (a build without soft endstops)
+        info = FirmwareInfo(fields, caps, soft)
+        if info.capability("AUTOREPORT_POS"):
+            self._command("M154 S0")  # no unsolicited position reports mistaken for M114's
+        self._say_how_a_stop_acts(info)
+        self._warn_beyond_soft_endstops(info)
+        return info
+
+    def _say_how_a_stop_acts(self, info: FirmwareInfo) -> None:
+        stop = " / ".join(self.dialect.stop_commands)
+        ep = info.capability("EMERGENCY_PARSER")
+        if ep:
+            self.emergency_stop = "immediate"
+            self.messages.append(f"{self.url}: {info.name}: emergency parser on: {stop} acts "
+                                 "the moment it arrives")
+            return
+        if ep is False and info.is_marlin:
+            self.emergency_stop = "when read"
+            self.messages.append(
+                f"{self.url}: {info.name} without EMERGENCY_PARSER (M115 "
+                f"Cap:EMERGENCY_PARSER:0): {stop} acts when Marlin reads the line, which it "
+                "does at once while it waits on a move (the driver sends the stop without a "
+                "line number, the only form Marlin's early check knows), but not while its "
+                "command buffer is full; a stop is confirmed only by its own reply")
+            return
+        self.emergency_stop = "unknown"
+        msg = (f"{self.url}: the firmware ({info.name or 'no M115 name'}) does not report an "
+               f"emergency parser: {stop} may wait until the command it is executing (a wait "
+               "for a move) has finished, so a stop may not stop the machine at once; the "
+               "driver reports a stop only when the controller confirms it")
+        self.messages.append(msg)
+        warnings.warn(msg, StageWarning, stacklevel=5)
+
+    def _warn_beyond_soft_endstops(self, info: FirmwareInfo) -> None:
+        soft = info.soft_endstops
+        if soft is None or not soft.enabled:
+            return
+        lim = self.limits
+        out = [f"{a.lower()} [{lo:g}, {hi:g}] vs {a} {soft.min[a]:g}..{soft.max[a]:g}"
+               for a, (lo, hi) in (("X", lim.x), ("Y", lim.y))
+               if a in soft.min and a in soft.max
+               and (lo < soft.min[a] - 1e-9 or hi > soft.max[a] + 1e-9)]
+        if out:
+            msg = (f"{self.url}: the configured limits reach beyond the firmware's soft "
+                   f"endstops (M211: {'; '.join(out)}): Marlin clamps a move there silently, "
+                   "and the driver then fails it; fix the limits or the firmware's")
+            self.messages.append(msg)
+            warnings.warn(msg, StageWarning, stacklevel=5)
 
     def close(self) -> None:
         """Close the port."""
@@ -302,62 +456,34 @@ class GcodeStage(SerialStage):
         self.transport.close()
 
     # ---------------------------------------------------------------- commands
-    def _command(self, line: str, timeout: float | None = None) -> list[str]:
-        """Send ``line``; return every line up to and including the confirming one."""
-        for stale in self.transport.pending_lines():
-            self._unsolicited(stale)
-        if self.transport.partial:  # a line still arriving (a reset banner?): hear it first
-            rest = self.transport.read_line(self.transport.line_time_s)
-            for stale in ([rest] if rest is not None else []) + self.transport.pending_lines():
-                self._unsolicited(stale)
-        self.transport.discard_partial()
+    def _command(self, line: str, timeout: float | None = None, *, numbered: bool = True,
+                 urgent: bool = False, expects: re.Pattern[str] | None = None) -> list[str]:
+        """Send ``line``; return every line of its reply, the confirming one last.
+
+        A reply line matching the dialect's ``refusal_pattern`` (``echo:Home XYZ First``)
+        makes it a :class:`CommandError` quoting the firmware's words.
+        """
         limit = self.command_timeout_s if timeout is None else timeout
-        self.transport.write_line(line)
         self.stats["commands"] += 1
-        deadline = time.monotonic() + limit
-        got: list[str] = []
-        error: str | None = None
-        while True:
-            text = self.transport.read_line(deadline - time.monotonic())
-            if text is None:
-                if error is not None:
-                    break
-                raise StageTimeoutError(f"{self.url}: no reply to {line!r} within {limit:.2f} s")
-            got.append(text)
-            if self._re["halt_pattern"] is not None and self._re["halt_pattern"].search(text):
-                raise StageAlarmError(f"{self.url}: controller halted on {line!r}: {text}")
-            busy = self._re["busy_pattern"]
-            if busy is not None and busy.search(text) and time.monotonic() <= deadline:
-                continue
-            uc = self._re["unknown_command_pattern"]
-            m = self._re["error_pattern"].search(text) or (uc.search(text) if uc else None)
-            if m is not None and error is None:
-                msg = m.groupdict().get("message") or text
-                error = f"{self.url}: {line!r} rejected: {msg.strip()}"
-                if not self.dialect.ok_after_error:
-                    break
-                continue
-            if self._re["ok_pattern"].search(text):
-                break
-            if time.monotonic() > deadline:  # lines keep coming, but not the confirmation
-                if error is not None:
-                    break
-                raise StageTimeoutError(f"{self.url}: no reply to {line!r} within {limit:.2f} s "
-                                        f"(only other output, last {text!r})")
-        if error is not None:
-            raise CommandError(error)
+        got = self.link.command(line, limit, numbered=numbered, urgent=urgent, expects=expects)
+        refusal = self._re["refusal_pattern"]
+        if refusal is not None:
+            for text in got:
+                m = refusal.search(text)
+                if m is not None:
+                    words = (m.groupdict().get("message") or text).strip()
+                    if "Home" in words:
+                        self._needs_home = f"the controller refuses to move before homing ({words})"
+                    raise _Refused(f"{self.url}: {line!r} refused by the controller: {words}"
+                                   + ("; call home() first" if "Home" in words else ""))
         return got
 
-    def _unsolicited(self, line: str) -> None:
-        self.messages.append(line)
-        if self._re["halt_pattern"] is not None and self._re["halt_pattern"].search(line):
-            raise StageAlarmError(f"{self.url}: controller halted: {line}")
-        banner = self._re["banner_pattern"]
-        if banner is not None and banner.search(line):
-            self._needs_home = "the controller reset unexpectedly"
-            self._commanded = None
-            raise StageResetError(f"{self.url}: the controller reset unexpectedly ({line!r}); "
-                                  "home() before moving")
+    def _on_reset(self, line: str) -> None:
+        self._needs_home = "the controller reset unexpectedly"
+        self._commanded = None
+        self._pending = None
+        raise StageResetError(f"{self.url}: the controller reset unexpectedly ({line!r}); "
+                              "home() before moving")
 
     def _parse_position(self, lines: Sequence[str], query: str) -> Position:
         pat = self._re["position_pattern"]
@@ -381,9 +507,11 @@ class GcodeStage(SerialStage):
                     why = ("the head's nozzles use it" if self.head is not None
                            and letter in self.head.z_axes else
                            f"limits.theta is set (θ on {letter})")
+                    n = self.firmware.axis_count
+                    said = f" (M115: {n} axes)" if n is not None else ""
                     raise StageConfigError(
                         f"{self.url}: no {letter} axis in the reply to {query!r} ({text!r}) "
-                        f"but {why}; check the firmware's axes or the dialect's "
+                        f"but {why}; check the firmware's axes{said} or the dialect's "
                         "position_query")
                 axes[letter] = float(found.group("value"))
             if not all(abs(v) < MAX_ABS for v in axes.values()):  # (inf is not < MAX_ABS)
@@ -399,10 +527,13 @@ class GcodeStage(SerialStage):
         """Query the position (``M114``)."""
         self._require_open()
         q = self.dialect.position_query
-        return self._parse_position(self._command(q), q)
+        return self._parse_position(self._command(q, expects=self._re["position_pattern"]), q)
 
     def home(self) -> Position:
-        """Home (``G28``), send the startup commands, return the position."""
+        """Home (``G28``), send the startup commands, return the position.
+
+        Replies still due to earlier commands (a stop cut short) are waited for first, so
+        ``stop()`` then ``home()`` never takes a stale ``ok`` for the end of homing."""
         self._require_open()
         try:
             self._command(self.dialect.home_command, timeout=self.home_timeout_s)
@@ -436,7 +567,13 @@ class GcodeStage(SerialStage):
                              f"{predicted:.4g} s, more than max_move_s={self.max_move_s:g} s; "
                              "nothing was sent")
         self._pending = (line, predicted, target)
+        self._move_notes = []
         self.motion_predicted_s += predicted
+
+    def _noted(self, lines: Sequence[str]) -> None:
+        """Keep what the controller said besides ``ok`` about the pending move."""
+        ok = self._re["ok_pattern"]
+        self._move_notes += [t for t in lines if ok is None or not ok.search(t)]
 
     def _wait_complete(self, timeout: float | None = None) -> Position:
         if self._pending is None:
@@ -446,7 +583,7 @@ class GcodeStage(SerialStage):
                  else min(predicted * self.move_timeout_factor,
                           self.max_move_s) + self.move_timeout_margin_s)
         try:
-            self._command(self.dialect.wait_command, timeout=limit)
+            self._noted(self._command(self.dialect.wait_command, timeout=limit))
         except StageTimeoutError as exc:
             raise StageTimeoutError(f"{exc} (waiting for {line!r}, predicted "
                                     f"{predicted:.3f} s)") from None
@@ -454,7 +591,7 @@ class GcodeStage(SerialStage):
         if pos.distance_to(target) > self.tolerance_mm:
             raise CommandError(
                 f"{self.url}: after {line!r} the controller reports {pos}, not the target "
-                f"{target} (clamped by its own endstops?)"
+                f"{target} ({self._why_not_there(target)})"
             )
         if self.settle_s > 0:
             time.sleep(self.settle_s)
@@ -465,26 +602,71 @@ class GcodeStage(SerialStage):
         self._pending = None
         return pos
 
+    def _why_not_there(self, target: Position) -> str:
+        said = "; ".join(repr(t) for t in self._move_notes)
+        soft = self.firmware.soft_endstops
+        if soft is not None and soft.enabled and any(
+            a in soft.min and a in soft.max and not soft.min[a] <= v <= soft.max[a]
+            for a, v in (("X", target.x), ("Y", target.y))
+        ):
+            why = f"clamped by the firmware's soft endstops, M211: {soft.describe()}"
+        else:
+            why = "clamped by its own endstops?"
+        return f"{why}; the controller said: {said}" if said else why
+
     def stop(self) -> None:
-        """Send the dialect's stop commands (Marlin ``M410``); re-home afterwards."""
+        """Stop: the dialect's stop commands (Marlin ``M410``), each confirmed by its reply.
+
+        Nothing else is sent until the controller confirms the stop. Marlin answers
+        ``M410`` only after ``quick_stop()`` has blocked for a second (twice that when it
+        comes during a wait, without the emergency parser); if the firmware acts on it only
+        after the command it is executing, the confirmation waits for the end of the move.
+        A stop not confirmed in that time raises :class:`StageTimeoutError`: the machine
+        may still be moving. The position is lost either way: :meth:`home` afterwards.
+        """
         self._require_open()
         self._pending = None
         self._commanded = None
         # first: a second Ctrl-C during the stop commands must not leave the stage usable
         self._needs_home = "the stage was stopped without deceleration (position lost)"
+        bound = (self.command_timeout_s + 2 * self.dialect.quickstop_s * self.time_scale
+                 + self.link.outstanding_s())
         for c in self.dialect.stop_commands:
-            try:
-                self._command(c, timeout=min(self.command_timeout_s, 1.0))
-            except (StageTimeoutError, CommandError, StageAlarmError):
-                pass
+            t0 = time.monotonic()
+            for attempt in range(1, 4):
+                try:
+                    self._command(c, timeout=bound, numbered=False, urgent=True)
+                except CommandError as exc:  # (a stop garbled on the way, unchecked)
+                    if attempt < 3:
+                        continue
+                    raise CommandError(f"{exc}: refused {attempt} times, the machine was not "
+                                       "stopped") from None
+                except StageAlarmError:
+                    break  # (M112 halts the controller: stopped)
+                except StageTimeoutError:
+                    self._needs_home = ("the stage was stopped without deceleration, but the "
+                                        "controller has not confirmed the stop (position lost; "
+                                        "it may still be moving)")
+                    raise StageTimeoutError(
+                        f"{self.url}: the controller has not confirmed {c!r} within "
+                        f"{bound:.2f} s: the machine may still be moving, and where it stops "
+                        "is not known") from None
+                self.messages.append(f"{self.url}: {c!r} confirmed after "
+                                     f"{time.monotonic() - t0:.2f} s")
+                break
 
     def _abort(self, exc: BaseException) -> None:
         self._pending = None
         self._commanded = None
-        if isinstance(exc, LimitError | StageDisconnectedError) or not self.is_open:
+        if isinstance(exc, LimitError | StageDisconnectedError | _Refused) or not self.is_open:
             return
         try:
             self.stop()
         except StageError as err:
             self.messages.append(f"stop after {type(exc).__name__} failed: {err}")
-            self._needs_home = f"stopping after {type(exc).__name__} failed"
+            if not self._needs_home:
+                self._needs_home = f"stopping after {type(exc).__name__} failed"
+
+
+class _Refused(CommandError):
+    """The controller refused a command in words (nothing moved: no stop needed)."""

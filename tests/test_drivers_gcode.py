@@ -19,6 +19,7 @@ from drivers.errors import (
     StageConfigError,
     StageResetError,
     StageTimeoutError,
+    StageWarning,
 )
 from drivers.gcode import DIALECTS, GcodeDialect, GcodeStage
 from drivers.sim.marlin import MarlinSim
@@ -86,7 +87,10 @@ def test_clamped_move_is_caught_by_the_position_check() -> None:
     sim = MarlinSim(time_scale=TIME_SCALE, travel={"X": (0.0, 10.0)})
     dsim.register("marlin-clamp", sim)
     try:
-        with stage_for("sim://marlin-clamp") as stage:
+        with pytest.warns(StageWarning, match=r"beyond the firmware's soft endstops"):
+            stage = stage_for("sim://marlin-clamp")
+            stage.open()
+        with stage:
             with pytest.raises(CommandError, match=r"not the target .*endstops"):
                 stage.move_to(15.0, 1.0)
     finally:
