@@ -83,7 +83,9 @@ def test_each_profile_calibrates_the_cell_on_the_simulator_of_its_dialect(tmp_pa
     res = run_cell(cfg, out=tmp_path / "run", quiet=True,
                    on_point=lambda ev: seen.setdefault("c", ev.rig.controller))
     assert res.data["accepted"], res.data["failed_checks"]
-    lines = seen["c"].received_lines
+    # the actuator lines in order; the driver's position queries and motion waits between
+    # them (wait_until_complete before each actuator line) are not part of the sequence
+    lines = [ln for ln in seen["c"].received_lines if not re.match(r"M(114|400)\b", ln)]
     for seq in ("on", "off", "sense"):
         assert _in_order(lines, want[seq]), (seq, want[seq])
     pick = next(json.loads(p.read_text()) for p in (tmp_path / "run" / "points").glob("p*.json")

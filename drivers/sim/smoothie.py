@@ -19,6 +19,7 @@ is Smoothieware's (``src/modules/robot/Robot.cpp``, ``communication/GcodeDispatc
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from typing import Any
 
@@ -26,7 +27,6 @@ import numpy as np
 
 from drivers.sim.controller import SimController
 from drivers.sim.io import true_axes
-from drivers.sim.marlin import MarlinSim
 
 __all__ = ["SmoothieSim"]
 
@@ -52,6 +52,7 @@ class SmoothieSim(SimController):
         self.switches = {str(n): (on.upper(), off.upper())
                          for n, (on, off) in (switches or {}).items()}
         self.halted = False
+        self._currentline = -1  # GcodeDispatch's line count (M110 sets it)
 
     def _realtime(self, b: int, now: float) -> bool:
         return False  # (the host's ? ! ~ are ordinary characters here)
@@ -81,6 +82,7 @@ class SmoothieSim(SimController):
         super()._soft_reset(t)
         self._state = "Idle"
         self.halted = False
+        self._currentline = -1  # a reset is a reboot
 
     def _run_startup_blocks(self, t: float) -> None:
         pass
@@ -98,8 +100,43 @@ class SmoothieSim(SimController):
         self._emit("Entering Alarm/Halt state")
         self._halt(self._now())
 
-    #: M400 waits for the end of motion, as in Marlin.
-    _process_pending = MarlinSim._process_pending
+    def _process_pending(self, t: float) -> None:
+        """Run the received lines in order; ``M400`` waits for the end of motion."""
+        while self._pending:
+            if self._state == "Home":
+                return
+            head = self._pending[0].strip().upper().lstrip("N0123456789.,- ")
+            if head.startswith("M400") and (self._seg is not None or self._planner):
+                return  # M400 is answered when the planner is empty and motion has stopped
+            if len(self._planner) >= self.planner_blocks:
+                return
+            self._exec_line(t, self._pending.popleft())
+
+    def _numbered(self, text: str) -> str | None:
+        """A line ``N<n> ... *<cs>`` as ``GcodeDispatch`` takes it: the command, or ``None``.
+
+        ``M110`` sets the line count (``ok``); a wrong number or checksum gets ``rs N<next>``
+        and no ``ok``; a numbered line without ``*`` passes (Smoothieware checks only a
+        checksum that is there).
+        """
+        m = re.match(r"[Nn]\s*(-?\d+)", text)
+        ln = int(m.group(1)) if m else 0
+        body, star, cs_text = text.partition("*")
+        if re.search(r"\bM110\b", body.upper()):
+            self._currentline = ln
+            self._ok(self._now())
+            return None
+        ok = True
+        if star:
+            cs = 0
+            for c in body:
+                cs ^= ord(c)
+            ok = cs & 0xFF == int(cs_text.strip() or 0)
+        if not ok or ln != self._currentline + 1:
+            self._emit(f"rs N{self._currentline + 1}", "reply")
+            return None
+        self._currentline = ln
+        return body.lstrip("Nn0123456789.,- ")
 
     def _position_text(self, t: float, subcode: int) -> str:
         if subcode == 2:  # realtime, machine coordinates, with the A/B/C actuators
@@ -115,9 +152,13 @@ class SmoothieSim(SimController):
         return text
 
     def _exec_line(self, t: float, raw: str, *, startup: bool = False) -> None:
-        if not startup:
-            self.received_lines.append(raw)
         text = raw.split(";", 1)[0].strip()
+        if text[:1] in ("N", "n"):
+            text = self._numbered(text)
+            if text is None:
+                return None
+        if not startup:
+            self.received_lines.append(text)  # as executed: without N<n> and *<cs>
         if not text:
             return self._ok(t)
         if text.startswith("$"):
