@@ -102,13 +102,13 @@ def test_sim_seed_seeds_the_stage_repeatability_too(tmp_path):
     9 cells looked like one: the bottom camera's scale off by +2.4..+3.4σ in each); an
     explicit ``sim.faults.seed`` still wins."""
     from calib.pnp.config import parse_pnp_config
-    from calib.pnp.simcell import open_pnp_cell
+    from calib.pnp.simcell import open_sim_cell
 
     def errors(text: str) -> np.ndarray:
         path = tmp_path / "cell.toml"
         path.write_text(text, encoding="utf-8")
         out = []
-        with open_pnp_cell(parse_pnp_config(text, path=path)) as cell:
+        with open_sim_cell(parse_pnp_config(text, path=path)) as cell:
             for x in (60.0, 62.0, 64.0):
                 cell.stage.move_to(x, 50.0, 0.0)
                 out.append(np.subtract(cell.true_position()[:2], (x, 50.0)))

@@ -159,6 +159,9 @@ def test_out_file_is_written_and_never_overwritten_silently(foreign: Path, tmp_p
     assert main(["recalibrate", str(foreign), "--tag-id", "3", "--json", "--out", str(out)]) == 0
     assert out.is_file()
     capsys.readouterr()
+    # an edited file (a byte-identical one is left as it is: two runs in the same second
+    # write the same bytes, timestamps included, and there is nothing to keep)
+    out.write_text(out.read_text() + "\n")
     assert main(["recalibrate", str(foreign), "--tag-id", "3", "--json", "--out", str(out)]) == 0
     assert "kept as" in capsys.readouterr().err
     assert len(list(tmp_path.glob("calibration.*.json"))) == 1
