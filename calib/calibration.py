@@ -57,6 +57,10 @@ have no ``lens``, still load; the JSON Schema ships as
 ``scale_check``
     λ from the mark's physical size against the fitted λ: ``mark_side_px``,
     ``scale_from_mark``, ``scale_fit``, ``relative_difference``, ``ok``.
+``height_model``
+    Optional: the camera measured at two or more heights as one pinhole camera
+    (:meth:`calib.height.HeightModel.to_dict`: focal length, principal point, pose,
+    covariance, ``heights_mm``); ``pixel_to_stage(uv, z=...)`` uses it.
 ``sigma_map``
     ``u``, ``v``, ``sigma_mm`` (len(v) × len(u)): the predicted 1σ position error over
     the field of view, beyond the marks' reach with the model's uncertainty; and
@@ -214,6 +218,8 @@ class Calibration:
         self.frames = FrameGraph()
         self.frames.add(self.transform, provenance=f"calibration {data.get('created', '')}")
         self._sigma = SigmaMap(data.get("sigma_map"), data.get("points"))
+        from calib.height import read_height_model
+        self.height_model = read_height_model(data.get("height_model"), where)
 
     # ------------------------------------------------------------- properties
     @property
@@ -347,6 +353,7 @@ class Calibration:
         theta_deg: float | None = None,
         stage_xy: ArrayLike | None = None,
         with_sigma: bool = False,
+        z: float | ArrayLike | None = None,
     ) -> NDArray[np.float64] | Points | Located:
         """Map pixel positions to stage positions (mm), vectorised.
 
@@ -367,6 +374,11 @@ class Calibration:
             Also return each point's predicted 1σ and whether it is extrapolated
             (beyond the marks' reach, where the σ includes the model's uncertainty):
             a :class:`Located` ``(xy, sigma_mm, extrapolated)``.
+        z : float or array_like, optional
+            The height (mm) of what is seen, with a ``height_model`` (the camera measured
+            at two or more heights): the map and its 1σ at that height; ``extrapolated``
+            also flags heights far outside the measured ones. Default: the plane of the
+            2D map (the height the calibration was made at).
 
         Returns
         -------
@@ -384,6 +396,10 @@ class Calibration:
         uv_in = xy
         if self.lens is not None:
             xy = self.lens.undistort(xy)
+        if z is not None:
+            from calib.height import at_height
+            return at_height(self, xy, uv_in, z, stage_xy, theta_deg, with_sigma, single,
+                             is_points)
         if theta_deg is not None:
             out = self._derotate(xy, float(theta_deg), stage_xy)
         else:
@@ -396,7 +412,8 @@ class Calibration:
         return Located(res, sig[0] if single else sig, ext[0] if single else ext)
 
     def stage_to_pixel(
-        self, xy: ArrayLike | Points, *, stage_xy: ArrayLike | None = None
+        self, xy: ArrayLike | Points, *, stage_xy: ArrayLike | None = None,
+        z: float | ArrayLike | None = None,
     ) -> NDArray[np.float64] | Points:
         """Map stage positions (mm) to pixel positions, vectorised.
 
@@ -405,13 +422,19 @@ class Calibration:
         xy : array_like, shape (2,) or (N, 2), or Points in frame ``stage``
         stage_xy : array_like, optional
             camera_on_stage (required): where the stage (and camera) is.
+        z : float or array_like, optional
+            The points' height (mm), with a ``height_model``.
 
         Returns
         -------
         ndarray, same shape as ``xy``, or Points in frame ``pixel``
         """
         pts, single, is_points = _take(xy, "stage")
-        out = _mount.stage_to_pixel(self.mount_mode, self.transform, pts, stage_xy)
+        if z is not None:
+            from calib.height import to_pixel_at_height
+            out = to_pixel_at_height(self, pts, z, stage_xy)
+        else:
+            out = _mount.stage_to_pixel(self.mount_mode, self.transform, pts, stage_xy)
         if self.lens is not None:
             out = self.lens.distort(out)
         if is_points:
