@@ -124,11 +124,25 @@ class OpenCVCamera(Camera):
     flush_frames : int
         Frames grabbed and discarded before each capture: drivers buffer frames,
         and those were exposed while the stage was still moving.
+    fourcc : str
+        Pixel format asked of the camera (``CAP_PROP_FOURCC``), four characters such as
+        ``"MJPG"``: most USB cameras deliver their full resolution only compressed; empty =
+        the driver's choice. Set before the resolution (V4L2 picks the sizes a format has).
+    where : str
+        How the configuration names this camera (``"head_camera"``), for messages.
+
+    Raises
+    ------
+    CameraError
+        From :meth:`open`: the device does not open, refuses the exposure or the pixel
+        format, gives no frame, or gives frames of another size than asked (the message
+        says what came and what to set).
     """
 
     def __init__(self, device: int | str = 0, *, width: int = 0, height: int = 0,
                  exposure: float | None = None, flush_frames: int = 2,
-                 camera_id: str | None = None) -> None:
+                 camera_id: str | None = None, fourcc: str = "", where: str = "camera"
+                 ) -> None:
         super().__init__()
         if isinstance(device, str) and device.strip().isdigit():
             device = int(device)
@@ -136,18 +150,41 @@ class OpenCVCamera(Camera):
         self.width, self.height = int(width), int(height)
         self.exposure = exposure
         self.flush_frames = int(flush_frames)
+        self.fourcc = str(fourcc)
+        if self.fourcc and (len(self.fourcc) != 4 or not self.fourcc.isascii()):
+            raise CameraError(f"{where}.fourcc = {self.fourcc!r}: expected four ASCII "
+                              "characters such as \"MJPG\" or \"YUYV\"")
+        self.where = where
         self.id = camera_id or f"opencv:{device}"
         self._cap: Any = None
+        #: (width, height) of the frames the camera gives (known once open).
+        self.size_wh: tuple[int, int] | None = None
 
     def open(self) -> None:
         if self._cap is not None:
             return
-        import cv2
-
         cap = _quiet_capture(self.device)
         if not cap.isOpened():
             raise CameraError(f"camera {self.device!r}: cannot open with OpenCV VideoCapture "
                               "(wrong index or URL, or in use by another program)")
+        try:
+            self._configure(cap)
+        except BaseException:
+            cap.release()
+            raise
+        self._cap = cap
+
+    def _configure(self, cap: Any) -> None:
+        """Pixel format, resolution and exposure; with a resolution asked, one frame to
+        check that it comes at that size."""
+        import cv2
+
+        if self.fourcc:
+            code = cv2.VideoWriter_fourcc(*self.fourcc)
+            if not cap.set(cv2.CAP_PROP_FOURCC, code) and _fourcc_of(cap) != self.fourcc:
+                raise CameraError(f"camera {self.device!r}: the backend refused pixel format "
+                                  f"{self.fourcc!r} ({self.where}.fourcc; `calib devices` "
+                                  "lists what the camera accepts)")
         if self.width:
             cap.set(cv2.CAP_PROP_FRAME_WIDTH, self.width)
         if self.height:
@@ -155,10 +192,26 @@ class OpenCVCamera(Camera):
         if self.exposure is not None:
             cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 0.25)  # V4L2 "manual"; others ignore it
             if not cap.set(cv2.CAP_PROP_EXPOSURE, float(self.exposure)):
-                cap.release()
                 raise CameraError(f"camera {self.device!r}: the backend refused exposure "
-                                  f"{self.exposure!r} (camera.exposure)")
-        self._cap = cap
+                                  f"{self.exposure!r} ({self.where}.exposure)")
+        if not (self.width or self.height):
+            return
+        ok, frame = cap.read()
+        if not ok or frame is None:
+            raise CameraError(f"camera {self.device!r}: opened, but gives no frame (another "
+                              "program may hold it, or the stream is down)")
+        h, w = frame.shape[:2]
+        self.size_wh = (int(w), int(h))
+        if (self.width and w != self.width) or (self.height and h != self.height):
+            fmt = _fourcc_of(cap)
+            hint = (f"set `{self.where}.fourcc = \"MJPG\"`: most USB cameras give their "
+                    "full resolution only in MJPG" if self.fourcc != "MJPG"
+                    else "choose a resolution the camera offers (`calib devices` lists "
+                    "them)")
+            raise CameraError(
+                f"camera {self.device!r}: asked for {self.width or w}×{self.height or h}, "
+                f"it gives {w}×{h}{f' ({fmt})' if fmt else ''}: {hint}, or set "
+                f"`{self.where}.width` / `.height` to {w} / {h}")
 
     def close(self) -> None:
         if self._cap is not None:
@@ -177,8 +230,21 @@ class OpenCVCamera(Camera):
             if not ok or frame is None:
                 raise CameraError(f"camera {self.device!r}: no frame (frame {j + 1} of {k})")
             self.exposure_accounted_s += time.perf_counter() - t0
+            self.size_wh = (int(frame.shape[1]), int(frame.shape[0]))
             out.append(to_gray(frame))
         return out
+
+
+def _fourcc_of(cap: Any) -> str:
+    """The pixel format a capture reports (``"MJPG"``), or "" when it reports none."""
+    import cv2
+
+    try:
+        code = int(cap.get(cv2.CAP_PROP_FOURCC))
+    except (TypeError, ValueError):
+        return ""
+    text = "".join(chr((code >> (8 * i)) & 0xFF) for i in range(4))
+    return text if code > 0 and text.isprintable() else ""
 
 
 class FolderCamera(Camera):

@@ -109,12 +109,15 @@ def _cell_cameras(d: dict[str, Any], p: Path) -> dict[str, tuple[tuple[int, int]
         cfg = load_pnp_config(cfg_path)
     except CalibError as exc:
         raise CalibrationFileError(f"{p}: the recording's configuration: {exc}") from None
-    if cfg.sim is None:
-        raise CalibrationFileError(f"{p}: {cfg_path} gives no camera image sizes (no [sim] "
-                                   "cameras); the export needs them")
+    from calib.pnp.cameras import camera_size
+
     out = {}
-    for which, truth in (("head", cfg.sim.head_camera), ("bottom", cfg.sim.bottom_camera)):
-        out[which] = ((int(truth.width), int(truth.height)), camera_lens(cfg, which))
+    for which in ("head", "bottom"):
+        size = camera_size(cfg, which)
+        if size is None:
+            raise CalibrationFileError(f"{p}: {cfg_path} gives no image size of the {which} "
+                                       "camera; the export needs it")
+        out[which] = (size, camera_lens(cfg, which))
     return out
 
 

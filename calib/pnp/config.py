@@ -156,12 +156,32 @@ class NozzleConfig:
 class PnpCameraConfig:
     """``[head_camera]`` / ``[bottom_camera]``."""
 
-    source: str = _f("image source (the simulated cell renders it)", "sim", choices=("sim",))
+    source: str = _f("image source: sim (rendered by the simulated cell, or a rehearsal's "
+                     "from where the controller reports the head) or opencv (a real camera "
+                     "through OpenCV; both cameras real, with a real stage.port)", "sim",
+                     choices=("sim", "opencv"))
+    device: int | str = _f("opencv: camera index (0, 1, ...), device path (/dev/video2) or "
+                           "stream URL; `calib devices` lists them", 0)
+    width: int = _f("opencv: frame width asked of the camera (required: the frames must "
+                    "come at this size)", 0, unit="px", lo=0, hi=100_000)
+    height: int = _f("opencv: frame height asked of the camera (required)", 0, unit="px",
+                     lo=0, hi=100_000)
+    fourcc: str = _f("opencv: pixel format asked of the camera, four characters such as "
+                     "MJPG (most USB cameras give full resolution only in MJPG); empty = "
+                     "the driver's", "")
+    exposure: float | None = _f("opencv: CAP_PROP_EXPOSURE in the backend's units (V4L2: "
+                                "100 µs steps), auto-exposure off; absent = automatic", None)
+    flush_frames: int = _f("opencv: frames discarded before each capture (drivers buffer "
+                           "frames exposed while the head was moving)", 2, lo=0, hi=100)
+    id: str = _f("camera identifier recorded; empty = derived from the source", "")
     frames_per_point: int = _f("frames captured and averaged per point", 2, lo=1, hi=100)
     head_xy: Pair | None = _f("bottom camera: head position that puts the nozzle's θ axis "
                               "over its image centre (nominal)", None, unit="mm")
-    flip: bool = _f("the image is mirrored (a camera looking up): flipped left-right "
-                    "before detection", False)
+    flip: bool = _f("the printed mark reads only mirrored in this camera's image (a camera "
+                    "looking up, or a driver or mirror that flips it): each frame is "
+                    "flipped left-right for detection; positions stay in the camera's own "
+                    "pixels. A view whose tags decode only the other way says \"set flip\"",
+                    False)
     lens: SimLensConfig | None = _f("the camera's lens as calibrated (OpenCV's model, like "
                                     "[sim.lens]): detections are corrected to ideal pixels; "
                                     "absent = none", None)
@@ -402,9 +422,9 @@ def _cross_check(ctx: _Ctx, cfg: PnpConfig) -> None:
         if cfg.sim is None:
             raise ctx.fail("sim", "a sim:// stage needs the [sim] table")
         _check_sim_options(ctx, cfg.sim)  # type: ignore[arg-type]
-    elif cfg.sim is None:  # a rehearsal: a real controller, the cameras rendered
-        raise ctx.fail("sim", "simulated cameras with a real controller (a rehearsal) need the "
-                       "[sim] table: what they render (real cameras are not supported yet)")
+    from calib.pnp.cameras import check_cameras
+
+    check_cameras(ctx, cfg)
     from calib.pnp.plan import BOTTOM_STEPS, plan_cell
 
     lim = cfg.stage.limits
@@ -568,11 +588,13 @@ def lens_model(lens: SimLensConfig | None, size_wh: tuple[int, int]) -> Any:
 
 def camera_lens(cfg: "PnpConfig", which: str) -> Any:
     """The calibrated lens of the head (``"head"``) or bottom camera, or None."""
+    from calib.pnp.cameras import camera_size
+
     cam = cfg.head_camera if which == "head" else cfg.bottom_camera
-    if cam.lens is None or cfg.sim is None:
+    if cam.lens is None:
         return None
-    t = cfg.sim.head_camera if which == "head" else cfg.sim.bottom_camera
-    return lens_model(cam.lens, (t.width, t.height))
+    size = camera_size(cfg, which)
+    return None if size is None else lens_model(cam.lens, size)
 
 
 def parse_pnp_config(text: str, *, path: str | Path | None = None) -> PnpConfig:

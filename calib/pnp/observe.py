@@ -9,6 +9,7 @@ centre is the intensity-weighted centroid of the darkening in a disc-sized windo
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -20,7 +21,8 @@ from calib.errors import DetectionError, NoMarkError
 from calib.observe import DetectSettings
 from calib.recording import FrameObs
 
-__all__ = ["detect_mark_frames", "detect_disc", "detect_tip_frames", "settings_for",
+__all__ = ["detect_mark_frames", "flip_hint", "FLIP_HINT",
+           "detect_disc", "detect_tip_frames", "settings_for",
            "MarkFrames", "TipFrames"]
 
 FloatArray = NDArray[np.float64]
@@ -36,9 +38,14 @@ def _mean(frames: Sequence[FrameObs]) -> tuple[list[float] | None, list[float] |
 
 
 def detect_mark_frames(images: Sequence[NDArray], names: Sequence[str],
-                       settings: DetectSettings, *, flip: bool = False, lens: Any = None
+                       settings: DetectSettings, *, flip: bool = False, lens: Any = None,
+                       flip_key: str | None = None
                        ) -> tuple[list[FrameObs], list[float] | None, list[float] | None]:
     """Detect the slide's mark in each frame (ideal pixels when ``lens`` is given).
+
+    With ``flip_key`` (``"head_camera.flip"``), when no frame shows the mark the first
+    one is tried the other way round (mirrored when ``flip`` is off, as it is when on):
+    if the mark decodes so, every frame's reason ends with "set `flip_key = ...`".
 
     Returns
     -------
@@ -50,7 +57,34 @@ def detect_mark_frames(images: Sequence[NDArray], names: Sequence[str],
 
     frames, _ = detect_frames(images, names, settings, lens, flip=flip)
     c, s = _mean(frames)
+    if c is None and flip_key is not None and images:
+        hint = flip_hint(images[0], settings, flip=flip, key=flip_key)
+        if hint is not None:
+            frames = [dataclasses.replace(f, error=f"{f.error}; {hint}") for f in frames]
     return frames, c, s
+
+
+#: The words that end a frame's reason when its mark reads only the other way round.
+FLIP_HINT = "the mark reads only in the mirrored image"
+
+
+def flip_hint(image: NDArray, settings: DetectSettings, *, flip: bool, key: str
+              ) -> str | None:
+    """"set flip" when the mark decodes in the image flipped the other way, else None.
+
+    AprilTag and ArUco decoders read only the printed side of a tag: a camera whose image
+    is mirrored (looking up at the mark, or a driver that mirrors) finds no mark at all.
+    """
+    from calib.detect import detect_one
+
+    src = np.ascontiguousarray(image[:, ::-1]) if not flip else image
+    try:
+        detect_one(src, family=settings.family, backend=settings.backend,
+                   tag_id=settings.tag_id)
+    except DetectionError:
+        return None
+    return (f"{FLIP_HINT if not flip else 'the mark reads only unmirrored'}: set "
+            f"`{key} = {'true' if not flip else 'false'}`")
 
 
 def detect_disc(image: NDArray, diameter_px: float) -> FloatArray:
@@ -126,14 +160,16 @@ def settings_for(cfg: Any) -> DetectSettings:
 class MarkFrames:
     """The detect step of a cell point that sees the slide's mark (:func:`detect_mark_frames`)."""
 
-    def __init__(self, settings: DetectSettings, *, flip: bool = False, lens: Any = None) -> None:
+    def __init__(self, settings: DetectSettings, *, flip: bool = False, lens: Any = None,
+                 flip_key: str | None = None) -> None:
         self.settings, self.flip, self.lens = settings, flip, lens
+        self.flip_key = flip_key
 
     def __call__(self, images: Sequence[NDArray], names: Sequence[str]) -> Any:
         from calib.acquire import Detected
 
         frames, c, s = detect_mark_frames(images, names, self.settings, flip=self.flip,
-                                          lens=self.lens)
+                                          lens=self.lens, flip_key=self.flip_key)
         return Detected(frames, c, s, sum(1 for f in frames if f.ok))
 
 

@@ -229,6 +229,12 @@ class _CellRun:
             self.proof_due = False
             if not r.ok:
                 _flag_failed(self.recording, r.index)
+                hint = _flip_hint([r])
+                if hint is not None:  # the slide is there: the camera's image is mirrored
+                    raise CellStepError(
+                        f"step {r.kind!r} (point {r.index}): the bottom camera sees the "
+                        f"slide, but {hint}; then continue with --resume (the slide is on "
+                        "the nozzle, the vacuum on)")
                 raise PickError(
                     f"step {r.kind!r} (point {r.index}): the bottom camera does not see the "
                     "slide on the nozzle: it was not picked, or fell during the carry (the "
@@ -250,10 +256,12 @@ def cell_procedure(cfg: Any, recording: Recording, view: Any = None) -> Procedur
     from calib.pnp.observe import MarkFrames, TipFrames, settings_for
 
     hk, bk = cfg.head_camera.frames_per_point, cfg.bottom_camera.frames_per_point
-    head = Measure("head", MarkFrames(settings_for(cfg), lens=camera_lens(cfg, "head")), hk,
-                   gate=True)
+    head = Measure("head", MarkFrames(settings_for(cfg), flip=cfg.head_camera.flip,
+                                      lens=camera_lens(cfg, "head"),
+                                      flip_key="head_camera.flip"), hk, gate=True)
     bottom = Measure("bottom", MarkFrames(settings_for(cfg), flip=cfg.bottom_camera.flip,
-                                          lens=camera_lens(cfg, "bottom")), bk, gate=True)
+                                          lens=camera_lens(cfg, "bottom"),
+                                          flip_key="bottom_camera.flip"), bk, gate=True)
     tip = Measure("bottom", TipFrames(cfg.steps.tip_diameter_mm / _nominal_scale(cfg, "bottom"),
                                       camera_lens(cfg, "bottom")), bk, gate=True)
     run = _CellRun(cfg, recording, head, view)
@@ -271,7 +279,7 @@ def cell_procedure(cfg: Any, recording: Recording, view: Any = None) -> Procedur
 
 def _nominal_scale(cfg: Any, which: str) -> float:
     """mm/px to expect (the simulator's truth; a real cell would configure it)."""
-    if cfg.sim is not None:
+    if cfg.sim is not None and cfg.bottom_camera.source == "sim":
         return float((cfg.sim.bottom_camera if which == "bottom" else cfg.sim.head_camera).scale)
     return 0.02
 
@@ -301,8 +309,20 @@ def _check_point(cfg: Any, recording: Recording, r: PointRecord) -> None:
         n = [x for x in recording.records.values() if x.kind == r.kind]
         ok = sum(1 for x in n if x.ok)
         if ok < max(3, plan_kinds.count(r.kind) // 2):
+            hint = _flip_hint(n)
             raise CellStepError(f"step {r.kind!r}: the mark was found at only {ok} of "
-                                f"{plan_kinds.count(r.kind)} points; check {_HINTS[r.kind]}")
+                                f"{plan_kinds.count(r.kind)} points; "
+                                + (f"{hint} (then start a new run)" if hint else
+                                   f"check {_HINTS[r.kind]}"))
+
+
+def _flip_hint(records: list[PointRecord]) -> str | None:
+    """The "set flip" words of a step's frames (:func:`calib.pnp.observe.flip_hint`)."""
+    for r in records:
+        for f in r.frames:
+            if f.error and "the mark reads only" in f.error and "set `" in f.error:
+                return f.error[f.error.index("the mark reads only"):]
+    return None
 
 
 def _load_cfg(folder: Path, given: Any) -> Any:
@@ -386,11 +406,20 @@ def _write_report(folder: Path, console: Any) -> Path | None:
 
 def _acquire(cfg: Any, recording: Recording, view: Any,
              on_point: Callable[[PointEvent], None] | None, *, resumed: bool) -> None:
+    from calib.pnp.cameras import is_real, real_cameras
     from calib.pnp.simcell import open_sim_cell
+    from calib.rig import open_rig
 
-    world = _world(cfg, recording.folder / "sim_world.json")
-    acquire(cell_procedure(cfg, recording, view), lambda: open_sim_cell(cfg, world=world),
-            recording, lambda: recording, view, on_point, resumed=resumed)
+    if is_real(cfg):  # the real cell: its stage and cameras, no simulated world
+        def opener() -> Any:
+            return open_rig(cfg, real_cameras)
+    else:
+        world = _world(cfg, recording.folder / "sim_world.json")
+
+        def opener() -> Any:
+            return open_sim_cell(cfg, world=world)
+    acquire(cell_procedure(cfg, recording, view), opener, recording, lambda: recording, view,
+            on_point, resumed=resumed)
 
 
 def _world(cfg: Any, state: Path) -> Any:

@@ -50,9 +50,11 @@ def observations_from(recording: Recording, cfg: Any) -> Any:
                     if abs(r.commanded["x"] - slip[0].commanded["x"]) < 1e-9
                     and abs(r.commanded["y"] - slip[0].commanded["y"]) < 1e-9), 0)
     tip = take("tip")
-    hc, bc = cfg.sim.head_camera, cfg.sim.bottom_camera  # image sizes (the cameras')
+    from calib.pnp.cameras import camera_size
+
+    sizes = {w: camera_size(cfg, w) for w in ("head", "bottom")}  # the cameras' image sizes
     return CellObservations(
-        (hc.width, hc.height), (bc.width, bc.height), uv(take("down")), xy(take("down")),
+        sizes["head"], sizes["bottom"], uv(take("down")), xy(take("down")),
         xy([pick])[0], float(th([pick])[0]), uv(up), xy(up), uv(take("theta")),
         xy(take("theta")), th(take("theta")), xy([place])[0], float(th([place])[0]),
         uv(take("look")), xy(take("look")),

@@ -66,7 +66,8 @@ def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]
     data: dict[str, Any] = {
         "schema": CELL_SCHEMA, "schema_version": CELL_VERSION, "created": stamp,
         "procedure": "calib cell",
-        "rehearsal": not cfg.is_simulated,  # (a real controller, the cameras rendered)
+        # a real controller with the cameras rendered
+        "rehearsal": not cfg.is_simulated and cfg.head_camera.source == "sim",
         "cell": {"name": cfg.cell.name, "config_sha256": cfg.sha256},
         "folder": str(recording.folder),
         **sol.to_dict(),

@@ -187,7 +187,8 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                 # 1. locate with the head camera (from a rough feeder position)
                 s0 = np.array([part.x, part.y]) - d0 + rng.uniform(-0.5, 0.5, 2)
                 rb = st.move_to(float(s0[0]), float(s0[1]), 0.0)
-                uv, corners = _detect(cell, "head", part.tag_id, 10 * k, False, cfg)
+                uv, corners = _detect(cell, "head", part.tag_id, 10 * k,
+                                      cfg.head_camera.flip, cfg)
                 s_loc = np.array([rb.x, rb.y])
                 d_lin = cal.links.head_T_downpixel.linear
                 a_px = math.radians(angle_from_corners(corners))

@@ -47,8 +47,9 @@ def mark_xy(cfg: Any, recording: Recording) -> np.ndarray | None:
         res = fit(uv, -s, "similarity", ransac=cfg.fit.ransac_mm)
     except CalibError:
         return None
-    hc = cfg.sim.head_camera if cfg.sim is not None else None
-    size = (hc.width, hc.height) if hc is not None else _image_size(recording, down[0])
+    from calib.pnp.cameras import camera_size
+
+    size = camera_size(cfg, "head") or _image_size(recording, down[0])
     return -np.asarray(res.transform.apply(image_centre(size)), float).reshape(2)
 
 

@@ -1,0 +1,130 @@
+"""The cell's cameras: real ones (OpenCV) in the configuration, flip for both cameras and
+"set flip" when the mark reads only mirrored, a camera that does not open or gives frames
+of another size."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from cellkit import cell_config, cell_text
+
+from calib.camera import OpenCVCamera
+from calib.errors import CameraError, ConfigError
+from calib.pnp.cameras import camera_size, device_key, is_real, real_cameras
+from calib.pnp.config import parse_pnp_config
+from calib.pnp.procedure import CellStepError, run_cell
+
+REAL = {'port = "sim://pnp"': 'port = "/dev/ttyACM0"',
+        '[head_camera]\nsource = "sim"': '[head_camera]\nsource = "opencv"\ndevice = 0\n'
+                                          'width = 1280\nheight = 720\nfourcc = "MJPG"',
+        '[bottom_camera]\nsource = "sim"': '[bottom_camera]\nsource = "opencv"\n'
+                                           'device = "/dev/video2"\nwidth = 640\nheight = 480'}
+
+
+def _real(**more: str) -> str:
+    return cell_text(**{**REAL, **more})
+
+
+def test_a_cell_with_real_cameras_loads_with_their_resolution_and_device():
+    cfg = parse_pnp_config(_real(), path="real.toml")
+    assert is_real(cfg) and not cfg.is_simulated
+    assert camera_size(cfg, "head") == (1280, 720) and camera_size(cfg, "bottom") == (640, 480)
+    cams = real_cameras(cfg, None, None, 1.0)
+    head, bottom = cams["head"], cams["bottom"]
+    assert isinstance(head, OpenCVCamera) and head.fourcc == "MJPG"
+    assert (head.device, head.width, head.height) == (0, 1280, 720)
+    assert bottom.device == "/dev/video2" and bottom.where == "bottom_camera"
+    assert device_key(2) == device_key("/dev/video2") == device_key(" 2")
+
+
+@pytest.mark.parametrize(("edit", "key", "words"), [
+    ({"width = 1280\n": ""}, "head_camera.width", "needs its resolution"),
+    ({'device = "/dev/video2"': 'device = "/dev/video0"'}, "bottom_camera.device",
+     "is the head camera's device too"),
+    ({'device = "/dev/video2"': "device = 0"}, "bottom_camera.device", "its own"),
+    ({'fourcc = "MJPG"': 'fourcc = "MJPEG"'}, "head_camera.fourcc", "four characters"),
+])
+def test_bad_real_camera_settings_are_errors_naming_the_key(edit, key, words):
+    with pytest.raises(ConfigError, match=rf"`{key}`: .*{words}"):
+        parse_pnp_config(_real(**edit), path="real.toml")
+
+
+def test_one_real_and_one_simulated_camera_or_real_cameras_on_the_simulator_are_refused():
+    text = cell_text(**{'port = "sim://pnp"': 'port = "/dev/ttyACM0"',
+                        '[bottom_camera]\nsource = "sim"': '[bottom_camera]\nsource = '
+                        '"opencv"\nwidth = 640\nheight = 480'})
+    with pytest.raises(ConfigError, match=r"`head_camera.source`: 'sim' while "
+                                          r"bottom_camera.source is \"opencv\""):
+        parse_pnp_config(text, path="mixed.toml")
+    text = cell_text(**{'[head_camera]\nsource = "sim"':
+                        '[head_camera]\nsource = "opencv"\nwidth = 64\nheight = 48'})
+    with pytest.raises(ConfigError, match=r"`head_camera.source`: .*simulated stage"):
+        parse_pnp_config(text, path="simreal.toml")
+
+
+def _video(path, size=(64, 48), n=6) -> str:
+    import cv2
+
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, size)
+    if not w.isOpened():
+        pytest.skip("this OpenCV cannot write MJPG video (no video I/O backend)")
+    for i in range(n):
+        w.write(np.full((size[1], size[0], 3), 20 * i, np.uint8))
+    w.release()
+    return str(path)
+
+
+def test_an_opencv_camera_gives_grey_frames_after_flushing_and_checks_their_size(tmp_path):
+    clip = _video(tmp_path / "clip.avi")
+    with OpenCVCamera(clip, width=64, height=48, flush_frames=1) as cam:
+        assert cam.size_wh == (64, 48)
+        frames = cam.capture(2)
+    assert [f.shape for f in frames] == [(48, 64), (48, 64)]
+    # a camera (here a file) that does not give the resolution asked: named, with the fix
+    cam = OpenCVCamera(clip, width=1920, height=1080, where="head_camera")
+    with pytest.raises(CameraError, match=r"asked for 1920×1080, it gives 64×48.*set "
+                                          r"`head_camera.fourcc = \"MJPG\"`"):
+        cam.open()
+
+
+def test_a_camera_that_does_not_open_stops_the_cell_naming_its_key(tmp_path):
+    import drivers.sim as dsim
+
+    sim = dsim.SimController(time_scale=0.01, homing=False, axes="XYZA",
+                             travel={"X": (0, 250), "Y": (0, 200), "Z": (0, 50),
+                                     "A": (-370, 370)})
+    with dsim.PtyServer(sim) as server:
+        p = tmp_path / "real.toml"
+        p.write_text(_real(**{'port = "/dev/ttyACM0"': f'port = "{server.path}"',
+                              "device = 0\n": f'device = "{tmp_path / "no-camera"}"\n'}))
+        with pytest.raises(CameraError) as err:
+            run_cell(p, out=tmp_path / "run", quiet=True)
+    text = str(err.value) + "\n".join(getattr(err.value, "__notes__", []))
+    assert "cannot open" in text and "`head_camera.device`" in text, text
+    assert not (tmp_path / "run" / "cell_calibration.json").exists()
+
+
+@pytest.mark.slow
+def test_a_head_camera_whose_image_is_mirrored_says_set_flip_and_calibrates_with_it(
+        tmp_path):
+    mirrored = {"theta_deg = 1.5\nmirrored = true": "theta_deg = 1.5\nmirrored = false"}
+    cfg = cell_config(tmp_path, **mirrored)
+    with pytest.raises(CellStepError, match=r"step 'down': the mark was found at only 0 of 9 "
+                                            r"points; the mark reads only in the mirrored "
+                                            r"image: set `head_camera.flip = true`"):
+        run_cell(cfg, out=tmp_path / "run", quiet=True)
+    cfg = cell_config(tmp_path, "flip.toml", **mirrored, **{
+        '[head_camera]\nsource = "sim"': '[head_camera]\nsource = "sim"\nflip = true'})
+    res = run_cell(cfg, out=tmp_path / "run2", quiet=True)
+    assert res.data["accepted"], res.data["failed_checks"]
+    assert res.data["steps"]["down"]["mirrored"] is False
+    err = res.data["truth"]["error"]
+    assert abs(err["nozzle.x"]) < 0.005 and abs(err["nozzle.y"]) < 0.005
+
+
+def test_a_bottom_camera_without_its_flip_says_set_flip_at_the_first_look_up(tmp_path):
+    cfg = cell_config(tmp_path, **{"flip = true  ": "flip = false  "})
+    with pytest.raises(CellStepError, match=r"the bottom camera sees the slide, but the "
+                                            r"mark reads only in the mirrored image: set "
+                                            r"`bottom_camera.flip = true`"):
+        run_cell(cfg, out=tmp_path / "run", quiet=True)
