@@ -13,6 +13,7 @@ from calib.errors import CameraError, ConfigError
 from calib.pnp.cameras import camera_size, device_key, is_real, real_cameras
 from calib.pnp.config import parse_pnp_config
 from calib.pnp.procedure import CellStepError, run_cell
+from calib.pnp.viewcheck import VIEW_CHECK_NAME, ViewError
 
 REAL = {'port = "sim://pnp"': 'port = "/dev/ttyACM0"',
         '[head_camera]\nsource = "sim"': '[head_camera]\nsource = "opencv"\ndevice = 0\n'
@@ -109,10 +110,13 @@ def test_a_head_camera_whose_image_is_mirrored_says_set_flip_and_calibrates_with
         tmp_path):
     mirrored = {"theta_deg = 1.5\nmirrored = true": "theta_deg = 1.5\nmirrored = false"}
     cfg = cell_config(tmp_path, **mirrored)
-    with pytest.raises(CellStepError, match=r"step 'down': the mark was found at only 0 of 9 "
-                                            r"points; the mark reads only in the mirrored "
-                                            r"image: set `head_camera.flip = true`"):
+    # stopped by the view check at the start, before the head visits the grid
+    with pytest.raises(ViewError, match=r"the head camera's view over slide.park_xy \(60, "
+                                        r"50\): the slide's mark \(id 0\) was not found; the "
+                                        r"mark reads only in the mirrored image: set "
+                                        r"`head_camera.flip = true`"):
         run_cell(cfg, out=tmp_path / "run", quiet=True)
+    assert not list((tmp_path / "run" / "points").glob("p*.json"))
     cfg = cell_config(tmp_path, "flip.toml", **mirrored, **{
         '[head_camera]\nsource = "sim"': '[head_camera]\nsource = "sim"\nflip = true'})
     res = run_cell(cfg, out=tmp_path / "run2", quiet=True)
@@ -128,3 +132,73 @@ def test_a_bottom_camera_without_its_flip_says_set_flip_at_the_first_look_up(tmp
                                             r"mark reads only in the mirrored image: set "
                                             r"`bottom_camera.flip = true`"):
         run_cell(cfg, out=tmp_path / "run", quiet=True)
+
+
+def test_the_down_step_says_set_flip_when_its_marks_read_only_mirrored():
+    from calib.observe import DetectSettings
+    from calib.pnp.observe import MarkFrames
+    from calib.render import MarkSpec, render_marks
+
+    h = np.array([[-40.0, 0, 320], [0, 40.0, 240], [0, 0, 1]])  # a mirrored view, 40 px/mm
+    img = render_marks((640, 480), [MarkSpec("tag36h11", 0, 2.0, h)], seed=1).image
+    det = MarkFrames(DetectSettings("tag36h11", 0), flip_key="head_camera.flip")([img], ["a"])
+    assert det.center is None
+    assert det.frames[0].error.endswith("the mark reads only in the mirrored image: set "
+                                        "`head_camera.flip = true`")
+    ok = MarkFrames(DetectSettings("tag36h11", 0), flip=True,
+                    flip_key="head_camera.flip")([img], ["a"])
+    assert ok.center is not None and abs(ok.center[0] - 320) < 0.5
+
+
+def test_a_new_run_checks_both_views_first_and_keeps_their_figures(tmp_path):
+    import json
+
+    res = run_cell(cell_config(tmp_path), out=tmp_path / "run", quiet=True)
+    assert res.data["accepted"]
+    fig = json.loads((tmp_path / "run" / VIEW_CHECK_NAME).read_text())
+    assert 0.5 < fig["head"]["edge_blur_px"] < 2.0 and fig["head"]["saturated"] < 0.01
+    assert fig["bottom"]["p99"] > 100
+
+
+@pytest.mark.parametrize(("edit", "words"), [
+    ({"xy = [61.0, 49.3]": "xy = [75.0, 49.3]"},
+     r"the slide's mark \(id 0\) was not found; check the slide lies at slide.park_xy"),
+    ({"blur_sigma = 1.0": "blur_sigma = 4.0"}, r"out of focus: the mark's edges are blurred "
+                                               r"over σ = [23]\.\d px"),
+])
+def test_a_view_that_cannot_serve_stops_the_run_before_the_first_point(tmp_path, edit, words):
+    with pytest.raises(ViewError, match=words):
+        run_cell(cell_config(tmp_path, **edit), out=tmp_path / "run", quiet=True)
+    assert not list((tmp_path / "run" / "points").glob("p*.json"))
+
+
+def test_exposure_and_focus_figures_say_what_is_wrong():
+    from calib.viewcheck import edge_blur_px, exposure_problem, focus_problem, view_figures
+
+    rng = np.random.default_rng(0)
+    grey = rng.normal(180, 3, (48, 64)).clip(0, 255).astype(np.uint8)
+    assert exposure_problem(view_figures(grey)) is None
+    white = grey.copy()
+    white[:20] = 255
+    assert exposure_problem(view_figures(white)).startswith("over-exposed: 42% of the image")
+    assert "under-exposed" in exposure_problem(view_figures((grey // 8).astype(np.uint8)))
+    assert exposure_problem(view_figures(grey.astype(np.uint16) * 257)) is None
+    assert edge_blur_px(1 / np.sqrt(2 * np.pi)) == pytest.approx(1.0)
+    assert focus_problem(0.4) is None and "out of focus" in focus_problem(0.1)
+
+
+def test_a_real_bottom_camera_finds_the_tip_at_the_scale_its_up_step_measured():
+    from types import SimpleNamespace
+
+    from calib.pnp.procedure import _tip_px
+
+    cfg = parse_pnp_config(_real(), path="real.toml")
+    rec = SimpleNamespace(records={})
+    size = _tip_px(cfg, rec)
+    with pytest.raises(CellStepError, match="scale is not measured yet"):
+        size()
+    uv = np.array([[100.0, 100.0], [300.0, 100.0], [100.0, 300.0], [300.0, 300.0]])
+    for i, (u, v) in enumerate(uv):  # 25 µm/px, the image rotated 90°
+        rec.records[i] = SimpleNamespace(kind="up", ok=True, center=[u, v], readback={
+            "x": 120.0 + 0.025 * v, "y": 45.0 - 0.025 * u, "theta": 0.0})
+    assert size() == pytest.approx(cfg.steps.tip_diameter_mm / 0.025)

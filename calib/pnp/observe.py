@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -176,11 +176,12 @@ class MarkFrames:
 class TipFrames:
     """The detect step of a cell point that sees the bare nozzle tip (:func:`detect_tip_frames`)."""
 
-    def __init__(self, diameter_px: float, lens: Any = None) -> None:
+    def __init__(self, diameter_px: float | Callable[[], float], lens: Any = None) -> None:
         self.diameter_px, self.lens = diameter_px, lens
 
     def __call__(self, images: Sequence[NDArray], names: Sequence[str]) -> Any:
         from calib.acquire import Detected
 
-        frames, c, s = detect_tip_frames(images, names, self.diameter_px, self.lens)
+        d = self.diameter_px() if callable(self.diameter_px) else self.diameter_px
+        frames, c, s = detect_tip_frames(images, names, d, self.lens)
         return Detected(frames, c, s, sum(1 for f in frames if f.ok))

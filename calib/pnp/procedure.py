@@ -197,6 +197,10 @@ class _CellRun:
                              world=world, slide_seen=self.slide_seen)
         done = self.head.recover()
         self.proof_due = self.head.state.where == "nozzle"
+        if not recording.records and self.head.state.where == "bed":
+            from calib.pnp.viewcheck import check_views  # a new run: both views first
+
+            check_views(self.cfg, rig, self.head, self.head_measure, recording)
         if done and self.view is not None and self.view.console is not None:
             self.view.console.print(f"[yellow]resume:[/] {done}")
         return {}
@@ -262,8 +266,8 @@ def cell_procedure(cfg: Any, recording: Recording, view: Any = None) -> Procedur
     bottom = Measure("bottom", MarkFrames(settings_for(cfg), flip=cfg.bottom_camera.flip,
                                           lens=camera_lens(cfg, "bottom"),
                                           flip_key="bottom_camera.flip"), bk, gate=True)
-    tip = Measure("bottom", TipFrames(cfg.steps.tip_diameter_mm / _nominal_scale(cfg, "bottom"),
-                                      camera_lens(cfg, "bottom")), bk, gate=True)
+    tip = Measure("bottom", TipFrames(_tip_px(cfg, recording), camera_lens(cfg, "bottom")), bk,
+                  gate=True)
     run = _CellRun(cfg, recording, head, view)
     steps: dict[str, Measure | Action] = {
         "down": head, "pick": Action(run.pick), "up": bottom, "theta": bottom,
@@ -277,11 +281,25 @@ def cell_procedure(cfg: Any, recording: Recording, view: Any = None) -> Procedur
                      target=run.targets, finish=run.finish)
 
 
-def _nominal_scale(cfg: Any, which: str) -> float:
-    """mm/px to expect (the simulator's truth; a real cell would configure it)."""
-    if cfg.sim is not None and cfg.bottom_camera.source == "sim":
-        return float((cfg.sim.bottom_camera if which == "bottom" else cfg.sim.head_camera).scale)
-    return 0.02
+def _tip_px(cfg: Any, recording: Recording) -> float | Callable[[], float]:
+    """The nozzle tip's diameter in the bottom image, px: from the simulator's truth, or
+    for real cameras from the bottom camera's scale the ``up`` step measured."""
+    if cfg.bottom_camera.source == "sim" and cfg.sim is not None:
+        return cfg.steps.tip_diameter_mm / float(cfg.sim.bottom_camera.scale)
+
+    def measured() -> float:
+        from calib.fit import fit
+
+        ups = [r for r in recording.records.values() if r.kind == "up" and r.ok]
+        if len(ups) < 3:
+            raise CellStepError("step 'tip': the bottom camera's scale is not measured yet "
+                                "(fewer than 3 'up' points): resume the run from 'up'")
+        res = fit(np.array([r.center for r in ups], float),
+                  np.array([[r.readback["x"], r.readback["y"]] for r in ups], float),
+                  "similarity", mirror="auto")
+        return cfg.steps.tip_diameter_mm / float(res.transform.scale)
+
+    return measured
 
 
 def _check_point(cfg: Any, recording: Recording, r: PointRecord) -> None:
