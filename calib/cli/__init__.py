@@ -28,6 +28,7 @@ COMMANDS: tuple[str, ...] = (
     "check",
     "report",
     "export",
+    "devices",
 )
 
 
