@@ -178,6 +178,11 @@ def dry_run(cfg: Any) -> DryRun:
         out.lines.append(("start", "home (the controller's homing cycle; the run then reads "
                                    "the position)"))
     try:
+        from calib.pnp.viewcheck import view_point
+
+        where[0] = "view check"  # (calib.pnp.viewcheck: both views before the first point)
+        head.move(view_point(cfg))
+        log("capture head ×1, bottom ×1 (the views checked before the first point)")
         for p in plan:
             where[0] = f"p{p.index} {p.kind}"
             head.move(p)

@@ -24,7 +24,7 @@ from calib.pnp.records import CellStepError
 from calib.recording import Recording, atomic_write_json
 from calib.viewcheck import edge_blur_px, exposure_problem, focus_problem, view_figures
 
-__all__ = ["ViewError", "check_views", "VIEW_CHECK_NAME"]
+__all__ = ["ViewError", "check_views", "view_point", "VIEW_CHECK_NAME"]
 
 VIEW_CHECK_NAME = "view_check.json"
 
@@ -37,6 +37,13 @@ def _figures_text(fig: Any, blur: float = math.nan) -> str:
     out = (f"mean {fig.mean:.0f}/255, {fig.saturated:.1%} saturated, focus figure "
            f"{fig.focus:.0f}")
     return out + (f", edge blur σ {blur:.2f} px" if math.isfinite(blur) else "")
+
+
+def view_point(cfg: Any) -> PlannedPoint:
+    """Where the head goes to check the views: over ``slide.park_xy`` at the travel
+    height (the dry run walks it too)."""
+    x, y = (float(v) for v in cfg.slide.park_xy)
+    return PlannedPoint(-1, "down", x, y, float(cfg.nozzle.pick_theta_deg))
 
 
 def check_views(cfg: Any, rig: Any, head: Any, head_measure: Any,
@@ -54,8 +61,9 @@ def check_views(cfg: Any, rig: Any, head: Any, head_measure: Any,
     ------
     ViewError
     """
-    x, y = (float(v) for v in cfg.slide.park_xy)
-    head.move(PlannedPoint(-1, "down", x, y, float(cfg.nozzle.pick_theta_deg)))
+    p = view_point(cfg)
+    x, y = p.x, p.y
+    head.move(p)
     img = rig.cameras[head_measure.camera].capture(1, tag=None)[0]
     fig = view_figures(img)
     det = head_measure.detect([img], ["(view check)"])
