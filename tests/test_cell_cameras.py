@@ -202,3 +202,76 @@ def test_a_real_bottom_camera_finds_the_tip_at_the_scale_its_up_step_measured():
         rec.records[i] = SimpleNamespace(kind="up", ok=True, center=[u, v], readback={
             "x": 120.0 + 0.025 * v, "y": 45.0 - 0.025 * u, "theta": 0.0})
     assert size() == pytest.approx(cfg.steps.tip_diameter_mm / 0.025)
+
+
+class RenderedCapture:
+    """``cv2.VideoCapture`` of a camera that shows what the simulated cell renders
+    (a BGR frame, as a USB camera's), at the one size it has."""
+
+    scene: dict = {}
+
+    def __init__(self, device):
+        self.camera = self.scene.get(device)
+        self.props: dict = {}
+
+    def isOpened(self):  # noqa: N802 - OpenCV's name
+        return self.camera is not None
+
+    def set(self, prop, value):
+        self.props[prop] = value
+        return True
+
+    def get(self, prop):
+        return float(self.props.get(prop, 0.0))
+
+    def grab(self):
+        return True
+
+    def read(self):
+        import cv2
+
+        return True, cv2.cvtColor(self.camera.capture(1)[0], cv2.COLOR_GRAY2BGR)
+
+    def release(self):
+        pass
+
+
+@pytest.mark.slow
+def test_a_cell_with_real_cameras_calibrates_through_opencv_on_a_real_controller(
+        tmp_path, monkeypatch):
+    import calib.camera
+    import drivers.sim as dsim
+    from calib.pnp.config import load_pnp_config
+    from calib.pnp.geometry import LINK_NAMES
+    from calib.pnp.ops import CellCalibration
+    from calib.pnp.simcell import make_world, scene_cameras, truth_links
+
+    sim = dsim.SimController(time_scale=0.05, homing=False, axes="XYZA",
+                             travel={"X": (0, 250), "Y": (0, 200), "Z": (0, 50),
+                                     "A": (-370, 370)})
+    with dsim.PtyServer(sim) as server:
+        text = _real(**{'port = "/dev/ttyACM0"': f'port = "{server.path}"',
+                        "width = 1280\nheight = 720": "width = 640\nheight = 480",
+                        "settle_s = 0.02": "settle_s = 0.0",
+                        "exposure_ms = 5.0": "exposure_ms = 0.0",
+                        "tip_theta_deg = [0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, "
+                        "315.0]": "tip_theta_deg = [0.0, 90.0, 180.0, 270.0]",
+                        "theta_deg = [-150.0, -90.0, -30.0, 30.0, 90.0, 150.0]":
+                            "theta_deg = [-120.0, 0.0, 120.0]"})
+        p = tmp_path / "real.toml"
+        p.write_text(text)
+        cfg = load_pnp_config(p)
+        world = make_world(cfg)
+        world.attach(sim)  # the slide follows the vacuum the controller switches
+        cams = scene_cameras(cfg, world)(cfg, sim, None, 1.0)
+        monkeypatch.setattr(RenderedCapture, "scene", {0: cams["head"],
+                                                       "/dev/video2": cams["bottom"]})
+        monkeypatch.setattr(calib.camera, "_quiet_capture", RenderedCapture)
+        res = run_cell(cfg, out=tmp_path / "run", quiet=True)
+    d = res.data
+    assert d["accepted"], d["failed_checks"]
+    assert d["rehearsal"] is False and "truth" not in d  # a real cell: no truth to show
+    cal = CellCalibration.load(res.calibration_path)  # (not refused as a rehearsal)
+    err = dict(zip(LINK_NAMES, cal.links.values - truth_links(cfg).values, strict=True))
+    assert abs(err["nozzle.x"]) < 0.005 and abs(err["nozzle.y"]) < 0.005, err
+    assert not (tmp_path / "run" / "sim_world.json").exists()

@@ -143,3 +143,29 @@ def test_cli_devices_json_lists_ports_cameras_and_probed_controllers(capsys, mon
 def test_cli_devices_refuses_a_port_without_the_probe_flag(capsys):
     assert main(["devices", "--port", "/dev/ttyACM0"]) == 2
     assert "add --probe-controllers" in capsys.readouterr().err
+
+
+def test_serial_ports_show_usb_ids_and_serial_numbers(monkeypatch):
+    from types import SimpleNamespace
+
+    from serial.tools import list_ports
+
+    fake = [SimpleNamespace(device="/dev/ttyACM0", description="Arduino Mega 2560",
+                            hwid="USB VID:PID=2341:0042 SER=75833353035351A01221",
+                            vid=0x2341, pid=0x42, serial_number="75833353035351A01221",
+                            manufacturer="Arduino (www.arduino.cc)", product=None),
+            SimpleNamespace(device="/dev/ttyS0", description="n/a", hwid="n/a", vid=None,
+                            pid=None, serial_number=None, manufacturer=None, product=None)]
+    monkeypatch.setattr(list_ports, "comports", lambda: fake)
+    got = devices.serial_ports()
+    assert got[0]["device"] == "/dev/ttyACM0" and (got[0]["vid"], got[0]["pid"]) == (
+        "2341", "0042")
+    assert got[0]["serial_number"] == "75833353035351A01221" and got[1]["vid"] is None
+
+
+def test_a_controller_on_a_pseudo_terminal_is_probed_like_a_usb_one():
+    sim = dsim.SimController(homing=False, axes="XYZA", firmware="grblhal")
+    with dsim.PtyServer(sim) as server:
+        got = devices.probe_controller(server.path, boot_s=0.2, timeout_s=2.0)
+    assert got["firmware"] == "grblHAL" and got["axes"] == "XYZA"
+    assert got["steps_per_mm"]["A"] > 0
