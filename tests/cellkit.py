@@ -28,6 +28,27 @@ def cell_config(tmp_path: Path, name: str = "pnp.toml", **replace: str):
     return parse_pnp_config(text, path=p)
 
 
+#: Edits that make a run on a real-time controller short (no settle or exposure wait, fewer
+#: θ and tip angles).
+REAL_TIME_EDITS = {
+    "settle_s = 0.02": "settle_s = 0.0",
+    "exposure_ms = 5.0": "exposure_ms = 0.0",
+    "tip_theta_deg = [0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0]":
+        "tip_theta_deg = [0.0, 90.0, 180.0, 270.0]",
+    "theta_deg = [-150.0, -90.0, -30.0, 30.0, 90.0, 150.0]": "theta_deg = [-120.0, 0.0, 120.0]",
+}
+
+
+def real_controller():
+    """A simulated controller to serve on a pty as a real one: the cell's axes, no homing,
+    moving 20x faster than its wall clock."""
+    import drivers.sim as dsim
+
+    return dsim.SimController(time_scale=0.05, homing=False, axes="XYZA",
+                              travel={"X": (0, 250), "Y": (0, 200), "Z": (0, 50),
+                                      "A": (-370, 370)})
+
+
 _WORD = re.compile(r"([A-Z])(-?\d+(?:\.\d*)?)")
 
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from cellkit import cell_config, cell_text
 
 from calib.camera import OpenCVCamera
 from calib.errors import CameraError, ConfigError
@@ -14,6 +13,7 @@ from calib.pnp.cameras import camera_size, device_key, is_real, real_cameras
 from calib.pnp.config import parse_pnp_config
 from calib.pnp.procedure import CellStepError, run_cell
 from calib.pnp.viewcheck import VIEW_CHECK_NAME, ViewError
+from tests.cellkit import REAL_TIME_EDITS, cell_config, cell_text, real_controller
 
 REAL = {'port = "sim://pnp"': 'port = "/dev/ttyACM0"',
         '[head_camera]\nsource = "sim"': '[head_camera]\nsource = "opencv"\ndevice = 0\n'
@@ -246,18 +246,11 @@ def test_a_cell_with_real_cameras_calibrates_through_opencv_on_a_real_controller
     from calib.pnp.ops import CellCalibration
     from calib.pnp.simcell import make_world, scene_cameras, truth_links
 
-    sim = dsim.SimController(time_scale=0.05, homing=False, axes="XYZA",
-                             travel={"X": (0, 250), "Y": (0, 200), "Z": (0, 50),
-                                     "A": (-370, 370)})
+    sim = real_controller()
     with dsim.PtyServer(sim) as server:
         text = _real(**{'port = "/dev/ttyACM0"': f'port = "{server.path}"',
                         "width = 1280\nheight = 720": "width = 640\nheight = 480",
-                        "settle_s = 0.02": "settle_s = 0.0",
-                        "exposure_ms = 5.0": "exposure_ms = 0.0",
-                        "tip_theta_deg = [0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, "
-                        "315.0]": "tip_theta_deg = [0.0, 90.0, 180.0, 270.0]",
-                        "theta_deg = [-150.0, -90.0, -30.0, 30.0, 90.0, 150.0]":
-                            "theta_deg = [-120.0, 0.0, 120.0]"})
+                        **REAL_TIME_EDITS})
         p = tmp_path / "real.toml"
         p.write_text(text)
         cfg = load_pnp_config(p)

@@ -14,7 +14,14 @@ from calib.errors import ConfigError
 from calib.pnp.dryrun import DryRunViolation, dry_run
 from calib.pnp.plan import plan_cell
 from calib.pnp.procedure import run_cell
-from tests.cellkit import audit_safe_z, cell_config, cell_text, moves
+from tests.cellkit import (
+    REAL_TIME_EDITS,
+    audit_safe_z,
+    cell_config,
+    cell_text,
+    moves,
+    real_controller,
+)
 
 
 @pytest.mark.slow
@@ -104,17 +111,9 @@ def test_the_dry_run_exits_2_naming_the_first_command_that_breaks_a_limit(tmp_pa
 def test_a_cell_rehearses_on_a_real_controller_with_simulated_cameras(tmp_path):
     # (a real controller to calib: no simulator object, real time; it moves 20x faster
     # than its wall clock so that the test is short)
-    sim = dsim.SimController(time_scale=0.05, homing=False, axes="XYZA",
-                             travel={"X": (0, 250), "Y": (0, 200), "Z": (0, 50),
-                                     "A": (-370, 370)})
+    sim = real_controller()
     with dsim.PtyServer(sim) as server:
-        text = cell_text(**{'port = "sim://pnp"': f'port = "{server.path}"',
-                            "settle_s = 0.02": "settle_s = 0.0",
-                            "exposure_ms = 5.0": "exposure_ms = 0.0",
-                            "tip_theta_deg = [0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, "
-                            "315.0]": "tip_theta_deg = [0.0, 90.0, 180.0, 270.0]",
-                            "theta_deg = [-150.0, -90.0, -30.0, 30.0, 90.0, 150.0]":
-                                "theta_deg = [-120.0, 0.0, 120.0]"})
+        text = cell_text(**{'port = "sim://pnp"': f'port = "{server.path}"', **REAL_TIME_EDITS})
         p = tmp_path / "rehearsal.toml"
         p.write_text(text)
         from calib.pnp.config import load_pnp_config
