@@ -137,8 +137,8 @@ def open_stage_for(cfg: Any, url: str, time_scale: float) -> Any:
         new = _reworded(exc, cfg)
         if not cfg.is_simulated:
             (new or exc).add_note(f"`stage.port` = {cfg.stage.port!r} in {cfg.path}; the "
-                                  "serial ports of this computer: python -m "
-                                  "serial.tools.list_ports")
+                                  "serial ports of this computer: calib devices (or python "
+                                  "-m serial.tools.list_ports)")
         if new is not None:
             raise new from None
         raise
@@ -248,9 +248,9 @@ def _camera_hint(cfg: Any, name: str) -> str:
     c = getattr(cfg, key)
     if c.source == "folder":
         return f"`{key}.folder` = {c.folder!r} in {cfg.path}"
-    return (f"`{key}.device` = {getattr(c, 'device', None)!r} in {cfg.path} (an index or a "
-            "stream URL); the "
-            "cameras of this computer: v4l2-ctl --list-devices, or ls /dev/video* (Linux)")
+    return (f"`{key}.device` = {getattr(c, 'device', None)!r} in {cfg.path} (an index, a "
+            "device path such as /dev/video2, or a stream URL); the cameras of this computer "
+            "and the resolutions they give: calib devices")
 
 
 def start_simulator(cfg: Any) -> tuple[Any, str, float, Callable[[], None]]:

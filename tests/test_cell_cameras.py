@@ -102,6 +102,7 @@ def test_a_camera_that_does_not_open_stops_the_cell_naming_its_key(tmp_path):
             run_cell(p, out=tmp_path / "run", quiet=True)
     text = str(err.value) + "\n".join(getattr(err.value, "__notes__", []))
     assert "cannot open" in text and "`head_camera.device`" in text, text
+    assert "calib devices" in text
     assert not (tmp_path / "run" / "cell_calibration.json").exists()
 
 
