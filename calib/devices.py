@@ -132,8 +132,12 @@ def probe_camera(device: int | str, *, sizes: Sequence[tuple[int, int]] = COMMON
 
                 good, buf = cv2.imencode(".png", gray)
                 if good:
+                    from calib.recording import atomic_write_json
+
                     atomic_write_bytes(still, buf.tobytes())
                     info["still"]["file"] = str(still)
+                    atomic_write_json(still.with_suffix(".json"), {"device": device,
+                                                                   **info["still"]})
         return info
     finally:
         with contextlib.suppress(Exception):
@@ -144,7 +148,8 @@ def cameras(indices: Iterable[int], *, sizes: Sequence[tuple[int, int]] = COMMON
             stills: Path | None = None,
             open_capture: Callable[[int | str], Any] | None = None) -> list[dict[str, Any]]:
     """Every camera index that opens and gives frames (:func:`probe_camera`); with
-    ``stills`` a folder, one still per camera is saved there as ``camera<i>.png``."""
+    ``stills`` a folder, one still per camera is saved there as ``camera<i>.png`` with its
+    figures beside it (``camera<i>.json``)."""
     out = []
     for i in indices:
         still = None if stills is None else Path(stills) / f"camera{i}.png"

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 import drivers.sim as dsim
 from calib import devices
@@ -120,6 +121,8 @@ def test_cameras_are_listed_with_the_resolutions_they_give_and_a_still(tmp_path)
     s = c["still"]
     assert (s["width"], s["height"]) == (1920, 1080) and s["saturated"] == 0
     assert (tmp_path / "camera0.png").is_file() and s["file"].endswith("camera0.png")
+    kept = json.loads((tmp_path / "camera0.json").read_text())
+    assert kept["device"] == 0 and kept["focus"] == pytest.approx(s["focus"]) and s["focus"] > 0
 
 
 def test_cli_devices_json_lists_ports_cameras_and_probed_controllers(capsys, monkeypatch):
