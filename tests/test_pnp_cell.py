@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -95,8 +96,12 @@ def test_a_lost_slide_fails_the_theta_step_and_resume_retakes_the_failed_point(t
             ev.cell.world.slip("slide", 20.0, 0.0)  # the slide hangs off the view
 
     folder = tmp_path / "run"
-    with pytest.raises(CellStepError, match=r"step 'theta'.*mark not found.*--resume"):
+    with pytest.raises(CellStepError, match=r"step 'theta'.*mark not found.*--resume") as err:
         run_cell(cfg, out=folder, quiet=True, on_point=drop)
+    # the frames' reasons in words, each once (not 'NoMarkError: ...; NoMarkError: ...')
+    reasons = str(err.value).split("mark not found (", 1)[1].split("); check", 1)[0]
+    assert not re.search(r"\b[A-Z]\w*Error: ", reasons), reasons
+    assert len(reasons.split("; ")) == len(set(reasons.split("; ")))
     failed = json.loads((folder / "failed_points.json").read_text())
     assert len(failed) == 1
     # the operator puts the slide back as it was (here: the simulator's world state)

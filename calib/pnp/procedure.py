@@ -36,6 +36,7 @@ import numpy as np
 
 from calib.acquire import Action, Measure, PointEvent, Procedure, acquire
 from calib.errors import CalibError, ConfigError, RecordingError
+from calib.observe import reason_text
 from calib.plan import PlannedPoint
 from calib.pnp.plan import STEPS, plan_cell
 from calib.pnp.records import CellStepError, observations_from
@@ -305,7 +306,8 @@ def _tip_px(cfg: Any, recording: Recording) -> float | Callable[[], float]:
 def _check_point(cfg: Any, recording: Recording, r: PointRecord) -> None:
     """Raise a :class:`CellStepError` when the point shows that its step failed."""
     if r.kind in _MUST_SEE and not r.ok:
-        errs = "; ".join(f.error or "" for f in r.frames if not f.ok)[:200]
+        errs = "; ".join(dict.fromkeys(reason_text(f.error or "no detection")
+                                       for f in r.frames if not f.ok))[:200]
         _flag_failed(recording, r.index)
         raise CellStepError(f"step {r.kind!r} (point {r.index}, head at ({r.commanded['x']:.3f}, "
                             f"{r.commanded['y']:.3f}) θ {r.commanded['theta']:+.1f}°): "
