@@ -313,6 +313,8 @@ class Lens:
         ``1 + 3 k1 s + 5 k2 s² + 7 k3 s³``: its least value over [0, r²] is at an end or
         at a root of its derivative.
         """
+        if self.is_rational:
+            return self._rational_rises_to(r2)
         k1, k2, k3 = self.k1, self.k2, self.k3
 
         def slope(s: FloatArray | float) -> FloatArray | float:
@@ -323,6 +325,26 @@ class Lens:
             if abs(s.imag) < 1e-12 and s.real > 0.0:
                 low = np.where(r2 > s.real, np.minimum(low, slope(float(s.real))), low)
         return np.asarray(low > 0.0)
+
+    def _rational_rises_to(self, r2: FloatArray) -> NDArray[np.bool_]:
+        """:meth:`_rises_to` for OpenCV's rational model: the profile's slope
+        ``R(s) + 2 s R'(s)`` (and the denominator) stay positive from the centre out to
+        ``r2``, checked on a fine grid of s = r² (no closed form for the roots here)."""
+        r2 = np.asarray(r2, dtype=float)
+        finite = np.isfinite(r2)
+        top = float(np.max(r2[finite], initial=0.0))
+        grid = np.linspace(0.0, top, 4097)
+
+        def positive(s: FloatArray) -> FloatArray:
+            rad, drad, inv = self._radial_d(s)
+            slope = rad + 2.0 * s * drad
+            return np.where(inv > 0.0, slope, -1.0)  # past a pole of R: never one-to-one
+
+        low = np.minimum.accumulate(positive(grid))
+        at = np.clip(np.searchsorted(grid, np.where(finite, r2, 0.0), side="right") - 1, 0,
+                     grid.size - 1)
+        ok = (low[at] > 0.0) & (positive(np.where(finite, r2, 0.0)) > 0.0)
+        return np.asarray(ok & finite)
 
     def distort(self, ideal_px: ArrayLike) -> FloatArray:
         """Ideal pixels -> raw (distorted) pixels, as ``cv2.projectPoints``.

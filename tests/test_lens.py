@@ -230,3 +230,19 @@ def test_a_raw_point_beyond_the_lens_reach_is_refused_not_sent_to_its_outer_bran
     assert np.isnan(lens.undistort(raw, strict=False)).all()
     near = np.array([[1400.0, 1200.0], [-200.0, 512.0]])  # beyond the image, in its reach
     np.testing.assert_allclose(lens.distort(lens.undistort(near)), near, atol=1e-8)
+
+
+
+def test_the_rational_model_refuses_the_outer_branch_and_keeps_its_reach():
+    # the barrel lens above in OpenCV's rational model, its denominator negligible: the
+    # same raw points have no ideal point on the lens's own branch and are refused
+    lens = Lens.nominal(SIZE, k1=-0.24, k2=0.011, p1=0.004, p2=0.009, k4=1e-7)
+    for raw in ([[1260.0, -400.0]], [[-160.0, 1180.0]]):
+        with pytest.raises(LensError, match="one-to-one"):
+            lens.undistort(raw)
+    # a denominator that keeps the profile rising (k4 < 0) where the numerator alone
+    # would fold: 2000 px out the lens is still one-to-one, and the point undistorts
+    # (it was refused as folded when only k1..k3 were looked at)
+    wide = Lens.nominal(SIZE, k1=-0.24, k2=0.011, k4=-0.3)
+    far = np.vstack([_grid(n=9), [[2576.27, 84.75], [-1338.98, 677.97]]])
+    np.testing.assert_allclose(wide.distort(wide.undistort(far)), far, atol=1e-8)
