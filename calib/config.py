@@ -799,7 +799,7 @@ def parse_config(text: str, *, path: str | Path | None = None) -> Config:
     cell = [k for k in _CELL_TABLES if k in table]
     if cell:  # (the pick-and-place cell's procedure has its own command and format)
         raise ConfigError(f"{file}: this is a cell configuration (it has [{cell[0]}]): use "
-                          f"`calib cell --config {file}`")
+                          f"`calib cell {file}`")
     cfg = _build(ctx, Config, table, "")
     cfg = dataclasses.replace(
         cfg,

@@ -158,7 +158,7 @@ def test_a_cell_configuration_given_to_calib_session_is_named_so(capsys) -> None
     assert main(["session", "--config", str(cfg), "-q"]) == 2
     err = capsys.readouterr().err
     assert err.strip() == (f"calib session: error: {cfg}: this is a cell configuration (it has "
-                           f"[slide]): use `calib cell --config {cfg}`")
+                           f"[slide]): use `calib cell {cfg}`")
 
 
 @pytest.mark.parametrize("argv, words", [

@@ -31,6 +31,39 @@ COMMANDS: tuple[str, ...] = (
     "devices",
 )
 
+#: One example per subcommand, printed at the end of its ``--help`` (each must parse:
+#: tests/test_cli_help.py). Paths are the repository's own files where there are any;
+#: ``runs/sim-20261219-120000`` stands for the folder a session wrote.
+EXAMPLES: dict[str, str] = {
+    "session": "calib session configs/sim.toml",
+    "cell": "calib cell configs/pnp_sim.toml --dry-run",
+    "recalibrate": "calib recalibrate sample_data",
+    "fit": "calib fit sample_data/pairs.csv",
+    "detect": "calib detect sample_data/frame_00.png --tag-id 3",
+    "target": "calib target --family tag36h11 --id 3 --size-mm 10 --out tag3.pdf",
+    "check": "calib check runs/sim-20261219-120000 --points 3",
+    "report": "calib report runs/sim-20261219-120000",
+    "export": "calib export runs/sim-20261219-120000/calibration.json --format yaml-opencv "
+              "--out cal.yml",
+}
+
+#: What ``calib`` alone prints: the few commands a newcomer needs first.
+FIRST_STEPS = """\
+calib: camera-to-stage calibration for pick-and-place cells.
+
+First steps (each runs on the simulated cell, no hardware needed):
+  calib session                           calibrate the simulated camera-on-stage cell
+  calib report runs/<session folder>      the HTML report of that calibration
+  calib cell --dry-run                    the moves a pick-and-place cell calibration sends
+  calib cell                              calibrate the simulated pick-and-place cell
+
+Your own machine: copy a file from configs/, edit it, then
+  calib session my_cell.toml              (or: calib cell my_pnp_cell.toml)
+
+Every command: calib --help; one command's options and an example: calib COMMAND --help.
+Guides: README.md and docs/.
+"""
+
 
 def build_parser() -> argparse.ArgumentParser:
     """Build the top-level parser with every available subcommand."""
@@ -52,6 +85,14 @@ def build_parser() -> argparse.ArgumentParser:
                 continue  # subcommand not built yet
             raise
         module.register(sub)
+    from calib.cli.options import EXAMPLE_HEADING, HelpFormatter
+
+    parser.formatter_class = HelpFormatter
+    for name, p in sub.choices.items():
+        p.formatter_class = HelpFormatter
+        if p.epilog is None and name in EXAMPLES:
+            p.epilog = f"{EXAMPLE_HEADING}\n  {EXAMPLES[name]}"
+    parser.epilog = f"{EXAMPLE_HEADING}\n  {EXAMPLES['session']}"
     return parser
 
 
@@ -66,6 +107,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from calib.errors import Terminated
 
+    if not (sys.argv[1:] if argv is None else list(argv)):
+        print(FIRST_STEPS, end="")  # `calib` alone: where to start, not a usage error
+        return 0
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from calib.cli.options import add_config_argument, config_path
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add the ``cell`` subcommand."""
@@ -14,12 +16,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
             "Run every step of the cell calibration (the slide on the bed under the head "
             "camera, picked, carried over the bottom camera, turned, put back, the bare "
             "tip) in one crash-safe recording and write cell_calibration.json with every "
-            "link, its 1σ and covariance, the frame graph and the loop closures. Without "
-            "--config the simulated cell configs/pnp_sim.toml is used. Exit status: 0 "
+            "link, its 1σ and covariance, the frame graph and the loop closures. Without a "
+            "configuration the simulated cell configs/pnp_sim.toml is used. Exit status: 0 "
             "accepted, 1 a check failed, 2 error (the recording survives; --resume)."
         ),
     )
-    p.add_argument("--config", metavar="CFG", help="cell configuration (TOML)")
+    add_config_argument(p, default="the simulated cell configs/pnp_sim.toml")
     p.add_argument("--out", metavar="DIR", help="recording folder (new or empty); default "
                    "<output.folder>/<cell>-<UTC timestamp>")
     p.add_argument("--resume", metavar="DIR", help="continue an interrupted run at the "
@@ -40,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.resume and args.out:
         raise ConfigError("--resume DIR continues that folder; do not pass --out with it")
-    cfg = load_pnp_config(args.config) if args.config else None
+    path = config_path(args)
+    cfg = load_pnp_config(path) if path else None
     if args.dry_run:
         from calib.pnp.config import default_pnp_config_path
         from calib.pnp.dryrun import dry_run, print_dry_run

@@ -1,4 +1,4 @@
-"""``calib check --calibration FILE``: is a stored calibration still good?"""
+"""``calib check CALIBRATION [CFG]``: is a stored calibration still good?"""
 
 from __future__ import annotations
 
@@ -19,11 +19,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
             "drift_history.jsonl beside the calibration (plotted by calib report)."
         ),
     )
+    p.add_argument("files", nargs="*", metavar="FILE",
+                   help="the calibration (calibration.json or its session folder) and, "
+                        "optionally, the cell configuration (a .toml file), in either order")
     p.add_argument("--config", metavar="CFG",
                    help="cell configuration (default: the one the calibration was made with, "
                         "else config.toml beside it, else the simulated cell)")
-    p.add_argument("--calibration", required=True, metavar="FILE",
-                   help="calibration.json (or its session folder)")
+    p.add_argument("--calibration", metavar="FILE",
+                   help="the calibration, as an option")
     p.add_argument("--points", type=int, default=3, metavar="N",
                    help="number of positions to visit (default 3)")
     p.add_argument("--frames", type=int, default=None, metavar="K",
@@ -39,6 +42,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.set_defaults(func=run)
 
 
+def _positional_files(args: argparse.Namespace) -> None:
+    """Sort the positional FILEs into ``args.calibration`` and ``args.config``: a ``.toml``
+    file is the configuration, anything else the calibration (a file or its folder)."""
+    from pathlib import Path
+
+    from calib.errors import ConfigError
+
+    for f in args.files:
+        key = "config" if Path(f).suffix == ".toml" else "calibration"
+        given = getattr(args, key)
+        if given is not None and Path(given) != Path(f):
+            raise ConfigError(f"two {key}s given ({given} and {f}): give one")
+        setattr(args, key, f)
+    if args.calibration is None:
+        raise ConfigError("which calibration? give its calibration.json or session folder: "
+                          "`calib check runs/<session>`")
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the subcommand; returns the exit status."""
     import json
@@ -51,6 +72,7 @@ def run(args: argparse.Namespace) -> int:
     from calib.drift import HISTORY_SCHEMA, HISTORY_VERSION, resolve_check_config, run_check
     from calib.errors import CalibrationFileError, InvalidInputError, RecordingError
 
+    _positional_files(args)
     if args.points < 1:
         raise InvalidInputError(f"--points: expected at least 1, got {args.points}")
     if args.frames is not None and args.frames < 1:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from calib.cli.options import add_config_argument, config_path
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add the ``recalibrate`` subcommand."""
@@ -16,13 +18,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
             "Re-detect the mark in every image of DIR and re-fit. DIR needs poses.csv with a "
             "header and columns image,x,y (stage mm at capture; optional theta in degrees, "
             "optional point to group frames); a session folder works as is. Frames without "
-            "a usable mark are skipped and listed. Settings: the options below, else "
-            "--config, else DIR/config.toml of a session folder, else the defaults. Exit "
-            "status 0 good, 1 outside the configured tolerances (NOT ACCEPTED), 2 error."
+            "a usable mark are skipped and listed. Settings: the options below, else the "
+            "configuration CFG, else DIR/config.toml of a session folder, else the defaults. "
+            "Exit status 0 good, 1 outside the configured tolerances (NOT ACCEPTED), 2 error."
         ),
     )
     p.add_argument("folder", metavar="DIR", help="recorded folder")
-    p.add_argument("--config", metavar="CFG", help="cell configuration (TOML) for the settings")
+    add_config_argument(p, default="DIR/config.toml of a session folder, else the defaults")
     p.add_argument("--family", metavar="F", help="marker family (e.g. tag36h11, DICT_4X4_50)")
     p.add_argument("--tag-id", type=int, metavar="N", help="expected marker id")
     p.add_argument("--model", metavar="M",
@@ -71,6 +73,7 @@ def _run(args: argparse.Namespace) -> int:
     from calib.recording import finite_json
     from calib.summary import print_summary
 
+    args.config = config_path(args)
     to_stdout = False
     reads: list = []
     if args.out:  # checked before anything is detected: never over an input

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from calib.cli.options import add_config_argument, config_path
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add the ``session`` subcommand."""
@@ -13,12 +15,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
         description=(
             "Plan the point pattern, move the stage to each point, capture and detect the "
             "mark, record everything crash-safely into a session folder, fit, and write "
-            "calibration.json there. Without --config the packaged simulated cell "
+            "calibration.json there. Without a configuration the packaged simulated cell "
             "(configs/sim.toml) is used. Exit status: 0 good, 1 outside the configured "
             "tolerances, 2 error (the recording survives; continue with --resume)."
         ),
     )
-    p.add_argument("--config", metavar="CFG", help="cell configuration (TOML)")
+    add_config_argument(p, default="the simulated cell configs/sim.toml")
     p.add_argument("--out", metavar="DIR",
                    help="session folder (must not exist or be empty); default "
                         "<output.folder>/<cell>-<UTC timestamp>")
@@ -38,7 +40,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.resume and args.out:
         raise ConfigError("--resume DIR continues that folder; do not pass --out with it")
-    cfg = load_config(args.config) if args.config else None
+    path = config_path(args)
+    cfg = load_config(path) if path else None
     console = None if args.quiet else make_console(stderr=True)
     result = run_session(cfg, out=args.out, resume=args.resume, quiet=args.quiet,
                          console=console)

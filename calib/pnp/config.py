@@ -609,6 +609,10 @@ def parse_pnp_config(text: str, *, path: str | Path | None = None) -> PnpConfig:
     file = str(path) if path is not None else "<config>"
     ctx = _Ctx(file)
     table = parse_toml(text, file)
+    session = [k for k in ("camera", "mark", "pattern", "mount") if k in table]
+    if session and "slide" not in table:  # a camera-to-stage session's configuration
+        raise ConfigError(f"{file}: this is a session configuration (it has [{session[0]}] "
+                          f"and no [slide]): use `calib session {file}`")
     cfg = _build(ctx, PnpConfig, table, "")
     cfg = dataclasses.replace(cfg, stage=_resolved_stage(ctx, cfg.stage))
     cfg = dataclasses.replace(
