@@ -7,7 +7,7 @@ and checks every key against it; any unknown key, wrong type, out-of-range
 value or inconsistency between sections raises :class:`~calib.errors.ConfigError`
 naming the file, the key as a dotted path (``stage.limits.x``) and what was
 expected. :func:`reference_table` renders the same schema as the Markdown table
-in the README (``python -m calib.config`` prints it).
+in docs/reference/config.md (``python -m calib.config`` prints it).
 
 Examples
 --------

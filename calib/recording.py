@@ -76,6 +76,7 @@ __all__ = [
 SESSION_SCHEMA = "calib.session"
 SESSION_VERSION = 1
 POINT_SCHEMA = "calib.point"
+POINT_VERSION = 1
 POSES_COLUMNS = ("image", "x", "y", "theta", "point", "frame", "cmd_x", "cmd_y", "cmd_theta")
 #: A recording's own files and folders (a session's, a cell run's): no output is ever
 #: written over them (:mod:`calib.output`); its results (calibration.json, reports) are not.
@@ -285,7 +286,7 @@ class PointRecord:
         d = asdict(self)
         if d["extra"] is None:
             del d["extra"]
-        return {"schema": POINT_SCHEMA, "schema_version": 1, **d}
+        return {"schema": POINT_SCHEMA, "schema_version": POINT_VERSION, **d}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], *, where: str = "record") -> PointRecord:

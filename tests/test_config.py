@@ -180,14 +180,14 @@ def test_relative_paths_resolve_against_the_config_file(tmp_path: Path) -> None:
         load_config(write(tmp_path, text, "b.toml"))
 
 
-def test_reference_table_has_one_row_per_key_and_is_in_the_readme() -> None:
+def test_reference_table_has_one_row_per_key_and_is_in_the_reference_page() -> None:
     table = reference_table()
     keys = re.findall(r"^\| `([a-z_.]+)` \|", table, flags=re.M)
     assert "stage.limits.x" in keys and "sim.truth.scale" in keys and "pattern.theta_deg" in keys
     assert len(keys) == len(set(keys))
-    readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    missing = [k for k in keys if f"`{k}`" not in readme]
-    assert not missing, f"README configuration reference lacks {missing}"
+    page = (ROOT / "docs" / "reference" / "config.md").read_text(encoding="utf-8")
+    missing = [k for k in keys if f"`{k}`" not in page]
+    assert not missing, f"docs/reference/config.md lacks {missing}"
 
 
 def test_every_key_of_the_sim_config_is_documented() -> None:
