@@ -39,7 +39,7 @@ EXAMPLES: dict[str, str] = {
     "cell": "calib cell configs/pnp_sim.toml --dry-run",
     "recalibrate": "calib recalibrate sample_data",
     "fit": "calib fit sample_data/pairs.csv",
-    "detect": "calib detect sample_data/frame_00.png --tag-id 3",
+    "detect": "calib detect sample_data/frame_00.png --tag-id 0",
     "target": "calib target --family tag36h11 --id 3 --size-mm 10 --out tag3.pdf",
     "check": "calib check runs/sim-20261219-120000 --points 3",
     "report": "calib report runs/sim-20261219-120000",
