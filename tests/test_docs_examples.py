@@ -90,8 +90,8 @@ class Reader:
                             lambda: home / "configs" / "sim.toml")
         monkeypatch.setattr(calib.pnp.config, "default_pnp_config_path",
                             lambda: home / "configs" / "pnp_sim.toml")
-        self.env = {**os.environ, "HOME": str(home_dir), "PATH": f"{Path(sys.executable).parent}{os.pathsep}"
-                    f"{os.environ.get('PATH', '')}", "COLUMNS": "120"}
+        path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"
+        self.env = {**os.environ, "HOME": str(home_dir), "PATH": path, "COLUMNS": "120"}
 
     # ---------------------------------------------------------------- recordings
     def _recording(self, cell: str) -> Path:
