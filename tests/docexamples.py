@@ -42,7 +42,7 @@ PYTHON_LANGS = ("python", "py")
 TOML_LANGS = ("toml",)
 TEXT_LANGS = ("", "text", "output")
 
-_FENCE = re.compile(r"^(```+|~~~+)\s*(.*)$")
+_FENCE = re.compile(r"^( *)(```+|~~~+)\s*(.*)$")
 _NOT_RUN = re.compile(r"not-run:([a-z-]+)")
 _EXIT = re.compile(r"#\s*exit\s+(\d+)\s*$")
 
@@ -87,7 +87,7 @@ def doc_files() -> list[Path]:
 
 
 def blocks(path: Path) -> list[Block]:
-    """The fenced code blocks of a Markdown file, in order."""
+    """The fenced code blocks of a Markdown file, in order (indented ones in lists too)."""
     out: list[Block] = []
     lines = path.read_text(encoding="utf-8").splitlines()
     i = 0
@@ -96,12 +96,13 @@ def blocks(path: Path) -> list[Block]:
         if not m:
             i += 1
             continue
-        fence, info = m.groups()
+        indent, fence, info = m.groups()
         words = info.split()
         start, body = i + 1, []
         i += 1
-        while i < len(lines) and not lines[i].startswith(fence[:3]):
-            body.append(lines[i])
+        while i < len(lines) and not lines[i].strip().startswith(fence[:3]):
+            line = lines[i]
+            body.append(line[len(indent):] if line.startswith(indent) else line.lstrip())
             i += 1
         i += 1
         b = Block(path, start, words[0].lower() if words else "", tuple(words[1:]),
