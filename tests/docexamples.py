@@ -34,6 +34,7 @@ REASONS = {
     "hardware": "needs a real machine, camera or another tool's installation",
     "long": "a benchmark or a full-size run that takes minutes",
     "named-file": "names a file only a real run names (a time-stamped backup)",
+    "recording": "needs recordings no simulated cell makes yet (a camera at two heights)",
 }
 
 #: Languages whose blocks are run, and those that are text.
