@@ -35,6 +35,7 @@ COMMANDS: tuple[str, ...] = (
 #: tests/test_cli_help.py). Paths are the repository's own files where there are any;
 #: ``runs/sim-20261219-120000`` stands for the folder a session wrote.
 EXAMPLES: dict[str, str] = {
+    "devices": "calib devices --stills stills/",
     "session": "calib session configs/sim.toml",
     "cell": "calib cell configs/pnp_sim.toml --dry-run",
     "recalibrate": "calib recalibrate sample_data",

@@ -18,11 +18,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
             "[bottom_camera] device, width, height, fourcc. With --probe-controllers it "
             "also asks each port what controller answers (GRBL / grblHAL / Marlin / "
             "Smoothieware, version, axes, steps per mm) with read-only queries — opening a "
-            "port resets many boards, so only when asked. Exit status 0; 2 on errors."
+            "port resets many boards, so only when asked (e.g. `calib devices "
+            "--probe-controllers --port /dev/ttyACM0 --json`). Exit status 0; 2 on errors."
         ),
-        epilog="examples:\n  calib devices\n  calib devices --stills stills/\n"
-               "  calib devices --probe-controllers --port /dev/ttyACM0 --json",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--probe-controllers", action="store_true",
                    help="open each serial port (or those of --port) and ask the controller "
