@@ -20,7 +20,7 @@ def _commands() -> dict:
 
 
 def _parses(line: str) -> None:
-    words = shlex.split(line)
+    words = shlex.split(line, comments=True)
     assert words[0] == "calib", line
     build_parser().parse_args(words[1:])  # SystemExit (argparse's error) fails the test
 
@@ -50,6 +50,10 @@ def test_every_command_help_ends_with_an_example_that_parses(capsys) -> None:
         assert example.startswith(f"calib {name}"), example
         _parses(example)
     assert set(EXAMPLES) >= set(commands), "a command without an entry in calib.cli.EXAMPLES"
+    from calib.cli import EXAMPLE_NEEDS
+    from tests.docexamples import REASONS
+
+    assert set(EXAMPLE_NEEDS.values()) <= set(REASONS)
 
 
 def _captured_session(monkeypatch) -> list:

@@ -48,6 +48,10 @@ EXAMPLES: dict[str, str] = {
               "--out cal.yml",
 }
 
+#: Commands whose example needs what no simulated cell gives (reason, as in
+#: tests/docexamples.REASONS): the reference page marks the example ``not-run:REASON``.
+EXAMPLE_NEEDS: dict[str, str] = {}
+
 #: What ``calib`` alone prints: the few commands a newcomer needs first.
 FIRST_STEPS = """\
 calib: camera-to-stage calibration for pick-and-place cells.

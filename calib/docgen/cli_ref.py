@@ -68,8 +68,11 @@ def _command(name: str, p: argparse.ArgumentParser, summary: str) -> list[str]:
         lines.append(f"| {arg}{req} | {value} | {_default(a)} | {_help(a)} |")
     lines.append("")
     if p.epilog:
+        from calib.cli import EXAMPLE_NEEDS
+
         heading, *example = p.epilog.splitlines()
-        lines += [f"{heading}", "", "```bash", *(e.strip() for e in example), "```", ""]
+        fence = f"```bash not-run:{EXAMPLE_NEEDS[name]}" if name in EXAMPLE_NEEDS else "```bash"
+        lines += [f"{heading}", "", fence, *(e.strip() for e in example), "```", ""]
     return lines
 
 
