@@ -7,7 +7,9 @@ nozzle by the bottom camera, placed at a random target pose; the placed pose com
 the simulator's truth. The same loop then runs with each link left at its nominal
 value (the obvious alternative: no calibration of that link), and on the cell with lens
 distortion on both cameras, calibrated with the lenses known (measured through them)
-and with them ignored. Runs differ in the image
+and with them ignored, and with parts 0.3, 1.6 and 3 mm thick (the bottom camera sees
+their marks that far below the height it was calibrated at: the cell's 2D calibration
+knows one height, so these rows show what heights cost). Runs differ in the image
 noise, stage repeatability and part seeds; the table shows the median over the runs
 and the spread [min, max].
 
@@ -36,8 +38,12 @@ from calib.pnp.simplace import NOMINAL_LINKS, nominal_calibration, run_placement
 
 ROOT = Path(__file__).resolve().parent.parent
 
+#: Parts of these thicknesses (mm): the bottom camera sees their marks that far below the
+#: height it was calibrated at; the cell's 2D calibration does not know heights (issue 20).
+PART_MM = (0.3, 1.6, 3.0)
 ROWS = ("calibrated", *(f"{link} nominal" for link in NOMINAL_LINKS),
-        "lenses: calibrated", "lenses: ignored")
+        "lenses: calibrated", "lenses: ignored",
+        *(f"parts {t:g} mm: heights ignored" for t in PART_MM))
 
 #: Lenses for the "lenses" rows (OpenCV's model; 2-3 px of distortion at the corners):
 #: the truth in [sim.*] and, for "calibrated", the same as the cameras' known lens.
@@ -91,9 +97,13 @@ def one_run(seed: int, n_parts: int, time_scale: float) -> dict[str, dict[str, f
                 use = parse_pnp_config(text, path=p2)
                 r2 = run_cell(use, out=Path(tmp) / f"run-{row.split()[1]}", quiet=True)
                 c = CellCalibration.load(r2.calibration_path)
+            elif row.startswith("parts"):
+                c = cal
             else:
                 c = nominal_calibration(cal, cfg, row.split()[0])
-            s = run_placements(use, c, n_parts=n_parts, seed=1000 + seed).summary()
+            part_mm = float(row.split()[1]) if row.startswith("parts") else 0.0
+            s = run_placements(use, c, n_parts=n_parts, seed=1000 + seed,
+                               part_mm=part_mm).summary()
             s["ratio"] = s["rms_um"] / s["pred_um"]
             out[row] = s
         out["_loops"] = {lp["name"]: lp["norm_mm"] * 1000 for lp in res.data["loop_closures"]}
@@ -117,14 +127,14 @@ def main() -> None:
           f"repeatability 1 um (median [min, max] over the runs; {time.perf_counter() - t0:.0f} s)")
     prec = {"rms_um": 2, "max_um": 2, "rms_deg": 4, "max_deg": 4, "pred_um": 2, "ratio": 2,
             "pred_deg": 4, "pick_um": 1}
-    head = f"{'links':26s}" + "".join(f"{c:>24s}" for c in COLS)
+    head = f"{'links':32s}" + "".join(f"{c:>24s}" for c in COLS)
     print(head)
     for row in ROWS:
         # the prediction is the calibration's: it does not describe a link left nominal
         cells = [fmt([r[row][c] for r in runs], prec[c])
                  if "nominal" not in row or c not in ("pred_um", "ratio", "pred_deg") else "—"
                  for c in COLS]
-        print(f"{row:26s}" + "".join(f"{c:>24s}" for c in cells))
+        print(f"{row:32s}" + "".join(f"{c:>24s}" for c in cells))
     fails = sum(r[row]["failed"] for r in runs for row in ROWS)
     print(f"parts not placed (not found / not picked): {fails}")
     loops = {k: [r["_loops"][k] for r in runs] for k in runs[0]["_loops"]}

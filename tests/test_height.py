@@ -242,3 +242,36 @@ def test_rendered_perspective_images_at_two_heights_give_the_camera() -> None:
     flat = np.linalg.norm(HEAD.pixel_to_plane(probe, 0.0) - HEAD.pixel_to_plane(probe, 1.6),
                           axis=1)
     assert flat.max() > 50 * err.max()
+
+
+def test_the_report_shows_the_measured_heights_and_plots_scale_against_height(tmp_path) -> None:
+    from calib.calibration import write_calibration
+    from calib.cli import main
+
+    lo, hi = _session(BOTTOM, 10.0, mode="fixed_camera", seed=1), _session(
+        BOTTOM, 14.0, mode="fixed_camera", seed=2)
+    write_calibration(tmp_path / "calibration.json", add_height_model(lo, [hi], [10.0, 14.0]))
+    assert main(["report", str(tmp_path / "calibration.json"), "--out",
+                 str(tmp_path / "r.html")]) == 0
+    html = (tmp_path / "r.html").read_text()
+    assert "id='heights'" in html and 'id="fig-heights"' in html
+    assert "10, 14 mm" in html
+
+
+def test_calib_heights_writes_the_model_and_names_bad_heights(tmp_path, capsys) -> None:
+    from calib.calibration import load, write_calibration
+    from calib.cli import main
+
+    for name, z, seed in (("bed.json", 10.0, 1), ("up.json", 14.0, 2)):
+        write_calibration(tmp_path / name, _session(BOTTOM, z, mode="fixed_camera",
+                                                    seed=seed).data)
+    a, b, out = tmp_path / "bed.json", tmp_path / "up.json", tmp_path / "out.json"
+    assert main(["heights", str(a), str(b), "--z", "10", "14", "--out", str(out)]) == 0
+    assert "measured at 10, 14 mm" in capsys.readouterr().out
+    cal = load(out)
+    assert cal.height_model is not None and cal.height_model.heights == [10.0, 14.0]
+    assert main(["heights", str(a), str(b), "--z", "10", "10", "--out",
+                 str(tmp_path / "x.json")]) == 2
+    assert "--z: the heights 10, 10 mm make the two planes coincide" in capsys.readouterr().err
+    assert main(["heights", str(a), str(b), "--z", "10", "--out", str(tmp_path / "x.json")]) == 2
+    assert not (tmp_path / "x.json").exists()

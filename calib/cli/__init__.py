@@ -26,6 +26,7 @@ COMMANDS: tuple[str, ...] = (
     "detect",
     "target",
     "check",
+    "heights",
     "report",
     "export",
     "devices",

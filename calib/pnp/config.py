@@ -246,6 +246,16 @@ class SimCameraTruth:
                          (0.0, 0.0), unit="mm")
     lens: SimLensConfig | None = _f("the camera's true lens (OpenCV's model, like "
                                     "[sim.lens]); absent = none", None)
+    working_distance_mm: float | None = _f(
+        "a perspective camera: distance from its lens to the plane at z_mm along the optical "
+        "axis (what it sees closer is larger); absent = orthographic (the same scale at "
+        "every height)", None, unit="mm", lo=1.0, hi=10_000.0)
+    tilt_deg: Pair = _f("mounting tilt of the optical axis about the stage's X and Y axes "
+                        "(needs working_distance_mm)", (0.0, 0.0), unit="deg")
+    z_mm: float | None = _f("height (the nozzle's z) at which scale, theta_deg and center_xy "
+                            "hold at the image centre; absent = heights.pick_z (head camera: "
+                            "the slide's top) or heights.bottom_focus_z (bottom camera), 0 "
+                            "without [heights]", None, unit="mm")
 
 
 @dataclass(frozen=True)
@@ -425,6 +435,8 @@ def _cross_check(ctx: _Ctx, cfg: PnpConfig) -> None:
     from calib.pnp.cameras import check_cameras
 
     check_cameras(ctx, cfg)
+    if cfg.sim is not None:
+        _check_perspective(ctx, cfg.sim)
     from calib.pnp.plan import BOTTOM_STEPS, plan_cell
 
     lim = cfg.stage.limits
@@ -483,6 +495,19 @@ def _check_heights(ctx: _Ctx, cfg: "PnpConfig") -> None:
             raise ctx.fail("heights.safe_z", f"{h.safe_z:g} mm is below heights.{key} = {v:g} "
                            "mm: Safe Z must clear the slide the nozzle works on (it moves "
                            "sideways only at or above it)")
+
+
+def _check_perspective(ctx: _Ctx, sim: PnpSimConfig) -> None:
+    """A simulated camera's tilt needs a working distance; tilts stay small."""
+    for which in ("head_camera", "bottom_camera"):
+        t = getattr(sim, which)
+        tilt = [float(v) for v in t.tilt_deg]
+        if any(abs(v) > 10.0 for v in tilt):
+            raise ctx.fail(f"sim.{which}.tilt_deg", f"{tilt} deg: a mounting tilt is a few "
+                           "tenths of a degree (at most 10)")
+        if any(tilt) and t.working_distance_mm is None:
+            raise ctx.fail(f"sim.{which}.tilt_deg", "a tilt needs a perspective camera: set "
+                           f"sim.{which}.working_distance_mm")
 
 
 def nozzle_list(table: dict[str, Any]) -> list[dict[str, Any]]:
@@ -584,6 +609,35 @@ def lens_model(lens: SimLensConfig | None, size_wh: tuple[int, int]) -> Any:
 
     return Lens.nominal(size_wh, f=lens.focal_px, cx=lens.cx, cy=lens.cy, k1=lens.k1,
                         k2=lens.k2, p1=lens.p1, p2=lens.p2, k3=lens.k3)
+
+
+def true_pinhole(cfg: "PnpConfig", which: str, matrix: Any) -> Any:
+    """The simulated camera's perspective truth (:class:`calib.pinhole.Pinhole`) from its
+    2D truth ``matrix`` (ideal px → head frame / stage at ``z_mm``), or None for an
+    orthographic one (no ``working_distance_mm``)."""
+    if cfg.sim is None:
+        return None
+    t = cfg.sim.head_camera if which == "head" else cfg.sim.bottom_camera
+    if t.working_distance_mm is None:
+        return None
+    from calib.pinhole import camera_from_map
+
+    return camera_from_map(matrix, ((t.width - 1) / 2.0, (t.height - 1) / 2.0),
+                           z_ref=sim_camera_z(cfg, which),
+                           working_distance_mm=float(t.working_distance_mm),
+                           looking="down" if which == "head" else "up",
+                           tilt_deg=tuple(float(v) for v in t.tilt_deg))
+
+
+def sim_camera_z(cfg: "PnpConfig", which: str) -> float:
+    """The height at which a simulated camera's 2D truth holds (``sim.*_camera.z_mm``)."""
+    t = cfg.sim.head_camera if which == "head" else cfg.sim.bottom_camera  # type: ignore[union-attr]
+    if t.z_mm is not None:
+        return float(t.z_mm)
+    h = cfg.heights
+    if h is None:
+        return 0.0
+    return float(h.pick_z if which == "head" else h.bottom_focus_z)
 
 
 def camera_lens(cfg: "PnpConfig", which: str) -> Any:

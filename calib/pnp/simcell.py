@@ -149,14 +149,27 @@ class SceneCamera(Camera):
     lens : calib.lens.Lens, optional
         The camera's true lens: marks are rendered through it (the truth maps ideal
         pixels), the tip's centre is distorted.
+    pinhole : calib.pinhole.Pinhole, optional
+        A perspective camera (``sim.*_camera.working_distance_mm``, ``tilt_deg``): what it
+        sees is rendered through the plane homography at the object's height — a lying
+        object's ``top_z`` (else ``z_ref``), what the nozzle carries and its tip at the
+        tip's height ``tip_z()``. None: ``truth`` at every height (orthographic).
+    z_ref : float
+        The height of objects without one.
+    tip_z : callable, optional
+        The nozzle tip's true height now (None: ``z_ref``).
     """
 
     def __init__(self, kind: str, true_pose: Callable[[], Sequence[float | None]], world: Any,
                  truth: Transform2D, *, size_wh: tuple[int, int], seed: int = 0,
                  exposure_s: float = 0.0, tip_diameter_mm: float | None = None,
                  render_options: dict[str, Any] | None = None, camera_id: str = "",
-                 lens: Any = None) -> None:
+                 lens: Any = None, pinhole: Any = None, z_ref: float = 0.0,
+                 tip_z: Callable[[], float | None] | None = None) -> None:
         super().__init__()
+        self.pinhole = pinhole
+        self.z_ref = float(z_ref)
+        self.tip_z = tip_z
         self.kind = kind
         self.true_pose = true_pose
         self.world = world
@@ -172,19 +185,33 @@ class SceneCamera(Camera):
         self._cache: tuple[bytes, NDArray[np.float32]] | None = None
         self._blank: NDArray[np.float32] | None = None
 
+    def _height(self) -> float:
+        """The nozzle tip's height now (what the nozzle carries is seen there)."""
+        z = self.tip_z() if self.tip_z is not None and self.pinhole is not None else None
+        return self.z_ref if z is None else float(z)
+
+    def _pixel_T(self, z: float) -> NDArray[np.float64]:
+        """Ideal pixels of the plane at height ``z`` (3×3, from head / stage mm)."""
+        if self.pinhole is None:
+            return self.truth.inverse().matrix
+        return self.pinhole.pixel_H_plane(z)
+
     def _marks(self, head: Sequence[float | None]) -> list[Any]:
         from calib.render import MarkSpec
 
-        inv = self.truth.inverse()
         w, h = self.size_wh
         out = []
+        carried_z = self._height() if self.kind == "bottom" else self.z_ref
         for obj, (x, y, phi) in self.world.visible(head, carried=self.kind == "bottom"):
+            z = carried_z - float(obj.mark_below_mm) if self.kind == "bottom" else (
+                self.z_ref if obj.top_z is None else float(obj.top_z))
+            inv = self._pixel_T(z)
             t_mark = Transform2D.from_xytheta(x, y, phi, mirrored=True, target="stage",
                                               source="mark")
             if self.kind == "head":
                 t_mark = Transform2D.from_xytheta(-float(head[0] or 0), -float(head[1] or 0), 0,
                                                   target="head", source="stage") @ t_mark
-            hm = (inv @ t_mark).matrix
+            hm = inv @ t_mark.matrix
             s = obj.size_mm
             c = np.array([[-s, -s, 1], [s, -s, 1], [s, s, 1], [-s, s, 1]]) @ hm.T
             c = c[:, :2] / c[:, 2:]
@@ -198,10 +225,14 @@ class SceneCamera(Camera):
         marks = self._marks(head)
         tip = None
         if self.kind == "bottom" and self.tip_diameter_mm and not self.world.carrying():
-            tip_uv = self.truth.inverse().apply(self.world.tip(head))
+            zt = self._height()
+            p = self._pixel_T(zt) @ np.array([*self.world.tip(head), 1.0])
+            tip_uv = p[:2] / p[2]
             if self.lens is not None:  # the disc is small: its centre goes through the lens
                 tip_uv = np.asarray(self.lens.distort(tip_uv), float).reshape(2)
-            tip = (tip_uv, self.tip_diameter_mm / 2 / self.truth.scale)
+            scale = self.truth.scale if self.pinhole is None else float(
+                self.pinhole.scale_at(zt))
+            tip = (tip_uv, self.tip_diameter_mm / 2 / scale)
         key = b"".join(m.pixel_H_mark.tobytes() + bytes([m.tag_id % 256]) for m in marks)
         if tip is not None:
             key += np.asarray([*tip[0], tip[1]]).tobytes()
@@ -287,29 +318,37 @@ def scene_cameras(cfg: Any, world: Any) -> Callable[[Any, Any, Any, float], dict
     """The cameras of the simulated cell, for :func:`calib.rig.open_rig`: the head and
     bottom cameras rendering ``world`` where the simulator really has the head — or, with
     a real controller (a rehearsal), where the controller reports it."""
-    from calib.pnp.config import lens_model
+    from calib.pnp.config import lens_model, sim_camera_z, true_pinhole
 
     def make(cfg: Any, controller: Any, stage: Any, time_scale: float) -> dict[str, Camera]:
         s = cfg.sim
         if controller is not None:
             def pose() -> Any:
                 return controller.true_position
+
+            def tip_z() -> float | None:
+                return world.tip_z(controller.true_axes)
         else:
             def pose() -> Any:
                 return stage.position().as_tuple()
+
+            def tip_z() -> float | None:
+                return stage.position().z
 
         common = {"seed": s.seed, "exposure_s": s.exposure_ms / 1000.0 * time_scale}
         ro = {"blur_sigma": s.blur_sigma, "noise_sigma": s.noise_sigma,
               "supersample": s.supersample}
         hc, bc = s.head_camera, s.bottom_camera
-        head = SceneCamera("head", pose, world,
-                           true_head_T_downpixel(cfg), size_wh=(hc.width, hc.height),
+        ht, bt = true_head_T_downpixel(cfg), true_stage_T_uppixel(cfg)
+        head = SceneCamera("head", pose, world, ht, size_wh=(hc.width, hc.height),
                            render_options=ro, lens=lens_model(hc.lens, (hc.width, hc.height)),
-                           **common)
-        bottom = SceneCamera("bottom", pose, world,
-                             true_stage_T_uppixel(cfg), size_wh=(bc.width, bc.height),
+                           pinhole=true_pinhole(cfg, "head", ht.matrix),
+                           z_ref=sim_camera_z(cfg, "head"), **common)
+        bottom = SceneCamera("bottom", pose, world, bt, size_wh=(bc.width, bc.height),
                              tip_diameter_mm=cfg.steps.tip_diameter_mm, render_options=ro,
-                             lens=lens_model(bc.lens, (bc.width, bc.height)), **common)
+                             lens=lens_model(bc.lens, (bc.width, bc.height)),
+                             pinhole=true_pinhole(cfg, "bottom", bt.matrix),
+                             z_ref=sim_camera_z(cfg, "bottom"), tip_z=tip_z, **common)
         return {"head": head, "bottom": bottom}
 
     return make

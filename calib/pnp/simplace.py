@@ -117,8 +117,11 @@ def nominal_calibration(cal: CellCalibration, cfg: Any, link: str) -> CellCalibr
     return CellCalibration(links, stage_sigma_mm=cal.stage_sigma_mm, meta=cal.meta)
 
 
-def _parts(rng: np.random.Generator, n: int, cfg: Any) -> tuple[list[Any], FloatArray]:
-    """Parts on a feeder area (true coordinates) and their target poses (calibration's)."""
+def _parts(rng: np.random.Generator, n: int, cfg: Any,
+           part_mm: float = 0.0) -> tuple[list[Any], FloatArray]:
+    """Parts on a feeder area (true coordinates) and their target poses (calibration's);
+    ``part_mm`` thick: a camera looking up sees a part's mark that far below the tip (0:
+    where the slide's mark was, the height the bottom camera was calibrated at)."""
     from drivers.sim.world import WorldObject
 
     cols = 10
@@ -129,7 +132,8 @@ def _parts(rng: np.random.Generator, n: int, cfg: Any) -> tuple[list[Any], Float
     for k, (x, y) in enumerate(spots):
         j = rng.uniform(-0.5, 0.5, 2)
         parts.append(WorldObject(f"part{k}", "tag36h11", 1 + k, 1.5, float(x + j[0]),
-                                 float(y + j[1]), float(rng.uniform(-180, 180))))
+                                 float(y + j[1]), float(rng.uniform(-180, 180)),
+                                 thickness_mm=max(part_mm, 1.0), mark_below_mm=part_mm))
     tx, ty = np.meshgrid(np.arange(cols) * 5.0 + 80.0, np.arange(rows) * 5.0 + 140.0)
     tgt = np.column_stack([tx.ravel(), ty.ravel()])[:n] + rng.uniform(-0.5, 0.5, (n, 2))
     targets = np.column_stack([tgt, rng.uniform(-180, 180, n)])
@@ -151,15 +155,19 @@ def _detect(cell: Any, which: str, tag_id: int, tag: int, flip: bool, cfg: Any) 
 
 def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: int = 0,
                    pick_error_mm: float = 0.3, pick_error_deg: float = 5.0,
-                   uv_sigma_px: float = 0.02) -> PlacementResult:
-    """Place ``n_parts`` parts on the simulated cell of ``cfg`` with ``cal``; errors vs truth."""
+                   uv_sigma_px: float = 0.02, part_mm: float = 0.0) -> PlacementResult:
+    """Place ``n_parts`` parts on the simulated cell of ``cfg`` with ``cal``; errors vs truth.
+
+    ``part_mm``: the parts' thickness: the bottom camera sees their marks that far below
+    the height it was calibrated at (a 2D calibration does not know it: what heights cost).
+    """
     from calib.pnp.head import CellHead
     from calib.pnp.plan import heights
     from calib.pnp.simcell import head_offset, make_world, open_sim_cell
 
     rng = np.random.default_rng(seed)
     world = make_world(cfg)
-    parts, targets = _parts(rng, n_parts, cfg)
+    parts, targets = _parts(rng, n_parts, cfg, part_mm)
     for p in parts:
         world.add(p)
     d0 = head_offset(cfg)

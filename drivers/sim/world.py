@@ -70,6 +70,10 @@ class WorldObject:
     footprint_mm : (float, float) or None
         Its extent (w, h) centred on the mark, as an obstacle while it lies on the bed
         (``None``: not an obstacle).
+    mark_below_mm : float
+        While carried: how far below the tip a camera looking up sees its mark (a part's
+        underside: its thickness; the slide's mark, seen through the glass on its top
+        face: 0).
     """
 
     name: str
@@ -85,6 +89,7 @@ class WorldObject:
     top_z: float | None = None
     thickness_mm: float = 1.0
     footprint_mm: tuple[float, float] | None = None
+    mark_below_mm: float = 0.0
 
     def grip_point(self) -> np.ndarray:
         """Where the grip point lies on the bed (mm)."""

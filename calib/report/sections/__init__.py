@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from calib.report.inputs import ReportInput
 from calib.report.sections import (
     drift,
+    heights,
     lens,
     parameters,
     points,
@@ -47,6 +48,7 @@ SECTIONS: tuple[Section, ...] = (
     SideBySide(residuals.quiver, residuals.sigma_map),
     lens.distortion,
     lens.before_after,
+    heights.heights,
     SideBySide(residuals.histogram, drift.drift_history),
     worst_points.worst_points,
     points.skipped_frames,

@@ -1,0 +1,84 @@
+"""The simulated cell's perspective cameras: working distance, mounting tilt, heights."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calib.detect import detect_one
+from calib.errors import ConfigError
+from calib.pnp.config import default_pnp_config_path, parse_pnp_config, true_pinhole
+from calib.pnp.simcell import SceneCamera, make_world, true_stage_T_uppixel
+
+BASE = default_pnp_config_path().read_text(encoding="utf-8")
+
+
+def _cfg(tmp_path: Path, head: str = "", bottom: str = ""):
+    """The packaged cell with the test's own perspective keys (the packaged ones dropped)."""
+    lines = [ln for ln in BASE.splitlines()
+             if not ln.startswith(("working_distance_mm", "tilt_deg", "z_mm"))]
+    text = "\n".join(lines) + "\n"
+    text = text.replace("[sim.head_camera]", f"[sim.head_camera]\n{head}\n", 1)
+    text = text.replace("[sim.bottom_camera]", f"[sim.bottom_camera]\n{bottom}\n", 1)
+    p = tmp_path / "pnp.toml"
+    p.write_text(text, encoding="utf-8")
+    return parse_pnp_config(text, path=p)
+
+
+def test_a_tilt_without_a_working_distance_is_named(tmp_path):
+    with pytest.raises(ConfigError, match=r"sim.head_camera.tilt_deg.*working_distance_mm"):
+        _cfg(tmp_path, head="tilt_deg = [0.7, 0.0]")
+    with pytest.raises(ConfigError, match=r"sim.bottom_camera.tilt_deg.*at most 10"):
+        _cfg(tmp_path, bottom="working_distance_mm = 45.0\ntilt_deg = [0.0, 12.0]")
+    with pytest.raises(ConfigError, match=r"sim.head_camera.working_distance_mm"):
+        _cfg(tmp_path, head="working_distance_mm = 0.0")
+
+
+def test_the_perspective_truth_keeps_the_configured_map_at_its_height(tmp_path):
+    cfg = _cfg(tmp_path, bottom="working_distance_mm = 45.0\ntilt_deg = [0.0, 0.5]")
+    truth = true_stage_T_uppixel(cfg)
+    cam = true_pinhole(cfg, "bottom", truth.matrix)
+    t = cfg.sim.bottom_camera
+    c = ((t.width - 1) / 2, (t.height - 1) / 2)
+    z0 = cfg.heights.bottom_focus_z
+    assert np.allclose(cam.pixel_to_plane([c], z0)[0], truth.apply(c), atol=1e-9)
+    assert cam.looking == "up" and cam.tilt_deg()[1] == pytest.approx(0.5, abs=1e-6)
+    assert float(cam.scale_at(z0)) == pytest.approx(t.scale, rel=1e-12)
+
+
+def test_the_bottom_camera_sees_the_carried_slide_larger_when_the_nozzle_is_lower(tmp_path):
+    """The slide on the nozzle seen at two Z: its image follows the pinhole at the tip's
+    height — 2 mm closer to a camera 45 mm away is 4.6 % larger — and its centre moves
+    with the 0.5° tilt."""
+    cfg = _cfg(tmp_path, bottom="working_distance_mm = 45.0\ntilt_deg = [0.0, 0.5]")
+    world = make_world(cfg)
+    truth = true_stage_T_uppixel(cfg)
+    cam = true_pinhole(cfg, "bottom", truth.matrix)
+    z0 = cfg.heights.bottom_focus_z
+    tip = {"z": z0}
+    slide = world.objects["slide"]
+    grip = slide.grip_point() - world.axis - world.runout  # head pose, θ = 0
+    assert world.pick((float(grip[0]), float(grip[1]), 0.0)) == "slide"
+    bottom = cfg.bottom_camera.head_xy
+    head = (float(bottom[0]), float(bottom[1]), 0.0)
+    sc = SceneCamera("bottom", lambda: head, world, truth,
+                     size_wh=(cfg.sim.bottom_camera.width, cfg.sim.bottom_camera.height),
+                     pinhole=cam, z_ref=z0, tip_z=lambda: tip["z"], render_options={
+                         "blur_sigma": 1.0, "noise_sigma": 1.0, "supersample": 2})
+    seen = {}
+    for z in (z0, z0 - 2.0):
+        tip["z"] = z
+        img = sc.capture(1, tag=0)[0]
+        w = img.shape[1]
+        det = detect_one(img[:, ::-1].copy(), family=cfg.slide.family, tag_id=cfg.slide.id)
+        centre = np.array([w - 1 - det.center[0], det.center[1]])
+        x, y, _ = world.pose_of("slide", head)
+        want = cam.project([[x, y, z]])[0]
+        assert np.linalg.norm(centre - want) < 0.1  # px
+        side = float(np.mean(np.linalg.norm(det.corners - np.roll(det.corners, 1, 0), axis=1)))
+        seen[z] = side
+    ratio = seen[z0 - 2.0] / seen[z0]
+    assert ratio == pytest.approx(float(cam.scale_at(z0) / cam.scale_at(z0 - 2.0)), rel=3e-3)
+    assert ratio == pytest.approx(45.0 / 43.0, rel=3e-3)
