@@ -51,7 +51,7 @@ def test_the_perspective_truth_keeps_the_configured_map_at_its_height(tmp_path):
 def test_the_bottom_camera_sees_the_carried_slide_larger_when_the_nozzle_is_lower(tmp_path):
     """The slide on the nozzle seen at two Z: its image follows the pinhole at the tip's
     height — 2 mm closer to a camera 45 mm away is 4.6 % larger — and its centre moves
-    with the 0.5° tilt."""
+    with the 0.5° tilt; a mark under a part (``mark_below_mm``) is seen that far lower."""
     cfg = _cfg(tmp_path, bottom="working_distance_mm = 45.0\ntilt_deg = [0.0, 0.5]")
     world = make_world(cfg)
     truth = true_stage_T_uppixel(cfg)
@@ -79,6 +79,13 @@ def test_the_bottom_camera_sees_the_carried_slide_larger_when_the_nozzle_is_lowe
         assert np.linalg.norm(centre - want) < 0.1  # px
         side = float(np.mean(np.linalg.norm(det.corners - np.roll(det.corners, 1, 0), axis=1)))
         seen[z] = side
+    # a part's mark on its underside, 2 mm below the tip at z0: seen as at z0 - 2
+    slide.mark_below_mm = 2.0
+    tip["z"] = z0
+    img = sc.capture(1, tag=0)[0]
+    det = detect_one(img[:, ::-1].copy(), family=cfg.slide.family, tag_id=cfg.slide.id)
+    side = float(np.mean(np.linalg.norm(det.corners - np.roll(det.corners, 1, 0), axis=1)))
+    assert side == pytest.approx(seen[z0 - 2.0], rel=1e-3)
     ratio = seen[z0 - 2.0] / seen[z0]
     assert ratio == pytest.approx(float(cam.scale_at(z0) / cam.scale_at(z0 - 2.0)), rel=3e-3)
     assert ratio == pytest.approx(45.0 / 43.0, rel=3e-3)
