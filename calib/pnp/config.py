@@ -253,9 +253,9 @@ class SimCameraTruth:
     tilt_deg: Pair = _f("mounting tilt of the optical axis about the stage's X and Y axes "
                         "(needs working_distance_mm)", (0.0, 0.0), unit="deg")
     z_mm: float | None = _f("height (the nozzle's z) at which scale, theta_deg and center_xy "
-                            "hold at the image centre; absent = heights.pick_z (head camera: "
-                            "the slide's top) or heights.bottom_focus_z (bottom camera), 0 "
-                            "without [heights]", None, unit="mm")
+                            "hold at the image centre; absent = the slide's top (sim.slide.top_z, "
+                            "else heights.pick_z) for the head camera, heights.bottom_focus_z "
+                            "for the bottom camera, 0 without [heights]", None, unit="mm")
 
 
 @dataclass(frozen=True)
@@ -634,6 +634,8 @@ def sim_camera_z(cfg: "PnpConfig", which: str) -> float:
     t = cfg.sim.head_camera if which == "head" else cfg.sim.bottom_camera  # type: ignore[union-attr]
     if t.z_mm is not None:
         return float(t.z_mm)
+    if which == "head" and cfg.sim.slide.top_z is not None:  # type: ignore[union-attr]
+        return float(cfg.sim.slide.top_z)  # type: ignore[union-attr]
     h = cfg.heights
     if h is None:
         return 0.0
