@@ -9,7 +9,9 @@ value (the obvious alternative: no calibration of that link), and on the cell wi
 distortion on both cameras, calibrated with the lenses known (measured through them)
 and with them ignored, and with parts 0.3, 1.6 and 3 mm thick (the bottom camera sees
 their marks that far below the height it was calibrated at: the cell's 2D calibration
-knows one height, so these rows show what heights cost). Runs differ in the image
+knows one height, so these rows show what heights cost), and the same parts on the cell
+calibrated with the bottom camera at two heights (``steps.up_second_z`` 3 mm above
+its focus: one pinhole camera, ``part_on_nozzle(part_mm=)``). Runs differ in the image
 noise, stage repeatability and part seeds; the table shows the median over the runs
 and the spread [min, max].
 
@@ -43,7 +45,12 @@ ROOT = Path(__file__).resolve().parent.parent
 PART_MM = (0.3, 1.6, 3.0)
 ROWS = ("calibrated", *(f"{link} nominal" for link in NOMINAL_LINKS),
         "lenses: calibrated", "lenses: ignored",
-        *(f"parts {t:g} mm: heights ignored" for t in PART_MM))
+        *(f"parts {t:g} mm: heights ignored" for t in PART_MM),
+        *(f"parts {t:g} mm: heights measured" for t in PART_MM))
+
+#: The second height of the bottom camera's grid for the "heights measured" rows (mm above
+#: heights.bottom_focus_z): the cell calibrated with ``steps.up_second_z``.
+SECOND_DZ = 3.0
 
 #: Lenses for the "lenses" rows (OpenCV's model; 2-3 px of distortion at the corners):
 #: the truth in [sim.*] and, for "calibrated", the same as the cameras' known lens.
@@ -85,6 +92,7 @@ def one_run(seed: int, n_parts: int, time_scale: float) -> dict[str, dict[str, f
         res = run_cell(cfg, out=Path(tmp) / "run", quiet=True)
         cal = CellCalibration.load(res.calibration_path)
         out = {}
+        measured = None
         for row in ROWS:
             use = cfg
             if row == "calibrated":
@@ -97,13 +105,24 @@ def one_run(seed: int, n_parts: int, time_scale: float) -> dict[str, dict[str, f
                 use = parse_pnp_config(text, path=p2)
                 r2 = run_cell(use, out=Path(tmp) / f"run-{row.split()[1]}", quiet=True)
                 c = CellCalibration.load(r2.calibration_path)
+            elif row.endswith("heights measured"):
+                if measured is None:  # the cell with the bottom camera at two heights
+                    z2 = cfg.heights.bottom_focus_z + SECOND_DZ
+                    text = path.read_text(encoding="utf-8").replace(
+                        "tip_diameter_mm = 0.5", f"tip_diameter_mm = 0.5\nup_second_z = {z2}", 1)
+                    p2 = Path(tmp) / "heights.toml"
+                    p2.write_text(text, encoding="utf-8")
+                    use2 = parse_pnp_config(text, path=p2)
+                    r2 = run_cell(use2, out=Path(tmp) / "run-heights", quiet=True)
+                    measured = (use2, CellCalibration.load(r2.calibration_path))
+                use, c = measured
             elif row.startswith("parts"):
                 c = cal
             else:
                 c = nominal_calibration(cal, cfg, row.split()[0])
             part_mm = float(row.split()[1]) if row.startswith("parts") else 0.0
-            s = run_placements(use, c, n_parts=n_parts, seed=1000 + seed,
-                               part_mm=part_mm).summary()
+            s = run_placements(use, c, n_parts=n_parts, seed=1000 + seed, part_mm=part_mm,
+                               use_heights=row.endswith("heights measured")).summary()
             s["ratio"] = s["rms_um"] / s["pred_um"]
             out[row] = s
         out["_loops"] = {lp["name"]: lp["norm_mm"] * 1000 for lp in res.data["loop_closures"]}

@@ -89,3 +89,56 @@ def test_the_bottom_camera_sees_the_carried_slide_larger_when_the_nozzle_is_lowe
     ratio = seen[z0 - 2.0] / seen[z0]
     assert ratio == pytest.approx(float(cam.scale_at(z0) / cam.scale_at(z0 - 2.0)), rel=3e-3)
     assert ratio == pytest.approx(45.0 / 43.0, rel=3e-3)
+
+
+def _fast(tmp_path: Path, extra_steps: str = "", bottom: str = ""):
+    cfg_text = BASE.replace("time_scale = 0.02", "time_scale = 0.002")
+    cfg_text = cfg_text.replace("down_n = 4", "down_n = 3")
+    cfg_text = cfg_text.replace("tip_diameter_mm = 0.5", f"tip_diameter_mm = 0.5\n{extra_steps}")
+    if bottom:
+        cfg_text = cfg_text.replace("tilt_deg = [0.0, 0.0]", bottom)
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    p = tmp_path / "pnp.toml"
+    p.write_text(cfg_text, encoding="utf-8")
+    return parse_pnp_config(cfg_text, path=p)
+
+
+def test_a_second_height_of_the_up_grid_is_checked_by_key(tmp_path):
+    with pytest.raises(ConfigError, match=r"steps.up_second_z.*coincide"):
+        _fast(tmp_path, "up_second_z = 25.0")
+    with pytest.raises(ConfigError, match=r"steps.up_second_z.*outside the Z limits \[0, 50\]"):
+        _fast(tmp_path, "up_second_z = 55.0")
+    with pytest.raises(ConfigError, match=r"steps.up_second_z.*above heights.safe_z"):
+        _fast(tmp_path, "up_second_z = 45.0")
+
+
+def test_the_cell_measures_the_bottom_camera_at_two_heights_and_places_thick_parts(tmp_path):
+    """``steps.up_second_z``: the up grid again 3 mm higher; one pinhole camera gives the
+    bottom camera's working distance and tilt, and parts 3 mm thick are placed as well as
+    thin ones — ignoring their height costs tens of µm."""
+    from calib.errors import InvalidInputError
+    from calib.pnp.ops import CellCalibration
+    from calib.pnp.procedure import run_cell
+    from calib.pnp.simplace import run_placements
+
+    cfg = _fast(tmp_path, "up_second_z = 28.0", bottom="tilt_deg = [0.0, 0.5]")
+    res = run_cell(cfg, out=tmp_path / "run", quiet=True)
+    assert res.data["accepted"], res.data["failed_checks"]
+    s = res.data["height_models"]["up"]["model"]["summary"]
+    assert s["heights_mm"] == [25.0, 28.0] and s["looking"] == "up"
+    assert s["working_distance_mm"] == pytest.approx(45.0, abs=0.2)
+    assert s["tilt_y_deg"] == pytest.approx(0.5, abs=0.05)
+    assert abs(s["tilt_x_deg"]) < 0.05
+    html = (tmp_path / "run" / "cell_report.html").read_text(encoding="utf-8")
+    assert "id='heights'" in html and 'id="fig-heights"' in html
+    cal = CellCalibration.load(res.calibration_path)
+    known = run_placements(cfg, cal, n_parts=6, seed=3, part_mm=3.0, use_heights=True)
+    flat = run_placements(cfg, cal, n_parts=6, seed=3, part_mm=3.0)
+    assert not known.failed and not flat.failed
+    assert known.summary()["rms_um"] < 5.0
+    assert flat.summary()["rms_um"] > 3 * known.summary()["rms_um"]
+    one = CellCalibration.load(run_cell(_fast(tmp_path / "one"), out=tmp_path / "run1",
+                                        quiet=True).calibration_path)
+    with pytest.raises(InvalidInputError, match="steps.up_second_z"):
+        one.part_on_nozzle([320.0, 240.0], head_xy=(120.0, 45.0), theta_deg=0.0,
+                           angle_px_deg=0.0, part_mm=1.0)

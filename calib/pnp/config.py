@@ -209,6 +209,10 @@ class StepsConfig:
                                     unit="deg")
     tip_diameter_mm: float = _f("nozzle tip diameter as the bottom camera sees it", 0.5,
                                 unit="mm", lo=0.0, lo_open=True, hi=20.0)
+    up_second_z: float | None = _f(
+        "a second nozzle height of the up grid (step upz, the same head positions): the "
+        "bottom camera measured at two heights knows parts of any thickness "
+        "(CellCalibration.part_on_nozzle(part_mm=)); absent = one height", None, unit="mm")
 
 
 @dataclass(frozen=True)
@@ -437,6 +441,7 @@ def _cross_check(ctx: _Ctx, cfg: PnpConfig) -> None:
     check_cameras(ctx, cfg)
     if cfg.sim is not None:
         _check_perspective(ctx, cfg.sim)
+    _check_second_height(ctx, cfg)
     from calib.pnp.plan import BOTTOM_STEPS, plan_cell
 
     lim = cfg.stage.limits
@@ -495,6 +500,26 @@ def _check_heights(ctx: _Ctx, cfg: "PnpConfig") -> None:
             raise ctx.fail("heights.safe_z", f"{h.safe_z:g} mm is below heights.{key} = {v:g} "
                            "mm: Safe Z must clear the slide the nozzle works on (it moves "
                            "sideways only at or above it)")
+
+
+def _check_second_height(ctx: _Ctx, cfg: PnpConfig) -> None:
+    """``steps.up_second_z``: a Z axis, inside its limits, apart from bottom_focus_z."""
+    z2 = cfg.steps.up_second_z
+    if z2 is None:
+        return
+    if cfg.heights is None or cfg.stage.limits.z is None:
+        raise ctx.fail("steps.up_second_z", "a second height needs a Z axis (stage.limits.z "
+                       "and [heights])")
+    from calib.height import check_heights
+
+    try:
+        check_heights([cfg.heights.bottom_focus_z, z2], key="steps.up_second_z",
+                      z_limits=cfg.stage.limits.z)
+    except ConfigError as exc:
+        raise ctx.fail("steps.up_second_z", str(exc).split(": ", 1)[1]) from None
+    if z2 > cfg.heights.safe_z:
+        raise ctx.fail("steps.up_second_z", f"{z2:g} mm is above heights.safe_z = "
+                       f"{cfg.heights.safe_z:g} mm")
 
 
 def _check_perspective(ctx: _Ctx, sim: PnpSimConfig) -> None:

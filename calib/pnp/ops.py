@@ -238,7 +238,7 @@ class CellCalibration:
     def part_on_nozzle(self, center_uv: ArrayLike | Points, *, head_xy: ArrayLike | Points,
                        theta_deg: float, angle_px_deg: float | None = None,
                        corners: ArrayLike | None = None, uv_sigma_px: float = 0.0,
-                       angle_sigma_deg: float = 0.0) -> PartOnNozzle:
+                       angle_sigma_deg: float = 0.0, part_mm: float = 0.0) -> PartOnNozzle:
         """From the bottom camera's view of a part on the nozzle: its offset and rotation.
 
         Parameters
@@ -252,8 +252,29 @@ class CellCalibration:
             (:func:`angle_from_corners`); one of the two.
         uv_sigma_px, angle_sigma_deg : float
             Measurement noise of the centre (per axis) and of the angle.
+        part_mm : float
+            How far below the height the bottom camera was calibrated at the part's mark is
+            seen (its underside: its thickness). Needs the bottom camera measured at two
+            heights (``height_models.up``: ``steps.up_second_z``); the 1σ then includes the
+            height model's.
+
+        Raises
+        ------
+        InvalidInputError
+            ``part_mm`` without a height model.
         """
         c = _xy(center_uv, "uppixel", "center_uv")
+        extra = 0.0
+        if part_mm:
+            from calib.pnp.heights import need_model, shift_sigma_mm, to_calibrated_height
+
+            hm, z_cal = need_model(self.meta)
+            z = z_cal - float(part_mm)
+            c0 = c
+            c = to_calibrated_height(hm, z_cal, c, z)[0]
+            if corners is not None and angle_px_deg is None:
+                corners = to_calibrated_height(hm, z_cal, corners, z)
+            extra = float(shift_sigma_mm(hm, z_cal, c0, z)[0])
         s = _xy(head_xy, "stage", "head_xy")
         if angle_px_deg is None:
             if corners is None:
@@ -268,6 +289,7 @@ class CellCalibration:
         jl = numeric_jacobian(lambda x: _part(self.links, x, m), v, jacobian_steps(v))
         jm = numeric_jacobian(lambda x: _part(self.links, v, x), m, _M_STEPS)
         cov = jl @ self.links.cov @ jl.T + jm @ cov_m @ jm.T
+        cov[:2, :2] += np.eye(2) * extra**2 / 2  # the height correction's (radial σ)
         k = np.diag([1.0, 1.0, math.degrees(1.0)])
         return PartOnNozzle(out[:2], math.degrees(out[2]), k @ cov @ k, (m, cov_m))
 

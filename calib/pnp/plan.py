@@ -20,12 +20,13 @@ __all__ = ["STEPS", "BOTTOM_STEPS", "plan_cell", "nominal_arm", "step_height", "
 
 #: The steps in the order they run, and the camera each uses (None: an action).
 STEPS: dict[str, str | None] = {
-    "down": "head", "pick": None, "up": "bottom", "theta": "bottom", "slip": "bottom",
+    "down": "head", "pick": None, "up": "bottom", "upz": "bottom", "theta": "bottom",
+    "slip": "bottom",
     "place": None, "look": "head", "tip": "bottom",
 }
 
 #: The steps that measure over the bottom camera (below safe Z, inside its low zone).
-BOTTOM_STEPS = ("up", "theta", "slip", "tip")
+BOTTOM_STEPS = ("up", "upz", "theta", "slip", "tip")
 
 #: The height each step works at (a key of :func:`heights`); steps not
 #: named here work at the travel height (safe Z): the head camera's.
@@ -81,6 +82,7 @@ def plan_cell(cfg: Any) -> list[PlannedPoint]:
     out: list[PlannedPoint] = []
 
     zs = {k: step_height(cfg, k) for k in STEPS}
+    zs["upz"] = cfg.steps.up_second_z  # the up grid again at a second height (optional)
 
     def add(kind: str, xy: Any, theta: float = 0.0) -> None:
         out.append(PlannedPoint(len(out), kind, float(xy[0]), float(xy[1]), float(theta),
@@ -94,6 +96,9 @@ def plan_cell(cfg: Any) -> list[PlannedPoint]:
     up = [bottom - q + g for g in _grid(st.up_n, st.up_span_mm)]
     for p in up:
         add("up", p)
+    if cfg.steps.up_second_z is not None:
+        for p in up:
+            add("upz", p)
     for t in st.theta_deg:
         add("theta", bottom, t)
     add("slip", up[0])

@@ -58,6 +58,8 @@ _HINTS = {
              "where bottom_camera.head_xy + nozzle.nominal_offset_mm put it only if both "
              "are right to a few mm",
     "slip": "the vacuum and the nozzle tip: the slide moved on the nozzle",
+    "upz": "steps.up_second_z: the slide on the nozzle at the second height is in the bottom "
+           "camera's view and depth of field",
     "look": "nozzle.nominal_offset_mm: the head camera cannot see the placed slide where the "
             "nominal offset puts it (the true offset may be larger than about half the "
             "head camera's field), or the slide was not put down",
@@ -271,7 +273,7 @@ def cell_procedure(cfg: Any, recording: Recording, view: Any = None) -> Procedur
                   gate=True)
     run = _CellRun(cfg, recording, head, view)
     steps: dict[str, Measure | Action] = {
-        "down": head, "pick": Action(run.pick), "up": bottom, "theta": bottom,
+        "down": head, "pick": Action(run.pick), "up": bottom, "upz": bottom, "theta": bottom,
         "slip": bottom, "place": Action(run.place), "look": head, "tip": tip}
     assert set(steps) == set(STEPS)
     running = _Running()

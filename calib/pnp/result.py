@@ -78,6 +78,12 @@ def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]
             for e in g.edges]},
         "accepted": not failed, "failed_checks": failed,
     }
+    if cfg.steps.up_second_z is not None:  # the bottom camera at two heights
+        from calib.pnp.heights import fit_up_heights
+
+        up = fit_up_heights(cfg, recording)
+        if up is not None:
+            data["height_models"] = {"up": up}
     if cfg.is_simulated:
         from calib.pnp.simcell import truth_links
 

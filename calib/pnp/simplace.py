@@ -155,11 +155,14 @@ def _detect(cell: Any, which: str, tag_id: int, tag: int, flip: bool, cfg: Any) 
 
 def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: int = 0,
                    pick_error_mm: float = 0.3, pick_error_deg: float = 5.0,
-                   uv_sigma_px: float = 0.02, part_mm: float = 0.0) -> PlacementResult:
+                   uv_sigma_px: float = 0.02, part_mm: float = 0.0,
+                   use_heights: bool = False) -> PlacementResult:
     """Place ``n_parts`` parts on the simulated cell of ``cfg`` with ``cal``; errors vs truth.
 
     ``part_mm``: the parts' thickness: the bottom camera sees their marks that far below
     the height it was calibrated at (a 2D calibration does not know it: what heights cost).
+    ``use_heights``: tell the calibration (``part_on_nozzle(part_mm=)``; needs its height
+    model).
     """
     from calib.pnp.head import CellHead
     from calib.pnp.plan import heights
@@ -227,7 +230,8 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                                         uv_sigma_px=uv_sigma_px,
                                         angle_sigma_deg=math.degrees(
                                             uv_sigma_px / max(np.linalg.norm(
-                                                corners_b[1] - corners_b[0]), 1.0)))
+                                                corners_b[1] - corners_b[0]), 1.0)),
+                                        part_mm=part_mm if use_heights else 0.0)
                 # 4. place it at the target pose
                 tgt = targets[k]
                 place = cal.place(on, target_xy=tgt[:2], target_deg=float(tgt[2]))
