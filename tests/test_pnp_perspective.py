@@ -124,11 +124,14 @@ def test_the_cell_measures_the_bottom_camera_at_two_heights_and_places_thick_par
     cfg = _fast(tmp_path, "up_second_z = 28.0", bottom="tilt_deg = [0.0, 0.5]")
     res = run_cell(cfg, out=tmp_path / "run", quiet=True)
     assert res.data["accepted"], res.data["failed_checks"]
-    s = res.data["height_models"]["up"]["model"]["summary"]
+    m = res.data["height_models"]["up"]["model"]
+    s = m["summary"]
+    sig = dict(zip(m["param_names"], np.sqrt(np.diag(np.asarray(m["cov"]))), strict=True))
     assert s["heights_mm"] == [25.0, 28.0] and s["looking"] == "up"
-    assert s["working_distance_mm"] == pytest.approx(45.0, abs=0.2)
-    assert s["tilt_y_deg"] == pytest.approx(0.5, abs=0.05)
-    assert abs(s["tilt_x_deg"]) < 0.05
+    assert sig["Cz"] < 0.2  # mm: 3 mm apart, 16 points each
+    assert abs(s["working_distance_mm"] - 45.0) < 4 * sig["Cz"]
+    assert abs(s["tilt_y_deg"] - 0.5) < 4 * np.degrees(sig["wy"]) + 1e-3
+    assert abs(s["tilt_x_deg"]) < 4 * np.degrees(sig["wx"]) + 1e-3
     html = (tmp_path / "run" / "cell_report.html").read_text(encoding="utf-8")
     assert "id='heights'" in html and 'id="fig-heights"' in html
     cal = CellCalibration.load(res.calibration_path)
