@@ -47,11 +47,13 @@ EXAMPLES: dict[str, str] = {
     "report": "calib report runs/sim-20261219-120000",
     "export": "calib export runs/sim-20261219-120000/calibration.json --format yaml-opencv "
               "--out cal.yml",
+    "heights": "calib heights bed/calibration.json spacer/calibration.json --z 0 1.6 "
+               "--out calibration.json",
 }
 
 #: Commands whose example needs what no simulated cell gives (reason, as in
 #: tests/docexamples.REASONS): the reference page marks the example ``not-run:REASON``.
-EXAMPLE_NEEDS: dict[str, str] = {}
+EXAMPLE_NEEDS: dict[str, str] = {"heights": "recording"}
 
 #: What ``calib`` alone prints: the few commands a newcomer needs first.
 FIRST_STEPS = """\
