@@ -25,8 +25,17 @@
    time per frame: median of --runs runs, [min..max] of the run medians. With
    --frames-only only this table.
 
+4. Session time, fixed settle against settling by sight ([motion] settle), over the same
+   ringing of the simulated stage (sim.faults.settle_*: reports show the target, only the
+   camera sees the ringing): a well-damped stage and one that rings longer than the fixed
+   stage.settle_s. The area 5×5 session without a lens (+ backlash and θ points), real
+   time, --runs runs each (sim.seed 0..runs-1): acquisition wall time against motion +
+   settle + exposure, the wait per point and the residual and map error (a wait too
+   short shows there), median [min..max] over the runs. With --settle-only only this
+   table.
+
 Usage: python bench/bench_session.py [--time-scale S] [--images N] [--frames N]
-       [--runs N] [--frames-only]
+       [--runs N] [--frames-only] [--settle-only]
 """
 
 from __future__ import annotations
@@ -90,6 +99,57 @@ def session_rows(time_scale: float) -> list[tuple[str, dict[str, Any]]]:
             rows.append((name, {**res.timing, "total_s": total, "model": d["model"],
                                 "truth": d["truth"]}))
     return rows
+
+
+#: The ringing of the settle table: (name, settle_tau_s, settle_amplitude_mm, Hz).
+RINGING = [("well damped: τ 0.02 s, 10 µm, 12 Hz", 0.02, 0.010, 12.0),
+           ("rings: τ 0.08 s, 20 µm, 8 Hz", 0.08, 0.020, 8.0)]
+
+
+def settle_rows(time_scale: float, runs: int) -> list[tuple[str, str, list[dict[str, Any]]]]:
+    """(ringing, settle mode, per run: timing + rms + map error) of the settle table."""
+    text = (ROOT / "configs" / "sim.toml").read_text()
+    text = re.sub(r"(?m)^time_scale = .*$", f"time_scale = {time_scale}", text)
+    base = ideal_area_text(text)
+    rows = []
+    for name, tau, amp, hz in RINGING:
+        ring = (f"[sim.faults]\nsettle_tau_s = {tau}\nsettle_amplitude_mm = {amp}\n"
+                f"settle_frequency_hz = {hz}\nsettle_reported = false\n")
+        for mode in ("fixed", "sight"):
+            cfg_text = base.replace("[sim.faults]\n", ring, 1) + f'\n[motion]\nsettle = "{mode}"\n'
+            got = []
+            for run in range(runs):
+                t = re.sub(r"(?ms)(^\[sim\]\n.*?^seed = )0$", rf"\g<1>{run}", cfg_text,
+                           count=1)  # sim.seed: the image noise and the stage's errors
+                with tempfile.TemporaryDirectory() as tmp:
+                    cfg_path = Path(tmp) / "sim.toml"
+                    cfg_path.write_text(t)
+                    res = run_session(parse_config(t, path=cfg_path), out=Path(tmp) / "s",
+                                      quiet=True)
+                    d = res.solution.data
+                    got.append({**res.timing, "rms_um": d["residuals"]["rms_mm"] * 1000,
+                                "map_um": d["truth"]["map_error_um"]["rms"]})
+            rows.append((name, mode, got))
+    return rows
+
+
+def _med(values: list[float], fmt: str = ".2f") -> str:
+    return (f"{np.median(values):{fmt}} [{min(values):{fmt}}..{max(values):{fmt}}]")
+
+
+def print_settle_table(time_scale: float, runs: int) -> None:
+    print(f"\n## Session time: fixed settle vs settle by sight, over the same ringing "
+          f"(median [min..max] of {runs} runs, time_scale {time_scale})\n")
+    print("| ringing | settle | points | acquisition wall s | motion s | settle s | exposure s "
+          "| wait per point ms | residual RMS µm | map error RMS µm |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name, mode, got in settle_rows(time_scale, runs):
+        col = {k: [g[k] for g in got] for k in ("wall_s", "motion_s", "settle_s", "exposure_s",
+                                                "rms_um", "map_um", "points")}
+        wait = [1000 * g["settle_s"] / max(g["points"], 1) for g in got]
+        print(f"| {name} | {mode} | {col['points'][0]:.0f} | {_med(col['wall_s'])} | "
+              f"{_med(col['motion_s'])} | {_med(col['settle_s'])} | {_med(col['exposure_s'])} | "
+              f"{_med(wait, '.0f')} | {_med(col['rms_um'])} | {_med(col['map_um'])} |")
 
 
 def make_recording(folder: Path, n: int) -> None:
@@ -201,8 +261,13 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=20, help="poses of the per-frame table")
     ap.add_argument("--runs", type=int, default=5, help="runs of the per-frame table")
     ap.add_argument("--frames-only", action="store_true", help="only the per-frame table")
+    ap.add_argument("--settle-only", action="store_true",
+                    help="only the fixed settle vs settle by sight table")
     args = ap.parse_args()
     print(f"# {os.cpu_count()} CPUs; configs/sim.toml")
+    if args.settle_only:
+        print_settle_table(args.time_scale, args.runs)
+        return
     print(f"\n## Simulated camera, time per frame ({args.frames} poses, {args.runs} runs)\n")
     print("| camera | wall ms/frame | CPU ms/frame |")
     print("|---|---|---|")
@@ -224,6 +289,7 @@ def main() -> None:
               f"{t['exposure_s']:.2f} | {t['accounted_s']:.2f} | {t['ratio']:.3f} | "
               f"{t['render_s']:.2f} | {t['model']} | {max(tr['corner_error_um']):.2f} | "
               f"{z:.2f} |")
+    print_settle_table(args.time_scale, args.runs)
     print(f"\n## Offline recalibration, {args.images} images 1280×1024 (target ≤ 3 s)\n")
     print("| detection | best of 3, s | points |")
     print("|---|---|---|")

@@ -47,7 +47,8 @@ from calib.plan import PlannedPoint
 from calib.recording import FrameObs, PointRecord, Recording, now_iso, pose_dict
 
 __all__ = ["Detected", "Detector", "Measure", "Action", "ActionDone", "Procedure", "PointEvent",
-           "MarkDetector", "acquire", "run_points", "move_xy", "make_record",
+           "MarkDetector", "Moved", "acquire", "run_points", "move_xy", "move_approach",
+           "make_record",
            "kept_message", "write_failure"]
 
 
@@ -94,12 +95,16 @@ class Measure:
     gate : bool
         The point is committed and checked before the rig moves on (a failed point stops
         the run where it failed); otherwise the next move overlaps its detection.
+    settle : calib.settle.SettleBySight, optional
+        Settle by sight: capture until the mark is stable (the move step then skips the
+        driver's fixed settle); None: the driver's fixed settle.
     """
 
     camera: str
     detect: Detector
     frames: int
     gate: bool = False
+    settle: Any = None
 
 
 @dataclass(frozen=True)
@@ -146,8 +151,9 @@ class Procedure:
     steps : mapping of str to Measure or Action
         The step of each kind of planned point.
     move : callable
-        ``move(rig, point) -> readback position``: the move step (commanded axes; the
-        driver waits for the motion and the settle time).
+        ``move(rig, point) -> readback position`` or :class:`Moved` (the read-back and the
+        approach directions, recorded): the move step (commanded axes; the driver waits
+        for the motion and the settle time); :func:`move_xy`, :func:`move_approach`.
     home : bool
         Home the stage once the rig is open.
     running : object, optional
@@ -226,6 +232,66 @@ def move_xy(feed: float | None) -> Callable[[Any, PlannedPoint], Any]:
     return move
 
 
+@dataclass(frozen=True)
+class Moved:
+    """What a move step may return instead of the bare read-back position.
+
+    Attributes
+    ----------
+    readback : position
+    approach : dict or None
+        The direction of the last move along each axis onto the point (``x``, ``y``,
+        ``theta``: +1, -1, 0), recorded in the point's record.
+    """
+
+    readback: Any
+    approach: dict[str, int] | None = None
+
+
+def move_approach(feed: float | None, approach: Any, *,
+                  settle_by_sight: bool = False) -> Callable[[Any, PlannedPoint], Moved]:
+    """The move step with a controlled approach (:mod:`calib.approach`): one-sided, every
+    point is reached by a last move in the configured direction, from the overshoot before
+    it when the straight move would not (a point's own ``approach`` reverses it: the
+    backlash points); the pre-position move does not settle (the driver's settle time is
+    for the point). Direct: the straight move, its directions recorded.
+    The stage's own rules (limits, Safe Z) apply to both moves. ``settle_by_sight``: the
+    point's move skips the driver's settle too (the camera waits: :mod:`calib.settle`)."""
+    from calib.approach import AXES, ApproachState, for_point, moved, pre_position
+
+    state = ApproachState()
+
+    def move(rig: Any, p: PlannedPoint) -> Moved:
+        nonlocal state
+        target = (p.x, p.y, p.theta)
+        pre = pre_position(for_point(approach, p), state, target)
+        if pre is not None:
+            stage = rig.stage
+            saved = getattr(stage, "settle_s", None)
+            try:
+                if saved is not None:
+                    stage.settle_s = 0.0
+                stage.move_to(pre[0], pre[1], pre[2], feed=feed)
+            finally:
+                if saved is not None:
+                    stage.settle_s = saved
+            state = moved(state, state.last, pre)
+        stage = rig.stage
+        saved = getattr(stage, "settle_s", None) if settle_by_sight else None
+        try:
+            if saved is not None:
+                stage.settle_s = 0.0
+            readback = stage.move_to(p.x, p.y, p.theta, feed=feed)
+        finally:
+            if saved is not None:
+                stage.settle_s = saved
+        state = moved(state, state.last, target)
+        return Moved(readback, {a: d for a, d in zip(AXES, state.direction, strict=True)
+                                if a != "theta" or p.theta is not None})
+
+    return move
+
+
 def make_record(p: PlannedPoint, readback: Any, true: Any, det: Detected | None,
                 stamp: str) -> PointRecord:
     """The record step's content: a point as commanded, read back and detected (``z`` in
@@ -277,13 +343,40 @@ class MarkDetector:
 # =============================================================================== the loop
 def _process(recording: Recording, p: PlannedPoint, step: Measure, images: list[NDArray],
              readback: Any, true: Any, stamp: str, running: _Running | None,
+             approach: dict[str, int] | None = None, settle: dict[str, Any] | None = None,
              ) -> tuple[PointRecord, float | None, float | None]:
     """Write the frames, detect, commit the record, update the running fit (worker)."""
     names = recording.write_images(p.index, images)
     record = make_record(p, readback, true, step.detect(images, names), stamp)
+    record.approach = approach
+    record.settle = settle
     recording.commit_point(record)
     rms, outlier = running.add(record) if running is not None else (None, None)
     return record, rms, outlier
+
+
+def _capture(rig: Any, step: Measure, p: PlannedPoint) -> tuple[list[NDArray], dict[str, Any]]:
+    """The step's frames: after the driver's fixed settle, or by sight (the point's record
+    says which, how long it waited and how many frames it looked at)."""
+    camera = rig.cameras[step.camera]
+    if step.settle is None:
+        images = camera.capture(step.frames, tag=p.index)
+        return images, {"how": "fixed", "s": float(getattr(rig, "settle_wall_s", 0.0)),
+                        "frames": len(images)}
+    e0 = float(getattr(camera, "exposure_accounted_s", 0.0))
+    t0 = time.perf_counter()
+    images, settle = step.settle.capture(camera, step.frames, tag=p.index)
+    elapsed = time.perf_counter() - t0
+    spent = float(getattr(camera, "exposure_accounted_s", 0.0)) - e0
+    own = spent * len(images) / max(int(settle["frames"]), 1)  # the point's frames' exposure
+    # the wait is everything but the point's own exposure: the frames watched before them
+    # and locating the mark in each
+    settle["s"] = max(elapsed - own, 0.0)
+    if hasattr(rig, "sight_moves"):
+        rig.sight_moves += 1
+        rig.sight_settle_s += settle["s"]
+        rig.sight_exposure_s += spent - own
+    return images, settle
 
 
 def run_points(rig: Any, recording: Recording, pending: Sequence[PlannedPoint],
@@ -318,6 +411,9 @@ def run_points(rig: Any, recording: Recording, pending: Sequence[PlannedPoint],
                 step = procedure.step(p.kind)
                 view.moving(p)
                 readback = procedure.move(rig, p)
+                approach = None
+                if isinstance(readback, Moved):
+                    readback, approach = readback.readback, readback.approach
                 rig.moves += 1
                 true = rig.true_position()
                 if fut is not None:
@@ -330,15 +426,16 @@ def run_points(rig: Any, recording: Recording, pending: Sequence[PlannedPoint],
                     record = make_record(got.commanded or p, readback if got.readback is None
                                          else got.readback, true, None, stamp)
                     record.extra = got.extra
+                    record.approach = approach
                     recording.commit_point(record)
                     done: Future = Future()
                     done.set_result((record, None, None))
                     finish(done)
                     continue
-                images = rig.cameras[step.camera].capture(step.frames, tag=p.index)
+                images, settle = _capture(rig, step, p)
                 stamp = now_iso()
                 fut = pool.submit(_process, recording, p, step, images, readback, true, stamp,
-                                  procedure.running)
+                                  procedure.running, approach, settle)
                 if not pipeline or step.gate:
                     f, fut = fut, None
                     finish(f)

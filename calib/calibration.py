@@ -92,6 +92,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from calib import mount as _mount
+from calib.backlash import MotionOfCalibration
 from calib.errors import (
     CalibrationFileError,
     FrameMismatchError,
@@ -175,7 +176,7 @@ class RotationCentre:
     rms_px: float
 
 
-class Calibration:
+class Calibration(MotionOfCalibration):
     """A loaded calibration: pixel ↔ stage maps, parameters with 1σ, the frame graph.
 
     Build with :func:`load` (or ``Calibration(dict)``). Frames: ``pixel`` and

@@ -361,6 +361,7 @@ class SimCamera(Camera):
         self.last_truth: list[Any] = []
         self._bank: dict[int, NDArray] = {}
         self._window: tuple[bytes, Any] | None = None
+        self._frames_of: dict[int, int] = {}  # frames captured so far per tag
 
     #: Backgrounds kept in the bank.
     BANK = 4
@@ -454,7 +455,12 @@ class SimCamera(Camera):
     def capture(self, k: int = 1, *, tag: int | None = None) -> list[NDArray]:
         out = []
         self.last_truth = []
-        for j in range(k):
+        # frames of one tag captured in several calls (settling by sight) continue its
+        # frame numbers: each frame its own noise
+        j0 = 0 if tag is None else self._frames_of.get(int(tag), 0)
+        if tag is not None:
+            self._frames_of[int(tag)] = j0 + k
+        for j in range(j0, j0 + k):
             t0 = time.perf_counter()
             x, y, th = self.true_pose()
             h = self.pixel_H_mark(float(x), float(y), th)

@@ -28,7 +28,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from calib.configschema import _REQUIRED, MAX_FEED_MM_MIN, Pair, Range, _f
 from calib.errors import ConfigError
+from calib.motionconfig import MotionConfig
 
 __all__ = [
     "Config",
@@ -42,6 +44,7 @@ __all__ = [
     "FitConfig",
     "TolerancesConfig",
     "OutputConfig",
+    "MotionConfig",
     "SimConfig",
     "SimTruthConfig",
     "SimLensConfig",
@@ -57,39 +60,6 @@ __all__ = [
 #: Models the estimator offers (calib.fit.MODELS), plus "auto" in the configuration.
 FIT_MODELS = ("rigid", "rigid_scale", "similarity", "anisotropic", "affine", "projective",
               "lens_similarity", "lens", "lens_similarity_k3", "lens_k3")
-
-_REQUIRED = dataclasses.MISSING
-
-
-def _f(
-    doc: str,
-    default: Any = _REQUIRED,
-    *,
-    unit: str = "",
-    lo: float | None = None,
-    hi: float | None = None,
-    lo_open: bool = False,
-    choices: tuple[Any, ...] | None = None,
-) -> Any:
-    """A dataclass field carrying its documentation and range."""
-    meta = {"doc": doc, "unit": unit, "lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices}
-    if isinstance(default, list | dict):
-        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
-    if default is _REQUIRED:
-        return field(metadata=meta)
-    return field(default=default, metadata=meta)
-
-
-#: Highest feed a configuration may give: 5 m/s, beyond the fastest pick-and-place gantry.
-MAX_FEED_MM_MIN = 300_000.0
-
-# Range = a [lo, hi] pair of numbers with lo < hi; Pair = any two numbers.
-Range = tuple[float, float]
-
-
-class Pair(tuple):  # marker type for annotations: two numbers, no ordering
-    """Two numbers ``[a, b]``."""
-
 
 @dataclass(frozen=True)
 class CellConfig:
@@ -317,7 +287,9 @@ class SimConfig:
     controller: dict[str, Any] = _f("keyword options of drivers.sim.SimController "
                                     "(acceleration, start position, ...)", {})
     faults: dict[str, Any] = _f("settings of `drivers.sim.Faults`: the stage's "
-                                "`repeatability_mm` (sim.toml: 0.001) and the fault "
+                                "`repeatability_mm` (sim.toml: 0.001), backlash "
+                                "(`backlash_x_mm`, `backlash_y_mm`, `backlash_theta_deg`; "
+                                "sim.toml: 0.03, 0.05, 0.02) and the fault "
                                 "injections (`lost_steps_mm`, `alarm_mid_move`, "
                                 "`disconnect_mid_move`, ...); an unknown field is an error",
                                 {})
@@ -367,6 +339,7 @@ class Config:
     fit: FitConfig = _f("estimator", None)
     tolerances: TolerancesConfig = _f("acceptance", None)
     output: OutputConfig = _f("output", None)
+    motion: MotionConfig = _f("moves onto the measuring points (approach, backlash)", None)
     sim: SimConfig | None = _f("the simulated cell; required when camera.source = sim or "
                                "stage.port is sim://", None)
     path: Path | None = field(default=None, compare=False, repr=False)
@@ -401,7 +374,7 @@ class Config:
 _CELL_TABLES = ("slide", "nozzle", "steps", "head_camera", "bottom_camera")
 
 # Sections that default to all-defaults when absent.
-_OPTIONAL_SECTIONS = ("cell", "camera", "mount", "fit", "tolerances", "output")
+_OPTIONAL_SECTIONS = ("cell", "camera", "mount", "fit", "tolerances", "output", "motion")
 _INTERNAL = ("path", "text", "sha256")
 
 
@@ -879,8 +852,8 @@ def _rows(cls: type, prefix: str) -> list[tuple[str, str, str, str, str]]:
     return plain + nested
 
 
-_SECTION_ORDER = ("cell", "stage", "camera", "mark", "mount", "pattern", "fit", "tolerances",
-                  "output", "sim")
+_SECTION_ORDER = ("cell", "stage", "camera", "mark", "mount", "pattern", "motion", "fit",
+                  "tolerances", "output", "sim")
 
 
 def reference_table() -> str:

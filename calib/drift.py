@@ -592,11 +592,18 @@ def run_check(
     pix: list[FloatArray] = []
     stage: list[FloatArray] = []
     missing: list[dict[str, Any]] = []
+    # the moves the calibration was made with: its map holds for targets approached so
+    from calib.acquire import move_approach
+    from calib.approach import Approach
+    from calib.plan import PlannedPoint
+
+    move = move_approach(cfg.stage.feed_mm_min, Approach.from_dict(
+        cal.approach, Approach.from_config(cfg.motion)))
     with open_rig(cfg) as cell:
         if cfg.stage.home:
             cell.stage.home()
         for i, (x, y) in enumerate(positions):
-            rb = cell.stage.move_to(float(x), float(y), theta, feed=cfg.stage.feed_mm_min)
+            rb = move(cell, PlannedPoint(i, "grid", float(x), float(y), theta)).readback
             images = cell.camera.capture(k, tag=100_000 + i)
             names = [f"check{i}_f{j}" for j in range(k)]
             obs, avg = detect_frames(images, names, dset, und, lens=lens)

@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["Structure", "MisfitReport", "NoiseModel", "check_misfit", "point_sigma",
+           "backlash_split", "BACKLASH",
            "expected_noise", "corner_frame_sigma_px", "GROUPS", "DETECTOR_FLOOR_PX",
            "ASSUMED_REPEATABILITY_MM", "suggestion"]
 
@@ -57,6 +58,10 @@ GROUPS: dict[str, tuple[str, str, tuple[str, ...]]] = {
     "affine": ("residuals are linear in position: unequal pixel scales or shear",
                "affine", ("anisotropic", "affine", "projective", *_LENS_TILT)),
 }
+
+#: The structure no model explains: residuals that split by the direction each point was
+#: approached from (the stage's backlash; :mod:`calib.approach`).
+BACKLASH = "backlash"
 
 
 def suggestion(better: str, fitted: str) -> str:
@@ -97,9 +102,12 @@ class Structure:
     rms_mm: float  # RMS of the explained part
 
     def describe(self) -> str:
-        return (f"{self.suggestion} (explains {self.explained:.0%} of the residuals, "
-                f"{self.rms_mm * 1000:.2f} µm rms; F-test p = {self.p_value:.1g}); use model "
-                f"{self.model}")
+        what = (f"{self.suggestion} (explains {self.explained:.0%} of the residuals, "
+                f"{self.rms_mm * 1000:.2f} µm rms; F-test p = {self.p_value:.1g})")
+        if self.group == BACKLASH:
+            return (f"{what}; approach every point from one side: motion.approach = "
+                    "\"one_sided\" (calib session's default)")
+        return f"{what}; use model {self.model}"
 
 
 @dataclass(frozen=True)
@@ -141,7 +149,8 @@ class MisfitReport:
 
     @property
     def suggested_model(self) -> str | None:
-        return self.structures[0].model if self.structures else None
+        """The model the first structure a model explains asks for (backlash is no model's)."""
+        return next((s.model for s in self.structures if s.model), None)
 
     def message(self) -> str:
         """One sentence for the acceptance check ('' when ok)."""
@@ -442,6 +451,19 @@ def _rss(a: FloatArray, r: FloatArray) -> float:
     return float(e @ e)
 
 
+def _f_test(ref: FloatArray, full: FloatArray, rv: FloatArray, m: int,
+            dof1: int) -> tuple[float, float, float, float]:
+    """``(rss0, rss1, F, p)``: do the ``m`` columns ``full`` adds to ``ref`` explain the
+    residual vector ``rv`` (``dof1`` residual degrees of freedom of ``full``)?"""
+    from scipy.special import fdtrc
+
+    rss0, rss1 = _rss(ref, rv), _rss(full, rv)
+    if rss1 <= 0:
+        return rss0, rss1, math.inf, 0.0
+    f_stat = ((rss0 - rss1) / m) / (rss1 / dof1)
+    return rss0, rss1, f_stat, float(fdtrc(m, dof1, max(f_stat, 0.0)))
+
+
 def check_misfit(
     uv: ArrayLike,
     residuals_mm: ArrayLike,
@@ -452,6 +474,7 @@ def check_misfit(
     sigma_mm: ArrayLike | None = None,
     image_size: tuple[int, int] | None = None,
     noise: NoiseModel | None = None,
+    approach: ArrayLike | None = None,
 ) -> MisfitReport:
     """Test the inlier residuals of a fit for size and spatial structure.
 
@@ -475,8 +498,11 @@ def check_misfit(
     noise : NoiseModel, optional
         What ``sigma_mm`` is made of (:func:`expected_noise`): kept in the report and
         said in its message.
+    approach : array_like, shape (N, 2), optional
+        The direction (+1, -1; 0 unknown) each point was approached from along the stage's
+        x and y: residuals that split by it are named backlash (:func:`backlash_split`).
     """
-    from scipy.special import fdtrc, gammaincc
+    from scipy.special import gammaincc
 
     uv = np.asarray(uv, dtype=float).reshape(-1, 2)
     r = np.asarray(residuals_mm, dtype=float).reshape(-1, 2)
@@ -516,12 +542,7 @@ def check_misfit(
             dof1 = 2 * n - max(int(n_params), 0) - m
             if dof1 <= 0 or total <= 0:
                 continue
-            rss0, rss1 = _rss(ref, rv), _rss(full, rv)
-            if rss1 <= 0:
-                f_stat, p = math.inf, 0.0
-            else:
-                f_stat = ((rss0 - rss1) / m) / (rss1 / dof1)
-                p = float(fdtrc(m, dof1, max(f_stat, 0.0)))
+            rss0, rss1, f_stat, p = _f_test(ref, full, rv, m, dof1)
             explained = (rss0 - rss1) / total
             # material: a large share of what the reference fields leave unexplained
             if p < P_LIMIT and (rss0 - rss1) >= MIN_EXPLAINED * rss0:
@@ -530,6 +551,63 @@ def check_misfit(
                     group, words, suggestion(better, model), float(f_stat), p, float(explained),
                     float(math.sqrt(max(rss0 - rss1, 0.0) / n)) * lam,
                 ))
+    if approach is not None:
+        split = backlash_split(r, approach, n_params=int(n_params))
+        if split is not None:
+            structures.append(split)
     structures.sort(key=lambda s: (s.p_value, -s.explained))
     return MisfitReport(ratio, expected, p_chi, dof, rms, structures,
                         noise if sigma_mm is not None else None)
+
+
+def backlash_split(residuals_mm: ArrayLike, approach: ArrayLike, *, uv: ArrayLike | None = None,
+                   n_params: int = 0) -> Structure | None:
+    """Residuals that split by the direction each point was approached from: backlash.
+
+    Each axis's residuals (stage frame, mm) are regressed on its approach sign (+1 / -1,
+    0 = unknown) beside a constant, and with ``uv`` (the points' pixels) beside an affine
+    field of them too, refitted jointly (a robust fit's residuals are not orthogonal to its
+    map: in shuffled order the signs correlate with position and the fit absorbed part of
+    the split); an F-test (no noise level needed) says whether the split is significant
+    and material, as for the spatial groups. A stage with backlash
+    ``b`` visited in shuffled order records each position ``±b/2`` off; the fit absorbs part
+    of that, so the split seen in the residuals (the structure's ``rms_mm``, and the
+    per-axis difference between the two directions in its text) is a lower bound of ``b``.
+
+    Returns
+    -------
+    Structure or None
+        ``group = "backlash"`` (no model: the advice is the one-sided approach).
+    """
+
+    r = np.asarray(residuals_mm, dtype=float).reshape(-1, 2)
+    s = np.asarray(approach, dtype=float).reshape(-1, 2)
+    n = r.shape[0]
+    if n < 8 or s.shape[0] != n:
+        return None
+    rv = np.concatenate([r[:, 0], r[:, 1]])
+    z, one = np.zeros(n), np.ones(n)
+    cols = [one]
+    if uv is not None:
+        q = np.asarray(uv, dtype=float).reshape(-1, 2)
+        q = (q - q.mean(axis=0)) / max(float(np.ptp(q)), 1.0)
+        cols += [q[:, 0], q[:, 1]]
+    ref = np.column_stack([np.concatenate([c, z]) for c in cols]
+                          + [np.concatenate([z, c]) for c in cols])
+    g = np.column_stack([np.concatenate([s[:, 0], z]), np.concatenate([z, s[:, 1]])])
+    full = np.column_stack([ref, g])
+    m = int(np.linalg.matrix_rank(full)) - int(np.linalg.matrix_rank(ref))
+    total = float(rv @ rv)
+    dof1 = 2 * n - max(int(n_params), 0) - m
+    if m <= 0 or dof1 <= 0 or total <= 0:
+        return None  # every point approached the same way (or nothing to split)
+    rss0, rss1, f_stat, p = _f_test(ref, full, rv, m, dof1)
+    if not (p < P_LIMIT and (rss0 - rss1) >= MIN_EXPLAINED * rss0):
+        return None
+    coef, *_ = np.linalg.lstsq(full, rv, rcond=None)
+    split = [f"{abs(float(coef[-2 + k])) * 2000:.0f} µm in {axis}" for k, axis in enumerate("xy")
+             if np.any(s[:, k] > 0) and np.any(s[:, k] < 0)]
+    words = ("residuals split by the direction each point was approached from ("
+             f"{', '.join(split) or 'the two directions'} apart): backlash")
+    return Structure(BACKLASH, words, "", float(f_stat), p, float((rss0 - rss1) / total),
+                     float(math.sqrt(max(rss0 - rss1, 0.0) / n)))

@@ -341,6 +341,10 @@ class Observation:
         The mark's corners, raw image pixels, in the detector's order (the same in every
         frame): the mean over the point's frames (None when not known). Through a lens
         (:class:`LensRemeasure`) they are the corners of the lens-refined border.
+    approach : ndarray, shape (3,) or None
+        The direction (+1, -1, 0) of the last move along x, y and θ onto the point, as the
+        session recorded it (None: not recorded; :func:`calib.approach.approach_signs`
+        derives it from the visiting order).
     """
 
     index: int
@@ -353,6 +357,7 @@ class Observation:
     side_px: float
     kind: str = ""
     corners: FloatArray | None = None
+    approach: FloatArray | None = None
 
 
 def observations_from_records(
@@ -384,6 +389,8 @@ def _record_observation(r: PointRecord) -> Observation:
         None if r.readback.get("theta") is None else float(r.readback["theta"]),
         float(np.mean(sides)) if sides else math.nan, r.kind,
         _mean_corners(corners),
+        None if r.approach is None else np.array(
+            [float(r.approach.get(a) or 0) for a in ("x", "y", "theta")]),
     )
 
 

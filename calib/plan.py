@@ -18,7 +18,7 @@ import numpy as np
 from calib.errors import RecordingError
 
 __all__ = ["Pattern", "PlannedPoint", "grid_xy", "plan_points", "plan_field_points",
-           "plan_to_list", "plan_from_list"]
+           "plan_to_list", "plan_from_list", "backlash_xy"]
 
 
 class Pattern(Protocol):
@@ -51,8 +51,9 @@ class PlannedPoint:
     ----------
     index : int
         Position in the visiting order (0-based); names the point's files.
-    kind : {"grid", "theta"}
-        A grid point (used for the xy fit) or a θ point (for the rotation centre).
+    kind : {"grid", "theta", "backlash"}
+        A grid point (used for the xy fit), a θ point (for the rotation centre) or a backlash
+        point (approached the other way: :mod:`calib.backlash`).
     x, y : float
         Commanded stage position, mm.
     theta : float or None
@@ -60,6 +61,10 @@ class PlannedPoint:
     z : float or None
         The nozzle height the point's step works at, mm (a pick-and-place cell; None: no
         Z axis, or the travel height).
+    approach : str or None
+        ``"reverse_xy"`` / ``"reverse_theta"``: the point is approached against the
+        configured direction on x and y / on θ (a ``backlash`` point,
+        :mod:`calib.backlash`); None: the configured approach.
     """
 
     index: int
@@ -68,6 +73,7 @@ class PlannedPoint:
     y: float
     theta: float | None = None
     z: float | None = None
+    approach: str | None = None
 
 
 def grid_xy(x: Sequence[float], y: Sequence[float], nx: int, ny: int) -> np.ndarray:
@@ -85,7 +91,8 @@ def _grid(p: Pattern) -> np.ndarray:
     return grid_xy(p.x, p.y, p.nx, p.ny)
 
 
-def plan_points(pattern: Pattern, *, has_theta: bool = False) -> list[PlannedPoint]:
+def plan_points(pattern: Pattern, *, has_theta: bool = False,
+                backlash_points: int = 0) -> list[PlannedPoint]:
     """Plan the session's points over the configured area.
 
     Parameters
@@ -95,22 +102,27 @@ def plan_points(pattern: Pattern, *, has_theta: bool = False) -> list[PlannedPoi
         θ angles and where to take them.
     has_theta : bool
         The stage has a θ axis: grid points are commanded at θ = 0.
+    backlash_points : int
+        Points approached from the other side on x and y, for the backlash
+        (:func:`backlash_xy`), at the end; with θ points (θ = 0 among them) one more at
+        θ = 0 approached from the other side on θ.
 
     Returns
     -------
     list of PlannedPoint
         Grid points first (serpentine, or a seeded permutation when
         ``pattern.shuffle``), then one θ point per angle at ``pattern.theta_xy``
-        (default: the centre of the area), in increasing angle.
+        (default: the centre of the area), in increasing angle, then the backlash points.
     """
     centre = (0.5 * (pattern.x[0] + pattern.x[1]), 0.5 * (pattern.y[0] + pattern.y[1]))
-    return _with_order(_grid(pattern), pattern, has_theta, centre)
+    return _with_order(_grid(pattern), pattern, has_theta, centre, backlash_points)
 
 
 def plan_field_points(pattern: Pattern, field: Any, *, has_theta: bool = False,
                       limits: Sequence[Sequence[float]] | None = None,
                       notes: list[str] | None = None,
-                      resolution_mm: float = 0.001) -> list[PlannedPoint]:
+                      resolution_mm: float = 0.001,
+                      backlash_points: int = 0) -> list[PlannedPoint]:
     """Plan the session's points over the whole field of view (no ``pattern.x/y``).
 
     Parameters
@@ -130,6 +142,8 @@ def plan_field_points(pattern: Pattern, field: Any, *, has_theta: bool = False,
     resolution_mm : float
         Positions are rounded to this (default 1 µm, what GRBL reports): a position the
         controller cannot report exactly would put its rounding error into the pairs.
+    backlash_points : int
+        As :func:`plan_points`.
 
     Returns
     -------
@@ -158,12 +172,27 @@ def plan_field_points(pattern: Pattern, field: Any, *, has_theta: bool = False,
         centre = np.clip(centre, lo, hi)
     xy = np.round(xy, 9)  # r * integer, without the binary fuzz (101.765000000001)
     return _with_order(xy, pattern, has_theta,
-                       (round(float(centre[0]), 9), round(float(centre[1]), 9)))
+                       (round(float(centre[0]), 9), round(float(centre[1]), 9)),
+                       backlash_points)
+
+
+def backlash_xy(xy: np.ndarray, n: int) -> np.ndarray:
+    """``n`` grid positions for the backlash points: spread along the grid's diagonal
+    (the centre-most point for one), each a position of the grid (inside the field)."""
+    if n <= 0:
+        return np.zeros((0, 2))
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    ts = np.linspace(0.25, 0.75, n) if n > 1 else np.array([0.5])
+    want = lo + ts[:, None] * (hi - lo)
+    pick = [int(np.argmin(np.sum((xy - w) ** 2, axis=1))) for w in want]
+    return xy[pick]
 
 
 def _with_order(xy: np.ndarray, pattern: Pattern, has_theta: bool,
-                centre: tuple[float, float]) -> list[PlannedPoint]:
-    """Grid points (shuffled when asked), then the θ points."""
+                centre: tuple[float, float], backlash_points: int = 0) -> list[PlannedPoint]:
+    """Grid points (shuffled when asked), the θ points, then the backlash points (last: the
+    points before them, and so their images' noise, are those of a plan without them)."""
+    back = backlash_xy(xy, backlash_points)
     if pattern.shuffle:
         xy = xy[np.random.default_rng(pattern.seed).permutation(len(xy))]
     th0 = 0.0 if has_theta else None
@@ -174,12 +203,19 @@ def _with_order(xy: np.ndarray, pattern: Pattern, has_theta: bool,
         cx, cy = pattern.theta_xy if pattern.theta_xy is not None else centre
         for t in sorted(set(pattern.theta_deg)):
             out.append(PlannedPoint(len(out), "theta", float(cx), float(cy), float(t)))
+    for x, y in back:
+        out.append(PlannedPoint(len(out), "backlash", float(x), float(y), th0, None,
+                                "reverse_xy"))
+    if backlash_points > 0 and has_theta and 0.0 in {float(t) for t in pattern.theta_deg}:
+        out.append(PlannedPoint(len(out), "backlash", float(cx), float(cy), 0.0, None,
+                                "reverse_theta"))
     return out
 
 
 def plan_to_list(plan: list[PlannedPoint]) -> list[dict[str, Any]]:
-    """JSON-friendly form of a plan (``z`` only where a point has one)."""
-    return [{k: v for k, v in asdict(p).items() if k != "z" or v is not None} for p in plan]
+    """JSON-friendly form of a plan (``z`` and ``approach`` only where a point has one)."""
+    return [{k: v for k, v in asdict(p).items() if k not in ("z", "approach") or v is not None}
+            for p in plan]
 
 
 def plan_from_list(items: list[dict[str, Any]], *, where: str = "plan") -> list[PlannedPoint]:
@@ -197,6 +233,7 @@ def plan_from_list(items: list[dict[str, Any]], *, where: str = "plan") -> list[
                 int(d["index"]), str(d["kind"]), float(d["x"]), float(d["y"]),
                 None if d.get("theta") is None else float(d["theta"]),
                 None if d.get("z") is None else float(d["z"]),
+                None if d.get("approach") is None else str(d["approach"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise RecordingError(f"{where}: point {i} is malformed ({exc!r})") from None

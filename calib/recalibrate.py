@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from calib.config import Config, parse_config
 from calib.errors import CalibError, ConfigError, InsufficientDataError, InvalidInputError
 from calib.observe import (
@@ -53,6 +55,29 @@ class RecalibrationResult:
         if rec is not None:
             out["recording"] = rec
         return out
+
+
+def _kinds_from_records(folder: Path, obs: list[Observation]) -> None:
+    """A session folder's point records give each observation its kind and approach (the
+    backlash points, approached the other way, stay out of the xy fit; poses.csv has
+    neither)."""
+    import json
+
+    from calib.recording import PointRecord
+
+    by_index = {o.index: o for o in obs}
+    for path in sorted((folder / "points").glob("p*.json")):
+        try:
+            r = PointRecord.from_dict(json.loads(path.read_text(encoding="utf-8")),
+                                      where=str(path))
+        except (OSError, ValueError, CalibError):
+            continue  # (a damaged record: the folder's own checks say so)
+        o = by_index.get(r.index)
+        if o is None:
+            continue
+        o.kind = r.kind if r.kind in ("grid", "theta", "backlash") else o.kind
+        if r.approach is not None:
+            o.approach = np.array([float(r.approach.get(a) or 0) for a in ("x", "y", "theta")])
 
 
 def recalibrate(
@@ -141,10 +166,11 @@ def recalibrate(
     meta["source"] = {"kind": "recalibrate", "folder": str(f)}
     det = detect_folder(f, dset, workers=workers)
     obs, skipped, size = det.observations, det.skipped, det.image_size
+    _kinds_from_records(f, obs)
     remeasure, why_not = lazy_remeasure(lambda: LensRemeasure.from_frames(
         f, det.observations, det.frames, dset, workers=workers, windows=det.windows), dset)
     if cfg is not None and cfg.is_simulated:
-        meta["truth_transform"] = truth_transform(cfg)
+        meta["truth_transform"] = truth_transform(cfg, commanded=True)
         # with camera.intrinsics the fit's pixels are undistorted (ideal) already
         meta["truth_lens"] = None if cfg.camera.intrinsics else truth_lens(cfg)
     rows = read_poses(f / "poses.csv")

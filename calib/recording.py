@@ -257,6 +257,15 @@ class PointRecord:
     extra : dict or None
         What an action step recorded besides its position (a pick's attempts and the nozzle
         offset it found, a vacuum reading); absent from the file when None.
+    approach : dict or None
+        ``{"x", "y", "theta"}``: the direction of the last move along each axis onto the
+        point (+1 increasing, -1 decreasing, 0 unknown): the side its backlash was taken
+        up from (:mod:`calib.approach`); absent when None (recordings before it).
+    settle : dict or None
+        How the point waited for the stage to settle: ``{"how": "fixed" | "sight" |
+        "fallback", "s": seconds after the move beyond the point's own exposure (fixed: the
+        settle time; by sight: the frames watched before and locating the mark in each),
+        "frames": frames looked at}`` (:mod:`calib.settle`); absent when None.
     """
 
     index: int
@@ -270,6 +279,8 @@ class PointRecord:
     n_ok: int = 0
     time: str = ""
     extra: dict[str, Any] | None = None
+    approach: dict[str, int] | None = None
+    settle: dict[str, Any] | None = None
 
     @property
     def images(self) -> list[str]:
@@ -284,8 +295,9 @@ class PointRecord:
     def to_dict(self) -> dict[str, Any]:
         """JSON form, with the schema tag."""
         d = asdict(self)
-        if d["extra"] is None:
-            del d["extra"]
+        for k in ("extra", "approach", "settle"):
+            if d[k] is None:
+                del d[k]
         return {"schema": POINT_SCHEMA, "schema_version": POINT_VERSION, **d}
 
     @classmethod
@@ -307,6 +319,9 @@ class PointRecord:
                 center=d.get("center"), scatter_px=d.get("scatter_px"),
                 n_ok=int(d.get("n_ok", 0)), time=str(d.get("time", "")),
                 extra=None if d.get("extra") is None else dict(d["extra"]),
+                approach=None if d.get("approach") is None else {
+                    str(k): int(v) for k, v in dict(d["approach"]).items()},
+                settle=None if d.get("settle") is None else dict(d["settle"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise RecordingError(f"{where}: malformed point record ({exc!r})") from None

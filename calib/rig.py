@@ -53,6 +53,10 @@ class Rig:
         Wall seconds per simulated second (1 for a real cell).
     moves : int
         Moves made so far (the settle time's account).
+    sight_moves, sight_settle_s, sight_exposure_s : int, float, float
+        Moves that settled by sight (:mod:`calib.settle`, no fixed settle), the wall seconds
+        they waited, and the exposure of the frames looked at while waiting (counted as
+        settle, not exposure).
     """
 
     stage: Any
@@ -63,6 +67,9 @@ class Rig:
     moves: int = 0
     world: Any = None
     _closers: list[Callable[[], None]] = field(default_factory=list)
+    sight_moves: int = 0
+    sight_settle_s: float = 0.0
+    sight_exposure_s: float = 0.0
 
     @property
     def camera(self) -> Camera:
@@ -77,7 +84,8 @@ class Rig:
         return None if self.controller is None else tuple(self.controller.true_position)
 
     def accounted_s(self) -> dict[str, float]:
-        """Motion, settle and exposure time accounted so far (wall seconds).
+        """Motion, settle and exposure time accounted so far (wall seconds); with settling
+        by sight its points, their waits and what the fixed settle would have taken.
 
         The motion time is the simulator's own on a simulated cell; on a real stage it is
         the driver's prediction from the controller's rates and accelerations
@@ -88,8 +96,11 @@ class Rig:
             motion = float(getattr(self.stage, "motion_predicted_s", math.nan))
             predicted = 1.0
         exposure = sum(float(c.exposure_accounted_s) for c in self.cameras.values())
-        return {"motion_s": motion, "settle_s": self.moves * self.settle_wall_s,
-                "exposure_s": exposure, "motion_predicted": predicted}
+        settle = (self.moves - self.sight_moves) * self.settle_wall_s + self.sight_settle_s
+        return {"motion_s": motion, "settle_s": settle,
+                "exposure_s": exposure - self.sight_exposure_s, "motion_predicted": predicted,
+                "sight_points": float(self.sight_moves), "sight_settle_s": self.sight_settle_s,
+                "settle_fixed_s": self.sight_moves * self.settle_wall_s}
 
     def render_s(self) -> float:
         """Wall seconds the simulated cameras spent rendering (0 for real ones)."""
@@ -330,16 +341,46 @@ def _make_camera(cfg: Config, controller: Any, time_scale: float, stage: Any) ->
     )
 
 
-def truth_transform(cfg: Config) -> Transform2D:
-    """The simulated cell's ground truth ``stage_T_pixel`` (or ``head_T_pixel``)."""
+def truth_transform(cfg: Config, *, commanded: bool = False) -> Transform2D:
+    """The simulated cell's ground truth ``stage_T_pixel`` (or ``head_T_pixel``): where the
+    stage truly is (the simulated camera renders from it).
+
+    ``commanded=True``: the map a calibration should find, from pixels to *commanded*
+    positions. With backlash in the simulator (``sim.faults.backlash_*``) and the one-sided
+    approach, a point's commanded position is ``b/2`` beyond where the stage truly is,
+    along the approach direction, and θ's backlash turns the mark about the θ axis
+    (:func:`approach_offset`): the truth of the solve's comparison."""
     if cfg.sim is None:
         raise ConfigError(f"{cfg.path}: no [sim] table: not a simulated cell")
     tr = cfg.sim.truth
+    sx, sy = approach_offset(cfg) if commanded else (0.0, 0.0)
     return Transform2D.from_xytheta(
-        tr.x, tr.y, tr.theta_deg, target=_mount.target_frame(cfg.mount.mode), source="pixel",
-        scale=(tr.scale, tr.scale_y if tr.scale_y is not None else tr.scale),
+        tr.x + sx, tr.y + sy, tr.theta_deg, target=_mount.target_frame(cfg.mount.mode),
+        source="pixel", scale=(tr.scale, tr.scale_y if tr.scale_y is not None else tr.scale),
         mirrored=tr.mirrored,
     )
+
+
+def approach_offset(cfg: Config) -> tuple[float, float]:
+    """Commanded minus true stage position (mm) of a point approached the configured way
+    on the simulated stage: ``direction * b / 2`` per axis one-sided (and the turn of the
+    mark about the θ axis by θ's ``b/2``), 0 direct (the points carry ±b/2: no one map)."""
+    faults = cfg.sim.faults if cfg.sim is not None else {}
+    motion = getattr(cfg, "motion", None)
+    if motion is None or motion.approach != "one_sided" or cfg.sim is None:
+        return 0.0, 0.0
+    sign = {"+": 1.0, "-": -1.0}
+    sx = sign[motion.direction_x] * float(faults.get("backlash_x_mm", 0.0)) / 2.0
+    sy = sign[motion.direction_y] * float(faults.get("backlash_y_mm", 0.0)) / 2.0
+    if cfg.mount.mode == "fixed_camera" and cfg.stage.limits.theta is not None:
+        # θ = 0 approached from its side stops b_θ/2 short: the mark, off the θ axis,
+        # turns with it (calib.mount.mark_in_target: s + (R(θ) - I) d)
+        th = -math.radians(sign[motion.direction_theta]
+                           * float(faults.get("backlash_theta_deg", 0.0)) / 2.0)
+        d = cfg.sim.mark_offset_mm
+        sx -= (math.cos(th) - 1.0) * d[0] - math.sin(th) * d[1]
+        sy -= math.sin(th) * d[0] + (math.cos(th) - 1.0) * d[1]
+    return sx, sy
 
 
 def truth_lens(cfg: Config) -> Any:
@@ -360,8 +401,9 @@ def is_rehearsal(cfg: Config) -> bool:
 
 
 def cell_meta(cfg: Config) -> dict[str, Any]:
-    """The ``cell``, ``camera``, ``mark`` and ``mount`` entries a configuration gives to
-    ``session.json`` and ``calibration.json``, and ``rehearsal`` (:func:`is_rehearsal`)."""
+    """The ``cell``, ``camera``, ``mark``, ``mount`` and ``motion`` entries a configuration
+    gives to ``session.json`` and ``calibration.json``, and ``rehearsal``
+    (:func:`is_rehearsal`)."""
     return {
         "rehearsal": is_rehearsal(cfg),
         "cell": {"name": cfg.cell.name, "config_sha256": cfg.sha256,
@@ -371,5 +413,18 @@ def cell_meta(cfg: Config) -> dict[str, Any]:
                    if cfg.camera.intrinsics else None},
         "mark": {"family": cfg.mark.family, "id": cfg.mark.id, "size_mm": cfg.mark.size_mm},
         "mount": {"mode": cfg.mount.mode, "fixed_mark_xy": list(cfg.mount.fixed_mark_xy)},
+        **_motion_meta(cfg),
     }
+
+
+def _motion_meta(cfg: Config) -> dict[str, Any]:
+    """``motion``: how the points were approached (:class:`calib.approach.Approach`): the
+    moves the calibration's map is valid for. Absent for a configuration without
+    ``[motion]`` (a pick-and-place cell's)."""
+    motion = getattr(cfg, "motion", None)
+    if motion is None:
+        return {}
+    from calib.approach import Approach
+
+    return {"motion": {"approach": Approach.from_config(motion).to_dict()}}
 

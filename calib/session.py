@@ -37,8 +37,9 @@ from calib.acquire import (
     Procedure,
     acquire,
     kept_message,
-    move_xy,
+    move_approach,
 )
+from calib.approach import Approach, check_plan
 from calib.calibration import write_calibration
 from calib.config import Config, load_config, parse_config
 from calib.errors import CalibError, CalibrationFileError, ConfigError, RecordingError
@@ -52,7 +53,7 @@ from calib.observe import (
 )
 from calib.plan import plan_points
 from calib.recording import Recording
-from calib.rig import cell_meta, open_rig, truth_lens, truth_transform
+from calib.rig import cell_meta, is_rehearsal, open_rig, truth_lens, truth_transform
 from calib.solve import Solution, solve, solve_settings
 from calib.summary import print_summary
 
@@ -180,7 +181,9 @@ def run_session(
             cfg = load_config(default_config_path())
         # the whole field (no pattern.x/y) is planned from the first moves, cell open
         plan = [] if cfg.pattern.whole_field else plan_points(
-            cfg.pattern, has_theta=cfg.stage.limits.theta is not None)
+            cfg.pattern, has_theta=cfg.stage.limits.theta is not None,
+            backlash_points=cfg.motion.backlash_points)
+        _check_approach(cfg, plan)
         folder = Path(out) if out is not None else new_session_folder(cfg)
         Recording.check_new(folder)  # before any hardware is touched
         recording = None  # created once the cell is open: a failed start leaves no folder
@@ -251,7 +254,7 @@ def _solve_recording(cfg: Config, recording: Recording, folder: Path, dset: Dete
     size = _image_size(recording)
     meta = {**cell_meta(cfg), "source": {"kind": "session", "folder": str(folder)}}
     if cfg.is_simulated:
-        meta["truth_transform"] = truth_transform(cfg)
+        meta["truth_transform"] = truth_transform(cfg, commanded=True)
         # with camera.intrinsics the fit's pixels are undistorted (ideal) already
         meta["truth_lens"] = None if cfg.camera.intrinsics else truth_lens(cfg)
     return solve(obs, sset, skipped=skipped, image_size=size, meta=meta,
@@ -300,8 +303,9 @@ def write_report_or_warn(folder: Path, console: Any,
 def session_procedure(cfg: Config, dset: DetectSettings, und: Any, *,
                       windows: dict[str, Any] | None = None, view: View | None = None,
                       ) -> Procedure:
-    """The session's procedure on the engine: grid and θ points, each measured with the
-    camera and the mark, the x, y (θ) move; the whole field planned first when
+    """The session's procedure on the engine: grid, backlash and θ points, each measured
+    with the camera and the mark, the x, y (θ) move with its approach
+    (:func:`calib.acquire.move_approach`); the whole field planned first when
     ``pattern.x/y`` are not given.
 
     Parameters
@@ -311,19 +315,39 @@ def session_procedure(cfg: Config, dset: DetectSettings, und: Any, *,
     view : calib.live.View, optional
         Where the whole-field search reports the field it found.
     """
+    sight = None
+    # a rehearsal's camera renders where the stage says it is: nothing to watch settle
+    if cfg.motion.settle == "sight" and not is_rehearsal(cfg):
+        from calib.settle import SettleBySight, mark_locator
+
+        ts = cfg.sim.time_scale if cfg.is_simulated and cfg.sim is not None else 1.0
+        sight = SettleBySight(mark_locator(dset), cap_s=cfg.motion.settle_cap_s * ts,
+                              fallback_s=cfg.stage.settle_s * ts,
+                              consecutive=cfg.motion.settle_consecutive)
     measure = Measure("camera", MarkDetector(dset, und, windows=windows),
-                      cfg.pattern.frames_per_point)
+                      cfg.pattern.frames_per_point, settle=sight)
 
     def prepare(rig: Any, recording: Recording) -> dict[str, float]:
         if recording.plan:
             return {"field_s": 0.0}
         t0 = time.perf_counter()  # the whole field: find it, plan, store the plan
         _plan_whole_field(cfg, rig, recording, dset, view)
+        _check_approach(cfg, recording.plan)
         return {"field_s": time.perf_counter() - t0}
 
-    return Procedure("calib session", {"grid": measure, "theta": measure},
-                     move_xy(cfg.stage.feed_mm_min), home=cfg.stage.home,
+    return Procedure("calib session", {"grid": measure, "theta": measure, "backlash": measure},
+                     move_approach(cfg.stage.feed_mm_min, Approach.from_config(cfg.motion),
+                                   settle_by_sight=sight is not None),
+                     home=cfg.stage.home,
                      running=RunningFit(cfg), prepare=prepare)
+
+
+def _check_approach(cfg: Config, plan: list[Any]) -> None:
+    """The one-sided approach's pre-positions inside the stage limits (before any move)."""
+    try:
+        check_plan(Approach.from_config(cfg.motion), plan, cfg.stage.limits)
+    except ConfigError as exc:
+        raise ConfigError(f"{cfg.path}: `motion`: {exc}") from None
 
 
 def _plan_whole_field(cfg: Config, rig: Any, recording: Recording, dset: DetectSettings,
@@ -374,7 +398,8 @@ def _plan_whole_field(cfg: Config, rig: Any, recording: Recording, dset: DetectS
         raise ConfigError(f"{cfg.path}: `pattern`: {exc}") from None
     notes = list(field.notes)
     plan = plan_field_points(cfg.pattern, field, has_theta=lim.theta is not None,
-                             limits=(lim.x, lim.y), notes=notes)
+                             limits=(lim.x, lim.y), notes=notes,
+                             backlash_points=cfg.motion.backlash_points)
     recording.set_plan(plan, field={**field.to_dict(), "notes": notes})
     if view is not None and view.console is not None:
         u0, u1, v0, v1 = field.rect
@@ -388,7 +413,10 @@ def _plan_whole_field(cfg: Config, rig: Any, recording: Recording, dset: DetectS
 
 def _planned(cfg: Config) -> int:
     """Points a whole-field session will plan once it has found the field."""
-    return cfg.pattern.nx * cfg.pattern.ny + len(cfg.pattern.theta_deg)
+    n = cfg.motion.backlash_points
+    theta = len(cfg.pattern.theta_deg)
+    return (cfg.pattern.nx * cfg.pattern.ny + n + theta
+            + (1 if n and 0.0 in cfg.pattern.theta_deg else 0))
 
 
 #: Bytes per pixel of a recorded PNG frame, for the free-space estimate: the simulated

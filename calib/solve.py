@@ -125,7 +125,7 @@ def _theta_group(obs: Sequence[Observation]) -> list[int]:
     anchors: list[FloatArray] = []
     groups: list[list[int]] = []
     for i, o in enumerate(obs):
-        if o.theta is None:
+        if o.theta is None or o.kind == "backlash":
             continue
         pos = np.asarray(o.commanded if o.commanded is not None else o.stage, dtype=float)
         for k, a in enumerate(anchors):
@@ -247,6 +247,7 @@ def solve(
     misfit = _misfit(obs, used, result, settings, image_size, comparison, pix, tgt, frame)
     if misfit is not None and not misfit["ok"]:
         failed.append(misfit["message"])
+    motion = _backlash(obs, used, result, settings, meta, misfit, failed)
     warnings += failed
     warnings[:] = [config_words(w) for w in warnings]
     data = _calibration_data(
@@ -255,6 +256,8 @@ def solve(
         warnings=warnings, failed=failed,
     )
     data["misfit"] = misfit
+    if motion is not None:
+        data["motion"] = motion
     if data["lens"] is not None and iteration is not None:
         data["lens"]["remeasure"] = iteration.to_dict()
         data["lens"]["shape"] = finite_json(getattr(result, "shape", None))
@@ -334,7 +337,7 @@ def _usable_points(obs: Sequence[Observation], model_req: str) -> list[int]:
     """Indices of the points the xy fit uses (θ = 0); too few for the model is an error."""
     from calib.fit import MIN_PAIRS
 
-    used = [i for i, o in enumerate(obs) if not _is_rotated(o)]
+    used = [i for i, o in enumerate(obs) if not _is_rotated(o) and o.kind != "backlash"]
     need = MIN_PAIRS.get(model_req if model_req != "auto" else "similarity", 2) + 1
     if len(used) < need:
         raise InsufficientDataError(
@@ -420,7 +423,7 @@ def _misfit(obs: Sequence[Observation], used: list[int], result: Any, settings: 
             tgt: FloatArray, frame: str) -> dict[str, Any] | None:
     """Residuals against the noise and their spatial structure (:mod:`calib.misfit`)."""
     from calib.fit.models.lens import lens_parts
-    from calib.misfit import check_misfit, expected_noise
+    from calib.misfit import backlash_split, check_misfit, expected_noise
 
     inl = np.asarray(result.inliers, dtype=bool)
     if inl.sum() < 3:
@@ -439,6 +442,13 @@ def _misfit(obs: Sequence[Observation], used: list[int], result: Any, settings: 
     report = check_misfit(pix[inl], result.residuals[inl], _linear_part(result),
                           model=result.model, n_params=len(result.param_names), sigma_mm=sigma,
                           image_size=image_size, noise=noise)
+    # backlash: the split by approach direction over every point (RANSAC may have rejected
+    # the points it moved most as outliers)
+    split = backlash_split(result.residuals, _approach_of(obs)[np.asarray(used, dtype=int)],
+                           uv=pix, n_params=len(result.param_names))
+    if split is not None:
+        report.structures.append(split)
+        report.structures.sort(key=lambda s: (s.p_value, -s.explained))
     out = report.to_dict()
     out["repeatability_mm"] = noise.repeatability_mm
     if report.ok:
@@ -458,6 +468,67 @@ def _misfit(obs: Sequence[Observation], used: list[int], result: Any, settings: 
                                f"(point {pts}) fit model {better} within "
                                f"{out['not_outliers_max_mm'] * 1000:.1f} µm: they are not "
                                "outliers, the model is wrong")
+    return out
+
+
+def _backlash(obs: Sequence[Observation], used: list[int], result: Any,
+              settings: SolveSettings, meta: dict[str, Any], misfit: dict[str, Any] | None,
+              failed: list[str]) -> dict[str, Any] | None:
+    """calibration.json ``motion``: the approach the points were taken with and the
+    backlash measured from the points approached the other way (:mod:`calib.backlash`);
+    its checks join ``failed``."""
+    from calib.backlash import backlash_checks, measure_backlash
+    from calib.misfit import CENTRE_PER_CORNER
+
+    motion = meta.get("motion")
+    if not motion:
+        return None
+    motion = {**motion}
+    approach = motion.get("approach") or {}
+    if approach.get("mode") != "one_sided":
+        return motion
+    sign = {"+": 1, "-": -1}
+    direction = [sign[approach["direction"][a]] for a in ("x", "y", "theta")]
+    noise = (misfit or {}).get("noise") or {}
+    rep = float(noise.get("repeatability_mm") or 0.0)
+    det = float(noise.get("detection_rms_mm") or 0.0)
+    frame_px = noise.get("frame_px")
+    sides = [o.side_px for o in obs if o.kind == "backlash" and math.isfinite(o.side_px)]
+    k = max((len(o.images) for o in obs if o.kind == "backlash"), default=1) or 1
+    theta_sigma = None
+    if frame_px and sides:  # two captures' mark angles: corner noise over the side
+        theta_sigma = math.degrees(math.sqrt(2.0) * float(frame_px) / CENTRE_PER_CORNER
+                                   / math.sqrt(k) / float(np.mean(sides)))
+    measured = measure_backlash(
+        obs, lambda p: np.asarray(result.predict(p)), mode=settings.mode,
+        fixed_mark_xy=settings.fixed_mark_xy, direction=direction,
+        point_sigma_mm=math.hypot(rep, det), mirrored=bool(result.mirrored),
+        theta_sigma_deg=theta_sigma)
+    motion["backlash"] = measured
+    grid = [i for i in used if obs[i].kind == "grid"] or used  # (θ = 0 can be near one)
+    cmd = np.array([obs[i].commanded for i in grid if obs[i].commanded is not None])
+    step = None  # the plan's step: the smallest distance between two distinct points
+    if len(cmd) > 1:
+        dist = np.linalg.norm(cmd[:, None, :] - cmd[None, :, :], axis=2)
+        dist = dist[dist > 1e-6]
+        step = float(dist.min()) if dist.size else None
+    failed += backlash_checks(measured, overshoot_mm=float(approach["overshoot_mm"]),
+                              overshoot_deg=float(approach["overshoot_deg"]), step_mm=step)
+    return motion
+
+
+def _approach_of(obs: Sequence[Observation]) -> FloatArray:
+    """Each observation's approach direction along x, y: as recorded, else from the order
+    the points were visited in (:func:`calib.approach.approach_signs`)."""
+    from calib.approach import approach_signs
+
+    if obs and all(o.approach is not None for o in obs):
+        return np.array([np.asarray(o.approach)[:2] for o in obs], dtype=float)
+    order = np.argsort([o.index for o in obs], kind="stable")
+    xy = np.array([o.commanded if o.commanded is not None else o.stage for o in obs],
+                  dtype=float).reshape(-1, 2)
+    out = np.zeros_like(xy)
+    out[order] = approach_signs(xy[order])
     return out
 
 
@@ -662,6 +733,7 @@ def _calibration_data(
                    "image_size": list(image_size) if image_size else None},
         "mark": meta.get("mark", {"family": "", "id": None, "size_mm": settings.mark_size_mm}),
         "mount": {"mode": settings.mode, "fixed_mark_xy": list(settings.fixed_mark_xy)},
+        **({"motion": meta["motion"]} if meta.get("motion") else {}),
         "model": model, "mirrored": bool(result.mirrored),
         "transforms": transforms,
         "lens": lens_block,

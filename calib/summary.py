@@ -67,6 +67,14 @@ def print_summary(console: Any, sol: Solution, path: Path | str | None, backup: 
     mf = d.get("misfit")
     if mf:
         console.print(misfit_line(mf))
+    motion = d.get("motion") or {}
+    if motion.get("approach"):
+        from calib.backlash import backlash_line
+
+        console.print(f"approach: {motion['approach']['text']}")
+        line = backlash_line(motion.get("backlash"))
+        if line:
+            console.print(line)
     if sol.comparison is not None:
         console.print(f"model comparison: {d['model_comparison']['reason']}")
     rc = d["rotation_centre"]
@@ -150,6 +158,12 @@ def _timing_line(timing: dict[str, float]) -> str:
     ratio = timing.get("ratio", math.nan)
     if math.isfinite(motion) and math.isfinite(ratio):
         line += f" (ratio {ratio:.3f})"
+    n = int(timing.get("sight_points", 0) or 0)
+    if n:
+        fixed = float(timing.get("settle_fixed_s", math.nan))
+        line += (f"; settled by sight at {n} points in {timing['sight_settle_s']:.2f} s "
+                 f"(the fixed stage.settle_s: {fixed:.2f} s, "
+                 f"{fixed - timing['sight_settle_s']:+.2f} s saved)")
     return line
 
 

@@ -108,9 +108,12 @@ def test_lost_steps_fail(session, capsys):
     assert "DRIFT: exceeds the tolerance of 10 µm" in captured.err
     e = json.loads(captured.out.strip().splitlines()[-1])
     assert e["passed"] is False and e["n_points"] == 3 and len(e["points"]) == 3
-    # the first move falls 50 µm short of its target while the stage reports the target:
-    # the stored map puts the mark 50 µm from where the stage says it is (1 µm stage noise)
-    assert e["points"][0]["drift_norm_mm"] == pytest.approx(0.05, abs=0.005)
+    # every move falls 50 µm short of its target while the stage reports the target: the
+    # check approaches each point as the calibration did (from 0.2 mm before it, a second
+    # short move that loses its 50 µm too, and the play is not all taken up), so the stored
+    # map puts the mark 50-150 µm from where the stage says it is (1 µm stage noise)
+    d = [p["drift_norm_mm"] for p in e["points"]]
+    assert all(0.045 < v < 0.15 for v in d), d
     assert e["max_mm"] > e["tolerance_mm"] and e["max_mm"] >= 0.045
 
 

@@ -75,7 +75,7 @@ def _solve_once(cfg_path: Path, folder: Path, **kw):
     cfg = load_config(cfg_path)
     records = list(Recording.open(folder, lock=False).records.values())
     obs, skipped = observations_from_records(records)
-    meta = {**cell_meta(cfg), "truth_transform": truth_transform(cfg),
+    meta = {**cell_meta(cfg), "truth_transform": truth_transform(cfg, commanded=True),
             "truth_lens": truth_lens(cfg)}
     if kw.get("remeasure") is True:
         kw["remeasure"] = LensRemeasure(folder, records, detect_settings(cfg))
@@ -97,7 +97,9 @@ def test_a_lens_session_re_measures_the_marks_until_the_centres_stop_moving(sess
     assert 2 <= rem["iterations"] <= MAX_ROUNDS and rem["kept"] == rem["iterations"]
     shifts = rem["centre_shift_rms_px"]
     assert shifts[0] > 0.1  # the straight-edge bias at the corners of the image
-    assert all(b < a for a, b in zip(shifts, shifts[1:], strict=False)), shifts
+    # each round moves them less, down to the detection's floor (~1e-3 px: there a round
+    # may move them a little more than the one before)
+    assert all(b < a or b < 1e-3 for a, b in zip(shifts, shifts[1:], strict=False)), shifts
     assert shifts[-1] < 1e-4 or rem["coefficient_change_sigma"][-1] < 0.01
     assert rem["skipped_frames"] == 0 and data["skipped"] == []
     assert load(res.folder).lens is not None  # the file passes the schema and loads

@@ -4,8 +4,9 @@ One rendered recording (6×6 marks in shuffled order, one frame each, 640×512 p
 20 µm/px); the stage positions
 written to poses.csv are the true ones, those of a healthy stage (2 µm repeatability), or
 those of a stage with 30 µm of backlash: each position off by ±15 µm per axis by the
-direction the axis last moved in (the simulator has no backlash yet: the images are of where
-the stage truly was, the recorded positions are what a stage with backlash would report).
+direction the axis last moved in (the images are of where the stage truly was, the recorded
+positions are what a stage with backlash would report), or the same stage with every point
+approached from one side (each position off by the same +15 µm: a constant the map absorbs).
 """
 
 from __future__ import annotations
@@ -67,7 +68,8 @@ def recording(tmp_path_factory: pytest.TempPathFactory):
     rng = np.random.default_rng(1)
     return {"exact": folder("exact", true),
             "healthy": folder("healthy", true + rng.normal(0, 0.002, true.shape)),
-            "backlash": folder("backlash", true + 0.015 * _approach_signs(true))}
+            "backlash": folder("backlash", true + 0.015 * _approach_signs(true)),
+            "one_sided": folder("one_sided", true + 0.015)}
 
 
 def _json(folder: Path, capsys, *extra: str) -> tuple[int, dict]:
@@ -98,6 +100,22 @@ def test_a_backlash_recording_is_refused_without_a_configured_repeatability(back
                for f in out["failed_checks"])
 
 
+def test_a_backlash_recording_names_backlash_as_the_cause_and_the_fix(backlash) -> None:
+    _, out, _ = backlash
+    mf = out["misfit"]
+    assert mf["structures"][0]["group"] == "backlash"
+    assert mf["structures"][0]["model"] == ""
+    failed = next(f for f in out["failed_checks"] if "misfit" in f)
+    assert "split by the direction each point was approached from" in failed
+    assert 'motion.approach = "one_sided"' in failed and "use model" not in failed
+
+
+def test_the_same_stage_approached_from_one_side_is_accepted(recording, capsys) -> None:
+    code, out = _json(recording["one_sided"], capsys)
+    assert code == 0 and out["accepted"] and out["misfit"]["ok"]
+    assert out["rms"] < 0.002
+
+
 @pytest.mark.parametrize("name", ["exact", "healthy"])
 def test_the_same_marks_on_a_healthy_stage_are_accepted(recording, capsys, name) -> None:
     code, out = _json(recording[name], capsys)
@@ -116,15 +134,20 @@ def test_the_summary_says_the_size_test_its_assumption_and_its_verdict(recording
     assert ": ok" in line.split("model comparison")[0]
     assert main(["recalibrate", str(recording["backlash"]), "--tag-id", "3"]) == 1
     text = " ".join(capsys.readouterr().out.split())
-    assert "misfit check: residuals" in text and "too large" in text and "FAILED" in text
+    assert "misfit check: residuals" in text and "structure: backlash" in text
+    assert "FAILED" in text
 
 
 def test_a_given_repeatability_replaces_the_assumption_and_is_named(recording, capsys) -> None:
-    code, out = _json(recording["backlash"], capsys, "--repeatability-mm", "0.02")
+    code, out = _json(recording["healthy"], capsys, "--repeatability-mm", "0.02")
     noise = out["misfit"]["noise"]
     assert code == 0 and out["misfit"]["ok"] and not noise["assumed"]
     assert noise["repeatability_source"] == "--repeatability-mm"
     assert "(--repeatability-mm)" in noise["text"]
+    # a large repeatability passes the size test: the split by direction still names backlash
+    code, out = _json(recording["backlash"], capsys, "--repeatability-mm", "0.02")
+    assert code == 1 and out["misfit"]["ratio"] < 2.0
+    assert [s["group"] for s in out["misfit"]["structures"]] == ["backlash"]
     assert main(["recalibrate", str(recording["backlash"]), "--repeatability-mm", "-1"]) == 2
     assert "--repeatability-mm: expected a stage repeatability ≥ 0 mm" in capsys.readouterr().err
 

@@ -26,7 +26,7 @@ from tests.test_session import config_text
 #: A small session with θ points: a 3×3 grid and 3 angles.
 EDITS = {"sim.time_scale": "0.01", "pattern.nx": "3", "pattern.ny": "3",
          "pattern.frames_per_point": "2", "pattern.theta_deg": "[-30.0, 0.0, 30.0]",
-         "sim.faults.repeatability_mm": "0.0"}
+         "sim.faults.repeatability_mm": "0.0", "motion.backlash_points": "0"}
 
 
 @pytest.fixture(scope="module")

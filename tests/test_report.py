@@ -73,7 +73,7 @@ def session(tmp_path_factory) -> Path:
     obs, skipped = observations_from_records(list(rec.records.values()))
     old = res.solution.data
     meta = {**{k: old[k] for k in ("cell", "camera", "mark", "source")},
-            "truth_transform": truth_transform(cfg)}
+            "truth_transform": truth_transform(cfg, commanded=True)}
     sol = solve(obs, solve_settings(cfg), skipped=skipped, image_size=(1280, 1024), meta=meta)
     write_calibration(res.folder / "calibration.json", sol.data)
     for i, (mx, ok) in enumerate([(0.0004, True), (0.013, False)]):

@@ -40,6 +40,7 @@ SIM = ideal_sim_text()
 FAST = {
     "sim.time_scale": "0.01", "pattern.nx": "4", "pattern.ny": "4",
     "pattern.frames_per_point": "2", "sim.faults.repeatability_mm": "0.0",
+    "motion.backlash_points": "0",  # (the machinery's tests: no backlash points in the plan)
 }
 REALISTIC_STAGE = {"sim.faults.repeatability_mm": "0.001"}
 
@@ -194,7 +195,9 @@ def test_sigkill_mid_session_loses_at_most_the_point_in_progress(
 
 def test_lost_steps_become_rejected_outliers(tmp_path: Path) -> None:
     cfg = write_config(tmp_path, **{"pattern.theta_deg": "[]", "pattern.nx": "5",
-                                    "pattern.ny": "4"})
+                                    "pattern.ny": "4", "motion.approach": '"direct"',
+                                    "sim.faults.backlash_x_mm": "0.0",
+                                    "sim.faults.backlash_y_mm": "0.0"})
     events: list[PointEvent] = []
 
     def lose_steps_before_the_last_point(ev: PointEvent) -> None:
@@ -362,7 +365,9 @@ def test_readme_script_api_example_runs(reference) -> None:
     scope: dict = {}
     exec(code, scope)  # noqa: S102 - the README's own example
     assert scope["xy"].shape == (2, 2)
-    np.testing.assert_allclose(scope["xy"][1], [100.0, 110.0], atol=1e-3)
+    # pixel (0, 0) is at stage (100, 110) where the stage truly is; commanded from the
+    # one-sided approach's side it is b/2 further (30 µm x, 50 µm y of backlash)
+    np.testing.assert_allclose(scope["xy"][1], [100.015, 110.025], atol=1e-3)
 
 
 def test_lens_distortion_is_removed_with_the_configured_intrinsics(tmp_path: Path) -> None:

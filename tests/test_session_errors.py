@@ -32,6 +32,7 @@ def fast_config(tmp_path: Path, name: str = "cell.toml") -> Path:
         old = r"\[.*\]" if value.startswith("[") else ".*"  # (not sim.truth.theta_deg)
         text, n = re.subn(rf"(?m)^{key} = {old}$", f"{key} = {value}", text)
         assert n == 1, key
+    text += "\n[motion]\nbacklash_points = 0\n"  # (the machinery: no backlash points)
     p = tmp_path / name
     p.write_text(text, encoding="utf-8")
     return p

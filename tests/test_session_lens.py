@@ -21,13 +21,16 @@ def test_the_default_cell_has_a_mild_lens_and_is_calibrated_with_it(tmp_path: Pa
     cfg_path.write_text(text)
     res = run_session(cfg_path, out=tmp_path / "s", quiet=True)
     data = res.solution.data
-    assert data["model"] == "lens_similarity" and data["accepted"], data["failed_checks"]
+    # the true lens has k1, k2 only: k3's BIC is within a few points of it on this cell
+    # (which order wins depends on the stage's draws), either is the lens similarity
+    assert data["model"] in ("lens_similarity", "lens_similarity_k3"), data["model"]
+    assert data["accepted"], data["failed_checks"]
     assert data["misfit"]["ok"] and 4.0 < data["lens"]["displacement_px"] < 8.0
     cal = load(tmp_path / "s")
     cfg = load_config(cfg_path)
     u, v = np.meshgrid(np.linspace(0, 1279, 17), np.linspace(0, 1023, 13))
     whole = np.column_stack([u.ravel(), v.ravel()])
-    true = truth_transform(cfg).apply(truth_lens(cfg).undistort(whole))
+    true = truth_transform(cfg, commanded=True).apply(truth_lens(cfg).undistort(whole))
     err = np.hypot(*(cal.pixel_to_stage(whole) - true).T)
     sigma = cal.predict_sigma(whole)
     # right over the whole image within its own 1σ map (the corners are extrapolated)

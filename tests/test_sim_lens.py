@@ -48,8 +48,10 @@ def test_truth_of_a_lens_cell_is_the_ideal_map_through_the_lens(lens_session) ->
     cfg = load_config(cfg_path)
     lens, truth = truth_lens(cfg), truth_transform(cfg)
     c = np.array(data["truth"]["corners_px"])
+    # the truth of the comparison: the map for the commanded positions (backlash's b/2)
     expected = np.linalg.norm(res.solution.result.transform.apply(c)
-                              - truth.apply(lens.undistort(c)), axis=1) * 1000
+                              - truth_transform(cfg, commanded=True).apply(lens.undistort(c)),
+                              axis=1) * 1000
     np.testing.assert_allclose(data["truth"]["corner_error_um"], expected, rtol=1e-9)
     # a similarity cannot follow the lens: tens of µm off at the corners
     assert max(data["truth"]["corner_error_um"]) > 20.0

@@ -75,11 +75,13 @@ def test_whole_field_session_resumes_with_its_stored_plan(tmp_path: Path, whole)
     with pytest.raises(Killed):
         run_session(cfg, out=tmp_path / "s", quiet=True, on_point=kill_after_7)
     first = json.loads((tmp_path / "s" / "session.json").read_text())
-    assert len(first["plan"]) == 52
+    # the grid, 3 backlash points, the θ points and θ's backlash point
+    assert len(first["plan"]) == 56
+    assert [p["kind"] for p in first["plan"]].count("backlash") == 4
     seen: list[int] = []
     res = run_session(resume=tmp_path / "s", quiet=True,
                       on_point=lambda ev: seen.append(ev.record.index))
-    assert seen == list(range(8, 52))
+    assert seen == list(range(8, 56))
     again = json.loads((tmp_path / "s" / "session.json").read_text())
     assert again["plan"] == first["plan"] and again["field"] == first["field"]  # not re-probed
     ref = whole.solution.data["params"]

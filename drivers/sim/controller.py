@@ -38,7 +38,7 @@ from drivers.motion import Profile, move_profile, trapezoid
 from drivers.sim.faults import Faults
 from drivers.sim.interpreter import LineInterpreter
 from drivers.sim.io import SimIO, true_axes
-from drivers.sim.segments import Block, Segment, first_exit
+from drivers.sim.segments import Block, Segment, backlash_of, first_exit, take_up_play
 
 __all__ = ["SimController", "SimDisconnected"]
 
@@ -125,8 +125,7 @@ class SimController(LineInterpreter):
         travel: Mapping[str, Sequence[float]] | None = None,
         home: Mapping[str, float] | None = None,
         homing: bool = True,
-        soft_limits: bool = True,
-        hard_limits: bool = True,
+        soft_limits: bool = True, hard_limits: bool = True,
         hard_limit_margin_mm: float = 2.0,
         homing_rate_mm_min: float = 3000.0,
         homing_feed_mm_min: float = 250.0,
@@ -232,6 +231,7 @@ class SimController(LineInterpreter):
         self._plan_pos = self._pos.copy()  # end of the last queued block
         self._offset = np.zeros(n)  # true - reported
         self._jitter = np.zeros(n)  # the part of _offset due to repeatability (last move)
+        self._play = np.zeros(n)  # the part of _offset due to backlash (in [-b/2, b/2])
         self._wco = np.array([float((wco or {}).get(a, 0.0)) for a in axes])
         self._wco_dirty = True
         self._seg: Segment | None = None
@@ -284,8 +284,9 @@ class SimController(LineInterpreter):
     def true_position(self) -> tuple[float, float, float | None]:
         """Where the stage really is, ``(x, y, theta)`` in machine coordinates.
 
-        Differs from the reported position under lost steps, during slow settling
-        (with ``settle_reported=False``) and after a spontaneous reset. ``theta`` is the
+        Differs from the reported position under lost steps, repeatability, backlash,
+        during slow settling (with ``settle_reported=False``) and after a spontaneous
+        reset. ``theta`` is the
         A axis (``None`` without one).
         """
         with self._cond:
@@ -776,6 +777,10 @@ class SimController(LineInterpreter):
             lost = self._faults.lost_steps_mm
             if lost > 0 and prof.length > 0:
                 loss = -min(lost, prof.length) * delta / prof.length
+            if prof.length > 0:  # backlash: the lag is taken at the move's start (a stop keeps it)
+                play = take_up_play(start, self._play, block.target,
+                                    backlash_of(self._faults, self.axes))
+                self._offset, self._play = self._offset + (play - self._play), play
             sigma = self._faults.repeatability_mm
             if sigma > 0 and prof.length > 0:
                 jitter = np.zeros(self._n)
@@ -785,7 +790,8 @@ class SimController(LineInterpreter):
             seg = Segment(next(self._seg_ids), "move", t, start, delta, prof, loss, block)
         self._seg = seg
         self._state = "Run"
-        self._settle = None
+        if seg.kind != "dwell":  # (a dwell, G4 P0 the driver's sync, does not stop ringing)
+            self._settle = None
         self._at(seg.t_end, lambda te, sid=seg.id: self._end_segment(te, sid))
         if seg.kind == "move" and prof.duration > 0:
             self._schedule_move_faults(seg)
@@ -843,6 +849,7 @@ class SimController(LineInterpreter):
             self._pos = self._home.copy()
             self._offset = np.zeros(self._n)
             self._jitter = np.zeros(self._n)
+            self._play = np.zeros(self._n)  # (the switches define the position)
             self._plan_pos = self._pos.copy()
             self._state = "Idle"
             self._alarm_code = None

@@ -52,6 +52,14 @@ class Faults:
         error of this 1σ (per linear axis, mm) away from its target, fresh for every
         move and not accumulating, while reports show the commanded position. Not a
         fault: the noise floor that makes a simulated calibration realistic.
+    backlash_x_mm, backlash_y_mm, backlash_theta_deg : float
+        Backlash (the total play) of the X and Y axes (mm) and of every rotary axis
+        (A, B, C; degrees): the true position lags the commanded one by up to the play,
+        taken up when the axis reverses (a belt-driven gantry: 0.02-0.05 mm): after a
+        move that ends in the + direction the stage sits ``b / 2`` short of its target,
+        after a - move ``b / 2`` beyond it, and a move shorter than ``b`` against the last
+        direction moves it less than commanded; reports show the commanded position (as
+        real firmware does: only vision can see it). On top of the repeatability.
     settle_tau_s, settle_amplitude_mm, settle_frequency_hz : float
         Slow settling: after each move the stage rings as
         ``A exp(-t/tau) cos(2 pi f t)`` along the move direction.
@@ -81,6 +89,9 @@ class Faults:
     reset_mid_move: bool = False
     lost_steps_mm: float = 0.0
     repeatability_mm: float = 0.0
+    backlash_x_mm: float = 0.0
+    backlash_y_mm: float = 0.0
+    backlash_theta_deg: float = 0.0
     settle_tau_s: float = 0.0
     settle_amplitude_mm: float = 0.0
     settle_frequency_hz: float = 8.0
@@ -98,7 +109,8 @@ class Faults:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and 0.0 <= v <= 1.0):
                 raise StageConfigError(f"faults.{name} must be in [0, 1], got {v!r}")
-        for name in ("ok_delay_s", "lost_steps_mm", "repeatability_mm", "settle_tau_s",
+        for name in ("ok_delay_s", "lost_steps_mm", "repeatability_mm", "backlash_x_mm",
+                     "backlash_y_mm", "backlash_theta_deg", "settle_tau_s",
                      "settle_amplitude_mm", "settle_frequency_hz"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0.0):

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from drivers.motion import Profile
 
-__all__ = ["Block", "Segment", "first_exit"]
+__all__ = ["Block", "Segment", "first_exit", "backlash_of", "take_up_play"]
 
 
 @dataclass
@@ -57,3 +58,25 @@ def first_exit(p0: np.ndarray, p1: np.ndarray, lo: np.ndarray, hi: np.ndarray) -
             continue
         s_best = s if s_best is None else min(s_best, s)
     return s_best
+
+
+def backlash_of(faults: Any, axes: str) -> np.ndarray:
+    """Each axis's play from :class:`~drivers.sim.faults.Faults` (X, Y mm; A, B, C degrees;
+    Z none)."""
+    per = {"X": faults.backlash_x_mm, "Y": faults.backlash_y_mm}
+    return np.array([per.get(a, faults.backlash_theta_deg if a in "ABC" else 0.0)
+                     for a in axes], dtype=np.float64)
+
+
+def take_up_play(start: np.ndarray, play: np.ndarray, target: np.ndarray,
+                 backlash: np.ndarray) -> np.ndarray:
+    """The play (true - commanded) after a move from ``start`` to ``target`` (commanded).
+
+    The carriage follows the drive only once the play is taken up (``c = clamp(c, p - b/2,
+    p + b/2)``, the play operator; each axis moves monotonically in a straight move, so the
+    end state is exact): it ends ``b/2`` behind the target along the move's direction on
+    every axis that moved at least ``b`` against its last direction (less on a shorter
+    reversal), unchanged on an axis that kept its direction.
+    """
+    half = 0.5 * np.asarray(backlash, dtype=np.float64)
+    return np.clip(start + play - target, -half, half)

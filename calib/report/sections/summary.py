@@ -28,6 +28,19 @@ def _misfit(mf: dict[str, Any] | None) -> str:
     return f"{size}: " + ("ok" if mf.get("ok") else (mf.get("message") or "FAILED"))
 
 
+def _motion(motion: dict[str, Any] | None) -> list[tuple[str, str]]:
+    """The approach the points were taken with and the backlash measured (1σ)."""
+    from calib.backlash import backlash_line
+
+    if not motion or not motion.get("approach"):
+        return []
+    rows = [("approach", str(motion["approach"].get("text", "")))]
+    line = backlash_line(motion.get("backlash"))
+    if line:
+        rows.append(("backlash", line.split(": ", 1)[1]))
+    return rows
+
+
 def _table(cal: Calibration) -> str:
     d = cal.data
     res = d.get("residuals") or {}
@@ -56,6 +69,7 @@ def _table(cal: Calibration) -> str:
         ("leave-one-out", f"RMS {fmt(res.get('loo_rms_mm'), 1000, 3)} µm, max "
          f"{fmt(res.get('loo_max_mm'), 1000, 3)} µm"),
         ("misfit check", _misfit(d.get("misfit"))),
+        *_motion(d.get("motion")),
         ("config", f"{cell.get('config_file') or '—'} (sha256 "
          f"{str(cell.get('config_sha256') or '—')[:12]}…)"),
         ("calibration file", str(cal.path.resolve()) if cal.path else "—"),
