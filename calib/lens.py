@@ -321,7 +321,13 @@ class Lens:
             return 1.0 + s * (3.0 * k1 + s * (5.0 * k2 + s * 7.0 * k3))
 
         low = np.minimum(slope(r2), 1.0)
-        for s in np.roots([21.0 * k3, 10.0 * k2, 3.0 * k1]):  # leading zeros dropped
+        # the derivative's roots; leading coefficients too small to matter over the field
+        # (a k2 of 5e-324 made np.roots divide by it: inf) are dropped like zeros
+        coef = np.array([21.0 * k3, 10.0 * k2, 3.0 * k1])
+        big = float(np.max(np.abs(coef)))
+        while coef.size and abs(coef[0]) <= 1e-12 * big:
+            coef = coef[1:]
+        for s in (np.roots(coef) if coef.size > 1 else ()):
             if abs(s.imag) < 1e-12 and s.real > 0.0:
                 low = np.where(r2 > s.real, np.minimum(low, slope(float(s.real))), low)
         return np.asarray(low > 0.0)

@@ -246,3 +246,11 @@ def test_the_rational_model_refuses_the_outer_branch_and_keeps_its_reach():
     wide = Lens.nominal(SIZE, k1=-0.24, k2=0.011, k4=-0.3)
     far = np.vstack([_grid(n=9), [[2576.27, 84.75], [-1338.98, 677.97]]])
     np.testing.assert_allclose(wide.distort(wide.undistort(far)), far, atol=1e-8)
+
+
+def test_a_coefficient_at_the_edge_of_floating_point_undistorts_like_zero():
+    # hypothesis found k2 = 5e-324 (the smallest subnormal): the fold check divided by it
+    tiny = Lens.nominal(SIZE, k1=0.0625, k2=5e-324)
+    plain = Lens.nominal(SIZE, k1=0.0625)
+    pts = _grid(n=9)
+    np.testing.assert_allclose(tiny.undistort(pts), plain.undistort(pts), atol=1e-9)
