@@ -190,7 +190,7 @@ class OpenCVCamera(Camera):
         if self.height:
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, self.height)
         if self.exposure is not None:
-            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 0.25)  # V4L2 "manual"; others ignore it
+            cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, _manual_exposure(cap))
             if not cap.set(cv2.CAP_PROP_EXPOSURE, float(self.exposure)):
                 raise CameraError(f"camera {self.device!r}: the backend refused exposure "
                                   f"{self.exposure!r} ({self.where}.exposure)")
@@ -233,6 +233,18 @@ class OpenCVCamera(Camera):
             self.size_wh = (int(frame.shape[1]), int(frame.shape[0]))
             out.append(to_gray(frame))
         return out
+
+
+def _manual_exposure(cap: Any) -> float:
+    """The ``CAP_PROP_AUTO_EXPOSURE`` value that switches auto-exposure off: OpenCV's V4L2
+    backend passes it to ``V4L2_CID_EXPOSURE_AUTO`` as is (1 = ``V4L2_EXPOSURE_MANUAL``,
+    3 = aperture priority); DirectShow and the old libv4l mapping take 0.25 (opencv/opencv
+    issue 9738)."""
+    try:
+        name = str(cap.getBackendName())
+    except Exception:  # noqa: BLE001 - a backend without a name: the classic value
+        name = ""
+    return 1.0 if name.upper() == "V4L2" else 0.25
 
 
 def _fourcc_of(cap: Any) -> str:

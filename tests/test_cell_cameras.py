@@ -4,6 +4,8 @@ of another size."""
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -189,8 +191,6 @@ def test_exposure_and_focus_figures_say_what_is_wrong():
 
 
 def test_a_real_bottom_camera_finds_the_tip_at_the_scale_its_up_step_measured():
-    from types import SimpleNamespace
-
     from calib.pnp.procedure import _tip_px
 
     cfg = parse_pnp_config(_real(), path="real.toml")
@@ -269,3 +269,28 @@ def test_a_cell_with_real_cameras_calibrates_through_opencv_on_a_real_controller
     err = dict(zip(LINK_NAMES, cal.links.values - truth_links(cfg).values, strict=True))
     assert abs(err["nozzle.x"]) < 0.005 and abs(err["nozzle.y"]) < 0.005, err
     assert not (tmp_path / "run" / "sim_world.json").exists()
+
+
+def test_manual_exposure_is_asked_in_the_backend_s_own_value(monkeypatch):
+    import cv2
+
+    import calib.camera
+
+    class Cap(RenderedCapture):
+        backend = "V4L2"
+
+        def getBackendName(self):  # noqa: N802 - OpenCV's name
+            return self.backend
+
+    cam = SimpleNamespace(capture=lambda k: [np.full((48, 64), 120, np.uint8)])
+    monkeypatch.setattr(RenderedCapture, "scene", {0: cam})
+    made = []
+    monkeypatch.setattr(calib.camera, "_quiet_capture", lambda d: made.append(Cap(d)) or made[-1])
+    with OpenCVCamera(0, width=64, height=48, exposure=50.0):
+        pass
+    assert made[-1].props[cv2.CAP_PROP_AUTO_EXPOSURE] == 1.0  # V4L2_EXPOSURE_MANUAL
+    assert made[-1].props[cv2.CAP_PROP_EXPOSURE] == 50.0
+    Cap.backend = "DSHOW"
+    with OpenCVCamera(0, exposure=-6.0):
+        pass
+    assert made[-1].props[cv2.CAP_PROP_AUTO_EXPOSURE] == 0.25
