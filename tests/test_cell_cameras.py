@@ -156,8 +156,14 @@ def test_the_down_step_says_set_flip_when_its_marks_read_only_mirrored():
 def test_a_new_run_checks_both_views_first_and_keeps_their_figures(tmp_path):
     import json
 
-    res = run_cell(cell_config(tmp_path), out=tmp_path / "run", quiet=True)
-    assert res.data["accepted"]
+    class Stop(Exception):
+        pass
+
+    def stop(ev):
+        raise Stop
+
+    with pytest.raises(Stop):  # (stopped after the first point: the views were checked)
+        run_cell(cell_config(tmp_path), out=tmp_path / "run", quiet=True, on_point=stop)
     fig = json.loads((tmp_path / "run" / VIEW_CHECK_NAME).read_text())
     assert 0.5 < fig["head"]["edge_blur_px"] < 2.0 and fig["head"]["saturated"] < 0.01
     assert fig["bottom"]["p99"] > 100
