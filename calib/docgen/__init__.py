@@ -7,7 +7,10 @@ does the same check):
 - ``config.md``: every configuration key (:mod:`calib.docgen.config_ref`),
 - ``cli.md``: every command and option (:mod:`calib.docgen.cli_ref`),
 - ``formats.md``: the files written, their schemas and versions
-  (:mod:`calib.docgen.formats_ref`).
+  (:mod:`calib.docgen.formats_ref`),
+- ``api.md``: every public name of the script API (:mod:`calib.docgen.api_ref`).
+
+``--images`` also makes the pictures under ``docs/images/`` (:mod:`calib.docgen.images`).
 """
 
 from __future__ import annotations
@@ -34,6 +37,12 @@ def _cli(root: Path) -> str:
     return cli_page()
 
 
+def _api(root: Path) -> str:
+    from calib.docgen.api_ref import api_page
+
+    return api_page()
+
+
 def _formats(root: Path) -> str:
     from calib.docgen.formats_ref import formats_page
 
@@ -45,6 +54,7 @@ PAGES: dict[str, Callable[[Path], str]] = {
     "config.md": _config,
     "cli.md": _cli,
     "formats.md": _formats,
+    "api.md": _api,
 }
 
 
@@ -74,8 +84,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                                  description="Write (or check) the generated reference pages.")
     ap.add_argument("--check", action="store_true",
                     help="write nothing; exit 1 if a page is out of date")
+    ap.add_argument("--images", action="store_true",
+                    help="also make the pictures under docs/images (runs a simulated session)")
     args = ap.parse_args(argv)
     root = repo_root()
+    if args.images and not args.check:
+        from calib.docgen.images import make_images
+
+        for p in make_images(root):
+            print(f"wrote {p.relative_to(root)}")
     if args.check:
         stale = stale_pages(root)
         for p in stale:
