@@ -80,3 +80,15 @@ def reference_session(tmp_path_factory) -> Path:
     cfg.write_text(fast_config_text(), encoding="utf-8")
     assert main(["session", str(cfg), "--out", str(folder / "run"), "-q"]) == 0
     return folder / "run" / "calibration.json"
+
+
+def test_the_architecture_page_names_every_module() -> None:
+    text = (ROOT / "docs" / "architecture.md").read_text(encoding="utf-8")
+    modules = sorted(
+        [f"calib.{p.stem}" for p in (ROOT / "calib").glob("*.py") if not p.stem.startswith("_")]
+        + [f"calib.{p.name}" for p in (ROOT / "calib").iterdir()
+           if (p / "__init__.py").is_file()]
+        + [f"drivers.{p.stem}" for p in (ROOT / "drivers").glob("*.py")
+           if not p.stem.startswith("_")])
+    missing = [m for m in modules if not re.search(rf"{re.escape(m)}\b", text)]
+    assert not missing, f"docs/architecture.md does not say what these are: {missing}"
