@@ -65,11 +65,15 @@ First steps (each runs on the simulated cell, no hardware needed):
   calib cell --dry-run                    the moves a pick-and-place cell calibration sends
   calib cell                              calibrate the simulated pick-and-place cell
 
-Your own machine: copy a file from configs/, edit it, then
-  calib session my_cell.toml              (or: calib cell my_pnp_cell.toml)
+Your own machine:
+  calib devices                           its serial ports and cameras, with their values
+  cp configs/pnp_sim.toml my_cell.toml    a profile to edit (configs/: one per controller)
+  calib cell my_cell.toml --dry-run       then: calib cell my_cell.toml
+  calib session my_camera.toml            a camera over a stage, without a nozzle
 
 Every command: calib --help; one command's options and an example: calib COMMAND --help.
-Guides: README.md and docs/.
+Guides: README.md; docs/operator.md (at the machine), docs/cell.md (pick-and-place),
+docs/api.md (scripts), docs/offline.md (recordings, reports, exports).
 """
 
 
