@@ -355,9 +355,10 @@ def test_resume_of_a_folder_whose_config_toml_was_edited_is_refused(
     assert not (folder / "calibration.json").exists()
 
 
-def test_the_api_guide_script_example_maps_the_reference_session(reference) -> None:
-    guide = (ROOT / "docs" / "api.md").read_text(encoding="utf-8")
-    code = guide.split("## Script API")[1].split("```python")[1].split("```")[0]
+def test_readme_script_api_example_runs(reference) -> None:
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = readme.split("<!-- section: session -->")[1].split("<!-- /section: session -->")[0]
+    code = section.split("### Script API")[1].split("```python")[1].split("```")[0]
     assert len(code.strip().splitlines()) == 3
     code = re.sub(r'calib\.load\("[^"]+"\)', f'calib.load({str(reference.calibration_path)!r})',
                   code)
