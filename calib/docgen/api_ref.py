@@ -86,5 +86,8 @@ def api_page() -> str:
         mod = importlib.import_module(module)
         lines += [f"## `{module}`: {what}", ""]
         for name in mod.__all__:
-            lines += _entry(module, name, getattr(mod, name))
+            obj = getattr(mod, name)
+            if inspect.ismodule(obj):  # a function named like its subpackage (calib.detect)
+                obj = getattr(obj, name)
+            lines += _entry(module, name, obj)
     return "\n".join(lines)
