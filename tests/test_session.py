@@ -355,15 +355,14 @@ def test_resume_of_a_folder_whose_config_toml_was_edited_is_refused(
     assert not (folder / "calibration.json").exists()
 
 
-def test_readme_script_api_example_runs(reference) -> None:
-    readme = (ROOT / "README.md").read_text(encoding="utf-8")
-    section = readme.split("<!-- section: session -->")[1].split("<!-- /section: session -->")[0]
-    code = section.split("### Script API")[1].split("```python")[1].split("```")[0]
+def test_the_api_guide_script_example_maps_the_reference_session(reference) -> None:
+    guide = (ROOT / "docs" / "api.md").read_text(encoding="utf-8")
+    code = guide.split("## Script API")[1].split("```python")[1].split("```")[0]
     assert len(code.strip().splitlines()) == 3
     code = re.sub(r'calib\.load\("[^"]+"\)', f'calib.load({str(reference.calibration_path)!r})',
                   code)
     scope: dict = {}
-    exec(code, scope)  # noqa: S102 - the README's own example
+    exec(code, scope)  # noqa: S102 - the guide's own example
     assert scope["xy"].shape == (2, 2)
     # pixel (0, 0) is at stage (100, 110) where the stage truly is; commanded from the
     # one-sided approach's side it is b/2 further (30 µm x, 50 µm y of backlash)
