@@ -30,6 +30,7 @@ COMMANDS: tuple[str, ...] = (
     "report",
     "export",
     "devices",
+    "import_openpnp",
 )
 
 #: One example per subcommand, printed at the end of its ``--help`` (each must parse:

@@ -34,8 +34,8 @@ from calib.config import (
 )
 from calib.errors import ConfigError
 
-__all__ = ["PnpConfig", "load_pnp_config", "parse_pnp_config", "default_pnp_config_path",
-           "pnp_reference_table", "actuators", "actuator_tables"]
+__all__ = ["PnpConfig", "load_pnp_config", "refuse_todo", "parse_pnp_config",
+           "default_pnp_config_path", "pnp_reference_table", "actuators", "actuator_tables"]
 
 
 @dataclass(frozen=True)
@@ -678,6 +678,28 @@ def camera_lens(cfg: "PnpConfig", which: str) -> Any:
     return None if size is None else lens_model(cam.lens, size)
 
 
+#: A value left to fill in (``calib import-openpnp`` writes ``"TODO: what it is"``).
+TODO_MARK = "TODO"
+
+
+def refuse_todo(ctx: _Ctx, table: dict[str, Any], prefix: str = "") -> None:
+    """Refuse a configuration with a value still marked ``"TODO..."``, naming its key.
+
+    ``calib import-openpnp`` writes what the machine.xml does not say as ``"TODO: ..."``:
+    such a file must not run until every one is filled in.
+    """
+    for k, v in table.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            refuse_todo(ctx, v, key + ".")
+        elif isinstance(v, str) and v.strip().startswith(TODO_MARK):
+            raise ctx.fail(key, f"not filled in yet: {v.strip()!r}; replace it with the "
+                           "value (calib import-openpnp could not find it in the machine.xml)")
+        elif isinstance(v, list) and any(isinstance(x, str) and x.strip().startswith(TODO_MARK)
+                                         for x in v):
+            raise ctx.fail(key, f"not filled in yet: {v!r}; replace the TODO with the value")
+
+
 def parse_pnp_config(text: str, *, path: str | Path | None = None) -> PnpConfig:
     """Parse and validate a pick-and-place cell configuration.
 
@@ -694,6 +716,7 @@ def parse_pnp_config(text: str, *, path: str | Path | None = None) -> PnpConfig:
     if session and "slide" not in table:  # a camera-to-stage session's configuration
         raise ConfigError(f"{file}: this is a session configuration (it has [{session[0]}] "
                           f"and no [slide]): use `calib session {file}`")
+    refuse_todo(ctx, table)
     cfg = _build(ctx, PnpConfig, table, "")
     cfg = dataclasses.replace(cfg, stage=_resolved_stage(ctx, cfg.stage))
     cfg = dataclasses.replace(

@@ -1,7 +1,7 @@
 <openpnp-machine>
    <!-- A machine.xml in OpenPnP 2's structure (written for the tests of calib.openpnp):
-        a GcodeAsyncDriver on a serial port, X Y Z C controller axes, one head with one
-        nozzle, a down-looking OpenCvCamera and an up-looking OpenPnpCaptureCamera. -->
+        a GcodeAsyncDriver on a serial port, X Y Z C axes, one head with one nozzle, a
+        down-looking OpenCvCamera, an up-looking OpenPnpCaptureCamera, a vacuum sense. -->
    <machine class="org.openpnp.machine.reference.ReferenceMachine" speed="1.0">
       <axes>
          <axis class="org.openpnp.machine.reference.axis.ReferenceControllerAxis" id="AXS_X" name="X" type="X" driver-id="DRV1" letter="X" backlash-compensation-method="None" backlash-speed-factor="0.1" soft-limit-low-enabled="true" soft-limit-high-enabled="true" safe-zone-low-enabled="false" safe-zone-high-enabled="false">
@@ -152,6 +152,13 @@
             <command head-mountable-id="LIGHT_TOP" type="ACTUATE_BOOLEAN_COMMAND">
                <text><![CDATA[{True:M62 P1}{False:M63 P1}]]></text>
             </command>
+            <command head-mountable-id="VAC1" type="ACTUATOR_READ_COMMAND">
+               <text><![CDATA[M66 P0 L0 ; read the vacuum switch into #5399]]></text>
+               <text><![CDATA[$#=5399]]></text>
+            </command>
+            <command head-mountable-id="VAC1" type="ACTUATOR_READ_REGEX">
+               <text><![CDATA[^\[PARAM:5399=(?<Value>-?\d+(\.\d+)?)\].*]]></text>
+            </command>
          </driver>
       </drivers>
       <nozzle-tips>
@@ -170,6 +177,12 @@
                <offset-threshold-length value="0.5" units="Millimeters"/>
                <calibration-Z-offset value="0.0" units="Millimeters"/>
             </calibration>
+            <method-part-on>Absolute</method-part-on>
+            <vacuum-level-part-on-low>0.5</vacuum-level-part-on-low>
+            <vacuum-level-part-on-high>1.5</vacuum-level-part-on-high>
+            <method-part-off>Absolute</method-part-off>
+            <vacuum-level-part-off-low>-0.5</vacuum-level-part-off-low>
+            <vacuum-level-part-off-high>0.4</vacuum-level-part-off-high>
          </nozzle-tip>
       </nozzle-tips>
       <part-alignments>
