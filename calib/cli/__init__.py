@@ -17,7 +17,7 @@ from collections.abc import Iterator, Sequence
 
 __all__ = ["main", "build_parser"]
 
-#: Subcommand modules, in the order ``calib --help`` lists them.
+#: Subcommands, in the order ``calib --help`` lists them (module: ``-`` as ``_``).
 COMMANDS: tuple[str, ...] = (
     "session",
     "cell",
@@ -30,7 +30,7 @@ COMMANDS: tuple[str, ...] = (
     "report",
     "export",
     "devices",
-    "import_openpnp",
+    "import-openpnp",
 )
 
 #: One example per subcommand, printed at the end of its ``--help`` (each must parse:
@@ -92,9 +92,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     for name in COMMANDS:
         try:
-            module = importlib.import_module(f"calib.cli.{name}")
+            module = importlib.import_module(f"calib.cli.{name.replace('-', '_')}")
         except ModuleNotFoundError as exc:
-            if exc.name == f"calib.cli.{name}":
+            if exc.name == f"calib.cli.{name.replace('-', '_')}":
                 continue  # subcommand not built yet
             raise
         module.register(sub)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Mapping
+from decimal import ROUND_HALF_UP, Decimal
 from typing import Any
 
 __all__ = ["render_template", "strip_comments", "java_format", "java_regex_to_python",
@@ -57,6 +58,12 @@ def java_format(fmt: str, value: Any) -> str:
             text = format(v, {"d": "d", "x": "x", "X": "X"}[conv])
         elif conv == "c":
             text = chr(int(v))
+        elif conv == "f":
+            # Java rounds the shortest decimal form of the double half up (Formatter with
+            # FormattedFloatingDecimal): String.format("%.1f", 2.25) is 2.3, 0.15 gives 0.2
+            p = 6 if prec is None else int(prec)
+            q = Decimal(repr(float(v))).quantize(Decimal(1).scaleb(-p), rounding=ROUND_HALF_UP)
+            text = f"{q:f}"
         else:
             p = 6 if prec is None else int(prec)
             text = format(float(v), f".{p}{conv}")

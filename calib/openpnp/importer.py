@@ -439,11 +439,79 @@ def _pick_cam(mx: MachineXml, looking: str, given: str | None, option: str) -> M
     return mx.pick_camera(looking, given, option)
 
 
+def _real_cameras() -> bool:
+    """The cell's configuration takes real cameras (``[head_camera] device = ...``)."""
+    import dataclasses
+
+    from calib.pnp.config import PnpCameraConfig
+
+    return "device" in {f.name for f in dataclasses.fields(PnpCameraConfig)}
+
+
+def _write_cameras(out: _Out, cam: dict[str, Any], bot: dict[str, Any],
+                   nxy: tuple[float, float] | None, real: bool) -> None:
+    """``[head_camera]``, ``[bottom_camera]``, ``[output]`` and, for rendered cameras, the
+    ``[sim]`` table of a rehearsal (OpenPnP's nominal values: units per pixel, head
+    offsets)."""
+    for tname, c in (("head_camera", cam), ("bottom_camera", bot)):
+        size = f"{c['width'] or '?'} × {c['height'] or '?'} px"
+        what = tname.replace("_", " ")
+        if real:
+            out.table(tname, f"OpenPnP's {what}: {c['label']}.")
+            out.set("source", "opencv")
+            out.set("device", c["device"], "OpenCvCamera device-index / OpenPnpCaptureCamera "
+                    "unique-id")
+            for k in ("width", "height"):
+                out.set(k, c[k] or _Todo(f"the {what}'s image {k} in px: OpenPnP keeps a "
+                                         "capture format id, not the resolution (`calib "
+                                         "devices` lists what the camera offers)"),
+                        f"preferred-{k}" if c[k] else "")
+        else:
+            out.table(tname, f"OpenPnP's {what}: {c['label']}: device "
+                      f"{_toml(_todo_values(c['device']))}, {size}.\n`calib cell` renders "
+                      "this camera (a rehearsal of the motion: [sim] below) until it drives "
+                      "real ones.")
+            out.set("source", "sim")
+        if tname == "bottom_camera":
+            if bot["xy"] is not None and nxy is not None:
+                out.set("head_xy", [bot["xy"][0] - nxy[0], bot["xy"][1] - nxy[1]],
+                        "its head-offsets (its location) − the nozzle's")
+            else:
+                out.set("head_xy", _Todo("[x, y]: the head position that puts the nozzle "
+                                         "over the bottom camera"))
+            out.set("flip", True, "it looks up: the image is mirrored")
+    out.table("output")
+    out.set("folder", "runs")
+    if real:
+        return
+    out.table("sim", "What the rehearsal renders, from OpenPnP's nominal values.")
+    out.set("seed", 0)
+    for tname, c, mirrored in (("head_camera", cam, True), ("bottom_camera", bot, False)):
+        out.table(f"sim.{tname}")
+        out.set("scale", c["scale"] or _Todo("mm per pixel"), "units-per-pixel")
+        if c["width"] and c["height"]:
+            out.set("width", c["width"], "preferred-width")
+            out.set("height", c["height"], "preferred-height")
+        out.set("mirrored", mirrored)
+        out.set("center_xy", list(c["xy"]) if c["xy"] else [0.0, 0.0], "head-offsets")
+    out.table("sim.nozzle")
+    out.set("offset_mm", list(nxy) if nxy else _Todo("[x, y]"), "the nozzle's head-offsets")
+    out.table("sim.slide")
+    cxy = cam["xy"] or (0.0, 0.0)
+    out.set("xy", _Todo(f"slide.park_xy + [{cxy[0]:g}, {cxy[1]:g}] (the head camera's "
+                        "head-offsets): where the rendered slide lies"))
+
+
 # --------------------------------------------------------------------------- the import
 def import_machine(mx: MachineXml, *, nozzle: str | None = None,
                    head_camera: str | None = None, bottom_camera: str | None = None,
-                   now: datetime | None = None) -> ImportResult:
+                   now: datetime | None = None, real_cameras: bool | None = None
+                   ) -> ImportResult:
     """A cell configuration from a parsed machine.xml.
+
+    ``real_cameras``: write the cameras as OpenCV devices (``source = "opencv"``,
+    ``device``, ``width``, ``height``) rather than rendered ones (a rehearsal, with the
+    ``[sim]`` table); default: real when the cell's configuration takes them.
 
     Raises
     ------
@@ -707,40 +775,7 @@ def import_machine(mx: MachineXml, *, nozzle: str | None = None,
         out.table("steps", "The bare tip's angles inside stage.limits.theta.")
         out.set("tip_theta_deg", angles)
 
-    # ---- cameras: rendered until `calib cell` drives real ones (a rehearsal)
-    out.table("head_camera", f"OpenPnP's head camera: {cam['label']}: device "
-              f"{_toml(_todo_values(cam['device']))}, {cam['width'] or '?'} × "
-              f"{cam['height'] or '?'} px.\n`calib cell` renders its cameras (a rehearsal of "
-              "the motion) until it drives real ones.")
-    out.set("source", "sim")
-    out.table("bottom_camera", f"OpenPnP's bottom camera: {bot['label']}: device "
-              f"{_toml(_todo_values(bot['device']))}, {bot['width'] or '?'} × "
-              f"{bot['height'] or '?'} px.")
-    out.set("source", "sim")
-    if bot["xy"] is not None and nxy is not None:
-        out.set("head_xy", [bot["xy"][0] - nxy[0], bot["xy"][1] - nxy[1]],
-                "its head-offsets (its location) − the nozzle's")
-    else:
-        out.set("head_xy", _Todo("[x, y]: the head position that puts the nozzle over the "
-                                 "bottom camera"))
-    out.set("flip", True, "it looks up: the image is mirrored")
-    out.table("output")
-    out.set("folder", "runs")
-    out.table("sim", "What the rehearsal renders, from OpenPnP's nominal values.")
-    out.set("seed", 0)
-    for tname, c, mirrored in (("head_camera", cam, True), ("bottom_camera", bot, False)):
-        out.table(f"sim.{tname}")
-        out.set("scale", c["scale"] or _Todo("mm per pixel"), "units-per-pixel")
-        if c["width"] and c["height"]:
-            out.set("width", c["width"], "preferred-width")
-            out.set("height", c["height"], "preferred-height")
-        out.set("mirrored", mirrored)
-        out.set("center_xy", list(c["xy"]) if c["xy"] else [0.0, 0.0], "head-offsets")
-    out.table("sim.nozzle")
-    out.set("offset_mm", list(nxy) if nxy else _Todo("[x, y]"), "the nozzle's head-offsets")
-    out.table("sim.slide")
-    cxy = cam["xy"] or (0.0, 0.0)
-    out.set("xy", _Todo(f"slide.park_xy + [{cxy[0]:g}, {cxy[1]:g}] (the head camera's "
-                        "head-offsets): where the rendered slide lies"))
+    _write_cameras(out, cam, bot, nxy, _real_cameras() if real_cameras is None
+                   else real_cameras)
     notes = list(r.notes)
     return ImportResult(out.text(), out.todos, notes)
