@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -58,3 +59,19 @@ def write_cell(folder: Path, cell_links: CellLinks, *, head_size=(640, 480),
     p = folder / "cell_calibration.json"
     p.write_text(json.dumps(d), encoding="utf-8")
     return p
+
+
+def edit_file(p: Path, old: bytes, new: bytes, count: int = 1) -> None:
+    """Replace ``old`` by ``new`` in the file (``old`` must be there ``count`` times)."""
+    data = p.read_bytes()
+    assert data.count(old) >= count, old
+    p.write_bytes(data.replace(old, new, count))
+
+
+def refused(capsys, code: int, *words: str) -> str:
+    """Assert a command refused (exit 2) with every regex of ``words`` in its stderr."""
+    err = capsys.readouterr().err
+    assert code == 2, err
+    for w in words:
+        assert re.search(w, err), (w, err)
+    return err

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from openpnp_cells import FIXTURE, links, write_cell
+from openpnp_cells import FIXTURE, edit_file, links, refused, write_cell
 
 from calib.cli import main
 from calib.errors import MachineFileError
@@ -31,10 +31,7 @@ def machine(tmp_path: Path) -> Path:
     return p
 
 
-def _edit(p: Path, old: bytes, new: bytes, count: int = 1) -> None:
-    data = p.read_bytes()
-    assert data.count(old) >= count, old
-    p.write_bytes(data.replace(old, new, count))
+_edit = edit_file
 
 
 def _export(cell, machine, *extra, out=None):
@@ -42,12 +39,7 @@ def _export(cell, machine, *extra, out=None):
                  "--out", str(out or machine), *extra])
 
 
-def _refused(capsys, code, *words):
-    err = capsys.readouterr().err
-    assert code == 2, err
-    for w in words:
-        assert re.search(w, err), (w, err)
-    return err
+_refused = refused
 
 
 # ---------------------------------------------------------------------- patching

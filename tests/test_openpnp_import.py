@@ -8,7 +8,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from openpnp_cells import FIXTURE
+from openpnp_cells import FIXTURE, edit_file, refused
 
 from calib.cli import main
 from calib.errors import ConfigError
@@ -38,9 +38,7 @@ def machine(tmp_path: Path) -> Path:
 
 
 def _edit(p: Path, old: str, new: str) -> None:
-    text = p.read_text()
-    assert old in text, old
-    p.write_text(text.replace(old, new, 1))
+    edit_file(p, old.encode(), new.encode())
 
 
 def _import(machine: Path, out: Path, *extra: str) -> int:
@@ -52,12 +50,7 @@ def _fill(text: str, fill: dict[str, str] = FILL) -> str:
                   text, flags=re.M)
 
 
-def _refused(capsys, code: int, *words: str) -> str:
-    err = capsys.readouterr().err
-    assert code == 2, err
-    for w in words:
-        assert re.search(w, err), (w, err)
-    return err
+_refused = refused
 
 
 # ---------------------------------------------------------------------- what is imported
