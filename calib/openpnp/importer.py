@@ -17,7 +17,6 @@ OpenPnP stores with them (``model/LengthUnit``); a driver that speaks inches is 
 
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -32,12 +31,10 @@ from calib.openpnp.gcode import (
     render_template,
 )
 from calib.openpnp.machine import CONTROLLER_AXIS, MachineXml, Mountable
+from calib.openpnp.tomlout import TODO, Todo, TomlOut, key_text, toml_value, with_markers
 from calib.openpnp.xmldoc import Node
 
 __all__ = ["ImportResult", "import_machine", "TODO"]
-
-#: The marker of a value to fill in (a string value that starts with it).
-TODO = "TODO"
 
 _PKG = "org.openpnp.machine.reference."
 #: ``model/LengthUnit``: millimetres per unit.
@@ -53,80 +50,6 @@ class ImportResult:
     text: str
     todos: list[tuple[str, str]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
-
-
-# --------------------------------------------------------------------------- TOML writing
-def _toml(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        r = round(v, 6) + 0.0
-        return repr(float(int(r))) if r == int(r) and abs(r) < 1e15 else repr(r)
-    if isinstance(v, str):
-        return json.dumps(v, ensure_ascii=False)
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{_key(k)} = {_toml(x)}" for k, x in v.items()) + " }"
-    raise TypeError(f"no TOML for {v!r}")
-
-
-def _key(k: str) -> str:
-    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
-
-
-class _Todo(str):
-    """A value to fill in: written as ``"TODO: why"``."""
-
-
-class _Out:
-    def __init__(self) -> None:
-        self.lines: list[str] = []
-        self.todos: list[tuple[str, str]] = []
-        self.table_name = ""
-
-    def comment(self, text: str) -> None:
-        self.lines.extend(f"# {t}".rstrip() for t in text.split("\n"))
-
-    def table(self, name: str, comment: str = "") -> None:
-        self.lines.append("")
-        if comment:
-            self.comment(comment)
-        self.lines.append(f"[{name}]")
-        self.table_name = name
-
-    def set(self, key: str, value: Any, why: str = "") -> None:
-        dotted = f"{self.table_name}.{key}" if self.table_name else key
-        self._note_todos(dotted, value)
-        line = f"{_key(key)} = {_toml(_todo_values(value))}"
-        if why:
-            pad = " " * max(1, 30 - len(line))
-            first, *rest = why.split("\n")
-            line += f"{pad}# {first}"
-            self.lines.append(line)
-            self.lines.extend(" " * (len(line) - len(first) - 2) + f"# {r}" for r in rest)
-        else:
-            self.lines.append(line)
-
-    def _note_todos(self, dotted: str, value: Any) -> None:
-        if isinstance(value, _Todo):
-            self.todos.append((dotted, str(value)))
-        elif isinstance(value, dict):
-            for k, v in value.items():
-                self._note_todos(f"{dotted}.{k}", v)
-
-    def text(self) -> str:
-        return "\n".join(self.lines).lstrip("\n") + "\n"
-
-
-def _todo_values(v: Any) -> Any:
-    if isinstance(v, _Todo):
-        return f"{TODO}: {str(v)}"
-    if isinstance(v, dict):
-        return {k: _todo_values(x) for k, x in v.items()}
-    return v
 
 
 # --------------------------------------------------------------------------- reading
@@ -318,7 +241,7 @@ def _actuator_states(r: _Reader, act: Node, driver: Node) -> tuple[Any, Any, str
             on_v = float(act.attrs.get("default-on-double", "0"))
             off_v = float(act.attrs.get("default-off-double", "0"))
         except ValueError:
-            t = _Todo(f"{label}: its default-on/off-double are not numbers")
+            t = Todo(f"{label}: its default-on/off-double are not numbers")
             return t, t, ""
         vals = [{"Id": aid, "Name": name, "Index": index, "DoubleValue": v,
                  "IntegerValue": int(v)} for v in (on_v, off_v)]
@@ -328,11 +251,11 @@ def _actuator_states(r: _Reader, act: Node, driver: Node) -> tuple[Any, Any, str
         vals = [{"True": True if on else None, "False": None if on else False, "Id": aid,
                  "Name": name, "Index": index, "BooleanValue": on} for on in (True, False)]
     else:
-        t = _Todo(f"{label} has value-type {vtype}: write its on and off G-code lines")
+        t = Todo(f"{label} has value-type {vtype}: write its on and off G-code lines")
         return t, t, ""
     cmd = _command(driver, aid, kind)
     if cmd is None:
-        t = _Todo(f"OpenPnP's driver {driver.attrs.get('id', '')} has no {kind} for {label}: "
+        t = Todo(f"OpenPnP's driver {driver.attrs.get('id', '')} has no {kind} for {label}: "
                   "write the G-code line(s) that switch it")
         return t, t, ""
     text = _command_text(cmd) or ""
@@ -341,16 +264,16 @@ def _actuator_states(r: _Reader, act: Node, driver: Node) -> tuple[Any, Any, str
         try:
             rendered = render_template(text, v)
         except TemplateError as exc:
-            out.append(_Todo(f"{kind} of {label} (line {cmd.line}) does not render "
+            out.append(Todo(f"{kind} of {label} (line {cmd.line}) does not render "
                              f"({exc}): write the {state} line(s)"))
             continue
         left = leftover_variables(rendered)
         lines = command_lines(rendered)
         if left:
-            out.append(_Todo(f"{kind} of {label} (line {cmd.line}) keeps {', '.join(left)}: "
+            out.append(Todo(f"{kind} of {label} (line {cmd.line}) keeps {', '.join(left)}: "
                              f"write the {state} line(s)"))
         elif not lines:
-            out.append(_Todo(f"{kind} of {label} (line {cmd.line}) sends nothing {state}: "
+            out.append(Todo(f"{kind} of {label} (line {cmd.line}) sends nothing {state}: "
                              f"write the {state} line(s)"))
         else:
             esc = [ln.replace("{", "{{").replace("}", "}}") for ln in lines]
@@ -375,12 +298,12 @@ def _sense(r: _Reader, act: Node, driver: Node, tip: Node | None) -> tuple[dict[
     lines = command_lines(rendered)
     table: dict[str, Any] = {}
     if leftover_variables(rendered) or not lines:
-        table["read"] = _Todo(f"ACTUATOR_READ_COMMAND of {label} (line {rd.line}) does not "
+        table["read"] = Todo(f"ACTUATOR_READ_COMMAND of {label} (line {rd.line}) does not "
                               "render to a command: write the line(s) that read the sensor")
     else:
         table["read"] = lines[0] if len(lines) == 1 else lines
     table["pattern"] = java_regex_to_python((_command_text(rx) or "").strip())
-    level: Any = _Todo(f"the level that means a part is held ({label}'s reading with the "
+    level: Any = Todo(f"the level that means a part is held ({label}'s reading with the "
                        "nozzle covered vs open); OpenPnP's nozzle tip gives no part-on/part-"
                        "off levels to take it from")
     key = "holding_below"
@@ -408,7 +331,7 @@ def _sense(r: _Reader, act: Node, driver: Node, tip: Node | None) -> tuple[dict[
 def _camera(r: _Reader, cam: Mountable | None, what: str) -> dict[str, Any]:
     """What a camera element says: device, size, units per pixel, head offsets."""
     if cam is None:
-        return {"device": _Todo(f"the {what}'s device: the machine.xml has none"),
+        return {"device": Todo(f"the {what}'s device: the machine.xml has none"),
                 "width": None, "height": None, "scale": None, "xy": None, "label": "none"}
     a = cam.node.attrs
     short = a.get("class", "").rsplit(".", 1)[-1]
@@ -421,10 +344,10 @@ def _camera(r: _Reader, cam: Mountable | None, what: str) -> dict[str, Any]:
     elif short == "OpenPnpCaptureCamera":  # OpenPnpCaptureCamera: uniqueId, formatId
         uid = a.get("unique-id", "")
         m = re.search(r"/dev/video\d+", uid)
-        dev = m.group(0) if m else _Todo(f"{cam.label()}: OpenPnP's capture device "
+        dev = m.group(0) if m else Todo(f"{cam.label()}: OpenPnP's capture device "
                                          f"{uid!r}: its OpenCV index or path")
     else:
-        dev = _Todo(f"{cam.label()} is a {short}: its OpenCV index, path or URL")
+        dev = Todo(f"{cam.label()} is a {short}: its OpenCV index, path or URL")
     upp = cam.node.child("units-per-pixel")
     sx, sy = r.length(upp, f"{cam.label()} units-per-pixel x", "x"), \
         r.length(upp, f"{cam.label()} units-per-pixel y", "y")
@@ -448,7 +371,7 @@ def _real_cameras() -> bool:
     return "device" in {f.name for f in dataclasses.fields(PnpCameraConfig)}
 
 
-def _write_cameras(out: _Out, cam: dict[str, Any], bot: dict[str, Any],
+def _write_cameras(out: TomlOut, cam: dict[str, Any], bot: dict[str, Any],
                    nxy: tuple[float, float] | None, real: bool) -> None:
     """``[head_camera]``, ``[bottom_camera]``, ``[output]`` and, for rendered cameras, the
     ``[sim]`` table of a rehearsal (OpenPnP's nominal values: units per pixel, head
@@ -462,13 +385,13 @@ def _write_cameras(out: _Out, cam: dict[str, Any], bot: dict[str, Any],
             out.set("device", c["device"], "OpenCvCamera device-index / OpenPnpCaptureCamera "
                     "unique-id")
             for k in ("width", "height"):
-                out.set(k, c[k] or _Todo(f"the {what}'s image {k} in px: OpenPnP keeps a "
+                out.set(k, c[k] or Todo(f"the {what}'s image {k} in px: OpenPnP keeps a "
                                          "capture format id, not the resolution (`calib "
                                          "devices` lists what the camera offers)"),
                         f"preferred-{k}" if c[k] else "")
         else:
             out.table(tname, f"OpenPnP's {what}: {c['label']}: device "
-                      f"{_toml(_todo_values(c['device']))}, {size}.\n`calib cell` renders "
+                      f"{toml_value(with_markers(c['device']))}, {size}.\n`calib cell` renders "
                       "this camera (a rehearsal of the motion: [sim] below) until it drives "
                       "real ones.")
             out.set("source", "sim")
@@ -477,7 +400,7 @@ def _write_cameras(out: _Out, cam: dict[str, Any], bot: dict[str, Any],
                 out.set("head_xy", [bot["xy"][0] - nxy[0], bot["xy"][1] - nxy[1]],
                         "its head-offsets (its location) − the nozzle's")
             else:
-                out.set("head_xy", _Todo("[x, y]: the head position that puts the nozzle "
+                out.set("head_xy", Todo("[x, y]: the head position that puts the nozzle "
                                          "over the bottom camera"))
             out.set("flip", True, "it looks up: the image is mirrored")
     out.table("output")
@@ -488,21 +411,324 @@ def _write_cameras(out: _Out, cam: dict[str, Any], bot: dict[str, Any],
     out.set("seed", 0)
     for tname, c, mirrored in (("head_camera", cam, True), ("bottom_camera", bot, False)):
         out.table(f"sim.{tname}")
-        out.set("scale", c["scale"] or _Todo("mm per pixel"), "units-per-pixel")
+        out.set("scale", c["scale"] or Todo("mm per pixel"), "units-per-pixel")
         if c["width"] and c["height"]:
             out.set("width", c["width"], "preferred-width")
             out.set("height", c["height"], "preferred-height")
         out.set("mirrored", mirrored)
         out.set("center_xy", list(c["xy"]) if c["xy"] else [0.0, 0.0], "head-offsets")
     out.table("sim.nozzle")
-    out.set("offset_mm", list(nxy) if nxy else _Todo("[x, y]"), "the nozzle's head-offsets")
+    out.set("offset_mm", list(nxy) if nxy else Todo("[x, y]"), "the nozzle's head-offsets")
     out.table("sim.slide")
     cxy = cam["xy"] or (0.0, 0.0)
-    out.set("xy", _Todo(f"slide.park_xy + [{cxy[0]:g}, {cxy[1]:g}] (the head camera's "
+    out.set("xy", Todo(f"slide.park_xy + [{cxy[0]:g}, {cxy[1]:g}] (the head camera's "
                         "head-offsets): where the rendered slide lies"))
 
 
 # --------------------------------------------------------------------------- the import
+@dataclass
+class _Import:
+    """What the sections share: the reader, the output, the chosen parts and their axes."""
+
+    r: _Reader
+    out: TomlOut
+    head: Mountable
+    noz: Mountable
+    bottom: Mountable | None
+    driver: Node
+    x_ax: _Axis
+    y_ax: _Axis
+    z_ax: _Axis
+    rot_ax: _Axis
+    max_feed: Any = None
+    theta: Any = None
+
+    @property
+    def mx(self) -> MachineXml:
+        return self.r.mx
+
+
+def _header(c: _Import, now: datetime | None) -> None:
+    stamp = (now or datetime.now(UTC)).strftime("%Y-%m-%d %H:%M UTC")
+    c.out.comment(f"A cell configuration for `calib cell`, imported from {c.mx.where}\n"
+                  f"by `calib import-openpnp` on {stamp}. Each value names the OpenPnP setting"
+                  " it\ncomes from. Values OpenPnP does not know are \"TODO: ...\": fill each "
+                  "in;\n`calib cell` refuses this file, naming the key, while one is left. "
+                  "Then:\n"
+                  "  calib cell --config THIS.toml --dry-run   (every command checked, no port)\n"
+                  "  calib cell --config THIS.toml\n"
+                  "Heights are the nozzle's Z as OpenPnP shows it (its head offsets included),\n"
+                  "larger is higher. See docs/openpnp.md.")
+    c.out.table("cell")
+    hid = c.head.head.attrs.get("id", "head") if c.head.head is not None else "head"
+    c.out.set("name", f"openpnp-{hid}")
+
+
+def _port(driver: Node) -> tuple[Any, str, int | None]:
+    """(port, where from, baud or None) from ``AbstractReferenceDriver``'s communications
+    (``serial``: ``SerialPortCommunications`` port-name / baud; ``tcp``:
+    ``TcpCommunications`` ip-address / port; a driver of OpenPnP 1 has them on itself)."""
+    comm = driver.attrs.get("communications", "serial")
+    serial = driver.child("serial")
+    if comm == "tcp":
+        tcp = driver.child("tcp")
+        ta = tcp.attrs if tcp is not None else {}
+        return (f"socket://{ta.get('ip-address', '127.0.0.1')}:{ta.get('port', '23')}",
+                "<tcp ip-address port> (TcpCommunications)", None)
+    if comm != "serial":
+        return (Todo(f"OpenPnP's driver uses {comm} communications (no controller): the "
+                      "controller's serial port"), f"communications=\"{comm}\"", None)
+    name = (serial.attrs.get("port-name") if serial is not None else None) \
+        or driver.attrs.get("port-name")
+    baud = (serial.attrs.get("baud") if serial is not None else None) \
+        or driver.attrs.get("baud") or "115200"
+    try:
+        rate = int(baud)
+    except ValueError:
+        rate = 115200
+    return (name or Todo("the controller's serial port: OpenPnP's driver names none (python "
+                          "-m serial.tools.list_ports)"),
+            "<serial port-name> (SerialPortCommunications)", rate)
+
+
+def _stage(c: _Import) -> None:
+    """``[stage]``: the driver's port, firmware, the nozzle's axis letters, feeds."""
+    out, d = c.out, c.driver
+    out.table("stage", f"The controller: OpenPnP's driver {d.attrs.get('id', '?')} (line "
+                       f"{d.line}), {d.attrs.get('class', '').rsplit('.', 1)[-1]}.")
+    port, why, baud = _port(d)
+    out.set("port", port, why)
+    if baud is not None:
+        out.set("baud", baud, "<serial baud>")
+    kind = _driver_kind(d)
+    if kind is None:
+        out.set("driver", Todo("grbl (GRBL, grblHAL) or gcode (Marlin, Smoothieware): "
+                                "OpenPnP's driver does not say which firmware it talks to"))
+        out.set("dialect", Todo("marlin or smoothieware with driver gcode (remove the line "
+                                 "for grbl)"))
+    else:
+        out.set("driver", kind[0], kind[2])
+        if kind[0] == "gcode":
+            out.set("dialect", kind[1])
+    for what, ax in (("X", c.x_ax), ("Y", c.y_ax)):
+        if ax.node is None or ax.letter != what or ax.sign != 1 or ax.offset != 0:
+            c.r.notes.append(f"{c.noz.label()} moves {what} on "
+                             f"{ax.why or f'the controller letter {ax.letter}'}: this "
+                             f"project's stage drives {what} as the controller's {what} axis")
+    out.set("theta_axis", c.rot_ax.letter or Todo(f"the nozzle's rotation axis letter "
+                                                   f"({c.rot_ax.why})"),
+            "the letter of the nozzle's axis-rotation-id axis")
+    out.set("z_axis", c.z_ax.letter or Todo(f"the nozzle's Z axis letter ({c.z_ax.why})"),
+            "the letter of the nozzle's axis-Z-id axis")
+    feeds = [f for f in (c.r.feed_mm_min(c.x_ax.node, "axis X"),
+                         c.r.feed_mm_min(c.y_ax.node, "axis Y")) if f is not None]
+    try:
+        dmax = float(d.attrs.get("max-feed-rate", "0"))  # GcodeDriver: mm/min, 0 = none
+    except ValueError:
+        dmax = 0.0
+    if dmax > 0:
+        feeds.append(dmax)
+    c.max_feed = min(feeds) if feeds else Todo("the highest X/Y feed (mm/min)")
+    out.set("feed_mm_min", c.max_feed, "the axes' feedrate-per-second × 60 (OpenPnP moves at "
+            "it)")
+    try:
+        tmo = float(d.attrs.get("timeout-milliseconds", "5000")) / 1000.0
+    except ValueError:
+        tmo = 5.0
+    out.set("timeout_s", min(max(tmo, 0.5), 3600.0), "timeout-milliseconds")
+    has_home = _command(d, None, "HOME_COMMAND") is not None
+    out.set("home", has_home, "the driver has a HOME_COMMAND" if has_home else
+            "the driver has no HOME_COMMAND")
+
+
+def _safe_z(r: _Reader, nz: _Axis, hz: float) -> float | None:
+    """``AbstractHeadMountable.getSafeZZone()/getSafeZ()``: the controller axis's
+    safe-zone-low (and -high) when enabled, through the axis mapping and the head offsets;
+    swapped when the mapping reverses them; Safe Z is the lower end (None: not enabled)."""
+    assert nz.node is not None
+    ends: list[float | None] = []
+    for end in ("low", "high"):
+        v = None
+        if nz.node.attrs.get(f"safe-zone-{end}-enabled") == "true":
+            v = r.length(nz.node.child(f"safe-zone-{end}"), f"safe-zone-{end}")
+        ends.append(None if v is None else nz.sign * v + nz.offset + hz)
+    lo, hi = ends
+    if lo is not None and hi is not None and lo > hi:
+        lo, hi = hi, lo
+    return lo
+
+
+def _nozzles(c: _Import) -> tuple[list[tuple[float, float]], float | None]:
+    """``[stage.nozzles.NAME]`` for every nozzle of the head, the calibrated one first:
+    height = z_sign · axis + z_offset; returns their Z ranges and the calibrated one's
+    Safe Z."""
+    out, r = c.out, c.r
+    nozzles = [c.noz] + [n for n in c.mx.nozzles()
+                         if n.head is c.noz.head and n.node is not c.noz.node]
+    z_ranges: list[tuple[float, float]] = []
+    safe = None
+    for n in nozzles:
+        nz = r.raw_axis(n.node.attrs.get("axis-Z-id"))
+        nr = r.raw_axis(n.node.attrs.get("axis-rotation-id"))
+        hz = r.length(n.node.child("head-offsets"), f"{n.label()} head-offsets z", "z") or 0.0
+        first = n.node is c.noz.node
+        out.table(f"stage.nozzles.{key_text(n.name or n.id)}",
+                  f"{n.label()}{': calibrated (the first: active)' if first else ''}\n"
+                  f"height = z_sign × {nz.letter or '?'} + z_offset: its Z axis"
+                  f"{' (mapped)' if nz.sign != 1 or nz.offset else ''} and head-offsets z = "
+                  f"{hz:g} (AbstractHeadMountable.rawToHeadMountableZ)")
+        if nz.node is None:
+            out.set("z_axis", Todo(f"{n.label()}'s Z: {nz.why}"))
+        else:
+            out.set("z_axis", nz.letter)
+            out.set("z_sign", int(nz.sign))
+            out.set("z_offset", nz.offset + hz)
+            lim = r.enabled_range(nz.node, "soft-limit-low", "soft-limit-high",
+                                  f"axis {nz.letter}")
+            if lim is not None:
+                a, b = (nz.sign * v + nz.offset + hz for v in lim)
+                z_ranges.append((min(a, b), max(a, b)))
+            if first:
+                safe = _safe_z(r, nz, hz)
+        out.set("rotation_axis", nr.letter or Todo(f"{n.label()}'s rotation axis: {nr.why}"))
+    return z_ranges, safe
+
+
+def _limits(c: _Import, z_ranges: list[tuple[float, float]]) -> None:
+    """``[stage.limits]``: ReferenceControllerAxis soft-limit-low/high (when enabled)."""
+    out, r, rot = c.out, c.r, c.rot_ax
+    out.table("stage.limits", "ReferenceControllerAxis soft-limit-low/-high (used only when "
+                              "both are enabled in OpenPnP)")
+    for what, ax in (("x", c.x_ax), ("y", c.y_ax)):
+        rng = r.enabled_range(ax.node, "soft-limit-low", "soft-limit-high",
+                              f"axis {what.upper()}") if ax.node is not None else None
+        out.set(what, list(rng) if rng else Todo(f"the {what.upper()} travel [lo, hi] in mm: "
+                                                  "OpenPnP's axis has no soft limits enabled"),
+                f"axis {ax.letter or '?'}")
+    trng = r.enabled_range(rot.node, "soft-limit-low", "soft-limit-high", "rotation axis") \
+        if rot.node is not None else None
+    if trng is not None:
+        c.theta, why = list(trng), f"axis {rot.letter} soft limits"
+    elif rot.node is not None and rot.node.attrs.get("limit-rotation") == "true":
+        c.theta, why = [-180.0, 180.0], "limit-rotation: OpenPnP keeps it within ±180°"
+    elif rot.node is not None:
+        c.theta, why = [-360.0, 360.0], "no limit in OpenPnP: it turns freely (a turn each way)"
+    else:
+        c.theta, why = Todo(f"the nozzle's rotation range in degrees ({rot.why})"), ""
+    out.set("theta", c.theta, why)
+    if z_ranges:
+        zl: Any = [max(a for a, _ in z_ranges), min(b for _, b in z_ranges)]
+        why = "the Z axis's soft limits as nozzle heights"
+    else:
+        zl, why = Todo("the nozzle's height range [lo, hi] in mm: OpenPnP's Z axis has no "
+                        "soft limits enabled"), ""
+    out.set("z", zl, why)
+    out.set("max_feed_mm_min", c.max_feed, "the slower of X's and Y's feedrate-per-second × 60")
+
+
+def _heights(c: _Import, safe: float | None) -> None:
+    """``[heights]``: Safe Z, the bottom camera's focal plane, Z's feed; the rest TODO."""
+    out, r = c.out, c.r
+    out.table("heights", "Nozzle heights in mm as OpenPnP shows the nozzle's Z (larger is "
+                         "higher).")
+    if safe is None:
+        out.set("safe_z", Todo("Safe Z: OpenPnP's Z axis has no safe-zone-low enabled"))
+    else:
+        out.set("safe_z", safe, "the Z axis's safe-zone-low (AbstractHeadMountable.getSafeZ)")
+    out.set("pick_z", Todo("the nozzle tip touching the slide on the bed: jog it there and "
+                            "read the nozzle's Z"))
+    bz = r.length(c.bottom.node.child("head-offsets"), "bottom camera head-offsets z", "z") \
+        if c.bottom is not None else None
+    out.set("bottom_focus_z", Todo(f"the slide's underside in focus over the bottom camera: "
+                                    f"tip_focus_z + the slide's thickness"
+                                    f"{f' ({bz:g} + ...)' if bz is not None else ''}"))
+    if bz is not None:
+        out.set("tip_focus_z", bz, "the bottom camera's head-offsets z (its focal plane)")
+    zf = r.feed_mm_min(c.z_ax.node, "axis Z")
+    if zf is not None:
+        if isinstance(c.max_feed, float):
+            zf = min(zf, c.max_feed)
+        out.set("z_feed_mm_min", zf, "the Z axis's feedrate-per-second × 60")
+
+
+def _driver_of(c: _Import, act: Node) -> Node:
+    """The driver an actuator is on (``AbstractActuator.driverId``), else the motion's."""
+    return next((d for d in c.mx.drivers() if d.attrs.get("id") == act.attrs.get("driver-id")),
+                c.driver)
+
+
+def _actuators(c: _Import) -> None:
+    """``[actuators.vacuum]`` (with its sense) and ``[actuators.blow_off]``: the nozzle's
+    ``vacuum-actuator-name``, ``vacuum-sense-actuator-name``, ``blow-off-actuator-name``
+    (``ReferenceNozzle``)."""
+    out, noz = c.out, c.noz
+    tip_id = noz.node.attrs.get("current-nozzle-tip-id")
+    tip = next((t for t in c.mx.nozzle_tips() if t.attrs.get("id") == tip_id), None)
+    dwell_ms = 0.0
+    for node in (noz.node, tip):
+        try:
+            dwell_ms += float(node.attrs.get("pick-dwell-milliseconds", "0")) if node else 0.0
+        except ValueError:
+            pass
+    for role, el, ours in (("vacuum", "vacuum-actuator-name", "vacuum"),
+                           ("blow-off", "blow-off-actuator-name", "blow_off")):
+        name_el = noz.node.child(el)
+        act = _find_actuator(c.r, name_el.text.strip()) if name_el is not None else None
+        if act is None:
+            if ours == "vacuum":
+                out.table("actuators.vacuum", f"{noz.label()} names no vacuum actuator "
+                          f"({el}) OpenPnP's file has.")
+                t = Todo("the G-code line(s) that switch the nozzle's vacuum on / off")
+                out.set("on", t)
+                out.set("off", t)
+            continue
+        on, off, why = _actuator_states(c.r, act, _driver_of(c, act))
+        out.table(f"actuators.{ours}", f"The nozzle's {role} actuator "
+                  f"{act.attrs.get('name', '')} (line {act.line}): {why or 'no command'}"
+                  ", rendered for on and off (GcodeDriver.actuate).")
+        out.set("on", on)
+        out.set("off", off)
+        if ours != "vacuum":
+            continue
+        out.set("dwell_s", dwell_ms / 1000.0, "the nozzle's + its tip's "
+                "pick-dwell-milliseconds (ReferenceNozzle.pick)")
+        sense_el = noz.node.child("vacuum-sense-actuator-name")
+        sact = _find_actuator(c.r, sense_el.text.strip()) if sense_el is not None else None
+        if sact is not None:
+            table, swhy = _sense(c.r, sact, _driver_of(c, sact), tip)
+            if table:
+                out.comment(f"the vacuum sense: {swhy}")
+                out.set("sense", table)
+
+
+def _slide_and_nozzle(c: _Import, cam: dict[str, Any]) -> tuple[float, float] | None:
+    """``[slide]`` (not in OpenPnP: TODOs), ``[nozzle]`` (its nominal offset from the head
+    offsets), ``[steps]`` when the rotation range is narrower than the tip's angles."""
+    out, noz = c.out, c.noz
+    out.table("slide", "The calibration slide (one printed mark): not in OpenPnP's file.")
+    out.set("family", "tag36h11")
+    out.set("id", Todo("the printed mark's id"))
+    out.set("size_mm", Todo("the printed side of the mark's black square, mm"))
+    out.set("park_xy", Todo("[x, y]: the head position at which the head camera sees the "
+                             "slide's mark near its image centre"))
+    out.set("grip_mm", Todo("[x, y]: where the nozzle grips the slide, relative to the mark"))
+    nxy = c.r.xy(noz.node, noz.label())
+    out.table("nozzle")
+    out.set("name", noz.name or noz.id, "OpenPnP's nozzle (the first of stage.nozzles)")
+    if nxy is not None and cam["xy"] is not None:
+        out.set("nominal_offset_mm", [nxy[0] - cam["xy"][0], nxy[1] - cam["xy"][1]],
+                "the nozzle's head-offsets − the head camera's (AbstractHeadMountable)")
+    else:
+        out.set("nominal_offset_mm", Todo("[x, y]: the nozzle's axis from the head camera's "
+                                           "image centre (mm)"))
+    if isinstance(c.theta, list) and c.theta[1] < 315.0:
+        start = -45.0 * int(-c.theta[0] // 45.0) + 0.0
+        angles = [a for a in (start + 45.0 * k for k in range(8)) if a <= c.theta[1]]
+        out.table("steps", "The bare tip's angles inside stage.limits.theta.")
+        out.set("tip_theta_deg", angles)
+    return nxy
+
+
 def import_machine(mx: MachineXml, *, nozzle: str | None = None,
                    head_camera: str | None = None, bottom_camera: str | None = None,
                    now: datetime | None = None, real_cameras: bool | None = None
@@ -527,255 +753,24 @@ def import_machine(mx: MachineXml, *, nozzle: str | None = None,
     noz = mx.pick_nozzle(head.head, nozzle)
     bottom = _pick_cam(mx, "Up", bottom_camera, "--bottom-camera")
     na = noz.node.attrs
-    x_ax, y_ax = r.raw_axis(na.get("axis-X-id")), r.raw_axis(na.get("axis-Y-id"))
+    x_ax = r.raw_axis(na.get("axis-X-id"))
     driver = _pick_driver(r, x_ax)
-    dlabel = f"driver {driver.attrs.get('id', '?')} (line {driver.line})"
     if driver.attrs.get("units", "Millimeters") != "Millimeters":
-        raise MachineFileError(f"{mx.where}: {dlabel} speaks {driver.attrs['units']} "
-                               "(units=...): this project's drivers command millimetres (G21). "
-                               "Switch the controller and OpenPnP's driver to millimetres "
-                               "and import again; nothing was written")
-    out = _Out()
-    stamp = (now or datetime.now(UTC)).strftime("%Y-%m-%d %H:%M UTC")
-    out.comment(f"A cell configuration for `calib cell`, imported from {mx.where}\n"
-                f"by `calib import-openpnp` on {stamp}. Each value names the OpenPnP setting it\n"
-                "comes from. Values OpenPnP does not know are \"TODO: ...\": fill each in;\n"
-                "`calib cell` refuses this file, naming the key, while one is left. Then:\n"
-                "  calib cell --config THIS.toml --dry-run   (every command checked, no port)\n"
-                "  calib cell --config THIS.toml\n"
-                "Heights are the nozzle's Z as OpenPnP shows it (its head offsets included),\n"
-                "larger is higher. See docs/openpnp.md.")
-    out.table("cell")
-    out.set("name", f"openpnp-{head.head.attrs.get('id', 'head') if head.head else 'head'}")
-
-    # ---- [stage]: AbstractReferenceDriver (communications), SerialPortCommunications
-    out.table("stage", f"The controller: OpenPnP's {dlabel}, "
-                       f"{driver.attrs.get('class', '').rsplit('.', 1)[-1]}.")
-    comm = driver.attrs.get("communications", "serial")
-    serial = driver.child("serial")
-    port: Any
-    if comm == "tcp":
-        tcp = driver.child("tcp")
-        ta = tcp.attrs if tcp is not None else {}
-        port = f"socket://{ta.get('ip-address', '127.0.0.1')}:{ta.get('port', '23')}"
-        why = "<tcp ip-address port> (TcpCommunications)"
-    elif comm == "serial":
-        name = (serial.attrs.get("port-name") if serial is not None else None) \
-            or driver.attrs.get("port-name")  # (a driver of OpenPnP before 2.0)
-        port = name or _Todo("the controller's serial port: OpenPnP's driver names none "
-                             "(python -m serial.tools.list_ports)")
-        why = "<serial port-name> (SerialPortCommunications)"
-    else:
-        port = _Todo(f"OpenPnP's driver uses {comm} communications (no controller): the "
-                     "controller's serial port")
-        why = f"communications=\"{comm}\""
-    out.set("port", port, why)
-    baud_s = (serial.attrs.get("baud") if serial is not None else None) \
-        or driver.attrs.get("baud") or "115200"
-    if comm == "serial":
-        out.set("baud", int(baud_s), "<serial baud>")
-    kind = _driver_kind(driver)
-    if kind is None:
-        out.set("driver", _Todo("grbl (GRBL, grblHAL) or gcode (Marlin, Smoothieware): "
-                                "OpenPnP's driver does not say which firmware it talks to"))
-        out.set("dialect", _Todo("marlin or smoothieware with driver gcode (remove the line "
-                                 "for grbl)"))
-    else:
-        out.set("driver", kind[0], kind[2])
-        if kind[0] == "gcode":
-            out.set("dialect", kind[1])
-    letters = {}
-    for what, ax in (("X", x_ax), ("Y", y_ax)):
-        if ax.node is None or ax.letter != what or ax.sign != 1 or ax.offset != 0:
-            r.notes.append(f"{noz.label()} moves {what} on {ax.why or f'letter {ax.letter}'}: "
-                           f"this project's stage drives {what} as the controller's {what}")
-    z_ax, rot_ax = r.raw_axis(na.get("axis-Z-id")), r.raw_axis(na.get("axis-rotation-id"))
-    letters["theta"] = rot_ax.letter or _Todo(f"the nozzle's rotation axis letter "
-                                              f"({rot_ax.why})")
-    letters["z"] = z_ax.letter or _Todo(f"the nozzle's Z axis letter ({z_ax.why})")
-    out.set("theta_axis", letters["theta"], "the letter of the nozzle's axis-rotation-id axis")
-    out.set("z_axis", letters["z"], "the letter of the nozzle's axis-Z-id axis")
-    fx, fy = r.feed_mm_min(x_ax.node, "axis X"), r.feed_mm_min(y_ax.node, "axis Y")
-    feeds = [f for f in (fx, fy) if f is not None]
-    try:
-        dmax = float(driver.attrs.get("max-feed-rate", "0"))  # GcodeDriver: mm/min, 0 = none
-    except ValueError:
-        dmax = 0.0
-    if dmax > 0:
-        feeds.append(dmax)
-    max_feed: Any = min(feeds) if feeds else _Todo("the highest X/Y feed (mm/min)")
-    out.set("feed_mm_min", max_feed, "the axes' feedrate-per-second × 60 (OpenPnP moves at it)")
-    try:
-        tmo = float(driver.attrs.get("timeout-milliseconds", "5000")) / 1000.0
-    except ValueError:
-        tmo = 5.0
-    out.set("timeout_s", min(max(tmo, 0.5), 3600.0), "timeout-milliseconds")
-    has_home = _command(driver, None, "HOME_COMMAND") is not None
-    out.set("home", has_home, "the driver has a HOME_COMMAND" if has_home else
-            "the driver has no HOME_COMMAND")
-
-    # ---- nozzles of the head: [stage.nozzles.NAME] (height = z_sign · axis + z_offset)
-    nozzles = [noz] + [n for n in mx.nozzles() if n.head is noz.head and n.node is not noz.node]
-    z_ranges: list[tuple[float, float]] = []
-    safe: Any = None
-    for n in nozzles:
-        nz = r.raw_axis(n.node.attrs.get("axis-Z-id"))
-        nr = r.raw_axis(n.node.attrs.get("axis-rotation-id"))
-        ho = n.node.child("head-offsets")
-        hz = r.length(ho, f"{n.label()} head-offsets z", "z") or 0.0
-        key = n.name or n.id
-        out.table(f"stage.nozzles.{_key(key)}",
-                  f"{n.label()}{': calibrated (the first: active)' if n is noz else ''}\n"
-                  f"height = z_sign × {nz.letter or '?'} + z_offset: its Z axis"
-                  f"{' (mapped)' if nz.sign != 1 or nz.offset else ''} and head-offsets z = "
-                  f"{hz:g} (AbstractHeadMountable.rawToHeadMountableZ)")
-        if nz.node is None:
-            out.set("z_axis", _Todo(f"{n.label()}'s Z: {nz.why}"))
-        else:
-            out.set("z_axis", nz.letter)
-            out.set("z_sign", int(nz.sign))
-            out.set("z_offset", nz.offset + hz)
-            lim = r.enabled_range(nz.node, "soft-limit-low", "soft-limit-high",
-                                  f"axis {nz.letter}")
-            if lim is not None:
-                a, b = (nz.sign * v + nz.offset + hz for v in lim)
-                z_ranges.append((min(a, b), max(a, b)))
-            if n is noz:
-                # AbstractHeadMountable.getSafeZZone/getSafeZ: the axis's safe-zone-low
-                # (and high), through the transform and head offsets; the lower one
-                lo = hi = None
-                za = nz.node.attrs
-                if za.get("safe-zone-low-enabled") == "true":
-                    v = r.length(nz.node.child("safe-zone-low"), "safe-zone-low")
-                    lo = None if v is None else nz.sign * v + nz.offset + hz
-                if za.get("safe-zone-high-enabled") == "true":
-                    v = r.length(nz.node.child("safe-zone-high"), "safe-zone-high")
-                    hi = None if v is None else nz.sign * v + nz.offset + hz
-                if lo is not None and hi is not None and lo > hi:
-                    lo, hi = hi, lo
-                safe = lo
-        out.set("rotation_axis", nr.letter or _Todo(f"{n.label()}'s rotation axis: {nr.why}"))
-
-    # ---- [stage.limits]: ReferenceControllerAxis soft-limit-low/high (when enabled)
-    out.table("stage.limits", "ReferenceControllerAxis soft-limit-low/-high (used only when "
-                              "both are enabled in OpenPnP)")
-    for what, ax in (("x", x_ax), ("y", y_ax)):
-        rng = r.enabled_range(ax.node, "soft-limit-low", "soft-limit-high", f"axis {what.upper()}"
-                              ) if ax.node is not None else None
-        out.set(what, list(rng) if rng else _Todo(f"the {what.upper()} travel [lo, hi] in mm: "
-                                                  "OpenPnP's axis has no soft limits enabled"),
-                f"axis {ax.letter or '?'}")
-    theta: Any
-    trng = r.enabled_range(rot_ax.node, "soft-limit-low", "soft-limit-high", "rotation axis") \
-        if rot_ax.node is not None else None
-    if trng is not None:
-        theta, why = list(trng), f"axis {rot_ax.letter} soft limits"
-    elif rot_ax.node is not None and rot_ax.node.attrs.get("limit-rotation") == "true":
-        theta, why = [-180.0, 180.0], "limit-rotation: OpenPnP keeps it within ±180°"
-    elif rot_ax.node is not None:
-        theta, why = [-360.0, 360.0], "no limit in OpenPnP: it turns freely (one turn each way)"
-    else:
-        theta, why = _Todo(f"the nozzle's rotation range in degrees ({rot_ax.why})"), ""
-    out.set("theta", theta, why)
-    if z_ranges:
-        zl: Any = [max(a for a, _ in z_ranges), min(b for _, b in z_ranges)]
-        why = "the Z axis's soft limits as nozzle heights"
-    else:
-        zl, why = _Todo("the nozzle's height range [lo, hi] in mm: OpenPnP's Z axis has no "
-                        "soft limits enabled"), ""
-    out.set("z", zl, why)
-    out.set("max_feed_mm_min", max_feed, "the slower of X's and Y's feedrate-per-second × 60")
-
-    # ---- [heights]
-    out.table("heights", "Nozzle heights in mm as OpenPnP shows the nozzle's Z (larger is "
-                         "higher).")
-    out.set("safe_z", safe if safe is not None else _Todo(
-        "Safe Z: OpenPnP's Z axis has no safe-zone-low enabled"),
-        "the Z axis's safe-zone-low (AbstractHeadMountable.getSafeZ)" if safe is not None
-        else "")
-    out.set("pick_z", _Todo("the nozzle tip touching the slide on the bed: jog it there and "
-                            "read the nozzle's Z"))
-    bz = r.length(bottom.node.child("head-offsets"), "bottom camera head-offsets z", "z") \
-        if bottom is not None else None
-    out.set("bottom_focus_z", _Todo(f"the slide's underside in focus over the bottom camera: "
-                                    f"tip_focus_z + the slide's thickness"
-                                    f"{f' ({bz:g} + ...)' if bz is not None else ''}"))
-    if bz is not None:
-        out.set("tip_focus_z", bz, "the bottom camera's head-offsets z (its focal plane)")
-    zf = r.feed_mm_min(z_ax.node, "axis Z")
-    if zf is not None:
-        if isinstance(max_feed, float):
-            zf = min(zf, max_feed)
-        out.set("z_feed_mm_min", zf, "the Z axis's feedrate-per-second × 60")
-
-    # ---- [actuators]: ReferenceNozzle vacuum-actuator-name / vacuum-sense / blow-off
-    tip_id = na.get("current-nozzle-tip-id")
-    tip = next((t for t in mx.nozzle_tips() if t.attrs.get("id") == tip_id), None)
-    dwell_ms = 0.0
-    for node in (noz.node, tip):
-        try:
-            dwell_ms += float(node.attrs.get("pick-dwell-milliseconds", "0")) if node else 0.0
-        except ValueError:
-            pass
-    for role, el, ours in (("vacuum", "vacuum-actuator-name", "vacuum"),
-                           ("blow-off", "blow-off-actuator-name", "blow_off")):
-        name_el = noz.node.child(el)
-        act = _find_actuator(r, name_el.text.strip()) if name_el is not None else None
-        if act is None:
-            if ours == "vacuum":
-                out.table("actuators.vacuum", f"{noz.label()} names no vacuum actuator "
-                          f"({el}) OpenPnP's file has.")
-                t = _Todo("the G-code line(s) that switch the nozzle's vacuum on / off")
-                out.set("on", t)
-                out.set("off", t)
-            continue
-        adrv = next((d for d in mx.drivers() if d.attrs.get("id") == act.attrs.get("driver-id")),
-                    driver)
-        on, off, why = _actuator_states(r, act, adrv)
-        out.table(f"actuators.{ours}", f"The nozzle's {role} actuator "
-                  f"{act.attrs.get('name', '')} (line {act.line}): {why or 'no command'}"
-                  ", rendered for on and off (GcodeDriver.actuate).")
-        out.set("on", on)
-        out.set("off", off)
-        if ours == "vacuum":
-            out.set("dwell_s", dwell_ms / 1000.0, "the nozzle's + its tip's "
-                    "pick-dwell-milliseconds (ReferenceNozzle.pick)")
-            sense_el = noz.node.child("vacuum-sense-actuator-name")
-            sact = _find_actuator(r, sense_el.text.strip()) if sense_el is not None else None
-            if sact is not None:
-                sdrv = next((d for d in mx.drivers() if d.attrs.get("id") ==
-                             sact.attrs.get("driver-id")), driver)
-                table, swhy = _sense(r, sact, sdrv, tip)
-                if table:
-                    out.comment(f"the vacuum sense: {swhy}")
-                    out.set("sense", table)
-
-    # ---- [slide], [nozzle]: not in OpenPnP
-    out.table("slide", "The calibration slide (one printed mark): not in OpenPnP's file.")
-    out.set("family", "tag36h11")
-    out.set("id", _Todo("the printed mark's id"))
-    out.set("size_mm", _Todo("the printed side of the mark's black square, mm"))
-    out.set("park_xy", _Todo("[x, y]: the head position at which the head camera sees the "
-                             "slide's mark near its image centre"))
-    out.set("grip_mm", _Todo("[x, y]: where the nozzle grips the slide, relative to the mark"))
-    cam = _camera(r, head, "head camera")
-    bot = _camera(r, bottom, "bottom camera")
-    nxy = r.xy(noz.node, noz.label())
-    out.table("nozzle")
-    out.set("name", noz.name or noz.id, "OpenPnP's nozzle (the first of stage.nozzles)")
-    if nxy is not None and cam["xy"] is not None:
-        out.set("nominal_offset_mm", [nxy[0] - cam["xy"][0], nxy[1] - cam["xy"][1]],
-                "the nozzle's head-offsets − the head camera's (AbstractHeadMountable)")
-    else:
-        out.set("nominal_offset_mm", _Todo("[x, y]: the nozzle's axis from the head camera's "
-                                           "image centre (mm)"))
-    if isinstance(theta, list) and theta[1] < 315.0:
-        start = -45.0 * int(-theta[0] // 45.0)
-        angles = [a for a in (start + 45.0 * k for k in range(8)) if a <= theta[1]]
-        out.table("steps", "The bare tip's angles inside stage.limits.theta.")
-        out.set("tip_theta_deg", angles)
-
-    _write_cameras(out, cam, bot, nxy, _real_cameras() if real_cameras is None
+        raise MachineFileError(f"{mx.where}: driver {driver.attrs.get('id', '?')} (line "
+                               f"{driver.line}) speaks {driver.attrs['units']} (units=...): "
+                               "this project's drivers command millimetres (G21). Switch the "
+                               "controller and OpenPnP's driver to millimetres and import "
+                               "again; nothing was written")
+    c = _Import(r, TomlOut(), head, noz, bottom, driver, x_ax, r.raw_axis(na.get("axis-Y-id")),
+                r.raw_axis(na.get("axis-Z-id")), r.raw_axis(na.get("axis-rotation-id")))
+    _header(c, now)
+    _stage(c)
+    z_ranges, safe = _nozzles(c)
+    _limits(c, z_ranges)
+    _heights(c, safe)
+    _actuators(c)
+    cam, bot = _camera(r, head, "head camera"), _camera(r, bottom, "bottom camera")
+    nxy = _slide_and_nozzle(c, cam)
+    _write_cameras(c.out, cam, bot, nxy, _real_cameras() if real_cameras is None
                    else real_cameras)
-    notes = list(r.notes)
-    return ImportResult(out.text(), out.todos, notes)
+    return ImportResult(c.out.text(), c.out.todos, list(r.notes))
