@@ -5,7 +5,9 @@ image steps, pixel to machine, the runout model), :mod:`calib.openpnp.xmldoc` (a
 edited in place, every other byte kept), :mod:`calib.openpnp.machine` (a machine.xml's
 cameras, nozzles, tips, axes, drivers), :mod:`calib.openpnp.source` (what a calibration
 file gives), :mod:`calib.openpnp.export` (the settings written, section by section) and
-:mod:`calib.openpnp.importer` (a cell configuration from a machine.xml). See
+:mod:`calib.openpnp.importer` (a cell configuration from a machine.xml, with
+:mod:`calib.openpnp.gcode`: OpenPnP's command templates rendered as OpenPnP renders them,
+and :mod:`calib.openpnp.tomlout`: the TOML written with its TODO markers). See
 docs/openpnp.md.
 """
 
