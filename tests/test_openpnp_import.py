@@ -263,3 +263,29 @@ def test_real_cameras_are_written_with_their_devices_and_sizes(machine):
     todo = dict(res.todos)
     assert "format id" in todo["bottom_camera.width"] and "bottom_camera.height" in todo
     assert "sim" not in cfg and "sim.slide.xy" not in todo
+
+
+def test_a_template_with_escaped_braces_renders_its_inner_variable(machine):
+    # OpenPnP substitutes True/False first, unescaping <(( ))> into braces, then Index
+    _edit(machine, '<text><![CDATA[{True:M8}{False:M9} ; vacuum valve]]></text>',
+          '<text><![CDATA[{True:M42 P<((Index))> S255}{False:M42 P<((Index))> S0}]]></text>')
+    _edit(machine, 'id="VAC1" name="VAC1" value-type="Boolean" driver-id="DRV1" '
+          'coordinated-before-actuate="true" coordinated-after-actuate="false" '
+          'coordinated-before-read="true" index="0"',
+          'id="VAC1" name="VAC1" value-type="Boolean" driver-id="DRV1" '
+          'coordinated-before-actuate="true" coordinated-after-actuate="false" '
+          'coordinated-before-read="true" index="8"')
+    acts = tomllib.loads(import_machine(read_machine(machine)).text)["actuators"]
+    assert (acts["vacuum"]["on"], acts["vacuum"]["off"]) == ("M42 P8 S255", "M42 P8 S0")
+
+
+def test_a_template_openpnp_could_not_render_is_a_todo(machine):
+    # Java's String.format("%d", true) throws: OpenPnP could not send it either
+    _edit(machine, '<text><![CDATA[{True:M7}{False:M9}]]></text>',
+          '<text><![CDATA[{BooleanValue:M7 S%d}]]></text>')
+    res = import_machine(read_machine(machine))
+    todo = dict(res.todos)
+    assert "does not render" in todo["actuators.blow_off.on"]
+    with pytest.raises(ConfigError, match="actuators.blow_off.on"):
+        parse_pnp_config(_fill(res.text, {**FILL, "on": '"TODO: still"', "off": '"TODO"'}),
+                         path="x.toml")
