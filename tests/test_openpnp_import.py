@@ -77,7 +77,9 @@ def test_import_takes_the_controller_axes_limits_and_heights_from_the_machine(
     assert cfg["steps"]["tip_theta_deg"] == [-180.0, -135.0, -90.0, -45.0, 0.0, 45.0, 90.0,
                                              135.0]
     err = capsys.readouterr().err
-    assert "7 value(s) to fill in" in err and "heights.pick_z" in err and "slide.park_xy" in err
+    todos = re.findall(r'^\w+ = "TODO:', out.read_text(), flags=re.M)
+    assert f"{len(todos)} value(s) to fill in" in err
+    assert "heights.pick_z" in err and "slide.park_xy" in err
 
 
 def test_actuators_are_the_driver_templates_rendered_for_on_and_off(machine, tmp_path):
@@ -263,6 +265,22 @@ def test_real_cameras_are_written_with_their_devices_and_sizes(machine):
     todo = dict(res.todos)
     assert "format id" in todo["bottom_camera.width"] and "bottom_camera.height" in todo
     assert "sim" not in cfg and "sim.slide.xy" not in todo
+
+
+def test_rendered_cameras_make_a_rehearsal_that_loads_once_filled_in(machine, tmp_path):
+    # (the form for a cell whose cameras are rendered: the [sim] table from OpenPnP's values)
+    res = import_machine(read_machine(machine), real_cameras=False)
+    cfg = tomllib.loads(res.text)
+    assert cfg["head_camera"]["source"] == cfg["bottom_camera"]["source"] == "sim"
+    assert cfg["sim"]["head_camera"]["scale"] == pytest.approx((0.0198 + 0.0201) / 2)
+    assert cfg["sim"]["bottom_camera"]["center_xy"] == [150.0, 40.0]
+    assert cfg["sim"]["nozzle"]["offset_mm"] == [31.0, -4.5]
+    assert "sim.slide.xy" in dict(res.todos)
+    loaded = parse_pnp_config(_fill(res.text), path=tmp_path / "rehearsal.toml")
+    assert loaded.sim is not None and loaded.head_camera.source == "sim"
+    out = tmp_path / "cell.toml"
+    assert _import(machine, out, "--rehearsal") == 0
+    assert tomllib.loads(out.read_text())["bottom_camera"]["source"] == "sim"
 
 
 def test_a_template_with_escaped_braces_renders_its_inner_variable(machine):

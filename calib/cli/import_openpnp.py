@@ -35,6 +35,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
                    help="the head camera (id or name); default: the only camera looking Down")
     p.add_argument("--bottom-camera", metavar="ID",
                    help="the bottom camera (id or name); default: the only camera looking Up")
+    p.add_argument("--rehearsal", action="store_true",
+                   help="write rendered cameras (source \"sim\" and a [sim] table from "
+                        "OpenPnP's units per pixel and head offsets): a rehearsal of the motion "
+                        "with the real controller, before the cameras are set up")
     p.set_defaults(func=run)
 
 
@@ -47,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
     out = check_output(args.out or "-", reads=[args.machine], example="cell.toml")
     mx = read_machine(args.machine)
     res = import_machine(mx, nozzle=args.nozzle, head_camera=args.head_camera,
-                         bottom_camera=args.bottom_camera)
+                         bottom_camera=args.bottom_camera,
+                         real_cameras=False if args.rehearsal else None)
     backup = write_output(out, res.text)
     err = sys.stderr
     for note in res.notes:
