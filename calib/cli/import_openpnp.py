@@ -22,7 +22,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
             "to --out (an existing, different file is kept as NAME.<its time>.toml first; "
             "never over the machine.xml), or stdout with --out - or without --out. See "
             "docs/openpnp.md."),
-        epilog="example: calib import-openpnp ~/.openpnp2/machine.xml --out my_cell.toml",
     )
     p.add_argument("machine", metavar="MACHINE_XML",
                    help="OpenPnP's machine.xml (~/.openpnp2/machine.xml by default); only read")
