@@ -50,7 +50,7 @@ EXAMPLES: dict[str, str] = {
               "--out cal.yml",
     "heights": "calib heights bed/calibration.json spacer/calibration.json --z 0 1.6 "
                "--out calibration.json",
-    "import-openpnp": "calib import-openpnp tests/data/openpnp/machine.xml --out my_cell.toml",
+    "import-openpnp": "calib import-openpnp ~/.openpnp2/machine.xml --out my_cell.toml",
 }
 
 #: Commands whose example needs what no simulated cell gives (reason, as in
