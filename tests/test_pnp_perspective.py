@@ -140,6 +140,13 @@ def test_the_cell_measures_the_bottom_camera_at_two_heights_and_places_thick_par
     assert not known.failed and not flat.failed
     assert known.summary()["rms_um"] < 5.0
     assert flat.summary()["rms_um"] > 3 * known.summary()["rms_um"]
+    kw = {"head_xy": (120.0, 45.0), "theta_deg": 0.0, "angle_px_deg": 0.0}
+    near = cal.part_on_nozzle([320.0, 240.0], part_mm=2.0, **kw)
+    far = cal.part_on_nozzle([320.0, 240.0], part_mm=12.0, **kw)
+    assert not near.extrapolated and far.extrapolated  # measured at 25 and 28 mm
+    assert far.sigma[0] > near.sigma[0]
+    with pytest.raises(InvalidInputError, match="part_mm must be a finite"):
+        cal.part_on_nozzle([320.0, 240.0], part_mm=float("nan"), **kw)
     one = CellCalibration.load(run_cell(_fast(tmp_path / "one"), out=tmp_path / "run1",
                                         quiet=True).calibration_path)
     with pytest.raises(InvalidInputError, match="steps.up_second_z"):

@@ -102,12 +102,17 @@ class PartOnNozzle:
         Covariance of (x mm, y mm, rotation deg).
     measurement : tuple
         (centre uv, image angle deg, head xy, θ deg, their noise) it was computed from.
+    extrapolated : bool
+        ``part_mm`` put the part's mark far outside the heights the bottom camera was
+        measured at (:attr:`calib.height.HeightModel.reach_z`): its σ is the height
+        model's extrapolation.
     """
 
     offset_xy: FloatArray
     rotation_deg: float
     cov: FloatArray
     measurement: tuple[Any, ...]
+    extrapolated: bool = False
 
     @property
     def sigma(self) -> FloatArray:
@@ -264,12 +269,15 @@ class CellCalibration:
             ``part_mm`` without a height model.
         """
         c = _xy(center_uv, "uppixel", "center_uv")
-        extra = 0.0
+        extra, far = 0.0, False
         if part_mm:
             from calib.pnp.heights import need_model, shift_sigma_mm, to_calibrated_height
 
+            if not math.isfinite(float(part_mm)):
+                raise InvalidInputError(f"part_mm must be a finite thickness (mm), got {part_mm!r}")
             hm, z_cal = need_model(self.meta)
             z = z_cal - float(part_mm)
+            far = bool(hm.extrapolated_z(z))
             c0 = c
             c = to_calibrated_height(hm, z_cal, c, z)[0]
             if corners is not None and angle_px_deg is None:
@@ -291,7 +299,7 @@ class CellCalibration:
         cov = jl @ self.links.cov @ jl.T + jm @ cov_m @ jm.T
         cov[:2, :2] += np.eye(2) * extra**2 / 2  # the height correction's (radial σ)
         k = np.diag([1.0, 1.0, math.degrees(1.0)])
-        return PartOnNozzle(out[:2], math.degrees(out[2]), k @ cov @ k, (m, cov_m))
+        return PartOnNozzle(out[:2], math.degrees(out[2]), k @ cov @ k, (m, cov_m), far)
 
     def place(self, part: PartOnNozzle, *, target_xy: ArrayLike | Points,
               target_deg: float) -> HeadMove:
