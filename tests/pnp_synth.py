@@ -30,7 +30,8 @@ def observe(links: CellLinks, *, seed=0, stage_sigma=0.001, px_sigma=0.01,
             mark=(40.0, 30.0), pick_theta=0.0, place_theta=90.0, slip=(0.0, 0.0),
             theta_gain=1.0, rng=None, pick_offset=None,
             theta_deg=(-150.0, -90.0, -30.0, 30.0, 90.0, 150.0),
-            tip_deg=tuple(range(0, 360, 45))):
+            tip_deg=tuple(range(0, 360, 45)), down_lens=None, up_lens=None, grid_n=4,
+            down_span=(6.0, 4.0), up_span=(4.8, 3.2)):
     """Observations of every step; returns (obs, truth dict).
 
     ``theta_gain``: the θ axis turns that many degrees per commanded degree.
@@ -38,7 +39,11 @@ def observe(links: CellLinks, *, seed=0, stage_sigma=0.001, px_sigma=0.01,
     ``rng.normal(0, scale, shape)`` (see :class:`Replay`); ``pick_offset`` (default: a draw
     of 0.3 mm 1σ, before the noise) is where the nozzle grips the slide off its nominal
     place (not noise: the plan's own error). ``theta_deg``, ``tip_deg``: the angles of the
-    steps ``theta`` and ``tip``.
+    steps ``theta`` and ``tip``. ``down_lens``, ``up_lens`` (calib.lens.Lens): the
+    cameras' lenses (every pixel is their raw image of the ideal one, the noise added
+    to the raw pixel); ``grid_n``, ``down_span``, ``up_span``: the grids of the two camera
+    steps (head positions, mm; the up grid turned by the camera's 92°: its x span covers
+    the image's v).
     """
     rng = np.random.default_rng(seed) if rng is None else rng
     d, u = links.head_T_downpixel, links.stage_T_uppixel
@@ -51,32 +56,46 @@ def observe(links: CellLinks, *, seed=0, stage_sigma=0.001, px_sigma=0.01,
     def px(n):
         return rng.normal(0, px_sigma, (n, 2))
 
-    gx, gy = np.meshgrid(np.linspace(-3, 3, 4), np.linspace(-2, 2, 4))
-    grid = np.column_stack([gx.ravel(), gy.ravel()])
+    def raw(lens, uv):
+        return uv if lens is None else np.asarray(lens.distort(uv), float).reshape(uv.shape)
+
+    def dpx(ideal):
+        return raw(down_lens, ideal) + px(len(ideal))
+
+    def upx(ideal):
+        return raw(up_lens, ideal) + px(len(ideal))
+
+    def grid_of(span):
+        gx, gy = np.meshgrid(np.linspace(-span[0] / 2, span[0] / 2, grid_n),
+                             np.linspace(-span[1] / 2, span[1] / 2, grid_n))
+        return np.column_stack([gx.ravel(), gy.ravel()])
+
+    grid = grid_of(down_span)
     down_s = m + grid
-    down_uv = d.inverse().apply(m - (down_s + eps(len(grid)))) + px(len(grid))
+    down_uv = dpx(d.inverse().apply(m - (down_s + eps(len(grid)))))
     grip = np.array([-3.0, 0.5])
     off = rng.normal(0, 0.3, 2) if pick_offset is None else np.asarray(pick_offset, float)
     pick_s = m + grip - a + off
     q = rot(-math.radians(pick_theta)) @ (m - (pick_s + eps(1)[0]) - a)
     c_up = np.array([150.0, 40.0]) - a
-    up_s = c_up - q + grid * 0.8
-    up_uv = u.inverse().apply(up_s + eps(len(grid)) + a + q) + px(len(grid))
+    ugrid = grid_of(up_span)
+    up_s = c_up - q + ugrid
+    up_uv = upx(u.inverse().apply(up_s + eps(len(ugrid)) + a + q))
     th = np.asarray(theta_deg, float)
     theta_s = np.tile(c_up, (len(th), 1))
     world = theta_s + eps(len(th)) + a + (rot_all(th * theta_gain) @ q)
-    theta_uv = u.inverse().apply(world) + px(len(th))
+    theta_uv = upx(u.inverse().apply(world))
     q2 = q + np.asarray(slip, float)
     slip_s = up_s[0]
-    slip_uv = u.inverse().apply(slip_s + eps(1)[0] + a + q2) + px(1)[0]
+    slip_uv = upx(u.inverse().apply(slip_s + eps(1)[0] + a + q2)[None])[0]
     place_s = pick_s.copy()
     w = place_s + eps(1)[0] + a + rot(math.radians(place_theta * theta_gain)) @ q2
     look_s = w + np.array([[0, 0], [1.5, 0], [-1.5, 0], [0, 1.2], [0, -1.2]])
-    look_uv = d.inverse().apply(w - (look_s + eps(5))) + px(5)
+    look_uv = dpx(d.inverse().apply(w - (look_s + eps(5))))
     tth = np.asarray(tip_deg, float)
     tip_s = np.tile(c_up, (len(tth), 1))
     tip_world = tip_s + eps(len(tth)) + a + rot_all(tth * theta_gain) @ r
-    tip_uv = u.inverse().apply(tip_world) + px(len(tth))
+    tip_uv = upx(u.inverse().apply(tip_world))
     obs = CellObservations(
         DOWN_SIZE, UP_SIZE, down_uv, down_s, pick_s, pick_theta, up_uv, up_s, theta_uv,
         theta_s, th, place_s, place_theta, look_uv, look_s, tip_uv, tip_s, tth,

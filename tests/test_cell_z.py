@@ -64,7 +64,7 @@ def test_a_whole_run_keeps_the_safe_z_rule_records_z_and_ends_up_with_the_vacuum
      r"`heights.bottom_focus_z`: 55 mm is above the Z limit"),
     ({"z = [0.0, 50.0]              # nozzle height, mm: larger is higher\n": ""},
      r"`stage.limits.z`: missing: \[heights\] needs"),
-    ({"x = [112.0, 124.0]": "x = [116.0, 124.0]"},
+    ({"x = [110.0, 126.0]": "x = [116.0, 126.0]"},
      r"`bottom_camera.low_zone`: step 'up' \(point \d+\) measures at head \(114\.500"),
     ({"[nozzle]\n": "[nozzle]\nname = 'N2'\n"},
      r"`nozzle.name`: 'N2' is not a nozzle of the head \(stage.nozzles: N1\)"),
@@ -89,7 +89,9 @@ def test_the_dry_run_sends_the_run_s_commands_in_order_without_a_port(tmp_path, 
     # the same axes, other coordinates)
     shape = [re.sub(r"-?\d+\.\d+", "#", ln) for ln in sent]
     assert [re.sub(r"-?\d+\.\d+", "#", ln) for ln in dry.commands] == shape
-    assert dry.commands[:3] == sent[:3]  # the first rise and moves: the plan's own
+    # the first rise and move: the plan's own (the next points of the whole-field step go
+    # where its first points put them: the same axes, other coordinates)
+    assert dry.commands[:2] == sent[:2]
     assert main(["cell", "--config", str(cfg.path), "--dry-run"]) == 0
     out = capsys.readouterr().out
     assert "G1 Z10.0000 F3000.000" in out and "capture bottom ×2" in out

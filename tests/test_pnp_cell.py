@@ -44,7 +44,14 @@ def test_cell_calibration_recovers_every_link_and_closes_its_loops(tmp_path):
     assert all(lp["ok"] for lp in d["loop_closures"])
     assert d["theta_gain"] == pytest.approx(1.0, abs=1e-3)
     cal = CellCalibration.load(res.calibration_path)
-    assert cal.links.cov.shape == (12, 12)
+    # both simulated cameras have a lens: fitted per camera, its coefficients in the links
+    assert [ln.camera for ln in cal.links.lenses] == ["down", "up"]
+    n = 12 + sum(len(ln.coeffs) for ln in cal.links.lenses)
+    assert cal.links.cov.shape == (n, n) and len(cal.links.names) == n
+    assert d["steps"]["down"]["model"].startswith("lens_similarity"), d["steps"]["down"]
+    for cam in ("down", "up"):
+        assert d["truth"]["lenses"][cam]["max_px"] < 0.1, d["truth"]["lenses"][cam]
+    assert d["lens_remeasure"]["converged"] and d["lens_remeasure"]["rounds"] >= 1
     assert {e["source"] for e in d["frame_graph"]["edges"]} >= {"downpixel", "uppixel",
                                                                  "nozzle", "tip"}
     assert len(list((tmp_path / "run" / "points").glob("p*.json"))) == len(plan_cell(res_cfg))
@@ -77,12 +84,15 @@ def test_a_nozzle_offset_too_large_for_the_head_camera_is_an_error_naming_the_lo
 
 
 def test_a_slide_that_slips_on_the_nozzle_stops_the_run_at_the_slip_step(tmp_path):
+    cfg = _cfg(tmp_path)
+    third_up = [p.index for p in plan_cell(cfg) if p.kind == "up"][2]
+
     def slip(ev):
-        if ev.record.kind == "up" and ev.record.index == 12:
+        if ev.record.kind == "up" and ev.record.index == third_up:
             ev.cell.world.slip("slide", 0.03, 0.0)
 
     with pytest.raises(CellStepError, match=r"step 'slip'.*moved 3\d\.\d µm"):
-        run_cell(_cfg(tmp_path), out=tmp_path / "run", quiet=True, on_point=slip)
+        run_cell(cfg, out=tmp_path / "run", quiet=True, on_point=slip)
 
 
 def test_a_lost_slide_fails_the_theta_step_and_resume_retakes_the_failed_point(tmp_path):
@@ -162,13 +172,15 @@ def test_with_lens_distortion_known_the_links_are_recovered_in_ideal_pixels(tmp_
     cfg = _cfg(tmp_path, **{
         "[head_camera]\n": f"[head_camera]\n{head}\n",
         "[bottom_camera]\n": f"[bottom_camera]\n{bottom}\n",
-        "[sim.head_camera]": f"[sim.head_camera]\n{head}\n#",
-        "[sim.bottom_camera]": f"[sim.bottom_camera]\n{bottom}\n#",
+        "lens = { k1 = -0.05 } ": f"{head} #",
+        "lens = { k1 = 0.03 } ": f"{bottom} #",
         "tip_theta_deg = [0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0]":
             "tip_theta_deg = [0.0, 90.0, 180.0, 270.0]"})
     assert cfg.sim.bottom_camera.lens.k1 == -0.05 and cfg.bottom_camera.lens.k1 == -0.05
     d = run_cell(cfg, out=tmp_path / "run", quiet=True).data
     assert d["accepted"], d["failed_checks"]
+    # measured through the known lenses, the pixels are ideal: no lens is fitted
+    assert d["steps"]["down"]["model"] == d["steps"]["up"]["model"] == "similarity"
     z = {k: v for k, v in d["truth"]["error_sigma"].items() if v is not None}
     assert max(abs(v) for v in z.values()) < 5, z
 

@@ -81,14 +81,20 @@ def test_the_predicted_covariance_of_every_link_is_the_true_one():
 
 
 def _cfg_text(seed: int, *, frames: int = 1, slide: bool = True) -> str:
-    """configs/pnp_sim.toml fast (time_scale 0.002), seeded, one frame a point, the slide
-    placed anew within ±0.3 mm (so that the detector's position-dependent error is not one
-    pattern shared by every cell, as it is not over real calibrations)."""
+    """configs/pnp_sim.toml fast (time_scale 0.002), without its lenses and on fixed 6 × 4 /
+    5 × 4 mm grids, seeded, one frame a point, the slide placed anew within ±0.3 mm (so
+    that the detector's position-dependent error is not one pattern shared by every cell,
+    as it is not over real calibrations)."""
     from calib.pnp.config import default_pnp_config_path
 
     text = default_pnp_config_path().read_text(encoding="utf-8")
     dx, dy = np.random.default_rng(seed).uniform(-0.3, 0.3, 2) if slide else (0.0, 0.0)
     for old, new in (("time_scale = 0.02", "time_scale = 0.002"),
+                     # the cell without lenses, on the fixed grids (what this σ test has
+                     # measured from the start; the lenses' σ: test_pnp_solve)
+                     ("lens = { k1 = -0.05 } ", "#"), ("lens = { k1 = 0.03 } ", "#"),
+                     ("down_n = 4 ", "down_span_mm = [6.0, 4.0]\nup_span_mm = [5.0, 4.0]"
+                      "\ndown_n = 4 "),
                      ("\nseed = 0\n", f"\nseed = {seed}\n"),
                      ("frames_per_point = 2", f"frames_per_point = {frames}"),
                      ("xy = [61.0, 49.3]", f"xy = [{61.0 + dx:.4f}, {49.3 + dy:.4f}]")):

@@ -144,3 +144,70 @@ def test_a_theta_axis_that_turns_more_or_less_than_commanded_is_warned_about(gai
                         "degree (expected 1): check the θ axis steps/degree and its direction"]
     else:
         assert said == []
+
+
+# ------------------------------------------------------------------ cameras with lenses
+def _lenses():
+    from calib.lens import Lens
+
+    return {"down_lens": Lens.nominal((640, 480), k1=-0.05, p1=2e-4),
+            "up_lens": Lens.nominal((640, 480), k1=0.03), "grid_n": 5,
+            "down_span": (9.6, 6.6), "up_span": (8.8, 12.4)}
+
+
+def test_a_lens_on_each_camera_is_fitted_and_every_link_is_exact_without_noise():
+    truth = truth_links()
+    lenses = _lenses()
+    obs, _ = observe(truth, seed=1, stage_sigma=0.0, px_sigma=0.0, **lenses)
+    sol = solve_cell(obs, ransac_mm=None)
+    assert sol.steps["down"]["model"] == sol.steps["up"]["model"] == "lens_similarity"
+    np.testing.assert_allclose(sol.links.values[:12], truth.values, atol=1e-9)
+    assert sol.links.lens("down").k1 == pytest.approx(-0.05, abs=1e-9)
+    assert sol.links.lens("down").p1 == pytest.approx(2e-4, abs=1e-9)
+    assert sol.links.lens("up").k1 == pytest.approx(0.03, abs=1e-9)
+    assert all(lp.norm_mm < 1e-7 for lp in sol.loops)
+    # the same observations fitted without a lens: the plane fit is off by µm
+    plain = solve_cell(obs, ransac_mm=None, model="similarity")
+    assert plain.steps["down"]["rms_mm"] > 0.005 and not plain.links.lenses
+
+
+def test_with_lenses_the_links_and_the_lens_coefficients_have_honest_sigma():
+    # 16 synthetic cells with a lens on both cameras (~0.5 s each): the 12 links' errors
+    # in σ pooled (192 values: 1σ of their RMS 5 %) within 0.85-1.2, none beyond 4.5
+    truth = truth_links()
+    lenses = _lenses()
+    z, zk = [], []
+    for seed in range(16):
+        obs, _ = observe(truth, seed=100 + seed, **lenses)
+        sol = solve_cell(obs, ransac_mm=None)
+        sig = np.sqrt(np.diag(sol.links.cov))
+        z.append((sol.links.values[:12] - truth.values) / sig[:12])
+        k = sol.links.names.index("down.k1")
+        zk.append((sol.links.values[k] + 0.05) / sig[k])
+    z = np.array(z)
+    assert np.all(np.abs(z) < 4.5), np.abs(z).max(0)
+    pooled = float(np.sqrt(np.mean(z**2)))
+    assert 0.85 < pooled < 1.2, (pooled, np.sqrt((z**2).mean(0)))
+    assert 0.5 < float(np.sqrt(np.mean(np.square(zk)))) < 1.6
+
+
+def test_operations_take_raw_pixels_through_the_lens_and_the_file_keeps_it():
+    truth = truth_links()
+    lenses = _lenses()
+    obs, _ = observe(truth, seed=7, stage_sigma=0.0, px_sigma=0.0, **lenses)
+    sol = solve_cell(obs, ransac_mm=None)
+    back = CellLinks.from_dict(sol.links.to_dict())
+    assert back.names == sol.links.names and [ln.camera for ln in back.lenses] == ["down", "up"]
+    np.testing.assert_array_equal(back.values, sol.links.values)
+    cal = CellCalibration(back, stage_sigma_mm=0.001)
+    raw = np.array([600.0, 450.0])  # an image corner: 8 px of distortion
+    ideal = lenses["down_lens"].undistort(raw)
+    want = np.array([10.0, 20.0]) + truth.head_T_downpixel.apply(ideal)
+    got = cal.downpixel_to_stage(Points(raw, "downpixel"), head_xy=(10.0, 20.0))
+    np.testing.assert_allclose(got, want, atol=1e-8)
+    got_up = cal.uppixel_to_stage(Points(raw, "uppixel"))
+    np.testing.assert_allclose(
+        got_up, truth.stage_T_uppixel.apply(lenses["up_lens"].undistort(raw)), atol=1e-8)
+    # the nozzle over that corner: its 1σ includes the lens's
+    mv = cal.nozzle_over(raw, head_xy=(10.0, 20.0))
+    assert np.all(mv.sigma[:2] > 0)

@@ -132,9 +132,20 @@ def _from_cell(d: dict[str, Any], p: Path) -> Calibrated:
         measured = bool(steps["tip"])
     else:
         measured = not str(links.provenance.get("nozzle_T_tip", "")).startswith("not measured")
-    head = CameraMap(cams["head"][0], cams["head"][1],
+
+    def lens(which: str, cam: str) -> Any:
+        # the lens `calib cell` fitted (its links map the ideal pixels of it), or the one
+        # the configuration gave (the recording's pixels are ideal ones of it)
+        fitted, given = links.lens(cam), cams[which][1]
+        if fitted is not None and given is not None:
+            raise CalibrationFileError(
+                f"{p}: the {which} camera has a lens given in the configuration and one "
+                "fitted on top of it: OpenPnP takes one lens per camera")
+        return fitted if fitted is not None else given
+
+    head = CameraMap(cams["head"][0], lens("head", "down"),
                      np.asarray(links.head_T_downpixel.matrix, float), True)
-    bottom = CameraMap(cams["bottom"][0], cams["bottom"][1],
+    bottom = CameraMap(cams["bottom"][0], lens("bottom", "up"),
                        np.asarray(links.stage_T_uppixel.matrix, float), True)
     return Calibrated(p, "cell", head, bottom, links.nozzle_xy,
                       links.runout_xy if measured else None, bool(d.get("accepted", True)),

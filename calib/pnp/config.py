@@ -195,10 +195,14 @@ class StepsConfig:
     """``[steps]``: how many points each step takes and where."""
 
     down_n: int = _f("head camera grid: n × n points", 4, lo=2, hi=50)
-    down_span_mm: Pair = _f("head camera grid extent (x, y) around the park place",
-                            (6.0, 4.0), unit="mm")
+    down_span_mm: Pair | None = _f("head camera grid extent (x, y) around the park place; "
+                                   "absent = the whole field of view (the grid planned from "
+                                   "the step's first points, calib.pnp.plan)", None, unit="mm")
     up_n: int = _f("bottom camera grid: n × n points", 4, lo=2, hi=50)
-    up_span_mm: Pair = _f("bottom camera grid extent (x, y)", (5.0, 4.0), unit="mm")
+    up_span_mm: Pair | None = _f("bottom camera grid extent (x, y); absent = the whole field "
+                                 "of view (inside bottom_camera.low_zone)", None, unit="mm")
+    fill: float = _f("whole-field grids: fraction of each image side the marks' outlines "
+                     "span (as calib session's pattern.fill)", 0.9, lo=0.2, hi=1.0)
     theta_deg: list[float] = _f("θ angles of the slide's circle",
                                 [-150.0, -90.0, -30.0, 30.0, 90.0, 150.0], unit="deg")
     look_n: int = _f("head camera views of the placed slide (centre + a cross)", 5, lo=1,
@@ -233,6 +237,10 @@ class PnpFitConfig:
 
     ransac_mm: float | None = _f("MSAC inlier threshold of the camera fits", 0.05, unit="mm",
                                  lo=0.0, lo_open=True)
+    model: str = _f("camera model of the head and bottom camera steps: auto (a lens per "
+                    "camera when its data need it: the session's model selection), "
+                    "similarity (no lens), lens_similarity, lens_similarity_k3", "auto",
+                    choices=("auto", "similarity", "lens_similarity", "lens_similarity_k3"))
 
 
 @dataclass(frozen=True)

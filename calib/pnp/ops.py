@@ -3,7 +3,10 @@
 All take and return stage mm and degrees; pixel inputs may be plain arrays or
 :class:`~calib.transform.Points` in the right frame (``downpixel`` for the head
 camera, ``uppixel`` for the bottom camera; a point in another frame raises
-:class:`~calib.errors.FrameMismatchError`). Uncertainties come from the links' joint
+:class:`~calib.errors.FrameMismatchError`). Pixels are the camera's raw pixels, as
+its detector gives them: a camera calibrated with a lens (``links.lenses``) maps them
+through it (undistort, then the link's similarity), its coefficients' uncertainty
+included in every 1σ. Uncertainties come from the links' joint
 covariance (:class:`~calib.pnp.geometry.CellLinks`) plus the measurement's own noise,
 propagated through the same functions by a numerical Jacobian.
 
@@ -122,16 +125,26 @@ class PartOnNozzle:
 # ----------------------------------------------------------------------- pure maps
 def _over(links: CellLinks, v: FloatArray, uv: FloatArray, s: FloatArray,
           theta_deg: float) -> FloatArray:
-    d = links.head_T_downpixel_of(v)
-    p = s + d.apply(uv)
+    p = s + links.downpixel_to_head(uv, v)
     return p - v[8:10] - rot(math.radians(theta_deg)) @ v[10:12]
+
+
+def _ideal_direction(links: CellLinks, camera: str, v: FloatArray, uv: FloatArray,
+                     angle: float) -> FloatArray:
+    """A direction (radians in the raw image) at raw pixel ``uv`` as an ideal-pixel vector."""
+    d = np.array([math.cos(angle), math.sin(angle)])
+    if links.camera_lens(camera) is None:
+        return d
+    h = 0.5
+    ends = links.ideal(camera, np.vstack([uv + h * d, uv - h * d]), v)
+    return (ends[0] - ends[1]) / (2 * h)
 
 
 def _part(links: CellLinks, v: FloatArray, m: FloatArray) -> FloatArray:
     """m = (u, v, image angle rad, head x, head y, θ rad) -> (ox, oy, rotation rad)."""
     u = links.stage_T_uppixel_of(v)
-    p = u.apply(m[0:2])
-    d = u.linear @ np.array([math.cos(m[2]), math.sin(m[2])])
+    p = links.uppixel_to_stage(m[0:2], v)
+    d = u.linear @ _ideal_direction(links, "up", v, m[0:2], float(m[2]))
     phi = math.atan2(d[1], d[0])
     o = rot(-m[5]) @ (p - m[3:5] - v[8:10])
     return np.array([o[0], o[1], phi - m[5]])
@@ -234,7 +247,8 @@ class CellCalibration:
                               jacobian_steps(v))
         cov2 = jl @ self.links.cov @ jl.T + np.eye(2) * self.stage_sigma_mm**2
         if uv_sigma_px:
-            lin = self.links.head_T_downpixel.linear
+            lin = numeric_jacobian(lambda x: self.links.downpixel_to_head(x), uv,
+                                   np.full(2, 1e-3))
             cov2 = cov2 + lin @ lin.T * uv_sigma_px**2
         cov = np.zeros((3, 3))
         cov[:2, :2] = cov2
@@ -330,11 +344,19 @@ class CellCalibration:
     # ------------------------------------------------------------------ convenience
     def downpixel_to_stage(self, uv: ArrayLike | Points, *, head_xy: ArrayLike | Points
                            ) -> FloatArray:
-        """Where a point the head camera sees is, stage mm."""
+        """Where a point the head camera sees is, stage mm (through its lens, if any)."""
         uv = _xy(uv, "downpixel", "uv")
         s = _xy(head_xy, "stage", "head_xy")
-        return s + self.links.head_T_downpixel.apply(uv)
+        return s + self.links.downpixel_to_head(uv)
 
     def uppixel_to_stage(self, uv: ArrayLike | Points) -> FloatArray:
-        """Where a point the bottom camera sees is, stage mm."""
-        return self.links.stage_T_uppixel.apply(_xy(uv, "uppixel", "uv"))
+        """Where a point the bottom camera sees is, stage mm (through its lens, if any)."""
+        return self.links.uppixel_to_stage(_xy(uv, "uppixel", "uv"))
+
+    def head_angle_deg(self, uv: ArrayLike | Points, angle_px_deg: float) -> float:
+        """A direction the head camera sees at pixel ``uv`` (degrees in its image) as an
+        angle in the head frame (= stage axes), degrees."""
+        uv = _xy(uv, "downpixel", "uv")
+        d = self.links.head_T_downpixel.linear @ _ideal_direction(
+            self.links, "down", self.links.values, uv, math.radians(angle_px_deg))
+        return math.degrees(math.atan2(d[1], d[0]))

@@ -5,6 +5,20 @@ Every step is a run of :class:`~calib.plan.PlannedPoint` with the step's name as
 Head positions follow from nominal values only (the park place, the grip point, the
 nominal nozzle offset, the bottom camera's nominal position): the steps measure the
 rest. Pure functions.
+
+**The whole field.** The camera steps ``down`` and ``up`` cover the whole image, as
+``calib session`` does (its lens needs the corners: :mod:`calib.field`), unless
+``steps.down_span_mm`` / ``up_span_mm`` fix a grid in mm. No scale is known before
+the step, so its first points find it (:data:`SEEDS`): the mark at the nominal centre
+(its side in pixels and ``slide.size_mm`` give a first mm/px), then a step of a
+quarter of the image along x and along y. The ``n × n`` grid follows, over the pixel
+rectangle :func:`calib.field.fill_rectangle` gives (the marks' outlines spanning
+``steps.fill`` of each side with a quiet zone), visited from the centre outwards: each
+point's head position is predicted by the affine map of every point the step has seen
+so far (:func:`field_target`), so it extrapolates only one ring further than it has
+measured. The plan holds nominal positions (the dry run's and the load checks'); the
+run moves each point to its target (:class:`calib.pnp.targets.CellTargets`), inside
+the stage limits and, below Safe Z, inside the bottom camera's low zone.
 """
 
 from __future__ import annotations
@@ -16,7 +30,8 @@ import numpy as np
 
 from calib.plan import PlannedPoint, grid_xy
 
-__all__ = ["STEPS", "BOTTOM_STEPS", "plan_cell", "nominal_arm", "step_height", "heights"]
+__all__ = ["STEPS", "BOTTOM_STEPS", "FIELD_STEPS", "SEEDS", "plan_cell", "nominal_arm",
+           "step_height", "heights", "whole_field", "field_grid_px", "field_target"]
 
 #: The steps in the order they run, and the camera each uses (None: an action).
 STEPS: dict[str, str | None] = {
@@ -27,6 +42,11 @@ STEPS: dict[str, str | None] = {
 
 #: The steps that measure over the bottom camera (below safe Z, inside its low zone).
 BOTTOM_STEPS = ("up", "upz", "theta", "slip", "tip")
+
+#: The camera steps whose grid may cover the whole field, and their nominal extent (mm).
+FIELD_STEPS: dict[str, tuple[float, float]] = {"down": (6.0, 4.0), "up": (5.0, 4.0)}
+#: Points a whole-field step takes before its grid: the centre, a step along x, along y.
+SEEDS = 3
 
 #: The height each step works at (a key of :func:`heights`); steps not
 #: named here work at the travel height (safe Z): the head camera's.
@@ -51,6 +71,86 @@ def step_height(cfg: Any, kind: str) -> float | None:
     return None if key is None else heights(cfg).get(key)
 
 
+def whole_field(cfg: Any, kind: str) -> bool:
+    """Whether step ``kind`` plans its grid over the whole field (no span configured)."""
+    return kind in FIELD_STEPS and getattr(cfg.steps, f"{kind}_span_mm") is None
+
+
+def field_grid_px(size_wh: tuple[int, int], half_extent_px: Any, side_px: float, n: int,
+                  fill: float) -> np.ndarray:
+    """The ``n × n`` pixel targets of a whole-field grid, nearest the centre first.
+
+    Over the rectangle of :func:`calib.field.fill_rectangle` (the marks' outlines span
+    ``fill`` of each side, with a quiet zone); a stable sort by distance from the image
+    centre.
+
+    Raises
+    ------
+    calib.field.FieldError
+        The mark does not fit in the image.
+    """
+    from calib.field import fill_rectangle
+
+    u0, u1, v0, v1 = fill_rectangle(size_wh, half_extent_px, side_px, fill)
+    uu, vv = np.meshgrid(np.linspace(u0, u1, n), np.linspace(v0, v1, n))
+    uv = np.column_stack([uu.ravel(), vv.ravel()])
+    c = np.array([(size_wh[0] - 1) / 2.0, (size_wh[1] - 1) / 2.0])
+    order = np.argsort(np.hypot(*(uv - c).T), kind="stable")
+    return uv[order]
+
+
+def field_target(k: int, seen_uv: np.ndarray, seen_xy: np.ndarray, first_xy: Any,
+                 size_wh: tuple[int, int], corners: np.ndarray | None, mark_mm: float,
+                 n: int, fill: float) -> np.ndarray | None:
+    """Head position of point ``k`` of a whole-field step, from what the step saw so far.
+
+    Parameters
+    ----------
+    k : int
+        The point's place in its step (0: the centre, 1 and 2: the steps, then the grid).
+    seen_uv, seen_xy : (M, 2)
+        The mark's pixel centres and the head positions of the step's points so far.
+    first_xy : (2,)
+        Where the step's first point was (the nominal centre).
+    size_wh : (int, int)
+    corners : (4, 2) or None
+        The mark's corners at the first point (its size in pixels).
+    mark_mm : float
+        The mark's side, mm.
+    n : int
+    fill : float
+
+    Returns
+    -------
+    (2,) or None
+        None: no target can be predicted (the first point did not see the mark, or the
+        points so far do not span two directions): the planned position stands.
+    """
+    from calib.errors import CalibError
+
+    if k == 0 or corners is None:
+        return None
+    c = np.asarray(corners, float).reshape(4, 2)
+    side = float(np.mean(np.linalg.norm(c - np.roll(c, -1, axis=0), axis=1)))
+    if k < SEEDS:
+        step = 0.25 * min(size_wh) * mark_mm / max(side, 1e-9)
+        out = np.asarray(first_xy, float).copy()
+        out[k - 1] += step
+        return out
+    if len(seen_uv) < 3:
+        return None
+    a = np.column_stack([seen_uv, np.ones(len(seen_uv))])
+    sol, _, rank, _ = np.linalg.lstsq(a, seen_xy, rcond=None)
+    if rank < 3:
+        return None
+    half = 0.5 * (c.max(axis=0) - c.min(axis=0))
+    try:
+        uv = field_grid_px(size_wh, half, side, n, fill)[k - SEEDS]
+    except (CalibError, IndexError):
+        return None
+    return np.array([uv[0], uv[1], 1.0]) @ sol
+
+
 def _rot(deg: float) -> np.ndarray:
     t = math.radians(deg)
     return np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
@@ -59,6 +159,20 @@ def _rot(deg: float) -> np.ndarray:
 def _grid(n: int, span: Any) -> np.ndarray:
     """An n × n serpentine grid of extent ``span`` centred on 0 (:func:`calib.plan.grid_xy`)."""
     return grid_xy((-span[0] / 2, span[0] / 2), (-span[1] / 2, span[1] / 2), n, n)
+
+
+def _step_grid(cfg: Any, kind: str) -> np.ndarray:
+    """A camera step's planned offsets: its configured grid, or for the whole field the
+    seeds and the grid at the nominal extent (the run moves them: :func:`field_target`)."""
+    n = getattr(cfg.steps, f"{kind}_n")
+    span = getattr(cfg.steps, f"{kind}_span_mm")
+    if span is not None:
+        return _grid(n, span)
+    sx, sy = FIELD_STEPS[kind]
+    g = _grid(n, (sx, sy))
+    g = g[np.argsort(np.hypot(g[:, 0], g[:, 1]), kind="stable")]
+    seeds = np.array([[0.0, 0.0], [sx / 4, 0.0], [0.0, sy / 4]])
+    return np.vstack([seeds, g])
 
 
 def nominal_arm(cfg: Any) -> np.ndarray:
@@ -88,12 +202,12 @@ def plan_cell(cfg: Any) -> list[PlannedPoint]:
         out.append(PlannedPoint(len(out), kind, float(xy[0]), float(xy[1]), float(theta),
                                 zs[kind]))
 
-    for g in _grid(st.down_n, st.down_span_mm):
+    for g in _step_grid(cfg, "down"):
         add("down", park + g)
     pick = park + grip - a
     add("pick", pick, th_k)
     q = nominal_arm(cfg)
-    up = [bottom - q + g for g in _grid(st.up_n, st.up_span_mm)]
+    up = [bottom - q + g for g in _step_grid(cfg, "up")]
     for p in up:
         add("up", p)
     if cfg.steps.up_second_z is not None:

@@ -31,9 +31,11 @@ def _provenance(sol_steps: dict[str, Any], stamp: str) -> dict[str, str]:
     d, u = sol_steps["down"], sol_steps["up"]
     tip = sol_steps.get("tip")
     return {
-        "head_T_downpixel": f"calib cell {stamp}: step 'down' ({d['points']} points, rms "
+        "head_T_downpixel": f"calib cell {stamp}: step 'down' ({d['points']} points, "
+                            f"{d.get('model', 'similarity')}, rms "
                             f"{d['rms_mm'] * 1000:.2f} µm)",
-        "stage_T_uppixel": f"calib cell {stamp}: steps 'up' ({u['points']} points, rms "
+        "stage_T_uppixel": f"calib cell {stamp}: steps 'up' ({u['points']} points, "
+                           f"{u.get('model', 'similarity')}, rms "
                            f"{u['rms_mm'] * 1000:.2f} µm), 'theta', 'pick'/'place'+'look'",
         "head_T_nozzle": f"calib cell {stamp}: steps 'pick', 'place'+'look', 'theta'",
         "nozzle_T_tip": (f"calib cell {stamp}: step 'tip' ({tip['points']} angles)" if tip
@@ -43,15 +45,22 @@ def _provenance(sol_steps: dict[str, Any], stamp: str) -> dict[str, str]:
 
 def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]]:
     """Solve a finished recording; returns the solution and the calibration file's content."""
-    from calib.pnp.records import observations_from
+    from calib.pnp.remeasure import solve_through_lenses
     from calib.pnp.solve import solve_cell
 
-    obs = observations_from(recording, cfg)
     stamp = now_iso()
-    sol = solve_cell(obs, ransac_mm=cfg.fit.ransac_mm, loop_tolerance_mm=cfg.tolerances.loop_mm,
-                     slip_tolerance_mm=cfg.tolerances.slip_mm)
+
+    def solve(obs: Any) -> Any:
+        return solve_cell(obs, ransac_mm=cfg.fit.ransac_mm,
+                          loop_tolerance_mm=cfg.tolerances.loop_mm,
+                          slip_tolerance_mm=cfg.tolerances.slip_mm, model=cfg.fit.model)
+
+    sol, remeasured = solve_through_lenses(cfg, recording, solve)
+    if remeasured["note"] and remeasured["rounds"]:
+        sol.warnings.append(f"lens re-measurement: {remeasured['note']}")
     links = sol.links.__class__(sol.links.values, sol.links.cov, sol.links.down_mirrored,
-                                sol.links.up_mirrored, _provenance(sol.steps, stamp))
+                                sol.links.up_mirrored, _provenance(sol.steps, stamp),
+                                sol.links.lenses)
     sol.links = links
     failed = [f"loop closure {lp.name}: {lp.norm_mm * 1000:.1f} µm > "
               f"{lp.tolerance_mm * 1000:.1f} µm" for lp in sol.loops if not lp.ok]
@@ -77,6 +86,7 @@ def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]
              "matrix": e.transform.matrix.tolist(), "provenance": e.provenance}
             for e in g.edges]},
         "accepted": not failed, "failed_checks": failed,
+        "lens_remeasure": finite_json(remeasured),
     }
     if cfg.steps.up_second_z is not None:  # the bottom camera at two heights
         from calib.pnp.heights import fit_up_heights
@@ -88,10 +98,12 @@ def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]
         from calib.pnp.simcell import truth_links
 
         t = truth_links(cfg)
-        err = links.values - t.values
-        sig = np.sqrt(np.maximum(np.diag(links.cov), 0.0))
+        nl = len(LINK_NAMES)
+        err = links.values[:nl] - t.values
+        sig = np.sqrt(np.maximum(np.diag(links.cov), 0.0))[:nl]
         data["truth"] = {
             "values": t.values.tolist(), "params": t.params(),
+            "lenses": _lens_truth(cfg, links),
             "error": {n: (math.degrees(e) if n.endswith("theta") else e)
                       for n, e in zip(LINK_NAMES, err.tolist(), strict=True)},
             "error_sigma": {n: (e / s if s > 0 else None)
@@ -99,6 +111,32 @@ def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]
                                                strict=True)},
         }
     return sol, data
+
+
+def _lens_truth(cfg: Any, links: Any) -> dict[str, Any]:
+    """Per camera: the true lens and how far the fitted one (or none) is from it over the
+    image: the largest and RMS difference of the ideal pixels, px (a simulated cell)."""
+    from calib.pnp.config import lens_model
+
+    out: dict[str, Any] = {}
+    for cam, t in (("down", cfg.sim.head_camera), ("up", cfg.sim.bottom_camera)):
+        true = lens_model(t.lens, (t.width, t.height))
+        fitted = links.lens(cam)
+        if true is None and fitted is None:
+            continue
+        u, v = np.meshgrid(np.linspace(0, t.width - 1, 17), np.linspace(0, t.height - 1, 13))
+        raw = np.column_stack([u.ravel(), v.ravel()])
+        want = raw if true is None else np.asarray(true.undistort(raw), float)
+        got = raw if fitted is None else np.asarray(fitted.undistort(raw), float)
+        # the plane map absorbs a scale, rotation and shift of the ideal pixels: compare
+        # after the similarity that fits one to the other best
+        from calib.fit import fit
+
+        d = fit(got, want, "similarity").residual_norms
+        out[cam] = {"true": None if true is None else true.to_dict(),
+                    "fitted": None if fitted is None else fitted.to_dict(),
+                    "max_px": float(d.max()), "rms_px": float(np.sqrt(np.mean(d**2)))}
+    return out
 
 
 def write_result(folder: Path, data: dict[str, Any]) -> Path:
@@ -156,8 +194,16 @@ def print_summary(console: Any, data: dict[str, Any], path: Path | None = None) 
                       "carry")
     for step in ("down", "up"):
         st = data["steps"][step]
-        console.print(f"  step {step}: {st['points']} points, rms {st['rms_mm'] * 1000:.2f} µm, "
-                      f"{st['rejected']} rejected")
+        fld = st.get("field")
+        cover = (f", marks over {fld['width']:.0%} × {fld['height']:.0%} of the image"
+                 if fld else "")
+        console.print(f"  step {step}: {st['points']} points, {st.get('model', 'similarity')}"
+                      f", rms {st['rms_mm'] * 1000:.2f} µm, {st['rejected']} rejected{cover}")
+        lens = links.get("lenses", {}).get(step)
+        if lens:
+            ks = ", ".join(f"{c} {lens[c]:+.4f} ± {lens['sigma'][c]:.4f}"
+                           for c in lens["fitted"] if c.startswith("k"))
+            console.print(f"    lens: {ks}")
     for w in data.get("warnings", []):
         console.print(f"[yellow]warning:[/] {w}")
     if data.get("rehearsal"):

@@ -113,7 +113,7 @@ def nominal_calibration(cal: CellCalibration, cfg: Any, link: str) -> CellCalibr
     else:
         raise ValueError(f"unknown link {link!r}; one of {', '.join(NOMINAL_LINKS)}")
     links = CellLinks(v, cal.links.cov, cal.links.down_mirrored, cal.links.up_mirrored,
-                      {**cal.links.provenance, link: "nominal"})
+                      {**cal.links.provenance, link: "nominal"}, cal.links.lenses)
     return CellCalibration(links, stage_sigma_mm=cal.stage_sigma_mm, meta=cal.meta)
 
 
@@ -201,10 +201,7 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                 uv, corners = _detect(cell, "head", part.tag_id, 10 * k,
                                       cfg.head_camera.flip, cfg)
                 s_loc = np.array([rb.x, rb.y])
-                d_lin = cal.links.head_T_downpixel.linear
-                a_px = math.radians(angle_from_corners(corners))
-                dv = d_lin @ np.array([math.cos(a_px), math.sin(a_px)])
-                phi = math.degrees(math.atan2(dv[1], dv[0]))
+                phi = cal.head_angle_deg(uv, angle_from_corners(corners))
                 # 2. pick, deliberately off by up to pick_error_mm / pick_error_deg
                 th_pick = phi + rng.uniform(-pick_error_deg, pick_error_deg)
                 mv = cal.nozzle_over(Points(uv, "downpixel"), head_xy=s_loc,

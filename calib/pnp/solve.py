@@ -41,9 +41,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from calib.errors import InsufficientDataError, InvalidInputError
 from calib.frames import LoopClosure
-from calib.pnp.geometry import LINK_NAMES, CellLinks, numeric_jacobian, rot
+from calib.pnp.geometry import LINK_NAMES, CameraLens, CellLinks, numeric_jacobian, rot
 
-__all__ = ["CellObservations", "CellSolution", "LoopCheck", "solve_cell", "image_centre"]
+__all__ = ["CellObservations", "CellSolution", "LoopCheck", "solve_cell", "image_centre",
+           "fit_camera", "field_coverage", "CAMERA_MODELS"]
 
 FloatArray = NDArray[np.float64]
 
@@ -88,6 +89,10 @@ class CellObservations:
     stage_sigma_mm : float, optional
         1σ per axis of one positioning (repeatability + detection); default: the
         head camera fit's residual σ.
+    down_corners, up_corners : (N, 4, 2) / (M, 4, 2), optional
+        The marks' corners at the ``down`` / ``up`` points (raw px, measured through the
+        camera's lens; NaN rows: none): a lens fit is then refined with them (the shape
+        term, :func:`calib.fit.shape.refine_with_shape`), as ``calib session`` does.
     """
 
     down_size: tuple[int, int]
@@ -112,6 +117,8 @@ class CellObservations:
     slip_s: FloatArray | None = None
     slip_ref: int = 0
     stage_sigma_mm: float | None = None
+    down_corners: FloatArray | None = None
+    up_corners: FloatArray | None = None
 
     def __post_init__(self) -> None:
         for name in ("down_uv", "down_s", "up_uv", "up_s", "theta_uv", "theta_s",
@@ -268,6 +275,99 @@ def _loop(name: str, what: str, cycle: tuple[str, ...], d: FloatArray, cov: Floa
                      bool(norm <= tol), LoopClosure(cycle, norm, 0.0, 0.0))
 
 
+#: The camera models of a cell's camera step (``fit.model``): their plane map must be a
+#: similarity (the links are similarities); ``auto`` chooses among them.
+CAMERA_MODELS: tuple[str, ...] = ("auto", "similarity", "lens_similarity",
+                                  "lens_similarity_k3")
+
+
+def fit_camera(uv: FloatArray, target: FloatArray, size_wh: tuple[int, int], *,
+               model: str = "auto", ransac_mm: float | None = 0.05, source: str = "pixel",
+               target_frame: str = "stage", step: str = "",
+               corners: FloatArray | None = None) -> tuple[Any, Any]:
+    """One camera step's fit, with the session's model selection and lens models.
+
+    ``auto`` compares a similarity with the lens models of a similarity plane map
+    (``lens_similarity``, ``lens_similarity_k3``) by the BIC rule of
+    :func:`calib.fit.compare_models` (one MSAC inlier set for all: the largest consensus
+    any of them finds) and keeps the one it recommends: a lens only when the data need
+    it. A lens model the points cannot support (too few, too little of the image
+    covered) is skipped in ``auto`` (the comparison says why); named, it is an error.
+
+    Returns
+    -------
+    (FitResult, ModelComparison or None)
+
+    Raises
+    ------
+    InvalidInputError
+        A model that is not one of :data:`CAMERA_MODELS`.
+    calib.errors.InsufficientDataError
+        A named lens model the points do not determine (the message names the step).
+    """
+    from calib.errors import CalibError
+    from calib.fit import compare_models, fit
+    from calib.fit.models.lens import lens_model
+
+    if model not in CAMERA_MODELS:
+        raise InvalidInputError(f"step {step!r}: camera model {model!r} is not one of "
+                                f"{', '.join(CAMERA_MODELS)}")
+    kw: dict[str, Any] = {"mirror": "auto", "ransac": ransac_mm, "source": source,
+                          "target": target_frame}
+    lenses = {"lens_similarity": lens_model(size_wh, base="similarity", order="k2"),
+              "lens_similarity_k3": lens_model(size_wh, base="similarity", order="k3")}
+    if model == "similarity":
+        return fit(uv, target, "similarity", **kw), None
+    if model != "auto":
+        try:
+            return _with_corners(fit(uv, target, lenses[model], **kw), corners, None), None
+        except CalibError as exc:
+            raise type(exc)(f"step {step!r}: {exc}") from None
+    # a lens the points cannot determine is no candidate (said, not fitted: the check
+    # is the lens model's own, before its costly robust fit)
+    candidates: list[Any] = ["similarity"]
+    skipped: dict[str, str] = {}
+    for name, spec in lenses.items():
+        try:
+            spec._check_points(np.asarray(uv, float))
+        except CalibError as exc:
+            skipped[name] = str(exc)
+        else:
+            candidates.append(spec)
+    comparison = compare_models(uv, target, candidates, same_units=False, **kw)
+    comparison.skipped.update(skipped)
+    from calib.fit.models.lens import AUTO_ORDERS
+
+    return _with_corners(comparison.results[comparison.recommended], corners,
+                         AUTO_ORDERS), comparison
+
+
+def _with_corners(result: Any, corners: FloatArray | None, orders: Any) -> Any:
+    """A lens fit refined with the marks' corners (anything else unchanged)."""
+    from calib.fit import refine_with_shape
+
+    if corners is None or _camera_lens(result, "down") is None:
+        return result
+    return refine_with_shape(result, np.asarray(corners, float), orders=orders)
+
+
+def _camera_lens(result: Any, camera: str) -> CameraLens | None:
+    """The :class:`CameraLens` of a camera fit (None: no lens model)."""
+    from calib.fit.models.lens import LensModel
+
+    m = getattr(result, "_model", None)
+    if not isinstance(m, LensModel):
+        return None
+    return CameraLens(camera, m.nominal, tuple(m.coeffs))
+
+
+def _camera_params(result: Any) -> FloatArray:
+    """(x, y, θ rad, λ[, lens coefficients]) of a camera fit, in its covariance's order."""
+    if result.transform is not None:
+        return _sim_params(result.transform)
+    return np.asarray(result._p, float).copy()
+
+
 def solve_cell(
     obs: CellObservations,
     *,
@@ -275,6 +375,7 @@ def solve_cell(
     loop_tolerance_mm: float = 0.010,
     slip_tolerance_mm: float = 0.005,
     provenance: dict[str, str] | None = None,
+    model: str = "auto",
 ) -> CellSolution:
     """Every link of the cell from the observations of one calibration.
 
@@ -290,6 +391,12 @@ def solve_cell(
         acquisition stops at once).
     provenance : dict, optional
         Link name -> where it came from (stored in the frame graph).
+    model : str
+        The camera model of both camera steps (:data:`CAMERA_MODELS`, see
+        :func:`fit_camera`): ``auto`` fits a lens per camera when its data need it.
+        With a lens every other pixel of that camera (the θ circle, the look, the tip,
+        the slip) is undistorted through it, and the lens's coefficients join the link
+        vector with their covariance.
 
     Raises
     ------
@@ -297,7 +404,6 @@ def solve_cell(
         Too few points in a step (the message names the step).
     """
     from calib.circle import fit_circle
-    from calib.fit import fit
 
     warnings: list[str] = []
     for name, n, need in (("down", len(obs.down_uv), 3), ("up", len(obs.up_uv), 3),
@@ -306,14 +412,31 @@ def solve_cell(
             raise InsufficientDataError(f"step {name!r}: {n} usable point(s), need at least "
                                         f"{need}; check that its mark was found")
     cd = image_centre(obs.down_size)
-    fd = fit(obs.down_uv, -obs.down_s, "similarity", mirror="auto", ransac=ransac_mm,
-             source="downpixel", target="head")
-    fu = fit(obs.up_uv, obs.up_s, "similarity", mirror="auto", ransac=ransac_mm,
-             source="uppixel", target="stage")
+    fd, cmp_d = fit_camera(obs.down_uv, -obs.down_s, obs.down_size, model=model,
+                           ransac_mm=ransac_mm, source="downpixel", target_frame="head",
+                           step="down", corners=obs.down_corners)
+    fu, cmp_u = fit_camera(obs.up_uv, obs.up_s, obs.up_size, model=model,
+                           ransac_mm=ransac_mm, source="uppixel", target_frame="stage",
+                           step="up", corners=obs.up_corners)
     for w in (*fd.warnings, *fu.warnings):
         warnings.append(str(w))
-    circ = fit_circle(obs.theta_uv)
+    ld, lu = _camera_lens(fd, "down"), _camera_lens(fu, "up")
+    lenses = tuple(x for x in (ld, lu) if x is not None)
+    zd, zu = _camera_params(fd), _camera_params(fu)
+    nd, nu = len(zd), len(zu)
+    lens_u0 = None if lu is None else lu.lens(zu[4:])
+
+    def und(lens_def: CameraLens | None, k: FloatArray, uv: FloatArray) -> FloatArray:
+        if lens_def is None:
+            return uv
+        return np.asarray(lens_def.lens(k).undistort(uv), float).reshape(uv.shape)
+
+    theta_ideal = und(lu, zu[4:], obs.theta_uv)
+    circ = fit_circle(theta_ideal)
     warnings.extend(f"step 'theta': {w}" for w in circ.warnings)
+    # the circle's centre as a raw pixel: a change of the lens moves it as it moves a point
+    c_raw = circ.center if lens_u0 is None else np.asarray(
+        lens_u0.distort(circ.center), float).reshape(2)
     sigma_stage = float(obs.stage_sigma_mm if obs.stage_sigma_mm is not None else fd.sigma0)
     sigma_stage = max(sigma_stage, 1e-6)
     has_tip = obs.tip_uv is not None and len(obs.tip_uv) >= 3
@@ -321,60 +444,66 @@ def solve_cell(
         warnings.append("step 'tip' missing: runout not measured (taken as 0)")
     s_c = obs.theta_s.mean(axis=0)
     look_mean_s = obs.look_s.mean(axis=0)
-    look_uv_c = obs.look_uv - cd
     dm, um = bool(fd.mirrored), bool(fu.mirrored)
 
     def tip_fit(up_p: FloatArray) -> tuple[FloatArray, FloatArray]:
         assert obs.tip_uv is not None and obs.tip_s is not None
-        y = _apply(up_p, um, obs.tip_uv) - obs.tip_s
+        y = _apply(up_p, um, und(lu, up_p[4:], obs.tip_uv)) - obs.tip_s
         return _tip_lsq(y, np.asarray(obs.tip_theta_deg))
 
-    zd, zu = _sim_params(fd.transform), _sim_params(fu.transform)
     tip0, tip_cov = tip_fit(zu) if has_tip else (np.zeros(4), np.zeros((4, 4)))
-    # z = [D_raw(4), U_raw(4), circle centre px(2), look noise(2), place noise(2),
-    #      pick noise(2), tip noise(4)]
+    # z = [D_raw(4 + lens), U_raw(4 + lens), circle centre px(2), look noise(2),
+    #      place noise(2), pick noise(2), tip noise(4)]
+    oc = nd + nu
     z0 = np.concatenate([zd, zu, circ.center, np.zeros(2), np.zeros(2), np.zeros(2),
                          np.zeros(4)])
-    cov_z = np.zeros((20, 20))
-    cov_z[0:4, 0:4] = fd.cov
-    cov_z[4:8, 4:8] = fu.cov
-    cov_z[8:10, 8:10] = np.asarray(circ.cov)[:2, :2]  # (cx, cy, radius)
-    cov_z[10:12, 10:12] = np.eye(2) * sigma_stage**2 / len(obs.look_uv)
-    cov_z[12:14, 12:14] = np.eye(2) * sigma_stage**2
-    cov_z[14:16, 14:16] = np.eye(2) * sigma_stage**2
-    cov_z[16:20, 16:20] = tip_cov
+    nz = oc + 12
+    cov_z = np.zeros((nz, nz))
+    cov_z[0:nd, 0:nd] = fd.cov
+    cov_z[nd:oc, nd:oc] = fu.cov
+    cov_z[oc:oc + 2, oc:oc + 2] = np.asarray(circ.cov)[:2, :2]  # (cx, cy, radius)
+    cov_z[oc + 2:oc + 4, oc + 2:oc + 4] = np.eye(2) * sigma_stage**2 / len(obs.look_uv)
+    cov_z[oc + 4:oc + 6, oc + 4:oc + 6] = np.eye(2) * sigma_stage**2
+    cov_z[oc + 6:oc + 8, oc + 6:oc + 8] = np.eye(2) * sigma_stage**2
+    cov_z[oc + 8:oc + 12, oc + 8:oc + 12] = tip_cov
     rp = rot(math.radians(obs.place_theta_deg))
     rk = rot(math.radians(obs.pick_theta_deg))
+    c_ideal0 = und(lu, zu[4:], c_raw[None])[0]
 
     def derived(z: FloatArray) -> FloatArray:
-        d_raw, u_raw, cp = z[0:4], z[4:8], z[8:10]
-        ld = _linear(d_raw, dm)
-        t_d = -ld @ cd
-        m_xy = -_apply(d_raw, dm, cd[None])[0]
+        d_raw, u_raw = z[0:nd], z[nd:oc]
+        cp = z[oc:oc + 2] + (und(lu, u_raw[4:], c_raw[None])[0] - c_ideal0)
+        ld_lin = _linear(d_raw, dm)
+        c_id = und(ld, d_raw[4:], cd[None])[0]  # the raw image centre's ideal pixel
+        t_d = -ld_lin @ c_id
+        m_xy = -_apply(d_raw, dm, c_id[None])[0]
         q = s_c - _apply(u_raw, um, cp[None])[0]
-        w = look_mean_s + (look_uv_c @ ld.T).mean(axis=0) + z[10:12]
-        a_place = w - (obs.place_s + z[12:14]) - rp @ q
-        a_pick = m_xy - (obs.pick_s + z[14:16]) - rk @ q
+        look_c = und(ld, d_raw[4:], obs.look_uv) - c_id
+        w = look_mean_s + (look_c @ ld_lin.T).mean(axis=0) + z[oc + 2:oc + 4]
+        a_place = w - (obs.place_s + z[oc + 4:oc + 6]) - rp @ q
+        a_pick = m_xy - (obs.pick_s + z[oc + 6:oc + 8]) - rk @ q
         a = 0.5 * (a_place + a_pick)
         t_u = u_raw[:2] + a + q
         if has_tip:
-            tip = (tip_fit(u_raw)[0] if not np.array_equal(u_raw, zu) else tip0) + z[16:20]
+            tip = (tip_fit(u_raw)[0] if not np.array_equal(u_raw, zu) else tip0) \
+                + z[oc + 8:oc + 12]
             r, loop2 = tip[2:4], tip[0:2] + q
         else:
             r, loop2 = np.zeros(2), np.zeros(2)
         links = [t_d[0], t_d[1], d_raw[2], d_raw[3], t_u[0], t_u[1], u_raw[2], u_raw[3],
                  a[0], a[1], r[0], r[1]]
-        return np.concatenate([links, q, m_xy, a_place - a_pick, loop2])
+        return np.concatenate([links, d_raw[4:], u_raw[4:], q, m_xy, a_place - a_pick, loop2])
 
-    steps_h = np.full(20, 1e-5)
-    steps_h[2], steps_h[6] = 1e-6, 1e-6
-    steps_h[3], steps_h[7] = 1e-6 * zd[3], 1e-6 * zu[3]
-    steps_h[8:10] = 1e-3
+    steps_h = np.full(nz, 1e-5)
+    steps_h[2], steps_h[nd + 2] = 1e-6, 1e-6
+    steps_h[3], steps_h[nd + 3] = 1e-6 * zd[3], 1e-6 * zu[3]
+    steps_h[4:nd], steps_h[nd + 4:oc] = 1e-6, 1e-6
+    steps_h[oc:oc + 2] = 1e-3
     out0 = derived(z0)
     jac = numeric_jacobian(derived, z0, steps_h)
     cov_all = jac @ cov_z @ jac.T
-    nl = len(LINK_NAMES)
-    links = CellLinks(out0[:nl], cov_all[:nl, :nl], dm, um, dict(provenance or {}))
+    nl = len(LINK_NAMES) + (nd - 4) + (nu - 4)
+    links = CellLinks(out0[:nl], cov_all[:nl, :nl], dm, um, dict(provenance or {}), lenses)
     q, m_xy = out0[nl:nl + 2], out0[nl + 2:nl + 4]
     loops = [_loop("nozzle_offset", "θ axis in the head frame from the pick (where the "
                    "head camera saw the slide before) and from the place (where it sees it "
@@ -395,7 +524,7 @@ def solve_cell(
                 f"{lp.mahalanobis:.1f}σ): {lp.what}; check that the slide did not move on "
                 "the nozzle or on the bed, and that the bed is flat at the park place")
     # the θ axis gain: measured mark angle about the centre vs commanded θ
-    pts = _apply(zu, um, obs.theta_uv)
+    pts = _apply(zu, um, theta_ideal)
     ctr = _apply(zu, um, circ.center[None])[0]
     ang = np.unwrap(np.arctan2(pts[:, 1] - ctr[1], pts[:, 0] - ctr[0]))
     th = np.radians(obs.theta_deg)
@@ -405,18 +534,18 @@ def solve_cell(
                         "(expected 1): check the θ axis steps/degree and its direction")
     slip = None
     if obs.slip_uv is not None and obs.slip_s is not None:
-        p1 = _apply(zu, um, np.asarray(obs.slip_uv, float).reshape(1, 2))[0] - obs.slip_s
-        p0 = _apply(zu, um, obs.up_uv[obs.slip_ref][None])[0] - obs.up_s[obs.slip_ref]
+        both = und(lu, zu[4:], np.vstack([np.asarray(obs.slip_uv, float).reshape(1, 2),
+                                          obs.up_uv[obs.slip_ref][None]]))
+        p1 = _apply(zu, um, both[:1])[0] - obs.slip_s
+        p0 = _apply(zu, um, both[1:])[0] - obs.up_s[obs.slip_ref]
         slip = float(np.linalg.norm(p1 - p0))
         if slip > slip_tolerance_mm:
             warnings.append(f"step 'slip': the slide moved {slip * 1000:.1f} µm on the nozzle "
                             f"during the carry (tolerance {slip_tolerance_mm * 1000:.1f} µm): "
                             "check the vacuum and the nozzle tip")
     steps = {
-        "down": {"points": fd.n_points, "rejected": int(fd.n_rejected), "rms_mm": fd.rms,
-                 "max_mm": fd.max, "mirrored": dm, "sigma0_mm": fd.sigma0},
-        "up": {"points": fu.n_points, "rejected": int(fu.n_rejected), "rms_mm": fu.rms,
-               "max_mm": fu.max, "mirrored": um, "sigma0_mm": fu.sigma0},
+        "down": _fit_summary(fd, cmp_d, dm, obs.down_uv, obs.down_size),
+        "up": _fit_summary(fu, cmp_u, um, obs.up_uv, obs.up_size),
         "theta": {"points": int(len(obs.theta_uv)), "radius_px": circ.radius,
                   "rms_px": circ.rms, "center_px": circ.center.tolist(),
                   "arc_deg": circ.arc_deg, "gain": gain},
@@ -426,3 +555,32 @@ def solve_cell(
                 if has_tip else None),
     }
     return CellSolution(links, q, m_xy, gain, loops, slip, steps, sigma_stage, warnings)
+
+
+def field_coverage(uv: FloatArray, size_wh: tuple[int, int]) -> dict[str, float]:
+    """How much of the image a step's marks covered: their extent as fractions of the
+    width and height, and their reach from the centre as a fraction of the half diagonal
+    (what a lens fit needs: :data:`calib.fit.models.lens.MIN_COVERAGE`)."""
+    w, h = size_wh
+    c = image_centre(size_wh)
+    ext = np.ptp(uv, axis=0) if len(uv) else np.zeros(2)
+    reach = float(np.max(np.linalg.norm(uv - c, axis=1))) if len(uv) else 0.0
+    return {"width": float(ext[0] / w), "height": float(ext[1] / h),
+            "reach": reach / float(np.hypot(w - 1, h - 1) / 2.0),
+            "u_px": [float(uv[:, 0].min()), float(uv[:, 0].max())] if len(uv) else None,
+            "v_px": [float(uv[:, 1].min()), float(uv[:, 1].max())] if len(uv) else None}
+
+
+def _fit_summary(result: Any, comparison: Any, mirrored: bool, uv: FloatArray,
+                 size_wh: tuple[int, int]) -> dict[str, Any]:
+    """A camera step's entry of ``steps``: the fit's figures, the model and why."""
+    out: dict[str, Any] = {
+        "points": result.n_points, "rejected": int(result.n_rejected), "rms_mm": result.rms,
+        "max_mm": result.max, "mirrored": mirrored, "sigma0_mm": result.sigma0,
+        "model": result.model, "field": field_coverage(uv, size_wh)}
+    if comparison is not None:
+        out["model_reason"] = comparison.reason
+        out["models"] = {r["model"]: {"k": r["k"], "rms_mm": r["rms"], "bic": r["bic"]}
+                         for r in comparison.rows}
+        out["models_skipped"] = {k: str(v) for k, v in comparison.skipped.items()}
+    return out

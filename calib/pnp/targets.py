@@ -13,6 +13,11 @@ moves; three of its steps are moved to where the measurements say they belong:
     where the placed slide will be: shifted by the pick's move and by the nozzle offset the
     pick found, against the plan's.
 
+``down`` / ``up`` over the whole field (no ``steps.*_span_mm``)
+    each point where the affine map of the step's points so far puts its pixel target
+    (:func:`calib.pnp.plan.field_target`), inside the stage limits and, for ``up`` below
+    Safe Z, inside ``bottom_camera.low_zone``.
+
 Everything is read from the recording, so a resumed run goes to the same places. Pure
 functions of the records and the configuration.
 """
@@ -87,7 +92,49 @@ class CellTargets:
     def _pick(self) -> PointRecord | None:
         return next((r for r in self.recording.records.values() if r.kind == "pick"), None)
 
+    def _size(self, kind: str, rec: PointRecord) -> tuple[int, int]:
+        from calib.pnp.cameras import camera_size
+
+        return (camera_size(self.cfg, "head" if kind == "down" else "bottom")
+                or _image_size(self.recording, rec))
+
+    def field(self, p: PlannedPoint) -> PlannedPoint:
+        """A whole-field step's point at its target (see the module)."""
+        from calib.pnp.plan import field_target, step_height
+
+        plan = [q for q in self.recording.plan if q.kind == p.kind]
+        k = next((i for i, q in enumerate(plan) if q.index == p.index), None)
+        if k is None or k == 0:
+            return p
+        recs = [r for r in sorted(self.recording.records.values(), key=lambda r: r.index)
+                if r.kind == p.kind and r.index < p.index]
+        first = next((r for r in recs if r.index == plan[0].index), None)
+        if first is None or not first.ok:
+            return p
+        corners = next((f.corners for f in first.frames if f.ok and f.corners), None)
+        ok = [r for r in recs if r.ok and r.center is not None]
+        uv = np.array([r.center for r in ok], float).reshape(-1, 2)
+        xy = np.array([[r.commanded["x"], r.commanded["y"]] for r in ok], float).reshape(-1, 2)
+        st = self.cfg.steps
+        xy_t = field_target(k, uv, xy, (first.commanded["x"], first.commanded["y"]),
+                            self._size(p.kind, first), corners, float(self.cfg.slide.size_mm),
+                            int(getattr(st, f"{p.kind}_n")), float(st.fill))
+        if xy_t is None:
+            return p
+        lim = self.cfg.stage.limits
+        boxes = [(lim.x, lim.y)]
+        zone = self.cfg.bottom_camera.low_zone
+        if p.kind == "up" and zone is not None and step_height(self.cfg, "up") is not None:
+            boxes.append((zone.x, zone.y))
+        for bx, by in boxes:
+            xy_t = np.array([min(max(xy_t[0], bx[0]), bx[1]), min(max(xy_t[1], by[0]), by[1])])
+        return dataclasses.replace(p, x=float(xy_t[0]), y=float(xy_t[1]))
+
     def __call__(self, p: PlannedPoint) -> PlannedPoint:
+        from calib.pnp.plan import whole_field
+
+        if whole_field(self.cfg, p.kind):
+            return self.field(p)
         pp = self.plan_pick
         if pp is None:
             return p

@@ -224,9 +224,10 @@ def build_cell_report(d: dict[str, Any], folder: Path) -> str:
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(sd, sd)
+    names = list(d["links"].get("names", LINK_NAMES))  # (the lenses' coefficients too)
     parts.append("<h2 id='correlation'>Correlation of the links</h2><table><tr><th></th>"
-                 + "".join(f"<th>{esc(n)}</th>" for n in LINK_NAMES) + "</tr>")
-    for i, n in enumerate(LINK_NAMES):
+                 + "".join(f"<th>{esc(n)}</th>" for n in names) + "</tr>")
+    for i, n in enumerate(names):
         cells = "".join(f"<td>{'—' if not math.isfinite(c) else f'{c:+.2f}'}</td>"
                         for c in corr[i])
         parts.append(f"<tr><th class=l>{esc(n)}</th>{cells}</tr>")
