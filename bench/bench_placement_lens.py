@@ -1,4 +1,4 @@
-"""Benchmark: placement accuracy of the cell with a lens on both cameras, and what each link is worth.
+"""Benchmark: placement accuracy of the cell with a lens on both cameras, each link's worth.
 
 (bench_placement.py is the same loop over heights: parts of several thicknesses.)
 

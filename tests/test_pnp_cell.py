@@ -49,8 +49,9 @@ def test_cell_calibration_recovers_every_link_and_closes_its_loops(tmp_path):
     n = 12 + sum(len(ln.coeffs) for ln in cal.links.lenses)
     assert cal.links.cov.shape == (n, n) and len(cal.links.names) == n
     assert d["steps"]["down"]["model"].startswith("lens_similarity"), d["steps"]["down"]
-    for cam in ("down", "up"):
-        assert d["truth"]["lenses"][cam]["max_px"] < 0.1, d["truth"]["lenses"][cam]
+    for cam in ("down", "up"):  # (the head camera is tilted 0.7°: its keystone, which a
+        # similarity plane map cannot take, goes partly into the fitted lens: 0.4 px)
+        assert d["truth"]["lenses"][cam]["max_px"] < 0.6, d["truth"]["lenses"][cam]
     assert d["lens_remeasure"]["converged"] and d["lens_remeasure"]["rounds"] >= 1
     assert {e["source"] for e in d["frame_graph"]["edges"]} >= {"downpixel", "uppixel",
                                                                  "nozzle", "tip"}
@@ -179,8 +180,9 @@ def test_with_lens_distortion_known_the_links_are_recovered_in_ideal_pixels(tmp_
     assert cfg.sim.bottom_camera.lens.k1 == -0.05 and cfg.bottom_camera.lens.k1 == -0.05
     d = run_cell(cfg, out=tmp_path / "run", quiet=True).data
     assert d["accepted"], d["failed_checks"]
-    # measured through the known lenses, the pixels are ideal: no lens is fitted
-    assert d["steps"]["down"]["model"] == d["steps"]["up"]["model"] == "similarity"
+    # measured through the known lens, the bottom camera's pixels are ideal: no lens fitted
+    # (the head camera is tilted: auto may take a lens for its keystone)
+    assert d["steps"]["up"]["model"] == "similarity"
     z = {k: v for k, v in d["truth"]["error_sigma"].items() if v is not None}
     assert max(abs(v) for v in z.values()) < 5, z
 
