@@ -61,6 +61,12 @@ COLS = ("rms_um", "max_um", "pred_um", "ratio", "rms_deg", "max_deg", "pred_deg"
 
 def config_text(seed: int, time_scale: float) -> str:
     text = (ROOT / "configs" / "pnp_sim.toml").read_text(encoding="utf-8")
+    # the cell this table has measured from the start: no lenses, fixed centre grids (the
+    # lenses and the whole field: bench_placement_lens.py)
+    for lens in ("lens = { k1 = -0.05 } ", "lens = { k1 = 0.03 } "):
+        text = text.replace(lens, "# ", 1)
+    text = text.replace("down_n = 4 ", "down_span_mm = [6.0, 4.0]\nup_span_mm = [5.0, 4.0]\n"
+                        "down_n = 4 ", 1)
     text = text.replace("time_scale = 0.02", f"time_scale = {time_scale}", 1)
     text = text.replace("\nseed = 0\n", f"\nseed = {seed}\n", 1)
     return text.replace("faults = { repeatability_mm = 0.001 }",
