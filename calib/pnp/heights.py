@@ -31,9 +31,10 @@ __all__ = ["fit_up_heights", "to_calibrated_height", "shift_sigma_mm", "read_up_
 FloatArray = NDArray[np.float64]
 
 
-def fit_up_heights(cfg: Any, recording: Any) -> dict[str, Any] | None:
+def fit_up_heights(cfg: Any, recording: Any, lens: Any = None) -> dict[str, Any] | None:
     """The bottom camera's height model from the ``up`` and ``upz`` records (None without
-    ``upz`` points)."""
+    ``upz`` points), in ideal pixels: the records' raw centres go through the camera's
+    fitted ``lens`` first (a :class:`calib.lens.Lens`; none: the pixels as they are)."""
     plan = {p.index: p for p in recording.plan}
     sets = []
     for kind in ("up", "upz"):
@@ -41,6 +42,8 @@ def fit_up_heights(cfg: Any, recording: Any) -> dict[str, Any] | None:
         if not recs:
             return None
         uv = np.array([r.center for r in recs], float)
+        if lens is not None:
+            uv = lens.undistort(uv)
         xy = np.array([[r.readback["x"], r.readback["y"]] for r in recs], float)
         z = float(plan[recs[0].index].z)  # type: ignore[arg-type]
         sets.append(HeightSet(uv, xy, z, 0.05, known_offset=True))

@@ -292,10 +292,17 @@ class CellCalibration:
             hm, z_cal = need_model(self.meta)
             z = z_cal - float(part_mm)
             far = bool(hm.extrapolated_z(z))
-            c0 = c
-            c = to_calibrated_height(hm, z_cal, c, z)[0]
+            lens = self.links.lens("up")  # the height model is of ideal pixels
+
+            def shifted(uv: ArrayLike) -> NDArray[np.float64]:
+                ideal = np.atleast_2d(uv) if lens is None else lens.undistort(np.atleast_2d(uv))
+                out = to_calibrated_height(hm, z_cal, ideal, z)
+                return out if lens is None else lens.distort(out)
+
+            c0 = c if lens is None else lens.undistort(np.atleast_2d(c))[0]
+            c = shifted(c)[0]
             if corners is not None and angle_px_deg is None:
-                corners = to_calibrated_height(hm, z_cal, corners, z)
+                corners = shifted(corners)
             extra = float(shift_sigma_mm(hm, z_cal, c0, z)[0])
         s = _xy(head_xy, "stage", "head_xy")
         if angle_px_deg is None:

@@ -91,7 +91,7 @@ def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]
     if cfg.steps.up_second_z is not None:  # the bottom camera at two heights
         from calib.pnp.heights import fit_up_heights
 
-        up = fit_up_heights(cfg, recording)
+        up = fit_up_heights(cfg, recording, lens=links.lens("up"))
         if up is not None:
             data["height_models"] = {"up": up}
     if cfg.is_simulated:
