@@ -272,7 +272,8 @@ def test_a_cell_with_real_cameras_calibrates_through_opencv_on_a_real_controller
     assert d["accepted"], d["failed_checks"]
     assert d["rehearsal"] is False and "truth" not in d  # a real cell: no truth to show
     cal = CellCalibration.load(res.calibration_path)  # (not refused as a rehearsal)
-    err = dict(zip(LINK_NAMES, cal.links.values - truth_links(cfg).values, strict=True))
+    fitted = cal.links.values[:len(LINK_NAMES)]  # (the lenses' coefficients follow)
+    err = dict(zip(LINK_NAMES, fitted - truth_links(cfg).values, strict=True))
     assert abs(err["nozzle.x"]) < 0.005 and abs(err["nozzle.y"]) < 0.005, err
     assert not (tmp_path / "run" / "sim_world.json").exists()
 
