@@ -140,6 +140,24 @@ def fmt(values: list[float], prec: int) -> str:
     return f"{med:.{prec}f} [{min(values):.{prec}f}, {max(values):.{prec}f}]"
 
 
+PREC = {"rms_um": 2, "max_um": 2, "rms_deg": 4, "max_deg": 4, "pred_um": 2, "ratio": 2,
+        "pred_deg": 4, "pick_um": 1}
+
+
+def print_table(runs: list[dict], rows: tuple[str, ...], label: str, width: int) -> None:
+    """The table of ``rows`` x :data:`COLS` over the runs (median [min, max]), then the
+    parts not placed (also for bench_placement_lens.py)."""
+    print(f"{label:{width}s}" + "".join(f"{c:>24s}" for c in COLS))
+    for row in rows:
+        # the prediction is the calibration's: it does not describe a link left nominal
+        cells = [fmt([r[row][c] for r in runs], PREC[c])
+                 if "nominal" not in row or c not in ("pred_um", "ratio", "pred_deg") else "—"
+                 for c in COLS]
+        print(f"{row:{width}s}" + "".join(f"{c:>24s}" for c in cells))
+    fails = sum(r[row]["failed"] for r in runs for row in rows)
+    print(f"parts not placed (not found / not picked): {fails}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=5)
@@ -150,18 +168,7 @@ def main() -> None:
     runs = [one_run(seed, args.parts, args.time_scale) for seed in range(args.runs)]
     print(f"{args.runs} runs x {args.parts} parts, pick error <= 0.3 mm / 5 deg, stage "
           f"repeatability 1 um (median [min, max] over the runs; {time.perf_counter() - t0:.0f} s)")
-    prec = {"rms_um": 2, "max_um": 2, "rms_deg": 4, "max_deg": 4, "pred_um": 2, "ratio": 2,
-            "pred_deg": 4, "pick_um": 1}
-    head = f"{'links':32s}" + "".join(f"{c:>24s}" for c in COLS)
-    print(head)
-    for row in ROWS:
-        # the prediction is the calibration's: it does not describe a link left nominal
-        cells = [fmt([r[row][c] for r in runs], prec[c])
-                 if "nominal" not in row or c not in ("pred_um", "ratio", "pred_deg") else "—"
-                 for c in COLS]
-        print(f"{row:32s}" + "".join(f"{c:>24s}" for c in cells))
-    fails = sum(r[row]["failed"] for r in runs for row in ROWS)
-    print(f"parts not placed (not found / not picked): {fails}")
+    print_table(runs, ROWS, "links", 32)
     loops = {k: [r["_loops"][k] for r in runs] for k in runs[0]["_loops"]}
     print("loop closures (um): " + ", ".join(f"{k} {fmt(v, 2)}" for k, v in loops.items()))
     cal = [r["calibrated"] for r in runs]

@@ -42,6 +42,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from bench_placement import fmt, print_table  # (run as python bench/...: bench/ on the path)
+
 from calib.pnp.config import parse_pnp_config
 from calib.pnp.ops import CellCalibration
 from calib.pnp.procedure import run_cell
@@ -64,7 +66,6 @@ VARIANTS: dict[str, dict[str, str]] = {
     "no lens on the cell": {"lens = { k1 = -0.05 } ": "#", "lens = { k1 = 0.03 } ": "#"},
 }
 ROWS = (*VARIANTS, *(f"{link} nominal" for link in NOMINAL_LINKS))
-COLS = ("rms_um", "max_um", "pred_um", "ratio", "rms_deg", "max_deg", "pred_deg", "pick_um")
 
 
 def config_text(seed: int, time_scale: float) -> str:
@@ -115,11 +116,6 @@ def one_run(seed: int, n_parts: int, time_scale: float) -> dict[str, dict[str, f
         return out
 
 
-def fmt(values: list[float], prec: int) -> str:
-    med = statistics.median(values)
-    return f"{med:.{prec}f} [{min(values):.{prec}f}, {max(values):.{prec}f}]"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=5)
@@ -130,18 +126,7 @@ def main() -> None:
     runs = [one_run(seed, args.parts, args.time_scale) for seed in range(args.runs)]
     print(f"{args.runs} runs x {args.parts} parts, pick error <= 0.3 mm / 5 deg, stage "
           f"repeatability 1 um (median [min, max] over the runs; {time.perf_counter() - t0:.0f} s)")
-    prec = {"rms_um": 2, "max_um": 2, "rms_deg": 4, "max_deg": 4, "pred_um": 2, "ratio": 2,
-            "pred_deg": 4, "pick_um": 1}
-    head = f"{'calibration':30s}" + "".join(f"{c:>24s}" for c in COLS)
-    print(head)
-    for row in ROWS:
-        # the prediction is the calibration's: it does not describe a link left nominal
-        cells = [fmt([r[row][c] for r in runs], prec[c])
-                 if "nominal" not in row or c not in ("pred_um", "ratio", "pred_deg") else "—"
-                 for c in COLS]
-        print(f"{row:30s}" + "".join(f"{c:>24s}" for c in cells))
-    fails = sum(r[row]["failed"] for r in runs for row in ROWS)
-    print(f"parts not placed (not found / not picked): {fails}")
+    print_table(runs, ROWS, "calibration", 30)
     loops = {k: [r["_loops"][k] for r in runs] for k in runs[0]["_loops"]}
     print("loop closures, ours (um): " + ", ".join(f"{k} {fmt(v, 2)}" for k, v in loops.items()))
     lens = {k: [r["_lens_px"][k] for r in runs] for k in runs[0]["_lens_px"]}
