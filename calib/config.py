@@ -20,17 +20,32 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import math
 import tomllib
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from calib.configschema import _REQUIRED, MAX_FEED_MM_MIN, Pair, Range, _f
+# the validator and the [sim] tables live in their own modules; their names are
+# re-exported here, where the other configuration formats (calib.pnp.config) import them
+from calib.configcheck import (  # noqa: F401
+    _INTERNAL,
+    _OPTIONAL_SECTIONS,
+    MAX_MAGNITUDE,
+    _build,
+    _check_value,
+    _choices_text,
+    _Ctx,
+    _describe,
+    _join,
+    _rows,
+    _show,
+    _unwrap,
+)
+from calib.configschema import MAX_FEED_MM_MIN, Pair, Range, _f
 from calib.errors import ConfigError
 from calib.motionconfig import MotionConfig
+from calib.simconfig import SimConfig, SimLensConfig, SimTruthConfig
+from calib.simconfig import check_sim_options as _check_sim_options
 
 __all__ = [
     "Config",
@@ -221,102 +236,6 @@ class OutputConfig:
 
 
 @dataclass(frozen=True)
-class SimTruthConfig:
-    """``[sim.truth]``: the ground-truth map the simulated camera obeys."""
-
-    scale: float = _f("λ of the true map", 0.01, unit="mm/px", lo=0.0, lo_open=True)
-    x: float = _f("x of the true map's translation (stage position of pixel (0, 0))", 0.0,
-                  unit="mm")
-    y: float = _f("y of the true map's translation", 0.0, unit="mm")
-    theta_deg: float = _f("rotation of the true map", 0.0, unit="deg", lo=-180.0, hi=180.0)
-    scale_y: float | None = _f("λy when the pixels are not square; absent = scale", None,
-                               unit="mm/px", lo=0.0, lo_open=True)
-    mirrored: bool = _f("the image is mirrored against the stage (camera looking down at a "
-                        "stage with y away from the operator)", True)
-
-
-@dataclass(frozen=True)
-class SimLensConfig:
-    """``[sim.lens]``: the simulated camera's lens, OpenCV's model (see calib.lens.Lens)."""
-
-    k1: float = _f("radial distortion coefficient k1 (OpenCV; negative = barrel)", 0.0,
-                   lo=-1.0, hi=1.0)
-    k2: float = _f("radial distortion coefficient k2", 0.0, lo=-1.0, hi=1.0)
-    k3: float = _f("radial distortion coefficient k3", 0.0, lo=-1.0, hi=1.0)
-    p1: float = _f("tangential (decentring) coefficient p1", 0.0, lo=-0.05, hi=0.05)
-    p2: float = _f("tangential (decentring) coefficient p2", 0.0, lo=-0.05, hi=0.05)
-    focal_px: float | None = _f("focal length fx = fy; absent = calib.lens.nominal_focal_px "
-                                "(the larger image side)", None, unit="px", lo=0.0,
-                                lo_open=True, hi=1e6)
-    cx: float | None = _f("principal point u; absent = the image centre (width - 1) / 2",
-                          None, unit="px")
-    cy: float | None = _f("principal point v; absent = the image centre (height - 1) / 2",
-                          None, unit="px")
-
-
-@dataclass(frozen=True)
-class SimConfig:
-    """``[sim]``: the simulated cell (stage controller + rendered camera)."""
-
-    truth: SimTruthConfig = _f("ground truth")
-    lens: SimLensConfig | None = _f("the camera's lens distortion (OpenCV's model); absent = "
-                                    "none (or `sim.radial_k1`)", None)
-    transport: str = _f("inprocess: sim:// URL in this process; pty: the controller served "
-                        "on a pseudo-terminal and opened as a serial port", "inprocess",
-                        choices=("inprocess", "pty"))
-    time_scale: float = _f("simulated time runs this many times slower than real time (0.01 "
-                           "= 100x faster); scales motion, settle and exposure", 1.0,
-                           lo=0.0, lo_open=True, hi=100.0)
-    seed: int = _f("seed of the image noise (per point and frame) and of the stage's "
-                   "repeatability and faults (unless sim.faults.seed is given)", 0, lo=0)
-    width: int = _f("image width", 1280, unit="px", lo=16, hi=20_000)
-    height: int = _f("image height", 1024, unit="px", lo=16, hi=20_000)
-    exposure_ms: float = _f("exposure time per frame", 10.0, unit="ms", lo=0.0, hi=10_000.0)
-    blur_sigma: float = _f("optical blur (Gaussian σ)", 1.2, unit="px", lo=0.0, hi=50.0)
-    noise_sigma: float = _f("read noise σ", 2.0, unit="DN", lo=0.0, hi=1000.0)
-    supersample: int = _f("render supersampling factor", 2, lo=1, hi=16)
-    vignetting: float = _f("vignetting strength (0 = none)", 0.0, lo=0.0, hi=1.0)
-    radial_k1: float = _f("older one-coefficient lens: k1 about the image centre with the "
-                          "focal length the half diagonal (relative distortion at the "
-                          "corners); exclusive with [sim.lens], which has OpenCV's full model",
-                          0.0, lo=-0.5, hi=0.5)
-    mark_offset_mm: Pair = _f("fixed_camera: offset of the mark from the θ axis", (0.0, 0.0),
-                              unit="mm")
-    mark_theta_deg: float = _f("rotation of the mark on the stage (or table)", 0.0,
-                               unit="deg", lo=-180.0, hi=180.0)
-    controller: dict[str, Any] = _f("keyword options of drivers.sim.SimController "
-                                    "(acceleration, start position, ...)", {})
-    faults: dict[str, Any] = _f("settings of `drivers.sim.Faults`: the stage's "
-                                "`repeatability_mm` (sim.toml: 0.001), backlash "
-                                "(`backlash_x_mm`, `backlash_y_mm`, `backlash_theta_deg`; "
-                                "sim.toml: 0.03, 0.05, 0.02) and the fault "
-                                "injections (`lost_steps_mm`, `alarm_mid_move`, "
-                                "`disconnect_mid_move`, ...); an unknown field is an error",
-                                {})
-
-    def lens_model(self) -> Any:
-        """The simulated lens as a :class:`calib.lens.Lens`, or None without distortion.
-
-        From ``[sim.lens]`` (defaults: focal length :func:`calib.lens.nominal_focal_px`,
-        principal point the image centre), or from ``radial_k1`` (focal length the
-        half diagonal, principal point the image centre: :func:`calib.render.camera_model`).
-        """
-        from calib.lens import Lens, nominal_focal_px
-
-        w, h = self.width, self.height
-        if self.lens is not None:
-            ln = self.lens
-            f = ln.focal_px if ln.focal_px is not None else nominal_focal_px((w, h))
-            return Lens(f, f, (w - 1) / 2.0 if ln.cx is None else ln.cx,
-                        (h - 1) / 2.0 if ln.cy is None else ln.cy,
-                        k1=ln.k1, k2=ln.k2, p1=ln.p1, p2=ln.p2, k3=ln.k3)
-        if self.radial_k1 != 0.0:
-            f = math.hypot(w, h) / 2.0
-            return Lens(f, f, (w - 1) / 2.0, (h - 1) / 2.0, k1=self.radial_k1)
-        return None
-
-
-@dataclass(frozen=True)
 class Config:
     """A whole, validated cell configuration.
 
@@ -373,193 +292,8 @@ class Config:
 #: Tables only a ``calib cell`` configuration has (calib.pnp.config).
 _CELL_TABLES = ("slide", "nozzle", "steps", "head_camera", "bottom_camera")
 
-# Sections that default to all-defaults when absent.
-_OPTIONAL_SECTIONS = ("cell", "camera", "mount", "fit", "tolerances", "output", "motion")
-_INTERNAL = ("path", "text", "sha256")
-
 
 # ------------------------------------------------------------------ validation
-def _type_name(v: Any) -> str:
-    return {
-        bool: "boolean", int: "integer", float: "float", str: "string", list: "array",
-        dict: "table",
-    }.get(type(v), type(v).__name__)
-
-
-def _describe(tp: Any) -> str:
-    origin = typing.get_origin(tp)
-    if tp == Range:
-        return "[lo, hi] with lo < hi"
-    if tp is Pair:
-        return "[a, b] (two numbers)"
-    if origin in (typing.Union, types.UnionType):
-        return " or ".join(_describe(a) for a in typing.get_args(tp) if a is not type(None))
-    if origin is list:
-        return "array of numbers"
-    if origin is dict:
-        return "table"
-    if dataclasses.is_dataclass(tp):
-        return "table"
-    return {bool: "boolean", int: "integer", float: "number", str: "string"}.get(
-        tp, str(tp)
-    )
-
-
-def _show(v: Any, limit: int = 60) -> str:
-    """``repr(v)``, shortened when long (a 200,000-value array is not echoed whole)."""
-    r = repr(v)
-    if len(r) <= limit + 20:
-        return r
-    if isinstance(v, list | tuple | dict):
-        return f"{r[:max(r.rfind(', ', 0, limit), 1)]}, … ({len(v)} values)"
-    return f"{r[:limit]}… ({len(r)} characters)"
-
-
-class _Ctx:
-    def __init__(self, file: str) -> None:
-        self.file = file
-
-    def fail(self, key: str, msg: str) -> ConfigError:
-        msg = msg if len(msg) < 500 else f"{msg[:460]} … ({len(msg)} characters)"
-        return ConfigError(f"{self.file}: `{key}`: {msg}")
-
-
-def _choices_text(choices: tuple[Any, ...]) -> str:
-    shown = ", ".join(f'"{c}"' if isinstance(c, str) else str(c).lower() for c in choices)
-    return f"one of {shown}"
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool)
-
-
-def _check_value(ctx: _Ctx, key: str, tp: Any, v: Any, meta: dict[str, Any]) -> Any:
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        errors = []
-        for a in args:
-            try:
-                return _check_value(ctx, key, a, v, meta)
-            except ConfigError as exc:
-                errors.append(exc)
-        if len(args) == 1:
-            raise errors[0]
-        specific = [e for e in errors
-                    if "expected one of" in str(e) or "expected a value" in str(e)]
-        if specific:  # the value had the right type for one alternative, but a bad value
-            raise specific[0]
-        choices = meta.get("choices")
-        what = _choices_text(choices) if choices else _describe(tp)
-        raise ctx.fail(key, f"expected {what}, got {_show(v)} ({_type_name(v)})")
-    if dataclasses.is_dataclass(tp):
-        if not isinstance(v, dict):
-            raise ctx.fail(key, f"expected a table [{key}], got {_show(v)} ({_type_name(v)})")
-        return _build(ctx, tp, v, key)
-    if tp == Range or tp is Pair:
-        if not (isinstance(v, list) and len(v) == 2 and all(_is_number(e) for e in v)):
-            raise ctx.fail(key, f"expected {_describe(tp)}, got {_show(v)}")
-        a, b = (float(e) for e in v)
-        if not (math.isfinite(a) and math.isfinite(b)):
-            raise ctx.fail(key, f"expected finite numbers, got {_show(v)}")
-        _plausible(ctx, key, v, meta, a, b)
-        if tp == Range and not a < b:
-            raise ctx.fail(key, f"expected [lo, hi] with lo < hi, got {_show(v)}")
-        return (a, b)
-    if origin is list:
-        if not isinstance(v, list) or not all(_is_number(e) for e in v):
-            raise ctx.fail(key, f"expected an array of numbers, got {_show(v)}")
-        _plausible(ctx, key, v, meta, *(float(e) for e in v))
-        return [float(e) for e in v]
-    if origin is dict:
-        if not isinstance(v, dict):
-            raise ctx.fail(key, f"expected a table, got {_show(v)} ({_type_name(v)})")
-        return dict(v)
-    choices = meta.get("choices")
-    if tp is bool:
-        if not isinstance(v, bool):
-            raise ctx.fail(key, f"expected a boolean (true/false), got {_show(v)} "
-                           f"({_type_name(v)})")
-    elif tp is int:
-        if not isinstance(v, int) or isinstance(v, bool):
-            raise ctx.fail(key, f"expected an integer, got {_show(v)} ({_type_name(v)})")
-    elif tp is float:
-        if not _is_number(v):
-            raise ctx.fail(key, f"expected a number, got {_show(v)} ({_type_name(v)})")
-        v = float(v)
-        if not math.isfinite(v):
-            raise ctx.fail(key, f"expected a finite number, got {_show(v)}")
-        if meta.get("hi") is None:
-            _plausible(ctx, key, v, meta, v)
-    elif tp is str:
-        if not isinstance(v, str):
-            raise ctx.fail(key, f"expected a string, got {_show(v)} ({_type_name(v)})")
-    if choices is not None:
-        matching = [c for c in choices if type(c) is type(v) and c == v]
-        if not matching:
-            if any(type(c) is type(v) for c in choices) or tp in (str, bool):
-                raise ctx.fail(key, f"expected {_choices_text(choices)}, got {_show(v)}")
-            raise ctx.fail(key, f"expected {_describe(tp)}, got {_show(v)} ({_type_name(v)})")
-    lo, hi = meta.get("lo"), meta.get("hi")
-    if _is_number(v):
-        unit = f" {meta['unit']}" if meta.get("unit") else ""
-        if lo is not None and (v < lo or (meta.get("lo_open") and v == lo)):
-            rel = ">" if meta.get("lo_open") else "≥"
-            raise ctx.fail(key, f"expected a value {rel} {lo:g}{unit}, got {_show(v)}")
-        if hi is not None and v > hi:
-            raise ctx.fail(key, f"expected a value ≤ {hi:g}{unit}, got {_show(v)}")
-    return v
-
-
-#: Largest magnitude of a number without a range of its own (1 km in mm, 1e6 degrees,
-#: mm/px, s): beyond it a value is no measurement (1e308 passes as finite, then overflows).
-MAX_MAGNITUDE = 1e6
-
-
-def _plausible(ctx: _Ctx, key: str, v: Any, meta: dict[str, Any], *xs: float) -> None:
-    if any(abs(x) > MAX_MAGNITUDE for x in xs):
-        u = f" {meta['unit']}" if meta.get("unit") else ""
-        what = "values" if isinstance(v, list | tuple) else "a value"
-        raise ctx.fail(key, f"expected {what} within ±{MAX_MAGNITUDE:g}{u} (a physically "
-                       f"meaningful size), got {_show(v)}")
-
-
-def _build(ctx: _Ctx, cls: type, table: dict[str, Any], prefix: str) -> Any:
-    hints = typing.get_type_hints(cls, globalns=globals())
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in _INTERNAL}
-    for k in table:
-        if k not in fields:
-            where = f"[{prefix}]" if prefix else "the top level"
-            known = ", ".join(sorted(fields))
-            raise ctx.fail(_join(prefix, k), f"unknown key in {where} (known keys: {known})")
-    kwargs: dict[str, Any] = {}
-    for name, f in fields.items():
-        key = _join(prefix, name)
-        tp = hints[name]
-        if name in table:
-            kwargs[name] = _check_value(ctx, key, tp, table[name], dict(f.metadata))
-            continue
-        required = f.default is _REQUIRED and f.default_factory is _REQUIRED  # type: ignore[misc]
-        if not prefix and name in _OPTIONAL_SECTIONS:
-            kwargs[name] = _build(ctx, _unwrap(tp), {}, key)
-        elif required:
-            if dataclasses.is_dataclass(_unwrap(tp)):
-                raise ctx.fail(key, f"missing required table [{key}]")
-            raise ctx.fail(key, f"missing required key (expected {_describe(tp)}: "
-                                f"{f.metadata.get('doc', '')})")
-    return cls(**kwargs)
-
-
-def _unwrap(tp: Any) -> Any:
-    if typing.get_origin(tp) in (typing.Union, types.UnionType):
-        return next(a for a in typing.get_args(tp) if a is not type(None))
-    return tp
-
-
-def _join(prefix: str, name: str) -> str:
-    return f"{prefix}.{name}" if prefix else name
-
-
 def _inside(ctx: _Ctx, key: str, rng: tuple[float, float], lim: tuple[float, float],
             limkey: str) -> None:
     if rng[0] < lim[0] or rng[1] > lim[1]:
@@ -664,45 +398,6 @@ def _check_mark(ctx: _Ctx, cfg: Config) -> None:
             raise ctx.fail("mark.id", str(exc)) from None
     elif cfg.camera.source == "sim":
         raise ctx.fail("mark.id", "the simulated camera needs the id of the mark it renders")
-
-
-#: SimController options the session sets itself from [stage] (still overridable).
-_SIM_CONTROLLER_INTERNAL = ("faults", "clock")
-
-
-def _check_sim_options(ctx: _Ctx, sim: SimConfig) -> None:
-    """``[sim.faults]`` and ``[sim.controller]`` against the simulator's own fields.
-
-    Unknown keys and wrong types are reported here, at load time, like every other
-    key, instead of when the simulator starts.
-    """
-    import inspect
-
-    from drivers.errors import StageConfigError
-    from drivers.sim import Faults, SimController
-
-    hints = typing.get_type_hints(Faults)
-    known = sorted(f.name for f in dataclasses.fields(Faults))
-    checked: dict[str, Any] = {}
-    for k, v in sim.faults.items():
-        key = f"sim.faults.{k}"
-        if k not in hints:
-            raise ctx.fail(key, f"unknown key in [sim.faults] (known keys: {', '.join(known)})")
-        checked[k] = _check_value(ctx, key, hints[k], v, {})
-    try:
-        Faults(**checked)
-    except StageConfigError as exc:
-        msg = str(exc)
-        name = msg.split(" ", 1)[0].removeprefix("faults.")
-        raise ctx.fail(f"sim.faults.{name}" if name in hints else "sim.faults", msg) from None
-    params = inspect.signature(SimController.__init__).parameters
-    allowed = sorted(n for n, p in params.items()
-                     if p.kind is inspect.Parameter.KEYWORD_ONLY
-                     and n not in _SIM_CONTROLLER_INTERNAL)
-    for k in sim.controller:
-        if k not in allowed:
-            raise ctx.fail(f"sim.controller.{k}", "unknown key in [sim.controller] (known "
-                           f"keys: {', '.join(allowed)})")
 
 
 def parse_toml(text: str, file: str) -> dict[str, Any]:
@@ -812,46 +507,6 @@ def default_config_path() -> Path:
 
 
 # ------------------------------------------------------------------ documentation
-def _rows(cls: type, prefix: str) -> list[tuple[str, str, str, str, str]]:
-    hints = typing.get_type_hints(cls, globalns=globals())
-    plain: list[tuple[str, str, str, str, str]] = []
-    nested: list[tuple[str, str, str, str, str]] = []
-    for f in dataclasses.fields(cls):
-        if f.name in _INTERNAL:
-            continue
-        tp = hints[f.name]
-        key = _join(prefix, f.name)
-        if dataclasses.is_dataclass(_unwrap(tp)):
-            nested += _rows(_unwrap(tp), key)
-            continue
-        m = f.metadata
-        if f.default is not _REQUIRED:
-            d = f.default
-            default = "—" if d is None else (
-                str(d).lower() if isinstance(d, bool) else
-                (f'"{d}"' if isinstance(d, str) else
-                 (str(list(d)) if isinstance(d, tuple) else str(d)))
-            )
-        elif f.default_factory is not _REQUIRED:  # type: ignore[misc]
-            default = str(f.default_factory())  # type: ignore[misc]
-        else:
-            default = "**required**"
-        typ = _describe(tp)
-        if m.get("choices"):
-            typ = " \\| ".join(
-                f'"{c}"' if isinstance(c, str) else str(c).lower() for c in m["choices"]
-            )
-        rng = ""
-        if m.get("lo") is not None or m.get("hi") is not None:
-            lo = "" if m.get("lo") is None else f"{'>' if m.get('lo_open') else '≥'} {m['lo']:g}"
-            hi = "" if m.get("hi") is None else f"≤ {m['hi']:g}"
-            rng = ", ".join(s for s in (lo, hi) if s)
-        unit = m.get("unit", "")
-        typ = f"{typ} ({rng})" if rng else typ
-        plain.append((f"`{key}`", typ, unit, default, m.get("doc", "")))
-    return plain + nested
-
-
 _SECTION_ORDER = ("cell", "stage", "camera", "mark", "mount", "pattern", "motion", "fit",
                   "tolerances", "output", "sim")
 
