@@ -75,3 +75,22 @@ def refused(capsys, code: int, *words: str) -> str:
     for w in words:
         assert re.search(w, err), (w, err)
     return err
+
+
+def height_model(matrix, size, z_cal, z2, *, distance, tilt=(0.0, 0.0), looking="up",
+                 principal_point=None):
+    """``height_models.up/down`` entry of a pinhole camera that sees the plane at ``z_cal``
+    as ``matrix`` does at its principal point (default: the image centre), fitted (noise
+    free) from its own points at ``z_cal`` and ``z2``."""
+    from calib.height import HeightModel
+    from calib.pinhole import HeightSet, camera_from_map, fit_pinhole
+
+    w, h = size
+    pp = ((w - 1) / 2.0, (h - 1) / 2.0) if principal_point is None else principal_point
+    cam = camera_from_map(matrix, pp, z_ref=z_cal, working_distance_mm=distance,
+                          looking=looking, tilt_deg=tilt)
+    gx, gy = np.meshgrid(np.linspace(20, w - 21, 7), np.linspace(20, h - 21, 7))
+    uv = np.column_stack([gx.ravel(), gy.ravel()])
+    sets = [HeightSet(uv, cam.pixel_to_plane(uv, z), z, 0.01) for z in (z_cal, z2)]
+    fit = fit_pinhole(sets, principal_point=pp, looking=looking, scale_by_residuals=False)
+    return {"model": HeightModel.from_fit(fit).to_dict(), "z_cal": float(z_cal)}

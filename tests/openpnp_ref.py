@@ -12,7 +12,18 @@ names things and reproduces, on points, what OpenPnP computes (``openpnp/openpnp
   transcribed below), ``flip()`` (``flipX && flipY`` → −1, ``flipX`` → 0 (vertical),
   else 1 (horizontal));
 - ``util/VisionUtils.java`` ``getPixelCenterOffsets()`` / ``getPixelOffsets()`` /
-  ``getPixelLocation()``;
+  ``getPixelLocation()``; the offsets scaled by ``camera.getUnitsPerPixelAtZ()``, which is
+  ``spi/base/AbstractCamera.java`` ``getUnitsPerPixel(viewingPlaneZ)`` (openpnp/openpnp
+  5bd404c): with ``enableUnitsPerPixel3D`` and ``isUnitsPerPixelAtZCalibrated()`` (a
+  secondary upp with x, y ≠ 0, ``cameraPrimaryZ``, ``cameraSecondaryZ`` and ``defaultZ``
+  set) the two measurements interpolated linearly in camera-relative Z (``viewingPlaneZ −
+  getCameraPhysicalLocation().z``; that location has a virtual axis's coordinate replaced
+  by 0, ``AbstractHeadMountable.getApproximativeLocation(…, ReplaceVirtual)``, so a fixed
+  camera's Z is its ``head-offsets`` z), at ``defaultZ`` when no viewing plane is given;
+- ``machine/reference/axis/ReferenceControllerAxis.java`` and
+  ``machine/reference/driver/AbstractMotionPlanner.java``
+  ``createBacklashCompensatedMotion()``: the moves an axis makes onto a target under each
+  backlash compensation method;
 - ``spi/base/AbstractHeadMountable.java`` ``getLocation()`` (head + head-offsets);
 - ``machine/reference/ReferenceNozzle.java`` ``toHeadLocation()`` and
   ``ReferenceNozzleTipCalibration.java`` ``getCalibratedOffset()`` /
@@ -65,6 +76,13 @@ class RefCamera:
     head_offsets: np.ndarray
     lens: tuple[np.ndarray, np.ndarray] | None
     raw_size: tuple[int, int]
+    upp_z: float = 0.0
+    upp_secondary: np.ndarray | None = None  # x, y, z
+    camera_primary_z: float | None = None
+    camera_secondary_z: float | None = None
+    default_z: float | None = None
+    enable_3d: bool = False
+    physical_z: float = 0.0
 
     @classmethod
     def from_xml(cls, el: ET.Element, raw_size: tuple[int, int]) -> RefCamera:
@@ -74,10 +92,48 @@ class RefCamera:
             k = np.array([float(v) for v in cal.find("camera-matrix").text.split(",")])
             d = np.array([float(v) for v in cal.find("distortion-coefficients").text.split(",")])
             lens = (k.reshape(3, 3), d)
+        def length(tag: str) -> float | None:
+            e = el.find(tag)
+            if e is None:
+                return None
+            assert e.get("units", "Millimeters") == "Millimeters"
+            return float(e.get("value"))
+
+        upp = el.find("units-per-pixel")
+        sec = el.find("units-per-pixel-secondary")
+        if sec is not None:
+            assert sec.get("units", "Millimeters") == "Millimeters"
+            sec = np.array([float(sec.get(k, "0")) for k in ("x", "y", "z")])
         return cls(el.get("looking", "Down"), float(el.get("rotation", "0")),
                    el.get("flip-x", "false") == "true", el.get("flip-y", "false") == "true",
-                   _loc(el.find("units-per-pixel")), _loc(el.find("head-offsets")), lens,
-                   raw_size)
+                   _loc(upp), _loc(el.find("head-offsets")), lens, raw_size,
+                   float(upp.get("z", "0")), sec, length("camera-primary-z"),
+                   length("camera-secondary-z"), length("default-z"),
+                   el.get("enable-units-per-pixel-3-d", "false") == "true",
+                   float(el.find("head-offsets").get("z", "0")))
+
+    def calibrated_3d(self) -> bool:
+        """isUnitsPerPixelAtZCalibrated()."""
+        return (self.enable_3d and self.upp_secondary is not None
+                and self.upp_secondary[0] != 0 and self.upp_secondary[1] != 0
+                and self.camera_primary_z is not None and self.camera_secondary_z is not None
+                and self.default_z is not None)
+
+    def units_per_pixel(self, viewing_z: float | None = None) -> np.ndarray:
+        """getUnitsPerPixel(viewingPlaneZ), line by line."""
+        if not self.calibrated_3d():
+            return self.upp
+        if viewing_z is None:
+            viewing_z = self.default_z
+        cal1 = np.array([self.upp[0], self.upp[1], self.upp_z])
+        cal2 = self.upp_secondary
+        rel1 = cal1[2] - self.camera_primary_z
+        rel2 = cal2[2] - self.camera_secondary_z
+        if rel1 == rel2:
+            return self.upp
+        rel = viewing_z - self.physical_z  # getCameraRelativeZ(viewingPlaneZ)
+        k = (rel - rel2) / (rel1 - rel2)
+        return np.array([k * (cal1[0] - cal2[0]) + cal2[0], k * (cal1[1] - cal2[1]) + cal2[1]])
 
     def transform_points(self, raw_uv: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
         """Where raw pixels are in the transformed image, and that image's size."""
@@ -110,12 +166,15 @@ class RefCamera:
         return self.head_offsets if head_xy is None else np.asarray(head_xy, float) + \
             self.head_offsets
 
-    def pixel_location(self, raw_uv: np.ndarray, head_xy: np.ndarray | None) -> np.ndarray:
-        """VisionUtils.getPixelLocation(camera, x, y) for raw pixels seen by the camera."""
+    def pixel_location(self, raw_uv: np.ndarray, head_xy: np.ndarray | None,
+                       viewing_z: float | None = None) -> np.ndarray:
+        """VisionUtils.getPixelLocation(camera, x, y) for raw pixels seen by the camera,
+        of an object at ``viewing_z`` (None: OpenPnP's defaultZ)."""
         q, (w, h) = self.transform_points(raw_uv)
         off_x = q[:, 0] - (w / 2)
         off_y = q[:, 1] - (h / 2)
-        off = np.column_stack([off_x * self.upp[0], -(off_y * self.upp[1])])
+        upp = self.units_per_pixel(viewing_z)
+        off = np.column_stack([off_x * upp[0], -(off_y * upp[1])])
         return self.location(head_xy) + off
 
 
@@ -161,3 +220,26 @@ class RefNozzle:
 def camera(root: ET.Element, camera_id: str, raw_size: tuple[int, int]) -> RefCamera:
     el = next(c for c in root.iter("camera") if c.get("id") == camera_id)
     return RefCamera.from_xml(el, raw_size)
+
+
+def backlash_final_position(method: str, offset: float, start: float, target: float,
+                            play: float, last_direction: int) -> tuple[float, int]:
+    """Where an axis with ``play`` ends up after OpenPnP moves it from ``start`` to
+    ``target`` (createBacklashCompensatedMotion), and the direction of its last move.
+
+    The play model: the carriage lags ``play`` behind the command after a + move, and
+    sits at the command after a − move (``last_direction`` of the move before).
+    """
+    moves = [target]
+    if method == "OneSidedPositioning" or (
+            method == "OneSidedOptimizedPositioning"
+            and np.sign(target - start) == np.sign(offset)):
+        moves = [target + offset, target]
+    elif method in ("DirectionalCompensation", "DirectionalSneakUp"):
+        moves = [target + offset if np.sign(target - start) == np.sign(offset) else target]
+    pos, d = start, last_direction
+    for m in moves:
+        if m != pos:
+            d = 1 if m > pos else -1
+        pos = m
+    return pos - (play if d > 0 else 0.0), d

@@ -68,6 +68,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     o.add_argument("--replace-advanced-calibration", action="store_true",
                    help="turn off a camera's advanced calibration, which would override what "
                         "the export writes (it is kept in the file, only not applied)")
+    o.add_argument("--no-heights", action="store_true",
+                   help="write a camera measured at two heights at one (no 3D units per pixel)")
+    o.add_argument("--z-offset", type=float, default=0.0, metavar="MM",
+                   help="OpenPnP's nozzle Z = the calibration's heights + MM (default 0: the "
+                        "cell's configuration uses OpenPnP's nozzle Z, as calib import-openpnp "
+                        "writes it)")
+    o.add_argument("--no-backlash", action="store_true",
+                   help="leave the axes' backlash compensation as it is")
     p.set_defaults(func=run)
 
 
@@ -140,6 +148,8 @@ def _run_openpnp(args: argparse.Namespace) -> int:
 
     if not (math.isfinite(args.max_loss_um) and args.max_loss_um >= 0):
         raise InvalidInputError(f"--max-loss-um: expected a number ≥ 0, got {args.max_loss_um}")
+    if not math.isfinite(args.z_offset):
+        raise InvalidInputError(f"--z-offset: expected a number of mm, got {args.z_offset}")
     cal = read_calibration(args.file)
     _check_marks(args, cal.path, cal.rehearsal, cal.accepted, cal.failed_checks)
     out_name = args.out or "-"
@@ -166,7 +176,9 @@ def _run_openpnp(args: argparse.Namespace) -> int:
     opts = ExportOptions(head_camera=args.head_camera, bottom_camera=args.bottom_camera,
                          nozzle=args.nozzle, nozzle_tip=args.nozzle_tip, frame=args.frame,
                          max_loss_um=float(args.max_loss_um),
-                         replace_advanced_calibration=args.replace_advanced_calibration)
+                         replace_advanced_calibration=args.replace_advanced_calibration,
+                         heights=not args.no_heights, backlash=not args.no_backlash,
+                         z_offset_mm=float(args.z_offset))
     result = patch_machine(mx, cal, opts)
     data = result.data
     marks = (["REHEARSAL (the simulated cameras)"] if cal.rehearsal else []) + (

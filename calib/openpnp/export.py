@@ -33,14 +33,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from importlib import resources
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from calib.errors import MachineFileError
+from calib.openpnp.backlash import backlash_section
+from calib.openpnp.context import Change, Context, ExportOptions, ExportResult, num, same
+from calib.openpnp.heights import heights_section
 from calib.openpnp.machine import MachineXml, Mountable
 from calib.openpnp.model import CameraFit, fit_camera, runout_model
 from calib.openpnp.source import Calibrated, CameraMap
@@ -64,108 +65,8 @@ _IMAGE_STEPS = ("crop-width", "crop-height", "scale-width", "scale-height", "off
 _ADVANCED = "overriding-old-transforms-and-distortion-correction-settings"
 
 
-@dataclass(frozen=True)
-class ExportOptions:
-    """How to find the machine's parts and what to accept.
-
-    Attributes
-    ----------
-    head_camera, bottom_camera, nozzle, nozzle_tip : str or None
-        Ids (or unique names); None: the only camera looking Down / Up, the only nozzle
-        on the head camera's head, the tip loaded on the nozzle.
-    frame : {"calibration", "head-camera"} or None
-        ``calibration``: OpenPnP's machine frame becomes the calibration's stage frame
-        (the head camera's head offsets are written). ``head-camera``: the head camera's
-        head offsets are kept and the rest written in that frame. None: ``calibration``
-        when the head camera's offsets move by at most :data:`FRAME_TOLERANCE_MM`, else
-        refused with both choices.
-    max_loss_um : float
-        Largest loss accepted where OpenPnP's model cannot represent a camera map.
-    replace_advanced_calibration : bool
-        Turn off a camera's advanced calibration where it overrides what is written.
-    """
-
-    head_camera: str | None = None
-    bottom_camera: str | None = None
-    nozzle: str | None = None
-    nozzle_tip: str | None = None
-    frame: str | None = None
-    max_loss_um: float = 1.0
-    replace_advanced_calibration: bool = False
-
-
-@dataclass(frozen=True)
-class Change:
-    """One setting changed: ``what`` (element and attribute), ``old`` (None: added)."""
-
-    what: str
-    old: str | None
-    new: str
-    unit: str = ""
-
-    def __str__(self) -> str:
-        unit = f" {self.unit}" if self.unit else ""
-        return f"{self.what}: {'(absent)' if self.old is None else self.old} → {self.new}{unit}"
-
-
-@dataclass
-class ExportResult:
-    """The new file, what changed, and what the user should know."""
-
-    data: bytes
-    changes: list[Change]
-    notes: list[str]
-    fits: dict[str, CameraFit] = field(default_factory=dict)
-
-
-def _num(v: float) -> str:
-    """A double as Java's ``Double.parseDouble`` reads it back exactly."""
-    f = float(v)
-    if f == 0.0:
-        return "0.0"
-    return repr(f)
-
-
-def _same(old: str | None, new: str) -> bool:
-    if old is None:
-        return False
-    if old == new:
-        return True
-    try:
-        return float(old) == float(new)
-    except ValueError:
-        return old.strip().lower() == new.strip().lower()
-
-
-class _Context:
-    """The export under way: the machine, the calibration, the edits, the notes."""
-
-    def __init__(self, mx: MachineXml, cal: Calibrated, opts: ExportOptions) -> None:
-        self.mx, self.cal, self.opts = mx, cal, opts
-        self.doc = mx.doc
-        self.changes: list[Change] = []
-        self.notes: list[str] = []
-        self.fits: dict[str, CameraFit] = {}
-        self.shift = np.zeros(2)  # machine frame = stage frame + shift
-        self.head_cam: Mountable | None = None
-        self.nozzle: Mountable | None = None
-
-    def fail(self, msg: str) -> MachineFileError:
-        return MachineFileError(f"{self.mx.where}: {msg}; nothing was written")
-
-    def set(self, node: Node, name: str, value: str, what: str, unit: str = "") -> None:
-        old = node.attrs.get(name)
-        if _same(old, value):
-            return
-        self.doc.set_attr(node, name, value)
-        self.changes.append(Change(f"{what} {name}", old, value, unit))
-
-    def added(self, what: str, new: str) -> None:
-        self.changes.append(Change(what, None, new))
-
-
 # ---------------------------------------------------------------------- cameras
-def _check_camera(ctx: _Context, cam: Mountable, cmap: CameraMap) -> None:
+def _check_camera(ctx: Context, cam: Mountable, cmap: CameraMap) -> None:
     n = cam.node
     for a in _IMAGE_STEPS:
         v = n.attrs.get(a, "0")
@@ -202,7 +103,7 @@ def _check_camera(ctx: _Context, cam: Mountable, cmap: CameraMap) -> None:
 def _lens_xml(lens: Any) -> tuple[str, str]:
     k = lens.camera_matrix.reshape(-1)  # row-major, as LensCalibrationParams.commit() puts it
     d = np.asarray(lens.dist_coeffs, float).reshape(-1)[:5]
-    return ", ".join(_num(v) for v in k), ", ".join(_num(v) for v in d)
+    return ", ".join(num(v) for v in k), ", ".join(num(v) for v in d)
 
 
 def _lens_beyond_k3(lens: Any, cmap: CameraMap) -> float:
@@ -222,7 +123,7 @@ def _lens_beyond_k3(lens: Any, cmap: CameraMap) -> float:
     return float(np.max(np.linalg.norm((a - b) @ lin.T, axis=1)))
 
 
-def _write_lens(ctx: _Context, cam: Mountable, cmap: CameraMap) -> None:
+def _write_lens(ctx: Context, cam: Mountable, cmap: CameraMap) -> None:
     node, label = cam.node, cam.label()
     cal = node.child("calibration")
     lens = cmap.lens
@@ -270,7 +171,7 @@ def _same_list(old: str, new: str) -> bool:
     return a == b
 
 
-def _camera(ctx: _Context, role: str, cam: Mountable, cmap: CameraMap) -> CameraFit:
+def _camera(ctx: Context, role: str, cam: Mountable, cmap: CameraMap) -> CameraFit:
     """Check and write a camera's image steps, units per pixel and lens; return the fit."""
     _check_camera(ctx, cam, cmap)
     n = cam.node
@@ -290,11 +191,11 @@ def _camera(ctx: _Context, role: str, cam: Mountable, cmap: CameraMap) -> Camera
         raise ctx.fail(f"{cam.label()} has no <units-per-pixel> (OpenPnP requires one)")
     ctx.mx.millimetres(upp, cam.label())
     label = cam.label()
-    ctx.set(n, "rotation", _num(fit.steps.rotation_deg), label, "°")
+    ctx.set(n, "rotation", num(fit.steps.rotation_deg), label, "°")
     ctx.set(n, "flip-x", "true" if fit.steps.flip_x else "false", label)
     ctx.set(n, "flip-y", "true" if fit.steps.flip_y else "false", label)
-    ctx.set(upp, "x", _num(fit.upp[0]), f"{label} units-per-pixel", "mm/px")
-    ctx.set(upp, "y", _num(fit.upp[1]), f"{label} units-per-pixel", "mm/px")
+    ctx.set(upp, "x", num(fit.upp[0]), f"{label} units-per-pixel", "mm/px")
+    ctx.set(upp, "y", num(fit.upp[1]), f"{label} units-per-pixel", "mm/px")
     _write_lens(ctx, cam, cmap)
     ctx.fits[role] = fit
     if fit.loss_mm > 1e-6:
@@ -303,7 +204,7 @@ def _camera(ctx: _Context, role: str, cam: Mountable, cmap: CameraMap) -> Camera
     return fit
 
 
-def _head_offsets(ctx: _Context, hm: Mountable) -> Node:
+def _head_offsets(ctx: Context, hm: Mountable) -> Node:
     ho = hm.node.child("head-offsets")
     if ho is None:
         raise ctx.fail(f"{hm.label()} has no <head-offsets> (OpenPnP writes one for every "
@@ -319,13 +220,13 @@ def _offsets_xy(node: Node) -> FloatArray:
         return np.full(2, math.nan)
 
 
-def _write_offsets(ctx: _Context, hm: Mountable, xy: FloatArray) -> None:
+def _write_offsets(ctx: Context, hm: Mountable, xy: FloatArray) -> None:
     ho = _head_offsets(ctx, hm)
-    ctx.set(ho, "x", _num(xy[0]), f"{hm.label()} head-offsets", "mm")
-    ctx.set(ho, "y", _num(xy[1]), f"{hm.label()} head-offsets", "mm")
+    ctx.set(ho, "x", num(xy[0]), f"{hm.label()} head-offsets", "mm")
+    ctx.set(ho, "y", num(xy[1]), f"{hm.label()} head-offsets", "mm")
 
 
-def head_camera_section(ctx: _Context) -> None:
+def head_camera_section(ctx: Context) -> None:
     """The head camera: image steps, units per pixel, lens, and (cell) its head offsets."""
     cmap = ctx.cal.head
     if cmap is None:
@@ -376,7 +277,7 @@ def head_camera_section(ctx: _Context) -> None:
             "move with it" + (f"; not written by the export: {others}" if others else ""))
 
 
-def _other_offsets(ctx: _Context, cam: Mountable) -> str:
+def _other_offsets(ctx: Context, cam: Mountable) -> str:
     """Other head-mountables of the head with x/y offsets (they share the head frame)."""
     out = []
     for n in ctx.mx.nozzles():
@@ -392,7 +293,7 @@ def _other_offsets(ctx: _Context, cam: Mountable) -> str:
     return ", ".join(out)
 
 
-def bottom_camera_section(ctx: _Context) -> None:
+def bottom_camera_section(ctx: Context) -> None:
     """The bottom camera: image steps, units per pixel, lens, its absolute location."""
     cmap = ctx.cal.bottom
     if cmap is None:
@@ -401,11 +302,12 @@ def bottom_camera_section(ctx: _Context) -> None:
     if cam.head is not None:
         raise ctx.fail(f"{cam.label()} looks up but rides on a head: the export needs the "
                        "machine's fixed up-looking camera")
+    ctx.bottom_cam = cam
     fit = _camera(ctx, "bottom", cam, cmap)
     _write_offsets(ctx, cam, fit.location + ctx.shift)
 
 
-def nozzle_section(ctx: _Context) -> None:
+def nozzle_section(ctx: Context) -> None:
     """The nozzle's head offsets: its θ axis in the head frame."""
     if ctx.cal.nozzle_xy is None:
         return
@@ -430,7 +332,7 @@ def nozzle_section(ctx: _Context) -> None:
                     "nozzle is edited in its GUI; the export changes only what it measured)")
 
 
-def runout_section(ctx: _Context) -> None:
+def runout_section(ctx: Context) -> None:
     """The runout in the nozzle tip's runout model (``runout-compensation-lookup``)."""
     noz = ctx.nozzle
     if noz is None:
@@ -443,9 +345,9 @@ def runout_section(ctx: _Context) -> None:
     tlabel = f"nozzle tip {tip.attrs.get('id', '?')} (line {tip.line})"
     radius, phase = runout_model(ctx.cal.runout_xy)
     model = (f'<runout-compensation class="{RUNOUT_CLASS}" center-x="0.0" center-y="0.0" '
-             f'radius="{_num(radius)}" phase-shift="{_num(phase)}" units="Millimeters"/>')
+             f'radius="{num(radius)}" phase-shift="{num(phase)}" units="Millimeters"/>')
     entry = f"<entry>\n   <string>{escape_attr(noz.id)}</string>\n   {model}\n</entry>"
-    said = f"radius {_num(radius)} mm, phase-shift {_num(phase)}° (nozzle {noz.id})"
+    said = f"radius {num(radius)} mm, phase-shift {num(phase)}° (nozzle {noz.id})"
     cal = tip.child("calibration")
     if cal is None:
         ctx.doc.insert_child(tip, '<calibration enabled="true" recalibration-trigger="Manual">\n'
@@ -472,12 +374,12 @@ def runout_section(ctx: _Context) -> None:
                 ctx.doc.replace(e, entry)
                 ctx.added(f"{what} runout-compensation for {noz.id}", said)
                 return
-            same = old.attrs.get("class") == RUNOUT_CLASS and old.attrs.get(
+            unchanged = old.attrs.get("class") == RUNOUT_CLASS and old.attrs.get(
                 "units", "Millimeters") == "Millimeters" and all(
-                _same(old.attrs.get(k, "0.0"), v) for k, v in (
-                    ("center-x", "0.0"), ("center-y", "0.0"), ("radius", _num(radius)),
-                    ("phase-shift", _num(phase))))
-            if same:
+                same(old.attrs.get(k, "0.0"), v) for k, v in (
+                    ("center-x", "0.0"), ("center-y", "0.0"), ("radius", num(radius)),
+                    ("phase-shift", num(phase))))
+            if unchanged:
                 return
             a = old.attrs
             was = (f"{a.get('class', '?').rsplit('$', 1)[-1]} radius {a.get('radius', '?')}, "
@@ -491,9 +393,10 @@ def runout_section(ctx: _Context) -> None:
     ctx.added(f"{what} runout-compensation for {noz.id}", said)
 
 
-#: The sections, in order. Heights (units per pixel at two Z) and backlash: one more each.
-SECTIONS: tuple[Callable[[_Context], None], ...] = (
-    head_camera_section, bottom_camera_section, nozzle_section, runout_section)
+#: The sections, in order (the heights and the backlash need the cameras and the nozzle).
+SECTIONS: tuple[Callable[[Context], None], ...] = (
+    head_camera_section, bottom_camera_section, nozzle_section, runout_section,
+    heights_section, backlash_section)
 
 
 def patch_machine(mx: MachineXml, cal: Calibrated, opts: ExportOptions | None = None
@@ -506,12 +409,12 @@ def patch_machine(mx: MachineXml, cal: Calibrated, opts: ExportOptions | None = 
         What the file or the calibration does not allow (the message names the element
         and says what to do); nothing of the file is changed.
     """
-    ctx = _Context(mx, cal, opts or ExportOptions())
+    ctx = Context(mx, cal, opts or ExportOptions())
     for section in SECTIONS:
         section(ctx)
     data = ctx.doc.result()
     MachineXml(data, f"{mx.where} (as patched)")  # still well-formed and OpenPnP's
-    return ExportResult(data, ctx.changes, ctx.notes, ctx.fits)
+    return ExportResult(data, ctx.changes, ctx.notes, ctx.fits, ctx.heights)
 
 
 def template_machine() -> MachineXml:

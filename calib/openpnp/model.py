@@ -33,6 +33,16 @@ The nozzle move with runout — ``machine/reference/ReferenceNozzle.java``,
     ``(r, 0).rotateXy(rotation − phase)`` and the calibration measures that phase), plus
     ``(centerX, centerY)`` in ``getOffset()`` for the plain model only.
 
+Units per pixel at a height — ``spi/base/AbstractCamera.java`` (openpnp/openpnp 5bd404c),
+    ``getUnitsPerPixel(viewingPlaneZ)``: with ``enableUnitsPerPixel3D`` and a secondary
+    measurement, the x and y units per pixel are interpolated (and extrapolated) linearly
+    in the *camera-relative* Z: ``relZ1 = unitsPerPixel.z − cameraPrimaryZ``, ``relZ2 =
+    unitsPerPixelSecondary.z − cameraSecondaryZ``, ``relZ = viewingPlaneZ − the camera's
+    physical Z`` (``getCameraPhysicalLocation()``: its location with a virtual axis
+    replaced by 0, i.e. its ``head-offsets`` z), ``k = (relZ − relZ2) / (relZ1 − relZ2)``,
+    ``upp = k·(upp1 − upp2) + upp2``; the camera's location does not change with the
+    height (``VisionUtils.getPixelLocation()`` adds the scaled offsets to it).
+
 Our frames: pixels are OpenCV's (centre of the top-left pixel = (0, 0)); a camera map sends
 *ideal* pixels (through the lens, when there is one) to mm; OpenPnP's lens undistortion
 gives those same ideal pixels, so the lens is written unchanged, for the raw image.
@@ -56,6 +66,7 @@ __all__ = [
     "openpnp_pixel_to_mm",
     "runout_model",
     "runout_offset",
+    "upp_at_z",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -328,3 +339,29 @@ def runout_offset(radius: float, phase_deg: float, angle_deg: ArrayLike) -> Floa
     """``getRunout(angle)`` of OpenPnP's model (mm), for each angle."""
     ang = np.radians(np.asarray(angle_deg, float) - phase_deg)
     return np.column_stack([radius * np.cos(ang), radius * np.sin(ang)])
+
+
+def upp_at_z(primary: tuple[float, float, float], camera_primary_z: float,
+             secondary: tuple[float, float, float], camera_secondary_z: float,
+             camera_z: float, viewing_z: float) -> tuple[float, float]:
+    """``AbstractCamera.getUnitsPerPixel(viewingPlaneZ)`` with 3D units per pixel on.
+
+    Parameters
+    ----------
+    primary, secondary : (x, y, z)
+        ``units-per-pixel`` and ``units-per-pixel-secondary``: mm/px and the object Z of
+        each measurement.
+    camera_primary_z, camera_secondary_z : float
+        ``camera-primary-z`` / ``camera-secondary-z``: the camera's Z at each measurement.
+    camera_z : float
+        The camera's physical Z now (its ``head-offsets`` z).
+    viewing_z : float
+        The object's Z.
+    """
+    rel1 = primary[2] - camera_primary_z
+    rel2 = secondary[2] - camera_secondary_z
+    if rel1 == rel2:  # "Calibration wasn't performed at two different Z / camera Z"
+        return float(primary[0]), float(primary[1])
+    k = ((viewing_z - camera_z) - rel2) / (rel1 - rel2)
+    return (k * (primary[0] - secondary[0]) + secondary[0],
+            k * (primary[1] - secondary[1]) + secondary[1])

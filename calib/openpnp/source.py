@@ -17,7 +17,7 @@ Two sources:
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from calib.errors import CalibError, CalibrationFileError, InvalidInputError
 
-__all__ = ["CameraMap", "Calibrated", "read_calibration"]
+__all__ = ["CameraMap", "Calibrated", "Heights", "read_calibration"]
 
 FloatArray = NDArray[np.float64]
 
@@ -54,6 +54,27 @@ class CameraMap:
 
 
 @dataclass(frozen=True)
+class Heights:
+    """A camera measured at two or more heights.
+
+    Attributes
+    ----------
+    model : calib.height.HeightModel
+        Ideal pixels → the camera map's frame at any height (its xy may carry a constant
+        offset: only its change with height is used).
+    z_cal : float
+        The height at which the camera map (:attr:`CameraMap.matrix`) holds, mm, in the
+        calibration's heights (the cell's nozzle Z; a session's ``calib heights --z``).
+    where : str
+        The field it was read from (for messages).
+    """
+
+    model: Any
+    z_cal: float
+    where: str
+
+
+@dataclass(frozen=True)
 class Calibrated:
     """Everything the OpenPnP export writes, from one calibration file."""
 
@@ -66,6 +87,10 @@ class Calibrated:
     accepted: bool
     failed_checks: tuple[str, ...]
     rehearsal: bool
+    #: role ("head" / "bottom") → the camera measured at two or more heights
+    heights: dict[str, Heights] = field(default_factory=dict)
+    #: calibration.json's ``motion`` table (``approach``, ``backlash``), or None
+    motion: dict[str, Any] | None = None
 
 
 def _read_json(p: Path) -> Any:
@@ -150,7 +175,38 @@ def _from_cell(d: dict[str, Any], p: Path) -> Calibrated:
     return Calibrated(p, "cell", head, bottom, links.nozzle_xy,
                       links.runout_xy if measured else None, bool(d.get("accepted", True)),
                       tuple(str(x) for x in d.get("failed_checks", ()) or ()),
-                      d.get("rehearsal") is True)
+                      d.get("rehearsal") is True, _cell_heights(d, p), _motion(d, p))
+
+
+def _cell_heights(d: dict[str, Any], p: Path) -> dict[str, Heights]:
+    """``height_models.down`` (the head camera) and ``.up`` (the bottom camera), each
+    ``{"model": HeightModel.to_dict(), "z_cal": Z}``."""
+    from calib.height import HeightModel
+
+    models = d.get("height_models") or {}
+    if not isinstance(models, dict):
+        raise CalibrationFileError(f"{p}: height_models: expected a table")
+    out = {}
+    for role, key in (("head", "down"), ("bottom", "up")):
+        e = models.get(key)
+        if e is None:
+            continue
+        where = f"{p}: height_models.{key}"
+        try:
+            out[role] = Heights(HeightModel.from_dict(e["model"], where), float(e["z_cal"]),
+                                where)
+        except (KeyError, TypeError, ValueError, InvalidInputError) as exc:
+            raise CalibrationFileError(f"{where}: malformed ({exc})") from None
+    return out
+
+
+def _motion(d: dict[str, Any], p: Path) -> dict[str, Any] | None:
+    m = d.get("motion")
+    if m is None:
+        return None
+    if not isinstance(m, dict):
+        raise CalibrationFileError(f"{p}: motion: expected a table")
+    return m
 
 
 def _from_session(p: Path) -> Calibrated:
@@ -166,8 +222,12 @@ def _from_session(p: Path) -> Calibrated:
     if cal.image_size is None:
         raise CalibrationFileError(f"{p}: camera.image_size is missing; the export needs it")
     head = CameraMap(cal.image_size, cal.lens, np.asarray(cal.transform.matrix, float), False)
+    hm = cal.height_model
+    heights = {} if hm is None else {"head": Heights(hm, float(hm.heights[0]),
+                                                     f"{p}: height_model")}
     return Calibrated(p, "session", head, None, None, None, cal.accepted,
-                      tuple(cal.failed_checks), cal.rehearsal)
+                      tuple(cal.failed_checks), cal.rehearsal, heights,
+                      _motion(cal.data, p))
 
 
 def read_calibration(path: str | Path) -> Calibrated:
