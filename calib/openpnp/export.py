@@ -3,8 +3,9 @@
 :func:`patch_machine` edits a user's machine.xml in place (:mod:`calib.openpnp.xmldoc`:
 every element it does not set stays byte for byte) and returns the new file with the list
 of what changed, old → new. Each group of settings is one *section* (:data:`SECTIONS`), a
-function of the export's context; the calibration's two heights (units per pixel at two
-Z) and measured backlash will be one more section each, once the cell measures them.
+function of the export's context (:class:`calib.openpnp.context.Context`); a camera's
+two heights (:mod:`calib.openpnp.heights`) and the measured backlash
+(:mod:`calib.openpnp.backlash`) are the last two.
 
 What is written (element and attribute names as OpenPnP serializes them):
 
@@ -25,8 +26,9 @@ What is written (element and attribute names as OpenPnP serializes them):
   radius, ``phase-shift`` and a zero camera offset (``center-x/y``: its
   ``getCameraOffset()`` would move the bottom camera's location for this nozzle).
 
-Z values (``head-offsets`` z, ``units-per-pixel`` z), the cameras' other settings, the
-axes, the drivers and every other element are left as they are.
+Z values (``head-offsets`` z; ``units-per-pixel`` z unless the camera is written at two
+heights), the cameras' other settings, the axes (but their backlash), the drivers and
+every other element are left as they are.
 """
 
 from __future__ import annotations
