@@ -147,6 +147,11 @@ class MarkConfig:
     id: int | None = _f("expected marker id; absent = the only mark in view", None, lo=0,
                         hi=100_000)
     backend: str = _f("detector backend (see calib.detect)", "opencv")
+    height_mm: float = _f("height of the mark's plane above the stage's reference plane z = 0 "
+                          "(the mark on a spacer: the spacer's thickness); recorded in "
+                          "calibration.json (mark.height_mm), where `calib heights` reads it; "
+                          "a simulated camera sees the mark there", 0.0, unit="mm",
+                          lo=-1000.0, hi=1000.0)
 
 
 @dataclass(frozen=True)
@@ -368,10 +373,11 @@ def _cross_check(ctx: _Ctx, cfg: Config) -> None:
                            "\"grbl\"")
     _check_mark(ctx, cfg)
     if cfg.sim is not None:
-        from calib.simview import check_sim_lens, check_sim_view
+        from calib.simview import check_sim_camera, check_sim_lens, check_sim_view
 
         _check_sim_options(ctx, cfg.sim)
         check_sim_lens(cfg.sim, ctx.fail)
+        check_sim_camera(cfg, ctx.fail)
         if cfg.is_simulated:
             check_sim_view(cfg, ctx.fail)
 

@@ -21,14 +21,14 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from calib import mount as _mount
 from calib.camera import Camera, FolderCamera, OpenCVCamera, SimCamera
 from calib.config import Config
 from calib.errors import CameraError, ConfigError
 from calib.transform import Transform2D
 
 __all__ = ["Rig", "open_rig", "open_stage_for", "start_simulator", "stage_limits",
-           "session_cameras", "truth_transform", "truth_lens", "cell_meta", "is_rehearsal"]
+           "session_cameras", "truth_transform", "truth_lens", "truth_pinhole", "cell_meta",
+           "is_rehearsal"]
 
 #: ``cameras(cfg, controller, stage, time_scale) -> {name: Camera}``: the cameras of a rig,
 #: made once the stage is open (a simulated camera renders where the stage is).
@@ -341,9 +341,14 @@ def _make_camera(cfg: Config, controller: Any, time_scale: float, stage: Any) ->
     )
 
 
-def truth_transform(cfg: Config, *, commanded: bool = False) -> Transform2D:
-    """The simulated cell's ground truth ``stage_T_pixel`` (or ``head_T_pixel``): where the
-    stage truly is (the simulated camera renders from it).
+def truth_transform(cfg: Config, *, commanded: bool = False,
+                    z: float | None = None) -> Transform2D:
+    """The simulated cell's ground truth ``stage_T_pixel`` (or ``head_T_pixel``) of ideal
+    pixels: where the stage truly is (the simulated camera renders from it).
+
+    An orthographic camera: ``[sim.truth]``. A perspective one (``[sim.camera]``): the
+    homography of the mark's plane (``mark.height_mm``, or the height ``z``), a projective
+    transform (:func:`calib.simview.sim_truth`).
 
     ``commanded=True``: the map a calibration should find, from pixels to *commanded*
     positions. With backlash in the simulator (``sim.faults.backlash_*``) and the one-sided
@@ -352,13 +357,25 @@ def truth_transform(cfg: Config, *, commanded: bool = False) -> Transform2D:
     (:func:`approach_offset`): the truth of the solve's comparison."""
     if cfg.sim is None:
         raise ConfigError(f"{cfg.path}: no [sim] table: not a simulated cell")
-    tr = cfg.sim.truth
-    sx, sy = approach_offset(cfg) if commanded else (0.0, 0.0)
-    return Transform2D.from_xytheta(
-        tr.x + sx, tr.y + sy, tr.theta_deg, target=_mount.target_frame(cfg.mount.mode),
-        source="pixel", scale=(tr.scale, tr.scale_y if tr.scale_y is not None else tr.scale),
-        mirrored=tr.mirrored,
-    )
+    from calib.simview import sim_truth
+
+    truth = sim_truth(cfg, z)
+    if not commanded:
+        return truth
+    sx, sy = approach_offset(cfg)
+    shift = Transform2D.from_xytheta(sx, sy, 0.0, target=truth.target, source=truth.target)
+    return shift @ truth
+
+
+def truth_pinhole(cfg: Config) -> Any:
+    """The simulated camera's perspective truth (:class:`calib.pinhole.Pinhole`, ideal px,
+    true stage positions), or None for an orthographic camera (no ``[sim.camera]``
+    working distance)."""
+    if cfg.sim is None:
+        raise ConfigError(f"{cfg.path}: no [sim] table: not a simulated cell")
+    from calib.simview import sim_pinhole
+
+    return sim_pinhole(cfg)
 
 
 def approach_offset(cfg: Config) -> tuple[float, float]:
@@ -411,7 +428,9 @@ def cell_meta(cfg: Config) -> dict[str, Any]:
         "camera": {"id": cfg.camera_id(), "source": cfg.camera.source,
                    "intrinsics": str(cfg.resolve(cfg.camera.intrinsics))
                    if cfg.camera.intrinsics else None},
-        "mark": {"family": cfg.mark.family, "id": cfg.mark.id, "size_mm": cfg.mark.size_mm},
+        "mark": {"family": cfg.mark.family, "id": cfg.mark.id, "size_mm": cfg.mark.size_mm,
+                 **({"height_mm": float(cfg.mark.height_mm)}
+                    if getattr(cfg.mark, "height_mm", 0.0) else {})},
         "mount": {"mode": cfg.mount.mode, "fixed_mark_xy": list(cfg.mount.fixed_mark_xy)},
         **_motion_meta(cfg),
     }

@@ -19,7 +19,8 @@ from typing import Any
 from calib.configcheck import _check_value, _Ctx
 from calib.configschema import Pair, _f
 
-__all__ = ["SimConfig", "SimTruthConfig", "SimLensConfig", "check_sim_options"]
+__all__ = ["SimConfig", "SimTruthConfig", "SimLensConfig", "SimCameraConfig",
+           "check_sim_options"]
 
 
 @dataclass(frozen=True)
@@ -57,10 +58,29 @@ class SimLensConfig:
 
 
 @dataclass(frozen=True)
+class SimCameraConfig:
+    """``[sim.camera]``: the simulated camera as a perspective camera (heights matter)."""
+
+    working_distance_mm: float | None = _f(
+        "a perspective camera: distance from its lens to the plane z = 0 along the optical "
+        "axis (what it sees on a plane dz closer is dz / D larger); absent = orthographic "
+        "(the same scale at every height, no keystone)", None, unit="mm", lo=1.0, hi=10_000.0)
+    tilt_deg: Pair = _f("mounting tilt of the optical axis about the stage's X and Y axes "
+                        "(needs working_distance_mm; at most 10): the image of a plane is "
+                        "then a homography (keystone), and the stage point under the image "
+                        "centre moves with the plane's height", (0.0, 0.0), unit="deg")
+    looking: str = _f("the camera's side: down (over the stage) or up (under it: a bottom "
+                      "camera; sim.truth.mirrored = false)", "down", choices=("down", "up"))
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """``[sim]``: the simulated cell (stage controller + rendered camera)."""
 
-    truth: SimTruthConfig = _f("ground truth")
+    truth: SimTruthConfig = _f("ground truth: the 2D map at the plane z = 0 (at the image "
+                               "centre, for a perspective camera: [sim.camera])")
+    camera: SimCameraConfig | None = _f("the camera's perspective (working distance, tilt); "
+                                        "absent = an orthographic camera", None)
     lens: SimLensConfig | None = _f("the camera's lens distortion (OpenCV's model); absent = "
                                     "none (or `sim.radial_k1`)", None)
     transport: str = _f("inprocess: sim:// URL in this process; pty: the controller served "

@@ -21,10 +21,63 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["SimView", "check_sim_view", "check_sim_lens"]
+__all__ = ["SimView", "check_sim_view", "check_sim_lens", "check_sim_camera", "sim_pinhole",
+           "sim_truth"]
 
 FloatArray = NDArray[np.float64]
 Fail = Callable[[str, str], Exception]
+
+
+def _truth_2d(cfg: Any) -> Any:
+    """``[sim.truth]`` as a Transform2D (ideal px → target frame at z = 0)."""
+    from calib.mount import target_frame
+    from calib.transform import Transform2D
+
+    tr = cfg.sim.truth
+    return Transform2D.from_xytheta(
+        tr.x, tr.y, tr.theta_deg, target=target_frame(cfg.mount.mode), source="pixel",
+        scale=(tr.scale, tr.scale_y if tr.scale_y is not None else tr.scale),
+        mirrored=tr.mirrored,
+    )
+
+
+def sim_pinhole(cfg: Any) -> Any:
+    """The simulated camera as a perspective camera (:class:`calib.pinhole.Pinhole`, ideal
+    px, the target frame, z up), or None for an orthographic one (no
+    ``sim.camera.working_distance_mm``).
+
+    It sees the plane z = 0 as ``[sim.truth]`` does at its principal point, the image
+    centre, from ``working_distance_mm`` along its axis, tilted by ``tilt_deg`` about that
+    point (:func:`calib.pinhole.camera_from_map`).
+    """
+    cam = cfg.sim.camera
+    if cam is None or cam.working_distance_mm is None:
+        return None
+    from calib.pinhole import camera_from_map
+
+    w, h = cfg.sim.width, cfg.sim.height
+    return camera_from_map(_truth_2d(cfg).matrix, ((w - 1) / 2.0, (h - 1) / 2.0), z_ref=0.0,
+                           working_distance_mm=float(cam.working_distance_mm),
+                           looking=cam.looking, tilt_deg=tuple(float(v) for v in cam.tilt_deg))
+
+
+def sim_truth(cfg: Any, z: float | None = None) -> Any:
+    """The simulated camera's true map ``stage_T_pixel`` (ideal px → target frame) of the
+    plane at height ``z`` (default: the mark's, ``mark.height_mm``).
+
+    Orthographic: ``[sim.truth]`` at every height. Perspective (``[sim.camera]``): the
+    pinhole's homography of that plane (:func:`sim_pinhole`), a projective Transform2D —
+    the keystone of a tilt and the scale of the height are in it.
+    """
+    from calib.transform import Transform2D
+
+    truth = _truth_2d(cfg)
+    cam = sim_pinhole(cfg)
+    if cam is None:
+        return truth
+    zz = float(cfg.mark.height_mm if z is None else z)
+    m = np.linalg.inv(cam.pixel_H_plane(zz))
+    return Transform2D(m / m[2, 2], target=truth.target, source="pixel")
 
 
 class SimView:
@@ -37,16 +90,9 @@ class SimView:
     """
 
     def __init__(self, cfg: Any) -> None:
-        from calib.mount import target_frame
-        from calib.transform import Transform2D
-
-        sim, tr = cfg.sim, cfg.sim.truth
+        sim = cfg.sim
         self.cfg = cfg
-        self.truth = Transform2D.from_xytheta(
-            tr.x, tr.y, tr.theta_deg, target=target_frame(cfg.mount.mode), source="pixel",
-            scale=(tr.scale, tr.scale_y if tr.scale_y is not None else tr.scale),
-            mirrored=tr.mirrored,
-        )
+        self.truth = sim_truth(cfg)  # the mark's plane (perspective: its homography)
         self.pixel_T = self.truth.inverse()
         self.lens = sim.lens_model()  # the image is the ideal one seen through it
         self.size_wh = (int(sim.width), int(sim.height))
@@ -97,10 +143,10 @@ class SimView:
         from calib.mount import target_frame
 
         w, h = self.size_wh
-        corners_px = np.array([[0.0, 0.0], [w - 1.0, h - 1.0]])
+        corners_px = np.array([[0.0, 0.0], [w - 1.0, 0.0], [w - 1.0, h - 1.0], [0.0, h - 1.0]])
         fov = self.truth.apply(corners_px if self.lens is None
                                else self.lens.undistort(corners_px))
-        (x0, x1), (y0, y1) = np.sort(fov[:, 0]), np.sort(fov[:, 1])
+        (x0, y0), (x1, y1) = fov.min(axis=0), fov.max(axis=0)
         return (f"{target_frame(self.cfg.mount.mode)} x {x0:.2f}..{x1:.2f}, "
                 f"y {y0:.2f}..{y1:.2f} mm")
 
@@ -185,3 +231,29 @@ def check_sim_lens(sim: Any, fail: Fail) -> None:
         raise fail(key, f"the lens ({lens.describe()}) folds back on itself or nearly so "
                    f"inside the {sim.width}×{sim.height} image (smallest Jacobian determinant "
                    f"{margin:.3g}): coefficients too large for this field")
+
+
+def check_sim_camera(cfg: Any, fail: Fail) -> None:
+    """``[sim.camera]``: a tilt needs a working distance, tilts stay small, the mark's plane
+    lies in front of the camera, a perspective camera has square pixels."""
+    cam = cfg.sim.camera
+    if cam is None:
+        return
+    tilt = [float(v) for v in cam.tilt_deg]
+    if any(abs(v) > 10.0 for v in tilt):
+        raise fail("sim.camera.tilt_deg", f"{tilt} deg: a mounting tilt is a few tenths of a "
+                   "degree (at most 10)")
+    if cam.working_distance_mm is None:
+        if any(tilt):
+            raise fail("sim.camera.tilt_deg", "a tilt needs a perspective camera: set "
+                       "sim.camera.working_distance_mm")
+        return
+    if cfg.sim.truth.scale_y is not None and cfg.sim.truth.scale_y != cfg.sim.truth.scale:
+        raise fail("sim.truth.scale_y", "a perspective camera (sim.camera.working_distance_mm) "
+                   "has square pixels: remove sim.truth.scale_y, or the working distance")
+    d, z = float(cam.working_distance_mm), float(cfg.mark.height_mm)
+    toward = z if cam.looking == "down" else -z
+    if toward > 0.8 * d:
+        raise fail("mark.height_mm", f"{z:g} mm: the mark's plane is {toward:g} mm closer to "
+                   f"the simulated camera than z = 0, which is {d:g} mm from it "
+                   "(sim.camera.working_distance_mm): it would be out of focus or behind it")

@@ -770,7 +770,12 @@ def compare_to_truth(result: Any, truth: Transform2D,
     """How far a fit is from the ground truth.
 
     ``truth`` maps ideal pixels; with the simulated cell's ``lens`` (calib.lens.Lens)
-    the true position of a raw pixel p is ``truth(lens.undistort(p))``.
+    the true position of a raw pixel p is ``truth(lens.undistort(p))``. A perspective
+    camera's truth is projective (a tilt's keystone): a projective fit's parameters are
+    compared with the homography's own (the same definition: pixel (0, 0), the matrix's
+    linear part); any other fit's with the truth's tangent map at the image centre
+    (``truth_at``: ``"image centre"``), the similarity the camera is there. The corner and
+    map errors compare the whole homography.
 
     Returns
     -------
@@ -782,14 +787,21 @@ def compare_to_truth(result: Any, truth: Transform2D,
         and ``corner_extrapolated`` (beyond the marks' reach), and ``map_error_um``
         (``rms``, ``max`` over a 17×13 grid of the whole image).
     """
+    from calib.fit import get_model
+
     tp = truth.params()
+    projective_fit = get_model(result.model).plane_projective
+    tangent = truth.is_projective and image_size is not None and not projective_fit
+    if tangent:
+        assert image_size is not None
+        tp = _tangent_map(truth, ((image_size[0] - 1) / 2.0, (image_size[1] - 1) / 2.0)).params()
     out: dict[str, Any] = {"params": {k: v for k, v in tp.items() if k != "mirrored"},
                            "mirrored": bool(tp["mirrored"]), "param_error": {},
                            "param_error_sigma": {}}
+    if tangent:
+        out["truth_at"] = "image centre"
     keys = ["x", "y", "theta_deg", "scale"]
-    from calib.fit import get_model
-
-    if result.model in ("anisotropic", "affine") or get_model(result.model).plane_projective:
+    if result.model in ("anisotropic", "affine") or projective_fit:
         keys += ["scale_x", "scale_y"]
     for k in keys:
         err = float(result.params[k]) - float(tp[k])
@@ -819,3 +831,14 @@ def compare_to_truth(result: Any, truth: Transform2D,
         out["corner_extrapolated"] = [bool(x) for x in ext]
     return out
 
+
+
+def _tangent_map(h: Transform2D, c: tuple[float, float]) -> Transform2D:
+    """The affine map that agrees with the projective ``h`` to first order at pixel ``c``."""
+    m = h.matrix
+    w = m @ np.array([c[0], c[1], 1.0])
+    x = w[:2] / w[2]
+    jac = (m[:2, :2] - np.outer(x, m[2, :2])) / w[2]
+    a = np.eye(3)
+    a[:2, :2], a[:2, 2] = jac, x - jac @ np.asarray(c, float)
+    return Transform2D(a, target=h.target, source=h.source)

@@ -94,7 +94,9 @@ def test_a_moved_camera_fails_with_its_offset(session, capsys):
     assert not e["passed"]
     # the camera now sees pixel (0, 0) 30 µm further along +x: the stored map is 30 µm short
     np.testing.assert_allclose(e["mean_mm"], [-0.03, 0.0], atol=0.001)
-    assert e["max_mm"] == pytest.approx(0.03, abs=0.001)
+    # (plus the stage's 1 µm and what the stored plane map leaves of the tilted camera's
+    # keystone at the check's points)
+    assert e["max_mm"] == pytest.approx(0.03, abs=0.002)
 
 
 def test_lost_steps_fail(session, capsys):

@@ -259,7 +259,7 @@ def test_simulated_mark_that_leaves_the_field_of_view_is_refused(old: str, new: 
         parse_config(_sim_with(old, new), path="sim.toml")
     msg = str(info.value)
     assert f"sim.toml: `{key}`: at stage" in msg and "not inside the simulated 1280×1024" in msg
-    assert "the camera sees stage x 100.00..112.91" in msg
+    assert "the camera sees stage x 99.99..112.91, y 99.77..110.16 mm" in msg
 
 
 def test_simulated_head_camera_pattern_is_checked_against_the_fixed_mark() -> None:

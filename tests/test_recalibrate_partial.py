@@ -23,10 +23,13 @@ from calib.recording import FolderLock
 from calib.session import PointEvent, run_session
 from tests.test_session import config_text
 
-#: A small session with θ points: a 3×3 grid and 3 angles.
+#: A small session with θ points: a 3×3 grid and 3 angles. The camera is not tilted: on a
+#: noise-free stage the tilted camera's keystone is ~2 µm RMS over 5 points, 9x the noise,
+#: and the misfit check rightly refuses the similarity those 5 points allow.
 EDITS = {"sim.time_scale": "0.01", "pattern.nx": "3", "pattern.ny": "3",
          "pattern.frames_per_point": "2", "pattern.theta_deg": "[-30.0, 0.0, 30.0]",
-         "sim.faults.repeatability_mm": "0.0", "motion.backlash_points": "0"}
+         "sim.faults.repeatability_mm": "0.0", "motion.backlash_points": "0",
+         "sim.camera.tilt_deg": "[0.0, 0.0]"}
 
 
 @pytest.fixture(scope="module")

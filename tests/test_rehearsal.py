@@ -12,12 +12,15 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 from rich.console import Console
 
+import calib
 import drivers.sim as dsim
 from calib.config import load_config
 from calib.errors import ConfigError
+from calib.rig import truth_transform
 from calib.session import run_session
 from tests.simcfg import ideal_sim_text
 
@@ -61,11 +64,14 @@ def test_a_session_rehearses_on_a_real_stage_with_the_simulated_camera(
     t = res.timing
     assert t["motion_predicted"] == 1.0
     assert t["motion_s"] == pytest.approx(real_stage.controller.motion_time_s, rel=0.01)
-    # rendered where the stage reported it was: the fit finds the configured truth
+    # rendered where the stage reported it was: the fit finds the configured truth (a
+    # perspective camera: [sim.truth] holds at the image centre)
     data = json.loads(res.calibration_path.read_text())
-    assert data["params"]["x"] == pytest.approx(100.0, abs=0.002)
-    assert data["params"]["y"] == pytest.approx(110.0, abs=0.002)
-    assert data["params"]["theta_deg"] == pytest.approx(0.7, abs=0.05)
+    near_centre = [[639.5, 511.5], [839.5, 511.5], [639.5, 711.5]]
+    np.testing.assert_allclose(calib.load(res.calibration_path, allow_rehearsal=True)
+                               .pixel_to_stage(near_centre),
+                               truth_transform(load_config(cfg)).apply(near_centre), atol=0.002)
+    assert data["mirrored"]
     moves = [line for line in real_stage.controller.received_lines if line.startswith("G1")]
     assert len(moves) >= 9 + 3
 

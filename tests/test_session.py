@@ -27,6 +27,7 @@ from calib.calibration import load, schema_path
 from calib.cli import main
 from calib.config import load_config
 from calib.recording import Recording, read_poses
+from calib.rig import truth_transform
 from calib.session import PointEvent, run_session
 from tests.simcfg import ideal_sim_text
 
@@ -364,9 +365,12 @@ def test_the_api_guide_script_example_maps_the_reference_session(reference) -> N
     scope: dict = {}
     exec(code, scope)  # noqa: S102 - the guide's own example
     assert scope["xy"].shape == (2, 2)
-    # pixel (0, 0) is at stage (100, 110) where the stage truly is; commanded from the
-    # one-sided approach's side it is b/2 further (30 µm x, 50 µm y of backlash)
-    np.testing.assert_allclose(scope["xy"][1], [100.015, 110.025], atol=1e-3)
+    # pixel (0, 0) is where the perspective camera's truth puts it ([sim.truth] holds at the
+    # image centre; the tilt's keystone moves the corner), commanded from the one-sided
+    # approach's side b/2 further (30 µm x, 50 µm y of backlash)
+    cfg = load_config(reference.folder / "config.toml")
+    true = truth_transform(cfg, commanded=True).apply([[0.0, 0.0]])[0]
+    np.testing.assert_allclose(scope["xy"][1], true, atol=2e-3)
 
 
 def test_lens_distortion_is_removed_with_the_configured_intrinsics(tmp_path: Path) -> None:
@@ -378,7 +382,9 @@ def test_lens_distortion_is_removed_with_the_configured_intrinsics(tmp_path: Pat
         {"camera_matrix": k.tolist(), "distortion_coefficients": d.tolist()}))
     cfg = write_config(tmp_path, **{"pattern.theta_deg": "[]", "sim.radial_k1": "0.02",
                                     "camera.intrinsics": '"intrinsics.json"',
-                                    "pattern.frames_per_point": "1", "fit.model": '"similarity"'})
+                                    "pattern.frames_per_point": "1",
+                                    # the lens removed, the tilted camera's map is a homography
+                                    "fit.model": '"projective"'})
     res = run_session(cfg, out=tmp_path / "s", quiet=True)
     data = res.solution.data
     assert data["camera"]["intrinsics"].endswith("intrinsics.json")

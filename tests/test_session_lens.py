@@ -22,8 +22,9 @@ def test_the_default_cell_has_a_mild_lens_and_is_calibrated_with_it(tmp_path: Pa
     res = run_session(cfg_path, out=tmp_path / "s", quiet=True)
     data = res.solution.data
     # the true lens has k1, k2 only: k3's BIC is within a few points of it on this cell
-    # (which order wins depends on the stage's draws), either is the lens similarity
-    assert data["model"] in ("lens_similarity", "lens_similarity_k3"), data["model"]
+    # (which order wins depends on the stage's draws); the camera is tilted (configs/sim.toml
+    # [sim.camera]), so the map of undistorted pixels is a homography: the projective base
+    assert data["model"] in ("lens", "lens_k3"), data["model"]
     assert data["accepted"], data["failed_checks"]
     assert data["misfit"]["ok"] and 4.0 < data["lens"]["displacement_px"] < 8.0
     cal = load(tmp_path / "s")

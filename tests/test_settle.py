@@ -114,6 +114,8 @@ def test_the_live_running_rms_of_a_lens_cell_is_the_final_residual_s(tmp_path) -
                       on_point=lambda ev: seen.append(ev.running_rms_mm)
                       if ev.running_rms_mm is not None else None)
     final = res.solution.result.rms
-    assert res.solution.data["model"].startswith("lens_similarity")
+    # a lens model (the tilted camera of configs/sim.toml: over a homography, "lens")
+    assert res.solution.data["model"] in ("lens", "lens_k3", "lens_similarity",
+                                          "lens_similarity_k3")
     # a plane fit of these points would say ~3x more (the lens as residual)
     assert abs(seen[-1] - final) < 0.25 * final, (seen[-1], final)

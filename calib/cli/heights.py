@@ -21,8 +21,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("sources", metavar="CAL", nargs="+",
                    help="calibration.json files or session folders, one per height; the "
                         "first one's 2D map and frame are kept")
-    p.add_argument("--z", metavar="MM", type=float, nargs="+", required=True,
-                   help="the mark's height in each, mm, in the same order")
+    p.add_argument("--z", metavar="MM", type=float, nargs="+", default=None,
+                   help="the mark's height in each, mm, in the same order; absent = the "
+                        "heights the calibrations recorded (mark.height_mm of the session's "
+                        "configuration)")
     frame = p.add_mutually_exclusive_group()
     frame.add_argument("--same-frame", dest="same_frame", action="store_const", const=True,
                        help="the target positions share one frame (the stage carried the "
@@ -45,13 +47,14 @@ def run(args: argparse.Namespace) -> int:
     from calib.calibration import Calibration, load, write_calibration
     from calib.errors import InvalidInputError
 
-    if len(args.sources) != len(args.z):
+    if args.z is not None and len(args.sources) != len(args.z):
         raise InvalidInputError(f"--z: {len(args.z)} heights for {len(args.sources)} "
                                 "calibrations (one height per calibration)")
     cals = [load(s) for s in args.sources]
     from calib.height import add_height_model
 
-    data = add_height_model(cals[0], cals[1:], args.z, same_frame=args.same_frame, key="--z")
+    heights = _heights(cals, args.z)
+    data = add_height_model(cals[0], cals[1:], heights, same_frame=args.same_frame, key="--z")
     kept = write_calibration(args.out, data, reads=[c.path for c in cals if c.path])
     hm = Calibration(data).height_model
     assert hm is not None
@@ -65,3 +68,31 @@ def run(args: argparse.Namespace) -> int:
               f"{s['tilt_y_deg']:+.3f}° about Y; rms {s['rms_px']:.3f} px")
         print(f"wrote {args.out}" + (f" (the previous one kept as {kept})" if kept else ""))
     return 0
+
+
+def _recorded_height(cal: object) -> float | None:
+    """The mark's height a calibration recorded (``mark.height_mm``; None before it)."""
+    h = (cal.data.get("mark") or {}).get("height_mm")  # type: ignore[attr-defined]
+    return None if h is None else float(h)
+
+
+def _heights(cals: list, given: list[float] | None) -> list[float]:
+    """``--z``, or the heights the calibrations recorded; a given height that contradicts a
+    recorded one is named on stderr (the given one is used)."""
+    import sys
+
+    from calib.errors import InvalidInputError
+
+    recorded = [_recorded_height(c) for c in cals]
+    if given is None:
+        if all(h is None for h in recorded):
+            raise InvalidInputError(
+                "--z: give the mark's height in each calibration (mm): none of them records "
+                "one (set mark.height_mm in the session's configuration, e.g. the spacer's "
+                "thickness, and it is recorded)")
+        return [0.0 if h is None else h for h in recorded]
+    for c, z, h in zip(cals, given, recorded, strict=True):
+        if h is not None and abs(h - z) > 1e-6:
+            print(f"calib heights: warning: --z {z:g} mm for {c.path or 'a calibration'}, "
+                  f"which records mark.height_mm = {h:g} mm: using {z:g}", file=sys.stderr)
+    return list(given)
