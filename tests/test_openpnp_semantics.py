@@ -283,6 +283,13 @@ def test_a_real_cell_run_exports_what_it_measured(tmp_path):
     import json
 
     cal = CellCalibration.from_dict(json.loads(path.read_text()))
+    # both simulated cameras are tilted: OpenPnP's camera has no keystone, the export writes
+    # the similarity at the image centre; the rest is the keystone's loss (compared below)
+    tilted = cal
+    flat = cal.links.values.copy()
+    flat[[i for i, n in enumerate(cal.links.names) if ".keystone_" in n]] = 0.0
+    cal = CellCalibration(cal.links.with_values(flat), stage_sigma_mm=cal.stage_sigma_mm,
+                          meta=cal.meta)
     root = ET.fromstring(machine.read_bytes())
     down, up = camera(root, "CAM_TOP", (640, 480)), camera(root, "CAM_BOT", (640, 480))
     nozzle = RefNozzle.from_xml(root, "N1")
@@ -296,3 +303,8 @@ def test_a_real_cell_run_exports_what_it_measured(tmp_path):
     assert np.max(np.linalg.norm(ours - theirs, axis=1)) < EXACT_MM
     ours = np.array([cal.uppixel_to_stage(p) for p in raw])
     assert np.max(np.linalg.norm(ours - up.pixel_location(raw, None), axis=1)) < EXACT_MM
+    assert "up" in [k.camera for k in tilted.links.keystones]  # (0.5° about Y)
+    real = np.array([tilted.uppixel_to_stage(p) for p in raw])
+    off = float(np.max(np.linalg.norm(real - up.pixel_location(raw, None), axis=1)))
+    assert off <= tilted.links.keystone_loss_mm("up", (640, 480)) + EXACT_MM
+    assert off > 0.004  # mm: the keystone OpenPnP's camera cannot take

@@ -44,13 +44,17 @@ def test_cell_calibration_recovers_every_link_and_closes_its_loops(tmp_path):
     assert all(lp["ok"] for lp in d["loop_closures"])
     assert d["theta_gain"] == pytest.approx(1.0, abs=1e-3)
     cal = CellCalibration.load(res.calibration_path)
-    # both simulated cameras have a lens: fitted per camera, its coefficients in the links
+    # both simulated cameras have a lens and are tilted (head 0.7°, bottom 0.5°): a lens
+    # fitted per camera, and the bottom camera's keystone (the head camera's, 0.4 px at the
+    # corners, is fitted when its data tell it from the lens's decentring: not always),
+    # their coefficients in the links
     assert [ln.camera for ln in cal.links.lenses] == ["down", "up"]
-    n = 12 + sum(len(ln.coeffs) for ln in cal.links.lenses)
+    assert "up" in [k.camera for k in cal.links.keystones]
+    n = 12 + sum(len(ln.coeffs) for ln in cal.links.lenses) + 2 * len(cal.links.keystones)
     assert cal.links.cov.shape == (n, n) and len(cal.links.names) == n
-    assert d["steps"]["down"]["model"].startswith("lens_similarity"), d["steps"]["down"]
-    for cam in ("down", "up"):  # (the head camera is tilted 0.7°: its keystone, which a
-        # similarity plane map cannot take, goes partly into the fitted lens: 0.4 px)
+    assert d["steps"]["down"]["model"].startswith("lens_"), d["steps"]["down"]
+    assert d["steps"]["up"]["model"].startswith("lens_keystone"), d["steps"]["up"]
+    for cam in ("down", "up"):  # (a keystone not fitted goes partly into the lens: 0.4 px)
         assert d["truth"]["lenses"][cam]["max_px"] < 0.6, d["truth"]["lenses"][cam]
     assert d["lens_remeasure"]["converged"] and d["lens_remeasure"]["rounds"] >= 1
     assert {e["source"] for e in d["frame_graph"]["edges"]} >= {"downpixel", "uppixel",
@@ -180,9 +184,9 @@ def test_with_lens_distortion_known_the_links_are_recovered_in_ideal_pixels(tmp_
     assert cfg.sim.bottom_camera.lens.k1 == -0.05 and cfg.bottom_camera.lens.k1 == -0.05
     d = run_cell(cfg, out=tmp_path / "run", quiet=True).data
     assert d["accepted"], d["failed_checks"]
-    # measured through the known lens, the bottom camera's pixels are ideal: no lens fitted
-    # (the head camera is tilted: auto may take a lens for its keystone)
-    assert d["steps"]["up"]["model"] == "similarity"
+    # measured through the known lens, the bottom camera's pixels are ideal: no lens fitted,
+    # only the keystone of its 0.5° tilt
+    assert d["steps"]["up"]["model"] == "keystone"
     z = {k: v for k, v in d["truth"]["error_sigma"].items() if v is not None}
     assert max(abs(v) for v in z.values()) < 5, z
 

@@ -152,3 +152,134 @@ def test_the_cell_measures_the_bottom_camera_at_two_heights_and_places_thick_par
     with pytest.raises(InvalidInputError, match="steps.up_second_z"):
         one.part_on_nozzle([320.0, 240.0], head_xy=(120.0, 45.0), theta_deg=0.0,
                            angle_px_deg=0.0, part_mm=1.0)
+
+
+# ------------------------------------------------------------------ the keystone
+class _Tilted:
+    """A camera's raw pixels as a tilted camera sees them (for ``pnp_synth.observe``, in
+    place of a lens): the keystone's inverse of the ideal pixels (``distort``)."""
+
+    def __init__(self, g):
+        self.g, self.c = np.asarray(g, float), np.array([319.5, 239.5])
+
+    def distort(self, uv):
+        from calib.fit.models.lens import keystone_apply
+
+        return keystone_apply(-self.g, self.c, np.atleast_2d(np.asarray(uv, float)))
+
+
+#: 0.5° at f = 1800 px (45 mm, 25 µm/px) about the image's v, 0.7° at 3000 px about its u.
+UP_G, DOWN_G = (4.85e-6, 0.0), (0.0, 4.07e-6)
+WHOLE = {"grid_n": 5, "down_span": (9.6, 6.6), "up_span": (8.8, 12.4)}
+
+
+def test_a_tilted_camera_is_a_similarity_after_its_keystone(tmp_path):
+    """The bottom camera 0.5° off square: its map over the whole field is a similarity
+    after the keystone's two terms to 0.2 µm (a similarity alone: 10 µm off), and that
+    similarity is the camera's map at the image centre."""
+    from calib.fit import compare_models, fit
+    from calib.fit.models.lens import keystone_model
+
+    cfg = _cfg(tmp_path, bottom="working_distance_mm = 45.0\ntilt_deg = [0.0, 0.5]")
+    truth = true_stage_T_uppixel(cfg)
+    cam = true_pinhole(cfg, "bottom", truth.matrix)
+    u, v = np.meshgrid(np.linspace(20, 620, 7), np.linspace(20, 460, 6))
+    q = np.column_stack([u.ravel(), v.ravel()])
+    xy = cam.pixel_to_plane(q, cfg.heights.bottom_focus_z)
+    ks = fit(q, xy, keystone_model((640, 480)), mirror="auto")
+    assert ks.max < 0.0002 < 0.008 < fit(q, xy, "similarity", mirror="auto").max
+    x, y, th, lam, gu, gv = ks._p
+    centre = truth.apply((319.5, 239.5))
+    assert np.hypot(*(ks.predict([[319.5, 239.5]])[0] - centre)) < 0.0002
+    assert lam == pytest.approx(truth.scale, rel=3e-5) and th == pytest.approx(truth.theta,
+                                                                              abs=2e-5)
+    f = 45.0 / truth.scale  # px
+    assert np.hypot(gu, gv) == pytest.approx(np.tan(np.radians(0.5)) / f, rel=0.02)
+    rng = np.random.default_rng(3)
+    noisy = xy + rng.normal(0, 0.001, xy.shape)
+    cmp = compare_models(q, noisy, ["similarity", keystone_model((640, 480))],
+                         same_units=False, mirror="auto")
+    assert cmp.recommended == "keystone", cmp.reason
+
+
+def test_the_cell_fits_each_tilted_cameras_keystone_and_its_links_stay_exact():
+    """Synthetic cell, both cameras tilted, no noise: ``auto`` chooses the keystone for
+    each, every link is exact, and the file and the operations carry it."""
+    from pnp_synth import observe, truth_links
+
+    from calib.fit.models.lens import keystone_apply
+    from calib.pnp.geometry import CellLinks
+    from calib.pnp.ops import CellCalibration
+    from calib.pnp.solve import solve_cell
+
+    truth = truth_links()
+    obs, _ = observe(truth, seed=1, stage_sigma=0.0, px_sigma=0.0, down_lens=_Tilted(DOWN_G),
+                     up_lens=_Tilted(UP_G), **WHOLE)
+    sol = solve_cell(obs, ransac_mm=None)
+    assert sol.steps["down"]["model"] == sol.steps["up"]["model"] == "keystone"
+    np.testing.assert_allclose(sol.links.values[:12], truth.values, atol=1e-9)
+    names = sol.links.names
+    assert names[12:] == ("down.keystone_u", "down.keystone_v", "up.keystone_u",
+                          "up.keystone_v")
+    np.testing.assert_allclose(sol.links.values[12:], DOWN_G + UP_G, atol=1e-12)
+    assert sol.steps["up"]["keystone_max_mm"] == pytest.approx(
+        sol.links.keystone_loss_mm("up", (640, 480)))
+    assert 0.008 < sol.steps["up"]["keystone_max_mm"] < 0.016  # mm, at the corners
+    assert sol.links.keystone_loss_mm("up", (640, 480), radius_px=40) < 2e-4
+    back = CellLinks.from_dict(sol.links.to_dict())
+    assert back.names == names and [k.camera for k in back.keystones] == ["down", "up"]
+    np.testing.assert_array_equal(back.values, sol.links.values)
+    cal = CellCalibration(back, stage_sigma_mm=0.001)
+    corner = np.array([5.0, 470.0])  # a raw pixel near the image's corner
+    want = truth.stage_T_uppixel.apply(keystone_apply(np.array(UP_G), np.array([319.5, 239.5]),
+                                                      corner[None])[0])
+    assert np.hypot(*(cal.uppixel_to_stage(corner) - want)) < 1e-9
+    plain = CellLinks(back.values[:12], back.cov[:12, :12], back.down_mirrored,
+                      back.up_mirrored)
+    assert np.hypot(*(plain.uppixel_to_stage(corner) - want)) > 0.005
+    # an old file (no keystones) still loads, and a keystone without its names is refused
+    d = sol.links.to_dict()
+    d.pop("keystones")
+    from calib.errors import InvalidInputError
+
+    with pytest.raises(InvalidInputError, match="link names"):
+        CellLinks.from_dict(d)
+
+
+def test_with_tilted_cameras_every_link_has_an_honest_sigma_and_a_similarity_is_biased():
+    """16 noisy synthetic cells with both cameras tilted, grids over the whole field: the
+    keystone fit's links are off by 1σ RMS (pooled); a similarity's residuals are several
+    times the noise, its links several times further off."""
+    from pnp_synth import observe, truth_links
+
+    from calib.pnp.solve import solve_cell
+
+    truth = truth_links()
+    z, err, rms = {"keystone": [], "similarity": []}, {"keystone": [], "similarity": []}, {}
+    for seed in range(16):
+        obs, _ = observe(truth, seed=200 + seed, down_lens=_Tilted(DOWN_G),
+                         up_lens=_Tilted(UP_G), **WHOLE)
+        for model in z:
+            sol = solve_cell(obs, ransac_mm=None, model=model)
+            sig = np.sqrt(np.diag(sol.links.cov))[:12]
+            z[model].append((sol.links.values[:12] - truth.values) / sig)
+            err[model].append(sol.links.values[[4, 5]] - truth.values[[4, 5]])
+            rms.setdefault(model, []).append(sol.steps["up"]["rms_mm"])
+    za = np.array(z["keystone"])
+    pooled = float(np.sqrt(np.mean(za**2)))
+    assert 0.85 < pooled < 1.2 and np.all(np.abs(za) < 4.5), np.sqrt((za**2).mean(0))
+    assert np.median(rms["similarity"]) > 3 * np.median(rms["keystone"])
+    far = [float(np.sqrt(np.mean(np.square(err[m])))) for m in ("similarity", "keystone")]
+    assert far[0] > 2 * far[1], far  # up.x, up.y RMS error, mm
+
+
+def test_a_keystone_far_beyond_a_mounting_tilt_is_refused_with_its_size():
+    from calib.errors import DegenerateGeometryError
+    from calib.fit import fit
+    from calib.fit.models.lens import keystone_apply, keystone_model
+
+    u, v = np.meshgrid(np.linspace(20, 620, 6), np.linspace(20, 460, 5))
+    q = np.column_stack([u.ravel(), v.ravel()])
+    xy = 0.025 * keystone_apply(np.array([2.0e-3, 0.0]), np.array([319.5, 239.5]), q)
+    with pytest.raises(DegenerateGeometryError, match=r"keystone.*far beyond a mounting tilt"):
+        fit(q, xy, keystone_model((640, 480)))

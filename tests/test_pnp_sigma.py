@@ -44,7 +44,9 @@ def _n_draws(truth) -> int:
 
 def _solve(truth, z):
     obs = observe(truth, rng=Replay(z), pick_offset=PICK_OFFSET, **DENSE)[0]
-    return solve_cell(obs, ransac_mm=None)
+    # the similarity the synthetic cell is (auto would add a keystone where a noise draw
+    # suggests one, and change the link vector under the finite differences)
+    return solve_cell(obs, ransac_mm=None, model="similarity")
 
 
 def test_the_predicted_covariance_of_every_link_is_the_true_one():
@@ -81,20 +83,19 @@ def test_the_predicted_covariance_of_every_link_is_the_true_one():
 
 
 def _cfg_text(seed: int, *, frames: int = 1, slide: bool = True) -> str:
-    """configs/pnp_sim.toml fast (time_scale 0.002), without its lenses and on fixed 6 × 4 /
-    5 × 4 mm grids, seeded, one frame a point, the slide placed anew within ±0.3 mm (so
-    that the detector's position-dependent error is not one pattern shared by every cell,
-    as it is not over real calibrations)."""
+    """configs/pnp_sim.toml fast (time_scale 0.002), without its lenses, seeded, one frame a
+    point, the slide placed anew within ±0.3 mm (so that the detector's position-dependent
+    error is not one pattern shared by every cell, as it is not over real calibrations).
+    Its cameras are tilted as shipped (head 0.7°, bottom 0.5°) and its grids cover the
+    whole field, as shipped: there the fit sees each camera's keystone (a 6 × 4 / 5 × 4 mm
+    grid does not, and a 0.5° tilt biases the bottom camera's scale by 2σ RMS)."""
     from calib.pnp.config import default_pnp_config_path
 
     text = default_pnp_config_path().read_text(encoding="utf-8")
     dx, dy = np.random.default_rng(seed).uniform(-0.3, 0.3, 2) if slide else (0.0, 0.0)
     for old, new in (("time_scale = 0.02", "time_scale = 0.002"),
-                     # the cell without lenses, on the fixed grids (what this σ test has
-                     # measured from the start; the lenses' σ: test_pnp_solve)
+                     # the cell without lenses (the lenses' σ: test_pnp_solve)
                      ("lens = { k1 = -0.05 } ", "#"), ("lens = { k1 = 0.03 } ", "#"),
-                     ("down_n = 4 ", "down_span_mm = [6.0, 4.0]\nup_span_mm = [5.0, 4.0]"
-                      "\ndown_n = 4 "),
                      ("\nseed = 0\n", f"\nseed = {seed}\n"),
                      ("frames_per_point = 2", f"frames_per_point = {frames}"),
                      ("xy = [61.0, 49.3]", f"xy = [{61.0 + dx:.4f}, {49.3 + dy:.4f}]")):
@@ -134,9 +135,11 @@ def test_sim_seed_seeds_the_stage_repeatability_too(tmp_path):
 def test_every_link_of_the_rendered_cell_has_an_honest_sigma_over_60_cells(tmp_path,
                                                                           monkeypatch):
     """``calib cell`` end to end on 60 simulated cells (seeds 0-59: image noise and stage
-    repeatability; the slide placed anew): error / 1σ RMS within 0.75-1.33 for every link.
-    60 cells, not 20: over 24 the RMS of an honest σ scatters by ±0.15, and seeds 0-23 of
-    the stage's generator happen to turn the head camera by 1.4σ RMS."""
+    repeatability; the slide placed anew), both cameras tilted (head 0.7°, bottom 0.5°:
+    each camera's keystone fitted where its data need it): error / 1σ RMS within
+    0.75-1.33 for every link. 60 cells, not 20: over 24 the RMS of an honest σ scatters by
+    ±0.15, and seeds 0-23 of the stage's generator happen to turn the head camera by 1.4σ
+    RMS."""
     import json
 
     import calib.report.cell
@@ -144,13 +147,15 @@ def test_every_link_of_the_rendered_cell_has_an_honest_sigma_over_60_cells(tmp_p
 
     # the report is not what this test is about, and a third of each run's time
     monkeypatch.setattr(calib.report.cell, "write_cell_report", lambda *a, **k: None)
-    z = []
+    z, models = [], []
     for seed in range(60):
         path = tmp_path / f"cell{seed}.toml"
         path.write_text(_cfg_text(seed), encoding="utf-8")
         run = tmp_path / f"run{seed}"
         assert main(["cell", "--config", str(path), "--out", str(run), "--quiet"]) == 0
-        zs = json.loads((run / "cell_calibration.json").read_text())["truth"]["error_sigma"]
-        z.append([zs[n] for n in LINK_NAMES])
+        d = json.loads((run / "cell_calibration.json").read_text())
+        z.append([d["truth"]["error_sigma"][n] for n in LINK_NAMES])
+        models.append(d["steps"]["up"]["model"])
     rms = _rms_table(np.array(z))
     assert all(0.75 <= v <= 1.33 for v in rms.values()), rms
+    assert models.count("keystone") >= 55, models  # the bottom camera's 0.5° tilt is seen

@@ -26,7 +26,8 @@ def test_every_link_is_recovered_within_its_predicted_sigma():
     for seed in range(400):
         obs, _ = observe(truth, seed=seed)
         sol = solve_cell(obs)
-        z.append((sol.links.values - truth.values) / np.sqrt(np.diag(sol.links.cov)))
+        # (the 12 links: a cell whose camera fit chose a keystone has its terms after them)
+        z.append((sol.links.values[:12] - truth.values) / np.sqrt(np.diag(sol.links.cov))[:12])
     z = np.array(z)
     assert np.all(np.abs(z) < 5.5), dict(zip(LINK_NAMES, np.abs(z).max(0), strict=True))
     spread = np.sqrt((z**2).mean(0))

@@ -237,10 +237,13 @@ class PnpFitConfig:
 
     ransac_mm: float | None = _f("MSAC inlier threshold of the camera fits", 0.05, unit="mm",
                                  lo=0.0, lo_open=True)
-    model: str = _f("camera model of the head and bottom camera steps: auto (a lens per "
-                    "camera when its data need it: the session's model selection), "
-                    "similarity (no lens), lens_similarity, lens_similarity_k3", "auto",
-                    choices=("auto", "similarity", "lens_similarity", "lens_similarity_k3"))
+    model: str = _f("camera model of the head and bottom camera steps: auto (a lens, a "
+                    "tilted camera's keystone, per camera when its data need them: the "
+                    "session's model selection), similarity (neither), keystone, "
+                    "lens_similarity, lens_keystone, lens_similarity_k3, lens_keystone_k3",
+                    "auto", choices=("auto", "similarity", "keystone", "lens_similarity",
+                                     "lens_keystone", "lens_similarity_k3",
+                                     "lens_keystone_k3"))
 
 
 @dataclass(frozen=True)

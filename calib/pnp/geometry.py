@@ -34,6 +34,19 @@ are appended to the link vector (``down.k1``, ``down.k2``, ..., ``up.k1``, ...) 
 their covariance and their correlation with every link, so an operation on a raw
 pixel (undistort, then the similarity) carries the lens's uncertainty too. A raw
 pixel ``p`` of the head camera is at head ``head_T_downpixel(lens.undistort(p))``.
+
+**Keystones.** A camera mounted a few tenths of a degree off square to the plane sees
+it through a homography, not a similarity: over the whole field its two perspective
+terms (the keystone) move points by up to half a pixel, more than the noise. A camera
+whose fit chose a keystone model (``keystone``, ``lens_keystone``: see
+:func:`calib.pnp.solve.fit_camera`) has a :class:`CameraKeystone`: its ideal pixel ``q``
+is rectified to ``k(q) = c + (q - c) / (1 + g·(q - c))`` (``c`` the image centre, ``g`` =
+``keystone_u, keystone_v`` in 1/px) before the similarity. ``k`` keeps the centre and the
+map's derivative there, so the link's similarity is the camera's map at the image
+centre, tilted or not (what a similarity-only consumer, OpenPnP, should take:
+:meth:`CellLinks.keystone_loss_mm` is what it loses). The two terms follow the link
+vector's 12 links with the camera's lens coefficients (per camera: keystone first), with
+their covariance: ``down.keystone_u``, ``down.keystone_v``, ``down.k1``, ..., ``up....``.
 """
 
 from __future__ import annotations
@@ -41,7 +54,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -55,6 +68,7 @@ __all__ = [
     "LINK_NAMES",
     "CAMERAS",
     "CameraLens",
+    "CameraKeystone",
     "CellLinks",
     "rot",
     "link_values",
@@ -124,6 +138,56 @@ class CameraLens:
         return cls(camera, nominal, fitted), np.array([float(getattr(full, c)) for c in fitted])
 
 
+@dataclass(frozen=True)
+class CameraKeystone:
+    """A camera's keystone as the link vector holds it (its two terms follow it there).
+
+    Attributes
+    ----------
+    camera : {"down", "up"}
+    centre_px : (float, float)
+        The keystone's centre, the image centre ``((W-1)/2, (H-1)/2)`` (ideal px).
+    """
+
+    camera: str
+    centre_px: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        if self.camera not in CAMERAS:
+            raise InvalidInputError(f"a keystone belongs to camera 'down' or 'up', not "
+                                    f"{self.camera!r}")
+        c = tuple(float(v) for v in np.asarray(self.centre_px, float).reshape(2))
+        object.__setattr__(self, "centre_px", c)
+
+    #: The terms' names (1/px), as the fit models name them.
+    TERMS: ClassVar[tuple[str, str]] = ("keystone_u", "keystone_v")
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """Its entries of the link vector (``up.keystone_u``, ``up.keystone_v``)."""
+        return tuple(f"{self.camera}.{t}" for t in self.TERMS)
+
+    def rectify(self, g: ArrayLike, uv: ArrayLike) -> FloatArray:
+        """Ideal pixels (N, 2) -> the rectified pixels the similarity maps."""
+        from calib.fit.models.lens import keystone_apply
+
+        return keystone_apply(np.asarray(g, float).reshape(2), np.array(self.centre_px),
+                              np.atleast_2d(np.asarray(uv, float)))
+
+    def to_dict(self, g: ArrayLike, sigma: ArrayLike) -> dict[str, Any]:
+        """JSON form: the centre, the two terms (1/px) and their 1σ."""
+        g, sg = np.asarray(g, float), np.asarray(sigma, float)
+        return {"centre_px": list(self.centre_px),
+                **{t: float(v) for t, v in zip(self.TERMS, g, strict=True)},
+                "sigma": {t: float(v) for t, v in zip(self.TERMS, sg, strict=True)}}
+
+    @classmethod
+    def from_dict(cls, camera: str, d: Mapping[str, Any]) -> tuple[CameraKeystone, FloatArray]:
+        """Inverse of :meth:`to_dict`: (the keystone, its terms' values)."""
+        return (cls(camera, tuple(float(v) for v in d["centre_px"])),  # type: ignore[arg-type]
+                np.array([float(d[t]) for t in cls.TERMS]))
+
+
 def rot(theta: float) -> FloatArray:
     """2×2 rotation matrix of ``theta`` radians."""
     c, s = math.cos(theta), math.sin(theta)
@@ -175,14 +239,27 @@ def numeric_jacobian(fn: Any, x: FloatArray, steps: FloatArray) -> FloatArray:
     return jac
 
 
-def jacobian_steps(values: FloatArray) -> FloatArray:
+def jacobian_steps(values: FloatArray, names: tuple[str, ...] | None = None) -> FloatArray:
     """Finite-difference steps suited to each link (mm, rad, mm/px; a lens coefficient
-    after the links: 1e-6)."""
+    after the links: 1e-6; a keystone term, named in ``names``: 1e-8 /px)."""
     steps = np.full(len(values), 1e-4)
     steps[len(LINK_NAMES):] = 1e-6
+    for i, n in enumerate(names or ()):
+        if ".keystone_" in n:
+            steps[i] = 1e-8
     steps[[_IDX["down.theta"], _IDX["up.theta"]]] = 1e-5
     steps[[_IDX["down.scale"], _IDX["up.scale"]]] = 1e-5 * max(abs(values[3]), abs(values[7]))
     return steps
+
+
+def _names_of(lenses: Any, keystones: Any) -> tuple[str, ...]:
+    """The link vector's names with these lenses and keystones (per camera: keystone, lens)."""
+    out = LINK_NAMES
+    for cam in CAMERAS:
+        ks = next((k for k in keystones if k.camera == cam), None)
+        ln = next((x for x in lenses if x.camera == cam), None)
+        out += (ks.names if ks else ()) + (ln.names if ln else ())
+    return out
 
 
 @dataclass(frozen=True)
@@ -202,6 +279,9 @@ class CellLinks:
     lenses : tuple of CameraLens
         The cameras' lenses (none: both map raw pixels); their fitted coefficients
         follow the links in ``values`` and ``cov`` (:attr:`names`).
+    keystones : tuple of CameraKeystone
+        The cameras whose map has a keystone (a tilted camera); its two terms follow
+        the links, before the camera's lens coefficients.
     """
 
     values: FloatArray
@@ -210,34 +290,39 @@ class CellLinks:
     up_mirrored: bool = False
     provenance: Mapping[str, str] = field(default_factory=dict)
     lenses: tuple[CameraLens, ...] = ()
+    keystones: tuple[CameraKeystone, ...] = ()
 
     def __post_init__(self) -> None:
         v = np.asarray(self.values, dtype=float).reshape(-1)
         c = np.asarray(self.cov, dtype=float)
-        cams = [ln.camera for ln in self.lenses]
-        if len(set(cams)) != len(cams):
-            raise InvalidInputError(f"one lens per camera, got {cams}")
+        for what, parts in (("lens", self.lenses), ("keystone", self.keystones)):
+            cams = [x.camera for x in parts]
+            if len(set(cams)) != len(cams):
+                raise InvalidInputError(f"one {what} per camera, got {cams}")
         n = len(self.names)
         if v.shape != (n,) or c.shape != (n, n):
+            extra = " and the cameras' keystones and lenses" if (
+                self.lenses or self.keystones) else ""
             raise InvalidInputError(f"a link vector has {n} values ({len(LINK_NAMES)} links"
-                                    f"{' and the lenses' if self.lenses else ''}) and a "
-                                    f"{n}x{n} covariance")
+                                    f"{extra}) and a {n}x{n} covariance")
         object.__setattr__(self, "values", v)
         object.__setattr__(self, "cov", c)
         object.__setattr__(self, "lenses", tuple(self.lenses))
+        object.__setattr__(self, "keystones", tuple(self.keystones))
 
     # -------------------------------------------------------------- constructors
     def with_values(self, values: ArrayLike, *, cov: ArrayLike | None = None) -> CellLinks:
         """The same links with other values (and covariance)."""
         return CellLinks(np.asarray(values, float), self.cov if cov is None else
                          np.asarray(cov, float), self.down_mirrored, self.up_mirrored,
-                         dict(self.provenance), self.lenses)
+                         dict(self.provenance), self.lenses, self.keystones)
 
     # -------------------------------------------------------------- the links
     @property
     def names(self) -> tuple[str, ...]:
-        """Every entry of ``values``: :data:`LINK_NAMES`, then each lens's coefficients."""
-        return LINK_NAMES + tuple(n for ln in self.lenses for n in ln.names)
+        """Every entry of ``values``: :data:`LINK_NAMES`, then per camera (``down``, then
+        ``up``) its keystone's two terms and its lens's coefficients."""
+        return _names_of(self.lenses, self.keystones)
 
     def _index(self, name: str) -> int:
         if name in _IDX:
@@ -268,13 +353,57 @@ class CellLinks:
         i = self.names.index(ln.names[0])
         return ln.lens(v[i:i + len(ln.coeffs)])
 
+    def camera_keystone(self, camera: str) -> CameraKeystone | None:
+        """The keystone of camera ``"down"`` or ``"up"`` (None: its map has none)."""
+        return next((k for k in self.keystones if k.camera == camera), None)
+
+    def keystone(self, camera: str, v: FloatArray | None = None
+                 ) -> tuple[FloatArray, FloatArray] | None:
+        """(centre px (2,), terms g (2,) in 1/px) of the camera's keystone (at ``v``), or None."""
+        ks = self.camera_keystone(camera)
+        if ks is None:
+            return None
+        v = self.values if v is None else v
+        i = self.names.index(ks.names[0])
+        return np.array(ks.centre_px), np.asarray(v[i:i + 2], float).copy()
+
+    def maps_raw(self, camera: str) -> bool:
+        """True when the camera's similarity maps its raw pixels (no lens, no keystone)."""
+        return self.camera_lens(camera) is None and self.camera_keystone(camera) is None
+
     def ideal(self, camera: str, uv: ArrayLike, v: FloatArray | None = None) -> FloatArray:
-        """Raw pixels of a camera as the ideal pixels its similarity maps ((N, 2) or (2,))."""
+        """Raw pixels of a camera as the pixels its similarity maps ((N, 2) or (2,)):
+        undistorted through its lens, then rectified by its keystone."""
         a = np.asarray(uv, float)
         lens = self.lens(camera, v)
-        if lens is None:
-            return a
-        return np.asarray(lens.undistort(a), float).reshape(a.shape)
+        out = a if lens is None else np.asarray(lens.undistort(a), float).reshape(a.shape)
+        ks = self.camera_keystone(camera)
+        if ks is None:
+            return out
+        g = self.keystone(camera, v)[1]  # type: ignore[index]
+        return ks.rectify(g, out.reshape(-1, 2)).reshape(a.shape)
+
+    def keystone_loss_mm(self, camera: str, size_wh: tuple[int, int], *,
+                         radius_px: float | None = None) -> float:
+        """What the camera's similarity alone (its map at the image centre) is off by
+        against its whole map, at worst over the image (or within ``radius_px`` of its
+        centre), mm: the loss of a consumer that takes similarities only (OpenPnP).
+        0 without a keystone."""
+        got = self.keystone(camera)
+        if got is None:
+            return 0.0
+        c, g = got
+        w, h = (int(x) for x in size_wh)
+        u, vv = np.meshgrid(np.linspace(-0.5, w - 0.5, 41), np.linspace(-0.5, h - 0.5, 31))
+        q = np.column_stack([u.ravel(), vv.ravel()])
+        if radius_px is not None:
+            q = q[np.hypot(*(q - c).T) <= radius_px]
+            if not len(q):
+                return 0.0
+        ks = self.camera_keystone(camera)
+        scale = self.values[3] if camera == "down" else self.values[7]
+        d = np.linalg.norm(ks.rectify(g, q) - q, axis=1)  # type: ignore[union-attr]
+        return float(d.max() * abs(scale))
 
     def downpixel_to_head(self, uv: ArrayLike, v: FloatArray | None = None) -> FloatArray:
         """Raw head camera pixels -> head frame (mm), through the lens (at ``v``)."""
@@ -372,6 +501,10 @@ class CellLinks:
             i = self.names.index(ln.names[0])
             sl = slice(i, i + len(ln.coeffs))
             lenses[ln.camera] = ln.to_dict(self.values[sl], sig[sl])
+        keystones = {}
+        for ks in self.keystones:
+            i = self.names.index(ks.names[0])
+            keystones[ks.camera] = ks.to_dict(self.values[i:i + 2], sig[i:i + 2])
         return {
             "names": list(self.names),
             "values": self.values.tolist(),
@@ -388,6 +521,7 @@ class CellLinks:
                 "nozzle_T_tip": self.nozzle_T_tip.to_dict(),
             },
             "lenses": lenses,
+            "keystones": keystones,
         }
 
     @classmethod
@@ -404,11 +538,14 @@ class CellLinks:
             for cam, ld in (d.get("lenses") or {}).items():
                 lenses.append(CameraLens.from_dict(cam, ld)[0])
             lenses.sort(key=lambda ln: list(CAMERAS).index(ln.camera))
-            want = list(LINK_NAMES) + [n for ln in lenses for n in ln.names]
+            keystones = [CameraKeystone.from_dict(cam, kd)[0]
+                         for cam, kd in (d.get("keystones") or {}).items()]
+            keystones.sort(key=lambda k: list(CAMERAS).index(k.camera))
+            want = list(_names_of(lenses, keystones))
             if list(d["names"]) != want:
                 raise InvalidInputError(f"{where}: link names {d['names']} are not {want}")
             return cls(np.asarray(d["values"], float), np.asarray(d["cov"], float),
                        bool(d["down_mirrored"]), bool(d["up_mirrored"]),
-                       dict(d.get("provenance", {})), tuple(lenses))
+                       dict(d.get("provenance", {})), tuple(lenses), tuple(keystones))
         except (KeyError, TypeError, ValueError) as exc:
             raise InvalidInputError(f"{where}: malformed links ({exc!r})") from None

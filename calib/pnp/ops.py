@@ -6,7 +6,8 @@ camera, ``uppixel`` for the bottom camera; a point in another frame raises
 :class:`~calib.errors.FrameMismatchError`). Pixels are the camera's raw pixels, as
 its detector gives them: a camera calibrated with a lens (``links.lenses``) maps them
 through it (undistort, then the link's similarity), its coefficients' uncertainty
-included in every 1σ. Uncertainties come from the links' joint
+included in every 1σ; a tilted camera's keystone (``links.keystones``) likewise
+(undistort, rectify, then the similarity). Uncertainties come from the links' joint
 covariance (:class:`~calib.pnp.geometry.CellLinks`) plus the measurement's own noise,
 propagated through the same functions by a numerical Jacobian.
 
@@ -133,7 +134,7 @@ def _ideal_direction(links: CellLinks, camera: str, v: FloatArray, uv: FloatArra
                      angle: float) -> FloatArray:
     """A direction (radians in the raw image) at raw pixel ``uv`` as an ideal-pixel vector."""
     d = np.array([math.cos(angle), math.sin(angle)])
-    if links.camera_lens(camera) is None:
+    if links.maps_raw(camera):
         return d
     h = 0.5
     ends = links.ideal(camera, np.vstack([uv + h * d, uv - h * d]), v)
@@ -244,7 +245,7 @@ class CellCalibration:
         v = self.links.values
         out = _over(self.links, v, uv, s, theta_deg)
         jl = numeric_jacobian(lambda x: _over(self.links, x, uv, s, theta_deg), v,
-                              jacobian_steps(v))
+                              jacobian_steps(v, self.links.names))
         cov2 = jl @ self.links.cov @ jl.T + np.eye(2) * self.stage_sigma_mm**2
         if uv_sigma_px:
             lin = numeric_jacobian(lambda x: self.links.downpixel_to_head(x), uv,
@@ -315,7 +316,8 @@ class CellCalibration:
                          self.stage_sigma_mm**2, self.stage_sigma_mm**2, 0.0])
         v = self.links.values
         out = _part(self.links, v, m)
-        jl = numeric_jacobian(lambda x: _part(self.links, x, m), v, jacobian_steps(v))
+        jl = numeric_jacobian(lambda x: _part(self.links, x, m), v,
+                              jacobian_steps(v, self.links.names))
         jm = numeric_jacobian(lambda x: _part(self.links, v, x), m, _M_STEPS)
         cov = jl @ self.links.cov @ jl.T + jm @ cov_m @ jm.T
         cov[:2, :2] += np.eye(2) * extra**2 / 2  # the height correction's (radial σ)
@@ -341,7 +343,7 @@ class CellCalibration:
             p = c[:2] + v[8:10] + rot(c[2]) @ o_true[:2]
             return np.array([p[0], p[1], c[2] + o_true[2]])
 
-        jl = numeric_jacobian(lambda x: placed(x, m), v, jacobian_steps(v))
+        jl = numeric_jacobian(lambda x: placed(x, m), v, jacobian_steps(v, self.links.names))
         jm = numeric_jacobian(lambda x: placed(v, x), m, _M_STEPS)
         cov = jl @ self.links.cov @ jl.T + jm @ cov_m @ jm.T
         cov[:2, :2] += np.eye(2) * self.stage_sigma_mm**2

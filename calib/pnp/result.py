@@ -60,7 +60,7 @@ def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]
         sol.warnings.append(f"lens re-measurement: {remeasured['note']}")
     links = sol.links.__class__(sol.links.values, sol.links.cov, sol.links.down_mirrored,
                                 sol.links.up_mirrored, _provenance(sol.steps, stamp),
-                                sol.links.lenses)
+                                sol.links.lenses, sol.links.keystones)
     sol.links = links
     failed = [f"loop closure {lp.name}: {lp.norm_mm * 1000:.1f} µm > "
               f"{lp.tolerance_mm * 1000:.1f} µm" for lp in sol.loops if not lp.ok]
@@ -199,6 +199,13 @@ def print_summary(console: Any, data: dict[str, Any], path: Path | None = None) 
                  if fld else "")
         console.print(f"  step {step}: {st['points']} points, {st.get('model', 'similarity')}"
                       f", rms {st['rms_mm'] * 1000:.2f} µm, {st['rejected']} rejected{cover}")
+        ks = (links.get("keystones") or {}).get(step)
+        if ks:
+            console.print(f"    keystone (a tilted camera): u {ks['keystone_u']:+.3g} ± "
+                          f"{ks['sigma']['keystone_u']:.2g}, v {ks['keystone_v']:+.3g} ± "
+                          f"{ks['sigma']['keystone_v']:.2g} /px: the similarity alone is off "
+                          f"by up to {st.get('keystone_max_mm', 0.0) * 1000:.1f} µm at the "
+                          "image corners")
         lens = links.get("lenses", {}).get(step)
         if lens:
             ks = ", ".join(f"{c} {lens[c]:+.4f} ± {lens['sigma'][c]:.4f}"

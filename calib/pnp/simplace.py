@@ -113,7 +113,8 @@ def nominal_calibration(cal: CellCalibration, cfg: Any, link: str) -> CellCalibr
     else:
         raise ValueError(f"unknown link {link!r}; one of {', '.join(NOMINAL_LINKS)}")
     links = CellLinks(v, cal.links.cov, cal.links.down_mirrored, cal.links.up_mirrored,
-                      {**cal.links.provenance, link: "nominal"}, cal.links.lenses)
+                      {**cal.links.provenance, link: "nominal"}, cal.links.lenses,
+                      cal.links.keystones)
     return CellCalibration(links, stage_sigma_mm=cal.stage_sigma_mm, meta=cal.meta)
 
 

@@ -41,7 +41,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from calib.errors import InsufficientDataError, InvalidInputError
 from calib.frames import LoopClosure
-from calib.pnp.geometry import LINK_NAMES, CameraLens, CellLinks, numeric_jacobian, rot
+from calib.pnp.geometry import (
+    LINK_NAMES,
+    CameraKeystone,
+    CameraLens,
+    CellLinks,
+    numeric_jacobian,
+    rot,
+)
 
 __all__ = ["CellObservations", "CellSolution", "LoopCheck", "solve_cell", "image_centre",
            "fit_camera", "field_coverage", "CAMERA_MODELS"]
@@ -276,9 +283,11 @@ def _loop(name: str, what: str, cycle: tuple[str, ...], d: FloatArray, cov: Floa
 
 
 #: The camera models of a cell's camera step (``fit.model``): their plane map must be a
-#: similarity (the links are similarities); ``auto`` chooses among them.
-CAMERA_MODELS: tuple[str, ...] = ("auto", "similarity", "lens_similarity",
-                                  "lens_similarity_k3")
+#: similarity (the links are similarities), after a tilted camera's keystone for the
+#: ``*keystone*`` ones (:class:`calib.pnp.geometry.CameraKeystone`); ``auto`` chooses
+#: among them.
+CAMERA_MODELS: tuple[str, ...] = ("auto", "similarity", "keystone", "lens_similarity",
+                                  "lens_keystone", "lens_similarity_k3", "lens_keystone_k3")
 
 
 def fit_camera(uv: FloatArray, target: FloatArray, size_wh: tuple[int, int], *,
@@ -287,12 +296,15 @@ def fit_camera(uv: FloatArray, target: FloatArray, size_wh: tuple[int, int], *,
                corners: FloatArray | None = None) -> tuple[Any, Any]:
     """One camera step's fit, with the session's model selection and lens models.
 
-    ``auto`` compares a similarity with the lens models of a similarity plane map
-    (``lens_similarity``, ``lens_similarity_k3``) by the BIC rule of
-    :func:`calib.fit.compare_models` (one MSAC inlier set for all: the largest consensus
-    any of them finds) and keeps the one it recommends: a lens only when the data need
-    it. A lens model the points cannot support (too few, too little of the image
-    covered) is skipped in ``auto`` (the comparison says why); named, it is an error.
+    ``auto`` compares a similarity, the same after a tilted camera's keystone
+    (``keystone``: the two perspective terms of a homography about the image centre,
+    :func:`calib.fit.models.lens.keystone_apply`) and the lens models on either plane
+    map (``lens_similarity``, ``lens_keystone``, and their ``k3`` orders) by the BIC rule
+    of :func:`calib.fit.compare_models` (one MSAC inlier set for all: the largest
+    consensus any of them finds) and keeps the one it recommends: a lens, a keystone,
+    only when the data need them. A model the points cannot support (too few, too
+    little of the image covered) is skipped in ``auto`` (the comparison says why);
+    named, it is an error.
 
     Returns
     -------
@@ -307,15 +319,18 @@ def fit_camera(uv: FloatArray, target: FloatArray, size_wh: tuple[int, int], *,
     """
     from calib.errors import CalibError
     from calib.fit import compare_models, fit
-    from calib.fit.models.lens import lens_model
+    from calib.fit.models.lens import keystone_model, lens_model
 
     if model not in CAMERA_MODELS:
         raise InvalidInputError(f"step {step!r}: camera model {model!r} is not one of "
                                 f"{', '.join(CAMERA_MODELS)}")
     kw: dict[str, Any] = {"mirror": "auto", "ransac": ransac_mm, "source": source,
                           "target": target_frame}
-    lenses = {"lens_similarity": lens_model(size_wh, base="similarity", order="k2"),
-              "lens_similarity_k3": lens_model(size_wh, base="similarity", order="k3")}
+    lenses = {"keystone": keystone_model(size_wh),
+              "lens_similarity": lens_model(size_wh, base="similarity", order="k2"),
+              "lens_keystone": keystone_model(size_wh, order="k2"),
+              "lens_similarity_k3": lens_model(size_wh, base="similarity", order="k3"),
+              "lens_keystone_k3": keystone_model(size_wh, order="k3")}
     if model == "similarity":
         return fit(uv, target, "similarity", **kw), None
     if model != "auto":
@@ -356,13 +371,42 @@ def _camera_lens(result: Any, camera: str) -> CameraLens | None:
     from calib.fit.models.lens import LensModel
 
     m = getattr(result, "_model", None)
-    if not isinstance(m, LensModel):
+    if not isinstance(m, LensModel) or not m.coeffs:
         return None
     return CameraLens(camera, m.nominal, tuple(m.coeffs))
 
 
+def _camera_keystone(result: Any, camera: str) -> CameraKeystone | None:
+    """The :class:`CameraKeystone` of a camera fit (None: its plane map has none)."""
+    m = getattr(result, "_model", None)
+    if getattr(m, "base", None) != "keystone":
+        return None
+    c = m.centre  # type: ignore[union-attr]
+    return CameraKeystone(camera, (float(c[0]), float(c[1])))
+
+
+def _pixel_maps(lens: CameraLens | None, ks: CameraKeystone | None) -> tuple[Any, Any]:
+    """A camera's (ideal(extra, uv), raw(extra, q)): raw pixels -> the pixels its similarity
+    maps (undistort, then the keystone) and back, ``extra`` its fit's parameters after the
+    similarity's four (keystone terms first, then the lens coefficients)."""
+    nk = 0 if ks is None else 2
+
+    def ideal(extra: FloatArray, uv: FloatArray) -> FloatArray:
+        out = uv if lens is None else np.asarray(
+            lens.lens(extra[nk:]).undistort(uv), float).reshape(uv.shape)
+        return out if ks is None else ks.rectify(extra[:nk], out).reshape(uv.shape)
+
+    def raw(extra: FloatArray, q: FloatArray) -> FloatArray:
+        out = q if ks is None else ks.rectify(-np.asarray(extra[:nk]), q).reshape(q.shape)
+        return out if lens is None else np.asarray(
+            lens.lens(extra[nk:]).distort(out), float).reshape(q.shape)
+
+    return ideal, raw
+
+
 def _camera_params(result: Any) -> FloatArray:
-    """(x, y, θ rad, λ[, lens coefficients]) of a camera fit, in its covariance's order."""
+    """(x, y, θ rad, λ[, keystone terms][, lens coefficients]) of a camera fit, in its
+    covariance's order."""
     if result.transform is not None:
         return _sim_params(result.transform)
     return np.asarray(result._p, float).copy()
@@ -421,22 +465,20 @@ def solve_cell(
     for w in (*fd.warnings, *fu.warnings):
         warnings.append(str(w))
     ld, lu = _camera_lens(fd, "down"), _camera_lens(fu, "up")
+    kd, ku = _camera_keystone(fd, "down"), _camera_keystone(fu, "up")
     lenses = tuple(x for x in (ld, lu) if x is not None)
+    keystones = tuple(x for x in (kd, ku) if x is not None)
     zd, zu = _camera_params(fd), _camera_params(fu)
     nd, nu = len(zd), len(zu)
-    lens_u0 = None if lu is None else lu.lens(zu[4:])
+    idd, _ = _pixel_maps(ld, kd)  # raw px -> the pixels the similarity maps, and back
+    idu, rawu = _pixel_maps(lu, ku)
 
-    def und(lens_def: CameraLens | None, k: FloatArray, uv: FloatArray) -> FloatArray:
-        if lens_def is None:
-            return uv
-        return np.asarray(lens_def.lens(k).undistort(uv), float).reshape(uv.shape)
-
-    theta_ideal = und(lu, zu[4:], obs.theta_uv)
+    theta_ideal = idu(zu[4:], obs.theta_uv)
     circ = fit_circle(theta_ideal)
     warnings.extend(f"step 'theta': {w}" for w in circ.warnings)
-    # the circle's centre as a raw pixel: a change of the lens moves it as it moves a point
-    c_raw = circ.center if lens_u0 is None else np.asarray(
-        lens_u0.distort(circ.center), float).reshape(2)
+    # the circle's centre as a raw pixel: a change of the lens (or keystone) moves it as
+    # it moves a point
+    c_raw = rawu(zu[4:], circ.center[None])[0]
     sigma_stage = float(obs.stage_sigma_mm if obs.stage_sigma_mm is not None else fd.sigma0)
     sigma_stage = max(sigma_stage, 1e-6)
     has_tip = obs.tip_uv is not None and len(obs.tip_uv) >= 3
@@ -448,7 +490,7 @@ def solve_cell(
 
     def tip_fit(up_p: FloatArray) -> tuple[FloatArray, FloatArray]:
         assert obs.tip_uv is not None and obs.tip_s is not None
-        y = _apply(up_p, um, und(lu, up_p[4:], obs.tip_uv)) - obs.tip_s
+        y = _apply(up_p, um, idu(up_p[4:], obs.tip_uv)) - obs.tip_s
         return _tip_lsq(y, np.asarray(obs.tip_theta_deg))
 
     tip0, tip_cov = tip_fit(zu) if has_tip else (np.zeros(4), np.zeros((4, 4)))
@@ -468,17 +510,17 @@ def solve_cell(
     cov_z[oc + 8:oc + 12, oc + 8:oc + 12] = tip_cov
     rp = rot(math.radians(obs.place_theta_deg))
     rk = rot(math.radians(obs.pick_theta_deg))
-    c_ideal0 = und(lu, zu[4:], c_raw[None])[0]
+    c_ideal0 = idu(zu[4:], c_raw[None])[0]
 
     def derived(z: FloatArray) -> FloatArray:
         d_raw, u_raw = z[0:nd], z[nd:oc]
-        cp = z[oc:oc + 2] + (und(lu, u_raw[4:], c_raw[None])[0] - c_ideal0)
+        cp = z[oc:oc + 2] + (idu(u_raw[4:], c_raw[None])[0] - c_ideal0)
         ld_lin = _linear(d_raw, dm)
-        c_id = und(ld, d_raw[4:], cd[None])[0]  # the raw image centre's ideal pixel
+        c_id = idd(d_raw[4:], cd[None])[0]  # the raw image centre's ideal pixel
         t_d = -ld_lin @ c_id
         m_xy = -_apply(d_raw, dm, c_id[None])[0]
         q = s_c - _apply(u_raw, um, cp[None])[0]
-        look_c = und(ld, d_raw[4:], obs.look_uv) - c_id
+        look_c = idd(d_raw[4:], obs.look_uv) - c_id
         w = look_mean_s + (look_c @ ld_lin.T).mean(axis=0) + z[oc + 2:oc + 4]
         a_place = w - (obs.place_s + z[oc + 4:oc + 6]) - rp @ q
         a_pick = m_xy - (obs.pick_s + z[oc + 6:oc + 8]) - rk @ q
@@ -498,12 +540,16 @@ def solve_cell(
     steps_h[2], steps_h[nd + 2] = 1e-6, 1e-6
     steps_h[3], steps_h[nd + 3] = 1e-6 * zd[3], 1e-6 * zu[3]
     steps_h[4:nd], steps_h[nd + 4:oc] = 1e-6, 1e-6
+    for first, ks in ((4, kd), (nd + 4, ku)):  # keystone terms (1/px): 0.001 px at 320 px
+        if ks is not None:
+            steps_h[first:first + 2] = 1e-8
     steps_h[oc:oc + 2] = 1e-3
     out0 = derived(z0)
     jac = numeric_jacobian(derived, z0, steps_h)
     cov_all = jac @ cov_z @ jac.T
     nl = len(LINK_NAMES) + (nd - 4) + (nu - 4)
-    links = CellLinks(out0[:nl], cov_all[:nl, :nl], dm, um, dict(provenance or {}), lenses)
+    links = CellLinks(out0[:nl], cov_all[:nl, :nl], dm, um, dict(provenance or {}), lenses,
+                      keystones)
     q, m_xy = out0[nl:nl + 2], out0[nl + 2:nl + 4]
     loops = [_loop("nozzle_offset", "θ axis in the head frame from the pick (where the "
                    "head camera saw the slide before) and from the place (where it sees it "
@@ -534,8 +580,8 @@ def solve_cell(
                         "(expected 1): check the θ axis steps/degree and its direction")
     slip = None
     if obs.slip_uv is not None and obs.slip_s is not None:
-        both = und(lu, zu[4:], np.vstack([np.asarray(obs.slip_uv, float).reshape(1, 2),
-                                          obs.up_uv[obs.slip_ref][None]]))
+        both = idu(zu[4:], np.vstack([np.asarray(obs.slip_uv, float).reshape(1, 2),
+                                      obs.up_uv[obs.slip_ref][None]]))
         p1 = _apply(zu, um, both[:1])[0] - obs.slip_s
         p0 = _apply(zu, um, both[1:])[0] - obs.up_s[obs.slip_ref]
         slip = float(np.linalg.norm(p1 - p0))
@@ -554,6 +600,9 @@ def solve_cell(
                  "runout_um": float(np.linalg.norm(out0[10:12]) * 1000)}
                 if has_tip else None),
     }
+    for cam, size in (("down", obs.down_size), ("up", obs.up_size)):
+        if links.keystone(cam) is not None:  # what the similarity alone misses at worst
+            steps[cam]["keystone_max_mm"] = links.keystone_loss_mm(cam, size)
     return CellSolution(links, q, m_xy, gain, loops, slip, steps, sigma_stage, warnings)
 
 

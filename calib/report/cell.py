@@ -162,7 +162,18 @@ def build_cell_report(d: dict[str, Any], folder: Path) -> str:
             st = d["steps"][key]
             parts.append(f"<p>{st['points']} points, rms {fmt(st['rms_mm'], 1000, 3)} µm, max "
                          f"{fmt(st['max_mm'], 1000, 3)} µm, {st['rejected']} rejected, "
-                         f"{'mirrored' if st['mirrored'] else 'not mirrored'}.</p>")
+                         f"{'mirrored' if st['mirrored'] else 'not mirrored'}; camera model "
+                         f"{esc(st.get('model', 'similarity'))}.</p>")
+            ks = (d["links"].get("keystones") or {}).get(key)
+            if ks:
+                parts.append(
+                    f"<p>keystone (the camera is tilted off square to the plane): "
+                    f"keystone_u {ks['keystone_u']:+.3g} ± {ks['sigma']['keystone_u']:.2g}, "
+                    f"keystone_v {ks['keystone_v']:+.3g} ± {ks['sigma']['keystone_v']:.2g} "
+                    f"/px about ({ks['centre_px'][0]:g}, {ks['centre_px'][1]:g}) px; the "
+                    "similarity above is the map at the image centre, off by up to "
+                    f"{fmt(st.get('keystone_max_mm', 0.0), 1000, 2)} µm at the corners "
+                    "without the keystone.</p>")
             f = _residual_plot(folder, key, heading.split(":")[0])
             if f:
                 figs.append(img(f, f"{key} residuals", f"fig-{key}"))

@@ -80,6 +80,8 @@ FloatArray = NDArray[np.float64]
 
 __all__ = ["LensModel", "LensSimilarity", "LensK3", "LensSimilarityK3", "LensRational",
            "LensSimilarityRational", "LensDataError", "MIN_DENOMINATOR",
+           "Keystone", "LensKeystone", "LensKeystoneK3", "LensKeystoneRational",
+           "keystone_model", "keystone_apply", "KEYSTONE", "MIN_KEYSTONE_W", "MIN_KEYSTONE_POINTS",
            "ORDERS", "AUTO_ORDERS", "COMPARED_ORDERS", "LENS_CLASSES", "LENS_NAMES",
            "with_order", "in_order",
            "lens_model", "lens_candidates", "lens_parts", "COEFFS", "MIN_POINTS",
@@ -99,8 +101,14 @@ _H = ("h11", "h12", "h13", "h21", "h22", "h23", "h31", "h32")
 _H_UNITS = ("{t}/{s}", "{t}/{s}", "{t}", "{t}/{s}", "{t}/{s}", "{t}", "1/{s}", "1/{s}")
 _SIM = ("x", "y", "theta", "scale")
 _SIM_UNITS = ("{t}", "{t}", "rad", "{t}/{s}")
+#: The keystone's two perspective terms (1/px) about the image centre (:func:`keystone_apply`).
+KEYSTONE: tuple[str, ...] = ("keystone_u", "keystone_v")
+_KEY_UNITS = ("1/{s}", "1/{s}")
+#: Smallest value of the keystone's denominator ``1 + g·(q - c)`` over the image (a
+#: vanishing line in the image is 0: the camera would see the horizon).
+MIN_KEYSTONE_W = 0.5
 #: Fewest points for a lens fit (per base); below it the coefficients are not determined.
-MIN_POINTS = {"projective": 16, "similarity": 12}
+MIN_POINTS = {"projective": 16, "similarity": 12, "keystone": 12}
 #: Smallest reach of the points, as a fraction of the image's half diagonal from the
 #: principal point; below, refused (the distortion would be extrapolated).
 MIN_COVERAGE = 0.5
@@ -497,11 +505,193 @@ class LensSimilarityRational(LensSimilarity):
     param_units = _SIM_UNITS + ("1",) * 6
 
 
+def keystone_apply(g: FloatArray, centre: FloatArray, pts: FloatArray) -> FloatArray:
+    """The keystone rectification ``c + (q - c) / (1 + g·(q - c))`` of (N, 2) pixels.
+
+    The two perspective terms of a homography about the image centre ``c``: what a
+    camera tilted off square to the plane adds to a similarity (``g ≈ tan(tilt) / f``,
+    to first order in the tilt). It keeps the centre and the map's derivative there
+    (``k(c) = c``, ``dk/dq(c) = I``); its inverse is the same map with ``-g``.
+    """
+    d = np.asarray(pts, float) - centre
+    w = 1.0 + d @ np.asarray(g, float)
+    return centre + d / w[:, None]
+
+
+def _keystone_jac(g: FloatArray, centre: FloatArray,
+                  pts: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(k (N, 2), ∂k/∂g (N, 2, 2), ∂k/∂q (N, 2, 2)) of :func:`keystone_apply`."""
+    d = pts - centre
+    w = 1.0 + d @ g
+    k = centre + d / w[:, None]
+    outer = d[:, :, None] * d[:, None, :] / (w * w)[:, None, None]  # d dᵀ / w²
+    dk_dg = -outer
+    dk_dq = np.eye(2)[None] / w[:, None, None] - d[:, :, None] * g[None, None, :] \
+        / (w * w)[:, None, None]
+    return k, dk_dg, dk_dq
+
+
+@dataclass(frozen=True)
+class LensKeystone(LensSimilarity):
+    """Raw pixel -> undistort -> keystone -> similarity -> target (``lens_keystone``).
+
+    A camera mounted slightly off square to the plane (a few tenths of a degree): its
+    plane map is a similarity (the map at the image centre, exactly: value and
+    derivative) after the keystone's two perspective terms about the image centre
+    (:func:`keystone_apply`). The affine terms a tilt also adds are second order
+    (``1 - cos(tilt)``: 4e-5 at 0.5°) and left out, so the similarity keeps its meaning.
+    """
+
+    name = "lens_keystone"
+    param_names = _SIM + KEYSTONE + ORDERS["k2"]
+    param_units = _SIM_UNITS + _KEY_UNITS + ("1",) * 4
+    base = "keystone"
+    plane_projective = True
+    reason = "{model}: the camera's keystone (a tilt) and lens distortion are significant"
+
+    @property
+    def centre(self) -> FloatArray:
+        """The keystone's centre: the image centre ``((W-1)/2, (H-1)/2)`` (not the
+        principal point, which the corners may refit: the link keeps its point)."""
+        if self.size is None:
+            self.nominal  # noqa: B018  (raises the message naming the missing size)
+        w, h = self.size  # type: ignore[misc]
+        return np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+
+    def plane_matrix(self, p: FloatArray) -> FloatArray:
+        c = self.centre
+        g = np.asarray(p[4:6], float)
+        to_c = np.array([[1.0, 0.0, -c[0]], [0.0, 1.0, -c[1]], [0.0, 0.0, 1.0]])
+        back = np.array([[1.0, 0.0, c[0]], [0.0, 1.0, c[1]], [0.0, 0.0, 1.0]])
+        persp = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [g[0], g[1], 1.0]])
+        return self._sim().matrix(p[:4]) @ back @ persp @ to_c  # type: ignore[operator]
+
+    def _plane_jac(self, p: FloatArray, ideal: FloatArray) -> tuple[FloatArray, FloatArray]:
+        k, dk_dg, dk_dq = _keystone_jac(np.asarray(p[4:6], float), self.centre, ideal)
+        a = self._sim().matrix(p[:4])[:2, :2]  # type: ignore[index]
+        js = self._sim().jacobian(p[:4], k)
+        jg = np.einsum("ij,njk->nik", a, dk_dg)
+        return np.concatenate([js, jg], axis=2), np.einsum("ij,njk->nik", a, dk_dq)
+
+    def derived(self, p: FloatArray) -> FloatArray:
+        """(x, y, θ, λ, ...) of the similarity: the map at the image centre."""
+        return derived_from_matrix(self._sim().matrix(p[:4]))  # type: ignore[arg-type]
+
+    def _start(self, src: FloatArray, dst: FloatArray, w: FloatArray | None) -> FloatArray:
+        return np.concatenate([super()._start(src, dst, w), np.zeros(2)])
+
+    def check_solution(self, p: FloatArray) -> list[str]:
+        """The lens's runaway checks, and a keystone whose vanishing line stays far
+        outside the image (refused otherwise: the terms run away)."""
+        out = super().check_solution(p) if self.coeffs else []
+        if not np.all(np.isfinite(p)):
+            raise DegenerateGeometryError(f"model {self.name!r}: the fit did not converge "
+                                          "(non-finite parameters)")
+        w, h = self.size  # type: ignore[misc]
+        corners = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [-0.5, h - 0.5], [w - 0.5, h - 0.5]])
+        den = float(np.min(1.0 + (corners - self.centre) @ np.asarray(p[4:6], float)))
+        if den < MIN_KEYSTONE_W:
+            raise DegenerateGeometryError(
+                f"model {self.name!r}: the fitted keystone (keystone_u={p[4]:.3g}, "
+                f"keystone_v={p[5]:.3g} /px) scales an image corner by {1 / den:.2f}x "
+                f"(denominator {den:.2f} < {MIN_KEYSTONE_W}): far beyond a mounting tilt; "
+                "the points do not determine it")
+        return out
+
+    def minimal(self, src: FloatArray, dst: FloatArray) -> Hypothesis | None:
+        """The similarity of the sample: cheap hypotheses (a lens fit per sample is what
+        makes a lens model's MSAC slow). Their consensus misses a strongly distorted
+        image's corners, but in a comparison (:func:`calib.pnp.solve.fit_camera`) the
+        ``lens_similarity`` candidate's MSAC finds those, the largest consensus is the
+        one every model is fitted to, and a keystone of a few tenths of a pixel does not
+        change which points agree."""
+        from calib.errors import CalibError
+        from calib.fit.api import fit
+
+        try:
+            r = fit(src, dst, "similarity",
+                    mirror="auto" if self.mirrored is None else self.mirrored)
+        except (CalibError, np.linalg.LinAlgError, ValueError):
+            return None
+        m = r.transform.matrix  # type: ignore[union-attr]
+        return lambda pts: apply_matrix(m, pts)
+
+
+@dataclass(frozen=True)
+class LensKeystoneK3(LensKeystone):
+    """``lens_keystone`` with ``k3``: ``lens_keystone_k3``."""
+
+    name = "lens_keystone_k3"
+    order = "k3"
+    coeffs = ORDERS["k3"]
+    param_names = _SIM + KEYSTONE + ORDERS["k3"]
+    param_units = _SIM_UNITS + _KEY_UNITS + ("1",) * 5
+
+
+@dataclass(frozen=True)
+class LensKeystoneRational(LensKeystone):
+    """``lens_keystone`` with ``k3`` and ``k4``: ``lens_keystone_rational``."""
+
+    name = "lens_keystone_rational"
+    order = "rational"
+    coeffs = ORDERS["rational"]
+    param_names = _SIM + KEYSTONE + ORDERS["rational"]
+    param_units = _SIM_UNITS + _KEY_UNITS + ("1",) * 6
+
+
+@dataclass(frozen=True)
+class Keystone(LensKeystone):
+    """Raw pixel -> keystone -> similarity -> target (``keystone``: no lens).
+
+    A similarity with the keystone of a slightly tilted camera; needs the image size
+    (the keystone's centre). Fitted from any spread of points (at least
+    :data:`MIN_KEYSTONE_POINTS`): a small grid gives its terms a large σ, and the model
+    comparison keeps the similarity then.
+    """
+
+    name = "keystone"
+    order = "none"
+    coeffs = ()
+    param_names = _SIM + KEYSTONE
+    param_units = _SIM_UNITS + _KEY_UNITS
+    min_pairs = 3  # the RANSAC sample: the similarity of 3 pairs
+    reason = "{model}: the camera's keystone (a tilt) is significant"
+
+    def lens_of(self, p: FloatArray) -> Lens:
+        return self.nominal
+
+    def predict(self, p: FloatArray, src: FloatArray) -> FloatArray:
+        return apply_matrix(self.plane_matrix(p), np.asarray(src, float))
+
+    def jacobian(self, p: FloatArray, src: FloatArray) -> FloatArray:
+        return self._plane_jac(p, np.asarray(src, float))[0]
+
+    def _check_points(self, src: FloatArray) -> None:
+        if src.shape[0] < MIN_KEYSTONE_POINTS:
+            raise LensDataError(f"model {self.name!r} needs at least {MIN_KEYSTONE_POINTS} "
+                                f"points, got {src.shape[0]}")
+
+
+#: Fewest points of a ``keystone`` fit (6 parameters; 4 degrees of freedom left).
+MIN_KEYSTONE_POINTS = 5
+
+
+def keystone_model(size: tuple[int, int], *, order: str | None = None, **kw: Any) -> LensModel:
+    """A keystone camera model for this image size: ``keystone`` (``order=None``), or
+    ``lens_keystone`` in a lens order (a key of :data:`ORDERS`)."""
+    if order is None:
+        base = lens_model(size, base="similarity", **kw)
+        return Keystone(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)})
+    return lens_model(size, base="keystone", order=order, **kw)
+
+
 #: The lens model classes by (base, order).
 _CLASSES: dict[tuple[str, str], type[LensModel]] = {
     ("projective", "k2"): LensModel, ("similarity", "k2"): LensSimilarity,
     ("projective", "k3"): LensK3, ("similarity", "k3"): LensSimilarityK3,
     ("projective", "rational"): LensRational, ("similarity", "rational"): LensSimilarityRational,
+    ("keystone", "k2"): LensKeystone, ("keystone", "k3"): LensKeystoneK3,
+    ("keystone", "rational"): LensKeystoneRational,
 }
 #: Every lens model, simplest first (the registry's camera models).
 LENS_CLASSES: tuple[type[LensModel], ...] = (LensSimilarity, LensModel, LensSimilarityK3,
@@ -513,7 +703,8 @@ LENS_NAMES: tuple[str, ...] = tuple(c.name for c in LENS_CLASSES)
 def lens_model(size: tuple[int, int], *, principal_point: tuple[float, float] | None = None,
                focal_px: float | None = None, base: str = "projective",
                order: str = "k2") -> LensModel:
-    """A lens model configured for an image size (``base``: "projective" or "similarity";
+    """A lens model configured for an image size (``base``: "projective", "similarity" or
+    "keystone" (a similarity after a tilted camera's keystone, :class:`LensKeystone`);
     ``order``: a key of :data:`ORDERS`).
 
     Raises
@@ -534,8 +725,9 @@ def lens_model(size: tuple[int, int], *, principal_point: tuple[float, float] | 
                 f"principal point ({cx:g}, {cy:g}) is outside the {w}x{h} image"
             )
         principal_point = (cx, cy)
-    if base not in ("projective", "similarity"):
-        raise InvalidInputError(f"lens base must be 'projective' or 'similarity', got {base!r}")
+    if base not in ("projective", "similarity", "keystone"):
+        raise InvalidInputError(f"lens base must be 'projective', 'similarity' or 'keystone', "
+                                f"got {base!r}")
     cls = _CLASSES.get((base, order))
     if cls is None:
         raise InvalidInputError(f"lens order must be one of {', '.join(ORDERS)}, got {order!r}")
