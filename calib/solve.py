@@ -576,7 +576,7 @@ def _rotation_centre(obs: Sequence[Observation], tgroup: set[int], result: Any,
     from calib.circle import fit_circle
 
     members = sorted(tgroup)
-    cpix = np.array([obs[i].pixel for i in members])
+    cpix, at = _at_one_position(obs, members, result, settings)
     thr = None
     if settings.ransac_mm is not None:
         thr = settings.ransac_mm / max(result.params["scale"], 1e-12)
@@ -590,8 +590,9 @@ def _rotation_centre(obs: Sequence[Observation], tgroup: set[int], result: Any,
     j = _jacobian(result, c)
     cov = j @ np.diag(np.asarray(circle.sigma_center, dtype=float) ** 2) @ j.T
     cov = cov + result.predict_cov(c)[0]
-    o0 = obs[members[0]]
-    at = o0.commanded if o0.commanded is not None else o0.stage
+    # the θ points share one x, y positioning (only θ moves between them): its error
+    # moves the whole circle, which the circle's own scatter cannot show
+    cov = cov + np.eye(2) * float(settings.repeatability_mm or 0.0) ** 2
     rc = {
         "pixel": c.tolist(), "pixel_sigma": np.asarray(circle.sigma_center).tolist(),
         "stage": _map(result, c).tolist(), "stage_sigma": np.sqrt(np.diag(cov)).tolist(),
@@ -600,6 +601,28 @@ def _rotation_centre(obs: Sequence[Observation], tgroup: set[int], result: Any,
         "rms_px": _num(float(circle.rms)), "n_points": len(members),
     }
     return circle, rc
+
+
+def _at_one_position(obs: Sequence[Observation], members: list[int], result: Any,
+                     settings: SolveSettings) -> tuple[FloatArray, FloatArray]:
+    """The θ group's pixels as seen from one stage position (a θ point's), and that
+    position: a member commanded a little elsewhere (a grid point within
+    :data:`THETA_POSITION_TOL_MM`) is moved by the map's inverse Jacobian, so the circle
+    is not bent by a point that is not on it (13 µm off: 8.6 µm of centre σ)."""
+    def pos(o: Observation) -> FloatArray:
+        return np.asarray(o.commanded if o.commanded is not None else o.stage, dtype=float)
+
+    anchor = pos(next((obs[i] for i in members if obs[i].kind == "theta"), obs[members[0]]))
+    out = []
+    for i in members:
+        o = obs[i]
+        p = np.asarray(o.pixel, dtype=float)
+        d = (_mount.fit_targets(settings.mode, anchor[None, :], settings.fixed_mark_xy)
+             - _mount.fit_targets(settings.mode, pos(o)[None, :], settings.fixed_mark_xy))[0]
+        if np.any(d != 0.0):
+            p = p + np.linalg.solve(_jacobian(result, p), d)
+        out.append(p)
+    return np.array(out), anchor
 
 
 def _scale_check(obs: Sequence[Observation], used: list[int], result: Any,

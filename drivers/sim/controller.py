@@ -783,8 +783,8 @@ class SimController(LineInterpreter):
                 self._offset, self._play = self._offset + (play - self._play), play
             sigma = self._faults.repeatability_mm
             if sigma > 0 and prof.length > 0:
-                jitter = np.zeros(self._n)
-                jitter[:2] = self._rng.normal(0.0, sigma, 2)  # linear axes only
+                jitter = self._jitter.copy()  # (linear axes; one that did not move keeps its)
+                jitter[:2] = np.where(delta[:2] != 0, self._rng.normal(0.0, sigma, 2), jitter[:2])
                 loss = loss + jitter - self._jitter  # replaces the last move's error
                 self._jitter = jitter
             seg = Segment(next(self._seg_ids), "move", t, start, delta, prof, loss, block)

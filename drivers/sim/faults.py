@@ -50,8 +50,10 @@ class Faults:
     repeatability_mm : float
         Positioning repeatability of a healthy stage: each G0/G1 move ends a Gaussian
         error of this 1σ (per linear axis, mm) away from its target, fresh for every
-        move and not accumulating, while reports show the commanded position. Not a
-        fault: the noise floor that makes a simulated calibration realistic.
+        move of that axis and not accumulating (an axis that does not move, as X and Y
+        while only θ or Z moves, keeps its error: its motor holds), while reports show the
+        commanded position. Not a fault: the noise floor that makes a simulated
+        calibration realistic.
     backlash_x_mm, backlash_y_mm, backlash_theta_deg : float
         Backlash (the total play) of the X and Y axes (mm) and of every rotary axis
         (A, B, C; degrees): the true position lags the commanded one by up to the play,
