@@ -46,7 +46,8 @@ PART_MM = (0.3, 1.6, 3.0)
 ROWS = ("calibrated", *(f"{link} nominal" for link in NOMINAL_LINKS),
         "lenses: calibrated", "lenses: ignored",
         *(f"parts {t:g} mm: heights ignored" for t in PART_MM),
-        *(f"parts {t:g} mm: heights measured" for t in PART_MM))
+        *(f"parts {t:g} mm: heights measured" for t in PART_MM),
+        "backlash handling off")
 
 #: The second height of the bottom camera's grid for the "heights measured" rows (mm above
 #: heights.bottom_focus_z): the cell calibrated with ``steps.up_second_z``.
@@ -69,8 +70,7 @@ def config_text(seed: int, time_scale: float) -> str:
                         "down_n = 4 ", 1)
     text = text.replace("time_scale = 0.02", f"time_scale = {time_scale}", 1)
     text = text.replace("\nseed = 0\n", f"\nseed = {seed}\n", 1)
-    return text.replace("faults = { repeatability_mm = 0.001 }",
-                        f"faults = {{ repeatability_mm = 0.001, seed = {seed} }}", 1)
+    return text.replace("\n[sim.faults]", f"\n[sim.faults]\nseed = {seed}", 1)
 
 
 def with_lenses(text: str, *, known: bool) -> str:
@@ -124,6 +124,14 @@ def one_run(seed: int, n_parts: int, time_scale: float) -> dict[str, dict[str, f
                 use, c = measured
             elif row.startswith("parts"):
                 c = cal
+            elif row == "backlash handling off":  # calibrated and placing straight
+                text = path.read_text(encoding="utf-8").replace(
+                    'approach = "one_sided"', 'approach = "direct"', 1)
+                p2 = Path(tmp) / "direct.toml"
+                p2.write_text(text, encoding="utf-8")
+                use = parse_pnp_config(text, path=p2)
+                r2 = run_cell(use, out=Path(tmp) / "run-direct", quiet=True)
+                c = CellCalibration.load(r2.calibration_path)
             else:
                 c = nominal_calibration(cal, cfg, row.split()[0])
             part_mm = float(row.split()[1]) if row.startswith("parts") else 0.0

@@ -72,8 +72,7 @@ def config_text(seed: int, time_scale: float) -> str:
     text = (ROOT / "configs" / "pnp_sim.toml").read_text(encoding="utf-8")
     text = text.replace("time_scale = 0.02", f"time_scale = {time_scale}", 1)
     text = text.replace("\nseed = 0\n", f"\nseed = {seed}\n", 1)
-    return text.replace("faults = { repeatability_mm = 0.001 }",
-                        f"faults = {{ repeatability_mm = 0.001, seed = {seed} }}", 1)
+    return text.replace("\n[sim.faults]", f"\n[sim.faults]\nseed = {seed}", 1)
 
 
 def variant(text: str, edits: dict[str, str]) -> str:

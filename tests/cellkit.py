@@ -31,7 +31,8 @@ def cell_config(tmp_path: Path, name: str = "pnp.toml", **replace: str):
 #: Edits that make a run on a real-time controller short (no settle or exposure wait, fewer
 #: θ and tip angles).
 REAL_TIME_EDITS = {
-    "settle_s = 0.02": "settle_s = 0.0",
+    "settle_s = 0.15": "settle_s = 0.0",
+    "z_settle_s = 0.02": "z_settle_s = 0.0",
     "exposure_ms = 5.0": "exposure_ms = 0.0",
     "tip_theta_deg = [0.0, 45.0, 90.0, 135.0, 180.0, 225.0, 270.0, 315.0]":
         "tip_theta_deg = [0.0, 90.0, 180.0, 270.0]",

@@ -83,7 +83,9 @@ def observe(links: CellLinks, *, seed=0, stage_sigma=0.001, px_sigma=0.01,
     up_uv = upx(u.inverse().apply(up_s + eps(len(ugrid)) + a + q))
     th = np.asarray(theta_deg, float)
     theta_s = np.tile(c_up, (len(th), 1))
-    world = theta_s + eps(len(th)) + a + (rot_all(th * theta_gain) @ q)
+    # only θ turns between the θ points (and the tip's): the x, y positioning's error is
+    # one, shared by them all (a stage keeps its x, y error while only A turns)
+    world = theta_s + eps(1) + a + (rot_all(th * theta_gain) @ q)
     theta_uv = upx(u.inverse().apply(world))
     q2 = q + np.asarray(slip, float)
     slip_s = up_s[0]
@@ -94,7 +96,7 @@ def observe(links: CellLinks, *, seed=0, stage_sigma=0.001, px_sigma=0.01,
     look_uv = dpx(d.inverse().apply(w - (look_s + eps(5))))
     tth = np.asarray(tip_deg, float)
     tip_s = np.tile(c_up, (len(tth), 1))
-    tip_world = tip_s + eps(len(tth)) + a + rot_all(tth * theta_gain) @ r
+    tip_world = tip_s + eps(1) + a + rot_all(tth * theta_gain) @ r
     tip_uv = upx(u.inverse().apply(tip_world))
     obs = CellObservations(
         DOWN_SIZE, UP_SIZE, down_uv, down_s, pick_s, pick_theta, up_uv, up_s, theta_uv,

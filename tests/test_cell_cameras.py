@@ -172,7 +172,9 @@ def test_a_new_run_checks_both_views_first_and_keeps_their_figures(tmp_path):
 @pytest.mark.parametrize(("edit", "words"), [
     ({"xy = [61.0, 49.3]": "xy = [75.0, 49.3]"},
      r"the slide's mark \(id 0\) was not found; check the slide lies at slide.park_xy"),
-    ({"blur_sigma = 1.0": "blur_sigma = 4.0"}, r"out of focus: the mark's edges are blurred "
+    # (3.5 px: blurred, still decoded; at 4 px whether the decoder reads it depends on
+    # where the mark falls on the pixels: the backlash's b/2 turns it either way)
+    ({"blur_sigma = 1.0": "blur_sigma = 3.5"}, r"out of focus: the mark's edges are blurred "
                                                r"over σ = [23]\.\d px"),
 ])
 def test_a_view_that_cannot_serve_stops_the_run_before_the_first_point(tmp_path, edit, words):

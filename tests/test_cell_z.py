@@ -86,9 +86,14 @@ def test_the_dry_run_sends_the_run_s_commands_in_order_without_a_port(tmp_path, 
              on_point=lambda ev: seen.setdefault("c", ev.rig.controller))
     sent = [ln for ln in seen["c"].received_lines if ln.startswith(("G1", "M"))]
     # the same commands (the run moves pick, place and look to the slide it measured:
-    # the same axes, other coordinates)
-    shape = [re.sub(r"-?\d+\.\d+", "#", ln) for ln in sent]
-    assert [re.sub(r"-?\d+\.\d+", "#", ln) for ln in dry.commands] == shape
+    # the same axes, other coordinates; so the one-sided approach's pre-moves, sideways
+    # moves like the point's own, are where the run's points need them: a run of
+    # sideways moves is one)
+    def shape(lines):
+        out = [re.sub(r"-?\d+\.\d+", "#", ln) for ln in lines]
+        return [s for k, s in enumerate(out) if k == 0 or s != out[k - 1]]
+
+    assert shape(dry.commands) == shape(sent)
     # the first rise and move: the plan's own (the next points of the whole-field step go
     # where its first points put them: the same axes, other coordinates)
     assert dry.commands[:2] == sent[:2]

@@ -96,7 +96,7 @@ def test_a_slide_that_slips_on_the_nozzle_stops_the_run_at_the_slip_step(tmp_pat
         if ev.record.kind == "up" and ev.record.index == third_up:
             ev.cell.world.slip("slide", 0.03, 0.0)
 
-    with pytest.raises(CellStepError, match=r"step 'slip'.*moved 3\d\.\d µm"):
+    with pytest.raises(CellStepError, match=r"step 'slip'.*moved (29|3\d)\.\d µm"):
         run_cell(cfg, out=tmp_path / "run", quiet=True, on_point=slip)
 
 
@@ -134,9 +134,10 @@ def test_a_lost_slide_fails_the_theta_step_and_resume_retakes_the_failed_point(t
 def test_a_run_killed_mid_way_resumes_at_the_next_point_with_the_same_result(tmp_path):
     cfg = _cfg(tmp_path)
     folder = tmp_path / "run"
+    second_up = [p.index for p in plan_cell(cfg) if p.kind == "up"][1]
 
     def crash(ev):
-        if ev.record.kind == "up" and ev.record.index == 14:
+        if ev.record.kind == "up" and ev.record.index == second_up:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):

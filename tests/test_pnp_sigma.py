@@ -113,20 +113,22 @@ def test_sim_seed_seeds_the_stage_repeatability_too(tmp_path):
 
     def errors(text: str) -> np.ndarray:
         path = tmp_path / "cell.toml"
+        for fault in ("\nbacklash_", "\nsettle_amplitude_mm"):  # (the repeatability alone)
+            text = text.replace(fault, "\n# " + fault[1:])
         path.write_text(text, encoding="utf-8")
         out = []
         with open_sim_cell(parse_pnp_config(text, path=path)) as cell:
-            for x in (60.0, 62.0, 64.0):
-                cell.stage.move_to(x, 50.0, 0.0)
-                out.append(np.subtract(cell.true_position()[:2], (x, 50.0)))
+            for x in (60.0, 62.0, 64.0):  # (both axes move: each draws a new error)
+                cell.stage.move_to(x, x - 10.0, 0.0)
+                out.append(np.subtract(cell.true_position()[:2], (x, x - 10.0)))
         return np.array(out)
 
     one, two = _cfg_text(1, slide=False), _cfg_text(2, slide=False)
     e1, e2 = errors(one), errors(two)
     assert np.all(np.abs(e1) < 0.01) and np.max(np.abs(e1 - e2)) > 1e-4
     np.testing.assert_array_equal(errors(one), e1)
-    fixed = "faults = { repeatability_mm = 0.001, seed = 5 }"
-    base = "faults = { repeatability_mm = 0.001 }"
+    base = "\n[sim.faults]"
+    fixed = base + "\nseed = 5"
     np.testing.assert_array_equal(errors(one.replace(base, fixed)),
                                   errors(two.replace(base, fixed)))
 

@@ -33,6 +33,7 @@ from calib.config import (
     read_config_text,
 )
 from calib.errors import ConfigError
+from calib.motionconfig import MotionConfig
 
 __all__ = ["PnpConfig", "load_pnp_config", "refuse_todo", "parse_pnp_config",
            "default_pnp_config_path", "pnp_reference_table", "actuators", "actuator_tables"]
@@ -330,6 +331,8 @@ class PnpConfig:
     tolerances: PnpTolerancesConfig = _f("acceptance", None)
     output: OutputConfig = _f("output", None)
     heights: HeightsConfig | None = _f("the nozzle heights (needs stage.limits.z)", None)
+    motion: MotionConfig = _f("moves onto the measuring points (one-sided approach, "
+                              "backlash, settling: calib.pnp.motion)", None)
     actuators: dict[str, Any] = _f("the head's actuators: vacuum (on/off templates, dwell, "
                                    "optional sense), optional blow_off (drivers.actuators)",
                                    {})
@@ -453,6 +456,7 @@ def _cross_check(ctx: _Ctx, cfg: PnpConfig) -> None:
     if cfg.sim is not None:
         _check_perspective(ctx, cfg.sim)
     _check_second_height(ctx, cfg)
+    from calib.pnp.motion import check_cell_plan
     from calib.pnp.plan import BOTTOM_STEPS, plan_cell
 
     lim = cfg.stage.limits
@@ -478,6 +482,7 @@ def _cross_check(ctx: _Ctx, cfg: PnpConfig) -> None:
                                f"needs {axis} = {v:.3f}, outside [{rng[0]:g}, {rng[1]:g}]: "
                                "check slide.park_xy, bottom_camera.head_xy, "
                                "nozzle.nominal_offset_mm and [steps]")
+    check_cell_plan(ctx, cfg, plan)
 
 
 def _check_heights(ctx: _Ctx, cfg: "PnpConfig") -> None:
@@ -763,7 +768,7 @@ def pnp_reference_table() -> str:
                       ("slide", SlideConfig), ("nozzle", NozzleConfig),
                       ("head_camera", PnpCameraConfig), ("bottom_camera", PnpCameraConfig),
                       ("steps", StepsConfig), ("tolerances", PnpTolerancesConfig),
-                      ("fit", PnpFitConfig), ("sim", PnpSimConfig)):
+                      ("fit", PnpFitConfig), ("motion", MotionConfig), ("sim", PnpSimConfig)):
         rows.extend(_rows(cls, name))
     rows.append(("`actuators.NAME`", "table", "", str(DEFAULT_ACTUATORS),
                  "an actuator: on/off (or states) G-code templates, their values, dwell_s, "

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from calib.acquire import ActionDone
+from calib.acquire import ActionDone, Moved
 from calib.errors import CalibError
 from calib.plan import PlannedPoint
 from calib.pnp.plan import BOTTOM_STEPS
@@ -161,6 +161,11 @@ class CellHead:
         self.world = world
         self.slide_seen = slide_seen
         self.last: PlannedPoint | None = None  # the last point moved to (for low moves)
+        from calib.approach import ApproachState
+        from calib.pnp.motion import cell_approach
+
+        self.approach = cell_approach(cfg)  # (one-sided: calib.pnp.motion)
+        self.astate = ApproachState()  # (unknown at the start: the first move pre-moves)
         self._aborts = self._abort_count()  # (the driver's stops after an error so far)
 
     # ------------------------------------------------------------------ state
@@ -176,17 +181,68 @@ class CellHead:
         return (p is not None and z is not None and p.kind in BOTTOM_STEPS
                 and z.x[0] <= p.x <= z.x[1] and z.y[0] <= p.y <= z.y[1])
 
-    def move(self, p: PlannedPoint) -> Any:
+    def _in_zone_at(self, p: PlannedPoint, xy: Any) -> bool:
+        """A bottom camera point's move that ends at ``xy`` (its pre-move) stays low."""
+        z = self.zone
+        return (z is not None and p.kind in BOTTOM_STEPS
+                and z.x[0] <= xy[0] <= z.x[1] and z.y[0] <= xy[1] <= z.y[1])
+
+    def _go(self, x: float, y: float, theta: float | None, z: float | None, low: bool,
+            settle: bool) -> Any:
+        """One straight move (the driver's Safe Z rule), without the driver's fixed settle
+        when ``settle`` is False (a pre-move; a point the camera settles by sight)."""
+        st = self.stage
+        saved = None if settle else getattr(st, "settle_s", None)
+        try:
+            if saved is not None:
+                st.settle_s = 0.0
+            if not self.has_z:
+                return st.move_to(x, y, theta, feed=self.feed)
+            return st.move_to(x, y, theta, z=z, feed=self.feed, low=low)
+        finally:
+            if saved is not None:
+                st.settle_s = saved
+
+    def move(self, p: PlannedPoint, *, settle: bool = True) -> Moved:
         """The move step of a planned point: x, y, θ, and the step's height (the head
-        camera's steps and the actions' approach at the travel height)."""
-        if not self.has_z:
-            pos = self.stage.move_to(p.x, p.y, p.theta, feed=self.feed)
-        else:
-            z = p.z if p.kind in BOTTOM_STEPS else None
-            low = self._in_zone(p) and self._in_zone(self.last)
-            pos = self.stage.move_to(p.x, p.y, p.theta, z=z, feed=self.feed, low=low)
+        camera's steps and the actions' approach at the travel height), reached by a last
+        move in the approach's direction on every axis (``motion``; a point's own
+        ``approach`` reverses it: the backlash points): a pre-move to the overshoot before
+        the point when the straight move would not (at the point's height; below Safe Z
+        only inside the low zone, else the driver goes up and down again). ``settle``
+        False: no fixed settle after it (the camera settles by sight). Returns the
+        read-back and the approach directions (the point's record keeps them)."""
+        from calib.approach import AXES, ApproachState, for_point, moved, pre_position
+
+        z = p.z if self.has_z and p.kind in BOTTOM_STEPS else None
+        target = (p.x, p.y, p.theta)
+        state = self.astate
+        last = state.last
+        if last is not None and (last[0], last[1]) != (p.x, p.y):
+            # a sideways move approaches x AND y afresh (an axis left where it was keeps
+            # its positioning error: a grid's rows would share one, and the fit's σ assumes
+            # independent ones); θ-only moves keep x, y (the circle's one shared position)
+            state = ApproachState(last, (0, 0, state.direction[2]))
+        pre = pre_position(for_point(self.approach, p), state, target)
+        was_low = self._in_zone(self.last)
+        if pre is not None:
+            low = was_low and self._in_zone_at(p, pre)
+            self._go(pre[0], pre[1], pre[2], z, low, settle=False)
+            self.astate = moved(self.astate, self.astate.last, pre)
+            was_low = self._in_zone_at(p, pre)
+        pos = self._go(p.x, p.y, p.theta, z, was_low and self._in_zone(p), settle)
+        self.astate = moved(self.astate, self.astate.last, target)
         self.last = p
-        return pos
+        return Moved(pos, {a: d for a, d in zip(AXES, self.astate.direction, strict=True)
+                           if a != "theta" or p.theta is not None})
+
+    def goto(self, x: float, y: float, theta: float | None = None, *,
+             z: float | None = None) -> Any:
+        """Move the head as the calibration's moves were made (the one-sided approach):
+        what :meth:`calib.pnp.ops.CellCalibration.nozzle_over` and ``place`` assume. ``z``
+        a height to end at (a bottom camera measurement); the read-back position."""
+        kind = "up" if z is not None else "goto"
+        return self.move(PlannedPoint(-1, kind, float(x), float(y), theta, z)).readback
 
     def down(self, z: float) -> Any:
         """Lower (or raise) the nozzle to ``z`` without moving sideways (nothing without a Z

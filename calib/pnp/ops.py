@@ -75,11 +75,19 @@ class HeadMove:
     theta_deg : float
     cov : ndarray, shape (3, 3)
         Covariance of (x mm, y mm, θ deg).
+    approach : dict or None
+        How the move must be made for the calibration to hold (the calibration's
+        ``motion.approach``: ``mode`` one_sided / direct, ``direction`` per axis,
+        ``overshoot_mm``, ``overshoot_deg``, ``text``): with backlash, a target reached by a
+        last move from the other side lands the play away. One-sided: end the move with a
+        last leg in ``direction`` from ``overshoot`` before it (``calib.pnp.head.CellHead.goto``
+        does). None: a calibration made before the approach was recorded.
     """
 
     xy: FloatArray
     theta_deg: float
     cov: FloatArray
+    approach: dict[str, Any] | None = None
 
     @property
     def sigma(self) -> FloatArray:
@@ -224,6 +232,20 @@ class CellCalibration:
             raise CalibrationFileError(f"{where}: {exc}") from None
         return cls(links, stage_sigma_mm=float(d.get("stage_sigma_mm", 0.0)), meta=d)
 
+    @property
+    def approach(self) -> dict[str, Any] | None:
+        """How the calibration's moves approached their points (``motion.approach`` of the
+        file: ``mode``, ``direction``, ``overshoot_mm``, ``overshoot_deg``, ``text``): every
+        returned :class:`HeadMove` holds for moves made the same way; None in a file made
+        before it was recorded."""
+        return (self.meta.get("motion") or {}).get("approach")
+
+    @property
+    def backlash(self) -> dict[str, Any] | None:
+        """The backlash the cell measured (``motion.backlash``: ``x``, ``y`` in mm, ``theta``
+        in degrees, each ``{value, sigma, n}``: the total play), or None."""
+        return (self.meta.get("motion") or {}).get("backlash")
+
     # ------------------------------------------------------------------ operations
     def nozzle_over(self, uv: ArrayLike | Points, *, head_xy: ArrayLike | Points,
                     theta_deg: float = 0.0, uv_sigma_px: float = 0.0) -> HeadMove:
@@ -253,7 +275,7 @@ class CellCalibration:
             cov2 = cov2 + lin @ lin.T * uv_sigma_px**2
         cov = np.zeros((3, 3))
         cov[:2, :2] = cov2
-        return HeadMove(out, float(theta_deg), cov)
+        return HeadMove(out, float(theta_deg), cov, self.approach)
 
     def part_on_nozzle(self, center_uv: ArrayLike | Points, *, head_xy: ArrayLike | Points,
                        theta_deg: float, angle_px_deg: float | None = None,
@@ -348,7 +370,7 @@ class CellCalibration:
         cov = jl @ self.links.cov @ jl.T + jm @ cov_m @ jm.T
         cov[:2, :2] += np.eye(2) * self.stage_sigma_mm**2
         k = np.diag([1.0, 1.0, math.degrees(1.0)])
-        return HeadMove(cmd[:2], math.degrees(cmd[2]), k @ cov @ k)
+        return HeadMove(cmd[:2], math.degrees(cmd[2]), k @ cov @ k, self.approach)
 
     # ------------------------------------------------------------------ convenience
     def downpixel_to_stage(self, uv: ArrayLike | Points, *, head_xy: ArrayLike | Points

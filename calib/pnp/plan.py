@@ -31,17 +31,18 @@ import numpy as np
 from calib.plan import PlannedPoint, grid_xy
 
 __all__ = ["STEPS", "BOTTOM_STEPS", "FIELD_STEPS", "SEEDS", "plan_cell", "nominal_arm",
-           "step_height", "heights", "whole_field", "field_grid_px", "field_target"]
+           "step_height", "heights", "whole_field", "field_grid_px", "field_target",
+           "backlash_offsets"]
 
 #: The steps in the order they run, and the camera each uses (None: an action).
 STEPS: dict[str, str | None] = {
-    "down": "head", "pick": None, "up": "bottom", "upz": "bottom", "theta": "bottom",
-    "slip": "bottom",
+    "down": "head", "backlash": "head", "pick": None, "up": "bottom", "upz": "bottom",
+    "theta": "bottom", "backlash_theta": "bottom", "slip": "bottom",
     "place": None, "look": "head", "tip": "bottom",
 }
 
 #: The steps that measure over the bottom camera (below safe Z, inside its low zone).
-BOTTOM_STEPS = ("up", "upz", "theta", "slip", "tip")
+BOTTOM_STEPS = ("up", "upz", "theta", "backlash_theta", "slip", "tip")
 
 #: The camera steps whose grid may cover the whole field, and their nominal extent (mm).
 FIELD_STEPS: dict[str, tuple[float, float]] = {"down": (6.0, 4.0), "up": (5.0, 4.0)}
@@ -51,7 +52,8 @@ SEEDS = 3
 #: The height each step works at (a key of :func:`heights`); steps not
 #: named here work at the travel height (safe Z): the head camera's.
 _STEP_Z = {"pick": "pick_z", "up": "bottom_focus_z", "theta": "bottom_focus_z",
-           "slip": "bottom_focus_z", "place": "place_z", "tip": "tip_focus_z"}
+           "backlash_theta": "bottom_focus_z", "slip": "bottom_focus_z", "place": "place_z",
+           "tip": "tip_focus_z"}
 
 
 def heights(cfg: Any) -> dict[str, float]:
@@ -175,6 +177,17 @@ def _step_grid(cfg: Any, kind: str) -> np.ndarray:
     return np.vstack([seeds, g])
 
 
+def backlash_offsets(cfg: Any) -> np.ndarray:
+    """Offsets from the slide's park place of the ``backlash`` points (K, 2): the centre,
+    then ±1/8 of the head camera step's extent (well inside its field), in turn (more than
+    five points visit them again)."""
+    n = int(cfg.motion.backlash_points)
+    span = cfg.steps.down_span_mm
+    ext = np.asarray(span if span is not None else FIELD_STEPS["down"], float) / 8.0
+    base = [np.zeros(2), ext, -ext, np.array([ext[0], -ext[1]]), np.array([-ext[0], ext[1]])]
+    return np.array([base[k % len(base)] for k in range(n)], float).reshape(-1, 2)
+
+
 def nominal_arm(cfg: Any) -> np.ndarray:
     """The slide mark's nominal arm from the θ axis at θ = 0 (minus the grip offset)."""
     return _rot(-cfg.nozzle.pick_theta_deg) @ -np.asarray(cfg.slide.grip_mm, float)
@@ -198,12 +211,15 @@ def plan_cell(cfg: Any) -> list[PlannedPoint]:
     zs = {k: step_height(cfg, k) for k in STEPS}
     zs["upz"] = cfg.steps.up_second_z  # the up grid again at a second height (optional)
 
-    def add(kind: str, xy: Any, theta: float = 0.0) -> None:
+    def add(kind: str, xy: Any, theta: float = 0.0, approach: str | None = None) -> None:
         out.append(PlannedPoint(len(out), kind, float(xy[0]), float(xy[1]), float(theta),
-                                zs[kind]))
+                                zs[kind], approach))
 
     for g in _step_grid(cfg, "down"):
         add("down", park + g)
+    back = backlash_offsets(cfg)  # approached the other way on x, y (calib.pnp.motion)
+    for g in back:
+        add("backlash", park + g, 0.0, "reverse_xy")
     pick = park + grip - a
     add("pick", pick, th_k)
     q = nominal_arm(cfg)
@@ -215,6 +231,9 @@ def plan_cell(cfg: Any) -> list[PlannedPoint]:
             add("upz", p)
     for t in st.theta_deg:
         add("theta", bottom, t)
+    for _ in back:  # θ = 0 the usual way, then the other way (the mark turns by b_θ)
+        add("backlash_theta", up[0])
+        add("backlash_theta", up[0], 0.0, "reverse_theta")
     add("slip", up[0])
     add("place", pick, th_p)
     w = pick + a + _rot(th_p) @ q

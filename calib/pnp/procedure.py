@@ -190,6 +190,7 @@ class _CellRun:
         self.head: Any = None
         self.rig: Any = None
         self.proof_due = False
+        self.sight: set[str] = set()  # (the steps that settle by sight)
 
     def prepare(self, rig: Any, recording: Recording) -> dict[str, float]:
         from calib.pnp.head import STATE_NAME, CellHead
@@ -218,7 +219,8 @@ class _CellRun:
         return m.detect(images, ["(pick check)"]).center is not None
 
     def move(self, rig: Any, p: PlannedPoint) -> Any:
-        return self.head.move(p)
+        # (one-sided: calib.pnp.motion; a step settled by sight skips the fixed settle)
+        return self.head.move(p, settle=p.kind not in self.sight)
 
     def pick(self, rig: Any, p: PlannedPoint) -> Any:
         got = self.head.pick(p, nominal_offset=self.targets.nominal_offset(),
@@ -260,21 +262,26 @@ class _CellRun:
 def cell_procedure(cfg: Any, recording: Recording, view: Any = None) -> Procedure:
     """The steps of ``calib cell`` on the acquisition engine (see the module)."""
     from calib.pnp.config import camera_lens
+    from calib.pnp.motion import sight_settle
     from calib.pnp.observe import MarkFrames, TipFrames, settings_for
 
     hk, bk = cfg.head_camera.frames_per_point, cfg.bottom_camera.frames_per_point
     head = Measure("head", MarkFrames(settings_for(cfg), flip=cfg.head_camera.flip,
                                       lens=camera_lens(cfg, "head"),
-                                      flip_key="head_camera.flip"), hk, gate=True)
+                                      flip_key="head_camera.flip"), hk, gate=True,
+                   settle=sight_settle(cfg, "head"))
     bottom = Measure("bottom", MarkFrames(settings_for(cfg), flip=cfg.bottom_camera.flip,
                                           lens=camera_lens(cfg, "bottom"),
-                                          flip_key="bottom_camera.flip"), bk, gate=True)
+                                          flip_key="bottom_camera.flip"), bk, gate=True,
+                     settle=sight_settle(cfg, "bottom"))
     tip = Measure("bottom", TipFrames(_tip_px(cfg, recording), camera_lens(cfg, "bottom")), bk,
                   gate=True)
     run = _CellRun(cfg, recording, head, view)
     steps: dict[str, Measure | Action] = {
-        "down": head, "pick": Action(run.pick), "up": bottom, "upz": bottom, "theta": bottom,
-        "slip": bottom, "place": Action(run.place), "look": head, "tip": tip}
+        "down": head, "backlash": head, "pick": Action(run.pick), "up": bottom,
+        "upz": bottom, "theta": bottom, "backlash_theta": bottom, "slip": bottom,
+        "place": Action(run.place), "look": head, "tip": tip}
+    run.sight = {k for k, m in steps.items() if isinstance(m, Measure) and m.settle}
     assert set(steps) == set(STEPS)
     running = _Running()
     for r in sorted(recording.records.values(), key=lambda r: r.index):
@@ -320,11 +327,15 @@ def _check_point(cfg: Any, recording: Recording, r: PointRecord) -> None:
         shift = _slip_check(recording, r, cfg)
         if shift is not None and shift > cfg.tolerances.slip_mm:
             _flag_failed(recording, r.index)
+            direct = ("" if cfg.motion.approach != "direct" else
+                      " (or the stage's backlash: with motion.approach = \"direct\" the revisit "
+                      "came from another side than the first 'up' point; approach every point "
+                      "from one side: motion.approach = \"one_sided\")")
             raise CellStepError(
                 f"step 'slip' (point {r.index}): the slide moved {shift * 1000:.1f} µm on the "
                 f"nozzle since the first 'up' point (tolerance {cfg.tolerances.slip_mm * 1000:.1f}"
-                f" µm): check {_HINTS['slip']}. The carry's data are inconsistent: start a new "
-                "`calib cell` run (this folder keeps everything recorded)")
+                f" µm): check {_HINTS['slip']}{direct}. The carry's data are inconsistent: start "
+                "a new `calib cell` run (this folder keeps everything recorded)")
     plan_kinds = [p.kind for p in recording.plan]
     if r.kind in ("down", "up") and r.index == max(i for i, k in enumerate(plan_kinds)
                                                    if k == r.kind):

@@ -71,6 +71,9 @@ def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]
                           f"{cfg.tolerances.max_rms_mm * 1000:.2f} µm")
     if sol.slip_mm is not None and sol.slip_mm > cfg.tolerances.slip_mm:
         failed.append(f"step 'slip': the slide moved {sol.slip_mm * 1000:.1f} µm")
+    from calib.pnp.motion import motion_section
+
+    motion = motion_section(cfg, recording, sol, failed)  # (approach, backlash, settle)
     g = links.frame_graph()
     data: dict[str, Any] = {
         "schema": CELL_SCHEMA, "schema_version": CELL_VERSION, "created": stamp,
@@ -85,6 +88,7 @@ def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]
             {"target": e.transform.target, "source": e.transform.source,
              "matrix": e.transform.matrix.tolist(), "provenance": e.provenance}
             for e in g.edges]},
+        "motion": motion,
         "accepted": not failed, "failed_checks": failed,
         "lens_remeasure": finite_json(remeasured),
     }
@@ -192,6 +196,10 @@ def print_summary(console: Any, data: dict[str, Any], path: Path | None = None) 
     if data.get("slip_mm") is not None:
         console.print(f"  slide on the nozzle moved {data['slip_mm'] * 1000:.2f} µm during the "
                       "carry")
+    from calib.pnp.motion import motion_lines
+
+    for line in motion_lines(data.get("motion")):
+        console.print(f"  {line}")
     for step in ("down", "up"):
         st = data["steps"][step]
         fld = st.get("field")

@@ -30,6 +30,7 @@ from calib.pnp.solve import image_centre
 from calib.transform import Transform2D
 
 __all__ = ["SceneCamera", "scene_cameras", "open_sim_cell", "truth_links", "true_to_cal",
+           "approach_shift",
            "make_world", "head_offset"]
 
 FloatArray = NDArray[np.float64]
@@ -60,15 +61,40 @@ def true_stage_T_uppixel(cfg: Any) -> Transform2D:
     return _camera_truth(b, "stage", "uppixel", b.center_xy)
 
 
-def truth_links(cfg: Any) -> CellLinks:
-    """Every link's truth, in the calibration's frames (head origin at the camera centre)."""
+def approach_shift(cfg: Any) -> tuple[FloatArray, float]:
+    """Commanded minus true head position (mm) and θ (deg) of a point approached the
+    configured way on the simulated stage: ``direction · b/2`` per axis one-sided (the
+    simulator's backlash, ``sim.faults.backlash_*``), 0 direct (no one value: each point
+    carries ±b/2 by the direction it came from)."""
+    motion, faults = cfg.motion, (cfg.sim.faults if cfg.sim is not None else {})
+    if motion.approach != "one_sided":
+        return np.zeros(2), 0.0
+    sign = {"+": 1.0, "-": -1.0}
+    return (np.array([sign[motion.direction_x] * float(faults.get("backlash_x_mm", 0.0)),
+                      sign[motion.direction_y] * float(faults.get("backlash_y_mm", 0.0))]) / 2,
+            sign[motion.direction_theta] * float(faults.get("backlash_theta_deg", 0.0)) / 2)
+
+
+def truth_links(cfg: Any, *, commanded: bool = True) -> CellLinks:
+    """Every link's truth, in the calibration's frames (head origin at the camera centre).
+
+    ``commanded`` (default): the links a calibration should find, whose stage coordinates
+    are the *commanded* ones: with backlash and the one-sided approach every point is
+    commanded ``b/2`` beyond where the head truly is (:func:`approach_shift`), which moves
+    the bottom camera's place in stage coordinates by that much and turns the runout by θ's
+    ``b/2``; False: the simulator's own truth."""
     d0 = head_offset(cfg)
+    shift, turn = approach_shift(cfg) if commanded else (np.zeros(2), 0.0)
     d = _camera_truth(cfg.sim.head_camera, "head", "downpixel", (0.0, 0.0))
     u = true_stage_T_uppixel(cfg)
-    u = Transform2D.from_xytheta(u.x - d0[0], u.y - d0[1], u.theta, unit="rad", scale=u.scale,
-                                 mirrored=u.mirrored, target="stage", source="uppixel")
+    u = Transform2D.from_xytheta(u.x - d0[0] + shift[0], u.y - d0[1] + shift[1], u.theta,
+                                 unit="rad", scale=u.scale, mirrored=u.mirrored,
+                                 target="stage", source="uppixel")
     a = np.asarray(cfg.sim.nozzle.offset_mm, float) - d0
-    v = link_values(d, u, a, cfg.sim.nozzle.runout_mm)
+    t = math.radians(-turn)  # (θ = 0 commanded is the axis at -b_θ/2)
+    r = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]]) @ np.asarray(
+        cfg.sim.nozzle.runout_mm, float)
+    v = link_values(d, u, a, r)
     return CellLinks(v, np.zeros((12, 12)), bool(d.mirrored), bool(u.mirrored),
                      {k: "simulator truth" for k in ("head_T_downpixel", "stage_T_uppixel",
                                                      "head_T_nozzle", "nozzle_T_tip")})

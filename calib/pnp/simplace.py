@@ -167,7 +167,7 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
     """
     from calib.pnp.head import CellHead
     from calib.pnp.plan import heights
-    from calib.pnp.simcell import head_offset, make_world, open_sim_cell
+    from calib.pnp.simcell import approach_shift, head_offset, make_world, open_sim_cell
 
     rng = np.random.default_rng(seed)
     world = make_world(cfg)
@@ -175,12 +175,15 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
     for p in parts:
         world.add(p)
     d0 = head_offset(cfg)
+    # a target is a commanded position (as the head camera locates a board's fiducials,
+    # through moves approached as the calibration's): the part lies the backlash's b/2
+    # short of it in the simulator's truth (calib.pnp.simcell.approach_shift)
+    d0 = d0 - approach_shift(cfg)[0]
     errors, predicted, failed, picks = [], [], [], []
     bottom_uv = image_centre((cfg.sim.bottom_camera.width, cfg.sim.bottom_camera.height))
     z = heights(cfg)
     with open_sim_cell(cfg, world=world) as cell:
-        st = cell.stage
-        head = CellHead(cfg, st)
+        head = CellHead(cfg, cell.stage)  # (every move as the calibration's: motion.approach)
 
         def pick_here() -> None:  # the nozzle down onto the part, vacuum, up
             if z:
@@ -198,7 +201,7 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
             try:
                 # 1. locate with the head camera (from a rough feeder position)
                 s0 = np.array([part.x, part.y]) - d0 + rng.uniform(-0.5, 0.5, 2)
-                rb = st.move_to(float(s0[0]), float(s0[1]), 0.0)
+                rb = head.goto(float(s0[0]), float(s0[1]), 0.0)  # (as the calibration moved)
                 uv, corners = _detect(cell, "head", part.tag_id, 10 * k,
                                       cfg.head_camera.flip, cfg)
                 s_loc = np.array([rb.x, rb.y])
@@ -209,7 +212,7 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                                      theta_deg=th_pick)
                 r, ang = pick_error_mm * math.sqrt(rng.uniform()), rng.uniform(0, 2 * math.pi)
                 sp = mv.xy + r * np.array([math.cos(ang), math.sin(ang)])
-                st.move_to(float(sp[0]), float(sp[1]), float(th_pick))
+                head.goto(float(sp[0]), float(sp[1]), float(th_pick))
                 want = np.array([part.x, part.y]) + (sp - mv.xy)  # true part + deliberate
                 picks.append(world.tip(cell.true_position()) - want)
                 pick_here()
@@ -219,8 +222,8 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                     continue
                 # 3. measure it on the nozzle with the bottom camera
                 s_m = cal.links.stage_T_uppixel.apply(bottom_uv) - cal.links.nozzle_xy
-                rb = st.move_to(float(s_m[0]), float(s_m[1]), 0.0,
-                                **({"z": z["bottom_focus_z"]} if z else {}))
+                rb = head.goto(float(s_m[0]), float(s_m[1]), 0.0,
+                               z=z["bottom_focus_z"] if z else None)
                 uv_b, corners_b = _detect(cell, "bottom", part.tag_id, 10 * k + 1,
                                           cfg.bottom_camera.flip, cfg)
                 on = cal.part_on_nozzle(Points(uv_b, "uppixel"), head_xy=(rb.x, rb.y),
@@ -233,7 +236,7 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                 # 4. place it at the target pose
                 tgt = targets[k]
                 place = cal.place(on, target_xy=tgt[:2], target_deg=float(tgt[2]))
-                st.move_to(float(place.xy[0]), float(place.xy[1]), float(place.theta_deg))
+                head.goto(float(place.xy[0]), float(place.xy[1]), float(place.theta_deg))
                 place_here()
             except CalibError as exc:
                 failed.append(f"part {k}: {exc}")

@@ -494,6 +494,7 @@ def solve_cell(
         return _tip_lsq(y, np.asarray(obs.tip_theta_deg))
 
     tip0, tip_cov = tip_fit(zu) if has_tip else (np.zeros(4), np.zeros((4, 4)))
+    tip_cov[:2, :2] += np.eye(2) * sigma_stage**2 * has_tip
     # z = [D_raw(4 + lens), U_raw(4 + lens), circle centre px(2), look noise(2),
     #      place noise(2), pick noise(2), tip noise(4)]
     oc = nd + nu
@@ -503,7 +504,11 @@ def solve_cell(
     cov_z = np.zeros((nz, nz))
     cov_z[0:nd, 0:nd] = fd.cov
     cov_z[nd:oc, nd:oc] = fu.cov
-    cov_z[oc:oc + 2, oc:oc + 2] = np.asarray(circ.cov)[:2, :2]  # (cx, cy, radius)
+    # (cx, cy, radius); the θ points share one x, y positioning (only θ moves between
+    # them), whose error moves the whole circle: its scatter cannot show it (same for the
+    # tip's axis)
+    shared_px = sigma_stage / max(float(zu[3]), 1e-12)
+    cov_z[oc:oc + 2, oc:oc + 2] = np.asarray(circ.cov)[:2, :2] + np.eye(2) * shared_px**2
     cov_z[oc + 2:oc + 4, oc + 2:oc + 4] = np.eye(2) * sigma_stage**2 / len(obs.look_uv)
     cov_z[oc + 4:oc + 6, oc + 4:oc + 6] = np.eye(2) * sigma_stage**2
     cov_z[oc + 6:oc + 8, oc + 6:oc + 8] = np.eye(2) * sigma_stage**2

@@ -12,6 +12,8 @@ moves; three of its steps are moved to where the measurements say they belong:
 ``look``
     where the placed slide will be: shifted by the pick's move and by the nozzle offset the
     pick found, against the plan's.
+``backlash``
+    around where the head camera found the mark, as the pick (:mod:`calib.pnp.motion`).
 
 ``down`` / ``up`` over the whole field (no ``steps.*_span_mm``)
     each point where the affine map of the step's points so far puts its pixel target
@@ -125,7 +127,9 @@ class CellTargets:
         boxes = [(lim.x, lim.y)]
         zone = self.cfg.bottom_camera.low_zone
         if p.kind == "up" and zone is not None and step_height(self.cfg, "up") is not None:
-            boxes.append((zone.x, zone.y))
+            from calib.pnp.motion import zone_box
+
+            boxes.append(zone_box(self.cfg))  # (with room for the pre-move: calib.pnp.motion)
         for bx, by in boxes:
             xy_t = np.array([min(max(xy_t[0], bx[0]), bx[1]), min(max(xy_t[1], by[0]), by[1])])
         return dataclasses.replace(p, x=float(xy_t[0]), y=float(xy_t[1]))
@@ -138,7 +142,7 @@ class CellTargets:
         pp = self.plan_pick
         if pp is None:
             return p
-        if p.kind == "pick":
+        if p.kind in ("pick", "backlash"):
             m = self.mark()
             if m is None:
                 return p
