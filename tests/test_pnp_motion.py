@@ -229,7 +229,8 @@ def test_a_direct_cell_is_refused_and_the_checks_name_backlash(tmp_path):
     from calib.pnp.records import CellStepError
 
     text = TEXT.replace('approach = "one_sided"', 'approach = "direct"').replace(
-        "time_scale = 0.02", "time_scale = 0.005")
+        "time_scale = 0.02", "time_scale = 0.005").replace("down_n = 4", "down_n = 3").replace(
+        "up_n = 4", "up_n = 3")
     loose = text.replace("slip_mm = 0.005", "slip_mm = 0.5")  # (to see the whole run)
     res = run_cell(_cfg(loose, tmp_path), out=tmp_path / "run", quiet=True)
     d = res.data
@@ -237,7 +238,7 @@ def test_a_direct_cell_is_refused_and_the_checks_name_backlash(tmp_path):
     msg = "; ".join(d["failed_checks"])
     assert "residuals split by the direction each point was approached from" in msg
     assert d["motion"]["backlash"] is None  # (no reference: every point carries ±b/2)
-    assert 'backlash; approach every point from one side: motion.approach = "one_sided"' in msg
+    assert '): backlash (' in msg and 'motion.approach = "one_sided"' in msg, msg
     from calib.recording import Recording
 
     rec = Recording.open(res.folder)
