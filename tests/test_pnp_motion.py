@@ -155,7 +155,10 @@ def default_run(tmp_path_factory):
     from calib.pnp.procedure import run_cell
 
     tmp = tmp_path_factory.mktemp("motion")
-    cfg = _cfg(TEXT.replace("time_scale = 0.02", "time_scale = 0.005"), tmp)
+    # settled by sight (the other cells' tests settle fixed): the bottom camera's frames
+    # flipped as its detection's
+    cfg = _cfg(TEXT.replace("time_scale = 0.02", "time_scale = 0.005").replace(
+        'settle = "fixed"', 'settle = "sight"'), tmp)
     res = run_cell(cfg, out=tmp / "run", quiet=True)
     return cfg, res
 
@@ -186,7 +189,8 @@ def test_the_one_sided_cell_recovers_its_links_and_measures_its_backlash(default
     recs = [json.loads(p.read_text()) for p in (res.folder / "points").glob("p*.json")]
     cams = [r for r in recs if r["frames"]]
     assert all(r["approach"] for r in recs)
-    assert {r["settle"]["how"] for r in cams} == {"fixed"}
+    assert {r["settle"]["how"] for r in cams} == {"sight", "fixed"}  # (the tip's: fixed)
+    assert {r["settle"]["how"] for r in cams if r["kind"] != "tip"} == {"sight"}
     assert {tuple(r["approach"].values()) for r in recs if r["kind"] in ("down", "up", "pick")
             } == {(1, 1, 1)}
     assert d["motion"]["settle"]["points"] == len(cams)
@@ -203,7 +207,7 @@ def test_the_summary_shows_the_moves_the_backlash_and_the_settle(default_run):
     print_summary(con, res.data, res.calibration_path)
     out = con.export_text()
     assert "moves: valid for moves that end in the +x +y direction" in out
-    assert "backlash (1σ): x 3" in out and "settle (fixed): " in out
+    assert "backlash (1σ): x 3" in out and "settle (by sight): " in out
 
 
 @pytest.mark.slow
