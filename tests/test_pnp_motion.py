@@ -107,21 +107,23 @@ def test_the_plan_measures_the_backlash_with_points_approached_the_other_way():
     assert "backlash" not in kinds[kinds.index("pick"):]
     none = plan_cell(_cfg(TEXT.replace("backlash_points = 3", "backlash_points = 0")))
     assert not any(p.kind.startswith("backlash") for p in none)
+    # an angle at the θ limit (OpenPnP's ±180°) is measured the overshoot inside it
+    tight = plan_cell(_cfg(TEXT.replace("theta = [-370.0, 370.0]", "theta = [-150.0, 315.0]")))
+    assert [p.theta for p in tight if p.kind == "theta"][0] == -149.5
+    assert [p.theta for p in tight if p.kind == "tip"][-1] == 315.0  # (approached from below)
 
 
 @pytest.mark.parametrize("edit, key, words", [
     ("overshoot_mm = 0.2 ", "motion.overshoot_mm", "outside bottom_camera.low_zone"),
     ("x = [110.0, 126.0]", "motion.overshoot_mm", "widen the low zone"),
-    ("overshoot_deg = 0.5 ", "motion.overshoot_deg", "stage limit theta"),
+    ("x = [0.0, 250.0]", "motion.overshoot_mm", "of the stage limit x [26.9, 250]"),
 ])
 def test_pre_moves_outside_the_low_zone_or_the_limits_are_refused_naming_the_key(
         edit, key, words, tmp_path):
     new = {"overshoot_mm = 0.2 ": "overshoot_mm = 5.0 ",
            "x = [110.0, 126.0]": "x = [114.4, 126.0]",
-           "overshoot_deg = 0.5 ": "overshoot_deg = 25.0 "}[edit]
+           "x = [0.0, 250.0]": "x = [26.9, 250.0]"}[edit]  # (the pick at x = 27)
     text = TEXT.replace(edit, new, 1)
-    if "deg" in edit:
-        text = text.replace("theta = [-370.0, 370.0]", "theta = [-160.0, 370.0]", 1)
     assert text != TEXT
     with pytest.raises(ConfigError) as e:
         _cfg(text, tmp_path)

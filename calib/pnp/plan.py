@@ -188,6 +188,19 @@ def backlash_offsets(cfg: Any) -> np.ndarray:
     return np.array([base[k % len(base)] for k in range(n)], float).reshape(-1, 2)
 
 
+def _theta_room(cfg: Any) -> Any:
+    """θ of a planned point kept ``motion.overshoot_deg`` inside the θ limits on the side
+    the one-sided approach comes from (an angle at the limit, as OpenPnP's ±180° gives the
+    tip's angles, is measured 0.5° inside it: the angles are recorded, any will do)."""
+    lim, m = cfg.stage.limits.theta, cfg.motion
+    if lim is None or m.approach != "one_sided":
+        return lambda t: t
+    lo, hi, o = float(lim[0]), float(lim[1]), float(m.overshoot_deg)
+    if m.direction_theta == "+":
+        return lambda t: min(max(t, lo + o), hi) if hi - lo > o else t
+    return lambda t: max(min(t, hi - o), lo) if hi - lo > o else t
+
+
 def nominal_arm(cfg: Any) -> np.ndarray:
     """The slide mark's nominal arm from the θ axis at θ = 0 (minus the grip offset)."""
     return _rot(-cfg.nozzle.pick_theta_deg) @ -np.asarray(cfg.slide.grip_mm, float)
@@ -211,9 +224,11 @@ def plan_cell(cfg: Any) -> list[PlannedPoint]:
     zs = {k: step_height(cfg, k) for k in STEPS}
     zs["upz"] = cfg.steps.up_second_z  # the up grid again at a second height (optional)
 
+    th_room = _theta_room(cfg)
+
     def add(kind: str, xy: Any, theta: float = 0.0, approach: str | None = None) -> None:
-        out.append(PlannedPoint(len(out), kind, float(xy[0]), float(xy[1]), float(theta),
-                                zs[kind], approach))
+        out.append(PlannedPoint(len(out), kind, float(xy[0]), float(xy[1]),
+                                th_room(float(theta)), zs[kind], approach))
 
     for g in _step_grid(cfg, "down"):
         add("down", park + g)
