@@ -34,6 +34,7 @@ from calib.config import (
 )
 from calib.errors import ConfigError
 from calib.motionconfig import MotionConfig
+from calib.pnp.spacer import SimSpacerTruth, SpacerConfig, check_spacer
 
 __all__ = ["PnpConfig", "load_pnp_config", "refuse_todo", "parse_pnp_config",
            "default_pnp_config_path", "pnp_reference_table", "actuators", "actuator_tables"]
@@ -303,6 +304,7 @@ class PnpSimConfig:
     bottom_camera: SimCameraTruth = _f("bottom camera truth")
     nozzle: SimNozzleTruth = _f("nozzle truth")
     slide: SimSlideTruth = _f("slide truth")
+    spacer: SimSpacerTruth | None = _f("the spacer's truth (calib.pnp.spacer)", None)
     transport: str = _f("inprocess or pty", "inprocess", choices=("inprocess", "pty"))
     time_scale: float = _f("wall seconds per simulated second", 1.0, lo=0.0, lo_open=True,
                            hi=100.0)
@@ -336,6 +338,8 @@ class PnpConfig:
     actuators: dict[str, Any] = _f("the head's actuators: vacuum (on/off templates, dwell, "
                                    "optional sense), optional blow_off (drivers.actuators)",
                                    {})
+    spacer: SpacerConfig | None = _f("a spacer beside the park place: the head camera "
+                                     "measured at a second height (calib.pnp.spacer)", None)
     sim: PnpSimConfig | None = _f("the simulated cell", None)
     path: Path | None = field(default=None, compare=False, repr=False)
     text: str = field(default="", compare=False, repr=False)
@@ -457,6 +461,7 @@ def _cross_check(ctx: _Ctx, cfg: PnpConfig) -> None:
         _check_perspective(ctx, cfg.sim)
     _check_second_height(ctx, cfg)
     from calib.pnp.motion import check_cell_plan
+    check_spacer(ctx, cfg)
     from calib.pnp.plan import BOTTOM_STEPS, plan_cell
 
     lim = cfg.stage.limits
@@ -767,8 +772,9 @@ def pnp_reference_table() -> str:
     for name, cls in (("stage", PnpStageConfig), ("heights", HeightsConfig),
                       ("slide", SlideConfig), ("nozzle", NozzleConfig),
                       ("head_camera", PnpCameraConfig), ("bottom_camera", PnpCameraConfig),
-                      ("steps", StepsConfig), ("tolerances", PnpTolerancesConfig),
-                      ("fit", PnpFitConfig), ("motion", MotionConfig), ("sim", PnpSimConfig)):
+                      ("steps", StepsConfig), ("spacer", SpacerConfig),
+                      ("tolerances", PnpTolerancesConfig), ("fit", PnpFitConfig),
+                      ("motion", MotionConfig), ("sim", PnpSimConfig)):
         rows.extend(_rows(cls, name))
     rows.append(("`actuators.NAME`", "table", "", str(DEFAULT_ACTUATORS),
                  "an actuator: on/off (or states) G-code templates, their values, dwell_s, "

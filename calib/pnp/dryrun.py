@@ -187,13 +187,12 @@ def dry_run(cfg: Any) -> DryRun:
             where[0] = f"p{p.index} {p.kind}"
             head.move(p)
             cam = STEPS[p.kind]
-            if p.kind == "pick":
+            if p.kind in ("pick", "zpick"):  # (zpick, zplace: the spacer's, calib.pnp.spacer)
                 head.slide_seen = seen if head.stage.actuators["vacuum"].sense is None \
                     else None
-                head.pick(p, nominal_offset=nominal,
-                          mark_xy=np.asarray(cfg.slide.park_xy, float))
+                head.pick(p, nominal_offset=nominal, mark_xy=_mark_before(cfg, plan, p))
                 _check_search(cfg, stage, p, nominal, offset_candidates, out)
-            elif p.kind == "place":
+            elif p.kind in ("place", "zplace"):
                 head.place(p)
             else:
                 k = (cfg.head_camera if cam == "head" else cfg.bottom_camera).frames_per_point
@@ -203,6 +202,17 @@ def dry_run(cfg: Any) -> DryRun:
     except (LimitError, StageConfigError) as exc:
         raise DryRunViolation(f"dry run: {where[0]}: {exc}") from None
     return out
+
+
+def _mark_before(cfg: Any, plan: Any, p: Any) -> np.ndarray:
+    """Where the head camera sees the slide's mark before the pick at ``p`` (nominal): its
+    park place, where ``place`` put it, or on the spacer."""
+    from calib.pnp.plan import look_centre
+
+    if p.kind == "pick":
+        return np.asarray(cfg.slide.park_xy, float)
+    first = next(q for q in plan if q.kind == "zpick")
+    return look_centre(cfg) if p.index == first.index else np.asarray(cfg.spacer.xy, float)
 
 
 def _check_search(cfg: Any, stage: Any, p: Any, nominal: np.ndarray, candidates: Any,

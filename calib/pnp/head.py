@@ -121,6 +121,17 @@ def offset_candidates(nominal: Any, radius_mm: float, reach_mm: float) -> np.nda
     return a + d[order]
 
 
+def _z(p: PlannedPoint, h: dict[str, float], key: str) -> float:
+    """The height a pick or place at ``p`` goes down to: the point's own (a spacer's), else
+    the configured one (``heights.pick_z`` / ``place_z``)."""
+    return h[key] if p.z is None else float(p.z)
+
+
+def _at(p: PlannedPoint) -> tuple[float, ...]:
+    """Where a pick or place works, for the slide's state: x, y, θ (and z when planned)."""
+    return (p.x, p.y, p.theta or 0.0, *(() if p.z is None else (float(p.z),)))
+
+
 class CellHead:
     """The nozzle as the cell's steps use it (see the module).
 
@@ -328,8 +339,8 @@ class CellHead:
             at = PlannedPoint(p.index, p.kind, float(s[0]), float(s[1]), p.theta, p.z)
             if k > 0:
                 self.move(at)  # (sideways: at the travel height)
-            self._set("picking", True, (at.x, at.y, at.theta or 0.0), p.index)
-            bottom = self.down(self.h["pick_z"]) if self.has_z else self.stage.position()
+            self._set("picking", True, _at(at), p.index)
+            bottom = self.down(_z(at, self.h, "pick_z")) if self.has_z else self.stage.position()
             self._vacuum(True)
             self.up()
             held, reading = self._holding()
@@ -344,7 +355,7 @@ class CellHead:
                              "held": held, "how": how, **({"reading": reading}
                                                           if reading else {})})
             if held:
-                self._set("nozzle", True, (at.x, at.y, at.theta or 0.0), p.index)
+                self._set("nozzle", True, _at(at), p.index)
                 return ActionDone(commanded=at, readback=bottom,
                                   extra={"attempts": attempts, "offset_mm":
                                          [float(v) for v in a], "proof": how})
@@ -371,7 +382,7 @@ class CellHead:
         if self.last is None or abs(self.last.x - at.x) > 1e-9 or abs(self.last.y - at.y) > 1e-9:
             self.move(at)
         if self.has_z:
-            self.down(self.h["pick_z"])
+            self.down(_z(at, self.h, "pick_z"))
         self._vacuum(False)
         self.up()
         self._set("bed", False, None, None)
@@ -379,9 +390,9 @@ class CellHead:
     def place(self, p: PlannedPoint) -> ActionDone:
         """Put the slide down at ``p``: down to ``place_z``, vacuum off, optional blow-off,
         up."""
-        at = (p.x, p.y, p.theta or 0.0)
+        at = _at(p)
         self._set("placing", True, at, p.index)
-        bottom = self.down(self.h["place_z"]) if self.has_z else self.stage.position()
+        bottom = self.down(_z(p, self.h, "place_z")) if self.has_z else self.stage.position()
         self._vacuum(False)
         self._blow_off()
         self.up()
@@ -403,12 +414,13 @@ class CellHead:
             self._vacuum_on_again()
             return "the slide is on the nozzle: vacuum on again, continuing the carry"
         if st.where in ("picking", "placing") and st.at is not None:
+            key = "pick_z" if st.where == "picking" else "place_z"
             at = PlannedPoint(st.point or 0, "pick" if st.where == "picking" else "place",
                               float(st.at[0]), float(st.at[1]), float(st.at[2]),
-                              self.h.get("pick_z" if st.where == "picking" else "place_z"))
+                              float(st.at[3]) if len(st.at) > 3 else self.h.get(key))
             self.move(at)
             if self.has_z:
-                self.down(self.h["pick_z" if st.where == "picking" else "place_z"])
+                self.down(_z(at, self.h, key))
             self._vacuum(False)
             self.up()
             what = st.where

@@ -82,12 +82,17 @@ class HeadMove:
         last move from the other side lands the play away. One-sided: end the move with a
         last leg in ``direction`` from ``overshoot`` before it (``calib.pnp.head.CellHead.goto``
         does). None: a calibration made before the approach was recorded.
+    extrapolated : bool
+        ``board_mm`` put the point far outside the heights the head camera was measured at
+        (:attr:`calib.height.HeightModel.reach_z`): its σ is the height model's
+        extrapolation.
     """
 
     xy: FloatArray
     theta_deg: float
     cov: FloatArray
     approach: dict[str, Any] | None = None
+    extrapolated: bool = False
 
     @property
     def sigma(self) -> FloatArray:
@@ -248,7 +253,8 @@ class CellCalibration:
 
     # ------------------------------------------------------------------ operations
     def nozzle_over(self, uv: ArrayLike | Points, *, head_xy: ArrayLike | Points,
-                    theta_deg: float = 0.0, uv_sigma_px: float = 0.0) -> HeadMove:
+                    theta_deg: float = 0.0, uv_sigma_px: float = 0.0,
+                    board_mm: float = 0.0) -> HeadMove:
         """The head position that brings the nozzle tip (at θ) over a point the head camera sees.
 
         Parameters
@@ -261,9 +267,20 @@ class CellCalibration:
             The nozzle's θ at the pick (the runout turns with it).
         uv_sigma_px : float
             1σ per axis of the detected point.
+        board_mm : float
+            How far above the height the head camera was calibrated at (the slide's top at
+            its park place) the point lies: a board's top. Needs the head camera measured at
+            two heights (``height_models.down``: a ``[spacer]``); the 1σ then includes the
+            height model's, and ``extrapolated`` flags a height far outside the measured ones.
+
+        Raises
+        ------
+        InvalidInputError
+            ``board_mm`` without a height model, or not finite.
         """
         uv = _xy(uv, "downpixel", "uv")
         s = _xy(head_xy, "stage", "head_xy")
+        uv, extra, far = self._to_board(uv, board_mm)
         v = self.links.values
         out = _over(self.links, v, uv, s, theta_deg)
         jl = numeric_jacobian(lambda x: _over(self.links, x, uv, s, theta_deg), v,
@@ -274,8 +291,27 @@ class CellCalibration:
                                    np.full(2, 1e-3))
             cov2 = cov2 + lin @ lin.T * uv_sigma_px**2
         cov = np.zeros((3, 3))
-        cov[:2, :2] = cov2
-        return HeadMove(out, float(theta_deg), cov, self.approach)
+        cov[:2, :2] = cov2 + np.eye(2) * extra**2 / 2  # the height correction's (radial σ)
+        return HeadMove(out, float(theta_deg), cov, self.approach, far)
+
+    def _to_board(self, uv: FloatArray, board_mm: float) -> tuple[FloatArray, float, bool]:
+        """Raw head camera pixels of a point ``board_mm`` above the calibrated height -> the
+        raw pixels where the same stage point would be seen at that height (what the 2D
+        link maps), the height correction's 1σ (mm, radial), and whether it extrapolates."""
+        if not math.isfinite(float(board_mm)):
+            raise InvalidInputError(f"board_mm must be a finite height (mm), got {board_mm!r}")
+        if not board_mm:
+            return uv, 0.0, False
+        from calib.pnp.heights import need_model, shift_sigma_mm, to_calibrated_height
+
+        hm, z_cal = need_model(self.meta, "down")
+        z = z_cal + float(board_mm)
+        lens = self.links.lens("down")  # the height model is of ideal pixels
+        ideal = np.atleast_2d(uv) if lens is None else lens.undistort(np.atleast_2d(uv))
+        out = to_calibrated_height(hm, z_cal, ideal, z)
+        out = out if lens is None else lens.distort(out)
+        extra = float(shift_sigma_mm(hm, z_cal, ideal, z)[0])
+        return np.asarray(out, float).reshape(-1)[:2], extra, bool(hm.extrapolated_z(z))
 
     def part_on_nozzle(self, center_uv: ArrayLike | Points, *, head_xy: ArrayLike | Points,
                        theta_deg: float, angle_px_deg: float | None = None,
@@ -373,12 +409,29 @@ class CellCalibration:
         return HeadMove(cmd[:2], math.degrees(cmd[2]), k @ cov @ k, self.approach)
 
     # ------------------------------------------------------------------ convenience
-    def downpixel_to_stage(self, uv: ArrayLike | Points, *, head_xy: ArrayLike | Points
-                           ) -> FloatArray:
-        """Where a point the head camera sees is, stage mm (through its lens, if any)."""
+    def downpixel_to_stage(self, uv: ArrayLike | Points, *, head_xy: ArrayLike | Points,
+                           board_mm: float = 0.0, with_sigma: bool = False) -> Any:
+        """Where a point the head camera sees is, stage mm (through its lens, if any).
+
+        ``board_mm``: the point lies that far above the height the head camera was
+        calibrated at (a board's top; needs ``height_models.down``, as
+        :meth:`nozzle_over`). ``with_sigma``: a :class:`calib.sigmamap.Located` (xy, 1σ mm
+        radial: the links', one positioning's and the height model's; ``extrapolated``: the
+        height far outside the measured ones).
+        """
+        from calib.sigmamap import Located
+
         uv = _xy(uv, "downpixel", "uv")
         s = _xy(head_xy, "stage", "head_xy")
-        return s + self.links.downpixel_to_head(uv)
+        q, extra, far = self._to_board(uv, board_mm)
+        xy = s + self.links.downpixel_to_head(q)
+        if not with_sigma:
+            return xy
+        v = self.links.values
+        jl = numeric_jacobian(lambda x: self.links.downpixel_to_head(q, x), v,
+                              jacobian_steps(v))
+        cov = jl @ self.links.cov @ jl.T + np.eye(2) * self.stage_sigma_mm**2
+        return Located(xy, float(np.sqrt(max(np.trace(cov), 0.0) + extra**2)), far)
 
     def uppixel_to_stage(self, uv: ArrayLike | Points) -> FloatArray:
         """Where a point the bottom camera sees is, stage mm (through its lens, if any)."""

@@ -30,22 +30,27 @@ import numpy as np
 
 from calib.plan import PlannedPoint, grid_xy
 
-__all__ = ["STEPS", "BOTTOM_STEPS", "FIELD_STEPS", "SEEDS", "plan_cell", "nominal_arm",
-           "step_height", "heights", "whole_field", "field_grid_px", "field_target",
-           "backlash_offsets"]
+__all__ = ["STEPS", "BOTTOM_STEPS", "FIELD_STEPS", "GRID_OF", "SEEDS", "plan_cell",
+           "nominal_arm", "step_height", "heights", "whole_field", "field_grid_px",
+           "field_target", "backlash_offsets", "spacer_z", "look_centre", "shift_mm",
+           "plan_spacer"]
 
 #: The steps in the order they run, and the camera each uses (None: an action).
 STEPS: dict[str, str | None] = {
     "down": "head", "backlash": "head", "pick": None, "up": "bottom", "upz": "bottom",
     "theta": "bottom", "backlash_theta": "bottom", "slip": "bottom",
     "place": None, "look": "head", "tip": "bottom",
+    "zpick": None, "zplace": None, "downz": "head",  # the head camera on a spacer
 }
 
 #: The steps that measure over the bottom camera (below safe Z, inside its low zone).
 BOTTOM_STEPS = ("up", "upz", "theta", "backlash_theta", "slip", "tip")
 
 #: The camera steps whose grid may cover the whole field, and their nominal extent (mm).
-FIELD_STEPS: dict[str, tuple[float, float]] = {"down": (6.0, 4.0), "up": (5.0, 4.0)}
+FIELD_STEPS: dict[str, tuple[float, float]] = {"down": (6.0, 4.0), "up": (5.0, 4.0),
+                                              "downz": (6.0, 4.0)}
+#: Steps that take another step's grid settings (``steps.down_n``, ``down_span_mm``).
+GRID_OF = {"downz": "down"}
 #: Points a whole-field step takes before its grid: the centre, a step along x, along y.
 SEEDS = 3
 
@@ -75,7 +80,8 @@ def step_height(cfg: Any, kind: str) -> float | None:
 
 def whole_field(cfg: Any, kind: str) -> bool:
     """Whether step ``kind`` plans its grid over the whole field (no span configured)."""
-    return kind in FIELD_STEPS and getattr(cfg.steps, f"{kind}_span_mm") is None
+    return (kind in FIELD_STEPS
+            and getattr(cfg.steps, f"{GRID_OF.get(kind, kind)}_span_mm") is None)
 
 
 def field_grid_px(size_wh: tuple[int, int], half_extent_px: Any, side_px: float, n: int,
@@ -226,9 +232,11 @@ def plan_cell(cfg: Any) -> list[PlannedPoint]:
 
     th_room = _theta_room(cfg)
 
-    def add(kind: str, xy: Any, theta: float = 0.0, approach: str | None = None) -> None:
+    def add(kind: str, xy: Any, theta: float = 0.0, approach: str | None = None, *,
+            z: Any = "step") -> None:
         out.append(PlannedPoint(len(out), kind, float(xy[0]), float(xy[1]),
-                                th_room(float(theta)), zs[kind], approach))
+                                th_room(float(theta)), zs[kind] if z == "step" else z,
+                                approach))
 
     for g in _step_grid(cfg, "down"):
         add("down", park + g)
@@ -258,4 +266,45 @@ def plan_cell(cfg: Any) -> list[PlannedPoint]:
         add("look", w + np.asarray(off, float))
     for t in st.tip_theta_deg:
         add("tip", bottom, t)
+    if cfg.spacer is not None:  # the head camera at a second height (calib.pnp.spacer)
+        plan_spacer(cfg, add, pick, _step_grid(cfg, "down"))
     return out
+
+
+# ---------------------------------------------------------------- the spacer (calib.pnp.spacer)
+def spacer_z(cfg: Any) -> dict[str, float]:
+    """The heights of the spacer's visit: ``bed`` (the slide's top at its park place:
+    ``heights.pick_z``, where the head camera is calibrated), ``top`` (the slide's top on
+    the spacer), ``pick`` and ``place`` (the nozzle's, on the spacer)."""
+    h, t = cfg.heights, float(cfg.spacer.thickness_mm)
+    place = h.pick_z if h.place_z is None else h.place_z
+    return {"bed": float(h.pick_z), "top": float(h.pick_z) + t, "pick": float(h.pick_z) + t,
+            "place": float(place) + t}
+
+
+def look_centre(cfg: Any) -> np.ndarray:
+    """Where the head camera sees the mark after ``place`` (the first ``look`` point)."""
+    park = np.asarray(cfg.slide.park_xy, float)
+    a = np.asarray(cfg.nozzle.nominal_offset_mm, float)
+    pick = park + np.asarray(cfg.slide.grip_mm, float) - a
+    return pick + a + _rot(cfg.nozzle.place_theta_deg) @ nominal_arm(cfg)
+
+
+def shift_mm(cfg: Any) -> np.ndarray:
+    """The nominal move of the slide onto the spacer (mm): ``spacer.xy`` − where the head
+    camera sees the mark after ``place``."""
+    return np.asarray(cfg.spacer.xy, float) - look_centre(cfg)
+
+
+def plan_spacer(cfg: Any, add: Any, pick: np.ndarray, down_grid: np.ndarray) -> None:
+    """Append the spacer's visit to a plan: ``add(kind, xy, theta, z)``."""
+    th = float(cfg.nozzle.place_theta_deg)
+    d = shift_mm(cfg)
+    z = spacer_z(cfg)
+    h = cfg.heights
+    add("zpick", pick, th, float(h.pick_z))
+    add("zplace", pick + d, th, z["place"])
+    for g in down_grid:
+        add("downz", np.asarray(cfg.spacer.xy, float) + g, 0.0, None)
+    add("zpick", pick + d, th, z["pick"])
+    add("zplace", pick, th, float(h.pick_z if h.place_z is None else h.place_z))

@@ -63,6 +63,8 @@ _HINTS = {
     "look": "nozzle.nominal_offset_mm: the head camera cannot see the placed slide where the "
             "nominal offset puts it (the true offset may be larger than about half the "
             "head camera's field), or the slide was not put down",
+    "downz": "that the slide lies on the spacer (spacer.xy, spacer.thickness_mm: the nozzle "
+             "puts it there) in the head camera's view and depth of field",
     "tip": "the nozzle tip is visible from below (lit background, nothing carried) and "
            "steps.tip_diameter_mm",
 }
@@ -231,6 +233,16 @@ class _CellRun:
     def place(self, rig: Any, p: PlannedPoint) -> Any:
         return self.head.place(p)
 
+    def zpick(self, rig: Any, p: PlannedPoint) -> Any:
+        """Pick the slide for (or from) the spacer, where it was put down (calib.pnp.spacer)."""
+        from calib.pnp.spacer import spacer_mark_xy
+
+        rec = self.targets._pick()
+        found = None if rec is None else (rec.extra or {}).get("offset_mm")
+        offset = self.targets.nominal_offset() if found is None else np.asarray(found, float)
+        return self.head.pick(p, nominal_offset=offset,
+                              mark_xy=spacer_mark_xy(self.recording, p))
+
     def check(self, r: PointRecord) -> None:
         from calib.pnp.head import PickError
 
@@ -280,7 +292,8 @@ def cell_procedure(cfg: Any, recording: Recording, view: Any = None) -> Procedur
     steps: dict[str, Measure | Action] = {
         "down": head, "backlash": head, "pick": Action(run.pick), "up": bottom,
         "upz": bottom, "theta": bottom, "backlash_theta": bottom, "slip": bottom,
-        "place": Action(run.place), "look": head, "tip": tip}
+        "place": Action(run.place), "look": head, "tip": tip,
+        "zpick": Action(run.zpick), "zplace": Action(run.place), "downz": head}
     run.sight = {k for k, m in steps.items() if isinstance(m, Measure) and m.settle}
     assert set(steps) == set(STEPS)
     running = _Running()
@@ -337,7 +350,13 @@ def _check_point(cfg: Any, recording: Recording, r: PointRecord) -> None:
                 f" µm): check {_HINTS['slip']}{direct}. The carry's data are inconsistent: start "
                 "a new `calib cell` run (this folder keeps everything recorded)")
     plan_kinds = [p.kind for p in recording.plan]
-    if r.kind in ("down", "up") and r.index == max(i for i, k in enumerate(plan_kinds)
+    if r.kind == "downz" and not r.ok and r.index == plan_kinds.index("downz"):
+        _flag_failed(recording, r.index)  # (the first point proves the slide is there)
+        raise CellStepError(f"step 'downz' (point {r.index}): the head camera does not see the "
+                            f"slide on the spacer; check {_HINTS['downz']}. The point is "
+                            "recorded; put the slide on the spacer (or back at its park place "
+                            "and start a new run) and continue with --resume")
+    if r.kind in ("down", "up", "downz") and r.index == max(i for i, k in enumerate(plan_kinds)
                                                    if k == r.kind):
         n = [x for x in recording.records.values() if x.kind == r.kind]
         ok = sum(1 for x in n if x.ok)

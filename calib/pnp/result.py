@@ -98,6 +98,13 @@ def solve_recording(cfg: Any, recording: Recording) -> tuple[Any, dict[str, Any]
         up = fit_up_heights(cfg, recording, lens=links.lens("up"))
         if up is not None:
             data["height_models"] = {"up": up}
+    if cfg.spacer is not None:  # the head camera at two heights (the slide on a spacer)
+        from calib.pnp.heights import fit_down_heights
+
+        down = fit_down_heights(cfg, recording, lens=links.lens("down"),
+                                stage_sigma_mm=float(data.get("stage_sigma_mm") or 0.0))
+        if down is not None:
+            data.setdefault("height_models", {})["down"] = down
     if cfg.is_simulated:
         from calib.pnp.simcell import truth_links
 

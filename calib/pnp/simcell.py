@@ -107,11 +107,14 @@ def true_to_cal(cfg: Any, xy: Any) -> FloatArray:
 
 def make_world(cfg: Any) -> Any:
     """The simulated world: the nozzle's truth and the slide at its true place."""
+    from calib.pnp.spacer import sim_spacer
     from drivers.sim.world import World, WorldObject
 
     n = cfg.sim.nozzle
+    spacer = sim_spacer(cfg)  # (the head camera's second height: an obstacle on the bed)
     w = World(axis=n.offset_mm, runout=n.runout_mm, grip_radius_mm=n.grip_radius_mm,
-              **world_wiring(cfg))
+              **world_wiring(cfg), **({} if spacer is None else
+                                      {"obstacles": [spacer[0]], "bed_z": spacer[1]}))
     s = cfg.slide
     w.add(WorldObject("slide", s.family, s.id, s.size_mm, float(cfg.sim.slide.xy[0]),
                       float(cfg.sim.slide.xy[1]), float(cfg.sim.slide.theta_deg),

@@ -154,16 +154,52 @@ def _detect(cell: Any, which: str, tag_id: int, tag: int, flip: bool, cfg: Any) 
     return np.asarray(c), np.asarray(frames[0].corners)
 
 
+#: Where a part goes from its board's fiducial (design data: the part at the fiducial
+#: minus this), mm; and how far off the head first looks for the fiducial, mm per axis.
+FIDUCIAL_OFFSET_MM = np.array([2.5, 2.5])
+FIDUCIAL_ROUGH_MM = 1.0
+
+
+def _fiducials(cfg: Any, targets: FloatArray, board_mm: float) -> list[Any]:
+    """A fiducial (a 1 mm mark on a board's top, ``board_mm`` above the head camera's
+    calibrated height) beside each target, in true coordinates."""
+    from calib.pnp.config import sim_camera_z
+    from calib.pnp.simcell import head_offset
+    from drivers.sim.world import WorldObject
+
+    d0 = head_offset(cfg)
+    top = sim_camera_z(cfg, "head") + float(board_mm)
+    return [WorldObject(f"fiducial{k}", "tag36h11", 200 + k, 1.0,
+                        float(t[0] + FIDUCIAL_OFFSET_MM[0] + d0[0]),
+                        float(t[1] + FIDUCIAL_OFFSET_MM[1] + d0[1]), 0.0, grip=(0.0, 50.0),
+                        top_z=top) for k, t in enumerate(targets)]
+
+
+def _locate_fiducial(cell: Any, cal: CellCalibration, cfg: Any, fid: Any, k: int,
+                     rng: np.random.Generator, d0: FloatArray, board_mm: float) -> Any:
+    """The head camera over a fiducial (roughly), its stage position with 1σ."""
+    s0 = np.array([fid.x, fid.y]) - d0 + rng.uniform(-FIDUCIAL_ROUGH_MM, FIDUCIAL_ROUGH_MM, 2)
+    rb = cell.stage.move_to(float(s0[0]), float(s0[1]), None)
+    uv, _ = _detect(cell, "head", fid.tag_id, 10 * k + 2, cfg.head_camera.flip, cfg)
+    return cal.downpixel_to_stage(Points(uv, "downpixel"), head_xy=(rb.x, rb.y),
+                                  board_mm=board_mm, with_sigma=True)
+
+
 def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: int = 0,
                    pick_error_mm: float = 0.3, pick_error_deg: float = 5.0,
                    uv_sigma_px: float = 0.02, part_mm: float = 0.0,
-                   use_heights: bool = False) -> PlacementResult:
+                   use_heights: bool = False, board_mm: float | None = None) -> PlacementResult:
     """Place ``n_parts`` parts on the simulated cell of ``cfg`` with ``cal``; errors vs truth.
 
     ``part_mm``: the parts' thickness: the bottom camera sees their marks that far below
     the height it was calibrated at (a 2D calibration does not know it: what heights cost).
-    ``use_heights``: tell the calibration (``part_on_nozzle(part_mm=)``; needs its height
-    model).
+    ``board_mm``: each target is given by a fiducial on a board whose top lies that far
+    above the head camera's calibrated height: the head camera locates the fiducial
+    (:meth:`CellCalibration.downpixel_to_stage`, from a rough position up to
+    :data:`FIDUCIAL_ROUGH_MM` off), the part goes at :data:`FIDUCIAL_OFFSET_MM` from it, and
+    the error and its prediction include the fiducial's. None: targets in stage coordinates.
+    ``use_heights``: tell the calibration the heights (``part_on_nozzle(part_mm=)``,
+    ``downpixel_to_stage(board_mm=)``; needs its height models).
     """
     from calib.pnp.head import CellHead
     from calib.pnp.plan import heights
@@ -174,6 +210,9 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
     parts, targets = _parts(rng, n_parts, cfg, part_mm)
     for p in parts:
         world.add(p)
+    fids = [] if board_mm is None else _fiducials(cfg, targets, board_mm)
+    for f in fids:
+        world.add(f)
     d0 = head_offset(cfg)
     # a target is a commanded position (as the head camera locates a board's fiducials,
     # through moves approached as the calibration's): the part lies the backlash's b/2
@@ -191,9 +230,9 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
             head.vacuum(True)
             head.up()
 
-        def place_here() -> None:
+        def place_here(dz: float = 0.0) -> None:
             if z:
-                head.down(z["place_z"])
+                head.down(z["place_z"] + dz)
             head.vacuum(False)
             head.up()
 
@@ -233,20 +272,31 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                                             uv_sigma_px / max(np.linalg.norm(
                                                 corners_b[1] - corners_b[0]), 1.0)),
                                         part_mm=part_mm if use_heights else 0.0)
-                # 4. place it at the target pose
+                # 4. place it at the target pose (on a board: from its fiducial)
                 tgt = targets[k]
+                fid_sigma = 0.0
+                if fids:
+                    loc = _locate_fiducial(cell, cal, cfg, fids[k], k, rng, d0,
+                                           board_mm if use_heights else 0.0)
+                    tgt = np.array([*(loc.xy - FIDUCIAL_OFFSET_MM), tgt[2]])
+                    fid_sigma = float(loc.sigma_mm)
                 place = cal.place(on, target_xy=tgt[:2], target_deg=float(tgt[2]))
                 head.goto(float(place.xy[0]), float(place.xy[1]), float(place.theta_deg))
-                place_here()
+                place_here(board_mm or 0.0)
             except CalibError as exc:
                 failed.append(f"part {k}: {exc}")
                 if part.carried:
                     place_here()
                 continue
             got = np.array([part.x, part.y]) - d0
+            if fids:  # the true target: the fiducial's true place, the design offset
+                tgt = np.array([*(np.array([fids[k].x, fids[k].y]) - d0 - FIDUCIAL_OFFSET_MM),
+                                tgt[2]])
             da = (part.phi_deg - tgt[2] + 180.0) % 360.0 - 180.0
             errors.append([got[0] - tgt[0], got[1] - tgt[1], da])
-            predicted.append(place.sigma)
+            sig = np.asarray(place.sigma, float).copy()
+            sig[:2] = np.sqrt(sig[:2] ** 2 + fid_sigma**2 / 2)
+            predicted.append(sig)
     return PlacementResult(np.array(errors, float).reshape(-1, 3),
                            np.array(predicted, float).reshape(-1, 3), failed,
                            np.array(picks, float).reshape(-1, 2))

@@ -97,12 +97,12 @@ class CellTargets:
     def _size(self, kind: str, rec: PointRecord) -> tuple[int, int]:
         from calib.pnp.cameras import camera_size
 
-        return (camera_size(self.cfg, "head" if kind == "down" else "bottom")
+        return (camera_size(self.cfg, "head" if kind in ("down", "downz") else "bottom")
                 or _image_size(self.recording, rec))
 
     def field(self, p: PlannedPoint) -> PlannedPoint:
         """A whole-field step's point at its target (see the module)."""
-        from calib.pnp.plan import field_target, step_height
+        from calib.pnp.plan import GRID_OF, field_target, step_height
 
         plan = [q for q in self.recording.plan if q.kind == p.kind]
         k = next((i for i, q in enumerate(plan) if q.index == p.index), None)
@@ -120,7 +120,8 @@ class CellTargets:
         st = self.cfg.steps
         xy_t = field_target(k, uv, xy, (first.commanded["x"], first.commanded["y"]),
                             self._size(p.kind, first), corners, float(self.cfg.slide.size_mm),
-                            int(getattr(st, f"{p.kind}_n")), float(st.fill))
+                            int(getattr(st, f"{GRID_OF.get(p.kind, p.kind)}_n")),
+                            float(st.fill))
         if xy_t is None:
             return p
         lim = self.cfg.stage.limits
@@ -136,7 +137,10 @@ class CellTargets:
 
     def __call__(self, p: PlannedPoint) -> PlannedPoint:
         from calib.pnp.plan import whole_field
+        from calib.pnp.spacer import SPACER_STEPS, spacer_target
 
+        if p.kind in SPACER_STEPS:  # the head camera's second height (calib.pnp.spacer)
+            return spacer_target(self, p)
         if whole_field(self.cfg, p.kind):
             return self.field(p)
         pp = self.plan_pick

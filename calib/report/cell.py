@@ -213,24 +213,9 @@ def build_cell_report(d: dict[str, Any], folder: Path) -> str:
     if d.get("slip_mm") is not None:
         parts.append(f"<p>The slide moved {fmt(d['slip_mm'], 1000, 3)} µm on the nozzle during "
                      "the carry (step <code>slip</code>).</p>")
-    up = (d.get("height_models") or {}).get("up")
-    if up is not None:  # the bottom camera measured at two heights
-        from calib.height import HeightModel
-        from calib.report.sections.heights import fig_heights
+    from calib.report.sections.heights import cell_heights
 
-        hm = HeightModel.from_dict(up["model"], "height_models.up")
-        sm = hm.summary()
-        parts.append(
-            "<h2 id='heights'>Heights: the bottom camera</h2><p>Measured with the slide on the "
-            f"nozzle at {esc(', '.join(f'{h:g}' for h in hm.heights))} mm (steps "
-            "<code>up</code>, <code>upz</code>): focal length "
-            f"{sm['focal_px']:.1f} px, working distance {sm['working_distance_mm']:.3f} mm, "
-            f"tilt {sm['tilt_x_deg']:+.3f}° about X, {sm['tilt_y_deg']:+.3f}° about Y; "
-            f"flagged as extrapolated outside [{hm.reach_z[0]:g}, {hm.reach_z[1]:g}] mm. "
-            "<code>part_on_nozzle(part_mm=)</code> maps a part's mark seen that far below "
-            f"{up['z_cal']:g} mm through it.</p><figure style='max-width:980px'>"
-            + img(fig_heights(hm), "bottom camera: scale and position against height",
-                  "fig-heights") + "</figure>")
+    parts.append(cell_heights(d))  # each camera measured at two heights
     cov = np.asarray(d["links"]["cov"], float)
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):

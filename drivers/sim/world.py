@@ -160,6 +160,10 @@ class World:
         The tip picks an object from ``gap_mm`` above its top to ``compliance_mm`` below
         (the nozzle's spring); deeper while moving sideways is a collision.
     obstacles : sequence of Obstacle
+    bed_z : float, optional
+        The bed's height (mm, the nozzle's z). With it an object put down comes to rest on
+        what is under its mark: an obstacle's top (a spacer) or the bed, its ``top_z`` that
+        plus its thickness. None: an object keeps its ``top_z`` wherever it is put.
     """
 
     def __init__(self, axis: Sequence[float], runout: Sequence[float] = (0.0, 0.0), *,
@@ -168,7 +172,7 @@ class World:
                  sensor_levels: tuple[float, float] = (1.0, 0.0), z_axis: str = "Z",
                  z_sign: int = 1, z_offset: float = 0.0, rotation_axis: str = "A",
                  gap_mm: float = 0.3, compliance_mm: float = 1.0,
-                 obstacles: Sequence[Obstacle] = ()) -> None:
+                 obstacles: Sequence[Obstacle] = (), bed_z: float | None = None) -> None:
         self.axis = np.asarray(axis, dtype=float).reshape(2)
         self.runout = np.asarray(runout, dtype=float).reshape(2)
         self.grip_radius_mm = float(grip_radius_mm)
@@ -181,6 +185,7 @@ class World:
         self.rotation_axis = rotation_axis
         self.gap_mm, self.compliance_mm = float(gap_mm), float(compliance_mm)
         self.obstacles: list[Obstacle] = list(obstacles)
+        self.bed_z = None if bed_z is None else float(bed_z)
         #: Every collision seen, in order.
         self.collisions: list[Collision] = []
         self._outputs: dict[str, float] = {}
@@ -254,9 +259,18 @@ class World:
             if o.carried:
                 o.x, o.y, o.phi_deg = self.pose_of(o.name, head)
                 o.carried = False
+                if o.top_z is not None and self.bed_z is not None:
+                    o.top_z = self.rest_z(o.x, o.y) + o.thickness_mm
                 names.append(o.name)
         self._event("place", names[0] if names else None, head)
         return names
+
+    def rest_z(self, x: float, y: float) -> float:
+        """The height of what lies under ``(x, y)``: the highest obstacle there, else the bed
+        (needs ``bed_z``)."""
+        tops = [o.top_z for o in self.obstacles
+                if o.x[0] <= x <= o.x[1] and o.y[0] <= y <= o.y[1]]
+        return max([float(self.bed_z or 0.0), *tops])
 
     def slip(self, name: str, dx: float, dy: float, dphi_deg: float = 0.0) -> None:
         """Fault injection: a carried object slides on the nozzle (tip frame, mm)."""

@@ -1,4 +1,5 @@
-"""Heights section: a calibration with a height model (``calibration.json`` ``height_model``).
+"""Heights section: a calibration with a height model (``calibration.json`` ``height_model``;
+a cell's ``height_models.down`` / ``.up``: :func:`cell_heights`).
 
 Which heights were measured, the camera they give (focal length, working distance, tilt),
 and the scale and the image centre's stage position against height with their 1σ band,
@@ -13,7 +14,7 @@ from calib.report.inputs import ReportInput
 from calib.report.markup import esc, img
 from calib.report.plots import _figure, _png
 
-__all__ = ["heights"]  # (fig_heights: also the cell report's)
+__all__ = ["heights", "cell_heights"]
 
 
 def fig_heights(hm: object) -> str:
@@ -75,3 +76,43 @@ def heights(inp: ReportInput, notes: list[str]) -> str:
             "the band is the 1σ of the map there. Shaded: heights far outside the measured "
             "ones, where <code>pixel_to_stage(uv, z=...)</code> flags the result as "
             "extrapolated.</figcaption></figure>")
+
+
+#: A cell's cameras with a height model: (key of height_models, title, how it was measured,
+#: the operation that takes the height).
+_CELL = (("down", "the head camera", "with the slide at its park place (steps <code>down</code>, "
+          "<code>look</code>) and on the spacer (<code>downz</code>), put there by the nozzle",
+          "<code>nozzle_over(board_mm=)</code> and <code>downpixel_to_stage(board_mm=)</code> "
+          "map a point that far above {z:g} mm"),
+         ("up", "the bottom camera", "with the slide on the nozzle (steps <code>up</code>, "
+          "<code>upz</code>)", "<code>part_on_nozzle(part_mm=)</code> maps a part's mark seen "
+          "that far below {z:g} mm"))
+
+
+def cell_heights(d: dict) -> str:
+    """The cell report's heights: each camera of ``height_models`` (its heights, focal length,
+    working distance and tilt ± 1σ, reach, and the plot of :func:`fig_heights`)."""
+    from calib.height import HeightModel
+    from calib.pnp.heights import summary_sigma
+
+    models = d.get("height_models") or {}
+    out = []
+    for key, title, how, op in _CELL:
+        m = models.get(key)
+        if m is None:
+            continue
+        hm = HeightModel.from_dict(m["model"], f"height_models.{key}")
+        sm, sg = hm.summary(), summary_sigma(hm)
+        fig_id = "fig-heights" if key == "up" else f"fig-heights-{key}"
+        out.append(
+            f"<h2 id='heights-{key}'>Heights: {esc(title)}</h2><p>Measured {how} at "
+            f"{esc(', '.join(f'{h:g}' for h in hm.heights))} mm: focal length "
+            f"{sm['focal_px']:.1f} px, working distance {sm['working_distance_mm']:.3f} ± "
+            f"{sg['working_distance_mm']:.3f} mm, tilt {sm['tilt_x_deg']:+.3f}° ± "
+            f"{sg['tilt_x_deg']:.3f}° about X, {sm['tilt_y_deg']:+.3f}° ± {sg['tilt_y_deg']:.3f}°"
+            f" about Y, reprojection rms {hm.rms_px:.3f} px over {hm.n_points} points; flagged "
+            f"as extrapolated outside [{hm.reach_z[0]:g}, {hm.reach_z[1]:g}] mm. "
+            f"{op.format(z=float(m['z_cal']))} through it.</p><figure style='max-width:980px'>"
+            + img(fig_heights(hm), f"{title}: scale and position against height", fig_id)
+            + "</figure>")
+    return "<div id='heights'>" + "".join(out) + "</div>" if out else ""
