@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from calib.config import Pair, _f
+from calib.configschema import Pair, _f
 from calib.errors import ConfigError
 
 __all__ = ["SpacerConfig", "SimSpacerTruth", "SPACER_STEPS", "check_spacer", "spacer_target",

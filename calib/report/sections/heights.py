@@ -14,7 +14,7 @@ from calib.report.inputs import ReportInput
 from calib.report.markup import esc, img
 from calib.report.plots import _figure, _png
 
-__all__ = ["heights", "cell_heights"]
+__all__ = ["heights"]  # (fig_heights, cell_heights: also the cell report's)
 
 
 def fig_heights(hm: object) -> str:
