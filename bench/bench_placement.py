@@ -11,7 +11,11 @@ and with them ignored, and with parts 0.3, 1.6 and 3 mm thick (the bottom camera
 their marks that far below the height it was calibrated at: the cell's 2D calibration
 knows one height, so these rows show what heights cost), and the same parts on the cell
 calibrated with the bottom camera at two heights (``steps.up_second_z`` 3 mm above
-its focus: one pinhole camera, ``part_on_nozzle(part_mm=)``). Runs differ in the image
+its focus: one pinhole camera, ``part_on_nozzle(part_mm=)``); then parts placed on boards
+0, 1.6 and 3.2 mm thick, each target given by a fiducial on the board's top that the head
+camera locates (the head camera enters the placement): on the one-height cell (heights
+ignored) and on the cell that also measured the head camera on a 3 mm spacer
+(``[spacer]``, ``downpixel_to_stage(board_mm=)``). Runs differ in the image
 noise, stage repeatability and part seeds; the table shows the median over the runs
 and the spread [min, max].
 
@@ -43,15 +47,22 @@ ROOT = Path(__file__).resolve().parent.parent
 #: Parts of these thicknesses (mm): the bottom camera sees their marks that far below the
 #: height it was calibrated at; the cell's 2D calibration does not know heights (issue 20).
 PART_MM = (0.3, 1.6, 3.0)
+#: Boards of these thicknesses (mm): the target's fiducial on the board's top, that far
+#: above the height the head camera was calibrated at (the slide's top at its park place).
+BOARD_MM = (0.0, 1.6, 3.2)
 ROWS = ("calibrated", *(f"{link} nominal" for link in NOMINAL_LINKS),
         "lenses: calibrated", "lenses: ignored",
         *(f"parts {t:g} mm: heights ignored" for t in PART_MM),
         *(f"parts {t:g} mm: heights measured" for t in PART_MM),
+        *(f"boards {t:g} mm: heights ignored" for t in BOARD_MM),
+        *(f"boards {t:g} mm: heights measured" for t in BOARD_MM),
         "backlash handling off")
 
 #: The second height of the bottom camera's grid for the "heights measured" rows (mm above
 #: heights.bottom_focus_z): the cell calibrated with ``steps.up_second_z``.
 SECOND_DZ = 3.0
+#: The spacer of the "heights measured" cell (the head camera's second height, 3 mm up).
+SPACER = "\n[spacer]\nthickness_mm = 3.0\nxy = [75.0, 50.0]\n"
 
 #: Lenses for the "lenses" rows (OpenCV's model; 2-3 px of distortion at the corners):
 #: the truth in [sim.*] and, for "calibrated", the same as the cameras' known lens.
@@ -115,14 +126,15 @@ def one_run(seed: int, n_parts: int, time_scale: float) -> dict[str, dict[str, f
                 if measured is None:  # the cell with the bottom camera at two heights
                     z2 = cfg.heights.bottom_focus_z + SECOND_DZ
                     text = path.read_text(encoding="utf-8").replace(
-                        "tip_diameter_mm = 0.5", f"tip_diameter_mm = 0.5\nup_second_z = {z2}", 1)
+                        "tip_diameter_mm = 0.5", f"tip_diameter_mm = 0.5\nup_second_z = {z2}",
+                        1) + SPACER
                     p2 = Path(tmp) / "heights.toml"
                     p2.write_text(text, encoding="utf-8")
                     use2 = parse_pnp_config(text, path=p2)
                     r2 = run_cell(use2, out=Path(tmp) / "run-heights", quiet=True)
                     measured = (use2, CellCalibration.load(r2.calibration_path))
                 use, c = measured
-            elif row.startswith("parts"):
+            elif row.startswith(("parts", "boards")):
                 c = cal
             elif row == "backlash handling off":  # calibrated and placing straight
                 text = path.read_text(encoding="utf-8").replace(
@@ -135,8 +147,10 @@ def one_run(seed: int, n_parts: int, time_scale: float) -> dict[str, dict[str, f
             else:
                 c = nominal_calibration(cal, cfg, row.split()[0])
             part_mm = float(row.split()[1]) if row.startswith("parts") else 0.0
+            board = float(row.split()[1]) if row.startswith("boards") else None
             s = run_placements(use, c, n_parts=n_parts, seed=1000 + seed, part_mm=part_mm,
-                               use_heights=row.endswith("heights measured")).summary()
+                               use_heights=row.endswith("heights measured"),
+                               board_mm=board).summary()
             s["ratio"] = s["rms_um"] / s["pred_um"]
             out[row] = s
         out["_loops"] = {lp["name"]: lp["norm_mm"] * 1000 for lp in res.data["loop_closures"]}

@@ -99,8 +99,11 @@ def test_the_cell_measures_the_head_camera_on_the_spacer_and_places_on_boards(tm
     from calib.pnp.simplace import run_placements
 
     cfg = _cfg(tmp_path)
-    res = run_cell(cfg, out=tmp_path / "run", quiet=True)
+    worlds = []
+    res = run_cell(cfg, out=tmp_path / "run", quiet=True,
+                   on_point=lambda ev: worlds.append(ev.rig.world))
     assert res.data["accepted"], res.data["failed_checks"]
+    assert worlds and worlds[-1].collisions == []  # sideways only at Safe Z: never the spacer
     m = res.data["height_models"]["down"]
     assert m["z_cal"] == 10.0
     hm = HeightModel.from_dict(m["model"])
@@ -135,3 +138,25 @@ def test_the_cell_measures_the_head_camera_on_the_spacer_and_places_on_boards(tm
     one = CellCalibration.from_dict({**cal.meta, "height_models": {}})
     with pytest.raises(InvalidInputError, match=r"board_mm.*\[spacer\]"):
         one.downpixel_to_stage(uv, head_xy=(60.0, 50.0), board_mm=1.6)
+
+
+def test_a_place_on_the_spacer_cut_short_is_finished_at_the_spacer_s_height(tmp_path):
+    """--resume after a stop in the middle of putting the slide on the spacer: the nozzle
+    goes down at the spacer's height (kept in cell_state.json), not the bed's."""
+    import json
+
+    from calib.pnp.dryrun import DryStage, _driver
+    from calib.pnp.head import STATE_NAME, CellHead
+
+    cfg = _cfg(tmp_path)
+    drv = _driver(cfg)
+    lines: list[str] = []
+    stage = DryStage(drv, drv.axes_at(45.0, 51.0, 90.0, 40.0), lines.append)
+    state = tmp_path / STATE_NAME
+    state.write_text(json.dumps({"where": "placing", "vacuum": True,
+                                 "at": [45.0, 51.0, 90.0, 13.0], "point": 54}), "utf-8")
+    done = CellHead(cfg, stage, state_path=state).recover()
+    assert "place cut short at head (45.000, 51.000) finished" in done
+    assert "G1 Z13.0000 F3000.000" in lines and lines.index("M9") > lines.index(
+        "G1 Z13.0000 F3000.000")
+    assert json.loads(state.read_text("utf-8"))["where"] == "bed"
