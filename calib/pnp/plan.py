@@ -297,14 +297,14 @@ def shift_mm(cfg: Any) -> np.ndarray:
 
 
 def plan_spacer(cfg: Any, add: Any, pick: np.ndarray, down_grid: np.ndarray) -> None:
-    """Append the spacer's visit to a plan: ``add(kind, xy, theta, z)``."""
+    """Append the spacer's visit to a plan: ``add(kind, xy, theta, z=)``."""
     th = float(cfg.nozzle.place_theta_deg)
     d = shift_mm(cfg)
     z = spacer_z(cfg)
     h = cfg.heights
-    add("zpick", pick, th, float(h.pick_z))
-    add("zplace", pick + d, th, z["place"])
+    add("zpick", pick, th, z=float(h.pick_z))
+    add("zplace", pick + d, th, z=z["place"])
     for g in down_grid:
-        add("downz", np.asarray(cfg.spacer.xy, float) + g, 0.0, None)
-    add("zpick", pick + d, th, z["pick"])
-    add("zplace", pick, th, float(h.pick_z if h.place_z is None else h.place_z))
+        add("downz", np.asarray(cfg.spacer.xy, float) + g, 0.0, z=None)
+    add("zpick", pick + d, th, z=z["pick"])
+    add("zplace", pick, th, z=float(h.pick_z if h.place_z is None else h.place_z))
