@@ -175,11 +175,12 @@ def _fiducials(cfg: Any, targets: FloatArray, board_mm: float) -> list[Any]:
                         top_z=top) for k, t in enumerate(targets)]
 
 
-def _locate_fiducial(cell: Any, cal: CellCalibration, cfg: Any, fid: Any, k: int,
+def _locate_fiducial(cell: Any, head: Any, cal: CellCalibration, cfg: Any, fid: Any, k: int,
                      rng: np.random.Generator, d0: FloatArray, board_mm: float) -> Any:
-    """The head camera over a fiducial (roughly), its stage position with 1σ."""
+    """The head camera over a fiducial (roughly, moved as the calibration's moves were), its
+    stage position with 1σ."""
     s0 = np.array([fid.x, fid.y]) - d0 + rng.uniform(-FIDUCIAL_ROUGH_MM, FIDUCIAL_ROUGH_MM, 2)
-    rb = cell.stage.move_to(float(s0[0]), float(s0[1]), None)
+    rb = head.goto(float(s0[0]), float(s0[1]), None)
     uv, _ = _detect(cell, "head", fid.tag_id, 10 * k + 2, cfg.head_camera.flip, cfg)
     return cal.downpixel_to_stage(Points(uv, "downpixel"), head_xy=(rb.x, rb.y),
                                   board_mm=board_mm, with_sigma=True)
@@ -276,7 +277,7 @@ def run_placements(cfg: Any, cal: CellCalibration, *, n_parts: int = 50, seed: i
                 tgt = targets[k]
                 fid_sigma = 0.0
                 if fids:
-                    loc = _locate_fiducial(cell, cal, cfg, fids[k], k, rng, d0,
+                    loc = _locate_fiducial(cell, head, cal, cfg, fids[k], k, rng, d0,
                                            board_mm if use_heights else 0.0)
                     tgt = np.array([*(loc.xy - FIDUCIAL_OFFSET_MM), tgt[2]])
                     fid_sigma = float(loc.sigma_mm)
