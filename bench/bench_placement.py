@@ -139,6 +139,10 @@ def one_run(seed: int, n_parts: int, time_scale: float) -> dict[str, dict[str, f
             elif row == "backlash handling off":  # calibrated and placing straight
                 text = path.read_text(encoding="utf-8").replace(
                     'approach = "one_sided"', 'approach = "direct"', 1)
+                # the direct cell's slip and loop checks see the backlash and stop the run:
+                # let it finish to show what placing with it costs
+                for key in ("loop_mm", "slip_mm", "max_rms_mm"):
+                    text = text.replace(f"\n{key} = ", f"\n{key} = 1.0\n# {key} = ", 1)
                 p2 = Path(tmp) / "direct.toml"
                 p2.write_text(text, encoding="utf-8")
                 use = parse_pnp_config(text, path=p2)
