@@ -134,6 +134,19 @@ def test_the_cell_measures_the_bottom_camera_at_two_heights_and_places_thick_par
     assert abs(s["tilt_x_deg"]) < 4 * np.degrees(sig["wx"]) + 1e-3
     html = (tmp_path / "run" / "cell_report.html").read_text(encoding="utf-8")
     assert "id='heights'" in html and 'id="fig-heights"' in html
+    # the bottom camera's 0.5° tilt: its keystone in the file, the report and the summary
+    ks = res.data["links"]["keystones"]["up"]
+    assert abs(ks["keystone_v"]) > 3 * ks["sigma"]["keystone_v"]
+    assert "keystone (the camera is tilted off square to the plane)" in html
+    import io
+
+    from rich.console import Console
+
+    from calib.pnp.result import print_summary
+
+    out = io.StringIO()
+    print_summary(Console(file=out, width=200), res.data)
+    assert "keystone (a tilted camera)" in out.getvalue()
     cal = CellCalibration.load(res.calibration_path)
     known = run_placements(cfg, cal, n_parts=6, seed=3, part_mm=3.0, use_heights=True)
     flat = run_placements(cfg, cal, n_parts=6, seed=3, part_mm=3.0)
