@@ -43,5 +43,6 @@ def with_area(text: str, nx: int = 5, ny: int = 5) -> str:
 
 
 def ideal_sim_text() -> str:
-    """configs/sim.toml through an ideal lens, on the explicit area, 5×5 points."""
+    """configs/sim.toml through an ideal lens, on the explicit area, 5×5 points (the
+    perspective camera, [sim.camera], is kept: its map of the plane is a homography)."""
     return with_area(without_lens(sim_text()))
