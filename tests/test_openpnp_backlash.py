@@ -168,3 +168,22 @@ def test_the_cli_prints_the_axes_changed_and_leaves_them_with_no_backlash(tmp_pa
                  str(tmp_path / "c.xml")])
     refused(capsys, code, "larger than plausible")
     assert not (tmp_path / "c.xml").exists()
+
+
+def test_a_session_calibration_writes_the_head_cameras_axes_and_not_the_rotation(tmp_path):
+    """A camera-on-head session knows no nozzle: its X/Y backlash goes to the head camera's
+    axes, its θ backlash is left with a note."""
+    from calib.openpnp import Calibrated, CameraMap
+    from calib.transform import Transform2D
+
+    m = Transform2D.from_xytheta(0, 0, 1.0, scale=0.02, mirrored=True, target="head",
+                                 source="pixel").matrix
+    cal = Calibrated(Path("calibration.json"), "session",
+                     CameraMap((640, 480), None, np.asarray(m), False), None, None, None, True,
+                     (), False, motion=_motion())
+    res = patch_machine(read_machine(FIXTURE), cal)
+    root = ET.fromstring(res.data)
+    assert _axis(root, "AXS_X") == ("OneSidedOptimizedPositioning", pytest.approx(-0.033))
+    assert _axis(root, "AXS_Y") == ("OneSidedOptimizedPositioning", pytest.approx(0.056))
+    assert _axis(root, "AXS_C") == ("None", 0.0)
+    assert any("no nozzle in this export" in n for n in res.notes)

@@ -284,3 +284,36 @@ def test_the_names_written_are_openpnps_serializer_names():
                         ("backlashCompensationMethod", "backlash-compensation-method")):
         assert _hyphen(field) == name
     assert ENABLE_3D == "enable-units-per-pixel-3-d"
+
+
+def test_a_session_calibration_at_two_heights_is_written_at_its_heights_plus_the_offset():
+    """`calib heights` (a camera on the head at z 0 and 1.6): OpenPnP's Z = its heights +
+    --z-offset; OpenPnP's map at each height follows the model (up to the translation a
+    session does not know) as closely as the loss stated."""
+    from calib.openpnp import Calibrated, CameraMap
+    from calib.openpnp.source import Heights
+    from calib.transform import Transform2D
+
+    m = Transform2D.from_xytheta(-6.4, 4.8, 0.0, scale=0.02, mirrored=True, target="head",
+                                 source="pixel").matrix
+    entry = height_model(m, (640, 480), 0.0, 1.6, distance=60.0, looking="down")
+    hm = HeightModel.from_dict(entry["model"])
+    cal = Calibrated(Path("calibration.json"), "session",
+                     CameraMap((640, 480), None, np.asarray(m), False), None, None, None, True,
+                     (), False, {"head": Heights(hm, 0.0, "height_model")})
+    res = patch_machine(template_machine(), cal, ExportOptions(z_offset_mm=-40.0,
+                                                               max_loss_um=5.0))
+    root = ET.fromstring(res.data)
+    cam = camera(root, "C1", (640, 480))
+    assert cam.calibrated_3d() and cam.upp_z == -40.0 and cam.upp_secondary[2] == -38.4
+    raw = _grid()
+    worst = 0.0
+    for z in np.linspace(0.0, 1.6, 5):
+        q = to_calibrated_height(hm, 0.0, raw, z)
+        ours = q @ m[:2, :2].T + m[:2, 2]
+        d = cam.pixel_location(raw, np.zeros(2), z - 40.0) - ours
+        c = cam.pixel_location(np.array([[320.0, 240.0]]), np.zeros(2), -40.0)[0] - (
+            np.array([320.0, 240.0]) @ m[:2, :2].T + m[:2, 2])
+        worst = max(worst, float(np.max(np.linalg.norm(d - c, axis=1))))
+    assert worst == pytest.approx(res.heights["head"].loss_mm, rel=0.05, abs=2e-6)
+    assert any("calib heights --z" in n for n in res.notes)

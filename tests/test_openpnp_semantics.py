@@ -308,3 +308,39 @@ def test_a_real_cell_run_exports_what_it_measured(tmp_path):
     off = float(np.max(np.linalg.norm(real - up.pixel_location(raw, None), axis=1)))
     assert off <= tilted.links.keystone_loss_mm("up", (640, 480)) + EXACT_MM
     assert off > 0.004  # mm: the keystone OpenPnP's camera cannot take
+
+
+def _keystoned(v, c, g):
+    d = v - c
+    return c + d / (1.0 + d @ np.asarray(g))[:, None]
+
+
+def test_a_tilted_cameras_keystone_is_stated_and_refused_near_the_centre(tmp_path):
+    """A cell's tilted bottom camera (0.5° at 45 mm, 0.025 mm/px: g ≈ tan 0.5° / 1800 px)
+    has a keystone OpenPnP's camera cannot hold. OpenPnP gets the camera's map at the
+    image centre; the residual it then shows over the image is the loss stated, and near
+    the centre (where OpenPnP's vision measures) it is small enough to accept."""
+    import dataclasses
+
+    lk = links()
+    p = write_cell(tmp_path, lk)
+    base = read_calibration(p)
+    c = np.array([319.5, 239.5])
+    g = np.array([math.tan(math.radians(0.5)) / 1800.0, 0.0])
+    cal = dataclasses.replace(base, bottom=dataclasses.replace(base.bottom, keystone=(c, g)))
+    res = patch_machine(template_machine(), cal)
+    whole, near = res.keystone["bottom"]
+    root = ET.fromstring(res.data)
+    up = camera(root, _ids(root)[1], (640, 480))
+    raw = _raw_grid((640, 480), 41)
+    m = lk.stage_T_uppixel.matrix
+    ours = _keystoned(raw, c, g) @ m[:2, :2].T + m[:2, 2]
+    got = np.linalg.norm(ours - up.pixel_location(raw, None), axis=1)
+    assert 0.005 < whole < 0.03 and float(got.max()) == pytest.approx(whole, rel=0.05)
+    inside = np.linalg.norm(raw - c, axis=1) <= 48.0
+    assert float(got[inside].max()) <= near + 1e-6 and near < 0.001
+    assert any("tilted" in n and "image's edge" in n for n in res.notes)
+    steep = dataclasses.replace(base, bottom=dataclasses.replace(base.bottom,
+                                                                 keystone=(c, 12 * g)))
+    with pytest.raises(MachineFileError, match=r"keystone.*within 48 px of the image centre"):
+        patch_machine(template_machine(), steep)

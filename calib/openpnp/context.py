@@ -85,6 +85,8 @@ class ExportResult:
     fits: dict[str, CameraFit] = field(default_factory=dict)
     #: role → :class:`calib.openpnp.heights.HeightsFit` of a camera written at two heights
     heights: dict[str, Any] = field(default_factory=dict)
+    #: role → (whole image, near the centre) mm lost by a tilted camera's keystone
+    keystone: dict[str, tuple[float, float]] = field(default_factory=dict)
 
 
 def num(v: float) -> str:
@@ -116,6 +118,7 @@ class Context:
         self.notes: list[str] = []
         self.fits: dict[str, CameraFit] = {}
         self.heights: dict[str, Any] = {}
+        self.keystone: dict[str, tuple[float, float]] = {}
         self.shift = np.zeros(2)  # machine frame = stage frame + shift
         self.head_cam: Mountable | None = None
         self.bottom_cam: Mountable | None = None

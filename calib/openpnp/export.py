@@ -45,7 +45,7 @@ from calib.openpnp.backlash import backlash_section
 from calib.openpnp.context import Change, Context, ExportOptions, ExportResult, num, same
 from calib.openpnp.heights import heights_section
 from calib.openpnp.machine import MachineXml, Mountable
-from calib.openpnp.model import CameraFit, fit_camera, runout_model
+from calib.openpnp.model import CameraFit, fit_camera, keystone_loss, runout_model
 from calib.openpnp.source import Calibrated, CameraMap
 from calib.openpnp.xmldoc import Node, escape_attr
 
@@ -61,6 +61,9 @@ RUNOUT_CLASS = ("org.openpnp.machine.reference.ReferenceNozzleTipCalibration"
 #: How far the head camera's head offsets may move before the export asks which machine
 #: frame to keep (OpenPnP's centre pixel is half a pixel from ours: tens of µm).
 FRAME_TOLERANCE_MM = 0.05
+#: The keystone's loss refused above --max-loss-um within this fraction of the image's
+#: smaller side from its centre (OpenPnP's vision measures what it has centred there).
+KEYSTONE_RADIUS = 0.1
 #: Geometry a camera element may hold that the export cannot reproduce (must be 0 / false).
 _IMAGE_STEPS = ("crop-width", "crop-height", "scale-width", "scale-height", "offset-x",
                 "offset-y")
@@ -188,6 +191,8 @@ def _camera(ctx: Context, role: str, cam: Mountable, cmap: CameraMap) -> CameraF
             f"{fit.loss_mm * 1000:.2f} µm (at pixel ({u:.0f}, {v:.0f})), more than --max-loss-um "
             f"{ctx.opts.max_loss_um:g}. Calibrate with a similarity model, or accept the loss "
             "with a larger --max-loss-um")
+    if cmap.keystone is not None:
+        _keystone(ctx, role, cam, cmap)
     upp = n.child("units-per-pixel")
     if upp is None:
         raise ctx.fail(f"{cam.label()} has no <units-per-pixel> (OpenPnP requires one)")
@@ -204,6 +209,34 @@ def _camera(ctx: Context, role: str, cam: Mountable, cmap: CameraMap) -> CameraF
         ctx.notes.append(f"{label}: OpenPnP's model represents the calibration to "
                          f"{fit.loss_mm * 1000:.3f} µm at worst over the image")
     return fit
+
+
+def _keystone(ctx: Context, role: str, cam: Mountable, cmap: CameraMap) -> None:
+    """A tilted camera's keystone: OpenPnP gets the map at the image centre; the loss is
+    stated over the image, and refused above --max-loss-um within
+    :data:`KEYSTONE_RADIUS` of the centre (where OpenPnP's vision measures: its fiducial
+    locator and bottom vision centre what they measure and look again)."""
+    assert cmap.keystone is not None
+    c, g = cmap.keystone
+    whole, at = keystone_loss(cmap.matrix, cmap.size, c, g)
+    radius = KEYSTONE_RADIUS * min(cmap.size)
+    near, near_at = keystone_loss(cmap.matrix, cmap.size, c, g, radius_px=radius)
+    tilt = f"keystone g = ({g[0]:.3g}, {g[1]:.3g}) /px"
+    if near * 1000 > ctx.opts.max_loss_um:
+        raise ctx.fail(
+            f"{cam.label()}: the {role} camera's keystone ({tilt}: a tilted camera) is not in "
+            "OpenPnP's camera model: its map is off by up to "
+            f"{near * 1000:.2f} µm within {radius:.0f} px of the image centre (at pixel "
+            f"({near_at[0]:.0f}, {near_at[1]:.0f})), more than --max-loss-um "
+            f"{ctx.opts.max_loss_um:g}, and {whole * 1000:.2f} µm at worst over the image. "
+            "Mount the camera square to the stage, or accept the loss with a larger "
+            "--max-loss-um")
+    ctx.keystone[role] = (whole, near)
+    ctx.notes.append(
+        f"{cam.label()}: the camera is tilted ({tilt}); OpenPnP gets its map at the image "
+        f"centre: off by {near * 1000:.2f} µm at most within {radius:.0f} px of the centre "
+        f"(where OpenPnP's vision measures what it has centred) and by {whole * 1000:.2f} µm "
+        "at the image's edge")
 
 
 def _head_offsets(ctx: Context, hm: Mountable) -> Node:
@@ -416,7 +449,7 @@ def patch_machine(mx: MachineXml, cal: Calibrated, opts: ExportOptions | None = 
         section(ctx)
     data = ctx.doc.result()
     MachineXml(data, f"{mx.where} (as patched)")  # still well-formed and OpenPnP's
-    return ExportResult(data, ctx.changes, ctx.notes, ctx.fits, ctx.heights)
+    return ExportResult(data, ctx.changes, ctx.notes, ctx.fits, ctx.heights, ctx.keystone)
 
 
 def template_machine() -> MachineXml:

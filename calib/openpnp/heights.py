@@ -29,9 +29,11 @@ with height, a principal point off the image centre, the keystone — is the *lo
 largest distance, over the image and the measured heights, between OpenPnP's map and the
 calibration's; refused above ``--max-loss-um``, as a camera map's loss is.
 
-A camera measured at one height is written as before, and a 3D setting left on from
-another calibration is switched off (its secondary measurement belongs to the old units
-per pixel).
+A tilted camera's keystone (a cell's link term) is stated by the camera's section
+(:func:`calib.openpnp.export._keystone`), not counted again here: the model's change with
+height is applied to the camera map. A camera measured at one height is written as
+before, and a 3D setting left on from another calibration is switched off (its secondary
+measurement belongs to the old units per pixel).
 """
 
 from __future__ import annotations
@@ -292,6 +294,10 @@ def _two_heights(ctx: Context, role: str, cam: Mountable, cmap: CameraMap, h: He
         at = fit.upp[0] * float(hf.scale(hf.z1 + dz - z1))
         ctx.notes.append(f"{label}: default-z {dz:g} kept (the Z of objects of unknown "
                          f"height): OpenPnP uses {at:.6g} mm/px there")
+    if ctx.cal.kind == "session":
+        ctx.notes.append(f"{label}: the heights are those `calib heights --z` was given; "
+                         f"OpenPnP's Z = them + --z-offset ({off:g}): make that OpenPnP's "
+                         "nozzle Z touching the surface measured at each")
     if role == "bottom":
         ctx.notes.append(f"{label}: OpenPnP's bottom vision brings a part's underside to the "
                          f"camera's focal plane (head-offsets z {cam_z:g}), where it uses the "

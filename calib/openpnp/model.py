@@ -67,6 +67,7 @@ __all__ = [
     "runout_model",
     "runout_offset",
     "upp_at_z",
+    "keystone_loss",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -365,3 +366,25 @@ def upp_at_z(primary: tuple[float, float, float], camera_primary_z: float,
     k = ((viewing_z - camera_z) - rel2) / (rel1 - rel2)
     return (k * (primary[0] - secondary[0]) + secondary[0],
             k * (primary[1] - secondary[1]) + secondary[1])
+
+
+def keystone_loss(matrix: ArrayLike, size_wh: tuple[int, int], centre: ArrayLike,
+                  g: ArrayLike, radius_px: float | None = None) -> tuple[float, FloatArray]:
+    """mm lost at worst (and the ideal pixel where) by mapping ideal pixels through
+    ``matrix`` alone instead of through the keystone ``q → c + (q − c) / (1 + g·(q − c))``
+    first, over the image or within ``radius_px`` of ``c``."""
+    m = np.asarray(matrix, float).reshape(3, 3)
+    c = np.asarray(centre, float).reshape(2)
+    gg = np.asarray(g, float).reshape(2)
+    w, h = size_wh
+    uv = _grid(w, h, 41)
+    if radius_px is not None:
+        ang = np.linspace(0.0, 2 * math.pi, 72, endpoint=False)
+        rings = [c + r * np.column_stack([np.cos(ang), np.sin(ang)])
+                 for r in np.linspace(radius_px / 4, radius_px, 4)]
+        uv = np.vstack([c[None], *rings])
+    d = uv - c
+    k = c + d / (1.0 + d @ gg)[:, None]
+    err = np.linalg.norm(_apply(m, k) - _apply(m, uv), axis=1)
+    i = int(np.argmax(err))
+    return float(err[i]), uv[i]

@@ -45,12 +45,19 @@ class CameraMap:
         Ideal pixels → mm: the head frame (head camera) or the stage (bottom camera).
     located : bool
         The map's translation is calibrated (False: only scale, rotation, handedness).
+    keystone : (centre (2,), g (2,)) or None
+        A tilted camera's keystone, between the lens and the map (a cell's
+        ``links.keystone(camera)``): ideal pixels ``q`` are first rectified to
+        ``c + (q − c) / (1 + g·(q − c))``. OpenPnP has no place for it: the export writes
+        :attr:`matrix` (the camera's map at ``c``, value and derivative) and states the
+        rest as a loss.
     """
 
     size: tuple[int, int]
     lens: Any
     matrix: FloatArray
     located: bool
+    keystone: tuple[FloatArray, FloatArray] | None = None
 
 
 @dataclass(frozen=True)
@@ -168,10 +175,15 @@ def _from_cell(d: dict[str, Any], p: Path) -> Calibrated:
                 "fitted on top of it: OpenPnP takes one lens per camera")
         return fitted if fitted is not None else given
 
+    def keystone(cam: str) -> tuple[FloatArray, FloatArray] | None:
+        get = getattr(links, "keystone", None)  # a tilted camera's (issue 20)
+        k = get(cam) if callable(get) else None
+        return None if k is None else (np.asarray(k[0], float), np.asarray(k[1], float))
+
     head = CameraMap(cams["head"][0], lens("head", "down"),
-                     np.asarray(links.head_T_downpixel.matrix, float), True)
+                     np.asarray(links.head_T_downpixel.matrix, float), True, keystone("down"))
     bottom = CameraMap(cams["bottom"][0], lens("bottom", "up"),
-                       np.asarray(links.stage_T_uppixel.matrix, float), True)
+                       np.asarray(links.stage_T_uppixel.matrix, float), True, keystone("up"))
     return Calibrated(p, "cell", head, bottom, links.nozzle_xy,
                       links.runout_xy if measured else None, bool(d.get("accepted", True)),
                       tuple(str(x) for x in d.get("failed_checks", ()) or ()),
