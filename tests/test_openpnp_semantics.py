@@ -270,27 +270,42 @@ def test_the_point_model_follows_the_image_steps_opencv_performs(rotation, flip_
 
 @pytest.mark.slow
 def test_a_real_cell_run_exports_what_it_measured(tmp_path):
-    """`calib cell` on the simulated cell, then the export: OpenPnP's mapping of the file
-    reproduces the run's cell_calibration.json (cameras read from its config.toml)."""
-    from calib.cli import main
+    """`calib cell` on the simulated cell with the bottom camera at two heights
+    (``steps.up_second_z``), then the export: OpenPnP's mapping of the file reproduces the
+    run's cell_calibration.json (cameras read from its config.toml) at the calibration
+    height to rounding with the keystones left out, within the keystone loss it states
+    with them; and, its 3D units per pixel, at the bottom camera's heights within the
+    loss stated."""
+    import json
 
-    assert main(["cell", "--out", str(tmp_path / "run"), "-q"]) == 0
+    from calib.cli import main
+    from calib.height import HeightModel
+    from calib.pnp.heights import to_calibrated_height
+
+    text = (Path(__file__).parent.parent / "configs" / "pnp_sim.toml").read_text()
+    cfg = tmp_path / "cell.toml"
+    cfg.write_text(text.replace("\n[steps]\n", "\n[steps]\nup_second_z = 28.0\n", 1))
+    assert main(["cell", "--config", str(cfg), "--out", str(tmp_path / "run"), "-q"]) == 0
     path = tmp_path / "run" / "cell_calibration.json"
     machine = tmp_path / "machine.xml"
     machine.write_bytes(FIXTURE.read_bytes())
+    # the simulated cell's nozzle Z (focus at 25) is the fixture's - 47 (focus at -22); a
+    # tilted bottom camera (0.5°: ~28 µm over the 3 mm) is accepted here, its loss checked
+    opts = ["--z-offset", "-47", "--max-loss-um", "60"]
     assert main(["export", str(path), "--format", "openpnp", "--machine", str(machine),
-                 "--out", str(machine)]) == 0
-    import json
-
-    cal = CellCalibration.from_dict(json.loads(path.read_text()))
-    # both simulated cameras are tilted: OpenPnP's camera has no keystone, the export writes
-    # the similarity at the image centre; the rest is the keystone's loss (compared below)
-    tilted = cal
-    flat = cal.links.values.copy()
-    flat[[i for i, n in enumerate(cal.links.names) if ".keystone_" in n]] = 0.0
-    cal = CellCalibration(cal.links.with_values(flat), stage_sigma_mm=cal.stage_sigma_mm,
-                          meta=cal.meta)
-    root = ET.fromstring(machine.read_bytes())
+                 "--out", str(tmp_path / "api.xml"), *opts]) == 0
+    res = patch_machine(read_machine(FIXTURE), read_calibration(path),
+                        ExportOptions(z_offset_mm=-47.0, max_loss_um=60.0))
+    assert (tmp_path / "api.xml").read_bytes() == res.data
+    meta = json.loads(path.read_text())
+    tilted = CellCalibration.from_dict(meta)
+    # OpenPnP's camera has no keystone: the export writes the similarity at the image
+    # centre; with the keystones left out the maps agree to rounding
+    flat = tilted.links.values.copy()
+    flat[[i for i, n in enumerate(tilted.links.names) if ".keystone_" in n]] = 0.0
+    cal = CellCalibration(tilted.links.with_values(flat), stage_sigma_mm=tilted.stage_sigma_mm,
+                          meta=tilted.meta)
+    root = ET.fromstring(res.data)
     down, up = camera(root, "CAM_TOP", (640, 480)), camera(root, "CAM_BOT", (640, 480))
     nozzle = RefNozzle.from_xml(root, "N1")
     raw = _raw_grid((640, 480))
@@ -303,11 +318,24 @@ def test_a_real_cell_run_exports_what_it_measured(tmp_path):
     assert np.max(np.linalg.norm(ours - theirs, axis=1)) < EXACT_MM
     ours = np.array([cal.uppixel_to_stage(p) for p in raw])
     assert np.max(np.linalg.norm(ours - up.pixel_location(raw, None), axis=1)) < EXACT_MM
+    # with the keystone: within the loss the export states (the cell's own figure)
     assert "up" in [k.camera for k in tilted.links.keystones]  # (0.5° about Y)
     real = np.array([tilted.uppixel_to_stage(p) for p in raw])
     off = float(np.max(np.linalg.norm(real - up.pixel_location(raw, None), axis=1)))
-    assert off <= tilted.links.keystone_loss_mm("up", (640, 480)) + EXACT_MM
-    assert off > 0.004  # mm: the keystone OpenPnP's camera cannot take
+    whole = res.keystone["bottom"][0]
+    assert off <= whole + EXACT_MM and off > 0.004  # mm: what OpenPnP's camera cannot take
+    assert whole == pytest.approx(tilted.links.keystone_loss_mm("up", (640, 480)), rel=0.1)
+    # the bottom camera's two heights, as part_on_nozzle(part_mm=) maps a part there
+    hm = HeightModel.from_dict(meta["height_models"]["up"]["model"])
+    z_cal = meta["height_models"]["up"]["z_cal"]
+    lens = cal.links.lens("up")
+    hf = res.heights["bottom"]
+    assert up.calibrated_3d() and hf.loss_mm < hf.one_height_mm / 5
+    for z in (25.0, 26.5, 28.0):
+        q = lens.distort(to_calibrated_height(hm, z_cal, lens.undistort(raw), z))
+        ours = np.array([cal.uppixel_to_stage(p) for p in q])
+        theirs = up.pixel_location(raw, None, -22.0 + (z - z_cal))
+        assert np.max(np.linalg.norm(ours - theirs, axis=1)) < EXACT_MM + hf.loss_mm
 
 
 def _keystoned(v, c, g):
