@@ -160,12 +160,14 @@ def test_a_tilted_camera_is_refused_with_its_drift_and_accepted_with_the_loss(tm
     a larger --max-loss-um the residual OpenPnP shows is the loss stated."""
     lk, cell = _cell(tmp_path, tilt_up=(0.5, 0.0), heads=False)
     with pytest.raises(MachineFileError, match=r"CAM_BOT.*off by up to (\d+\.\d+) µm.*"
-                       r"moves (2[0-9]\.\d) µm between -21 and -18 mm.*--no-heights"):
+                       r"moves (2[0-9]\.\d) µm between -21 and -18 mm.*--no-heights "
+                       r"\(OpenPnP is then off by up to \d{3}\.\d µm"):
         _export(tmp_path, cell)
     res, root = _export(tmp_path, cell, max_loss_um=100.0)
     stated = res.heights["bottom"].loss_mm
     got = _residual(lk, cell, root, np.linspace(*BOTTOM_Z, 5), None)["up"]
     assert 0.01 < stated < 0.05 and got == pytest.approx(stated, rel=0.05)
+    assert res.heights["bottom"].one_height_mm > 5 * stated  # one height: far worse
     assert any("two heights" in n and "centre moves" in n for n in res.notes)
     # written at one height instead (--no-heights): no 3D setting, the primary kept
     res, root = _export(tmp_path, cell, heights=False)

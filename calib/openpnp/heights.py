@@ -78,6 +78,8 @@ class HeightsFit:
         (OpenPnP keeps it fixed: a tilted camera's share of the loss).
     heights : (float, float)
         The lowest and highest measured height.
+    one_height_mm : float
+        The same distance with one units per pixel at every height (``--no-heights``).
     """
 
     def __init__(self, z1: float, z2: float, ratio: float, loss_mm: float,
@@ -86,6 +88,7 @@ class HeightsFit:
         self.z1, self.z2, self.ratio = z1, z2, ratio
         self.loss_mm, self.loss_at, self.drift_mm = loss_mm, loss_at, drift_mm
         self.heights = heights
+        self.one_height_mm = 0.0
 
     def scale(self, z: float | FloatArray) -> FloatArray:
         """OpenPnP's units per pixel at height ``z`` over the primary's (linear)."""
@@ -127,14 +130,17 @@ def fit_heights(cmap: CameraMap, fit: CameraFit, h: Heights) -> HeightsFit:
     hf = HeightsFit(z1, z2, ratio, 0.0, (z1, uv[0]), 0.0, (min(zs + [z1]), max(zs + [z1])))
     centre = fit.steps.invert(fit.steps.centre)
     worst, at, ends = -1.0, (z1, uv[0]), []
+    flat = 0.0
     for z in np.linspace(hf.heights[0], hf.heights[1], LOSS_HEIGHTS):
+        truth = _truth(cmap, h, uv, float(z))
         ours = loc + float(hf.scale(z)) * a
-        err = np.linalg.norm(ours - _truth(cmap, h, uv, float(z)), axis=1)
+        err = np.linalg.norm(ours - truth, axis=1)
+        flat = max(flat, float(np.max(np.linalg.norm(loc + a - truth, axis=1))))
         k = int(np.argmax(err))
         if err[k] > worst:
             worst, at = float(err[k]), (float(z), uv[k])
         ends.append(_truth(cmap, h, centre, float(z))[0])
-    hf.loss_mm, hf.loss_at = worst, at
+    hf.loss_mm, hf.loss_at, hf.one_height_mm = worst, at, flat
     hf.drift_mm = float(np.linalg.norm(ends[-1] - ends[0]))
     return hf
 
@@ -271,8 +277,9 @@ def _two_heights(ctx: Context, role: str, cam: Mountable, cmap: CameraMap, h: He
             f"{px[1]:.0f})), more than --max-loss-um {ctx.opts.max_loss_um:g}; the point "
             f"under OpenPnP's centre pixel moves {hf.drift_mm * 1000:.1f} µm between "
             f"{hf.heights[0]:g} and {hf.heights[1]:g} mm (a tilted camera, or its optical "
-            "axis off that pixel). Accept the loss with a larger --max-loss-um, or write one "
-            "height with --no-heights")
+            f"axis off that pixel). Accept the loss with a larger --max-loss-um, or write one "
+            f"height with --no-heights (OpenPnP is then off by up to "
+            f"{hf.one_height_mm * 1000:.1f} µm at those heights)")
     upp_node = cam.node.child("units-per-pixel")
     assert upp_node is not None  # _camera checked it
     z1, z2 = object_z(hf.z1), object_z(hf.z2)
@@ -289,7 +296,8 @@ def _two_heights(ctx: Context, role: str, cam: Mountable, cmap: CameraMap, h: He
         f"{upp2[0]:.6g} at Z {z2:g} (OpenPnP's Z; measured at {hf.heights[0]:g} … "
         f"{hf.heights[1]:g} mm); OpenPnP's map is within {hf.loss_mm * 1000:.2f} µm of the "
         f"calibration's over the image at those heights (the centre moves "
-        f"{hf.drift_mm * 1000:.2f} µm)")
+        f"{hf.drift_mm * 1000:.2f} µm; at one height it would be {hf.one_height_mm * 1000:.1f} "
+        "µm)")
     if abs(dz - z1) > 1e-9:
         at = fit.upp[0] * float(hf.scale(hf.z1 + dz - z1))
         ctx.notes.append(f"{label}: default-z {dz:g} kept (the Z of objects of unknown "
