@@ -15,8 +15,10 @@ its focus: one pinhole camera, ``part_on_nozzle(part_mm=)``); then parts placed 
 0, 1.6 and 3.2 mm thick, each target given by a fiducial on the board's top that the head
 camera locates (the head camera enters the placement): on the one-height cell (heights
 ignored) and on the cell that also measured the head camera on a 3 mm spacer
-(``[spacer]``, ``downpixel_to_stage(board_mm=)``). Runs differ in the image
-noise, stage repeatability and part seeds; the table shows the median over the runs
+(``[spacer]``, ``downpixel_to_stage(board_mm=)``); and the cell calibrated and
+placing with its backlash not handled (``motion.approach = "direct"``: every move
+straight from the last, the 30 / 50 µm of backlash left in every position). Runs differ
+in the image noise, stage repeatability and part seeds; the table shows the median over the runs
 and the spread [min, max].
 
 Columns: position error RMS and max over the parts (µm), the RMS position error the
