@@ -208,7 +208,7 @@ def test_the_summary_shows_the_moves_the_backlash_and_the_settle(default_run):
     con = Console(record=True, width=200)
     print_summary(con, res.data, res.calibration_path)
     out = con.export_text()
-    assert "moves: valid for moves that end in the +x +y direction" in out
+    assert "moves: valid for moves that end in the +x +y +θ direction" in out
     assert "backlash (1σ): x 3" in out and "settle (by sight): " in out
 
 

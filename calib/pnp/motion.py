@@ -188,7 +188,14 @@ def motion_section(cfg: Any, recording: Any, sol: Any, failed: list[str]) -> dic
     from calib.backlash import backlash_checks
 
     a = cell_approach(cfg)
-    out: dict[str, Any] = {"approach": a.to_dict(), "backlash": None,
+    approach = a.to_dict()
+    if a.one_sided:  # (the nozzle's θ too: the θ circle, the tip, pick and place)
+        d = approach["direction"]
+        approach["text"] = (f"valid for moves that end in the {d['x']}x {d['y']}y "
+                            f"{d['theta']}θ direction (approach each target from "
+                            f"{a.overshoot[0]:g} mm / {a.overshoot[2]:g}° before it, as the "
+                            "calibration did)")
+    out: dict[str, Any] = {"approach": approach, "backlash": None,
                            "settle": settle_summary(recording)}
     for step, words in backlash_splits(recording, sol.links).items():
         failed.append(f"step {step!r}: {words}")
